@@ -1,0 +1,289 @@
+"""Tests of ``ws.transform`` (T(q)[phi] on the same grid) against the plain-torch reference.
+
+Every check that makes sense for both is run on the Warp op (``impl="warp"``) and
+on the reference (``impl="ref"``), so the reference is validated on its own
+against analytic fields rather than trusted.
+
+Tolerances (stated once, used below):
+
+* float64 against the float64 reference: values ``atol=1e-10``, gradients
+  ``rtol=1e-8, atol=1e-9 * max|grad|``;
+* float32 against the float64 reference on the same (float32-rounded) inputs:
+  values ``atol=2e-6`` (phi is O(0.5) m), gradients w.r.t. phi ``atol=1e-5``,
+  w.r.t. q ``rtol=1e-3, atol=1e-3 * max|grad|`` (float32 sums over the grid,
+  and a sample within ~1e-7 of a cell face may land in the other cell).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import warp_sdf as ws
+from warp_sdf import reference as R
+
+
+# --------------------------------------------------------------------------- helpers
+def _warp(name):
+    fn = getattr(ws, name, None)
+    if fn is None:
+        pytest.skip(f"ws.{name} is not implemented yet")
+    return fn
+
+
+@pytest.fixture(params=["warp", "ref"])
+def impl(request):
+    """The transform under test: the Warp op or the reference."""
+    return R.transform_ref if request.param == "ref" else _warp("transform")
+
+
+def _identity(grid, dtype=torch.float64, device="cpu"):
+    q = [0.0, 0.0, 0.0] if grid.dim == 2 else [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    return torch.tensor(q, dtype=dtype, device=device)
+
+
+def _min_face_distance(grid, q):
+    """Smallest distance, in cells, of any sample point R^T (x - r) to a cell face."""
+    idx = grid.world_to_index(R.pose_points_ref(grid, q.detach().double().cpu()))
+    return float((idx - torch.round(idx)).abs().min())
+
+
+def _poses_away_from_faces(grid, batch, gen, margin, scale=1.0):
+    """Random poses (translation scaled by ``scale``) whose samples stay ``margin`` cells from faces."""
+    for _ in range(200):
+        q = R.random_poses(grid, batch, gen)
+        q[..., : grid.dim] *= scale
+        if grid.dim == 3:  # unnormalised quaternions: the op normalises
+            q[..., 3:] *= 0.5 + 1.5 * torch.rand(q.shape[:-1] + (1,), generator=gen, dtype=torch.float64)
+        if _min_face_distance(grid, q) > margin:
+            return q
+    raise RuntimeError("no pose away from cell faces found")
+
+
+def _multilinear(p):
+    """A (bi/tri)linear field: interpolation on any grid reproduces it exactly."""
+    if p.shape[-1] == 2:
+        x, y = p.unbind(-1)
+        return 0.3 + 0.5 * x - 0.7 * y + 1.3 * x * y
+    x, y, z = p.unbind(-1)
+    return 0.1 + x - 2 * y + 0.5 * z + x * y - 3 * y * z + 2 * x * z + 5 * x * y * z
+
+
+def _extended(grid, f, p):
+    """f(clamp(p)) + |p - clamp(p)|: the out-of-grid extension applied to an analytic field."""
+    lo = torch.tensor(grid.lo, dtype=p.dtype, device=p.device)
+    hi = torch.tensor(grid.hi, dtype=p.dtype, device=p.device)
+    pc = torch.clamp(p, min=lo, max=hi)
+    return f(pc) + torch.linalg.vector_norm(p - pc, dim=-1)
+
+
+# --------------------------------------------------------------------------- analytic cases
+@pytest.mark.parametrize("shape", [(13, 17), (7, 9, 11)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_multilinear_field_exact_with_extension(impl, device, shape, dtype):
+    """T(q)[f] = f(clamp(p)) + |p - clamp(p)| exactly for a multilinear f, on all nodes
+    (poses move part of the field out of the grid), and so is its gradient w.r.t. q."""
+    grid = R.make_grid(shape, skew=True)
+    gen = torch.Generator().manual_seed(11)
+    q = R.random_poses(grid, (3,), gen)
+    q[0, : grid.dim] *= 3.0  # push most of the object out of the grid
+    if grid.dim == 3:
+        q[..., 3:] *= 1.7  # unnormalised
+    phi = _multilinear(grid.points(dtype=torch.float64))
+    w = torch.rand((3, *shape), generator=gen, dtype=torch.float64) - 0.5
+
+    q_t = q.to(device, dtype).requires_grad_(True)
+    out = impl(phi.to(device, dtype), grid, q_t)
+    (out * w.to(device, dtype)).sum().backward()
+
+    q_e = q_t.detach().double().cpu().requires_grad_(True)
+    expected = _extended(grid, _multilinear, R.pose_points_ref(grid, q_e))
+    (expected * w).sum().backward()
+
+    atol = 1e-10 if dtype == torch.float64 else 3e-6
+    torch.testing.assert_close(out.detach().double().cpu(), expected.detach(), rtol=0, atol=atol)
+    g, ge = q_t.grad.double().cpu(), q_e.grad
+    gtol = 1e-8 if dtype == torch.float64 else 1e-3
+    torch.testing.assert_close(g, ge, rtol=gtol, atol=gtol * float(ge.abs().max()))
+
+
+@pytest.mark.parametrize("shape", [(16, 21), (6, 7, 8)])
+def test_identity_is_exact_on_nodes(impl, device, shape):
+    grid = R.make_grid(shape, skew=True)
+    inp = R.make_inputs(shape, batch=(2,), seed=3, skew=True)
+    for dtype, atol in [(torch.float64, 1e-12), (torch.float32, 1e-6)]:
+        phi = inp.phi1.to(device, dtype)
+        out = impl(phi, grid, _identity(grid, dtype, device))
+        torch.testing.assert_close(out, phi, rtol=0, atol=atol)
+
+
+QUARTER_TURNS_3D = [
+    # (axis, half-extents permutation: new half extents = he[perm])
+    ("z", (1, 0, 2)),
+    ("x", (0, 2, 1)),
+    ("y", (2, 1, 0)),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_quarter_turn_of_box_is_exact_2d(impl, device, dtype):
+    """On a square grid symmetric about the origin, nodes turn onto nodes, so a 90-degree
+    turn of the box (a, b) is exactly the box (b, a)."""
+    grid = ws.Grid(lo=(-0.3, -0.3), hi=(0.3, 0.3), shape=(31, 31))
+    pts = grid.points(dtype=torch.float64)
+    he = (0.11, 0.05)
+    phi = R.box_sdf_ref(pts, he)
+    expected = R.box_sdf_ref(pts, he[::-1])
+    for theta in (math.pi / 2, -math.pi / 2):
+        q = torch.tensor([0.0, 0.0, theta], dtype=dtype, device=device)
+        out = impl(phi.to(device, dtype), grid, q)
+        atol = 1e-12 if dtype == torch.float64 else 1e-6
+        torch.testing.assert_close(out.double().cpu(), expected, rtol=0, atol=atol)
+
+
+@pytest.mark.parametrize("axis, perm", QUARTER_TURNS_3D)
+def test_quarter_turn_of_box_is_exact_3d(impl, device, axis, perm):
+    grid = ws.Grid(lo=(-0.3,) * 3, hi=(0.3,) * 3, shape=(15, 15, 15))
+    pts = grid.points(dtype=torch.float64)
+    he = (0.12, 0.07, 0.03)
+    phi = R.box_sdf_ref(pts, he)
+    expected = R.box_sdf_ref(pts, tuple(he[i] for i in perm))
+    s = math.sqrt(0.5)
+    quat = {"x": [s, 0, 0, s], "y": [0, s, 0, s], "z": [0, 0, s, s]}[axis]
+    for dtype, atol in [(torch.float64, 1e-12), (torch.float32, 1e-6)]:
+        q = torch.tensor([0.0, 0.0, 0.0, *quat], dtype=dtype, device=device)
+        out = impl(phi.to(device, dtype), grid, q)
+        torch.testing.assert_close(out.double().cpu(), expected, rtol=0, atol=atol)
+
+
+def test_translation_by_whole_cells_shifts_nodes(impl, device):
+    """A shift by (3, -2) cells moves node values by (3, -2) indices where the source is inside."""
+    grid = R.make_grid((20, 24), skew=True)
+    hx, hy = grid.spacing
+    inp = R.make_inputs((20, 24), seed=5, skew=True)
+    phi = inp.phi1.to(device)
+    q = torch.tensor([3 * hx, -2 * hy, 0.0], dtype=torch.float64, device=device)
+    out = impl(phi, grid, q)
+    # out[i, j] = phi[i - 3, j + 2]
+    torch.testing.assert_close(out[3:, :-2], phi[:-3, 2:], rtol=0, atol=1e-12)
+
+
+def test_se3_about_z_matches_se2_per_slice(device):
+    """A 3D turn about z (with an in-plane shift) acts on every z-slice like the 2D transform."""
+    transform = _warp("transform")
+    grid3 = R.make_grid((12, 14, 5), skew=True)
+    grid2 = ws.Grid(lo=grid3.lo[:2], hi=grid3.hi[:2], shape=grid3.shape[:2])
+    phi3 = R.make_inputs(grid3.shape, seed=8, skew=True).phi1.to(device)
+    theta, x, y = 0.7, 0.04, -0.03
+    q3 = torch.tensor([x, y, 0.0, 0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2)], dtype=torch.float64, device=device)
+    q2 = torch.tensor([x, y, theta], dtype=torch.float64, device=device)
+    out3 = transform(phi3, grid3, q3)
+    out2 = transform(phi3.movedim(-1, 0), grid2, q2)  # batch of 5 z-slices
+    torch.testing.assert_close(out3, out2.movedim(0, -1), rtol=0, atol=1e-10)
+
+
+def test_quaternion_is_normalised_inside(impl, device):
+    """Scaling the quaternion (or flipping its sign) leaves T(q) unchanged, and the
+    gradient w.r.t. the quaternion is orthogonal to it (it flows through the normalisation)."""
+    inp = R.make_inputs((8, 9, 10), batch=(3,), seed=4, phi_batch=(), skew=True)
+    phi = inp.phi1.to(device)
+    q = inp.q1.to(device)
+    base = impl(phi, inp.grid, q)
+    for c in (0.3, 2.5, -1.0):
+        scaled = q.clone()
+        scaled[..., 3:] *= c
+        torch.testing.assert_close(impl(phi, inp.grid, scaled), base, rtol=0, atol=1e-11)
+    q_s = q.clone()
+    q_s[..., 3:] *= torch.tensor([0.5, 1.0, 3.0], dtype=q.dtype, device=device)[:, None]
+    q_s.requires_grad_(True)
+    w = torch.rand(base.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64).to(device)
+    (impl(phi, inp.grid, q_s) * w).sum().backward()
+    radial = (q_s.grad[..., 3:] * q_s.detach()[..., 3:]).sum(-1)
+    tangential = q_s.grad[..., 3:].norm(dim=-1) * q_s.detach()[..., 3:].norm(dim=-1)
+    assert bool((tangential > 1e-3).all()), tangential
+    torch.testing.assert_close(radial, torch.zeros_like(radial), rtol=0, atol=1e-9 * float(tangential.max()))
+
+
+# --------------------------------------------------------------------------- against the reference
+# (grid shape, phi batch, q batch, skewed grid)
+RANDOM_CASES = [
+    ((17, 23), (), (5,), True),  # a batch of poses against one SDF
+    ((40, 32), (3,), (3,), False),  # a batch of SDFs with a batch of poses
+    ((12, 14), (2, 1), (3,), True),  # broadcasting -> (2, 3)
+    ((64, 64), (), (), False),  # no batch
+    ((9, 11, 13), (), (4,), True),
+    ((16, 12, 10), (2,), (2,), False),
+    ((8, 9, 10), (3,), (2, 1), True),  # broadcasting -> (2, 3)
+]
+
+
+@pytest.mark.parametrize("shape, phi_batch, q_batch, skew", RANDOM_CASES)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_transform_matches_reference(device, shape, phi_batch, q_batch, skew, dtype):
+    transform = _warp("transform")
+    seed = hash((shape, phi_batch, q_batch)) % 10_000
+    inp = R.make_inputs(shape, batch=q_batch, seed=seed, phi_batch=phi_batch, skew=skew)
+    gen = torch.Generator().manual_seed(seed + 1)
+    q = inp.q1.clone()
+    if inp.grid.dim == 3:
+        q[..., 3:] *= 0.5 + 1.5 * torch.rand(q.shape[:-1] + (1,), generator=gen, dtype=torch.float64)
+    batch = torch.broadcast_shapes(phi_batch, q_batch)
+    w = torch.rand((*batch, *shape), generator=gen, dtype=torch.float64) - 0.5
+
+    phi_k = inp.phi1.to(device, dtype).requires_grad_(True)
+    q_k = q.to(device, dtype).requires_grad_(True)
+    out = transform(phi_k, inp.grid, q_k)
+    assert out.dtype == dtype and out.device.type == torch.device(device).type
+    (out * w.to(device, dtype)).sum().backward()
+
+    phi_r = phi_k.detach().double().cpu().requires_grad_(True)
+    q_r = q_k.detach().double().cpu().requires_grad_(True)
+    ref = R.transform_ref(phi_r, inp.grid, q_r)
+    (ref * w).sum().backward()
+
+    f64 = dtype == torch.float64
+    torch.testing.assert_close(out.detach().double().cpu(), ref.detach(), rtol=0, atol=1e-10 if f64 else 2e-6)
+    torch.testing.assert_close(phi_k.grad.double().cpu(), phi_r.grad, rtol=0, atol=1e-10 if f64 else 1e-5)
+    gq = q_r.grad
+    tol = 1e-8 if f64 else 1e-3
+    torch.testing.assert_close(q_k.grad.double().cpu(), gq, rtol=tol, atol=tol * float(gq.abs().max()))
+
+
+# --------------------------------------------------------------------------- gradcheck, differences
+@pytest.mark.parametrize("shape", [(5, 6), (4, 5, 6)])
+def test_gradcheck(impl, device, shape):
+    """torch.autograd.gradcheck in float64 w.r.t. q and phi, poses chosen so no sample
+    sits within 2e-3 cells of a cell face (interpolation gradients jump there)."""
+    grid = R.make_grid(shape, extent=0.3, skew=True)
+    gen = torch.Generator().manual_seed(21)
+    q = _poses_away_from_faces(grid, (2,), gen, margin=2e-3).to(device).requires_grad_(True)
+    phi = (R.random_sdf(grid, 2, gen) + 0.01 * torch.randn((2, *shape), generator=gen, dtype=torch.float64))
+    phi = phi.to(device).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p, qq: impl(p, grid, qq), (phi, q), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(24, 20), (10, 12, 9)])
+def test_central_differences_wrt_pose(impl, device, shape):
+    """d/dq sum(w * T(q)[phi]) against central differences (step 1e-6, float64), with
+    poses whose samples stay >= 1e-4 cells from faces so no sample changes cell."""
+    grid = R.make_grid(shape, skew=True)
+    gen = torch.Generator().manual_seed(31)
+    q = _poses_away_from_faces(grid, (), gen, margin=1e-4).to(device)
+    phi = R.random_sdf(grid, 1, gen)[0].to(device)
+    w = (torch.rand(shape, generator=gen, dtype=torch.float64) - 0.5).to(device)
+
+    def loss(qq):
+        return (impl(phi, grid, qq) * w).sum()
+
+    q_g = q.clone().requires_grad_(True)
+    loss(q_g).backward()
+    eps = 1e-6
+    fd = torch.empty_like(q)
+    with torch.no_grad():
+        for n in range(q.numel()):
+            dq = torch.zeros_like(q)
+            dq[n] = eps
+            fd[n] = (loss(q + dq) - loss(q - dq)) / (2 * eps)
+    torch.testing.assert_close(q_g.grad, fd, rtol=1e-5, atol=1e-6 * float(fd.abs().max()))

@@ -1,0 +1,582 @@
+"""Warp kernels of the SDF core: sampling, rigid-transform resampling, fused functionals.
+
+Pure Warp, no torch. Every kernel here is generic over the scalar type
+(float32 / float64: Warp instantiates one overload per dtype on first launch)
+and written with hand-derived adjoints, so all kernels are
+``enable_backward=False``; the autograd wiring lives in ``warp_sdf/ops.py``.
+
+Internal geometry (one layout for 2D and 3D):
+
+* Grids are 3D with node counts ``dims = (n0, n1, n2)``; a 2D grid ``(nx, ny)``
+  is stored as ``(1, nx, ny)``: its world point ``(x, y)`` is ``(0, x, y)`` and
+  axis 0 is degenerate (bilinear interpolation in axes 1, 2).
+* ``geo = [lo0, lo1, lo2, h0, h1, h2]``: lower corner and node spacing.
+* A node ``(i, j, k)`` has flat index ``(i * n1 + j) * n2 + k``.
+* An SDF batch is a 2D array ``phi[row, node]``; ``phi_idx[b]`` maps a batch
+  item to its row, so broadcasting one SDF against many poses copies nothing.
+* A pose is 12 numbers ``[R (3x3 row-major), r (3)]``, the rotation and
+  translation of ``world_T_body``; a world point x samples the body SDF at
+  ``p = R^T (x - r)``.
+* Out-of-grid extension: ``phi(p) = interp(clamp(p)) + |p - clamp(p)|``.
+
+Pose gradients are accumulated per *line* (fixed ``i, j``, all ``k`` in a box),
+written to a partial buffer ``(B, L, ...)`` and summed by the caller, so the
+reduction needs no atomics and is deterministic. For a per-point weight
+``c = dF/dphi(p)`` and body-frame SDF gradient ``g = grad phi(p)``, the line
+accumulates ``G = sum c g`` (3) and ``M = sum c x g^T`` (9, row-major); then
+``dF/dR = M - r G^T`` and ``dF/dr = -R G``.
+"""
+
+from typing import Any
+
+import warp as wp
+
+__all__ = [
+    "transform_sdf_kernel",
+    "transform_sdf_backward_kernel",
+    "integrate_pair_kernel",
+    "integrate_pair_backward_kernel",
+    "min_pair_kernel",
+    "sample_sdf_kernel",
+    "mesh_sdf_kernel",
+    "MODE_COLLISION",
+    "MODE_GOAL",
+    "MODE_CONTACT",
+    "POSE_GRAD_SIZE",
+]
+
+MODE_COLLISION = wp.constant(0)
+MODE_GOAL = wp.constant(1)
+MODE_CONTACT = wp.constant(2)
+POSE_GRAD_SIZE = 12  # G (3) + M (9)
+
+
+@wp.func
+def sigmoid(z: Any):
+    # branch form: exp never overflows, so adjoints stay finite for large |z|
+    one = type(z)(1.0)
+    if z >= type(z)(0.0):
+        return one / (one + wp.exp(-z))
+    e = wp.exp(z)
+    return e / (one + e)
+
+
+@wp.func
+def cell_coord(p: Any, lo: Any, h: Any, n: int):
+    """Clamp p into [lo, lo + h (n-1)]; return (clamped, cell index, fraction, inside)."""
+    hi = lo + h * type(p)(n - 1)
+    c = wp.clamp(p, lo, hi)
+    inside = type(p)(1.0)
+    if p < lo or p > hi:
+        inside = type(p)(0.0)
+    u = (c - lo) / h
+    i0 = int(wp.floor(u))
+    i0 = wp.clamp(i0, 0, n - 2)
+    return c, i0, u - type(p)(i0), inside
+
+
+@wp.func
+def sdf_sample(
+    phi: wp.array2d(dtype=Any), row: int, p0: Any, p1: Any, p2: Any, geo: wp.array(dtype=Any), dims: wp.vec3i
+):
+    """Value and gradient (body frame) of the extended, interpolated SDF at p."""
+    zero = type(p0)(0.0)
+    one = type(p0)(1.0)
+    n0 = dims[0]
+    n1 = dims[1]
+    n2 = dims[2]
+    c1, j, f1, in1 = cell_coord(p1, geo[1], geo[4], n1)
+    c2, k, f2, in2 = cell_coord(p2, geo[2], geo[5], n2)
+    val = zero
+    g0 = zero
+    g1 = zero
+    g2 = zero
+    c0 = zero
+    if n0 == 1:
+        c0 = geo[0]
+        base = j * n2 + k
+        v00 = phi[row, base]
+        v01 = phi[row, base + 1]
+        v10 = phi[row, base + n2]
+        v11 = phi[row, base + n2 + 1]
+        a0 = v00 + f2 * (v01 - v00)
+        a1 = v10 + f2 * (v11 - v10)
+        val = a0 + f1 * (a1 - a0)
+        g1 = (a1 - a0) / geo[4]
+        g2 = ((one - f1) * (v01 - v00) + f1 * (v11 - v10)) / geo[5]
+    else:
+        cc0, i, f0, in0 = cell_coord(p0, geo[0], geo[3], n0)
+        c0 = cc0
+        s1 = n2
+        s0 = n1 * n2
+        base = i * s0 + j * s1 + k
+        v000 = phi[row, base]
+        v001 = phi[row, base + 1]
+        v010 = phi[row, base + s1]
+        v011 = phi[row, base + s1 + 1]
+        v100 = phi[row, base + s0]
+        v101 = phi[row, base + s0 + 1]
+        v110 = phi[row, base + s0 + s1]
+        v111 = phi[row, base + s0 + s1 + 1]
+        # along axis 2
+        a00 = v000 + f2 * (v001 - v000)
+        a01 = v010 + f2 * (v011 - v010)
+        a10 = v100 + f2 * (v101 - v100)
+        a11 = v110 + f2 * (v111 - v110)
+        # along axis 1
+        b0 = a00 + f1 * (a01 - a00)
+        b1 = a10 + f1 * (a11 - a10)
+        val = b0 + f0 * (b1 - b0)
+        g0 = in0 * (b1 - b0) / geo[3]
+        d1_0 = a01 - a00
+        d1_1 = a11 - a10
+        g1 = ((one - f0) * d1_0 + f0 * d1_1) / geo[4]
+        e00 = v001 - v000
+        e01 = v011 - v010
+        e10 = v101 - v100
+        e11 = v111 - v110
+        g2 = ((one - f0) * ((one - f1) * e00 + f1 * e01) + f0 * ((one - f1) * e10 + f1 * e11)) / geo[5]
+    g1 = in1 * g1
+    g2 = in2 * g2
+    d0 = p0 - c0
+    d1 = p1 - c1
+    d2 = p2 - c2
+    dn = wp.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if dn > zero:
+        val = val + dn
+        g0 = g0 + d0 / dn
+        g1 = g1 + d1 / dn
+        g2 = g2 + d2 / dn
+    return val, g0, g1, g2
+
+
+@wp.func
+def sdf_scatter(
+    grad_phi: wp.array2d(dtype=Any),
+    row: int,
+    p0: Any,
+    p1: Any,
+    p2: Any,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    w: Any,
+):
+    """Add w * d(sample)/d(phi[node]) to grad_phi (the interpolation weights at clamp(p))."""
+    one = type(p0)(1.0)
+    n0 = dims[0]
+    n1 = dims[1]
+    n2 = dims[2]
+    c1, j, f1, in1 = cell_coord(p1, geo[1], geo[4], n1)
+    c2, k, f2, in2 = cell_coord(p2, geo[2], geo[5], n2)
+    if n0 == 1:
+        base = j * n2 + k
+        wp.atomic_add(grad_phi, row, base, w * (one - f1) * (one - f2))
+        wp.atomic_add(grad_phi, row, base + 1, w * (one - f1) * f2)
+        wp.atomic_add(grad_phi, row, base + n2, w * f1 * (one - f2))
+        wp.atomic_add(grad_phi, row, base + n2 + 1, w * f1 * f2)
+    else:
+        c0, i, f0, in0 = cell_coord(p0, geo[0], geo[3], n0)
+        s1 = n2
+        s0 = n1 * n2
+        base = i * s0 + j * s1 + k
+        w0 = w * (one - f0)
+        w1 = w * f0
+        wp.atomic_add(grad_phi, row, base, w0 * (one - f1) * (one - f2))
+        wp.atomic_add(grad_phi, row, base + 1, w0 * (one - f1) * f2)
+        wp.atomic_add(grad_phi, row, base + s1, w0 * f1 * (one - f2))
+        wp.atomic_add(grad_phi, row, base + s1 + 1, w0 * f1 * f2)
+        wp.atomic_add(grad_phi, row, base + s0, w1 * (one - f1) * (one - f2))
+        wp.atomic_add(grad_phi, row, base + s0 + 1, w1 * (one - f1) * f2)
+        wp.atomic_add(grad_phi, row, base + s0 + s1, w1 * f1 * (one - f2))
+        wp.atomic_add(grad_phi, row, base + s0 + s1 + 1, w1 * f1 * f2)
+
+
+@wp.func
+def body_point(pose: wp.array2d(dtype=Any), b: int, x0: Any, x1: Any, x2: Any):
+    """p = R^T (x - r) for pose row b."""
+    y0 = x0 - pose[b, 9]
+    y1 = x1 - pose[b, 10]
+    y2 = x2 - pose[b, 11]
+    p0 = pose[b, 0] * y0 + pose[b, 3] * y1 + pose[b, 6] * y2
+    p1 = pose[b, 1] * y0 + pose[b, 4] * y1 + pose[b, 7] * y2
+    p2 = pose[b, 2] * y0 + pose[b, 5] * y1 + pose[b, 8] * y2
+    return p0, p1, p2
+
+
+@wp.func
+def accumulate_pose_grad(
+    partial: wp.array3d(dtype=Any),
+    b: int,
+    line: int,
+    offset: int,
+    c: Any,
+    g0: Any,
+    g1: Any,
+    g2: Any,
+    x0: Any,
+    x1: Any,
+    x2: Any,
+):
+    # partial[b, line] is owned by this thread alone: plain read-modify-write
+    partial[b, line, offset + 0] += c * g0
+    partial[b, line, offset + 1] += c * g1
+    partial[b, line, offset + 2] += c * g2
+    partial[b, line, offset + 3] += c * x0 * g0
+    partial[b, line, offset + 4] += c * x0 * g1
+    partial[b, line, offset + 5] += c * x0 * g2
+    partial[b, line, offset + 6] += c * x1 * g0
+    partial[b, line, offset + 7] += c * x1 * g1
+    partial[b, line, offset + 8] += c * x1 * g2
+    partial[b, line, offset + 9] += c * x2 * g0
+    partial[b, line, offset + 10] += c * x2 * g1
+    partial[b, line, offset + 11] += c * x2 * g2
+
+
+@wp.func
+def node_world(geo: wp.array(dtype=Any), i: int, j: int, k: int):
+    return geo[0] + geo[3] * type(geo[0])(i), geo[1] + geo[4] * type(geo[0])(j), geo[2] + geo[5] * type(geo[0])(k)
+
+
+# ----------------------------------------------------------------------------- transform
+@wp.kernel(enable_backward=False)
+def transform_sdf_kernel(
+    phi: wp.array2d(dtype=Any),
+    phi_idx: wp.array(dtype=wp.int32),
+    pose: wp.array2d(dtype=Any),
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    out: wp.array2d(dtype=Any),
+):
+    """out[b, n] = phi_{phi_idx[b]}(R_b^T (x_n - r_b)); one thread per output node."""
+    b, n = wp.tid()
+    n1 = dims[1]
+    n2 = dims[2]
+    k = n % n2
+    j = (n // n2) % n1
+    i = n // (n1 * n2)
+    x0, x1, x2 = node_world(geo, i, j, k)
+    p0, p1, p2 = body_point(pose, b, x0, x1, x2)
+    v, g0, g1, g2 = sdf_sample(phi, phi_idx[b], p0, p1, p2, geo, dims)
+    out[b, n] = v
+
+
+@wp.kernel(enable_backward=False)
+def transform_sdf_backward_kernel(
+    phi: wp.array2d(dtype=Any),
+    phi_idx: wp.array(dtype=wp.int32),
+    pose: wp.array2d(dtype=Any),
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    grad_out: wp.array2d(dtype=Any),
+    want_phi: int,
+    want_pose: int,
+    grad_phi: wp.array2d(dtype=Any),
+    partial: wp.array3d(dtype=Any),
+):
+    """Adjoint of transform_sdf_kernel: one thread per line (i, j) of the output grid.
+
+    Scatters grad_out into grad_phi (atomic, rows may be shared by several b) and
+    accumulates the pose-gradient sums G, M of this line into partial[b, line].
+    """
+    b, line = wp.tid()
+    n1 = dims[1]
+    n2 = dims[2]
+    i = line // n1
+    j = line % n1
+    row = phi_idx[b]
+    zero = type(geo[0])(0.0)
+    for k in range(n2):
+        n = (i * n1 + j) * n2 + k
+        c = grad_out[b, n]
+        if c != zero:
+            x0, x1, x2 = node_world(geo, i, j, k)
+            p0, p1, p2 = body_point(pose, b, x0, x1, x2)
+            if want_pose != 0:
+                v, g0, g1, g2 = sdf_sample(phi, row, p0, p1, p2, geo, dims)
+                accumulate_pose_grad(partial, b, line, 0, c, g0, g1, g2, x0, x1, x2)
+            if want_phi != 0:
+                sdf_scatter(grad_phi, row, p0, p1, p2, geo, dims, c)
+
+
+# ----------------------------------------------------------------------------- point sampling
+@wp.kernel(enable_backward=False)
+def sample_sdf_kernel(
+    phi: wp.array2d(dtype=Any),
+    phi_idx: wp.array(dtype=wp.int32),
+    points: wp.array3d(dtype=Any),
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    out: wp.array3d(dtype=Any),
+):
+    """out[b, m] = (value, g0, g1, g2) of SDF row phi_idx[b] at body point points[b, m]."""
+    b, m = wp.tid()
+    v, g0, g1, g2 = sdf_sample(phi, phi_idx[b], points[b, m, 0], points[b, m, 1], points[b, m, 2], geo, dims)
+    out[b, m, 0] = v
+    out[b, m, 1] = g0
+    out[b, m, 2] = g1
+    out[b, m, 3] = g2
+
+
+# ----------------------------------------------------------------------------- pair functionals
+@wp.func
+def posed_value(
+    phi: wp.array2d(dtype=Any),
+    row: int,
+    posed: int,
+    pose: wp.array2d(dtype=Any),
+    b: int,
+    n: int,
+    x0: Any,
+    x1: Any,
+    x2: Any,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+):
+    """Value and body gradient of one operand at world node x (index n); unposed: the node value."""
+    zero = type(x0)(0.0)
+    if posed == 0:
+        return phi[row, n], zero, zero, zero, x0, x1, x2
+    p0, p1, p2 = body_point(pose, b, x0, x1, x2)
+    v, g0, g1, g2 = sdf_sample(phi, row, p0, p1, p2, geo, dims)
+    return v, g0, g1, g2, p0, p1, p2
+
+
+@wp.func
+def integrand(mode: int, v1: Any, v2: Any, a: Any):
+    """(f, df/dv1, df/dv2) of the pair integrand."""
+    one = type(v1)(1.0)
+    if mode == MODE_CONTACT:
+        s1 = one
+        s2 = one
+        if v1 < type(v1)(0.0):
+            s1 = -one
+        if v2 < type(v1)(0.0):
+            s2 = -one
+        return wp.abs(v1) + wp.abs(v2), s1, s2
+    A = sigmoid(-a * v1)
+    if mode == MODE_COLLISION:
+        B = sigmoid(-a * v2)
+        return A * B, -a * A * (one - A) * B, -a * B * (one - B) * A
+    C = sigmoid(a * v2)
+    return A * C, -a * A * (one - A) * C, a * C * (one - C) * A
+
+
+@wp.kernel(enable_backward=False)
+def integrate_pair_kernel(
+    phi1: wp.array2d(dtype=Any),
+    idx1: wp.array(dtype=wp.int32),
+    pose1: wp.array2d(dtype=Any),
+    posed1: int,
+    phi2: wp.array2d(dtype=Any),
+    idx2: wp.array(dtype=wp.int32),
+    pose2: wp.array2d(dtype=Any),
+    posed2: int,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    box: wp.array2d(dtype=wp.int32),
+    mode: int,
+    sharpness: Any,
+    want_grad: int,
+    partial: wp.array3d(dtype=Any),
+):
+    """Sum of the pair integrand over the nodes of box[b] = [i0, i1, j0, j1, k0, k1) (half-open).
+
+    One thread per line (i, j) of the box; partial[b, line] receives
+    [sum f, G1 (3), M1 (9), G2 (3), M2 (9)] (the pose sums only when want_grad).
+    Lines past the box of item b exit at once.
+    """
+    b, line = wp.tid()
+    i0 = box[b, 0]
+    i1 = box[b, 1]
+    j0 = box[b, 2]
+    j1 = box[b, 3]
+    k0 = box[b, 4]
+    k1 = box[b, 5]
+    nj = j1 - j0
+    if nj <= 0 or i1 <= i0 or k1 <= k0:
+        return
+    i = i0 + line // nj
+    j = j0 + line % nj
+    if i >= i1:
+        return
+    n1 = dims[1]
+    n2 = dims[2]
+    r1 = idx1[b]
+    r2 = idx2[b]
+    acc = type(sharpness)(0.0)
+    for k in range(k0, k1):
+        n = (i * n1 + j) * n2 + k
+        x0, x1, x2 = node_world(geo, i, j, k)
+        v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)
+        v2, b0, b1, b2, p20, p21, p22 = posed_value(phi2, r2, posed2, pose2, b, n, x0, x1, x2, geo, dims)
+        f, d1, d2 = integrand(mode, v1, v2, sharpness)
+        acc += f
+        if want_grad != 0:
+            if posed1 != 0:
+                accumulate_pose_grad(partial, b, line, 1, d1, a0, a1, a2, x0, x1, x2)
+            if posed2 != 0:
+                accumulate_pose_grad(partial, b, line, 13, d2, b0, b1, b2, x0, x1, x2)
+    partial[b, line, 0] = acc
+
+
+@wp.kernel(enable_backward=False)
+def integrate_pair_backward_kernel(
+    phi1: wp.array2d(dtype=Any),
+    idx1: wp.array(dtype=wp.int32),
+    pose1: wp.array2d(dtype=Any),
+    posed1: int,
+    phi2: wp.array2d(dtype=Any),
+    idx2: wp.array(dtype=wp.int32),
+    pose2: wp.array2d(dtype=Any),
+    posed2: int,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    box: wp.array2d(dtype=wp.int32),
+    mode: int,
+    sharpness: Any,
+    grad_value: wp.array(dtype=Any),
+    want1: int,
+    want2: int,
+    grad_phi1: wp.array2d(dtype=Any),
+    grad_phi2: wp.array2d(dtype=Any),
+):
+    """Adjoint of integrate_pair_kernel with respect to the SDF values.
+
+    grad_value[b] already includes the cell volume. A posed operand scatters
+    through its interpolation weights; an unposed one adds to its node.
+    """
+    b, line = wp.tid()
+    i0 = box[b, 0]
+    i1 = box[b, 1]
+    j0 = box[b, 2]
+    j1 = box[b, 3]
+    k0 = box[b, 4]
+    k1 = box[b, 5]
+    nj = j1 - j0
+    if nj <= 0 or i1 <= i0 or k1 <= k0:
+        return
+    i = i0 + line // nj
+    j = j0 + line % nj
+    if i >= i1:
+        return
+    n1 = dims[1]
+    n2 = dims[2]
+    r1 = idx1[b]
+    r2 = idx2[b]
+    gv = grad_value[b]
+    for k in range(k0, k1):
+        n = (i * n1 + j) * n2 + k
+        x0, x1, x2 = node_world(geo, i, j, k)
+        v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)
+        v2, b0, b1, b2, p20, p21, p22 = posed_value(phi2, r2, posed2, pose2, b, n, x0, x1, x2, geo, dims)
+        f, d1, d2 = integrand(mode, v1, v2, sharpness)
+        if want1 != 0:
+            if posed1 != 0:
+                sdf_scatter(grad_phi1, r1, p10, p11, p12, geo, dims, gv * d1)
+            else:
+                wp.atomic_add(grad_phi1, r1, n, gv * d1)
+        if want2 != 0:
+            if posed2 != 0:
+                sdf_scatter(grad_phi2, r2, p20, p21, p22, geo, dims, gv * d2)
+            else:
+                wp.atomic_add(grad_phi2, r2, n, gv * d2)
+
+
+@wp.kernel(enable_backward=False)
+def min_pair_kernel(
+    phi1: wp.array2d(dtype=Any),
+    idx1: wp.array(dtype=wp.int32),
+    pose1: wp.array2d(dtype=Any),
+    posed1: int,
+    phi2: wp.array2d(dtype=Any),
+    idx2: wp.array(dtype=wp.int32),
+    pose2: wp.array2d(dtype=Any),
+    posed2: int,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    box: wp.array2d(dtype=wp.int32),
+    stride: int,
+    line_min: wp.array2d(dtype=Any),
+    line_arg: wp.array2d(dtype=wp.int32),
+):
+    """Per line of box[b] (every stride-th node per axis): min of |phi1'| + |phi2'| and its node index.
+
+    Lines with no node leave line_min at its initial value (the caller fills +inf).
+    """
+    b, line = wp.tid()
+    i0 = box[b, 0]
+    i1 = box[b, 1]
+    j0 = box[b, 2]
+    j1 = box[b, 3]
+    k0 = box[b, 4]
+    k1 = box[b, 5]
+    nj = (j1 - j0 + stride - 1) // stride
+    if nj <= 0 or i1 <= i0 or k1 <= k0:
+        return
+    i = i0 + (line // nj) * stride
+    j = j0 + (line % nj) * stride
+    if i >= i1:
+        return
+    n1 = dims[1]
+    n2 = dims[2]
+    r1 = idx1[b]
+    r2 = idx2[b]
+    best = line_min[b, line]
+    arg = int(-1)
+    zero = type(best)(0.0)
+    for kk in range(k0, k1, stride):
+        n = (i * n1 + j) * n2 + kk
+        x0, x1, x2 = node_world(geo, i, j, kk)
+        v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)
+        v2, b0, b1, b2, p20, p21, p22 = posed_value(phi2, r2, posed2, pose2, b, n, x0, x1, x2, geo, dims)
+        u = wp.abs(v1) + wp.abs(v2)
+        if u < best:
+            best = u
+            arg = n
+    if arg >= 0:
+        line_min[b, line] = best
+        line_arg[b, line] = arg
+
+
+# ----------------------------------------------------------------------------- meshes
+@wp.kernel(enable_backward=False)
+def mesh_sdf_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), max_dist: float, out: wp.array(dtype=float)):
+    """Signed distance to a mesh: exact closest-point distance, sign from the winding number."""
+    tid = wp.tid()
+    p = points[tid]
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, max_dist, 2.0, 0.5)
+    d = max_dist
+    if q.result:
+        c = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        d = wp.length(p - c) * q.sign
+    out[tid] = d
+
+
+# ----------------------------------------------------------------------------- overloads
+def _declare_overloads():
+    """Declare the float32 and float64 overloads of every generic kernel up front.
+
+    Without this, each overload first used adds to the module and changes its
+    hash, so the module would compile again for every new combination of
+    dtypes met at run time; declared here, it compiles once per device.
+    """
+    for kernel in (
+        transform_sdf_kernel,
+        transform_sdf_backward_kernel,
+        sample_sdf_kernel,
+        integrate_pair_kernel,
+        integrate_pair_backward_kernel,
+        min_pair_kernel,
+    ):
+        for scalar in (wp.float32, wp.float64):
+            types = {}
+            for arg in kernel.adj.args:
+                t = arg.type
+                if wp.types.is_array(t) and t.dtype is Any:
+                    types[arg.label] = wp.array(dtype=scalar, ndim=t.ndim)
+                elif t is Any:
+                    types[arg.label] = scalar
+            wp.overload(kernel, types)
+
+
+_declare_overloads()

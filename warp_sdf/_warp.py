@@ -1,0 +1,70 @@
+"""Lazy Warp initialisation and the torch <-> Warp glue used by the ops.
+
+Warp is imported on first use (so ``import warp_sdf`` stays light) and the
+kernel module is loaded once. Torch tensors are handed to kernels as views
+(``wp.from_torch`` on a detached tensor: no copy, and no double-counted
+gradient on autograd leaves); CUDA launches go on torch's current stream.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+__all__ = ["wp", "kernels", "arr", "launch", "geo_array", "geo_values", "scalar", "wp_device"]
+
+
+@functools.lru_cache(maxsize=None)
+def wp():
+    import warp
+
+    warp.config.quiet = True
+    warp.init()
+    return warp
+
+
+@functools.lru_cache(maxsize=None)
+def kernels():
+    wp()
+    from warp_sdf.kernels import sdf_ops
+
+    return sdf_ops
+
+
+def arr(t: torch.Tensor):
+    """A Warp view of a torch tensor (detached: gradients are wired by our autograd.Functions)."""
+    return wp().from_torch(t.detach())
+
+
+def scalar(x: float, dtype: torch.dtype):
+    w = wp()
+    return w.float64(x) if dtype == torch.float64 else w.float32(x)
+
+
+def wp_device(device: torch.device):
+    return wp().device_from_torch(device)
+
+
+def launch(kernel, dim, inputs, device: torch.device):
+    """Launch on the Warp device matching ``device``; on CUDA, on torch's current stream."""
+    w = wp()
+    inputs = [arr(v) if isinstance(v, torch.Tensor) else v for v in inputs]
+    if device.type == "cuda":
+        w.launch(kernel, dim=dim, inputs=inputs, device=wp_device(device), stream=w.stream_from_torch(device))
+    else:
+        w.launch(kernel, dim=dim, inputs=inputs, device="cpu")
+
+
+@functools.lru_cache(maxsize=64)
+def _geo_cached(geo: tuple, dtype: torch.dtype, device: str) -> torch.Tensor:
+    return torch.tensor(geo, dtype=dtype, device=device)
+
+
+def geo_array(geo, like: torch.Tensor) -> torch.Tensor:
+    """``[lo0, lo1, lo2, h0, h1, h2]`` as a (cached) tensor with the dtype and device of ``like``."""
+    return _geo_cached(tuple(float(v) for v in geo), like.dtype, str(like.device))
+
+
+def geo_values(geo: torch.Tensor) -> list[float]:
+    return [float(v) for v in geo.tolist()]

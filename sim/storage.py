@@ -59,6 +59,8 @@ __all__ = [
     "ShardInfo",
     "Dataset",
     "DatasetWriter",
+    "write_shard",
+    "dataset_id",
     "open_dataset",
     "package_versions",
     "shard_name",
@@ -228,6 +230,30 @@ def _encode_shard(meta: dict, scene: Mapping[str, np.ndarray], step: Mapping[str
     return buf.getvalue()
 
 
+def write_shard(root, dataset_id: str, kind: str, index: int, split: str, first_scene: int,
+                scene: Mapping[str, np.ndarray], step: Mapping[str, np.ndarray] | None = None, step_offsets=None,
+                compress: bool = True) -> dict:
+    """Encode and atomically write shard ``index`` of dataset ``dataset_id`` under ``root/shards``.
+
+    Args:
+        scene: name -> array with leading dimension = scene count.
+        step: name -> array with ``step_offsets[-1]`` rows (ragged per-step data), optional.
+        step_offsets: ``(scene_count + 1,)`` int64 row offsets of each scene's steps.
+    Returns:
+        The manifest entry: name, index, split, first_scene, scene_count, sha256, bytes.
+    """
+    if not scene:
+        raise ValueError("scene must hold at least one array")
+    n = len(next(iter(scene.values())))
+    meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "dataset_id": dataset_id, "kind": kind,
+            "index": int(index), "split": str(split), "first_scene": int(first_scene), "scene_count": int(n)}
+    data = _encode_shard(meta, scene, step, step_offsets, compress)
+    path = Path(root) / SHARD_DIR / shard_name(index)
+    atomic_write_bytes(path, data)
+    return {"name": path.name, "index": int(index), "split": str(split), "first_scene": int(first_scene),
+            "scene_count": int(n), "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+
+
 class DatasetWriter:
     """Creates or resumes a dataset directory; the parent process owns the manifest.
 
@@ -310,39 +336,15 @@ class DatasetWriter:
         """The shard indices among ``indices`` that still have to be generated."""
         return [i for i in indices if not self.is_done(i)]
 
-    def shard_meta(self, index: int, split: str, first_scene: int, scene_count: int) -> dict:
-        return {
-            "format": FORMAT_NAME,
-            "format_version": FORMAT_VERSION,
-            "dataset_id": self.id,
-            "kind": self.kind,
-            "index": int(index),
-            "split": str(split),
-            "first_scene": int(first_scene),
-            "scene_count": int(scene_count),
-        }
-
     def write_shard_file(self, index: int, split: str, first_scene: int, scene: Mapping[str, np.ndarray],
                          step: Mapping[str, np.ndarray] | None = None, step_offsets=None) -> dict:
         """Write one shard file atomically; returns the manifest entry (not yet recorded).
 
-        Safe to call from a worker process: it touches only its own shard file.
-        Call :meth:`record` in the process that owns the manifest afterwards.
+        Call :meth:`record` afterwards. Worker processes call :func:`write_shard`
+        directly (it touches only its own shard file, never the manifest).
         """
-        n = len(next(iter(scene.values())))
-        meta = self.shard_meta(index, split, first_scene, n)
-        data = _encode_shard(meta, scene, step, step_offsets, self.compress)
-        path = self.root / SHARD_DIR / shard_name(index)
-        atomic_write_bytes(path, data)
-        return {
-            "name": path.name,
-            "index": int(index),
-            "split": str(split),
-            "first_scene": int(first_scene),
-            "scene_count": n,
-            "sha256": hashlib.sha256(data).hexdigest(),
-            "bytes": len(data),
-        }
+        return write_shard(self.root, self.id, self.kind, index, split, first_scene, scene, step, step_offsets,
+                           self.compress)
 
     def record(self, entry: Mapping[str, Any]) -> None:
         """List a finished shard in the manifest (atomically rewritten)."""
@@ -350,6 +352,11 @@ class DatasetWriter:
         if not path.exists():
             raise ShardError(entry["name"], "cannot be recorded: file does not exist")
         self.manifest["shards"][entry["name"]] = {k: v for k, v in entry.items() if k != "name"}
+        self._write_manifest()
+
+    def add_run(self, info: Mapping[str, Any]) -> None:
+        """Append one run's facts (workers, wall time, shards done) to ``manifest["runs"]``."""
+        self.manifest.setdefault("runs", []).append(_jsonable(dict(info)))
         self._write_manifest()
 
     def finish(self, summary: Mapping[str, Any] | None = None) -> None:
@@ -411,7 +418,8 @@ class Dataset:
         self._verified: set[str] = set()
         self._cache: dict[str, dict[str, np.ndarray]] = {}
         self._cache_size = max(1, int(cache_shards))
-        infos = [ShardInfo(name=k, **v) for k, v in self.manifest["shards"].items()]
+        fields = {f.name for f in dataclasses.fields(ShardInfo)}
+        infos = [ShardInfo(name=k, **{f: v[f] for f in fields if f != "name"}) for k, v in self.manifest["shards"].items()]
         infos.sort(key=lambda s: s.index)
         self.shards: list[ShardInfo] = infos
         self._check_listing()

@@ -1,0 +1,715 @@
+"""Dataset generation in Newton: ``warp-sdf datagen push|hang``.
+
+::
+
+    warp-sdf datagen push --config small|paper --seed S --out DIR [--workers N] [--ray] [--rerun FILE.rrd]
+    warp-sdf datagen hang --config small|paper --seed S --out DIR [--workers N] [--ray] [--rerun FILE.rrd]
+
+A job is cut into shards of whole scenes; shard ``k`` draws every random number
+from ``np.random.SeedSequence(seed, spawn_key=(k,))`` (one child sequence per
+scene), so its content depends on (config, seed, k) only, never on the worker
+count or on which process ran it. Shards are written atomically and listed in
+the manifest as they finish (see :mod:`warp_sdf.sim.storage`), so rerunning the
+same command resumes an interrupted run; a finished shard is never redone.
+
+Pushing (paper sec. 7.2): per scene a box or L-shape, a spherical pusher and a
+start pose on the table. An episode is a sequence of straight pushes, each aimed
+roughly at the object's current centre (its direction drawn around a persistent
+per-episode heading, plus a lateral offset), started clear of the object,
+until the object's centre leaves the table or ``max_pushes`` is reached. Every
+push is one batched Newton call over all still-active scenes of the shard; the
+object restarts each push from its pose at the end of the previous one (it is
+at rest by then: each push ends with ``rest_steps`` still steps). Stored per
+step: object pose, pusher position, contact flag, push index.
+
+Hanging (paper sec. 7.1): per scene a mug and a hook; rounds of
+``poses_per_scene`` mug poses drawn uniformly in the box X around the hook
+(position uniform, orientation uniform on SO(3)) are dropped in Newton until a
+round holds at least one success (or ``max_rounds``); that round's poses and
+labels are stored.
+
+Stored: poses, labels, shape parameters and body-frame SDFs (``shape.sdf(grid)``,
+computed with the kernel core), never rendered grids.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from warp_sdf.sim import storage
+
+__all__ = [
+    "PushDatagenConfig",
+    "HangDatagenConfig",
+    "push_config",
+    "hang_config",
+    "ShardTask",
+    "plan_shards",
+    "generate_push_shard",
+    "generate_hang_shard",
+    "generate",
+    "add_arguments",
+    "run",
+]
+
+
+# ---------------------------------------------------------------------------- configs
+
+
+@dataclass
+class PushDatagenConfig:
+    """Pushing dataset job (units m, s, rad).
+
+    Attributes:
+        name: preset name ("small" or "paper").
+        splits: split name -> scene count (paper: 14,975 scenes).
+        scenes_per_shard: scenes per shard (also per batched Newton call).
+        grid_lo, grid_hi, grid_shape: the 2D grid X_h of the body-frame SDFs.
+        table_half_extent: the table is |x|, |y| <= this; the episode ends once
+            the object's centre leaves it [m].
+        start_half_extent: start positions are uniform in |x|, |y| <= this [m].
+        dt: control step [s].
+        pusher_speed: pusher speed along a push [m/s].
+        approach_gap: free distance between the pusher and the object's
+            bounding circle at the start of a push [m].
+        push_steps: moving steps per push; rest_steps: still steps after it.
+        max_pushes: pushes per episode at most.
+        heading_noise: std of a push's direction around the episode heading [rad].
+        offset_noise: std of the lateral aim offset, as a fraction of the
+            object's bounding radius ("roughly towards the centre").
+        sdf_dtype: dtype of the stored SDFs.
+    """
+
+    name: str = "paper"
+    splits: dict = field(default_factory=lambda: {"train": 14975})
+    scenes_per_shard: int = 128
+    grid_lo: tuple = (-0.35, -0.35)
+    grid_hi: tuple = (0.35, 0.35)
+    grid_shape: tuple = (140, 140)
+    table_half_extent: float = 0.3
+    start_half_extent: float = 0.12
+    dt: float = 0.1
+    pusher_speed: float = 0.1
+    approach_gap: float = 0.01
+    push_steps: int = 12
+    rest_steps: int = 2
+    max_pushes: int = 10
+    heading_noise: float = 0.5
+    offset_noise: float = 0.35
+    sdf_dtype: str = "float32"
+
+
+@dataclass
+class HangDatagenConfig:
+    """Mug-hanging dataset job (units m, rad).
+
+    Attributes:
+        name: preset name.
+        splits: split -> scene count (paper: 1600 train / 400 test / 150 eval).
+        scenes_per_shard: scenes per shard.
+        poses_per_scene: labelled mug poses stored per scene (paper: 20).
+        max_rounds: rounds of ``poses_per_scene`` drops at most while looking
+            for a first success; a scene without one is stored with
+            ``found_success = False``.
+        grid_half_extent: half side of the cube X around the hook's bar [m];
+            mug positions are drawn uniformly in it and the SDFs live on it.
+        grid_shape: 3D node counts of X_h.
+        sdf_dtype: dtype of the stored SDFs.
+    """
+
+    name: str = "paper"
+    splits: dict = field(default_factory=lambda: {"train": 1600, "test": 400, "eval": 150})
+    scenes_per_shard: int = 25
+    poses_per_scene: int = 20
+    max_rounds: int = 10
+    grid_half_extent: float = 0.16
+    grid_shape: tuple = (48, 48, 48)
+    sdf_dtype: str = "float32"
+
+
+def push_config(name: str) -> PushDatagenConfig:
+    """The push preset ``name``: "paper" (14,975 scenes) or "small" (tests/CI)."""
+    if name == "paper":
+        return PushDatagenConfig()
+    if name == "small":
+        return PushDatagenConfig(name="small", splits={"train": 6}, scenes_per_shard=2, grid_shape=(48, 48),
+                                 push_steps=6, max_pushes=3)
+    raise ValueError(f"config must be 'small' or 'paper', got {name!r}")
+
+
+def hang_config(name: str) -> HangDatagenConfig:
+    """The hang preset ``name``: "paper" (1600/400/150 scenes) or "small"."""
+    if name == "paper":
+        return HangDatagenConfig()
+    if name == "small":
+        return HangDatagenConfig(name="small", splits={"train": 4, "test": 2}, scenes_per_shard=2,
+                                 poses_per_scene=6, max_rounds=3, grid_shape=(20, 20, 20))
+    raise ValueError(f"config must be 'small' or 'paper', got {name!r}")
+
+
+def _config_from_dict(kind: str, d: dict):
+    cls = PushDatagenConfig if kind == "push" else HangDatagenConfig
+    names = {f.name for f in dataclasses.fields(cls)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+    return cls(**kw)
+
+
+# ---------------------------------------------------------------------------- shards
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One unit of work: ``scene_count`` scenes of ``split`` starting at ``first_scene``."""
+
+    index: int
+    split: str
+    first_scene: int
+    scene_count: int
+
+
+def plan_shards(config) -> list[ShardTask]:
+    """Cut every split into shards of ``config.scenes_per_shard`` scenes, in order."""
+    if config.scenes_per_shard < 1:
+        raise ValueError(f"scenes_per_shard must be >= 1, got {config.scenes_per_shard}")
+    tasks = []
+    for split, count in config.splits.items():
+        if count < 0:
+            raise ValueError(f"splits[{split!r}] must be >= 0, got {count}")
+        for first in range(0, count, config.scenes_per_shard):
+            tasks.append(ShardTask(len(tasks), split, first, min(config.scenes_per_shard, count - first)))
+    return tasks
+
+
+def _scene_rngs(seed: int, task: ShardTask) -> list[np.random.Generator]:
+    ss = np.random.SeedSequence(int(seed), spawn_key=(int(task.index),))
+    return [np.random.default_rng(s) for s in ss.spawn(task.scene_count)]
+
+
+def _params_of(obj, prefix: str) -> dict[str, Any]:
+    """Scalar parameters of a shape (its ``to_dict()``), flattened to ``prefix.key`` entries."""
+    d = obj.to_dict() if hasattr(obj, "to_dict") else {
+        f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if not f.name.startswith("_")}
+    out: dict[str, Any] = {}
+
+    def visit(key, v):
+        if isinstance(v, dict):
+            for k2, v2 in v.items():
+                visit(f"{key}.{k2}", v2)
+        elif isinstance(v, (bool, int, float, str, np.number, np.bool_)):
+            out[key] = v
+        # lists (footprints) are stored as their own padded arrays, not here
+
+    for k, v in d.items():
+        visit(f"{prefix}.{k}", v)
+    return out
+
+
+def _stack_params(dicts: list[dict]) -> dict[str, np.ndarray]:
+    """Columns over scenes; a numeric key that some shapes lack (an L-shape's arm) is NaN there."""
+    keys = sorted(set().union(*dicts)) if dicts else []
+    out = {}
+    for k in keys:
+        vals = [d.get(k) for d in dicts]
+        present = [v for v in vals if v is not None]
+        if all(isinstance(v, str) for v in present):
+            out[k] = np.array([v if v is not None else "" for v in vals])
+        else:
+            out[k] = np.array([np.nan if v is None else float(v) for v in vals], dtype=np.float64)
+    return out
+
+
+def _footprint(shape) -> np.ndarray:
+    from warp_sdf.sim.check import footprint_of
+
+    return footprint_of(shape)
+
+
+def _sdf_numpy(shape, grid, dtype) -> np.ndarray:
+    phi = shape.sdf(grid)
+    if hasattr(phi, "detach"):
+        phi = phi.detach().cpu().numpy()
+    return np.asarray(phi, dtype=dtype)
+
+
+# ---------------------------------------------------------------------------- pushing
+
+
+def _push_grid(config: PushDatagenConfig):
+    import warp_sdf as ws
+
+    return ws.Grid(config.grid_lo, config.grid_hi, config.grid_shape)
+
+
+def _pusher_sdf(grid, radius: float, dtype) -> np.ndarray:
+    """Body-frame SDF of the spherical pusher on the 2D grid: the slice through its centre (a disc)."""
+    import warp_sdf as ws
+
+    return ws.sdf_sphere(grid, radius=float(radius)).detach().cpu().numpy().astype(dtype)
+
+
+def _plan_push(rng: np.random.Generator, centre: np.ndarray, radius_obj: float, pusher_radius: float,
+               heading: float, config: PushDatagenConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A straight push roughly at ``centre``: (start (2,), path (push+rest, 2)) [m]."""
+    direction = heading + config.heading_noise * rng.standard_normal()
+    d = np.array([math.cos(direction), math.sin(direction)])
+    perp = np.array([-d[1], d[0]])
+    offset = config.offset_noise * radius_obj * rng.standard_normal()
+    start = centre - d * (radius_obj + pusher_radius + config.approach_gap) + perp * offset
+    step = config.pusher_speed * config.dt
+    k = np.arange(1, config.push_steps + 1)[:, None]
+    moving = start + d * step * k
+    path = np.concatenate([moving, np.repeat(moving[-1:], config.rest_steps, axis=0)], axis=0)
+    return start, path
+
+
+def _centre_world(footprint_body: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    from warp_sdf.sim.check import transform_polygon
+
+    return transform_polygon(footprint_body, pose).mean(axis=0)
+
+
+def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
+                        progress: Callable[[int], None] | None = None) -> dict:
+    """Simulate one shard of push episodes. Returns ``{"scene": {...}, "step": {...}, "step_offsets": ...}``."""
+    from warp_sdf import sim
+
+    grid = _push_grid(config)
+    rngs = _scene_rngs(seed, task)
+    n = task.scene_count
+    shapes, radii, pose0, heading = [], np.zeros(n), np.zeros((n, 3)), np.zeros(n)
+    for i, rng in enumerate(rngs):
+        shapes.append(sim.sample_push_shape(rng))
+        radii[i] = float(sim.sample_pusher_radius(rng))
+        h = config.start_half_extent
+        pose0[i] = [rng.uniform(-h, h), rng.uniform(-h, h), rng.uniform(-math.pi, math.pi)]
+        heading[i] = rng.uniform(-math.pi, math.pi)
+    feet = [_footprint(s) for s in shapes]
+    r_obj = np.array([np.linalg.norm(f, axis=1).max() for f in feet])  # bounding radius about the origin
+
+    rows: list[list[dict]] = [[] for _ in range(n)]
+    pose = pose0.copy()
+    active = list(range(n))
+    for k in range(config.max_pushes):
+        if not active:
+            break
+        starts, paths = [], []
+        for i in active:
+            centre = _centre_world(feet[i], pose[i])
+            s, p = _plan_push(rngs[i], centre, r_obj[i], radii[i], heading[i], config)
+            starts.append(s)
+            paths.append(p)
+        result = _run_pushes([shapes[i] for i in active], radii[active], np.stack(paths), pose[active], config.dt)
+        poses_b, contact_b = result
+        still = []
+        for j, i in enumerate(active):
+            # start row: object at rest at its current pose, pusher at its start point
+            rows[i].append({"object_pose": np.concatenate([pose[i][None], poses_b[j]]),
+                            "pusher_xy": np.concatenate([starts[j][None], paths[j]]),
+                            "contact": np.concatenate([[False], contact_b[j]]),
+                            "push_index": np.full(len(paths[j]) + 1, k, np.int16)})
+            pose[i] = poses_b[j][-1]
+            if np.all(np.abs(_centre_world(feet[i], pose[i])) <= config.table_half_extent):
+                still.append(i)
+        active = still
+        if progress:
+            progress(0)
+    left_table = np.ones(n, bool)
+    left_table[active] = False
+
+    step = {key: np.concatenate([np.concatenate([r[key] for r in rows[i]]) for i in range(n)])
+            for key in ("object_pose", "pusher_xy", "contact", "push_index")}
+    step["object_pose"] = step["object_pose"].astype(np.float32)
+    step["pusher_xy"] = step["pusher_xy"].astype(np.float32)
+    lengths = [sum(len(r["contact"]) for r in rows[i]) for i in range(n)]
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+
+    vmax = max(len(f) for f in feet)
+    foot = np.full((n, max(vmax, 8), 2), np.nan, np.float32)
+    for i, f in enumerate(feet):
+        foot[i, : len(f)] = f
+    scene = {
+        "object_pose0": pose0.astype(np.float32),
+        "pusher_radius": radii.astype(np.float32),
+        "heading": heading.astype(np.float32),
+        "left_table": left_table,
+        "footprint": foot,
+        "footprint_count": np.array([len(f) for f in feet], np.int32),
+        "sdf_object": np.stack([_sdf_numpy(s, grid, config.sdf_dtype) for s in shapes]),
+        "sdf_pusher": np.stack([_pusher_sdf(grid, r, config.sdf_dtype) for r in radii]),
+    }
+    for k, v in _stack_params([_params_of(s, "shape") for s in shapes]).items():
+        scene[k] = v
+    return {"scene": scene, "step": step, "step_offsets": offsets}
+
+
+def _run_pushes(shapes, radii, paths, pose0, dt):
+    """Batched pushes through the scenes module: returns poses (N, T, 3), contact (N, T) bool."""
+    from warp_sdf import sim
+
+    out = sim.push_episodes(shapes, radii, paths, pose0, dt=dt)
+    if isinstance(out, tuple):
+        poses, contact = out[0], out[1]
+    elif isinstance(out, dict):
+        poses, contact = out["poses"], out["contact"]
+    else:
+        poses, contact = out.poses, out.contact
+    return np.asarray(poses, dtype=np.float64), np.asarray(contact, dtype=bool)
+
+
+# ---------------------------------------------------------------------------- hanging
+
+
+def _hang_region(hook) -> np.ndarray:
+    """(2, 3) box X in which mug positions are drawn: the hook's ``pose_region()`` [m]."""
+    return np.asarray(hook.pose_region(), dtype=np.float64)
+
+
+def _hang_grid(config: HangDatagenConfig, hook):
+    """The 3D grid X_h: a cube of half side ``grid_half_extent`` centred on the pose region."""
+    import warp_sdf as ws
+
+    c = _hang_region(hook).mean(axis=0)
+    h = config.grid_half_extent
+    return ws.Grid(tuple(c - h), tuple(c + h), config.grid_shape)
+
+
+def _shifted_grid(grid):
+    import warp_sdf as ws
+
+    c = 0.5 * (np.asarray(grid.lo) + np.asarray(grid.hi))
+    return ws.Grid(tuple(np.asarray(grid.lo) - c), tuple(np.asarray(grid.hi) - c), grid.shape)
+
+
+def _uniform_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 4) xyzw quaternions uniform on SO(3) (Shoemake)."""
+    u1, u2, u3 = rng.random(n), rng.random(n), rng.random(n)
+    a, b = np.sqrt(1 - u1), np.sqrt(u1)
+    return np.stack([a * np.sin(2 * np.pi * u2), a * np.cos(2 * np.pi * u2),
+                     b * np.sin(2 * np.pi * u3), b * np.cos(2 * np.pi * u3)], axis=1)
+
+
+def _run_hangs(mugs, hooks, poses):
+    from warp_sdf import sim
+
+    out = sim.hang_tests(mugs, hooks, poses)
+    if isinstance(out, tuple):
+        success, free = out[0], out[1]
+    elif isinstance(out, dict):
+        success, free = out["success"], out["collision_free"]
+    else:
+        success, free = out.success, out.collision_free
+    return np.asarray(success, bool), np.asarray(free, bool)
+
+
+def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
+                        progress: Callable[[int], None] | None = None) -> dict:
+    """Label one shard of hanging scenes. Returns ``{"scene": {...}}``."""
+    from warp_sdf import sim
+
+    rngs = _scene_rngs(seed, task)
+    n, p = task.scene_count, config.poses_per_scene
+    mugs, hooks, grids = [], [], []
+    for rng in rngs:
+        mugs.append(sim.sample_mug(rng))
+        hooks.append(sim.sample_hook(rng))
+        grids.append(_hang_grid(config, hooks[-1]))
+    poses = np.zeros((n, p, 7))
+    success = np.zeros((n, p), bool)
+    free = np.zeros((n, p), bool)
+    rounds = np.zeros(n, np.int32)
+    active = list(range(n))
+    for _ in range(config.max_rounds):
+        if not active:
+            break
+        batch = []
+        for i in active:
+            region = _hang_region(hooks[i])
+            lo = np.maximum(region[0], grids[i].lo)
+            hi = np.minimum(region[1], grids[i].hi)
+            q = np.concatenate([rngs[i].uniform(lo, hi, size=(p, 3)), _uniform_quaternions(rngs[i], p)], axis=1)
+            batch.append(q)
+        q_all = np.concatenate(batch)
+        s_all, f_all = _run_hangs([mugs[i] for i in active for _ in range(p)],
+                                  [hooks[i] for i in active for _ in range(p)], q_all)
+        still = []
+        for j, i in enumerate(active):
+            sl = slice(j * p, (j + 1) * p)
+            poses[i], success[i], free[i] = batch[j], s_all[sl], f_all[sl]
+            rounds[i] += 1
+            if not success[i].any():
+                still.append(i)
+        active = still
+        if progress:
+            progress(0)
+    scene = {
+        "mug_pose": poses.astype(np.float32),
+        "success": success,
+        "collision_free": free,
+        "rounds": rounds,
+        "found_success": success.any(axis=1),
+        "grid_lo": np.array([g.lo for g in grids], np.float32),
+        "grid_hi": np.array([g.hi for g in grids], np.float32),
+        # the mug observed with its own frame at the centre of X (pose (c, identity)):
+        # sampled on X shifted by -c, i.e. in the mug's frame
+        "sdf_mug": np.stack([_sdf_numpy(m, _shifted_grid(grids[i]), config.sdf_dtype) for i, m in enumerate(mugs)]),
+        "sdf_hook": np.stack([_sdf_numpy(h, grids[i], config.sdf_dtype) for i, h in enumerate(hooks)]),
+    }
+    scene.update(_stack_params([_params_of(m, "mug") for m in mugs]))
+    scene.update(_stack_params([_params_of(h, "hook") for h in hooks]))
+    return {"scene": scene}
+
+
+# ---------------------------------------------------------------------------- orchestration
+
+
+_GENERATORS = {"push": "generate_push_shard", "hang": "generate_hang_shard"}
+
+
+def _config_for(kind: str, name: str):
+    if kind == "push":
+        return push_config(name)
+    if kind == "hang":
+        return hang_config(name)
+    raise ValueError(f"kind must be 'push' or 'hang', got {kind!r}")
+
+
+def _shard_stats(kind: str, data: dict) -> dict:
+    sc = data["scene"]
+    if kind == "push":
+        st = data["step"]
+        return {"steps": int(len(st["contact"])), "contact_steps": int(st["contact"].sum()),
+                "left_table": int(sc["left_table"].sum())}
+    return {"poses": int(sc["success"].size), "successes": int(sc["success"].sum()),
+            "collision_free": int(sc["collision_free"].sum()), "found_success": int(sc["found_success"].sum()),
+            "rounds": int(sc["rounds"].sum())}
+
+
+def _shard_job(kind: str, config_dict: dict, seed: int, task: ShardTask, root: str, ds_id: str,
+               compress: bool, threads: int | None) -> dict:
+    """Generate and write one shard; runs in the parent, a spawned worker, or a Ray task."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    config = _config_from_dict(kind, config_dict)
+    t0 = time.perf_counter()
+    data = globals()[_GENERATORS[kind]](config, seed, task)
+    seconds = time.perf_counter() - t0
+    entry = storage.write_shard(root, ds_id, kind, task.index, task.split, task.first_scene, data["scene"],
+                                data.get("step"), data.get("step_offsets"), compress)
+    entry["seconds"] = round(seconds, 3)
+    entry["pid"] = os.getpid()
+    entry.update(_shard_stats(kind, data))
+    return entry
+
+
+def _job_star(args):
+    return _shard_job(*args)
+
+
+class _TestInterrupt(RuntimeError):
+    """Raised by the ``fail_after`` test hook to simulate a killed run."""
+
+
+def generate(kind: str, config, seed: int, out, workers: int = 1, use_ray: bool = False,
+             max_shards: int | None = None, compress: bool = True, progress: bool = True,
+             fail_after: int | None = None, ray_init: dict | None = None) -> dict:
+    """Generate (or resume) a dataset in ``out``.
+
+    Args:
+        kind: "push" or "hang".
+        config: :class:`PushDatagenConfig` / :class:`HangDatagenConfig`.
+        seed: run seed; shard k uses ``SeedSequence(seed, spawn_key=(k,))``.
+        out: dataset directory.
+        workers: processes (spawn); 1 runs in this process. With ``use_ray`` the
+            number of Ray tasks in flight.
+        use_ray: run shards as Ray tasks (``ray.init`` from ``ray_init`` kwargs,
+            or the ``RAY_ADDRESS`` cluster when set).
+        max_shards: stop cleanly after this many new shards (rest resumable).
+        compress: deflate shards.
+        progress: show a tqdm bar.
+        fail_after: test hook; raise after this many shards were recorded.
+    Returns:
+        dict with ``done`` (shards written by this call), ``pending`` (left),
+        ``complete``, ``seconds``, ``root``.
+    """
+    if kind not in _GENERATORS:
+        raise ValueError(f"kind must be 'push' or 'hang', got {kind!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+    tasks = plan_shards(config)
+    writer = storage.DatasetWriter(out, kind, config, int(seed), planned_shards=len(tasks), compress=compress)
+    pending = writer.pending([t.index for t in tasks])
+    todo = [t for t in tasks if t.index in set(pending)]
+    if max_shards is not None:
+        todo = todo[: max(0, int(max_shards))]
+    cfg = dataclasses.asdict(config)
+    threads = 1 if (workers > 1 or use_ray) else None
+    jobs = [(kind, cfg, int(seed), t, str(writer.root), writer.id, compress, threads) for t in todo]
+    t0 = time.perf_counter()
+    done = 0
+    bar = None
+    if progress and jobs:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(t.scene_count for t in todo), unit="scene", desc=f"datagen {kind}",
+                   dynamic_ncols=True, file=sys.stderr)
+
+    def _record(entry):
+        nonlocal done
+        writer.record(entry)
+        done += 1
+        if bar is not None:
+            bar.update(entry["scene_count"])
+        if fail_after is not None and done >= fail_after:
+            raise _TestInterrupt(f"test hook: stopped after {done} shards")
+
+    try:
+        if not jobs:
+            pass
+        elif use_ray:
+            _run_ray(jobs, workers, _record, ray_init)
+        elif workers == 1:
+            for job in jobs:
+                _record(_shard_job(*job))
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(processes=min(workers, len(jobs))) as pool:
+                for entry in pool.imap_unordered(_job_star, jobs):
+                    _record(entry)
+    finally:
+        if bar is not None:
+            bar.close()
+    seconds = time.perf_counter() - t0
+    writer.add_run({"workers": workers, "ray": bool(use_ray), "shards": done, "seconds": round(seconds, 2),
+                    "cpu_count": os.cpu_count(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    left = writer.pending([t.index for t in tasks])
+    if not left and not writer.manifest.get("complete"):
+        writer.finish(_summary(kind, writer.manifest))
+    return {"done": done, "pending": len(left), "complete": not left, "seconds": seconds, "root": str(writer.root)}
+
+
+def _run_ray(jobs, workers: int, record, ray_init: dict | None) -> None:
+    import ray
+
+    started = False
+    if not ray.is_initialized():
+        kw = dict(ray_init or {})
+        if not os.environ.get("RAY_ADDRESS"):
+            kw.setdefault("num_cpus", max(1, workers))
+        kw.setdefault("include_dashboard", False)
+        kw.setdefault("log_to_driver", False)
+        ray.init(**kw)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(_shard_job)
+        queue = list(jobs)
+        inflight = []
+        while queue or inflight:
+            while queue and len(inflight) < max(1, workers):
+                inflight.append(remote.remote(*queue.pop(0)))
+            ready, inflight = ray.wait(inflight, num_returns=1)
+            for ref in ready:
+                record(ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _summary(kind: str, manifest: dict) -> dict:
+    shards = manifest["shards"].values()
+    out = {"scenes": sum(s["scene_count"] for s in shards), "bytes": sum(s["bytes"] for s in shards),
+           "shard_seconds": round(sum(s.get("seconds", 0.0) for s in shards), 2)}
+    keys = ("steps", "contact_steps", "left_table") if kind == "push" else (
+        "poses", "successes", "collision_free", "found_success", "rounds")
+    for k in keys:
+        out[k] = sum(s.get(k, 0) for s in shards)
+    return out
+
+
+# ---------------------------------------------------------------------------- recordings
+
+
+def record_dataset(root, path, scene_count: int = 3, image_every: int = 1) -> None:
+    """Write a rerun recording of the first ``scene_count`` scenes of a dataset.
+
+    Shapes are rebuilt from the scene's own random stream (the first draws of
+    its generator are the shape samples), so meshes match the stored SDFs.
+    """
+    from warp_sdf import sim, viz
+
+    ds = storage.open_dataset(root, allow_partial=True)
+    config = _config_from_dict(ds.kind, ds.config)
+    tasks = {t.index: t for t in plan_shards(config)}
+    rec = viz.new_recording(path, application_id=f"warp_sdf_datagen_{ds.kind}",
+                            recording_id=f"{ds.manifest['id']}", config=ds.manifest["config"])
+    count = 0
+    for scene in ds.scenes():
+        if count >= scene_count:
+            break
+        info = next(s for s in ds.shards if s.name == scene["shard"])
+        rng = _scene_rngs(ds.seed, tasks[info.index])[scene["index"] - info.first_scene]
+        prefix = f"{ds.kind}/{scene['split']}/scene_{scene['index']:05d}"
+        if ds.kind == "push":
+            shape = sim.sample_push_shape(rng)
+            radius = float(scene["pusher_radius"])
+            viz.record_push_episode(rec, prefix, scene, grid=_push_grid(config), object_mesh=shape.mesh(),
+                                    pusher_radius=radius, image_every=image_every)
+        else:
+            mug, hook = sim.sample_mug(rng), sim.sample_hook(rng)
+            viz.record_hang_scene(rec, prefix, mug.mesh(), hook.mesh(), scene["mug_pose"],
+                                  success=scene["success"], collision_free=scene["collision_free"])
+        count += 1
+    rec.flush()
+
+
+# ---------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    """Arguments of ``warp-sdf datagen push|hang``."""
+    parser.add_argument("--config", choices=["small", "paper"], default="small", help="preset size")
+    parser.add_argument("--seed", type=int, default=0, help="run seed")
+    parser.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (spawn) or Ray tasks in flight")
+    parser.add_argument("--ray", action="store_true", help="run shards as Ray tasks (pip install ray)")
+    parser.add_argument("--max-shards", type=int, default=None, help="stop after this many new shards")
+    parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a recording of the first scenes")
+    parser.add_argument("--rerun-scenes", type=int, default=3, help="scenes in the --rerun recording")
+    parser.add_argument("--no-compress", action="store_true", help="store shards without deflate")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    """Entry point of ``warp-sdf datagen push|hang``; returns the exit code."""
+    kind = args.subcommand
+    config = _config_for(kind, args.config)
+    if args.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            print("--ray needs ray: pip install 'warp-sdf[ray]'", file=sys.stderr)
+            return 2
+    res = generate(kind, config, args.seed, args.out, workers=args.workers, use_ray=args.ray,
+                   max_shards=args.max_shards, compress=not args.no_compress, progress=not args.no_progress)
+    ds_state = "complete" if res["complete"] else f"{res['pending']} shards pending (rerun to resume)"
+    print(f"datagen {kind} ({args.config}, seed {args.seed}): {res['done']} shards in {res['seconds']:.1f} s; "
+          f"{ds_state}; {res['root']}")
+    if args.rerun:
+        record_dataset(args.out, args.rerun, scene_count=args.rerun_scenes)
+        print(f"recording: {args.rerun}")
+    return 0

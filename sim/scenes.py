@@ -1,0 +1,735 @@
+"""Newton scenes on Warp's CPU device: planar pushing and mug-on-hook drop tests.
+
+Both tasks replicate independent scenes as separate worlds of ONE Newton model, so
+that one XPBD step advances all of them (on the CPU, Newton's cost is mostly per
+kernel launch, so hundreds of worlds cost little more than one). The single-scene
+functions (:func:`push_episode`, :func:`hang_test`) are the batched ones with one
+world.
+
+Collision models: Newton's SDF and hydroelastic contacts need CUDA, so objects
+collide through convex primitives only (boxes, spheres, capsules, cylinders, convex
+hulls). :mod:`warp_sdf.sim.shapes` objects bring their own primitives; a plain
+:class:`trimesh.Trimesh` is used as its convex hull when it is convex and otherwise
+decomposed into boxes on a voxel grid (voxels whose centre is inside, merged
+greedily), which keeps a mug handle's hole open where a single hull would fill it.
+
+Physics (chosen in :class:`PushSceneConfig`, :class:`HangSceneConfig`; see
+``docs/benchmarks.md``, section "Simulation", for the cost of each choice):
+XPBD (:class:`newton.solvers.SolverXPBD`), Coulomb friction (Newton averages the two
+shapes' coefficients; every shape of a scene gets the scene's ``friction``, so the
+pair coefficient is exactly that value), no restitution, gravity -9.81 m/s^2 along z.
+The pusher is a kinematic sphere: its pose is prescribed at every substep by
+linear interpolation between the waypoints, its velocity set to match (XPBD uses it
+for friction), and its contacts with the table are filtered out.
+
+Everything runs on the CPU and is deterministic: the same inputs give the same
+outputs bit for bit (Warp's CPU launches run serially).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+__all__ = [
+    "PushSceneConfig",
+    "HangSceneConfig",
+    "PushBatch",
+    "HangResult",
+    "push_episode",
+    "push_episodes",
+    "hang_test",
+    "hang_tests",
+    "collision_model",
+    "planar_pose",
+]
+
+_DEVICE = "cpu"
+
+
+# ============================================================================ configs
+
+
+@dataclass(frozen=True)
+class PushSceneConfig:
+    """Physics of the pushing scenes.
+
+    Attributes:
+        dt: control step [s]; one pusher waypoint per step.
+        substeps: simulation substeps per control step (sim dt = dt / substeps).
+        iterations: XPBD constraint iterations per substep.
+        friction: Coulomb coefficient of table-object and pusher-object contacts.
+        density: object density [kg/m^3].
+        contact_tol: the pusher "touches" the object when their surfaces are closer
+            than this at any substep of a control step [m].
+        rigid_gap: contact detection distance beyond touching [m] (speculative
+            contacts; larger is safer for fast motion, smaller is cheaper).
+        voxel_pitch: voxel size for decomposing a non-convex trimesh input [m].
+    """
+
+    dt: float = 0.1
+    substeps: int = 10
+    iterations: int = 4
+    friction: float = 0.5
+    density: float = 500.0
+    contact_tol: float = 1e-3
+    rigid_gap: float = 0.01
+    voxel_pitch: float = 0.005
+
+    def __post_init__(self):
+        _check_positive("dt", self.dt)
+        _check_positive("density", self.density)
+        _check_positive("rigid_gap", self.rigid_gap)
+        _check_positive("voxel_pitch", self.voxel_pitch)
+        if self.contact_tol < 0:
+            raise ValueError(f"contact_tol must be >= 0 [m], got {self.contact_tol}")
+        if self.friction < 0:
+            raise ValueError(f"friction must be >= 0, got {self.friction}")
+        for name in ("substeps", "iterations"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+
+    @property
+    def sim_dt(self) -> float:
+        """Simulation substep [s]."""
+        return self.dt / self.substeps
+
+
+@dataclass(frozen=True)
+class HangSceneConfig:
+    """Physics and success criterion of the mug drop tests.
+
+    Attributes:
+        settle_time: simulated time after release [s]; a mug that misses the hook
+            reaches the ground from any start in the pose box well within it.
+        sim_dt: simulation substep [s].
+        iterations: XPBD constraint iterations per substep.
+        friction: Coulomb coefficient of all contacts.
+        density: mug density [kg/m^3] (ceramic-like mass does not change kinematics).
+        ground_clearance: held when the mug's lowest point is above this height at
+            the end [m].
+        collision_tol: the start pose is in collision when any mug primitive
+            penetrates the hook or the ground deeper than this [m].
+        rigid_gap: contact detection distance beyond touching [m].
+        voxel_pitch: voxel size for decomposing a non-convex trimesh input [m].
+    """
+
+    settle_time: float = 1.5
+    sim_dt: float = 1.0 / 400.0
+    iterations: int = 4
+    friction: float = 0.5
+    density: float = 1000.0
+    ground_clearance: float = 0.005
+    collision_tol: float = 5e-4
+    rigid_gap: float = 0.01
+    voxel_pitch: float = 0.002
+
+    def __post_init__(self):
+        for name in ("settle_time", "sim_dt", "density", "rigid_gap", "voxel_pitch"):
+            _check_positive(name, getattr(self, name))
+        if int(self.iterations) < 1:
+            raise ValueError(f"iterations must be a positive integer, got {self.iterations}")
+        if self.friction < 0:
+            raise ValueError(f"friction must be >= 0, got {self.friction}")
+        if self.collision_tol < 0 or self.ground_clearance < 0:
+            raise ValueError("collision_tol and ground_clearance must be >= 0 [m]")
+
+    @property
+    def step_count(self) -> int:
+        """Substeps simulated per drop test."""
+        return int(math.ceil(self.settle_time / self.sim_dt - 1e-9))
+
+
+def _check_positive(name, value):
+    if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+
+# ============================================================================ small math
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (..., 4) quaternions in (x, y, z, w) order."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate (..., 3) vectors by (..., 4) quaternions (x, y, z, w)."""
+    u = q[..., :3]
+    w = q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def planar_pose(body_q: np.ndarray) -> np.ndarray:
+    """Planar pose (..., 3) [x, y, yaw] of (..., 7) SE(3) poses [x, y, z, qx, qy, qz, qw]."""
+    q = np.asarray(body_q, dtype=np.float64)
+    x, y, z, w = q[..., 3], q[..., 4], q[..., 5], q[..., 6]
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([q[..., 0], q[..., 1], yaw], axis=-1)
+
+
+# ============================================================================ collision models
+
+
+def _greedy_boxes(occ: np.ndarray) -> list[tuple[tuple[int, int, int], tuple[int, int, int]]]:
+    """Cover the True voxels of ``occ`` (X, Y, Z) exactly with disjoint boxes [lo, hi)."""
+    occ = occ.copy()
+    boxes = []
+    X, Y, Z = occ.shape
+    for i, j, k in zip(*np.nonzero(occ)):
+        if not occ[i, j, k]:
+            continue
+        k1 = k + 1
+        while k1 < Z and occ[i, j, k1]:
+            k1 += 1
+        j1 = j + 1
+        while j1 < Y and occ[i, j1, k:k1].all():
+            j1 += 1
+        i1 = i + 1
+        while i1 < X and occ[i1, j:j1, k:k1].all():
+            i1 += 1
+        occ[i:i1, j:j1, k:k1] = False
+        boxes.append(((i, j, k), (i1, j1, k1)))
+    return boxes
+
+
+def collision_model(shape, voxel_pitch: float = 0.002):
+    """Collision primitives of a shape in its own frame.
+
+    Args:
+        shape: a shapes object with ``primitives`` (PushShape, MugShape, HookShape), or a
+            :class:`trimesh.Trimesh` (its convex hull when convex, otherwise voxel boxes).
+        voxel_pitch: voxel size for non-convex meshes [m].
+
+    Returns:
+        (primitives, vertices): a tuple of :class:`warp_sdf.sim.shapes.Primitive` and the
+        (V, 3) vertices of the shape's convex hull [m] (for its lowest point).
+    """
+    import trimesh
+
+    from warp_sdf.sim.shapes import Primitive
+
+    if hasattr(shape, "primitives") and hasattr(shape, "mesh"):
+        return tuple(shape.primitives), np.asarray(shape.mesh().convex_hull.vertices)
+    if not isinstance(shape, trimesh.Trimesh):
+        raise TypeError(f"shape must be a trimesh.Trimesh or a warp_sdf.sim.shapes object, got {type(shape).__name__}")
+    if len(shape.faces) == 0:
+        raise ValueError("shape mesh has no faces")
+    hull = shape.convex_hull
+    if shape.is_convex or abs(hull.volume - abs(shape.volume)) <= 1e-3 * hull.volume:
+        return (Primitive("convex", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), (), np.asarray(hull.vertices)),), \
+            np.asarray(hull.vertices)
+    pitch = float(voxel_pitch)
+    lo, hi = shape.bounds
+    n = np.maximum(np.ceil((hi - lo) / pitch).astype(int), 1)
+    origin = 0.5 * (lo + hi) - 0.5 * n * pitch
+    centres = origin + pitch * (np.stack(np.meshgrid(*[np.arange(m) for m in n], indexing="ij"), -1) + 0.5)
+    inside = shape.contains(centres.reshape(-1, 3)).reshape(tuple(n))
+    if not inside.any():
+        raise ValueError(f"voxel_pitch={pitch} m is too coarse for this mesh (no voxel centre inside)")
+    prims = []
+    for (i0, j0, k0), (i1, j1, k1) in _greedy_boxes(inside):
+        a = origin + pitch * np.array([i0, j0, k0])
+        b = origin + pitch * np.array([i1, j1, k1])
+        c = 0.5 * (a + b)
+        prims.append(Primitive("box", (float(c[0]), float(c[1]), float(c[2]), 0.0, 0.0, 0.0, 1.0),
+                               tuple(float(v) for v in 0.5 * (b - a))))
+    return tuple(prims), np.asarray(hull.vertices)
+
+
+def _add_primitives(builder, body: int, prims, cfg, offset=None) -> list[int]:
+    """Add collision primitives to ``body`` (-1: static) of ``builder``; returns shape ids."""
+    import newton
+    import warp as wp
+
+    ids = []
+    for p in prims:
+        pose = np.asarray(p.pose, dtype=np.float64)
+        if offset is not None:  # static shapes: compose with a world pose
+            pos = offset[:3] + _quat_rotate(offset[3:], pose[:3])
+            quat = _quat_mul(offset[3:], pose[3:])
+            pose = np.concatenate([pos, quat])
+        xf = wp.transform(wp.vec3(*pose[:3]), wp.quat(*pose[3:]))
+        if p.kind == "box":
+            ids.append(builder.add_shape_box(body, xform=xf, hx=p.params[0], hy=p.params[1], hz=p.params[2], cfg=cfg))
+        elif p.kind == "sphere":
+            ids.append(builder.add_shape_sphere(body, xform=xf, radius=p.params[0], cfg=cfg))
+        elif p.kind == "capsule":
+            ids.append(builder.add_shape_capsule(body, xform=xf, radius=p.params[0], half_height=p.params[1], cfg=cfg))
+        elif p.kind == "cylinder":
+            ids.append(builder.add_shape_cylinder(body, xform=xf, radius=p.params[0], half_height=p.params[1], cfg=cfg))
+        else:
+            mesh = _convex_newton_mesh(p.vertices)
+            ids.append(builder.add_shape_convex_hull(body, xform=xf, mesh=mesh, cfg=cfg))
+    return ids
+
+
+_HULL_CACHE: dict = {}
+
+
+def _convex_newton_mesh(vertices):
+    import newton
+    import trimesh
+
+    key = (id(vertices), np.asarray(vertices).tobytes()[:64])
+    hit = _HULL_CACHE.get(key)
+    if hit is not None and hit[0] is vertices:
+        return hit[1]
+    hull = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64)).convex_hull
+    mesh = newton.Mesh(np.asarray(hull.vertices, dtype=np.float32), np.asarray(hull.faces, dtype=np.int32).ravel())
+    if len(_HULL_CACHE) > 4096:
+        _HULL_CACHE.clear()
+    _HULL_CACHE[key] = (vertices, mesh)
+    return mesh
+
+
+def _shape_cfg(builder, friction: float, density: float, gap: float):
+    cfg = builder.default_shape_cfg.copy()
+    cfg.mu = float(friction)
+    cfg.density = float(density)
+    cfg.gap = float(gap)
+    cfg.restitution = 0.0
+    return cfg
+
+
+def _contact_separation(model, state, contacts):
+    """Per-contact (shape0, shape1, signed separation [m]) of the current contact set."""
+    n = int(contacts.rigid_contact_count.numpy()[0])
+    if n == 0:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, np.zeros(0)
+    s0 = contacts.rigid_contact_shape0.numpy()[:n]
+    s1 = contacts.rigid_contact_shape1.numpy()[:n]
+    p0 = contacts.rigid_contact_point0.numpy()[:n].astype(np.float64)
+    p1 = contacts.rigid_contact_point1.numpy()[:n].astype(np.float64)
+    nrm = contacts.rigid_contact_normal.numpy()[:n].astype(np.float64)
+    m0 = contacts.rigid_contact_margin0.numpy()[:n].astype(np.float64)
+    m1 = contacts.rigid_contact_margin1.numpy()[:n].astype(np.float64)
+    shape_body = model.shape_body.numpy()
+    body_q = state.body_q.numpy().astype(np.float64)
+
+    def to_world(shape, p):
+        b = shape_body[shape]
+        out = p.copy()
+        dyn = b >= 0
+        if dyn.any():
+            q = body_q[b[dyn]]
+            out[dyn] = q[:, :3] + _quat_rotate(q[:, 3:], p[dyn])
+        return out
+
+    w0 = to_world(s0, p0)
+    w1 = to_world(s1, p1)
+    d = np.einsum("ij,ij->i", nrm, w1 - w0) - (m0 + m1)
+    return s0, s1, d
+
+
+# ============================================================================ pushing
+
+
+def _as_shape_list(shapes, count: int | None, name: str = "shapes") -> list:
+    if isinstance(shapes, (list, tuple)):
+        out = list(shapes)
+    else:
+        out = [shapes] * (1 if count is None else count)
+    if count is not None and len(out) != count:
+        raise ValueError(f"{name} must have {count} entries, got {len(out)}")
+    if not out:
+        raise ValueError(f"{name} must not be empty")
+    return out
+
+
+class PushBatch:
+    """N independent pushing scenes as separate worlds of one Newton model, stepped together.
+
+    Each world holds a table (the shared ground plane z = 0), one free object set down
+    so that its lowest point touches the table, and a kinematic spherical pusher
+    whose centre sits at height ``radius`` (touching the table).
+
+    Args:
+        shapes: N shapes (PushShape or trimesh.Trimesh in its own frame, z up), or one
+            shape used for every world.
+        pusher_radii: (N,) or scalar pusher radius [m].
+        object_poses0: (N, 3) planar start poses [x, y, theta] of each object's own
+            origin [m, rad].
+        pusher_xy0: (N, 2) pusher start centres [m].
+        config: :class:`PushSceneConfig`.
+
+    Use :meth:`step` with the next waypoint of every pusher; it returns the object
+    poses at the end of that control step and whether pusher and object touched.
+    """
+
+    def __init__(self, shapes, pusher_radii, object_poses0, pusher_xy0, config: PushSceneConfig | None = None):
+        import newton
+        import warp as wp
+
+        self.config = cfg = config or PushSceneConfig()
+        if not isinstance(cfg, PushSceneConfig):
+            raise TypeError(f"config must be a PushSceneConfig, got {type(cfg).__name__}")
+        poses0 = np.asarray(object_poses0, dtype=np.float64)
+        if poses0.ndim != 2 or poses0.shape[1] != 3:
+            raise ValueError(f"object_poses0 must have shape (N, 3), got {poses0.shape}")
+        n = poses0.shape[0]
+        pxy0 = np.asarray(pusher_xy0, dtype=np.float64)
+        if pxy0.shape != (n, 2):
+            raise ValueError(f"pusher_xy0 must have shape ({n}, 2), got {pxy0.shape}")
+        radii = np.broadcast_to(np.asarray(pusher_radii, dtype=np.float64), (n,)).copy()
+        if not np.all(np.isfinite(radii) & (radii > 0)):
+            raise ValueError(f"pusher_radii must be positive [m], got {radii}")
+        if not (np.all(np.isfinite(poses0)) and np.all(np.isfinite(pxy0))):
+            raise ValueError("object_poses0 and pusher_xy0 must be finite")
+        shape_list = _as_shape_list(shapes, n)
+        self.world_count = n
+        self.radii = radii
+
+        with wp.ScopedDevice(_DEVICE):
+            builder = newton.ModelBuilder()
+            builder.rigid_gap = cfg.rigid_gap
+            scfg = _shape_cfg(builder, cfg.friction, cfg.density, cfg.rigid_gap)
+            models = {}
+            self._obj_body = np.zeros(n, dtype=np.int64)
+            self._pusher_body = np.zeros(n, dtype=np.int64)
+            obj_shapes, pusher_shapes = [], []
+            self._z0 = np.zeros(n)
+            for i, shp in enumerate(shape_list):
+                key = id(shp)
+                if key not in models:
+                    models[key] = collision_model(shp, cfg.voxel_pitch)
+                prims, hull_v = models[key]
+                z0 = -float(hull_v[:, 2].min())
+                self._z0[i] = z0
+                x, y, th = poses0[i]
+                builder.begin_world()
+                b = builder.add_body(xform=wp.transform(wp.vec3(x, y, z0), wp.quat(0.0, 0.0, math.sin(th / 2), math.cos(th / 2))))
+                ids = _add_primitives(builder, b, prims, scfg)
+                p = builder.add_body(xform=wp.transform(wp.vec3(pxy0[i, 0], pxy0[i, 1], radii[i]), wp.quat_identity()),
+                                     is_kinematic=True)
+                pid = builder.add_shape_sphere(p, radius=float(radii[i]), cfg=scfg)
+                builder.end_world()
+                self._obj_body[i], self._pusher_body[i] = b, p
+                obj_shapes.append(ids)
+                pusher_shapes.append(pid)
+            builder.add_ground_plane(cfg=scfg)
+            self.model = model = builder.finalize(device=_DEVICE)
+            self.solver = newton.solvers.SolverXPBD(model, iterations=int(cfg.iterations))
+            self.state0, self.state1 = model.state(), model.state()
+            self.control = model.control()
+            # The kinematic pusher slides on the table: drop static-kinematic pairs.
+            self.pipeline = newton.CollisionPipeline(model, include_static_kinematic_pairs=False)
+            self.contacts = self.pipeline.contacts()
+        # shape -> world index of a pusher (-1 otherwise); shape -> world of an object part
+        self._shape_pusher_world = np.full(model.shape_count, -1, dtype=np.int64)
+        self._shape_object_world = np.full(model.shape_count, -1, dtype=np.int64)
+        for i in range(n):
+            self._shape_pusher_world[pusher_shapes[i]] = i
+            self._shape_object_world[obj_shapes[i]] = i
+        self._theta_prev = poses0[:, 2].copy()
+        self._pusher_xy = pxy0.copy()
+        self.time = 0.0
+
+    # -- state access ------------------------------------------------------------------
+    def object_body_q(self) -> np.ndarray:
+        """(N, 7) object poses [x, y, z, qx, qy, qz, qw] of each object's own origin."""
+        return self.state0.body_q.numpy()[self._obj_body].astype(np.float64)
+
+    def object_poses(self) -> np.ndarray:
+        """(N, 3) planar object poses [x, y, theta]; theta continuous since the start [rad]."""
+        p = planar_pose(self.object_body_q())
+        # unwrap against the previous step so theta never jumps by 2 pi
+        p[:, 2] = self._theta_prev + np.angle(np.exp(1j * (p[:, 2] - self._theta_prev)))
+        return p
+
+    @property
+    def pusher_xy(self) -> np.ndarray:
+        """(N, 2) current pusher centres [m]."""
+        return self._pusher_xy.copy()
+
+    def _touching(self) -> np.ndarray:
+        s0, s1, d = _contact_separation(self.model, self.state0, self.contacts)
+        touch = np.zeros(self.world_count, dtype=bool)
+        if len(d):
+            close = d <= self.config.contact_tol
+            pw0, pw1 = self._shape_pusher_world[s0], self._shape_pusher_world[s1]
+            ow0, ow1 = self._shape_object_world[s0], self._shape_object_world[s1]
+            hit = close & (((pw0 >= 0) & (ow1 == pw0)) | ((pw1 >= 0) & (ow0 == pw1)))
+            touch[np.where(pw0[hit] >= 0, pw0[hit], pw1[hit])] = True
+        return touch
+
+    # -- stepping ----------------------------------------------------------------------
+    def step(self, pusher_xy) -> tuple[np.ndarray, np.ndarray]:
+        """Advance every world by one control step of ``config.dt`` seconds.
+
+        Args:
+            pusher_xy: (N, 2) pusher centres at the end of the step [m]; the pusher
+                moves on the straight line from its current centre at constant speed.
+
+        Returns:
+            (poses, contact): (N, 3) planar object poses at the end of the step
+            [m, rad] and (N,) bool, True where pusher and object touched (surfaces
+            within ``config.contact_tol``) at any substep.
+        """
+        import warp as wp
+
+        target = np.asarray(pusher_xy, dtype=np.float64)
+        if target.shape != (self.world_count, 2):
+            raise ValueError(f"pusher_xy must have shape ({self.world_count}, 2), got {target.shape}")
+        if not np.all(np.isfinite(target)):
+            raise ValueError("pusher_xy must be finite")
+        cfg = self.config
+        h = cfg.sim_dt
+        start = self._pusher_xy
+        vel = (target - start) / cfg.dt
+        touch = np.zeros(self.world_count, dtype=bool)
+        pb = self._pusher_body
+        with wp.ScopedDevice(_DEVICE):
+            for k in range(cfg.substeps):
+                a = (k + 1) / cfg.substeps
+                xy = start + a * (target - start)
+                q = self.state0.body_q.numpy()
+                qd = self.state0.body_qd.numpy()
+                q[pb, 0], q[pb, 1], q[pb, 2] = xy[:, 0], xy[:, 1], self.radii
+                q[pb, 3:] = (0.0, 0.0, 0.0, 1.0)
+                qd[pb, :] = 0.0
+                qd[pb, 0], qd[pb, 1] = vel[:, 0], vel[:, 1]
+                self.state0.body_q.assign(q)
+                self.state0.body_qd.assign(qd)
+                self.state0.clear_forces()
+                self.pipeline.collide(self.state0, self.contacts)
+                touch |= self._touching()
+                self.solver.step(self.state0, self.state1, self.control, self.contacts, h)
+                self.state0, self.state1 = self.state1, self.state0
+        self._pusher_xy = target.copy()
+        self.time += cfg.dt
+        poses = self.object_poses()
+        self._theta_prev = poses[:, 2].copy()
+        return poses, touch
+
+    def run(self, pusher_xy) -> tuple[np.ndarray, np.ndarray]:
+        """Step through (N, T, 2) waypoints; returns (N, T, 3) poses and (N, T) contact flags."""
+        path = np.asarray(pusher_xy, dtype=np.float64)
+        if path.ndim != 3 or path.shape[0] != self.world_count or path.shape[2] != 2:
+            raise ValueError(f"pusher_xy must have shape ({self.world_count}, T, 2), got {path.shape}")
+        T = path.shape[1]
+        poses = np.zeros((self.world_count, T, 3))
+        touch = np.zeros((self.world_count, T), dtype=bool)
+        for t in range(T):
+            poses[:, t], touch[:, t] = self.step(path[:, t])
+        return poses, touch
+
+
+def _merge_config(config, cls, **overrides):
+    if config is None:
+        config = cls()
+    elif not isinstance(config, cls):
+        raise TypeError(f"config must be a {cls.__name__}, got {type(config).__name__}")
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return replace(config, **overrides) if overrides else config
+
+
+def push_episodes(shapes, pusher_radii, pusher_xy, object_poses0, *, pusher_xy0=None,
+                  config: PushSceneConfig | None = None, dt: float | None = None,
+                  friction: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Batched :func:`push_episode`: N scenes as separate worlds of one model, advanced together.
+
+    Args:
+        shapes: N shapes (PushShape or trimesh.Trimesh), or one shape for all.
+        pusher_radii: (N,) or scalar [m].
+        pusher_xy: (N, T, 2) pusher centres at the end of each control step [m]. Pad
+            shorter episodes by repeating their last waypoint (a resting pusher).
+        object_poses0: (N, 3) planar start poses of the objects' own origins [m, rad].
+        pusher_xy0: (N, 2) pusher start centres [m]; ``pusher_xy[:, 0]`` when None
+            (then the first step holds the pusher still).
+        config: :class:`PushSceneConfig`; ``dt`` and ``friction`` override its fields.
+
+    Returns:
+        (poses, contact): (N, T, 3) object poses [x, y, theta] at the end of each
+        step (theta continuous from the start's theta) and (N, T) bool contact flags.
+    """
+    cfg = _merge_config(config, PushSceneConfig, dt=dt, friction=friction)
+    path = np.asarray(pusher_xy, dtype=np.float64)
+    if path.ndim != 3 or path.shape[2] != 2 or path.shape[1] < 1:
+        raise ValueError(f"pusher_xy must have shape (N, T, 2) with T >= 1, got {path.shape}")
+    p0 = path[:, 0] if pusher_xy0 is None else np.asarray(pusher_xy0, dtype=np.float64)
+    batch = PushBatch(shapes, pusher_radii, object_poses0, p0, cfg)
+    return batch.run(path)
+
+
+def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0, 0.0), dt: float = 0.1,
+                 friction: float = 0.5, *, pusher_xy0=None, config: PushSceneConfig | None = None,
+                 return_contact: bool = False):
+    """Push one object on the table with a kinematic spherical pusher.
+
+    Args:
+        shape: trimesh.Trimesh in its own frame (z up) or a PushShape; set down so its
+            lowest point touches the table.
+        pusher_radius: sphere radius [m]; the centre moves at height ``pusher_radius``.
+        pusher_xy: (T, 2) pusher centre at the end of each control step of ``dt`` [m].
+        object_pose0: planar start pose (x, y, yaw) of the shape's own origin [m, rad].
+        dt: control step [s].
+        friction: Coulomb coefficient of table-object and pusher-object contacts.
+        pusher_xy0: (2,) pusher start centre [m]; ``pusher_xy[0]`` when None.
+        config: :class:`PushSceneConfig` for the remaining physics (substeps, ...);
+            ``dt`` and ``friction`` given here override it.
+        return_contact: also return the (T,) contact flags.
+
+    Returns:
+        (T, 3) planar poses [x, y, theta] of the shape's origin at the end of each step
+        (and the (T,) bool contact flags when ``return_contact``).
+    """
+    path = np.asarray(pusher_xy, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1] != 2 or path.shape[0] < 1:
+        raise ValueError(f"pusher_xy must have shape (T, 2) with T >= 1, got {path.shape}")
+    pose0 = np.asarray(object_pose0, dtype=np.float64)
+    if pose0.shape != (3,):
+        raise ValueError(f"object_pose0 must be (x, y, theta), got shape {pose0.shape}")
+    p0 = None if pusher_xy0 is None else np.asarray(pusher_xy0, dtype=np.float64).reshape(1, 2)
+    if config is None:
+        config = PushSceneConfig(dt=float(dt), friction=float(friction))
+    else:
+        config = _merge_config(config, PushSceneConfig, dt=float(dt), friction=float(friction))
+    poses, touch = push_episodes([shape], [float(pusher_radius)], path[None], pose0[None],
+                                 pusher_xy0=p0, config=config)
+    return (poses[0], touch[0]) if return_contact else poses[0]
+
+
+# ============================================================================ hanging
+
+
+class HangResult(NamedTuple):
+    """Outcome of a batch of drop tests.
+
+    Attributes:
+        success: (N,) bool, held by the hook at the end AND the start was collision-free.
+        start_collision_free: (N,) bool, no mug primitive penetrated hook or ground at release.
+        final_pose: (N, 7) mug pose at the end [x, y, z, qx, qy, qz, qw].
+        lowest_z: (N,) height of the mug's lowest point at the end [m].
+    """
+
+    success: np.ndarray
+    start_collision_free: np.ndarray
+    final_pose: np.ndarray
+    lowest_z: np.ndarray
+
+
+def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None) -> HangResult:
+    """Drop N mugs next to N static hooks, as separate worlds of one model.
+
+    Args:
+        mugs: N mugs (MugShape or trimesh.Trimesh in the mug's own frame), or one for all.
+        hooks: N hooks (HookShape or trimesh.Trimesh), static, in world coordinates
+            (z up, ground plane z = 0), or one for all.
+        mug_poses: (N, 7) SE(3) poses [x, y, z, qx, qy, qz, qw] placing each mug's own
+            frame in the world; the mug is released at rest.
+        config: :class:`HangSceneConfig`.
+
+    Returns:
+        :class:`HangResult`. A mug is held when, after ``config.settle_time``, its
+        lowest point is above ``config.ground_clearance`` (the hook is the only other
+        support; a mug still swinging on the bar counts as held).
+    """
+    import newton
+    import warp as wp
+
+    cfg = _merge_config(config, HangSceneConfig)
+    poses = np.asarray(mug_poses, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] != 7:
+        raise ValueError(f"mug_poses must have shape (N, 7), got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("mug_poses must be finite")
+    qn = np.linalg.norm(poses[:, 3:], axis=1)
+    if np.any(qn < 1e-9):
+        raise ValueError("mug_poses has a zero quaternion")
+    poses = poses.copy()
+    poses[:, 3:] /= qn[:, None]
+    n = poses.shape[0]
+    mug_list = _as_shape_list(mugs, n, "mugs")
+    hook_list = _as_shape_list(hooks, n, "hooks")
+    identity = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+
+    with wp.ScopedDevice(_DEVICE):
+        builder = newton.ModelBuilder()
+        builder.rigid_gap = cfg.rigid_gap
+        scfg = _shape_cfg(builder, cfg.friction, cfg.density, cfg.rigid_gap)
+        cache = {}
+        mug_body = np.zeros(n, dtype=np.int64)
+        mug_hulls = []
+        mug_shape_world = []
+        for i in range(n):
+            for obj in (mug_list[i], hook_list[i]):
+                if id(obj) not in cache:
+                    cache[id(obj)] = collision_model(obj, cfg.voxel_pitch)
+            mprims, mhull = cache[id(mug_list[i])]
+            hprims, _ = cache[id(hook_list[i])]
+            p = poses[i]
+            builder.begin_world()
+            _add_primitives(builder, -1, hprims, scfg, offset=identity)
+            b = builder.add_body(xform=wp.transform(wp.vec3(*p[:3]), wp.quat(*p[3:])))
+            ids = _add_primitives(builder, b, mprims, scfg)
+            builder.end_world()
+            mug_body[i] = b
+            mug_hulls.append(mhull)
+            mug_shape_world.append(ids)
+        builder.add_ground_plane(cfg=scfg)
+        model = builder.finalize(device=_DEVICE)
+        solver = newton.solvers.SolverXPBD(model, iterations=int(cfg.iterations))
+        s0, s1 = model.state(), model.state()
+        control = model.control()
+        pipeline = newton.CollisionPipeline(model)
+        contacts = pipeline.contacts()
+
+        is_mug_shape = np.full(model.shape_count, -1, dtype=np.int64)
+        for i, ids in enumerate(mug_shape_world):
+            is_mug_shape[ids] = i
+        # start collision: any contact of a mug primitive with a non-mug shape, deeper than the tolerance
+        pipeline.collide(s0, contacts)
+        c0, c1, d = _contact_separation(model, s0, contacts)
+        start_free = np.ones(n, dtype=bool)
+        if len(d):
+            deep = d < -cfg.collision_tol
+            w0, w1 = is_mug_shape[c0], is_mug_shape[c1]
+            cross = (w0 >= 0) != (w1 >= 0)  # mug vs hook / ground (not mug vs itself)
+            bad = deep & cross
+            start_free[np.where(w0[bad] >= 0, w0[bad], w1[bad])] = False
+        h = cfg.sim_dt
+        for k in range(cfg.step_count):
+            if k > 0:
+                pipeline.collide(s0, contacts)
+            s0.clear_forces()
+            solver.step(s0, s1, control, contacts, h)
+            s0, s1 = s1, s0
+        final = s0.body_q.numpy()[mug_body].astype(np.float64)
+    lowest = np.array([
+        float((final[i, :3] + _quat_rotate(final[i, None, 3:], mug_hulls[i]))[:, 2].min())
+        for i in range(n)
+    ])
+    finite = np.all(np.isfinite(final), axis=1)
+    held = finite & (lowest > cfg.ground_clearance)
+    return HangResult(success=held & start_free, start_collision_free=start_free, final_pose=final,
+                      lowest_z=lowest)
+
+
+def hang_test(mug, hook, mug_pose, *, config: HangSceneConfig | None = None) -> bool:
+    """Whether ``mug`` released at ``mug_pose`` hangs on the static ``hook``.
+
+    Args:
+        mug: MugShape or trimesh.Trimesh in the mug's own frame.
+        hook: HookShape or trimesh.Trimesh, static, in world coordinates (ground z = 0).
+        mug_pose: (7,) [x, y, z, qx, qy, qz, qw] of the mug's frame in the world.
+        config: :class:`HangSceneConfig`.
+
+    Returns:
+        True when the start pose is collision-free and the mug is still held by the hook
+        (lowest point above the ground clearance) after the settling time.
+    """
+    pose = np.asarray(mug_pose, dtype=np.float64)
+    if pose.shape != (7,):
+        raise ValueError(f"mug_pose must be a 7-vector [x, y, z, qx, qy, qz, qw], got shape {pose.shape}")
+    return bool(hang_tests([mug], [hook], pose[None], config=config).success[0])

@@ -327,7 +327,7 @@ def l_shape_sdf_ref(points: torch.Tensor, size: Sequence[float], thickness: floa
 
 
 # --------------------------------------------------------------------------- meshes
-def mesh_udf_ref(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+def mesh_udf_ref(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
     """Brute-force exact unsigned distance from points to a triangle soup.
 
     For each triangle: the distance to its plane when the projection falls inside
@@ -353,9 +353,9 @@ def mesh_udf_ref(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tens
         dist_plane = ((p - a) * n_unit).sum(-1)  # (M, F)
         proj = p - dist_plane[..., None] * n_unit
         # inside test: same side of all three edges as the normal
-        s0 = (torch.linalg.cross(b - a, proj - a) * n).sum(-1)
-        s1 = (torch.linalg.cross(c - b, proj - b) * n).sum(-1)
-        s2 = (torch.linalg.cross(a - c, proj - c) * n).sum(-1)
+        s0 = (torch.linalg.cross((b - a).expand_as(proj), proj - a) * n).sum(-1)
+        s1 = (torch.linalg.cross((c - b).expand_as(proj), proj - b) * n).sum(-1)
+        s2 = (torch.linalg.cross((a - c).expand_as(proj), proj - c) * n).sum(-1)
         inside = good & (s0 >= 0) & (s1 >= 0) & (s2 >= 0)
 
         def seg(u, v):
@@ -369,7 +369,7 @@ def mesh_udf_ref(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tens
     return torch.cat(out).reshape(shape)
 
 
-def mesh_winding_ref(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, chunk: int = 4096):
+def mesh_winding_ref(points: torch.Tensor, vertices: torch.Tensor, faces: torch.Tensor, chunk: int = 1024):
     """Generalised winding number of a triangle soup at points (Van Oosterom-Strackee solid angles).
 
     ~1 inside a closed, outward-oriented mesh, ~0 outside; fractional near holes.

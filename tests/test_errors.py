@@ -1,0 +1,198 @@
+"""Bad input raises a clear ValueError / TypeError whose message names the argument,
+never a crash or a silent wrong answer."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import trimesh
+
+import warp_sdf as ws
+from warp_sdf import reference as R
+
+
+def _warp(name):
+    fn = getattr(ws, name, None)
+    if fn is None:
+        pytest.skip(f"ws.{name} is not implemented yet")
+    return fn
+
+
+G2 = R.make_grid((12, 14), skew=True)
+G3 = R.make_grid((6, 7, 8), skew=True)
+BAD = (ValueError, TypeError)
+
+
+def _inputs(grid, device):
+    inp = R.make_inputs(grid.shape, batch=(2,), seed=1, skew=True, dtype=torch.float32, device=device)
+    return inp.phi1, inp.phi2, inp.q1, inp.q2
+
+
+def _bad_poses(grid, device):
+    """(label, pose) pairs that must be rejected on this grid."""
+    good = R.random_poses(grid, (2,), torch.Generator().manual_seed(2), dtype=torch.float32, device=device)
+    wrong_size = torch.zeros(2, 7 if grid.dim == 2 else 3, device=device) + 0.1
+    nan, inf = good.clone(), good.clone()
+    nan[1, 0] = math.nan
+    inf[0, -1] = math.inf
+    cases = [("wrong size", wrong_size), ("nan", nan), ("inf", inf)]
+    if grid.dim == 3:
+        zero_quat = good.clone()
+        zero_quat[1, 3:] = 0.0
+        cases.append(("zero quaternion", zero_quat))
+        nan_quat = good.clone()
+        nan_quat[0, 4] = math.nan
+        cases.append(("nan quaternion", nan_quat))
+    else:
+        nan_theta = good.clone()
+        nan_theta[0, 2] = math.nan
+        cases.append(("nan angle", nan_theta))
+    return cases
+
+
+# --------------------------------------------------------------------------- transform
+@pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
+def test_transform_bad_pose(device, grid):
+    transform = _warp("transform")
+    phi = _inputs(grid, device)[0]
+    for label, q in _bad_poses(grid, device):
+        with pytest.raises(BAD, match=r"\bq\b"):
+            transform(phi, grid, q)
+        # also when q needs no gradient / when it does
+        with pytest.raises(BAD, match=r"\bq\b"):
+            transform(phi, grid, q.clone().requires_grad_(True))
+
+
+@pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
+def test_transform_bad_phi(device, grid):
+    transform = _warp("transform")
+    phi, _, q, _ = _inputs(grid, device)
+    wrong_shape = torch.rand(2, *[n + 1 for n in grid.shape], device=device)
+    transposed = phi.transpose(-1, -2).contiguous()
+    too_few_dims = torch.rand(grid.shape[1:], device=device)
+    for bad in (wrong_shape, transposed, too_few_dims):
+        with pytest.raises(BAD, match=r"\bphi\b"):
+            transform(bad, grid, q)
+    with pytest.raises(TypeError, match=r"\bphi\b"):
+        transform(phi.cpu().numpy(), grid, q)
+    with pytest.raises(TypeError, match=r"\bphi\b"):
+        transform(phi.to(torch.int32), grid, q)
+
+
+def test_transform_unbroadcastable_batches(device):
+    transform = _warp("transform")
+    phi, _, _, _ = _inputs(G2, device)  # batch (2,)
+    q = R.random_poses(G2, (3,), torch.Generator().manual_seed(3), dtype=torch.float32, device=device)
+    with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
+        transform(phi, G2, q)
+
+
+def test_transform_mixed_devices_meta():
+    """A tensor on another device (here torch's 'meta' device, present on every machine)."""
+    transform = _warp("transform")
+    phi, _, q, _ = _inputs(G2, "cpu")
+    with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
+        transform(phi.to("meta"), G2, q)
+    with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
+        transform(phi, G2, q.to("meta"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device for a second device")
+def test_mixed_devices_cuda():
+    transform, collision = _warp("transform"), _warp("collision")
+    phi1, phi2, q1, q2 = _inputs(G2, "cpu")
+    with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
+        transform(phi1.cuda(), G2, q1)
+    with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
+        transform(phi1, G2, q1.cuda())
+    with pytest.raises(BAD, match=r"phi1|phi2"):
+        collision(phi1.cuda(), phi2, G2)
+    with pytest.raises(BAD, match=r"q1|q2|phi1|phi2"):
+        collision(phi1, phi2, G2, q1=q1.cuda())
+
+
+# --------------------------------------------------------------------------- functionals
+FUNCS = ["collision", "goal", "contact"]
+SECOND = {"collision": "phi2", "goal": "phi_goal", "contact": "phi2"}
+
+
+def _call(name, fn, phi1, phi2, grid, q1=None, q2=None, **kw):
+    return fn(phi1, phi2, grid, q1=q1, q2=q2, **kw)
+
+
+@pytest.mark.parametrize("name", FUNCS)
+@pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
+def test_functional_bad_pose(device, name, grid):
+    fn = _warp(name)
+    phi1, phi2, q1, q2 = _inputs(grid, device)
+    for label, q in _bad_poses(grid, device):
+        with pytest.raises(BAD, match=r"\bq1\b"):
+            _call(name, fn, phi1, phi2, grid, q1=q, q2=q2)
+        with pytest.raises(BAD, match=r"\bq2\b"):
+            _call(name, fn, phi1, phi2, grid, q1=q1, q2=q)
+        with pytest.raises(BAD, match=r"\bq2\b"):
+            _call(name, fn, phi1, phi2, grid, q2=q.clone().requires_grad_(True))
+
+
+@pytest.mark.parametrize("name", FUNCS)
+def test_functional_bad_phi(device, name):
+    fn = _warp(name)
+    phi1, phi2, q1, q2 = _inputs(G2, device)
+    wrong = torch.rand(2, 13, 14, device=device)
+    with pytest.raises(BAD, match=r"\bphi1\b"):
+        fn(wrong, phi2, G2)
+    with pytest.raises(BAD, match=rf"\b{SECOND[name]}\b"):
+        fn(phi1, wrong, G2)
+    with pytest.raises(BAD, match=r"\bphi1\b"):
+        fn(wrong, phi2, G2, q1=q1, q2=q2)  # fused path too
+    with pytest.raises(BAD, match=rf"\b{SECOND[name]}\b"):
+        fn(phi1, wrong.transpose(-1, -2), G2, q1=q1, q2=q2)
+    phi3 = _inputs(G3, device)[0]
+    with pytest.raises(BAD, match=r"\bphi1\b|\bphi2\b|\bphi_goal\b"):
+        fn(phi3, phi3, G2)
+
+
+@pytest.mark.parametrize("name", FUNCS)
+def test_functional_mixed_devices_meta(name):
+    fn = _warp(name)
+    phi1, phi2, q1, q2 = _inputs(G2, "cpu")
+    with pytest.raises(BAD, match=r"phi1|phi2|phi_goal"):
+        fn(phi1, phi2.to("meta"), G2)
+    with pytest.raises(BAD, match=r"q1|q2|phi1|phi2|phi_goal"):
+        fn(phi1, phi2, G2, q1=q1.to("meta"))
+
+
+@pytest.mark.parametrize("name", ["collision", "goal"])
+@pytest.mark.parametrize("sharpness", [0.0, -3.0, math.nan, torch.tensor(-1.0)])
+def test_non_positive_sharpness(device, name, sharpness):
+    fn = _warp(name)
+    phi1, phi2, q1, q2 = _inputs(G2, device)
+    with pytest.raises(BAD, match="sharpness"):
+        fn(phi1, phi2, G2, sharpness=sharpness)
+    with pytest.raises(BAD, match="sharpness"):
+        fn(phi1, phi2, G2, sharpness=sharpness, q1=q1, q2=q2)
+
+
+@pytest.mark.parametrize("name", ["collision", "goal"])
+def test_non_numeric_sharpness(device, name):
+    fn = _warp(name)
+    phi1, phi2, _, _ = _inputs(G2, device)
+    with pytest.raises(BAD, match="sharpness"):
+        fn(phi1, phi2, G2, sharpness="sharp")
+
+
+# --------------------------------------------------------------------------- meshes
+def test_sdf_mesh_empty(device):
+    sdf_mesh = _warp("sdf_mesh")
+    with pytest.raises(ValueError, match="mesh"):
+        sdf_mesh(G3, trimesh.Trimesh(), device=device)
+    with pytest.raises(ValueError, match="mesh"):
+        sdf_mesh(G2, trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0]], faces=[]), device=device)
+
+
+def test_sdf_mesh_not_a_mesh(device):
+    sdf_mesh = _warp("sdf_mesh")
+    with pytest.raises(TypeError, match="mesh"):
+        sdf_mesh(G3, [[0, 0, 0], [1, 0, 0], [0, 1, 0]], device=device)

@@ -204,32 +204,12 @@ def body_point(pose: wp.array2d(dtype=Any), b: int, x0: Any, x1: Any, x2: Any):
 
 
 @wp.func
-def accumulate_pose_grad(
-    partial: wp.array3d(dtype=Any),
-    b: int,
-    line: int,
-    offset: int,
-    c: Any,
-    g0: Any,
-    g1: Any,
-    g2: Any,
-    x0: Any,
-    x1: Any,
-    x2: Any,
-):
-    # partial[b, line] is owned by this thread alone: plain read-modify-write
-    partial[b, line, offset + 0] += c * g0
-    partial[b, line, offset + 1] += c * g1
-    partial[b, line, offset + 2] += c * g2
-    partial[b, line, offset + 3] += c * x0 * g0
-    partial[b, line, offset + 4] += c * x0 * g1
-    partial[b, line, offset + 5] += c * x0 * g2
-    partial[b, line, offset + 6] += c * x1 * g0
-    partial[b, line, offset + 7] += c * x1 * g1
-    partial[b, line, offset + 8] += c * x1 * g2
-    partial[b, line, offset + 9] += c * x2 * g0
-    partial[b, line, offset + 10] += c * x2 * g1
-    partial[b, line, offset + 11] += c * x2 * g2
+def store_pose_grad(partial: wp.array3d(dtype=Any), b: int, line: int, offset: int, G: Any, M: Any):
+    """Write a line's pose sums G (3) and M (3x3, row-major) into partial[b, line, offset:offset+12]."""
+    for r in range(3):
+        partial[b, line, offset + r] = G[r]
+        for c in range(3):
+            partial[b, line, offset + 3 + 3 * r + c] = M[r, c]
 
 
 @wp.func
@@ -285,6 +265,8 @@ def transform_sdf_backward_kernel(
     j = line % n1
     row = phi_idx[b]
     zero = type(geo[0])(0.0)
+    G = wp.vector(zero, zero, zero)
+    M = wp.outer(G, G)
     for k in range(n2):
         n = (i * n1 + j) * n2 + k
         c = grad_out[b, n]
@@ -293,9 +275,13 @@ def transform_sdf_backward_kernel(
             p0, p1, p2 = body_point(pose, b, x0, x1, x2)
             if want_pose != 0:
                 v, g0, g1, g2 = sdf_sample(phi, row, p0, p1, p2, geo, dims)
-                accumulate_pose_grad(partial, b, line, 0, c, g0, g1, g2, x0, x1, x2)
+                gv = c * wp.vector(g0, g1, g2)
+                G += gv
+                M += wp.outer(wp.vector(x0, x1, x2), gv)
             if want_phi != 0:
                 sdf_scatter(grad_phi, row, p0, p1, p2, geo, dims, c)
+    if want_pose != 0:
+        store_pose_grad(partial, b, line, 0, G, M)
 
 
 # ----------------------------------------------------------------------------- point sampling
@@ -318,6 +304,55 @@ def sample_sdf_kernel(
 
 
 # ----------------------------------------------------------------------------- pair functionals
+@wp.func
+def line_range(
+    cull: int,
+    pose: wp.array2d(dtype=Any),
+    body: wp.array2d(dtype=Any),
+    b: int,
+    x0: Any,
+    x1: Any,
+    geo: wp.array(dtype=Any),
+    k0: int,
+    k1: int,
+):
+    """Clip the line x(k) = (x0, x1, lo2 + k h2), k in [k0, k1), to the posed body box.
+
+    body[b] = [lo (3), hi (3)] is a box in the body frame outside which the
+    operand is provably above the cull threshold; along the line the body
+    point p(k) = R^T (x(k) - r) moves linearly, so each body axis bounds k to a
+    slab, as in ray-box clipping. No-op when cull == 0.
+    """
+    if cull == 0:
+        return k0, k1
+    lo2 = geo[2]
+    h2 = geo[5]
+    pa0, pa1, pa2 = body_point(pose, b, x0, x1, lo2)
+    kmin = type(x0)(k0)
+    kmax = type(x0)(k1 - 1)
+    for m in range(3):
+        pm = pa0
+        if m == 1:
+            pm = pa1
+        if m == 2:
+            pm = pa2
+        d = h2 * pose[b, 6 + m]  # d p_m / dk = h2 * (R^T e2)_m = h2 * R[2, m]
+        slack = type(x0)(1.0e-6) * (wp.abs(body[b, 3 + m] - body[b, m]) + h2)
+        lo = body[b, m] - slack
+        hi = body[b, 3 + m] + slack
+        if wp.abs(d) < type(x0)(1.0e-20):
+            if pm < lo or pm > hi:
+                return k0, k0
+        else:
+            ta = (lo - pm) / d
+            tb = (hi - pm) / d
+            kmin = wp.max(kmin, wp.min(ta, tb))
+            kmax = wp.min(kmax, wp.max(ta, tb))
+    if kmax < kmin:
+        return k0, k0
+    return wp.max(k0, int(wp.ceil(kmin))), wp.min(k1, int(wp.floor(kmax)) + 1)
+
+
 @wp.func
 def posed_value(
     phi: wp.array2d(dtype=Any),
@@ -374,8 +409,13 @@ def integrate_pair_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
+    body1: wp.array2d(dtype=Any),
+    cull1: int,
+    body2: wp.array2d(dtype=Any),
+    cull2: int,
     mode: int,
     sharpness: Any,
+    skip: Any,
     want_grad: int,
     partial: wp.array3d(dtype=Any),
 ):
@@ -403,20 +443,38 @@ def integrate_pair_kernel(
     n2 = dims[2]
     r1 = idx1[b]
     r2 = idx2[b]
-    acc = type(sharpness)(0.0)
-    for k in range(k0, k1):
+    zero = type(sharpness)(0.0)
+    acc = zero
+    G1 = wp.vector(zero, zero, zero)
+    M1 = wp.outer(G1, G1)
+    G2 = wp.vector(zero, zero, zero)
+    M2 = wp.outer(G2, G2)
+    xa0, xa1, xa2 = node_world(geo, i, j, 0)
+    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
+    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
+    for k in range(kc, kd):
         n = (i * n1 + j) * n2 + k
         x0, x1, x2 = node_world(geo, i, j, k)
         v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)
+        if mode != MODE_CONTACT and v1 > skip:
+            continue  # sigmoid(-a v1) < CULL_EPS: the integrand is provably negligible
         v2, b0, b1, b2, p20, p21, p22 = posed_value(phi2, r2, posed2, pose2, b, n, x0, x1, x2, geo, dims)
         f, d1, d2 = integrand(mode, v1, v2, sharpness)
         acc += f
         if want_grad != 0:
+            xv = wp.vector(x0, x1, x2)
             if posed1 != 0:
-                accumulate_pose_grad(partial, b, line, 1, d1, a0, a1, a2, x0, x1, x2)
+                gv1 = d1 * wp.vector(a0, a1, a2)
+                G1 += gv1
+                M1 += wp.outer(xv, gv1)
             if posed2 != 0:
-                accumulate_pose_grad(partial, b, line, 13, d2, b0, b1, b2, x0, x1, x2)
+                gv2 = d2 * wp.vector(b0, b1, b2)
+                G2 += gv2
+                M2 += wp.outer(xv, gv2)
     partial[b, line, 0] = acc
+    if want_grad != 0:
+        store_pose_grad(partial, b, line, 1, G1, M1)
+        store_pose_grad(partial, b, line, 13, G2, M2)
 
 
 @wp.kernel(enable_backward=False)
@@ -432,8 +490,13 @@ def integrate_pair_backward_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
+    body1: wp.array2d(dtype=Any),
+    cull1: int,
+    body2: wp.array2d(dtype=Any),
+    cull2: int,
     mode: int,
     sharpness: Any,
+    skip: Any,
     grad_value: wp.array(dtype=Any),
     want1: int,
     want2: int,
@@ -464,10 +527,15 @@ def integrate_pair_backward_kernel(
     r1 = idx1[b]
     r2 = idx2[b]
     gv = grad_value[b]
-    for k in range(k0, k1):
+    xa0, xa1, xa2 = node_world(geo, i, j, 0)
+    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
+    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
+    for k in range(kc, kd):
         n = (i * n1 + j) * n2 + k
         x0, x1, x2 = node_world(geo, i, j, k)
         v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)
+        if mode != MODE_CONTACT and v1 > skip:
+            continue  # sigmoid(-a v1) < CULL_EPS: the integrand is provably negligible
         v2, b0, b1, b2, p20, p21, p22 = posed_value(phi2, r2, posed2, pose2, b, n, x0, x1, x2, geo, dims)
         f, d1, d2 = integrand(mode, v1, v2, sharpness)
         if want1 != 0:
@@ -495,6 +563,10 @@ def min_pair_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
+    body1: wp.array2d(dtype=Any),
+    cull1: int,
+    body2: wp.array2d(dtype=Any),
+    cull2: int,
     stride: int,
     line_min: wp.array2d(dtype=Any),
     line_arg: wp.array2d(dtype=wp.int32),
@@ -524,7 +596,11 @@ def min_pair_kernel(
     best = line_min[b, line]
     arg = int(-1)
     zero = type(best)(0.0)
-    for kk in range(k0, k1, stride):
+    xa0, xa1, xa2 = node_world(geo, i, j, 0)
+    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
+    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
+    ks = k0 + ((kc - k0 + stride - 1) // stride) * stride
+    for kk in range(ks, kd, stride):
         n = (i * n1 + j) * n2 + kk
         x0, x1, x2 = node_world(geo, i, j, kk)
         v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)

@@ -366,35 +366,39 @@ class _Pair:
             which: 1 or 2.
             threshold: float, or a (B,) tensor of per-item thresholds.
         Returns:
-            (B, 6) int32.
+            (B, 6) int32 node box in the world grid, and (B, 6) body-frame box
+            ``[lo (3), hi (3)]`` [m] for the kernels' per-line clipping.
         """
         rows, idx, pose = (self.rows1, self.idx1, self.pose1) if which == 1 else (self.rows2, self.idx2, self.pose2)
         dims = self.dims
         lo = torch.tensor(self.geo_list[:3], dtype=self.dtype, device=self.device)
         h = torch.tensor(self.geo_list[3:], dtype=self.dtype, device=self.device)
         vol = rows.detach().reshape(-1, *dims)
-        per_item = isinstance(threshold, torch.Tensor)
-        if per_item:
-            vol = vol[idx.long()]
-            t = threshold.detach().to(self.dtype).reshape(-1, 1, 1, 1)
-            rmin = vol.reshape(vol.shape[0], -1).amin(dim=1)
-        else:
-            t = float(threshold)
-            rmin = vol.reshape(vol.shape[0], -1).amin(dim=1)
-        mask = vol < t
-        lo_idx, hi_idx = [], []
+        # Per-axis min profiles: a node slab along axis d holds a node below t iff its
+        # profile value is below t, so per-item thresholds cost O(B * n_d), not O(B * N).
+        profiles = []
         for d in range(3):
             other = tuple(a for a in (1, 2, 3) if a != d + 1)
-            m = mask.any(dim=other)  # (R, n_d)
+            profiles.append(vol.amin(dim=other))  # (R, n_d)
+        rmin = profiles[0].amin(dim=1)
+        per_item = isinstance(threshold, torch.Tensor)
+        if per_item:
+            rows_of = idx.long()
+            profiles = [pr[rows_of] for pr in profiles]
+            rmin = rmin[rows_of]
+            t = threshold.detach().to(self.dtype).reshape(-1, 1)
+        else:
+            t = float(threshold)
+        lo_idx, hi_idx = [], []
+        for d in range(3):
+            m = profiles[d] < t  # (R or B, n_d)
             ar = torch.arange(dims[d], device=self.device)
-            first = torch.where(m, ar, dims[d]).amin(dim=1)
-            last = torch.where(m, ar, -1).amax(dim=1)
-            lo_idx.append(first)
-            hi_idx.append(last)
+            lo_idx.append(torch.where(m, ar, dims[d]).amin(dim=1))
+            hi_idx.append(torch.where(m, ar, -1).amax(dim=1))
         first = torch.stack(lo_idx, dim=1)  # (R, 3)
         last = torch.stack(hi_idx, dim=1)
         empty = (last < first).any(dim=1)
-        tt = threshold.detach().to(self.dtype) if per_item else torch.full_like(rmin, t)
+        tt = t[:, 0] if per_item else torch.full_like(rmin, t)
         ext = torch.clamp(tt - rmin, min=0.0)[:, None]
         body_lo = lo + (first.to(self.dtype) - 1) * h - torch.where(first == 0, ext, 0.0)
         body_hi = lo + (last.to(self.dtype) + 1) * h + torch.where(last == torch.tensor(dims, device=self.device) - 1, ext, 0.0)
@@ -403,6 +407,7 @@ class _Pair:
             body_hi[:, 0] = lo[0]
         if not per_item:
             body_lo, body_hi, empty = body_lo[idx.long()], body_hi[idx.long()], empty[idx.long()]
+        body = torch.cat([body_lo, body_hi], dim=1)
         if pose is not None:
             R = pose[:, :9].detach().reshape(-1, 3, 3)
             r = pose[:, 9:12].detach()
@@ -419,7 +424,8 @@ class _Pair:
         if dims[0] == 1:
             i_lo[:, 0], i_hi[:, 0] = 0, 1
         i_hi = torch.where(empty[:, None], i_lo, i_hi)
-        return torch.stack([i_lo[:, 0], i_hi[:, 0], i_lo[:, 1], i_hi[:, 1], i_lo[:, 2], i_hi[:, 2]], dim=1).to(torch.int32)
+        box = torch.stack([i_lo[:, 0], i_hi[:, 0], i_lo[:, 1], i_hi[:, 1], i_lo[:, 2], i_hi[:, 2]], dim=1)
+        return box.to(torch.int32), body.contiguous()
 
     @staticmethod
     def intersect(a, b):
@@ -437,11 +443,26 @@ class _Pair:
         return -(-self.dims[0] // stride) * -(-self.dims[1] // stride)
 
 
+class _Cull:
+    """Where the kernels may skip work: per-item body boxes of the posed operands (clip each
+    grid line to them) and a value above which operand 1 makes the integrand negligible."""
+
+    def __init__(self, pair, body1=None, body2=None, skip=float("inf")):
+        dummy = torch.zeros((1, 6), device=pair.device, dtype=pair.dtype)
+        self.body1 = body1 if body1 is not None else dummy
+        self.body2 = body2 if body2 is not None else dummy
+        self.cull1, self.cull2 = int(body1 is not None), int(body2 is not None)
+        self.skip = min(float(skip), 1e30)
+
+    def args(self, dtype=None):
+        return [self.body1, self.cull1, self.body2, self.cull2]
+
+
 class _Integrate(torch.autograd.Function):
     """Value and pose gradient in one launch; backward rescales them and launches the phi adjoint."""
 
     @staticmethod
-    def forward(ctx, rows1, rows2, pose1, pose2, pair, box, mode, sharpness, scale):
+    def forward(ctx, rows1, rows2, pose1, pose2, pair, box, cull, mode, sharpness, scale):
         wp = _warp.wp()
         K = _warp.kernels()
         B = pair.B
@@ -458,7 +479,8 @@ class _Integrate(torch.autograd.Function):
                     int(pose1 is not None),
                     _warp.arr(rows2), _warp.arr(pair.idx2), _warp.arr(pose2 if pose2 is not None else dummy),
                     int(pose2 is not None),
-                    pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), int(mode), _warp.scalar(sharpness, pair.dtype),
+                    pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), *cull.args(pair.dtype), int(mode),
+                    _warp.scalar(sharpness, pair.dtype), _warp.scalar(cull.skip, pair.dtype),
                     int(want_pose), _warp.arr(partial),
                 ],  # fmt: skip
                 pair.device,
@@ -469,7 +491,7 @@ class _Integrate(torch.autograd.Function):
         g2 = _pose_grad(pose2, sums[:, 13:25]) * scale if want_pose and pose2 is not None else None
         ctx.save_for_backward(rows1, rows2, pose1, pose2, box)
         ctx.g1, ctx.g2 = g1, g2
-        ctx.pair, ctx.mode, ctx.sharpness, ctx.scale = pair, mode, sharpness, scale
+        ctx.pair, ctx.cull, ctx.mode, ctx.sharpness, ctx.scale = pair, cull, mode, sharpness, scale
         return value
 
     @staticmethod
@@ -494,8 +516,9 @@ class _Integrate(torch.autograd.Function):
                     int(pose1 is not None),
                     _warp.arr(rows2), _warp.arr(pair.idx2), _warp.arr(pose2 if pose2 is not None else dummy),
                     int(pose2 is not None),
-                    pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), int(ctx.mode),
-                    _warp.scalar(ctx.sharpness, pair.dtype), _warp.arr(gv), int(want1), int(want2),
+                    pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), *ctx.cull.args(pair.dtype), int(ctx.mode),
+                    _warp.scalar(ctx.sharpness, pair.dtype), _warp.scalar(ctx.cull.skip, pair.dtype),
+                    _warp.arr(gv), int(want1), int(want2),
                     _warp.arr(g1), _warp.arr(g2),
                 ],  # fmt: skip
                 pair.device,
@@ -504,7 +527,7 @@ class _Integrate(torch.autograd.Function):
             grad_rows2 = g2 if want2 else None
         gp1 = grad_value[:, None] * ctx.g1 if ctx.g1 is not None and ctx.needs_input_grad[2] else None
         gp2 = grad_value[:, None] * ctx.g2 if ctx.g2 is not None and ctx.needs_input_grad[3] else None
-        return grad_rows1, grad_rows2, gp1, gp2, None, None, None, None, None
+        return grad_rows1, grad_rows2, gp1, gp2, None, None, None, None, None, None
 
 
 def _integral(mode, phi1, phi2, grid, sharpness, q1, q2, names):
@@ -512,16 +535,21 @@ def _integral(mode, phi1, phi2, grid, sharpness, q1, q2, names):
     a = _check_sharpness(sharpness, grid)
     from warp_sdf.kernels import sdf_ops as K  # noqa: F401  (constants only)
 
-    fused = q1 is not None or q2 is not None
     box = pair.full_box()
-    if fused:
-        # Cull on the posed operands: outside their boxes a sigmoid factor is < CULL_EPS.
+    cull = _Cull(pair)
+    if q1 is not None or q2 is not None:
+        # Cull on the posed operands: where phi_i' >= delta its sigmoid factor is < CULL_EPS.
+        # (The goal region is not culled on: its factor sigmoid(a phi_goal) is ~1 outside it.)
         delta = _CULL_Z / a
+        body1 = body2 = None
         if q1 is not None:
-            box = pair.intersect(box, pair.support_box(1, delta))
-        if q2 is not None and mode == 0:  # goal: phi_goal > 0 outside, no cull on it
-            box = pair.intersect(box, pair.support_box(2, delta))
-    value = _Integrate.apply(pair.rows1, pair.rows2, pair.pose1, pair.pose2, pair, box, mode, a, grid.cell_volume)
+            b1, body1 = pair.support_box(1, delta)
+            box = pair.intersect(box, b1)
+        if q2 is not None and mode == 0:
+            b2, body2 = pair.support_box(2, delta)
+            box = pair.intersect(box, b2)
+        cull = _Cull(pair, body1, body2, skip=delta)
+    value = _Integrate.apply(pair.rows1, pair.rows2, pair.pose1, pair.pose2, pair, box, cull, mode, a, grid.cell_volume)
     return value.reshape(pair.batch)
 
 
@@ -587,25 +615,30 @@ def contact(phi1, phi2, grid: Grid, q1=None, q2=None) -> torch.Tensor:
     """
     pair = _Pair(phi1, phi2, grid, q1, q2, ("phi1", "phi2"))
     box = pair.full_box()
+    cull = _Cull(pair)
     if q1 is not None or q2 is not None:
-        coarse, _ = _min_search(pair, box, stride=4)
+        coarse, _ = _min_search(pair, box, cull, stride=4)
         slack = 1e-5 * max(grid.spacing) + 1e-6 * coarse.abs()
         thr = coarse + slack
+        body1 = body2 = None
         if q1 is not None:
-            box = pair.intersect(box, pair.support_box(1, thr))
+            b1, body1 = pair.support_box(1, thr)
+            box = pair.intersect(box, b1)
         if q2 is not None:
-            box = pair.intersect(box, pair.support_box(2, thr))
-    _, arg = _min_search(pair, box, stride=1)
+            b2, body2 = pair.support_box(2, thr)
+            box = pair.intersect(box, b2)
+        cull = _Cull(pair, body1, body2)
+    _, arg = _min_search(pair, box, cull, stride=1)
     d = pair.dims
     k = arg % d[2]
     j = (arg // d[2]) % d[1]
     i = arg // (d[1] * d[2])
     node_box = torch.stack([i, i + 1, j, j + 1, k, k + 1], dim=1).to(torch.int32).contiguous()
-    value = _Integrate.apply(pair.rows1, pair.rows2, pair.pose1, pair.pose2, pair, node_box, 2, 1.0, 1.0)
+    value = _Integrate.apply(pair.rows1, pair.rows2, pair.pose1, pair.pose2, pair, node_box, _Cull(pair), 2, 1.0, 1.0)
     return value.reshape(pair.batch)
 
 
-def _min_search(pair, box, stride):
+def _min_search(pair, box, cull, stride):
     wp = _warp.wp()
     K = _warp.kernels()
     lines = pair.line_count(box, stride)
@@ -621,7 +654,8 @@ def _min_search(pair, box, stride):
                 _warp.arr(pair.pose1.detach() if pair.pose1 is not None else dummy), int(pair.pose1 is not None),
                 _warp.arr(pair.rows2.detach()), _warp.arr(pair.idx2),
                 _warp.arr(pair.pose2.detach() if pair.pose2 is not None else dummy), int(pair.pose2 is not None),
-                pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), int(stride), _warp.arr(line_min), _warp.arr(line_arg),
+                pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), *cull.args(pair.dtype), int(stride),
+                _warp.arr(line_min), _warp.arr(line_arg),
             ],  # fmt: skip
             pair.device,
         )

@@ -1,0 +1,258 @@
+"""``warp-sdf bench kernels``: the Warp kernels against the plain-torch reference, side by side.
+
+For each op (transform; collision, goal and contact, each unfused on dense
+posed grids and fused with poses) and each size (2D 140x140 at batch 1, 64,
+1024; 3D 64^3 at batch 1, 8, 64) it measures forward and forward+backward
+milliseconds of the Warp path and of :mod:`warp_sdf.reference` in the same
+run, their ratio, the rate in GB/s against the bytes the op must move, and,
+for the fused ops, the relative difference between the fused (culled) value
+and the full-grid value. Inputs come from :func:`warp_sdf.reference.make_inputs`
+(one SDF per operand, a batch of poses: the planning case), in float32.
+
+Gradients: transform, with respect to phi and q; unfused functionals, with
+respect to both dense SDFs; fused functionals, with respect to both poses
+(the planner's inner loop).
+
+Timings are medians over repeats; nothing here asserts on time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+__all__ = ["BenchKernelsConfig", "run_benchmark", "add_arguments", "run"]
+
+SIZES = {
+    "2d": ((140, 140), (1, 64, 1024)),
+    "3d": ((64, 64, 64), (1, 8, 64)),
+}
+OPS = (
+    "transform",
+    "collision",
+    "collision_fused",
+    "goal",
+    "goal_fused",
+    "contact",
+    "contact_fused",
+)
+
+
+@dataclass
+class BenchKernelsConfig:
+    device: str = "cpu"
+    threads: int = 2  # torch intra-op threads for the reference (Warp's CPU kernels run on one core)
+    ops: tuple = OPS
+    dims: tuple = ("2d", "3d")
+    batches: dict = field(default_factory=dict)  # override: {"2d": [1, 64], ...}
+    min_time: float = 0.3  # seconds of repeats per measurement
+    max_repeats: int = 20
+    seed: int = 0
+
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _time(fn, device, min_time, max_repeats):
+    fn()  # warm-up (and first-use compilation)
+    _sync(device)
+    times = []
+    start = time.perf_counter()
+    while len(times) < max_repeats and (len(times) < 3 or time.perf_counter() - start < min_time):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def _cases(op, inp, ws, ref, a):
+    """(warp_fwd, ref_fwd, leaves_warp, leaves_ref, bytes) closures for one op."""
+    grid = inp.grid
+    base, fused = op.split("_")[0], op.endswith("_fused")
+    if base == "transform":
+        def make(impl):
+            phi = inp.phi1.detach().clone().requires_grad_(True)
+            q = inp.q1.detach().clone().requires_grad_(True)
+            return (lambda: impl.transform(phi, grid, q) if impl is ws else impl.transform_ref(phi, grid, q)), [phi, q]
+
+        fw, lw = make(ws)
+        fr, lr = make(ref)
+        B = inp.q1.shape[0]
+        nbytes = (inp.phi1.numel() + B * grid.node_count) * inp.phi1.element_size()
+        return fw, fr, lw, lr, nbytes
+
+    wfun = getattr(ws, base)
+    rfun = getattr(ref, f"{base}_ref")
+    kw = {} if base == "contact" else {"sharpness": a}
+    if fused:
+        def make(fun):
+            q1 = inp.q1.detach().clone().requires_grad_(True)
+            q2 = inp.q2.detach().clone().requires_grad_(True)
+            return (lambda: fun(inp.phi1, inp.phi2, grid, q1=q1, q2=q2, **kw)), [q1, q2]
+
+        nbytes = (inp.phi1.numel() + inp.phi2.numel()) * inp.phi1.element_size()
+    else:
+        with torch.no_grad():
+            dense1 = ws.transform(inp.phi1, grid, inp.q1)
+            dense2 = ws.transform(inp.phi2, grid, inp.q2)
+
+        def make(fun):
+            p1 = dense1.detach().clone().requires_grad_(True)
+            p2 = dense2.detach().clone().requires_grad_(True)
+            return (lambda: fun(p1, p2, grid, **kw)), [p1, p2]
+
+        nbytes = (dense1.numel() + dense2.numel()) * dense1.element_size()
+    fw, lw = make(wfun)
+    fr, lr = make(rfun)
+    return fw, fr, lw, lr, nbytes
+
+
+def _fwd_bwd(fwd, leaves):
+    def step():
+        for t in leaves:
+            t.grad = None
+        out = fwd()
+        out.sum().backward()
+
+    return step
+
+
+def run_benchmark(cfg: BenchKernelsConfig, progress=print) -> list[dict]:
+    import warp_sdf as ws
+    from warp_sdf import reference as ref
+
+    device = torch.device(cfg.device)
+    torch.set_num_threads(cfg.threads)
+    rows = []
+    for dim in cfg.dims:
+        shape, batches = SIZES[dim]
+        batches = tuple(cfg.batches.get(dim, batches))
+        for B in batches:
+            inp = ref.make_inputs(shape, batch=(B,), phi_batch=(), seed=cfg.seed, dtype=torch.float32, device=device)
+            a = 4.0 / min(inp.grid.spacing)
+            for op in cfg.ops:
+                fw, fr, lw, lr, nbytes = _cases(op, inp, ws, ref, a)
+                row = {"op": op, "dim": dim, "shape": list(shape), "batch": B, "bytes": nbytes}
+                with torch.no_grad():
+                    row["warp_fwd_ms"] = _time(fw, device, cfg.min_time, cfg.max_repeats)
+                    row["ref_fwd_ms"] = _time(fr, device, cfg.min_time, cfg.max_repeats)
+                row["warp_fwdbwd_ms"] = _time(_fwd_bwd(fw, lw), device, cfg.min_time, cfg.max_repeats)
+                row["ref_fwdbwd_ms"] = _time(_fwd_bwd(fr, lr), device, cfg.min_time, cfg.max_repeats)
+                row["speedup_fwd"] = row["ref_fwd_ms"] / row["warp_fwd_ms"]
+                row["speedup_fwdbwd"] = row["ref_fwdbwd_ms"] / row["warp_fwdbwd_ms"]
+                row["warp_fwd_gbps"] = nbytes / (row["warp_fwd_ms"] * 1e-3) / 1e9
+                if op.endswith("_fused"):
+                    with torch.no_grad():
+                        v_fused = fw().double()
+                        base = op.split("_")[0]
+                        kw = {} if base == "contact" else {"sharpness": a}
+                        v_full = getattr(ws, base)(
+                            ws.transform(inp.phi1, inp.grid, inp.q1), ws.transform(inp.phi2, inp.grid, inp.q2),
+                            inp.grid, **kw,
+                        ).double()
+                        v_ref = fr().double()
+                    scale = v_full.abs().max().clamp(min=1e-30)
+                    row["fused_vs_full_rel"] = float(((v_fused - v_full).abs().max() / scale))
+                    row["warp_vs_ref_rel"] = float(((v_fused - v_ref).abs().max() / v_ref.abs().max().clamp(min=1e-30)))
+                rows.append(row)
+                progress(_format_row(row))
+    return rows
+
+
+HEADER = (
+    f"{'op':<16}{'size':>12}{'batch':>6} | {'warp fwd':>9}{'ref fwd':>9}{'x':>7} | "
+    f"{'warp f+b':>9}{'ref f+b':>9}{'x':>7} | {'GB/s':>7} | {'fused-full':>10}"
+)
+
+
+def _format_row(r):
+    size = "x".join(map(str, r["shape"]))
+    rel = f"{r['fused_vs_full_rel']:.1e}" if "fused_vs_full_rel" in r else ""
+    return (
+        f"{r['op']:<16}{size:>12}{r['batch']:>6} | {r['warp_fwd_ms']:>9.3f}{r['ref_fwd_ms']:>9.3f}"
+        f"{r['speedup_fwd']:>7.1f} | {r['warp_fwdbwd_ms']:>9.3f}{r['ref_fwdbwd_ms']:>9.3f}"
+        f"{r['speedup_fwdbwd']:>7.1f} | {r['warp_fwd_gbps']:>7.2f} | {rel:>10}"
+    )
+
+
+def copy_bandwidth_gbps(device, nbytes=1 << 30):
+    """Device-to-device copy rate [GB/s], counting bytes read and written (the bandwidth reference)."""
+    src = torch.empty(nbytes // 4, dtype=torch.float32, device=device)
+    dst = torch.empty_like(src)
+    ms = _time(lambda: dst.copy_(src), device, 0.3, 20)
+    return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
+
+
+def _machine(device):
+    info = {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version()}
+    info["torch"] = torch.__version__
+    try:
+        import warp
+
+        info["warp"] = warp.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+        info["copy_gbps"] = copy_bandwidth_gbps(device)
+    else:
+        info["copy_gbps"] = copy_bandwidth_gbps(device, 1 << 28)
+    try:
+        info["commit"] = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except Exception:
+        info["commit"] = "unknown"
+    info["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    return info
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    parser.add_argument("--json", required=True, help="write the results here")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads for the reference")
+    parser.add_argument("--ops", default=",".join(OPS), help="comma-separated subset of: " + ",".join(OPS))
+    parser.add_argument("--dims", default="2d,3d", help="2d, 3d or both")
+    parser.add_argument("--batches-2d", default=None, help="override, e.g. 1,64")
+    parser.add_argument("--batches-3d", default=None, help="override, e.g. 1,8")
+    parser.add_argument("--min-time", type=float, default=0.3, help="seconds of repeats per measurement")
+
+
+def run(args) -> int:
+    batches = {}
+    if args.batches_2d:
+        batches["2d"] = [int(b) for b in args.batches_2d.split(",")]
+    if args.batches_3d:
+        batches["3d"] = [int(b) for b in args.batches_3d.split(",")]
+    ops = tuple(o for o in args.ops.split(",") if o)
+    bad = [o for o in ops if o not in OPS]
+    if bad:
+        raise SystemExit(f"--ops: unknown op(s) {bad}; choose from {list(OPS)}")
+    cfg = BenchKernelsConfig(
+        device=args.device, threads=args.threads, ops=ops, dims=tuple(args.dims.split(",")),
+        batches=batches, min_time=args.min_time,
+    )
+    device = torch.device(cfg.device)
+    print(HEADER)
+    print("-" * len(HEADER))
+    rows = run_benchmark(cfg)
+    machine = _machine(device)
+    for r in rows:
+        r["fraction_of_copy_bw"] = r["warp_fwd_gbps"] / machine["copy_gbps"]
+    print(f"device copy: {machine['copy_gbps']:.0f} GB/s (read + write)")
+    out = {"config": asdict(cfg), "machine": machine, "results": rows}
+    with open(args.json, "w") as f:
+        json.dump(out, f, indent=2)
+    print(f"wrote {args.json}")
+    return 0

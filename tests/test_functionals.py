@@ -6,8 +6,10 @@ other, with gradcheck / central differences, and with analytic cases.
 
 Tolerances:
 
-* float64 against the reference: values ``rtol=1e-9``, gradients ``rtol=1e-7,
-  atol=1e-9 * max|grad|``;
+* float64 against the reference: unfused values ``rtol=1e-9``, gradients
+  ``rtol=1e-7, atol=1e-7 * max|grad|``; fused (the kernel may cull nodes whose
+  integrand is provably negligible) values and gradients ``rtol=1e-5, atol=1e-5 *
+  max|.|``, the contract's 1e-5 relative;
 * float32 against the float64 reference: values ``rtol=1e-4, atol=1e-5 *
   max|value|`` (float32 sums over the grid), gradients ``rtol=2e-3, atol=2e-3 *
   max|grad|``;
@@ -224,10 +226,11 @@ def test_matches_reference(device, name, shape, phi_batch, q_batch, skew, fused,
     f64 = dtype == torch.float64
     scale = float(ref.detach().abs().max())
     assert scale > 0
-    torch.testing.assert_close(
-        out.detach().double().cpu(), ref.detach(), rtol=1e-9 if f64 else 1e-4, atol=(1e-12 if f64 else 1e-5) * scale
-    )
-    tol = 1e-7 if f64 else 2e-3
+    if f64:
+        vtol, vatol, tol = (1e-5, 1e-5, 1e-5) if fused else (1e-9, 1e-12, 1e-7)
+    else:
+        vtol, vatol, tol = 1e-4, 1e-5, 2e-3
+    torch.testing.assert_close(out.detach().double().cpu(), ref.detach(), rtol=vtol, atol=vatol * scale)
     for a_k, a_r, label in zip(args_k, args_r, ("phi1", "phi2", "q1", "q2")):
         if a_k is None:
             continue
@@ -270,6 +273,42 @@ def test_fused_equals_unfused(device, name, shape, batch):
     torch.testing.assert_close(v_f, v_u, rtol=1e-5, atol=1e-5 * scale)
     for a, b, label in zip(g_f, g_u, ("phi1", "phi2", "q1", "q2")):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * float(b.abs().max()), msg=lambda m: f"{label}: {m}")
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("shape", [(40, 44), (14, 12, 16)])
+def test_fused_object_far_outside_grid(device, name, shape):
+    """Poses that put object 1 partly or wholly outside the grid (up to 0.6 m beyond its
+    border): fused equals unfused and the float64 reference, values and pose gradients,
+    within 1e-5 relative to the batch's largest value, or to one cell (cell volume for
+    the integrals, spacing for contact) where everything is ~0."""
+    fn, transform = _warp(name), _warp("transform")
+    inp = R.make_inputs(shape, batch=(3,), seed=91, phi_batch=())
+    grid = inp.grid
+    q1 = inp.q1.clone()
+    q1[0, 0] = grid.hi[0] + 0.6  # far outside
+    q1[1, 1] = grid.lo[1] - 0.05  # just outside
+    q1[2, : grid.dim] = torch.tensor(grid.hi) - 0.01  # on a corner
+    phi1, phi2 = inp.phi1.to(device), inp.phi2.to(device)
+
+    def grads(fused, impl):
+        q = q1.clone().to(device).requires_grad_(True)
+        if impl == "ref":
+            out = _call(name, REFS[name], phi1, phi2, grid, None, q, inp.q2.to(device))
+        elif fused:
+            out = _call(name, fn, phi1, phi2, grid, None, q, inp.q2.to(device))
+        else:
+            out = _call(name, fn, transform(phi1, grid, q), transform(phi2, grid, inp.q2.to(device)), grid, None)
+        out.sum().backward()
+        return out.detach(), q.grad
+
+    (v_f, g_f), (v_u, g_u), (v_r, g_r) = grads(True, "warp"), grads(False, "warp"), grads(None, "ref")
+    floor = min(grid.spacing) if name == "contact" else grid.cell_volume
+    scale = max(float(v_r.abs().max()), floor)
+    gscale = max(float(g_r.abs().max()), floor)
+    for v, g in ((v_f, g_f), (v_u, g_u)):
+        torch.testing.assert_close(v, v_r, rtol=1e-5, atol=1e-5 * scale)
+        torch.testing.assert_close(g, g_r, rtol=1e-5, atol=1e-5 * gscale)
 
 
 def test_default_sharpness_is_4_over_spacing(device):

@@ -401,3 +401,29 @@ def test_central_differences_fused_pose(impl, device, name):
             fd[n] = (fn(phi1, phi2, grid, q1=q1 + dq, q2=q2) - fn(phi1, phi2, grid, q1=q1 - dq, q2=q2)) / (2 * eps)
     assert float(fd.abs().max()) > 1e-4
     torch.testing.assert_close(q_g.grad, fd, rtol=1e-5, atol=1e-6 * float(fd.abs().max()))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_non_contiguous_inputs(device, name):
+    """Expanded phi (stride 0), sliced phi and strided poses, fused and unfused, match the reference."""
+    fn = _warp(name)
+    inp = R.make_inputs((26, 22), batch=(3,), seed=101, phi_batch=(), skew=True)
+    grid = inp.grid
+    gen = torch.Generator().manual_seed(102)
+    q2 = _close_poses(inp, gen)
+    big = torch.zeros(52, 44, dtype=torch.float64)
+    big[::2, ::2] = inp.phi2
+    wide = torch.zeros(3, 6, dtype=torch.float64)
+    wide[:, 1::2] = inp.q1
+    phi1 = inp.phi1.to(device).expand(3, *grid.shape)
+    phi2 = big.to(device)[::2, ::2]
+    q1 = wide.to(device)[:, 1::2]
+    assert not (phi1.is_contiguous() or phi2.is_contiguous() or q1.is_contiguous())
+    for fused in (False, True):
+        if fused:
+            out = _call(name, fn, phi1, phi2, grid, None, q1, q2.to(device))
+            ref = _call(name, REFS[name], inp.phi1, inp.phi2, grid, None, inp.q1, q2)
+        else:
+            out = _call(name, fn, phi1, phi2, grid, None)
+            ref = _call(name, REFS[name], inp.phi1.expand(3, *grid.shape), inp.phi2, grid, None)
+        torch.testing.assert_close(out.cpu(), ref, rtol=1e-5, atol=1e-5 * float(ref.abs().max()))

@@ -287,3 +287,54 @@ def test_central_differences_wrt_pose(impl, device, shape):
             dq[n] = eps
             fd[n] = (loss(q + dq) - loss(q - dq)) / (2 * eps)
     torch.testing.assert_close(q_g.grad, fd, rtol=1e-5, atol=1e-6 * float(fd.abs().max()))
+
+
+@pytest.mark.parametrize("shape", [(18, 22), (8, 10, 9)])
+def test_non_contiguous_inputs(device, shape):
+    """Strided / expanded / sliced phi and q (as a network or an optimiser may hand over)
+    give the same values and gradients as contiguous copies."""
+    transform = _warp("transform")
+    inp = R.make_inputs(shape, batch=(4,), seed=13, phi_batch=(), skew=True)
+    grid = inp.grid
+    big = torch.zeros((2, *[2 * n for n in shape]), dtype=torch.float64)
+    sl = (0,) + tuple(slice(None, None, 2) for _ in shape)
+    big[sl] = inp.phi1
+    wide = torch.zeros(4, 2 * inp.q1.shape[-1], dtype=torch.float64)
+    wide[:, ::2] = inp.q1
+    w = torch.rand((4, *shape), generator=torch.Generator().manual_seed(2), dtype=torch.float64).to(device)
+    variants = {
+        "sliced phi": (lambda: big.to(device)[sl], lambda: inp.q1.to(device)),
+        "expanded phi": (lambda: inp.phi1.to(device).expand(4, *shape), lambda: inp.q1.to(device)),
+        "strided q": (lambda: inp.phi1.to(device), lambda: wide.to(device)[:, ::2]),
+        "transposed q": (lambda: inp.phi1.to(device), lambda: inp.q1.t().contiguous().t().to(device)),
+    }
+    ref = R.transform_ref(inp.phi1, grid, inp.q1)
+    for label, (make_phi, make_q) in variants.items():
+        phi, q = make_phi(), make_q()
+        assert not (phi.is_contiguous() and q.is_contiguous()) or label == "transposed q", label
+        phi_l, q_l = phi.detach().requires_grad_(True), q.detach().requires_grad_(True)
+        out = transform(phi_l, grid, q_l)
+        torch.testing.assert_close(out.cpu(), ref, rtol=0, atol=1e-10, msg=lambda m: f"{label}: {m}")
+        (out * w).sum().backward()
+        phi_c = phi.detach().contiguous().requires_grad_(True)
+        q_c = q.detach().contiguous().requires_grad_(True)
+        (transform(phi_c, grid, q_c) * w).sum().backward()
+        torch.testing.assert_close(phi_l.grad, phi_c.grad, rtol=1e-12, atol=1e-12, msg=lambda m: f"{label}: {m}")
+        torch.testing.assert_close(q_l.grad, q_c.grad, rtol=1e-10, atol=1e-12, msg=lambda m: f"{label}: {m}")
+
+
+def test_gradient_to_one_input_only(device):
+    """Gradients flow when only phi (a network output) or only q (a planner) requires them."""
+    transform = _warp("transform")
+    inp = R.make_inputs((15, 17), batch=(3,), seed=17, skew=True)
+    grid = inp.grid
+    w = torch.rand((3, 15, 17), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    phi_r = inp.phi1.clone().requires_grad_(True)
+    q_r = inp.q1.clone().requires_grad_(True)
+    (R.transform_ref(phi_r, grid, q_r) * w).sum().backward()
+    phi = inp.phi1.to(device).requires_grad_(True)
+    (transform(phi, grid, inp.q1.to(device)) * w.to(device)).sum().backward()
+    torch.testing.assert_close(phi.grad.cpu(), phi_r.grad, rtol=0, atol=1e-10)
+    q = inp.q1.to(device).requires_grad_(True)
+    (transform(inp.phi1.to(device), grid, q) * w.to(device)).sum().backward()
+    torch.testing.assert_close(q.grad.cpu(), q_r.grad, rtol=1e-8, atol=1e-9 * float(q_r.grad.abs().max()))

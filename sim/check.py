@@ -191,7 +191,7 @@ def goal_coverage(footprint_body, pose, goal_polygon) -> float:
     Returns:
         area(footprint ∩ goal) / area(footprint), in [0, 1].
     """
-    world = transform_polygon(footprint_body, pose)
+    world = transform_polygon(_as_polygon(footprint_body, "footprint_body"), pose)
     goal = _as_polygon(goal_polygon, "goal_polygon")
     area = abs(polygon_area(world))
     if area <= 0:

@@ -87,12 +87,16 @@ class PushDatagenConfig:
         heading_noise: std of a push's direction around the episode heading [rad].
         offset_noise: std of the lateral aim offset, as a fraction of the
             object's bounding radius ("roughly towards the centre").
+        transfer_speed: pusher speed while it moves around the object to the
+            next push's start (not stored) [m/s].
+        transfer_clearance: extra distance from the object's bounding circle
+            kept during a transfer [m].
         sdf_dtype: dtype of the stored SDFs.
     """
 
     name: str = "paper"
     splits: dict = field(default_factory=lambda: {"train": 14975})
-    scenes_per_shard: int = 128
+    scenes_per_shard: int = 512
     grid_lo: tuple = (-0.35, -0.35)
     grid_hi: tuple = (0.35, 0.35)
     grid_shape: tuple = (140, 140)
@@ -101,11 +105,13 @@ class PushDatagenConfig:
     dt: float = 0.1
     pusher_speed: float = 0.1
     approach_gap: float = 0.01
-    push_steps: int = 12
+    push_steps: int = 20
     rest_steps: int = 2
-    max_pushes: int = 10
+    max_pushes: int = 8
     heading_noise: float = 0.5
     offset_noise: float = 0.35
+    transfer_speed: float = 0.5
+    transfer_clearance: float = 0.01
     sdf_dtype: str = "float32"
 
 
@@ -272,12 +278,6 @@ def _plan_push(rng: np.random.Generator, centre: np.ndarray, radius_obj: float, 
     return start, path
 
 
-def _centre_world(footprint_body: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    from warp_sdf.sim.check import transform_polygon
-
-    return transform_polygon(footprint_body, pose).mean(axis=0)
-
-
 def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
                         progress: Callable[[int], None] | None = None) -> dict:
     """Simulate one shard of push episodes. Returns ``{"scene": {...}, "step": {...}, "step_offsets": ...}``."""
@@ -294,41 +294,78 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
         pose0[i] = [rng.uniform(-h, h), rng.uniform(-h, h), rng.uniform(-math.pi, math.pi)]
         heading[i] = rng.uniform(-math.pi, math.pi)
     feet = [_footprint(s) for s in shapes]
-    r_obj = np.array([np.linalg.norm(f, axis=1).max() for f in feet])  # bounding radius about the origin
+    r_obj = np.array([float(s.radius) for s in shapes])  # bounding radius about the body origin [m]
 
-    rows: list[list[dict]] = [[] for _ in range(n)]
+    # One Newton model per shard, stepped continuously: every world follows its own
+    # queue of waypoints (push, rest, then a transfer around the object to the next
+    # push's start, clear of it). Only push and rest steps are stored.
+    plans = [_plan_push(rngs[i], pose0[i, :2], r_obj[i], radii[i], heading[i], config) for i in range(n)]
+    batch = _push_batch(shapes, radii, pose0, np.stack([pl[0] for pl in plans]), config.dt)
+    mode = ["push"] * n
+    queue = [list(pl[1]) for pl in plans]
+    pending: list[Any] = [None] * n
+    push_k = np.zeros(n, np.int64)
+    transfer_steps = np.zeros(n, np.int64)
+    transfer_contacts = np.zeros(n, np.int64)
+    rows: list[dict[str, list]] = [{"object_pose": [], "pusher_xy": [], "contact": [], "push_index": []}
+                                   for _ in range(n)]
+
+    def add_row(i, obj, pxy, touch, k):
+        r = rows[i]
+        r["object_pose"].append(np.asarray(obj, np.float64).copy())
+        r["pusher_xy"].append(np.asarray(pxy, np.float64).copy())
+        r["contact"].append(bool(touch))
+        r["push_index"].append(int(k))
+
+    for i in range(n):  # start row of the first push: object at rest, pusher at its start
+        add_row(i, pose0[i], plans[i][0], False, 0)
     pose = pose0.copy()
-    active = list(range(n))
-    for k in range(config.max_pushes):
-        if not active:
-            break
-        starts, paths = [], []
-        for i in active:
-            centre = _centre_world(feet[i], pose[i])
-            s, p = _plan_push(rngs[i], centre, r_obj[i], radii[i], heading[i], config)
-            starts.append(s)
-            paths.append(p)
-        result = _run_pushes([shapes[i] for i in active], radii[active], np.stack(paths), pose[active], config.dt)
-        poses_b, contact_b = result
-        still = []
-        for j, i in enumerate(active):
-            # start row: object at rest at its current pose, pusher at its start point
-            rows[i].append({"object_pose": np.concatenate([pose[i][None], poses_b[j]]),
-                            "pusher_xy": np.concatenate([starts[j][None], paths[j]]),
-                            "contact": np.concatenate([[False], contact_b[j]]),
-                            "push_index": np.full(len(paths[j]) + 1, k, np.int16)})
-            pose[i] = poses_b[j][-1]
-            if np.all(np.abs(_centre_world(feet[i], pose[i])) <= config.table_half_extent):
-                still.append(i)
-        active = still
+    step_count = 0
+    while any(m != "done" for m in mode):
+        target = batch.pusher_xy
+        for i in range(n):
+            if queue[i]:
+                target[i] = queue[i][0]
+        pose, touch = batch.step(target)
+        step_count += 1
+        for i in range(n):
+            if mode[i] == "done":
+                continue
+            queue[i].pop(0)
+            if mode[i] == "push":
+                add_row(i, pose[i], target[i], touch[i], push_k[i])
+            else:
+                transfer_steps[i] += 1
+                transfer_contacts[i] += int(touch[i])
+            if queue[i]:
+                continue
+            if mode[i] == "push":
+                push_k[i] += 1
+                if np.any(np.abs(pose[i, :2]) > config.table_half_extent) or push_k[i] >= config.max_pushes:
+                    mode[i] = "done"
+                    continue
+                start, path = _plan_push(rngs[i], pose[i, :2], r_obj[i], radii[i], heading[i], config)
+                clearance = r_obj[i] + radii[i] + config.approach_gap + config.transfer_clearance
+                queue[i] = list(_transfer_path(target[i], start, pose[i, :2], clearance,
+                                               config.transfer_speed * config.dt))
+                pending[i] = (start, path)
+                mode[i] = "transfer"
+            else:
+                start, path = pending[i]
+                add_row(i, pose[i], start, False, push_k[i])
+                queue[i] = list(path)
+                mode[i] = "push"
         if progress:
             progress(0)
-    left_table = np.ones(n, bool)
-    left_table[active] = False
+    left_table = np.array([np.any(np.abs(np.asarray(r["object_pose"][-1][:2])) > config.table_half_extent)
+                           for r in rows])
+    rows = [{k: np.asarray(v) for k, v in r.items()} for r in rows]
+    rows = [[r] for r in rows]
 
     step = {key: np.concatenate([np.concatenate([r[key] for r in rows[i]]) for i in range(n)])
             for key in ("object_pose", "pusher_xy", "contact", "push_index")}
     step["object_pose"] = step["object_pose"].astype(np.float32)
+    step["push_index"] = step["push_index"].astype(np.int16)
     step["pusher_xy"] = step["pusher_xy"].astype(np.float32)
     lengths = [sum(len(r["contact"]) for r in rows[i]) for i in range(n)]
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -342,6 +379,9 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
         "pusher_radius": radii.astype(np.float32),
         "heading": heading.astype(np.float32),
         "left_table": left_table,
+        "push_count": push_k.astype(np.int32),
+        "transfer_steps": transfer_steps.astype(np.int32),
+        "transfer_contacts": transfer_contacts.astype(np.int32),
         "footprint": foot,
         "footprint_count": np.array([len(f) for f in feet], np.int32),
         "sdf_object": np.stack([_sdf_numpy(s, grid, config.sdf_dtype) for s in shapes]),
@@ -352,18 +392,40 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
     return {"scene": scene, "step": step, "step_offsets": offsets}
 
 
-def _run_pushes(shapes, radii, paths, pose0, dt):
-    """Batched pushes through the scenes module: returns poses (N, T, 3), contact (N, T) bool."""
-    from warp_sdf import sim
+def _push_batch(shapes, radii, pose0, pusher_xy0, dt):
+    """N worlds of one Newton model (:class:`warp_sdf.sim.scenes.PushBatch`)."""
+    from warp_sdf.sim.scenes import PushBatch, PushSceneConfig
 
-    out = sim.push_episodes(shapes, radii, paths, pose0, dt=dt)
-    if isinstance(out, tuple):
-        poses, contact = out[0], out[1]
-    elif isinstance(out, dict):
-        poses, contact = out["poses"], out["contact"]
-    else:
-        poses, contact = out.poses, out.contact
-    return np.asarray(poses, dtype=np.float64), np.asarray(contact, dtype=bool)
+    return PushBatch(shapes, radii, pose0, pusher_xy0, PushSceneConfig(dt=float(dt)))
+
+
+def _transfer_path(p_from, p_to, centre, clearance: float, spacing: float) -> np.ndarray:
+    """Waypoints (K, 2) from ``p_from`` to ``p_to`` that stay >= ``clearance`` from ``centre``.
+
+    Radially out to the clearance circle, along its shorter arc, radially in to ``p_to``;
+    consecutive waypoints are at most ``spacing`` apart [m]. Ends exactly at ``p_to``.
+    """
+    c = np.asarray(centre, np.float64)
+    p0, p1 = np.asarray(p_from, np.float64), np.asarray(p_to, np.float64)
+    a0 = math.atan2(*(p0 - c)[::-1])
+    a1 = math.atan2(*(p1 - c)[::-1])
+    radius = max(clearance, np.linalg.norm(p0 - c), np.linalg.norm(p1 - c))
+    q0 = c + radius * np.array([math.cos(a0), math.sin(a0)])
+    q1 = c + radius * np.array([math.cos(a1), math.sin(a1)])
+    da = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
+    pts = [p0]
+
+    def line(a, b):
+        k = max(1, int(math.ceil(np.linalg.norm(b - a) / spacing)))
+        return [a + (b - a) * (j / k) for j in range(1, k + 1)]
+
+    pts += line(p0, q0)
+    k = max(1, int(math.ceil(abs(da) * radius / spacing)))
+    pts += [c + radius * np.array([math.cos(a0 + da * j / k), math.sin(a0 + da * j / k)]) for j in range(1, k + 1)]
+    pts += line(q1, p1)
+    out = np.asarray(pts[1:])
+    out[-1] = p1
+    return out
 
 
 # ---------------------------------------------------------------------------- hanging
@@ -399,16 +461,12 @@ def _uniform_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def _run_hangs(mugs, hooks, poses):
+    """One batched Newton call of drop tests: success, start collision-free (N,) bool, final poses (N, 7)."""
     from warp_sdf import sim
 
-    out = sim.hang_tests(mugs, hooks, poses)
-    if isinstance(out, tuple):
-        success, free = out[0], out[1]
-    elif isinstance(out, dict):
-        success, free = out["success"], out["collision_free"]
-    else:
-        success, free = out.success, out.collision_free
-    return np.asarray(success, bool), np.asarray(free, bool)
+    res = sim.hang_tests(mugs, hooks, poses)
+    return (np.asarray(res.success, bool), np.asarray(res.start_collision_free, bool),
+            np.asarray(res.final_pose, np.float64))
 
 
 def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
@@ -426,6 +484,7 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
     poses = np.zeros((n, p, 7))
     success = np.zeros((n, p), bool)
     free = np.zeros((n, p), bool)
+    final = np.zeros((n, p, 7))
     rounds = np.zeros(n, np.int32)
     active = list(range(n))
     for _ in range(config.max_rounds):
@@ -439,12 +498,12 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
             q = np.concatenate([rngs[i].uniform(lo, hi, size=(p, 3)), _uniform_quaternions(rngs[i], p)], axis=1)
             batch.append(q)
         q_all = np.concatenate(batch)
-        s_all, f_all = _run_hangs([mugs[i] for i in active for _ in range(p)],
+        s_all, f_all, final_all = _run_hangs([mugs[i] for i in active for _ in range(p)],
                                   [hooks[i] for i in active for _ in range(p)], q_all)
         still = []
         for j, i in enumerate(active):
             sl = slice(j * p, (j + 1) * p)
-            poses[i], success[i], free[i] = batch[j], s_all[sl], f_all[sl]
+            poses[i], success[i], free[i], final[i] = batch[j], s_all[sl], f_all[sl], final_all[sl]
             rounds[i] += 1
             if not success[i].any():
                 still.append(i)
@@ -453,6 +512,7 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
             progress(0)
     scene = {
         "mug_pose": poses.astype(np.float32),
+        "final_pose": final.astype(np.float32),
         "success": success,
         "collision_free": free,
         "rounds": rounds,

@@ -1,0 +1,122 @@
+"""Exact goal coverage against analytic cases, and plan checking in Newton."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from warp_sdf.sim.check import (
+    clip_convex_polygon,
+    goal_coverage,
+    polygon_area,
+    polygon_intersection_area,
+    transform_polygon,
+    triangulate_polygon,
+)
+
+
+def _rect(hx, hy, cx=0.0, cy=0.0):
+    return np.array([[cx - hx, cy - hy], [cx + hx, cy - hy], [cx + hx, cy + hy], [cx - hx, cy + hy]])
+
+
+def _l_shape(sx, sy, ax, ay):
+    # outer sx x sy, arms of thickness ax (vertical arm) and ay (horizontal arm), corner at origin
+    return np.array([[0, 0], [sx, 0], [sx, ay], [ax, ay], [ax, sy], [0, sy]], dtype=float)
+
+
+def test_box_half_outside_goal_is_one_half():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        hx, hy = rng.uniform(0.02, 0.06, size=2)
+        goal = _rect(1.0, 1.0, cx=1.0)  # x >= 0 half plane, in effect
+        # box centred on the goal's left edge, axis-aligned or turned by a multiple of pi/2: exactly half inside
+        theta = rng.integers(0, 4) * math.pi / 2
+        assert goal_coverage(_rect(hx, hy), [0.0, rng.uniform(-0.2, 0.2), theta], goal) == pytest.approx(0.5, abs=1e-12)
+        # any rotation keeps it half by point symmetry about the centre on the edge line
+        assert goal_coverage(_rect(hx, hy), [0.0, 0.0, rng.uniform(-math.pi, math.pi)], goal) == pytest.approx(0.5, abs=1e-12)
+
+
+def test_rotated_square_corner_cases():
+    # a unit-half square rotated 45 deg whose centre sits on a goal edge: half
+    sq = _rect(0.05, 0.05)
+    goal = _rect(0.1, 0.1, cx=0.1, cy=0.0)
+    assert goal_coverage(sq, [0.0, 0.0, math.pi / 4], goal) == pytest.approx(0.5, abs=1e-12)
+    # diamond (45 deg square) with its centre on a goal corner: a quarter
+    goal_q = _rect(0.2, 0.2, cx=0.2, cy=0.2)
+    assert goal_coverage(sq, [0.0, 0.0, math.pi / 4], goal_q) == pytest.approx(0.25, abs=1e-12)
+    # diamond shifted so only its right tip (a triangle of height d) is inside x >= 0:
+    # the tip beyond the edge has area d^2 (half-diagonal a*sqrt2, shift s: d = a*sqrt2 - s)
+    a = 0.05
+    s = 0.03
+    d = a * math.sqrt(2) - s
+    expect = d * d / (4 * a * a)
+    goal_far = _rect(1.0, 1.0, cx=1.0)
+    assert goal_coverage(sq, [-s, 0.0, math.pi / 4], goal_far) == pytest.approx(expect, rel=1e-12)
+    # fully inside / fully outside
+    assert goal_coverage(sq, [0.5, 0.0, 0.3], goal_far) == pytest.approx(1.0, abs=1e-12)
+    assert goal_coverage(sq, [-0.5, 0.0, 0.3], goal_far) == 0.0
+
+
+def test_l_shape_against_box_goal_matches_piecewise_formula():
+    L = _l_shape(0.1, 0.08, 0.03, 0.02)
+    area = 0.1 * 0.02 + 0.03 * (0.08 - 0.02)
+    assert polygon_area(L) == pytest.approx(area, rel=1e-12)
+    assert sum(polygon_area(t) for t in triangulate_polygon(L)) == pytest.approx(area, rel=1e-12)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        c = rng.uniform(-0.02, 0.12)  # goal x >= c
+        goal = _rect(1.0, 1.0, cx=1.0 + c)
+        # piecewise: horizontal arm [0,0.1]x[0,0.02], vertical arm [0,0.03]x[0.02,0.08]
+        inside = 0.02 * np.clip(0.1 - c, 0, 0.1) + 0.06 * np.clip(0.03 - c, 0, 0.03)
+        assert goal_coverage(L, [0, 0, 0], goal) == pytest.approx(min(1.0, inside / area), abs=1e-12)
+
+
+def test_coverage_is_rigid_invariant_and_agrees_with_dense_sampling():
+    rng = np.random.default_rng(2)
+    L = _l_shape(0.1, 0.1, 0.04, 0.035) - np.array([0.04, 0.04])
+    goal = np.array([[0.0, -0.05], [0.09, -0.04], [0.1, 0.06], [-0.02, 0.07]])  # convex quad
+    for _ in range(5):
+        pose = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.04, 0.04), rng.uniform(-math.pi, math.pi)])
+        cov = goal_coverage(L, pose, goal)
+        # moving both by the same rigid motion leaves the value unchanged
+        g = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-math.pi, math.pi)])
+        goal_moved = transform_polygon(goal, g)
+        obj_world = transform_polygon(L, pose)
+        obj_moved = transform_polygon(obj_world, g)
+        assert polygon_intersection_area(obj_moved, goal_moved) / abs(polygon_area(obj_moved)) == pytest.approx(
+            cov, abs=1e-12)
+        # Monte Carlo sanity (independent method): 200k points, 3 sigma ~ 0.0034
+        pts = rng.uniform(obj_world.min(0), obj_world.max(0), size=(200_000, 2))
+        in_obj = _inside(pts, obj_world)
+        in_goal = _inside(pts, goal)
+        assert (in_obj & in_goal).sum() / in_obj.sum() == pytest.approx(cov, abs=0.006)
+
+
+def _inside(pts, poly):
+    # even-odd ray casting, independent of the clipping code
+    x, y = pts[:, 0], pts[:, 1]
+    inside = np.zeros(len(pts), bool)
+    n = len(poly)
+    for i in range(n):
+        x0, y0 = poly[i]
+        x1, y1 = poly[(i + 1) % n]
+        cond = (y0 > y) != (y1 > y)
+        xint = x0 + (y - y0) * (x1 - x0) / np.where(y1 != y0, y1 - y0, 1.0)
+        inside ^= cond & (x < xint)
+    return inside
+
+
+def test_clip_and_bad_input():
+    tri = np.array([[0, 0], [1, 0], [0, 1.0]])
+    sq = _rect(0.25, 0.25, 0.25, 0.25)
+    assert polygon_area(clip_convex_polygon(tri, sq)) == pytest.approx(0.25)
+    assert len(clip_convex_polygon(tri, _rect(0.1, 0.1, 5, 5))) == 0
+    with pytest.raises(ValueError, match="footprint_body"):
+        goal_coverage(np.zeros((2, 2)), [0, 0, 0], sq)
+    with pytest.raises(ValueError, match="pose"):
+        goal_coverage(tri, [0, 0], sq)
+    with pytest.raises(ValueError, match="goal_polygon"):
+        goal_coverage(tri, [0, 0, 0], [[0, 0], [1, 1]])

@@ -117,8 +117,8 @@ class HangSceneConfig:
         voxel_pitch: voxel size for decomposing a non-convex trimesh input [m].
     """
 
-    settle_time: float = 1.5
-    sim_dt: float = 1.0 / 400.0
+    settle_time: float = 1.0
+    sim_dt: float = 1.0 / 300.0
     iterations: int = 4
     friction: float = 0.5
     density: float = 1000.0
@@ -391,32 +391,27 @@ class PushBatch:
         self.radii = radii
 
         with wp.ScopedDevice(_DEVICE):
+            # Worlds with the same shape and pusher radius share one template builder,
+            # replicated in one batched merge; the poses live in the state, not the model.
+            groups: dict = {}
+            for i, shp in enumerate(shape_list):
+                groups.setdefault((id(shp), float(radii[i])), []).append(i)
             builder = newton.ModelBuilder()
             builder.rigid_gap = cfg.rigid_gap
             scfg = _shape_cfg(builder, cfg.friction, cfg.density, cfg.rigid_gap)
-            models = {}
-            self._obj_body = np.zeros(n, dtype=np.int64)
-            self._pusher_body = np.zeros(n, dtype=np.int64)
-            obj_shapes, pusher_shapes = [], []
+            order = []
             self._z0 = np.zeros(n)
-            for i, shp in enumerate(shape_list):
-                key = id(shp)
-                if key not in models:
-                    models[key] = collision_model(shp, cfg.voxel_pitch)
-                prims, hull_v = models[key]
-                z0 = -float(hull_v[:, 2].min())
-                self._z0[i] = z0
-                x, y, th = poses0[i]
-                builder.begin_world()
-                b = builder.add_body(xform=wp.transform(wp.vec3(x, y, z0), wp.quat(0.0, 0.0, math.sin(th / 2), math.cos(th / 2))))
-                ids = _add_primitives(builder, b, prims, scfg)
-                p = builder.add_body(xform=wp.transform(wp.vec3(pxy0[i, 0], pxy0[i, 1], radii[i]), wp.quat_identity()),
-                                     is_kinematic=True)
-                pid = builder.add_shape_sphere(p, radius=float(radii[i]), cfg=scfg)
-                builder.end_world()
-                self._obj_body[i], self._pusher_body[i] = b, p
-                obj_shapes.append(ids)
-                pusher_shapes.append(pid)
+            for (_, radius), idxs in groups.items():
+                prims, hull_v = collision_model(shape_list[idxs[0]], cfg.voxel_pitch)
+                self._z0[idxs] = -float(hull_v[:, 2].min())
+                sub = newton.ModelBuilder()
+                sub.rigid_gap = cfg.rigid_gap
+                b = sub.add_body(label="object")
+                _add_primitives(sub, b, prims, scfg)
+                p = sub.add_body(is_kinematic=True, label="pusher")
+                sub.add_shape_sphere(p, radius=radius, cfg=scfg)
+                builder.replicate(sub, len(idxs))
+                order.extend(idxs)
             builder.add_ground_plane(cfg=scfg)
             self.model = model = builder.finalize(device=_DEVICE)
             self.solver = newton.solvers.SolverXPBD(model, iterations=int(cfg.iterations))
@@ -425,12 +420,32 @@ class PushBatch:
             # The kinematic pusher slides on the table: drop static-kinematic pairs.
             self.pipeline = newton.CollisionPipeline(model, include_static_kinematic_pairs=False)
             self.contacts = self.pipeline.contacts()
-        # shape -> world index of a pusher (-1 otherwise); shape -> world of an object part
+        # model world w holds input scene order[w]; bodies 2w (object) and 2w + 1 (pusher)
+        slot = np.empty(n, dtype=np.int64)
+        slot[np.asarray(order)] = np.arange(n)
+        self._obj_body = 2 * slot
+        self._pusher_body = 2 * slot + 1
+        shape_body = model.shape_body.numpy()
+        body_scene = np.empty(2 * n, dtype=np.int64)
+        body_scene[self._obj_body] = np.arange(n)
+        body_scene[self._pusher_body] = np.arange(n)
+        is_pusher = np.zeros(2 * n, dtype=bool)
+        is_pusher[self._pusher_body] = True
+        dyn = shape_body >= 0
         self._shape_pusher_world = np.full(model.shape_count, -1, dtype=np.int64)
         self._shape_object_world = np.full(model.shape_count, -1, dtype=np.int64)
-        for i in range(n):
-            self._shape_pusher_world[pusher_shapes[i]] = i
-            self._shape_object_world[obj_shapes[i]] = i
+        sb = shape_body[dyn]
+        self._shape_pusher_world[dyn] = np.where(is_pusher[sb], body_scene[sb], -1)
+        self._shape_object_world[dyn] = np.where(~is_pusher[sb], body_scene[sb], -1)
+        q = self.state0.body_q.numpy()
+        qd = self.state0.body_qd.numpy()
+        th = poses0[:, 2]
+        q[self._obj_body] = np.column_stack([poses0[:, 0], poses0[:, 1], self._z0, np.zeros(n), np.zeros(n),
+                                             np.sin(0.5 * th), np.cos(0.5 * th)])
+        q[self._pusher_body] = np.column_stack([pxy0, radii, np.zeros((n, 3)), np.ones(n)])
+        qd[:] = 0.0
+        self.state0.body_q.assign(q)
+        self.state0.body_qd.assign(qd)
         self._theta_prev = poses0[:, 2].copy()
         self._pusher_xy = pxy0.copy()
         self.time = 0.0
@@ -655,28 +670,31 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
     identity = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
 
     with wp.ScopedDevice(_DEVICE):
+        # One template builder per (mug, hook) pair, replicated; the mug poses live in the state.
+        groups: dict = {}
+        for i in range(n):
+            groups.setdefault((id(mug_list[i]), id(hook_list[i])), []).append(i)
         builder = newton.ModelBuilder()
         builder.rigid_gap = cfg.rigid_gap
         scfg = _shape_cfg(builder, cfg.friction, cfg.density, cfg.rigid_gap)
-        cache = {}
-        mug_body = np.zeros(n, dtype=np.int64)
-        mug_hulls = []
-        mug_shape_world = []
-        for i in range(n):
-            for obj in (mug_list[i], hook_list[i]):
-                if id(obj) not in cache:
-                    cache[id(obj)] = collision_model(obj, cfg.voxel_pitch)
-            mprims, mhull = cache[id(mug_list[i])]
-            hprims, _ = cache[id(hook_list[i])]
-            p = poses[i]
-            builder.begin_world()
-            _add_primitives(builder, -1, hprims, scfg, offset=identity)
-            b = builder.add_body(xform=wp.transform(wp.vec3(*p[:3]), wp.quat(*p[3:])))
-            ids = _add_primitives(builder, b, mprims, scfg)
-            builder.end_world()
-            mug_body[i] = b
-            mug_hulls.append(mhull)
-            mug_shape_world.append(ids)
+        models: dict = {}
+        order = []
+        hull_of = [None] * n
+        for (mk, hk), idxs in groups.items():
+            for obj in (mug_list[idxs[0]], hook_list[idxs[0]]):
+                if id(obj) not in models:
+                    models[id(obj)] = collision_model(obj, cfg.voxel_pitch)
+            mprims, mhull = models[mk]
+            hprims, _ = models[hk]
+            sub = newton.ModelBuilder()
+            sub.rigid_gap = cfg.rigid_gap
+            _add_primitives(sub, -1, hprims, scfg, offset=identity)
+            b = sub.add_body(label="mug")
+            _add_primitives(sub, b, mprims, scfg)
+            builder.replicate(sub, len(idxs))
+            order.extend(idxs)
+            for i in idxs:
+                hull_of[i] = mhull
         builder.add_ground_plane(cfg=scfg)
         model = builder.finalize(device=_DEVICE)
         solver = newton.solvers.SolverXPBD(model, iterations=int(cfg.iterations))
@@ -684,10 +702,20 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
         control = model.control()
         pipeline = newton.CollisionPipeline(model)
         contacts = pipeline.contacts()
-
+        # model world w (body w) holds input scene order[w]
+        mug_body = np.empty(n, dtype=np.int64)
+        mug_body[np.asarray(order)] = np.arange(n)
+        q = s0.body_q.numpy()
+        q[mug_body] = poses
+        s0.body_q.assign(q)
+        qd = s0.body_qd.numpy()
+        qd[:] = 0.0
+        s0.body_qd.assign(qd)
+        shape_body = model.shape_body.numpy()
         is_mug_shape = np.full(model.shape_count, -1, dtype=np.int64)
-        for i, ids in enumerate(mug_shape_world):
-            is_mug_shape[ids] = i
+        body_scene = np.asarray(order)
+        is_mug_shape[shape_body >= 0] = body_scene[shape_body[shape_body >= 0]]
+        mug_hulls = hull_of
         # start collision: any contact of a mug primitive with a non-mug shape, deeper than the tolerance
         pipeline.collide(s0, contacts)
         c0, c1, d = _contact_separation(model, s0, contacts)

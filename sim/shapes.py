@@ -25,8 +25,8 @@ Frames:
     - Hooks (:class:`HookShape`): given in world coordinates; the post stands on the
       ground plane z = 0 at the origin and the bar points towards +x.
 
-Mug and hook meshes are iso-surfaces (Warp's marching cubes on the CPU) of exact
-analytic SDFs (:meth:`MugShape.sdf_points`, :meth:`HookShape.sdf_points`), so each is a
+Mug and hook meshes are iso-surfaces (Warp's marching cubes on the CPU) of analytic
+CSG fields (:meth:`MugShape.sdf_points`, :meth:`HookShape.sdf_points`), so each is a
 single closed manifold without a boolean-mesh library; prisms are extruded directly.
 
 Sampling is seeded: every ``sample_*`` takes an ``int`` seed or a
@@ -643,7 +643,11 @@ class MugShape:
                                 c[2] + self.handle_arc_radius * np.sin(a)])
 
     def sdf_points(self, points) -> np.ndarray:
-        """Exact-outside analytic SDF of the mug at body-frame ``points`` (..., 3) [m]."""
+        """Analytic CSG field of the mug at body-frame ``points`` (..., 3) [m].
+
+        Its zero level set is the mug's surface exactly and its sign is exact; as a CSG of
+        min / max it bounds the distance from below away from the surface (the mesh SDF
+        from :meth:`sdf` is the true distance)."""
         p = np.asarray(points, dtype=np.float64)
         h2, w = 0.5 * self.body_height, self.wall_thickness
         outer = _sd_cylinder_z(p, self.body_radius, -h2, h2)

@@ -117,14 +117,11 @@ def pose_points_ref(grid: Grid, q: torch.Tensor) -> torch.Tensor:
         ``(*B, *grid.shape, dim)`` [m], in ``q``'s dtype and device.
     """
     r, rot = _pose_parts(q, grid.dim)
-    x_world = grid.points(device=q.device, dtype=q.dtype)  # (*G, d)
+    x_world = grid.points(device=q.device, dtype=q.dtype).reshape(-1, grid.dim)  # (N, d)
     batch = q.shape[:-1]
-    g = grid.dim
-    # Broadcast (*B, 1.., d) against (*G, d): p_a = sum_b R_ba (x_b - r_b).
-    r = r.reshape(*batch, *([1] * g), g)
-    rot = rot.reshape(*batch, *([1] * g), g, g)
-    diff = x_world - r
-    return torch.einsum("...ba,...b->...a", rot, diff)
+    # p_a = sum_b (x - r)_b R_ba: a batched (N, d) @ (d, d) product, no (N, d, d) temporaries
+    diff = x_world - r[..., None, :]  # (*B, N, d)
+    return torch.matmul(diff, rot).reshape(*batch, *grid.shape, grid.dim)
 
 
 # --------------------------------------------------------------------------- sampling
@@ -159,8 +156,13 @@ def sample_ref(phi: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Ten
     outside = torch.linalg.vector_norm(points - pc, dim=-1)  # zero gradient at 0
     u = (pc - lo) / (hi - lo) * 2 - 1
     u = u.flip(-1)  # grid_sample wants (last dim, ..., first dim)
-    inp = phi.expand(*batch, *grid.shape).reshape(n, 1, *grid.shape)
-    u = u.expand(*batch, *s_shape, g).reshape(n, *([1] * (g - 1)), m, g)
+    if math.prod(bphi) == 1:
+        # one SDF for the whole batch: sample all points from it in one call (no copies of phi)
+        inp = phi.reshape(1, 1, *grid.shape)
+        u = u.expand(*batch, *s_shape, g).reshape(1, *([1] * (g - 1)), n * m, g)
+    else:
+        inp = phi.expand(*batch, *grid.shape).reshape(n, 1, *grid.shape)
+        u = u.expand(*batch, *s_shape, g).reshape(n, *([1] * (g - 1)), m, g)
     val = F.grid_sample(inp, u.to(phi.dtype), mode="bilinear", padding_mode="border", align_corners=True)
     val = val.reshape(*batch, *s_shape)
     return val + outside.to(phi.dtype)

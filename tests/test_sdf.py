@@ -236,15 +236,20 @@ def test_mesh_several_bodies(device, overlap):
         torch.testing.assert_close(out, union, rtol=0, atol=2e-5)
 
 
+@pytest.mark.parametrize("soup", [False, True], ids=["indexed", "soup"])
 @pytest.mark.parametrize("flipped", ["some", "all"])
-def test_mesh_inconsistent_winding(device, flipped):
+def test_mesh_inconsistent_winding(device, flipped, soup):
     """Faces with reversed winding (some of them, or all: an inside-out mesh) leave the SDF
-    of the box unchanged."""
+    of the box unchanged; also for a triangle soup (every face with its own three
+    vertices, as an STL file holds them, no shared vertex indices)."""
     mesh, world_T_body = _posed_box_mesh()
-    faces = mesh.faces.copy()
+    if soup:
+        verts, faces = mesh.triangles.reshape(-1, 3), np.arange(3 * len(mesh.faces)).reshape(-1, 3)
+    else:
+        verts, faces = mesh.vertices, mesh.faces.copy()
     idx = np.array([0, 3, 4, 9]) if flipped == "some" else np.arange(len(faces))
     faces[idx] = faces[idx][:, ::-1]
-    bad = trimesh.Trimesh(mesh.vertices, faces, process=False)
+    bad = trimesh.Trimesh(verts, faces, process=False)
     grid = GRID3
     pts = R.grid_points3(grid)
     body = (pts - world_T_body[:3, 3]) @ world_T_body[:3, :3]
@@ -252,6 +257,16 @@ def test_mesh_inconsistent_winding(device, flipped):
     out = _mesh_sdf(grid, bad, device)
     torch.testing.assert_close(out.abs(), expected.abs(), rtol=0, atol=2e-5)
     _check_sign(out, expected, torch.ones_like(expected, dtype=torch.bool), max(grid.spacing))
+
+
+def test_mesh_soup_consistent(device):
+    """A consistently wound triangle soup (no shared vertices) gives the box SDF."""
+    mesh, world_T_body = _posed_box_mesh()
+    soup = trimesh.Trimesh(mesh.triangles.reshape(-1, 3), np.arange(3 * len(mesh.faces)).reshape(-1, 3), process=False)
+    pts = R.grid_points3(GRID3)
+    body = (pts - world_T_body[:3, 3]) @ world_T_body[:3, :3]
+    expected = R.box_sdf_ref(body, tuple(e / 2 for e in BOX_EXTENTS))
+    torch.testing.assert_close(_mesh_sdf(GRID3, soup, device), expected, rtol=0, atol=2e-5)
 
 
 def test_reference_mesh_helpers_on_a_box():

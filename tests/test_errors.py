@@ -196,3 +196,15 @@ def test_sdf_mesh_not_a_mesh(device):
     sdf_mesh = _warp("sdf_mesh")
     with pytest.raises(TypeError, match="mesh"):
         sdf_mesh(G3, [[0, 0, 0], [1, 0, 0], [0, 1, 0]], device=device)
+
+
+@pytest.mark.parametrize("name", FUNCS)
+def test_functional_unbroadcastable_batches(device, name):
+    """Batch shapes that do not broadcast (phi1 (2,) with phi2 (3,), or phi (2,) with q1 (3,))."""
+    fn = _warp(name)
+    phi1, phi2, q1, _ = _inputs(G2, device)  # batch (2,)
+    other = R.make_inputs(G2.shape, batch=(3,), seed=4, skew=True, dtype=torch.float32, device=device)
+    with pytest.raises(BAD, match=rf"phi1|{SECOND[name]}"):
+        fn(phi1, other.phi2, G2)
+    with pytest.raises(BAD, match=rf"q1|phi1|{SECOND[name]}"):
+        fn(phi1, phi2, G2, q1=other.q1)

@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -31,6 +33,10 @@ __all__ = [
     "polygon_intersection_area",
     "transform_polygon",
     "goal_coverage",
+    "footprint_of",
+    "goal_polygon_of",
+    "PushCheckResult",
+    "HangCheckResult",
     "check_push_plan",
     "check_hang_plan",
     "load_plan",
@@ -222,3 +228,270 @@ def goal_polygon_of(goal) -> np.ndarray:
         if v is not None:
             return _as_polygon(v() if callable(v) else v, f"goal.{attr}")
     raise TypeError(f"cannot get a goal polygon from {type(goal).__name__}")
+
+
+# ---------------------------------------------------------------------------- executing plans
+
+
+@dataclass
+class PushCheckResult:
+    """Outcome of an open-loop push execution.
+
+    Attributes:
+        coverage: fraction of the object's footprint area inside the goal at the end.
+        final_pose: (3,) object pose [x, y, theta] at the end [m, rad].
+        poses: (T, 3) object poses after each control step.
+        contact: (T,) bool, pusher and object touched during the step.
+        coverage_per_step: (T,) coverage after each step.
+    """
+
+    coverage: float
+    final_pose: np.ndarray
+    poses: np.ndarray
+    contact: np.ndarray
+    coverage_per_step: np.ndarray
+
+    def to_json(self) -> dict:
+        return {"coverage": self.coverage, "final_pose": self.final_pose.tolist(),
+                "contact_steps": int(self.contact.sum()), "steps": int(len(self.poses))}
+
+
+@dataclass
+class HangCheckResult:
+    """Outcome of drop tests from planned mug poses (paper Table 1 metrics).
+
+    Attributes:
+        success: (P,) bool, held by the hook at the end and the start was collision-free.
+        collision_free: (P,) bool, the start pose did not penetrate hook or ground.
+        final_pose: (P, 7) mug poses after settling.
+    """
+
+    success: np.ndarray
+    collision_free: np.ndarray
+    final_pose: np.ndarray
+
+    def to_json(self) -> dict:
+        return {"success": self.success.tolist(), "collision_free": self.collision_free.tolist(),
+                "final_pose": self.final_pose.tolist()}
+
+
+def _get(scene, key, default=None):
+    if isinstance(scene, Mapping):
+        return scene.get(key, default)
+    return getattr(scene, key, default)
+
+
+def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: float = 0.1,
+                    friction: float = 0.5, rec=None, prefix: str = "check/push") -> PushCheckResult:
+    """Execute a planned pusher trajectory open-loop in Newton and score it.
+
+    Args:
+        scene: mapping (or object) with ``shape`` (a :class:`warp_sdf.sim.PushShape`),
+            ``pusher_radius`` [m], ``object_pose0`` (3,) [m, rad] and, unless
+            ``goal`` is given, ``goal`` (a GoalRegion or an (m, 2) world polygon).
+        pusher_xy_plan: (T, 2) pusher centres at the end of each control step [m].
+        goal: overrides ``scene["goal"]``.
+        pusher_xy0: (2,) pusher start [m]; the plan's first waypoint when None.
+        dt: control step [s]; friction: Coulomb coefficient.
+        rec: optional rerun recording (:func:`warp_sdf.viz.new_recording`).
+        prefix: entity prefix in the recording.
+    Returns:
+        :class:`PushCheckResult`; ``coverage`` is :func:`goal_coverage` at the final pose.
+    """
+    from warp_sdf import sim
+
+    shape = _get(scene, "shape")
+    if shape is None:
+        raise ValueError("scene must provide 'shape' (a PushShape)")
+    radius = _get(scene, "pusher_radius")
+    if radius is None or not float(radius) > 0:
+        raise ValueError(f"scene['pusher_radius'] must be a positive radius [m], got {radius!r}")
+    pose0 = np.asarray(_get(scene, "object_pose0", (0.0, 0.0, 0.0)), dtype=np.float64)
+    if pose0.shape != (3,):
+        raise ValueError(f"scene['object_pose0'] must be [x, y, theta], got shape {pose0.shape}")
+    plan = np.asarray(pusher_xy_plan, dtype=np.float64)
+    if plan.ndim != 2 or plan.shape[1] != 2 or len(plan) < 1:
+        raise ValueError(f"pusher_xy_plan must have shape (T >= 1, 2), got {plan.shape}")
+    goal = goal if goal is not None else _get(scene, "goal")
+    if goal is None:
+        raise ValueError("a goal is needed: pass goal= or put 'goal' in the scene")
+    goal_poly = goal_polygon_of(goal)
+    foot = footprint_of(shape)
+    poses, contact = sim.push_episode(shape, float(radius), plan, object_pose0=pose0, dt=dt, friction=friction,
+                                      pusher_xy0=pusher_xy0, return_contact=True)
+    poses = np.asarray(poses, dtype=np.float64)
+    per_step = np.array([goal_coverage(foot, p, goal_poly) for p in poses])
+    result = PushCheckResult(coverage=float(per_step[-1]), final_pose=poses[-1].copy(), poses=poses,
+                             contact=np.asarray(contact, bool), coverage_per_step=per_step)
+    if rec is not None:
+        from warp_sdf import viz
+
+        grid = _get(scene, "grid")
+        sc = {"object_pose": poses, "pusher_xy": plan, "contact": result.contact}
+        if grid is not None:
+            sc["sdf_object"] = shape.sdf(grid).detach().cpu().numpy()
+            import warp_sdf as ws
+
+            sc["sdf_pusher"] = ws.sdf_sphere(grid, radius=float(radius)).detach().cpu().numpy()
+        viz.record_push_episode(rec, prefix, sc, grid=grid, object_mesh=shape.mesh(), pusher_radius=float(radius),
+                                goal_polygon=goal_poly, extra_scalars={"coverage": per_step})
+    return result
+
+
+def check_hang_plan(mug, hook, pose, *, rec=None, prefix: str = "check/hang") -> HangCheckResult:
+    """Drop the mug from planned pose(s) next to the static hook in Newton.
+
+    Args:
+        mug: :class:`warp_sdf.sim.MugShape` (or trimesh in the mug's frame).
+        hook: :class:`warp_sdf.sim.HookShape` (or trimesh, world frame).
+        pose: (7,) or (P, 7) SE(3) mug poses [x, y, z, qx, qy, qz, qw].
+        rec: optional rerun recording.
+    Returns:
+        :class:`HangCheckResult` with (P,) success and start collision-freeness.
+    """
+    from warp_sdf import sim
+
+    q = np.asarray(pose, dtype=np.float64)
+    if q.shape == (7,):
+        q = q[None]
+    if q.ndim != 2 or q.shape[1] != 7:
+        raise ValueError(f"pose must be (7,) or (P, 7) [x, y, z, qx, qy, qz, qw], got shape {np.shape(pose)}")
+    res = sim.hang_tests([mug] * len(q), [hook] * len(q), q)
+    out = HangCheckResult(success=np.asarray(res.success, bool),
+                          collision_free=np.asarray(res.start_collision_free, bool),
+                          final_pose=np.asarray(res.final_pose, np.float64))
+    if rec is not None:
+        from warp_sdf import viz
+
+        viz.record_hang_scene(rec, prefix, mug.mesh() if hasattr(mug, "mesh") else mug,
+                              hook.mesh() if hasattr(hook, "mesh") else hook, q, success=out.success,
+                              collision_free=out.collision_free, final_poses=out.final_pose)
+    return out
+
+
+# ---------------------------------------------------------------------------- plan files and CLI
+
+
+def _push_shape_from(spec: Mapping[str, Any]):
+    from warp_sdf.sim import shapes
+
+    if not isinstance(spec, Mapping):
+        raise TypeError(f"plan['shape'] must be an object, got {type(spec).__name__}")
+    kind = spec.get("kind")
+    if "seed" in spec:
+        return shapes.sample_push_shape(int(spec["seed"]), kind=kind)
+    p = dict(spec.get("params", {}))
+    height = float(spec.get("height", 0.06))
+    if kind == "box":
+        return shapes.box_shape(float(p["size_x"]), float(p["size_y"]), height)
+    if kind == "l_shape":
+        return shapes.l_shape(float(p["size_x"]), float(p["size_y"]), float(p["arm_x"]), float(p["arm_y"]), height)
+    raise ValueError(f"plan['shape'] needs 'seed', or kind 'box' / 'l_shape' with params, got {dict(spec)!r}")
+
+
+def _goal_from(spec):
+    from warp_sdf.sim import shapes
+
+    if isinstance(spec, Mapping):
+        if "polygon" in spec:
+            return _as_polygon(spec["polygon"], "plan['goal']['polygon']")
+        if "center" in spec:
+            return shapes.goal_region(center=spec["center"], half_extent=float(spec.get("half_extent",
+                                                                                          shapes.GOAL_HALF_EXTENT)))
+    raise ValueError(f"plan['goal'] must be {{'center': [x, y], 'half_extent': h}} or {{'polygon': [...]}}, got {spec!r}")
+
+
+def _dataclass_from(cls, sampler, spec, name):
+    if not isinstance(spec, Mapping):
+        raise TypeError(f"plan['{name}'] must be an object, got {type(spec).__name__}")
+    if "seed" in spec:
+        return sampler(int(spec["seed"]))
+    return cls(**spec)
+
+
+def load_plan(path) -> dict:
+    """Read and validate a plan file (JSON). Formats (units m, s, rad)::
+
+        {"task": "push",
+         "shape": {"kind": "box", "params": {"size_x": 0.08, "size_y": 0.05}, "height": 0.06}
+                  | {"kind": "l_shape", "params": {"size_x", "size_y", "arm_x", "arm_y"}, "height": h}
+                  | {"seed": 3, "kind": null},          # sample_push_shape(3, kind)
+         "pusher_radius": 0.02,
+         "object_pose0": [x, y, theta],
+         "goal": {"center": [x, y], "half_extent": 0.075} | {"polygon": [[x, y], ...]},
+         "pusher_xy0": [x, y],                          # optional, default pusher_xy[0]
+         "pusher_xy": [[x, y], ...],                    # (T, 2), end of each control step
+         "dt": 0.1}                                     # optional
+
+        {"task": "hang",
+         "mug": {MugShape fields} | {"seed": 5},
+         "hook": {HookShape fields} | {"seed": 6},
+         "mug_pose": [x, y, z, qx, qy, qz, qw]  or  "mug_poses": [[...], ...]}
+
+    Returns:
+        The decoded dict with ``shape`` / ``goal`` / ``mug`` / ``hook`` resolved to objects.
+    """
+    from warp_sdf.sim import shapes
+
+    raw = json.loads(Path(path).read_text())
+    if not isinstance(raw, dict) or raw.get("task") not in ("push", "hang"):
+        raise ValueError(f"{path}: a plan file is a JSON object with task 'push' or 'hang'")
+    out = dict(raw)
+    if raw["task"] == "push":
+        for key in ("shape", "pusher_radius", "object_pose0", "goal", "pusher_xy"):
+            if key not in raw:
+                raise ValueError(f"{path}: push plan is missing {key!r}")
+        out["shape"] = _push_shape_from(raw["shape"])
+        out["goal"] = _goal_from(raw["goal"])
+    else:
+        for key in ("mug", "hook"):
+            if key not in raw:
+                raise ValueError(f"{path}: hang plan is missing {key!r}")
+        if "mug_pose" not in raw and "mug_poses" not in raw:
+            raise ValueError(f"{path}: hang plan needs 'mug_pose' or 'mug_poses'")
+        out["mug"] = _dataclass_from(shapes.MugShape, shapes.sample_mug, raw["mug"], "mug")
+        out["hook"] = _dataclass_from(shapes.HookShape, shapes.sample_hook, raw["hook"], "hook")
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    """Arguments of ``warp-sdf check push|hang``."""
+    parser.add_argument("--plan", required=True, help="plan file (JSON, see docs/datasets.md 'Plan files')")
+    parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a recording of the execution")
+    parser.add_argument("--json", default=None, metavar="OUT", help="write the result as JSON")
+
+
+def run(args) -> int:
+    """Entry point of ``warp-sdf check push|hang``; returns the exit code."""
+    plan = load_plan(args.plan)
+    if plan["task"] != args.subcommand:
+        print(f"{args.plan} is a {plan['task']!r} plan, not {args.subcommand!r}", file=sys.stderr)
+        return 2
+    rec = None
+    if args.rerun:
+        from warp_sdf import viz
+
+        rec = viz.new_recording(args.rerun, application_id=f"warp_sdf_check_{args.subcommand}",
+                                config={k: v for k, v in json.loads(Path(args.plan).read_text()).items()})
+    if args.subcommand == "push":
+        import warp_sdf as ws
+
+        scene = {"shape": plan["shape"], "pusher_radius": float(plan["pusher_radius"]),
+                 "object_pose0": plan["object_pose0"], "goal": plan["goal"],
+                 "grid": ws.Grid((-0.35, -0.35), (0.35, 0.35), (140, 140))}
+        res = check_push_plan(scene, plan["pusher_xy"], pusher_xy0=plan.get("pusher_xy0"),
+                              dt=float(plan.get("dt", 0.1)), rec=rec)
+        out = res.to_json()
+        print(f"coverage {res.coverage:.4f} (final pose {np.round(res.final_pose, 4).tolist()}, "
+              f"{int(res.contact.sum())} contact steps of {len(res.poses)})")
+    else:
+        pose = plan.get("mug_poses", plan.get("mug_pose"))
+        res = check_hang_plan(plan["mug"], plan["hook"], pose, rec=rec)
+        out = res.to_json()
+        print(f"hang success {res.success.tolist()}, start collision-free {res.collision_free.tolist()}")
+    if rec is not None:
+        rec.flush()
+        print(f"recording: {args.rerun}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0

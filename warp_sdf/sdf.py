@@ -173,7 +173,8 @@ def sdf_mesh(grid: Grid, mesh, plane_z: float = 0.0, device=None, dtype=torch.fl
     number (Warp's fast winding number), which stays right for meshes that are
     not watertight (open seams, holes: the inside stays inside away from the
     hole) and for several bodies; inconsistent face winding is repaired first
-    (trimesh's per-component winding fix and outward orientation), since a
+    (vertices welded, then trimesh's per-component winding fix and outward
+    orientation), since a
     winding number needs consistently oriented faces. One Warp launch over all
     points. No gradient (a mesh is input data, not a network output).
 
@@ -204,8 +205,10 @@ def _oriented(mesh):
     import trimesh
 
     m = mesh.copy()
+    # A triangle soup (no shared vertices) has no adjacency to orient by: weld first.
+    m.merge_vertices()
     m.remove_unreferenced_vertices()
-    parts = m.split(only_watertight=False)
+    parts = m.split(only_watertight=False, repair=False)
     if len(parts) == 0:
         return m
     fixed = []

@@ -7,9 +7,11 @@ against analytic fields rather than trusted.
 Tolerances (stated once, used below):
 
 * float64 against the float64 reference: values ``atol=1e-10``, gradients
-  ``rtol=1e-8, atol=1e-9 * max|grad|``;
+  w.r.t. phi ``atol=1e-10 * max|grad|``, w.r.t. q ``rtol=1e-8, atol=1e-8 * max|grad|``;
 * float32 against the float64 reference on the same (float32-rounded) inputs:
-  values ``atol=2e-6`` (phi is O(0.5) m), gradients w.r.t. phi ``atol=1e-5``,
+  values ``atol=2e-6`` (phi is O(0.5) m), gradients w.r.t. phi ``atol=3e-5 *
+  max|grad|`` (a node's gradient sums up to thousands of weights; torch's own
+  float32 grid_sample is off by as much),
   w.r.t. q ``rtol=1e-3, atol=1e-3 * max|grad|`` (float32 sums over the grid,
   and a sample within ~1e-7 of a cell face may land in the other cell).
 """
@@ -213,9 +215,11 @@ RANDOM_CASES = [
     ((40, 32), (3,), (3,), False),  # a batch of SDFs with a batch of poses
     ((12, 14), (2, 1), (3,), True),  # broadcasting -> (2, 3)
     ((64, 64), (), (), False),  # no batch
+    ((140, 140), (), (16,), False),  # the paper's 2D grid
     ((9, 11, 13), (), (4,), True),
     ((16, 12, 10), (2,), (2,), False),
     ((8, 9, 10), (3,), (2, 1), True),  # broadcasting -> (2, 3)
+    ((40, 36, 32), (2,), (2,), True),
 ]
 
 
@@ -245,7 +249,8 @@ def test_transform_matches_reference(device, shape, phi_batch, q_batch, skew, dt
 
     f64 = dtype == torch.float64
     torch.testing.assert_close(out.detach().double().cpu(), ref.detach(), rtol=0, atol=1e-10 if f64 else 2e-6)
-    torch.testing.assert_close(phi_k.grad.double().cpu(), phi_r.grad, rtol=0, atol=1e-10 if f64 else 1e-5)
+    gphi = float(phi_r.grad.abs().max())
+    torch.testing.assert_close(phi_k.grad.double().cpu(), phi_r.grad, rtol=0, atol=(1e-10 if f64 else 3e-5) * gphi)
     gq = q_r.grad
     tol = 1e-8 if f64 else 1e-3
     torch.testing.assert_close(q_k.grad.double().cpu(), gq, rtol=tol, atol=tol * float(gq.abs().max()))

@@ -120,3 +120,97 @@ def test_clip_and_bad_input():
         goal_coverage(tri, [0, 0], sq)
     with pytest.raises(ValueError, match="goal_polygon"):
         goal_coverage(tri, [0, 0, 0], [[0, 0], [1, 1]])
+
+
+# ---------------------------------------------------------------------------- in Newton
+
+
+def test_untouched_box_half_in_goal_scores_half():
+    """A plan that never reaches the object: it stays put, so the score is the analytic 0.5."""
+    from warp_sdf.sim import check_push_plan, shapes
+
+    box = shapes.box_shape(0.08, 0.05, 0.06)
+    goal = shapes.goal_region(center=(0.075, 0.0))  # left edge at x = 0, through the box centre
+    far = np.column_stack([np.full(6, -0.3), np.linspace(-0.3, -0.25, 6)])
+    res = check_push_plan({"shape": box, "pusher_radius": 0.02, "object_pose0": (0.0, 0.0, 0.0), "goal": goal}, far)
+    assert not res.contact.any()
+    np.testing.assert_allclose(res.final_pose, [0.0, 0.0, 0.0], atol=1e-4)  # creep bound
+    assert res.coverage == pytest.approx(0.5, abs=2e-3)
+    assert res.coverage == pytest.approx(goal_coverage(box.footprint, res.final_pose, goal.polygon), abs=1e-12)
+
+
+def test_push_into_goal_through_centre():
+    from warp_sdf.sim import check_push_plan, shapes
+
+    box = shapes.box_shape(0.06, 0.06, 0.06)
+    goal = shapes.goal_region(center=(0.2, 0.0))
+    r = 0.015
+    x0 = -0.03 - r - 0.005
+    plan = np.column_stack([x0 + 0.01 * np.arange(1, 21), np.zeros(20)])  # 0.2 m along +x through the centre
+    res = check_push_plan({"shape": box, "pusher_radius": r, "object_pose0": (0.0, 0.0, 0.0), "goal": goal}, plan,
+                          pusher_xy0=(x0, 0.0))
+    assert res.contact.sum() >= 10
+    # pushed through its centre: it moves along +x without turning, ending just ahead of the pusher
+    assert abs(res.final_pose[1]) < 2e-3 and abs(res.final_pose[2]) < 0.02
+    assert res.final_pose[0] == pytest.approx(plan[-1, 0] + r + 0.03, abs=0.01)
+    # exact coverage from that final pose: the box spans [x - 0.03, x + 0.03], the goal starts at 0.125
+    x = res.final_pose[0]
+    assert res.coverage == pytest.approx(goal_coverage(box.footprint, res.final_pose, goal.polygon), abs=1e-12)
+    assert res.coverage == pytest.approx(np.clip((x + 0.03 - 0.125) / 0.06, 0, 1), abs=0.03)
+    assert res.coverage_per_step[0] == 0.0 and res.coverage > 0.5
+
+
+def _through_handle_pose(mug, hook, frac=0.6):
+    """A mug pose whose handle hole is threaded on the bar (yaw 90 deg: hole normal along the bar)."""
+    pl = hook.bar_polyline()
+    p = pl[0] + frac * (pl[1] - pl[0])
+    r_mid = mug.body_radius - 0.5 * mug.wall_thickness
+    hole_body = np.array([r_mid + 0.5 * mug.handle_arc_radius, 0.0, mug.handle_height])
+    # yaw +90: body x -> world y, body y -> world -x
+    hole_world = np.array([-hole_body[1], hole_body[0], hole_body[2]])
+    s = math.sin(math.pi / 4)
+    return np.array([*(p - hole_world), 0.0, 0.0, s, s])
+
+
+def test_check_hang_plan_labels():
+    from warp_sdf.sim import check_hang_plan, shapes
+
+    mug = shapes.sample_mug(11)
+    hook = shapes.HookShape("straight", post_height=0.35, post_radius=0.01, bar_height=0.31, bar_length=0.14,
+                            bar_radius=0.004, bar_tilt=math.radians(15))
+    threaded = _through_handle_pose(mug, hook)
+    inside_post = np.array([0.0, 0.0, 0.2, 0.0, 0.0, 0.0, 1.0])  # overlaps the post
+    beside = np.array([0.1, 0.25, 0.3, 0.0, 0.0, 0.0, 1.0])  # nothing below but the ground
+    res = check_hang_plan(mug, hook, np.stack([threaded, inside_post, beside]))
+    np.testing.assert_array_equal(res.collision_free, [True, False, True])
+    np.testing.assert_array_equal(res.success, [True, False, False])
+    assert res.final_pose[0, 2] > 0.15 and res.final_pose[2, 2] < 0.1  # held high vs on the floor
+
+
+def test_check_cli_push_and_hang(tmp_path):
+    from warp_sdf import cli, viz
+
+    plan = {"task": "push", "shape": {"kind": "box", "params": {"size_x": 0.06, "size_y": 0.06}, "height": 0.06},
+            "pusher_radius": 0.015, "object_pose0": [0.0, 0.0, 0.0], "goal": {"center": [0.2, 0.0]},
+            "pusher_xy0": [-0.05, 0.0], "pusher_xy": [[-0.05 + 0.01 * k, 0.0] for k in range(1, 13)], "dt": 0.1}
+    (tmp_path / "push.json").write_text(json.dumps(plan))
+    assert cli.main(["check", "push", "--plan", str(tmp_path / "push.json"), "--rerun", str(tmp_path / "c.rrd"),
+                     "--json", str(tmp_path / "out.json")]) == 0
+    out = json.loads((tmp_path / "out.json").read_text())
+    data = viz.read_recording(tmp_path / "c.rrd")
+    cov = data["/check/push/plots/coverage"]
+    last = cov["Scalars:scalars"][int(np.argmax(cov["step"]))][0]
+    assert last == pytest.approx(out["coverage"], abs=1e-12)
+    assert "/check/push/sdf/object" in data and "/check/push/world/goal" in data
+    assert json.loads(data["/config"]["TextDocument:text"][0][0])["pusher_radius"] == 0.015
+
+    hang = {"task": "hang", "mug": {"seed": 11}, "hook": {"seed": 4}, "mug_pose": [0.0, 0.0, 0.2, 0, 0, 0, 1]}
+    (tmp_path / "hang.json").write_text(json.dumps(hang))
+    assert cli.main(["check", "hang", "--plan", str(tmp_path / "hang.json"), "--json", str(tmp_path / "h.json")]) == 0
+    h = json.loads((tmp_path / "h.json").read_text())
+    assert h["collision_free"] == [False] and h["success"] == [False]  # inside the post
+    with pytest.raises(ValueError, match="missing 'goal'"):
+        bad = dict(plan)
+        del bad["goal"]
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        cli.main(["check", "push", "--plan", str(tmp_path / "bad.json")])

@@ -68,18 +68,33 @@ class PushSceneConfig:
         rigid_gap: contact detection distance beyond touching [m] (speculative
             contacts; larger is safer for fast motion, smaller is cheaper).
         voxel_pitch: voxel size for decomposing a non-convex trimesh input [m].
+        upright: lock the object's roll and pitch with a D6 joint to the world (x, y, z
+            and yaw stay free, the table carries the weight and gives the friction).
+            The pusher acts below the centre of mass, so tipping is not part of the
+            task.
+        sleep_speed: an object that the pusher does not touch in a substep and moves
+            slower than this [m/s] (and turns slower than ``sleep_speed / 0.1 m``) is
+            put to sleep for that substep: its pose is kept, its velocity zeroed. XPBD
+            otherwise lets objects whose table contacts are not symmetric about the
+            centre of mass creep (L-shapes: about 1-2 mm/s at 10-20 substeps). An object
+            this slow would stop within sleep_speed^2 / (2 friction g) (2.5 um at the
+            defaults) anyway. 0 disables sleeping (Bullet, used by the paper, sleeps too).
     """
 
     dt: float = 0.1
-    substeps: int = 10
+    substeps: int = 20
     iterations: int = 4
     friction: float = 0.5
     density: float = 500.0
     contact_tol: float = 1e-3
     rigid_gap: float = 0.01
     voxel_pitch: float = 0.005
+    upright: bool = True
+    sleep_speed: float = 0.005
 
     def __post_init__(self):
+        if self.sleep_speed < 0:
+            raise ValueError(f"sleep_speed must be >= 0 [m/s], got {self.sleep_speed}")
         _check_positive("dt", self.dt)
         _check_positive("density", self.density)
         _check_positive("rigid_gap", self.rigid_gap)
@@ -406,7 +421,14 @@ class PushBatch:
                 self._z0[idxs] = -float(hull_v[:, 2].min())
                 sub = newton.ModelBuilder()
                 sub.rigid_gap = cfg.rigid_gap
-                b = sub.add_body(label="object")
+                if cfg.upright:
+                    b = sub.add_link(label="object")
+                    axis = newton.ModelBuilder.JointDofConfig.create_unlimited
+                    j = sub.add_joint_d6(-1, b, linear_axes=[axis(newton.Axis.X), axis(newton.Axis.Y), axis(newton.Axis.Z)],
+                                         angular_axes=[axis(newton.Axis.Z)])
+                    sub.add_articulation([j])
+                else:
+                    b = sub.add_body(label="object")
                 _add_primitives(sub, b, prims, scfg)
                 p = sub.add_body(is_kinematic=True, label="pusher")
                 sub.add_shape_sphere(p, radius=radius, cfg=scfg)
@@ -518,14 +540,35 @@ class PushBatch:
                 self.state0.body_qd.assign(qd)
                 self.state0.clear_forces()
                 self.pipeline.collide(self.state0, self.contacts)
-                touch |= self._touching()
+                touching = self._touching()
+                touch |= touching
+                # XPBD updates state_in in place too: keep the pre-step object poses
+                q_before = self.state0.body_q.numpy()[self._obj_body].copy() if cfg.sleep_speed > 0 else None
                 self.solver.step(self.state0, self.state1, self.control, self.contacts, h)
+                if cfg.sleep_speed > 0:
+                    self._sleep(~touching, q_before)
                 self.state0, self.state1 = self.state1, self.state0
         self._pusher_xy = target.copy()
         self.time += cfg.dt
         poses = self.object_poses()
         self._theta_prev = poses[:, 2].copy()
         return poses, touch
+
+    def _sleep(self, free: np.ndarray, q_before: np.ndarray) -> None:
+        """Keep the pre-step pose ``q_before`` (N, 7) of untouched objects slower than ``sleep_speed``."""
+        ob = self._obj_body
+        qd1 = self.state1.body_qd.numpy()
+        v = np.linalg.norm(qd1[ob, :3], axis=1)
+        w = np.linalg.norm(qd1[ob, 3:], axis=1)
+        s = self.config.sleep_speed
+        asleep = free & (v < s) & (w * 0.1 < s)
+        if asleep.any():
+            idx = ob[asleep]
+            q1 = self.state1.body_q.numpy()
+            q1[idx] = q_before[asleep]
+            qd1[idx] = 0.0
+            self.state1.body_q.assign(q1)
+            self.state1.body_qd.assign(qd1)
 
     def run(self, pusher_xy) -> tuple[np.ndarray, np.ndarray]:
         """Step through (N, T, 2) waypoints; returns (N, T, 3) poses and (N, T) contact flags."""

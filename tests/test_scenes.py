@@ -1,0 +1,243 @@
+"""Physical sanity of the Newton scenes: pushing (translation, torque sign and mirror symmetry,
+rest without creep, contact flags) and hanging (held, falls beside, start in collision),
+determinism, and batched worlds equal to single worlds."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from warp_sdf import sim
+from warp_sdf.sim import scenes as SC
+from warp_sdf.sim import shapes as S
+
+BOX = S.box_shape(0.10, 0.06, 0.06)
+R_PUSHER = 0.02
+T = 15
+
+
+def _straight_push(offset_y: float, steps: int = T, speed: float = 0.1, dt: float = 0.1):
+    """Pusher starting 1 cm behind the box's -x face, moving along +x at ``speed`` [m/s]."""
+    x0 = -0.05 - R_PUSHER - 0.01
+    xs = x0 + speed * dt * np.arange(1, steps + 1)
+    return np.array([x0, offset_y]), np.column_stack([xs, np.full(steps, offset_y)])
+
+
+# ---------------------------------------------------------------------------------- pushing
+
+
+def test_centre_push_translates_without_turning():
+    start, path = _straight_push(0.0)
+    poses, touch = sim.push_episode(BOX, R_PUSHER, path, (0.0, 0.0, 0.0), pusher_xy0=start, return_contact=True)
+    assert poses.shape == (T, 3) and touch.shape == (T,)
+    # the box leaves with the pusher: travel minus the initial 1 cm gap, to 1 mm
+    travel = path[-1, 0] - start[0]
+    assert poses[-1, 0] == pytest.approx(travel - 0.01, abs=1e-3)
+    assert abs(poses[-1, 1]) < 1e-5
+    assert np.abs(poses[:, 2]).max() < 1e-4
+    # touching from the first step on (the 1 cm gap closes within it)
+    assert touch.all()
+    # quasi-static: the box's rear face stays within 2 mm of the pusher's front
+    gap = (poses[:, 0] - 0.05) - (path[:, 0] + R_PUSHER)
+    assert np.abs(gap).max() < 2e-3
+
+
+def test_off_centre_push_turns_with_the_torque_and_mirrors():
+    off = 0.02
+    s_up, p_up = _straight_push(+off)
+    s_dn, p_dn = _straight_push(-off)
+    up = sim.push_episode(BOX, R_PUSHER, p_up, (0.0, 0.0, 0.0), pusher_xy0=s_up)
+    dn = sim.push_episode(BOX, R_PUSHER, p_dn, (0.0, 0.0, 0.0), pusher_xy0=s_dn)
+    # force +x applied at y = +off: torque r x F has z-component -off * F < 0 (clockwise)
+    assert up[-1, 2] < -0.1
+    assert dn[-1, 2] > 0.1
+    # mirror symmetry about the x-axis: x equal, y and theta opposite
+    np.testing.assert_allclose(up[:, 0], dn[:, 0], atol=1e-5)
+    np.testing.assert_allclose(up[:, 1], -dn[:, 1], atol=1e-5)
+    np.testing.assert_allclose(up[:, 2], -dn[:, 2], atol=1e-5)
+    # a larger offset turns faster
+    s2, p2 = _straight_push(0.025)
+    up2 = sim.push_episode(BOX, R_PUSHER, p2, (0.0, 0.0, 0.0), pusher_xy0=s2)
+    assert up2[5, 2] < up[5, 2] < 0
+
+
+def test_untouched_object_stays_at_rest():
+    """Creep bound: 5 s with the pusher moving 20 cm away leaves the object within 1e-5 m, 1e-5 rad (objects sleep below 5 mm/s when untouched, as in Bullet)."""
+    shapes = [BOX, S.l_shape(0.1, 0.08, 0.04, 0.03, 0.05)]
+    poses0 = np.array([[0.05, -0.1, 0.3], [-0.1, 0.1, -1.0]])
+    steps = 50
+    path = np.zeros((2, steps, 2))
+    path[:, :, 0] = 0.3
+    path[:, :, 1] = np.linspace(-0.3, 0.3, steps)[None]
+    poses, touch = sim.push_episodes(shapes, [0.02, 0.015], path, poses0, pusher_xy0=path[:, 0])
+    assert not touch.any()
+    drift = np.abs(poses - poses0[:, None, :])
+    assert drift[..., :2].max() < 1e-5
+    assert drift[..., 2].max() < 1e-5
+
+
+def test_contact_flag_switches_on_at_touch():
+    start = np.array([-0.2, 0.0])
+    xs = -0.2 + 0.01 * np.arange(1, 16)  # 1 cm per step; the surfaces meet at x = -0.07
+    path = np.column_stack([xs, np.zeros_like(xs)])
+    poses, touch = sim.push_episode(BOX, R_PUSHER, path, (0.0, 0.0, 0.0), pusher_xy0=start, return_contact=True)
+    first = int(np.argmax(touch))
+    assert xs[first] + R_PUSHER >= -0.05 - 1e-3  # touching only once the pusher reaches the face
+    assert xs[first - 1] + R_PUSHER < -0.05 - 1e-3
+    assert touch[first:].all() and not touch[:first].any()
+    assert np.abs(poses[:first] - 0.0).max() < 1e-5  # untouched until then
+
+
+def test_trimesh_input_matches_push_shape():
+    """A trimesh box (convex hull collision) behaves like the PushShape box (box primitive)."""
+    mesh = trimesh.creation.box((0.10, 0.06, 0.06))
+    mesh.apply_translation((0.0, 0.0, 0.03))  # origin at the bottom: set down by its lowest point
+    start, path = _straight_push(0.015)
+    a = sim.push_episode(BOX, R_PUSHER, path, (0.0, 0.0, 0.0), pusher_xy0=start)
+    b = sim.push_episode(mesh, R_PUSHER, path, (0.0, 0.0, 0.0), pusher_xy0=start)
+    np.testing.assert_allclose(a[:, :2], b[:, :2], atol=2e-3)
+    np.testing.assert_allclose(a[:, 2], b[:, 2], atol=0.03)
+
+
+def test_push_is_deterministic_and_batched_equals_single():
+    rng = np.random.default_rng(0)
+    shapes = [S.sample_push_shape(rng) for _ in range(3)]
+    radii = [S.sample_pusher_radius(rng) for _ in range(3)]
+    poses0 = np.column_stack([rng.uniform(-0.05, 0.05, (3, 2)), rng.uniform(-np.pi, np.pi, 3)])
+    ang = rng.uniform(-np.pi, np.pi, 3)
+    start = poses0[:, :2] + 0.13 * np.column_stack([np.cos(ang), np.sin(ang)])
+    direction = (poses0[:, :2] - start) / np.linalg.norm(poses0[:, :2] - start, axis=1, keepdims=True)
+    path = start[:, None] + 0.012 * np.arange(1, 13)[None, :, None] * direction[:, None]
+    batched, tb = sim.push_episodes(shapes, radii, path, poses0, pusher_xy0=start)
+    again, ta = sim.push_episodes(shapes, radii, path, poses0, pusher_xy0=start)
+    np.testing.assert_array_equal(batched, again)
+    np.testing.assert_array_equal(tb, ta)
+    assert tb.any(axis=1).all()  # every scene is actually pushed
+    for i in range(3):
+        single, ts = sim.push_episode(shapes[i], radii[i], path[i], poses0[i], pusher_xy0=start[i],
+                                      return_contact=True)
+        np.testing.assert_allclose(single, batched[i], atol=1e-5)
+        np.testing.assert_array_equal(ts, tb[i])
+
+
+def test_push_batch_step_api_and_errors():
+    batch = SC.PushBatch([BOX, BOX], 0.02, np.zeros((2, 3)), np.array([[-0.2, 0.0], [0.2, 0.0]]))
+    p, c = batch.step(np.array([[-0.19, 0.0], [0.19, 0.0]]))
+    assert p.shape == (2, 3) and c.shape == (2,) and not c.any()
+    np.testing.assert_allclose(batch.pusher_xy, [[-0.19, 0.0], [0.19, 0.0]])
+    assert batch.time == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="pusher_xy"):
+        batch.step(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="pusher_xy"):
+        sim.push_episode(BOX, 0.02, np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="object_pose0"):
+        sim.push_episode(BOX, 0.02, np.zeros((4, 2)), object_pose0=(0.0, 0.0))
+    with pytest.raises(TypeError, match="shape"):
+        sim.push_episode("box", 0.02, np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="pusher_radii"):
+        sim.push_episode(BOX, -0.02, np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="substeps"):
+        SC.PushSceneConfig(substeps=0)
+
+
+# ---------------------------------------------------------------------------------- hanging
+
+HOOK = S.HookShape("straight", post_height=0.35, post_radius=0.01, bar_height=0.30, bar_length=0.15,
+                   bar_radius=0.005, bar_tilt=0.0)
+MUG = S.MugShape(body_radius=0.04, body_height=0.09, wall_thickness=0.005, handle_arc_radius=0.03,
+                 handle_tube_radius=0.005, handle_half_angle=math.radians(90), handle_height=0.0)
+# mug frame x (the handle) -> world -y, so the handle's plane is across the bar (world x)
+Q_ACROSS = np.array([0.0, 0.0, -math.sin(math.pi / 4), math.cos(math.pi / 4)])
+
+
+def _rot(q, v):
+    u, w = q[:3], q[3]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def _hole(mug):
+    c = mug.handle_center
+    return np.array([0.5 * (mug.body_radius + c[0] + mug.handle_arc_radius - mug.handle_tube_radius), 0.0, c[2]])
+
+
+def _threaded_pose(mug, bar_point):
+    """Mug pose whose handle hole is centred on ``bar_point`` (the bar through the handle)."""
+    p = np.asarray(bar_point) - _rot(Q_ACROSS, _hole(mug))
+    return np.r_[p, Q_ACROSS]
+
+
+def test_hang_held_beside_falls_overlap_fails():
+    bar = np.array([0.1, 0.0, 0.30])
+    on_bar = _threaded_pose(MUG, bar)
+    beside = on_bar + np.r_[0.0, 0.12, 0.0, 0, 0, 0, 0]
+    # the wall of the mug straight through the bar
+    overlap = np.r_[bar - _rot(Q_ACROSS, np.array([MUG.body_radius - 0.0025, 0.0, 0.0])), Q_ACROSS]
+    res = sim.hang_tests(MUG, HOOK, np.stack([on_bar, beside, overlap]))
+    np.testing.assert_array_equal(res.success, [True, False, False])
+    np.testing.assert_array_equal(res.start_collision_free, [True, True, False])
+    # held: it dropped onto the bar (handle top on the bar), well above the ground
+    assert res.lowest_z[0] > 0.15
+    # still threaded: in the final mug frame the bar point lies inside the handle's arc
+    fq = res.final_pose[0]
+    conj = fq[3:] * np.array([-1, -1, -1, 1.0])
+    bar_in_mug = _rot(conj, bar - fq[:3])
+    rel = bar_in_mug - MUG.handle_center
+    assert math.hypot(rel[0], rel[2]) < MUG.handle_arc_radius - MUG.handle_tube_radius
+    assert abs(rel[1]) < MUG.handle_tube_radius
+    # beside: on the ground
+    assert abs(res.lowest_z[1]) < 1e-3
+    assert sim.hang_test(MUG, HOOK, on_bar) is True
+    assert sim.hang_test(MUG, HOOK, overlap) is False
+
+
+def test_ring_trimesh_hangs_on_bar_and_falls_beside():
+    """A torus ring as a plain trimesh: the voxel-box decomposition keeps its hole open."""
+    ring = trimesh.creation.torus(major_radius=0.03, minor_radius=0.005, major_sections=48, minor_sections=16)
+    # torus axis z; stand it up so the bar (world x) passes through the hole: axis -> world x
+    q = np.array([0.0, math.sin(math.pi / 4), 0.0, math.cos(math.pi / 4)])
+    on_bar = np.r_[0.1, 0.0, 0.30, q]  # ring centre on the bar
+    beside = np.r_[0.1, 0.10, 0.30, q]
+    cfg = SC.HangSceneConfig(voxel_pitch=0.0025)
+    res = sim.hang_tests(ring, HOOK, np.stack([on_bar, beside]), config=cfg)
+    np.testing.assert_array_equal(res.start_collision_free, [True, True])
+    np.testing.assert_array_equal(res.success, [True, False])
+    # hanging by its inner edge: the centre sits one inner radius (plus the bar's radius) below
+    # the bar, to within a voxel
+    assert res.final_pose[0, 2] == pytest.approx(0.30 - (0.03 - 0.005) + HOOK.bar_radius, abs=3e-3)
+
+
+def test_hang_is_deterministic_and_batched_equals_single():
+    rng = np.random.default_rng(3)
+    mugs = [S.sample_mug(rng) for _ in range(2)]
+    hooks = [S.sample_hook(rng, family=f) for f in ("angled", "curved")]
+    poses = []
+    for m, h in zip(mugs, hooks):
+        pl = h.bar_polyline()
+        poses.append(_threaded_pose(m, pl[0] + 0.6 * (pl[1] - pl[0])))
+        poses.append(_threaded_pose(m, pl[0] + 0.6 * (pl[1] - pl[0]) + np.array([0.0, 0.09, 0.0])))
+    poses = np.array(poses)
+    ml = [mugs[0], mugs[0], mugs[1], mugs[1]]
+    hl = [hooks[0], hooks[0], hooks[1], hooks[1]]
+    a = sim.hang_tests(ml, hl, poses)
+    b = sim.hang_tests(ml, hl, poses)
+    np.testing.assert_array_equal(a.final_pose, b.final_pose)
+    assert a.success[0] and not a.success[1] and not a.success[3]  # threaded holds, beside falls
+    for i in (0, 2, 3):
+        single = sim.hang_tests(ml[i], hl[i], poses[i : i + 1])
+        assert single.success[0] == a.success[i]
+        np.testing.assert_allclose(single.final_pose[0], a.final_pose[i], atol=1e-5)
+
+
+def test_hang_arguments_are_checked():
+    with pytest.raises(ValueError, match="mug_pose"):
+        sim.hang_test(MUG, HOOK, np.zeros(6))
+    with pytest.raises(ValueError, match="quaternion"):
+        sim.hang_tests(MUG, HOOK, np.zeros((1, 7)))
+    with pytest.raises(ValueError, match="mugs"):
+        sim.hang_tests([MUG, MUG], HOOK, np.tile(np.r_[0, 0, 0.5, 0, 0, 0, 1.0], (3, 1)))
+    with pytest.raises(ValueError, match="settle_time"):
+        SC.HangSceneConfig(settle_time=0.0)

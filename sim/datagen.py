@@ -14,13 +14,14 @@ same command resumes an interrupted run; a finished shard is never redone.
 
 Pushing (paper sec. 7.2): per scene a box or L-shape, a spherical pusher and a
 start pose on the table. An episode is a sequence of straight pushes, each aimed
-roughly at the object's current centre (its direction drawn around a persistent
-per-episode heading, plus a lateral offset), started clear of the object,
-until the object's centre leaves the table or ``max_pushes`` is reached. Every
-push is one batched Newton call over all still-active scenes of the shard; the
-object restarts each push from its pose at the end of the previous one (it is
-at rest by then: each push ends with ``rest_steps`` still steps). Stored per
-step: object pose, pusher position, contact flag, push index.
+roughly at the object's current centre (direction drawn around a persistent
+per-episode heading, plus a lateral offset), started clear of the object, until
+the object's centre leaves the table or ``max_pushes`` is reached. All scenes of
+a shard are worlds of ONE Newton model (:class:`warp_sdf.sim.scenes.PushBatch`)
+stepped continuously, never reset: between pushes each pusher travels around
+its object outside the object's bounding circle to the next start (these
+transfer steps are simulated but not stored). Stored per step: object pose,
+pusher position, contact flag, push index.
 
 Hanging (paper sec. 7.1): per scene a mug and a hook; rounds of
 ``poses_per_scene`` mug poses drawn uniformly in the box X around the hook

@@ -218,3 +218,27 @@ def test_transfer_path_keeps_clear():
         # the distance to the centre never drops below min(start, end) distances
         d = np.linalg.norm(path - c, axis=1)
         assert d.min() >= min(np.linalg.norm(p0 - c), np.linalg.norm(p1 - c)) - 1e-12
+
+
+def test_cli_small_push_with_recording(tmp_path):
+    """`warp-sdf datagen push --config small ... --rerun`: the CLI path, and the recording shows the stored data."""
+    from warp_sdf import cli, viz
+
+    out = tmp_path / "push_small"
+    assert cli.main(["datagen", "push", "--config", "small", "--seed", "2", "--out", str(out), "--no-progress",
+                     "--rerun", str(tmp_path / "d.rrd"), "--rerun-scenes", "1"]) == 0
+    ds = storage.open_dataset(out, verify="eager")
+    assert len(ds) == sum(datagen.push_config("small").splits.values())
+    assert ds.manifest["summary"]["scenes"] == len(ds)
+    assert ds.manifest["summary"]["steps"] == len(ds.array("step.contact"))
+    scene = next(iter(ds.scenes()))
+    data = viz.read_recording(tmp_path / "d.rrd")
+    p = "/push/train/scene_00000"
+    tr = data[f"{p}/world/object"]
+    got = np.array([tr["Transform3D:translation"][k][0] for k in np.argsort(tr["step"])])
+    np.testing.assert_allclose(got[:, :2], scene["object_pose"][:, :2], atol=1e-6)
+    c = data[f"{p}/contact"]
+    np.testing.assert_array_equal([c["Scalars:scalars"][k][0] for k in np.argsort(c["step"])],
+                                  scene["contact"].astype(float))
+    assert f"{p}/sdf/object" in data and f"{p}/world/object/mesh" in data
+    assert json.loads(data["/config"]["TextDocument:text"][0][0])["name"] == "small"

@@ -269,6 +269,36 @@ def test_mesh_soup_consistent(device):
     torch.testing.assert_close(_mesh_sdf(GRID3, soup, device), expected, rtol=0, atol=2e-5)
 
 
+def test_mesh_hollow_body_keeps_its_cavity(device):
+    """A watertight hollow box: an outward outer shell and an inward-facing inner shell
+    (two components, consistently oriented, positive volume). The cavity is outside
+    (positive): orientation repair must not turn the inner shell outward and fill it."""
+    outer = trimesh.creation.box(extents=(0.3, 0.26, 0.24))
+    inner = trimesh.creation.box(extents=(0.18, 0.14, 0.12))
+    mesh = trimesh.Trimesh(
+        np.vstack([outer.vertices, inner.vertices]),
+        np.vstack([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)]),
+        process=False,
+    )
+    assert mesh.is_watertight and mesh.volume > 0
+    pts = R.grid_points3(GRID3)
+    expected = torch.maximum(R.box_sdf_ref(pts, (0.15, 0.13, 0.12)), -R.box_sdf_ref(pts, (0.09, 0.07, 0.06)))
+    out = _mesh_sdf(GRID3, mesh, device)
+    torch.testing.assert_close(out.abs(), expected.abs(), rtol=0, atol=2e-5)
+    _check_sign(out, expected, torch.ones_like(expected, dtype=torch.bool), max(GRID3.spacing))
+
+
+def test_mesh_degenerate_and_duplicate_faces(device):
+    """Zero-area faces (on the box's edges) and a duplicated face change nothing."""
+    box = trimesh.creation.box(extents=BOX_EXTENTS)
+    edge = box.edges_unique[0]
+    extra = np.array([[edge[0], edge[0], edge[1]], [edge[1], edge[1], edge[1]], box.faces[3]])
+    mesh = trimesh.Trimesh(box.vertices, np.vstack([box.faces, extra]), process=False)
+    pts = R.grid_points3(GRID3)
+    expected = R.box_sdf_ref(pts, tuple(e / 2 for e in BOX_EXTENTS))
+    torch.testing.assert_close(_mesh_sdf(GRID3, mesh, device), expected, rtol=0, atol=2e-5)
+
+
 def test_reference_mesh_helpers_on_a_box():
     """The brute-force mesh distance and winding number of the reference, on a closed box."""
     mesh = trimesh.creation.box(extents=BOX_EXTENTS)

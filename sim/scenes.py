@@ -44,6 +44,7 @@ __all__ = [
     "hang_test",
     "hang_tests",
     "collision_model",
+    "lowest_z",
     "planar_pose",
 ]
 
@@ -226,23 +227,21 @@ def collision_model(shape, voxel_pitch: float = 0.002):
         voxel_pitch: voxel size for non-convex meshes [m].
 
     Returns:
-        (primitives, vertices): a tuple of :class:`warp_sdf.sim.shapes.Primitive` and the
-        (V, 3) vertices of the shape's convex hull [m] (for its lowest point).
+        A tuple of :class:`warp_sdf.sim.shapes.Primitive` in the shape's frame.
     """
     import trimesh
 
     from warp_sdf.sim.shapes import Primitive
 
-    if hasattr(shape, "primitives") and hasattr(shape, "mesh"):
-        return tuple(shape.primitives), np.asarray(shape.mesh().convex_hull.vertices)
+    if hasattr(shape, "primitives"):
+        return tuple(shape.primitives)
     if not isinstance(shape, trimesh.Trimesh):
         raise TypeError(f"shape must be a trimesh.Trimesh or a warp_sdf.sim.shapes object, got {type(shape).__name__}")
     if len(shape.faces) == 0:
         raise ValueError("shape mesh has no faces")
     hull = shape.convex_hull
     if shape.is_convex or abs(hull.volume - abs(shape.volume)) <= 1e-3 * hull.volume:
-        return (Primitive("convex", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), (), np.asarray(hull.vertices)),), \
-            np.asarray(hull.vertices)
+        return (Primitive("convex", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), (), np.asarray(hull.vertices)),)
     pitch = float(voxel_pitch)
     lo, hi = shape.bounds
     n = np.maximum(np.ceil((hi - lo) / pitch).astype(int), 1)
@@ -258,7 +257,44 @@ def collision_model(shape, voxel_pitch: float = 0.002):
         c = 0.5 * (a + b)
         prims.append(Primitive("box", (float(c[0]), float(c[1]), float(c[2]), 0.0, 0.0, 0.0, 1.0),
                                tuple(float(v) for v in 0.5 * (b - a))))
-    return tuple(prims), np.asarray(hull.vertices)
+    return tuple(prims)
+
+
+def lowest_z(prims, poses) -> np.ndarray:
+    """Height of the lowest point of a collision model placed at each of ``poses``.
+
+    Args:
+        prims: primitives in the body frame.
+        poses: (N, 7) body poses [x, y, z, qx, qy, qz, qw].
+
+    Returns:
+        (N,) lowest z over all primitives [m] (exact for the primitives).
+    """
+    poses = np.atleast_2d(np.asarray(poses, dtype=np.float64))
+    q = poses[:, 3:]
+    best = np.full(len(poses), np.inf)
+    ez = np.array([0.0, 0.0, 1.0])
+    for p in prims:
+        pp = np.asarray(p.pose, dtype=np.float64)
+        qw = _quat_mul(q, np.broadcast_to(pp[3:], q.shape))  # world rotation of the primitive
+        c = poses[:, :3] + _quat_rotate(q, np.broadcast_to(pp[:3], (len(q), 3)))
+        if p.kind == "convex":
+            v = np.asarray(p.vertices, dtype=np.float64)
+            z = (c[:, None, 2] + _quat_rotate(qw[:, None, :], v[None])[..., 2]).min(1)
+        else:
+            # rows of R^T e_z: the world z-axis in the primitive frame
+            axes = np.stack([_quat_rotate(qw, np.broadcast_to(e, (len(q), 3)))[:, 2] for e in np.eye(3)], 1)
+            if p.kind == "box":
+                z = c[:, 2] - np.abs(axes) @ np.asarray(p.params[:3])
+            elif p.kind == "sphere":
+                z = c[:, 2] - p.params[0]
+            elif p.kind == "capsule":
+                z = c[:, 2] - np.abs(axes[:, 2]) * p.params[1] - p.params[0]
+            else:  # cylinder along local z
+                az = np.clip(np.abs(axes[:, 2]), 0.0, 1.0)
+                z = c[:, 2] - az * p.params[1] - np.sqrt(1.0 - az**2) * p.params[0]
+        best = np.minimum(best, z)
+    return best
 
 
 def _add_primitives(builder, body: int, prims, cfg, offset=None) -> list[int]:
@@ -417,8 +453,8 @@ class PushBatch:
             order = []
             self._z0 = np.zeros(n)
             for (_, radius), idxs in groups.items():
-                prims, hull_v = collision_model(shape_list[idxs[0]], cfg.voxel_pitch)
-                self._z0[idxs] = -float(hull_v[:, 2].min())
+                prims = collision_model(shape_list[idxs[0]], cfg.voxel_pitch)
+                self._z0[idxs] = -float(lowest_z(prims, [0, 0, 0, 0, 0, 0, 1.0])[0])
                 sub = newton.ModelBuilder()
                 sub.rigid_gap = cfg.rigid_gap
                 if cfg.upright:
@@ -727,8 +763,8 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
             for obj in (mug_list[idxs[0]], hook_list[idxs[0]]):
                 if id(obj) not in models:
                     models[id(obj)] = collision_model(obj, cfg.voxel_pitch)
-            mprims, mhull = models[mk]
-            hprims, _ = models[hk]
+            mprims = models[mk]
+            hprims = models[hk]
             sub = newton.ModelBuilder()
             sub.rigid_gap = cfg.rigid_gap
             _add_primitives(sub, -1, hprims, scfg, offset=identity)
@@ -737,7 +773,7 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
             builder.replicate(sub, len(idxs))
             order.extend(idxs)
             for i in idxs:
-                hull_of[i] = mhull
+                hull_of[i] = mprims
         builder.add_ground_plane(cfg=scfg)
         model = builder.finalize(device=_DEVICE)
         solver = newton.solvers.SolverXPBD(model, iterations=int(cfg.iterations))
@@ -777,10 +813,9 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
             solver.step(s0, s1, control, contacts, h)
             s0, s1 = s1, s0
         final = s0.body_q.numpy()[mug_body].astype(np.float64)
-    lowest = np.array([
-        float((final[i, :3] + _quat_rotate(final[i, None, 3:], mug_hulls[i]))[:, 2].min())
-        for i in range(n)
-    ])
+    lowest = np.zeros(n)
+    for idxs in groups.values():
+        lowest[idxs] = lowest_z(mug_hulls[idxs[0]], final[idxs])
     finite = np.all(np.isfinite(final), axis=1)
     held = finite & (lowest > cfg.ground_clearance)
     return HangResult(success=held & start_free, start_collision_free=start_free, final_pose=final,

@@ -165,6 +165,8 @@ def run(args) -> int:
         if t not in ("push", "hang"):
             raise ValueError(f"--tasks must name push and/or hang, got {t!r}")
     rows = []
+    if hasattr(os, "getloadavg"):
+        print(f"load average before: {os.getloadavg()} on {cores} cores (other work skews the numbers)", flush=True)
     for task in tasks:
         for n in worlds:
             for p in procs:
@@ -192,7 +194,8 @@ def run(args) -> int:
               f"{e['estimated_wall_s'] / 60:.1f} min at {e['best_row']['scene_s_per_wall_s']:.0f} scene-s/wall-s")
     out = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": cores,
-                    "python": sys.version.split()[0]},
+                    "python": sys.version.split()[0],
+                    "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
         "commit": _git_commit(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "push_config": PushSceneConfig().__dict__,

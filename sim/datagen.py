@@ -612,6 +612,12 @@ def generate(kind: str, config, seed: int, out, workers: int = 1, use_ray: bool 
         raise TypeError(f"seed must be an int, got {type(seed).__name__}")
     tasks = plan_shards(config)
     writer = storage.DatasetWriter(out, kind, config, int(seed), planned_shards=len(tasks), compress=compress)
+    now, then = storage.source_revision(), writer.manifest.get("source")
+    if now and then and now != then and writer.manifest["shards"]:
+        import warnings
+
+        warnings.warn(f"resuming {writer.root} (started at {then}) from source {now}: shards may come from "
+                      "different code; see manifest['runs']", stacklevel=2)
     pending = writer.pending([t.index for t in tasks])
     todo = [t for t in tasks if t.index in set(pending)]
     if max_shards is not None:

@@ -63,6 +63,7 @@ __all__ = [
     "dataset_id",
     "open_dataset",
     "package_versions",
+    "source_revision",
     "shard_name",
     "sha256_file",
     "atomic_write_bytes",
@@ -162,6 +163,24 @@ def package_versions() -> dict[str, str | None]:
         except metadata.PackageNotFoundError:
             out[key] = None
     return out
+
+
+def source_revision() -> dict[str, Any] | None:
+    """The warp-sdf git commit the code runs from, and whether tracked files differ from it.
+
+    None when the package is not inside a git checkout (an installed wheel).
+    """
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        status = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True, timeout=10, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": bool(status.strip())}
 
 
 def _jsonable(obj: Any) -> Any:
@@ -304,6 +323,7 @@ class DatasetWriter:
                 "seed": self.seed,
                 "config": self.config,
                 "versions": package_versions(),
+                "source": source_revision(),
                 "planned_shards": int(planned_shards),
                 "complete": False,
                 "shards": {},
@@ -356,7 +376,9 @@ class DatasetWriter:
 
     def add_run(self, info: Mapping[str, Any]) -> None:
         """Append one run's facts (workers, wall time, shards done) to ``manifest["runs"]``."""
-        self.manifest.setdefault("runs", []).append(_jsonable(dict(info)))
+        entry = dict(info)
+        entry.setdefault("source", source_revision())
+        self.manifest.setdefault("runs", []).append(_jsonable(entry))
         self._write_manifest()
 
     def finish(self, summary: Mapping[str, Any] | None = None) -> None:

@@ -39,6 +39,9 @@ __all__ = [
     "min_pair_kernel",
     "sample_sdf_kernel",
     "mesh_sdf_kernel",
+    "pose_matrix_kernel",
+    "pose_grad_kernel",
+    "support_box_kernel",
     "MODE_COLLISION",
     "MODE_GOAL",
     "MODE_CONTACT",
@@ -628,6 +631,203 @@ def mesh_sdf_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), max_dist: 
     out[tid] = d
 
 
+# ----------------------------------------------------------------------------- poses
+@wp.kernel(enable_backward=False)
+def pose_matrix_kernel(q: wp.array2d(dtype=Any), se3: int, out: wp.array2d(dtype=Any)):
+    """Poses q (B, 3 | 7) -> world_T_body rows [R (9), r (3)] in the internal 3D layout.
+
+    SE(2) [x, y, theta] rotates about the degenerate axis 0 and translates by
+    (0, x, y); SE(3) [x, y, z, qx, qy, qz, qw] normalises the quaternion.
+    """
+    b = wp.tid()
+    zero = type(q[b, 0])(0.0)
+    one = type(q[b, 0])(1.0)
+    two = type(q[b, 0])(2.0)
+    if se3 == 0:
+        c = wp.cos(q[b, 2])
+        s = wp.sin(q[b, 2])
+        out[b, 0] = one
+        out[b, 1] = zero
+        out[b, 2] = zero
+        out[b, 3] = zero
+        out[b, 4] = c
+        out[b, 5] = -s
+        out[b, 6] = zero
+        out[b, 7] = s
+        out[b, 8] = c
+        out[b, 9] = zero
+        out[b, 10] = q[b, 0]
+        out[b, 11] = q[b, 1]
+    else:
+        n = wp.sqrt(q[b, 3] * q[b, 3] + q[b, 4] * q[b, 4] + q[b, 5] * q[b, 5] + q[b, 6] * q[b, 6])
+        x = q[b, 3] / n
+        y = q[b, 4] / n
+        z = q[b, 5] / n
+        w = q[b, 6] / n
+        out[b, 0] = one - two * (y * y + z * z)
+        out[b, 1] = two * (x * y - z * w)
+        out[b, 2] = two * (x * z + y * w)
+        out[b, 3] = two * (x * y + z * w)
+        out[b, 4] = one - two * (x * x + z * z)
+        out[b, 5] = two * (y * z - x * w)
+        out[b, 6] = two * (x * z - y * w)
+        out[b, 7] = two * (y * z + x * w)
+        out[b, 8] = one - two * (x * x + y * y)
+        out[b, 9] = q[b, 0]
+        out[b, 10] = q[b, 1]
+        out[b, 11] = q[b, 2]
+
+
+@wp.kernel(enable_backward=False)
+def pose_grad_kernel(
+    q: wp.array2d(dtype=Any),
+    pose: wp.array2d(dtype=Any),
+    sums: wp.array2d(dtype=Any),
+    offset: int,
+    se3: int,
+    scale: Any,
+    dq: wp.array2d(dtype=Any),
+):
+    """dF/dq from the summed line sums G = sums[b, offset:+3], M = sums[b, offset+3:+12].
+
+    dF/dR = M - r G^T and dF/dr = -R G, then the chain rule through the
+    parameterisation: dR/dtheta for SE(2); for SE(3) dR/dQ of the unit
+    quaternion and the projection (I - Q Q^T) / |u| of its normalisation.
+    """
+    b = wp.tid()
+    G0 = sums[b, offset + 0]
+    G1 = sums[b, offset + 1]
+    G2 = sums[b, offset + 2]
+    r0 = pose[b, 9]
+    r1 = pose[b, 10]
+    r2 = pose[b, 11]
+    # dR[j][i] = M[j][i] - r_j G_i
+    d00 = sums[b, offset + 3] - r0 * G0
+    d01 = sums[b, offset + 4] - r0 * G1
+    d02 = sums[b, offset + 5] - r0 * G2
+    d10 = sums[b, offset + 6] - r1 * G0
+    d11 = sums[b, offset + 7] - r1 * G1
+    d12 = sums[b, offset + 8] - r1 * G2
+    d20 = sums[b, offset + 9] - r2 * G0
+    d21 = sums[b, offset + 10] - r2 * G1
+    d22 = sums[b, offset + 11] - r2 * G2
+    # dr_j = -sum_i R[j][i] G_i
+    e0 = -(pose[b, 0] * G0 + pose[b, 1] * G1 + pose[b, 2] * G2)
+    e1 = -(pose[b, 3] * G0 + pose[b, 4] * G1 + pose[b, 5] * G2)
+    e2 = -(pose[b, 6] * G0 + pose[b, 7] * G1 + pose[b, 8] * G2)
+    if se3 == 0:
+        c = pose[b, 4]
+        s = pose[b, 7]
+        dq[b, 0] = scale * e1
+        dq[b, 1] = scale * e2
+        dq[b, 2] = scale * (-s * d11 - c * d12 + c * d21 - s * d22)
+    else:
+        two = type(G0)(2.0)
+        n = wp.sqrt(q[b, 3] * q[b, 3] + q[b, 4] * q[b, 4] + q[b, 5] * q[b, 5] + q[b, 6] * q[b, 6])
+        x = q[b, 3] / n
+        y = q[b, 4] / n
+        z = q[b, 5] / n
+        w = q[b, 6] / n
+        gx = two * (y * d01 + z * d02 + y * d10 - two * x * d11 - w * d12 + z * d20 + w * d21 - two * x * d22)
+        gy = two * (-two * y * d00 + x * d01 + w * d02 + x * d10 + z * d12 - w * d20 + z * d21 - two * y * d22)
+        gz = two * (-two * z * d00 - w * d01 + x * d02 + w * d10 - two * z * d11 + y * d12 + x * d20 + y * d21)
+        gw = two * (-z * d01 + y * d02 + z * d10 - x * d12 - y * d20 + x * d21)
+        proj = x * gx + y * gy + z * gz + w * gw
+        dq[b, 0] = scale * e0
+        dq[b, 1] = scale * e1
+        dq[b, 2] = scale * e2
+        dq[b, 3] = scale * (gx - x * proj) / n
+        dq[b, 4] = scale * (gy - y * proj) / n
+        dq[b, 5] = scale * (gz - z * proj) / n
+        dq[b, 6] = scale * (gw - w * proj) / n
+
+
+# ----------------------------------------------------------------------------- culling boxes
+@wp.kernel(enable_backward=False)
+def support_box_kernel(
+    profile: wp.array2d(dtype=Any),
+    phi_idx: wp.array(dtype=wp.int32),
+    pose: wp.array2d(dtype=Any),
+    posed: int,
+    threshold: wp.array(dtype=Any),
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    box: wp.array2d(dtype=wp.int32),
+    body: wp.array2d(dtype=Any),
+):
+    """Shrink box[b] (half-open node ranges, world grid) to where operand b can be below threshold[b].
+
+    profile[row] holds, per axis d and node slab s along d, the minimum of the
+    SDF over that slab (axes concatenated: n0, then n1, then n2 entries). A
+    value below t at p needs a node below t within one cell of clamp(p)
+    (interpolation is a convex combination), and past the grid border the
+    extension adds |p - clamp(p)|, so p lies within t - min(phi) of the grid.
+    The body-frame box of such points is written to body[b]; posed by
+    pose[b], its world AABB intersects box[b]. An operand never below t empties
+    box[b].
+    """
+    b = wp.tid()
+    row = phi_idx[b]
+    t = threshold[b]
+    offset = int(0)
+    empty = int(0)
+    blo = wp.vector(geo[0], geo[1], geo[2])
+    bhi = wp.vector(geo[0], geo[1], geo[2])
+    rmin = profile[row, 0]
+    for s in range(dims[0]):
+        rmin = wp.min(rmin, profile[row, s])
+    ext = wp.max(t - rmin, type(t)(0.0))
+    for d in range(3):
+        n = dims[d]
+        first = n
+        last = int(-1)
+        for s in range(n):
+            if profile[row, offset + s] < t:
+                if first == n:
+                    first = s
+                last = s
+        offset += n
+        lo = geo[d]
+        h = geo[3 + d]
+        if last < first:
+            empty = 1
+        elif n > 1:
+            blo[d] = lo + h * type(t)(first - 1)
+            bhi[d] = lo + h * type(t)(last + 1)
+            if first == 0:
+                blo[d] = blo[d] - ext
+            if last == n - 1:
+                bhi[d] = bhi[d] + ext
+    for d in range(3):
+        body[b, d] = blo[d]
+        body[b, 3 + d] = bhi[d]
+    if empty != 0:
+        box[b, 1] = box[b, 0]
+        box[b, 3] = box[b, 2]
+        box[b, 5] = box[b, 4]
+        return
+    for d in range(3):
+        c = type(t)(0.5) * (blo[d] + bhi[d])
+        e = type(t)(0.5) * (bhi[d] - blo[d])
+        wc = c
+        we = e
+        if posed != 0:
+            wc = pose[b, 9 + d]
+            we = type(t)(0.0)
+            for m in range(3):
+                cm = type(t)(0.5) * (blo[m] + bhi[m])
+                em = type(t)(0.5) * (bhi[m] - blo[m])
+                wc += pose[b, 3 * d + m] * cm
+                we += wp.abs(pose[b, 3 * d + m]) * em
+        if dims[d] > 1:
+            i_lo = wp.max(int(wp.floor((wc - we - geo[d]) / geo[3 + d])), 0)
+            i_hi = wp.min(int(wp.ceil((wc + we - geo[d]) / geo[3 + d])) + 1, dims[d])
+            a0 = wp.max(box[b, 2 * d], i_lo)
+            a1 = wp.min(box[b, 2 * d + 1], i_hi)
+            box[b, 2 * d] = a0
+            box[b, 2 * d + 1] = wp.max(a1, a0)
+
+
 # ----------------------------------------------------------------------------- overloads
 def _declare_overloads():
     """Declare the float32 and float64 overloads of every generic kernel up front.
@@ -643,6 +843,9 @@ def _declare_overloads():
         integrate_pair_kernel,
         integrate_pair_backward_kernel,
         min_pair_kernel,
+        pose_matrix_kernel,
+        pose_grad_kernel,
+        support_box_kernel,
     ):
         for scalar in (wp.float32, wp.float64):
             types = {}

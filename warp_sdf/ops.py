@@ -2,10 +2,12 @@
 
 Each public function validates its inputs, flattens batches to rows, and calls a
 private ``torch.autograd.Function`` that launches the Warp kernels of
-``warp_sdf.kernels.sdf_ops``. Poses enter the kernels as ``world_T_body``
-matrices built here with plain torch ops, so the pose parameterisation (SE(2)
-angle, SE(3) quaternion with its normalisation) is differentiated by torch
-autograd, and the kernels only produce gradients with respect to R and r.
+``warp_sdf.kernels.sdf_ops``. A call costs a handful of launches and one
+device sync (input validation), so the ops stay cheap inside a planner's
+loop on the GPU too. Poses are turned into ``world_T_body`` rows by a kernel;
+the kernels sum ``dF/dR``, ``dF/dr`` per grid line, and one more kernel maps
+those through the pose parameterisation (SE(2) angle; SE(3) quaternion and
+its normalisation) to ``dF/dq``.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import torch
 from warp_sdf import _warp
 from warp_sdf.grid import Grid
 
-__all__ = ["transform", "collision", "goal", "contact", "sample", "pose_matrix", "CULL_EPS"]
+__all__ = ["transform", "collision", "goal", "contact", "sample", "CULL_EPS"]
 
 #: A node is skipped by the fused collision / goal kernels only when its sigmoid
 #: factor is provably below this value (so is its integrand, which is a product
@@ -48,6 +50,7 @@ def _check_same_device(**tensors):
 
 
 def _check_pose(q, grid, name):
+    """Type and shape of a pose tensor (values are checked by :func:`_check_pose_values`)."""
     _check_tensor(q, name)
     size = grid.pose_size()
     if q.dim() == 0 or q.shape[-1] != size:
@@ -55,12 +58,28 @@ def _check_pose(q, grid, name):
         raise ValueError(
             f"{name} must have a last dimension of {size} ({kind}) on a {grid.dim}D grid, got shape {tuple(q.shape)}"
         )
-    if not bool(torch.isfinite(q.detach()).all()):
-        raise ValueError(f"{name} contains NaN or infinite values")
-    if grid.dim == 3:
-        qn = torch.linalg.vector_norm(q.detach()[..., 3:], dim=-1)
-        if bool((qn < 1e-12).any()):
-            raise ValueError(f"{name} has a zero quaternion (its last four entries have norm 0)")
+
+
+def _check_pose_values(grid, **poses):
+    """NaN / infinite entries and zero quaternions, for all poses with one device sync."""
+    names = [n for n, q in poses.items() if q is not None]
+    if not names:
+        return
+    flags = []
+    for n in names:
+        q = poses[n].detach()
+        bad_finite = ~torch.isfinite(q).all()
+        if grid.dim == 3:
+            bad_quat = (torch.linalg.vector_norm(q[..., 3:], dim=-1) < 1e-12).any()
+        else:
+            bad_quat = torch.zeros((), dtype=torch.bool, device=q.device)
+        flags.append(torch.stack([bad_finite, bad_quat]))
+    flags = torch.stack(flags).tolist()  # the one sync
+    for n, (bad_finite, bad_quat) in zip(names, flags):
+        if bad_finite:
+            raise ValueError(f"{n} contains NaN or infinite values")
+        if bad_quat:
+            raise ValueError(f"{n} has a zero quaternion (its last four entries have norm 0)")
 
 
 def _check_sharpness(sharpness, grid):
@@ -75,17 +94,62 @@ def _check_sharpness(sharpness, grid):
     return a
 
 
+def _broadcast_batches(**shapes):
+    """Broadcast batch shapes, or a ValueError naming the arguments whose batches clash."""
+    try:
+        return torch.broadcast_shapes(*shapes.values())
+    except RuntimeError:
+        desc = ", ".join(f"{n} {tuple(v)}" for n, v in shapes.items())
+        raise ValueError(f"batch shapes do not broadcast: {desc}") from None
+
+
 def _batch_shape(t, trailing):
     return tuple(t.shape[: t.dim() - trailing])
+
+
+_INDEX_CACHE: dict = {}
 
 
 def _rows_and_index(phi, grid, batch_shape):
     """phi (*Bphi, *grid) -> rows (R, N) and, for each broadcast batch item, its row index (B,) int32."""
     bphi = _batch_shape(phi, grid.dim)
     rows = phi.reshape(-1, grid.node_count)
-    idx = torch.arange(rows.shape[0], device=phi.device, dtype=torch.int32).reshape(bphi)
-    idx = idx.expand(batch_shape).reshape(-1).contiguous()
+    key = (bphi, tuple(batch_shape), str(phi.device))
+    idx = _INDEX_CACHE.get(key)
+    if idx is None:
+        idx = torch.arange(rows.shape[0], device=phi.device, dtype=torch.int32).reshape(bphi)
+        idx = idx.expand(batch_shape).reshape(-1).contiguous()
+        if len(_INDEX_CACHE) > 256:
+            _INDEX_CACHE.clear()
+        _INDEX_CACHE[key] = idx
     return rows, idx
+
+
+def _flat_poses(q, dtype, batch, size):
+    """(*Bq, P) -> (B, P) contiguous in dtype; differentiable (expand / reshape)."""
+    return q.to(dtype).expand(*batch, size).reshape(-1, size).contiguous()
+
+
+def _pose_rows(qf, grid):
+    """world_T_body rows (B, 12) of flat poses, one Warp launch, no autograd (gradients go
+    through :func:`_pose_grad`)."""
+    out = torch.empty((qf.shape[0], 12), device=qf.device, dtype=qf.dtype)
+    if qf.shape[0]:
+        _warp.launch(_warp.kernels().pose_matrix_kernel, qf.shape[0], [qf, int(grid.dim == 3), out], qf.device)
+    return out
+
+
+def _pose_grad(qf, pose, sums, offset, grid, scale=1.0):
+    """dF/dq (B, P) from summed kernel line sums G, M at sums[:, offset:offset + 12]."""
+    dq = torch.empty_like(qf)
+    if qf.shape[0]:
+        _warp.launch(
+            _warp.kernels().pose_grad_kernel,
+            qf.shape[0],
+            [qf, pose, sums, int(offset), int(grid.dim == 3), _warp.scalar(scale, qf.dtype), dq],
+            qf.device,
+        )
+    return dq
 
 
 def _internal(grid):
@@ -101,91 +165,45 @@ def _internal(grid):
     return dims, list(lo) + list(h)
 
 
-def pose_matrix(q: torch.Tensor, grid: Grid) -> torch.Tensor:
-    """``world_T_body`` as 12 numbers ``[R (3x3 row-major), r (3)]`` in the internal 3D layout.
-
-    SE(2) ``[x, y, theta]`` becomes a rotation about the (degenerate) axis 0 and a
-    translation ``(0, x, y)``; SE(3) ``[x, y, z, qx, qy, qz, qw]`` normalises the
-    quaternion. Plain torch ops, differentiable in q.
-
-    Args:
-        q: ``(..., 3)`` on a 2D grid or ``(..., 7)`` on a 3D grid.
-    Returns:
-        ``(..., 12)``.
-    """
-    if grid.dim == 2:
-        x, y, th = q.unbind(-1)
-        c, s = torch.cos(th), torch.sin(th)
-        one, zero = torch.ones_like(c), torch.zeros_like(c)
-        R = [one, zero, zero, zero, c, -s, zero, s, c]
-        t = [zero, x, y]
-    else:
-        t = list(q[..., :3].unbind(-1))
-        u = q[..., 3:]
-        u = u / torch.linalg.vector_norm(u, dim=-1, keepdim=True)
-        qx, qy, qz, qw = u.unbind(-1)
-        R = [
-            1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw),
-            2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw),
-            2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy),
-        ]  # fmt: skip
-    return torch.stack(R + t, dim=-1)
-
-
-def _pose_grad(pose, sums):
-    """dF/d[R, r] (B, 12) from the line sums G (B, 3), M (B, 9) of a kernel."""
-    G = sums[:, 0:3]
-    M = sums[:, 3:12].reshape(-1, 3, 3)
-    R = pose[:, :9].reshape(-1, 3, 3)
-    r = pose[:, 9:12]
-    dR = M - r[:, :, None] * G[:, None, :]
-    dr = -torch.einsum("bij,bj->bi", R, G)
-    return torch.cat([dR.reshape(-1, 9), dr], dim=1)
-
-
 # ============================================================================ transform
 class _Transform(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, rows, idx, pose, dims, geo):
+    def forward(ctx, rows, idx, qf, grid, dims, geo):
         wp = _warp.wp()
         K = _warp.kernels()
         B, N = idx.shape[0], rows.shape[1]
+        pose = _pose_rows(qf.detach(), grid)
         out = torch.empty((B, N), device=rows.device, dtype=rows.dtype)
         if B > 0:
-            _warp.launch(
-                K.transform_sdf_kernel,
-                (B, N),
-                [_warp.arr(rows), _warp.arr(idx), _warp.arr(pose), geo, wp.vec3i(*dims), _warp.arr(out)],
-                rows.device,
-            )
-        ctx.save_for_backward(rows, idx, pose)
-        ctx.dims, ctx.geo = dims, geo
+            _warp.launch(K.transform_sdf_kernel, (B, N), [rows, idx, pose, geo, wp.vec3i(*dims), out], rows.device)
+        ctx.save_for_backward(rows, idx, qf, pose)
+        ctx.grid, ctx.dims, ctx.geo = grid, dims, geo
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
         wp = _warp.wp()
         K = _warp.kernels()
-        rows, idx, pose = ctx.saved_tensors
+        rows, idx, qf, pose = ctx.saved_tensors
         dims = ctx.dims
         want_phi, want_pose = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
         B = idx.shape[0]
-        grad_out = grad_out.contiguous()
-        grad_rows = torch.zeros_like(rows) if want_phi else torch.zeros((1, 1), device=rows.device, dtype=rows.dtype)
+        # torch may hand a stride-0 (expanded) gradient: the kernel needs real rows
+        grad_out = grad_out.clone(memory_format=torch.contiguous_format) if not grad_out.is_contiguous() else grad_out
+        grad_rows = torch.zeros_like(rows) if want_phi else rows.new_zeros((1, 1))
         lines = dims[0] * dims[1]
-        partial = torch.zeros((B, lines if want_pose else 1, 12), device=rows.device, dtype=rows.dtype)
+        partial = rows.new_zeros((B, lines if want_pose else 1, 12))
         if B > 0 and (want_phi or want_pose):
             _warp.launch(
                 K.transform_sdf_backward_kernel,
                 (B, lines),
-                [
-                    _warp.arr(rows), _warp.arr(idx), _warp.arr(pose), ctx.geo, wp.vec3i(*dims),
-                    _warp.arr(grad_out), int(want_phi), int(want_pose), _warp.arr(grad_rows), _warp.arr(partial),
-                ],  # fmt: skip
+                [rows, idx, pose, ctx.geo, wp.vec3i(*dims), grad_out, int(want_phi), int(want_pose), grad_rows, partial],
                 rows.device,
             )
-        grad_pose = _pose_grad(pose, partial.sum(dim=1)) if want_pose else None
-        return (grad_rows if want_phi else None), None, grad_pose, None, None
+        grad_q = None
+        if want_pose:
+            grad_q = _pose_grad(qf.detach(), pose, partial.sum(dim=1), 0, ctx.grid)
+        return (grad_rows if want_phi else None), None, grad_q, None, None, None
 
 
 def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
@@ -194,11 +212,11 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     Bilinear (2D) / trilinear (3D) interpolation of the node values, with the
     out-of-grid extension ``phi(clamp(p)) + |p - clamp(p)|``.
 
-    Backward: a Warp adjoint launch, one thread per grid line, that scatters the
+    Backward: a Warp adjoint launch, one thread per grid line, scatters the
     output gradient into ``phi`` through the interpolation weights (atomic adds)
-    and sums ``dphi/dR``, ``dphi/dr`` per line without atomics; torch autograd
-    carries those through the pose parameterisation to ``q``. Differentiable
-    in ``phi`` and ``q``.
+    and sums ``dphi/dR``, ``dphi/dr`` per line without atomics; a second small
+    launch maps those sums through the pose parameterisation to ``q``.
+    Differentiable in ``phi`` and ``q``.
 
     Args:
         phi: ``(*Bphi, *grid.shape)`` SDF in the body frame [m].
@@ -212,11 +230,12 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     grid.check_sdf(phi, "phi")
     _check_pose(q, grid, "q")
     _check_same_device(phi=phi, q=q)
-    batch = torch.broadcast_shapes(_batch_shape(phi, grid.dim), _batch_shape(q, 1))
+    _check_pose_values(grid, q=q)
+    batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), q=_batch_shape(q, 1))
     rows, idx = _rows_and_index(phi, grid, batch)
-    pose = pose_matrix(q.to(phi.dtype), grid).expand(*batch, 12).reshape(-1, 12)
+    qf = _flat_poses(q, phi.dtype, batch, grid.pose_size())
     dims, geo = _internal(grid)
-    out = _Transform.apply(rows.contiguous(), idx, pose.contiguous(), dims, _warp.geo_array(geo, phi))
+    out = _Transform.apply(rows.contiguous(), idx, qf, grid, dims, _warp.geo_array(geo, phi))
     return out.reshape(*batch, *grid.shape)
 
 
@@ -303,7 +322,7 @@ def sample(phi: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
     _check_same_device(phi=phi, points=points)
     if points.dim() < 2 or points.shape[-1] != grid.dim:
         raise ValueError(f"points must have shape (..., M, {grid.dim}), got {tuple(points.shape)}")
-    batch = torch.broadcast_shapes(_batch_shape(phi, grid.dim), _batch_shape(points, 2))
+    batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), points=_batch_shape(points, 2))
     rows, idx = _rows_and_index(phi, grid, batch)
     M = points.shape[-2]
     pts = points.to(phi.dtype).expand(*batch, M, grid.dim).reshape(-1, M, grid.dim)
@@ -315,8 +334,30 @@ def sample(phi: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
 
 
 # ============================================================================ pair functionals
+import weakref
+
+# Body-frame min profiles per SDF tensor, reused while that tensor object is alive and
+# unmodified (its _version counts in-place writes). Keyed by id() with a weak reference
+# that drops the entry when the tensor dies (tensors can't be WeakKeyDictionary keys:
+# their == is elementwise).
+_PROFILE_CACHE: dict = {}
+
+
+def _profiles(phi, rows, dims):
+    """Per row, the minimum of the SDF over each node slab of each axis: (R, n0 + n1 + n2)."""
+    key = id(phi)
+    hit = _PROFILE_CACHE.get(key)
+    if hit is not None and hit[0]() is phi and hit[1] == phi._version and hit[2] == tuple(dims):
+        return hit[3]
+    vol = rows.detach().reshape(-1, *dims)
+    prof = torch.cat([vol.amin(dim=(2, 3)), vol.amin(dim=(1, 3)), vol.amin(dim=(1, 2))], dim=1).contiguous()
+    ref = weakref.ref(phi, lambda _, key=key: _PROFILE_CACHE.pop(key, None))
+    _PROFILE_CACHE[key] = (ref, phi._version, tuple(dims), prof)
+    return prof
+
+
 class _Pair:
-    """Validated, flattened operands of a pair functional."""
+    """Validated, flattened operands of a pair functional, and the culling boxes of the fused path."""
 
     def __init__(self, phi1, phi2, grid, q1, q2, names):
         n1, n2 = names
@@ -330,109 +371,55 @@ class _Pair:
         if q2 is not None:
             _check_pose(q2, grid, "q2")
         _check_same_device(**{n1: phi1, n2: phi2, "q1": q1, "q2": q2})
-        shapes = [_batch_shape(phi1, grid.dim), _batch_shape(phi2, grid.dim)]
-        shapes += [_batch_shape(q, 1) for q in (q1, q2) if q is not None]
-        self.batch = torch.broadcast_shapes(*shapes)
+        _check_pose_values(grid, q1=q1, q2=q2)
+        shapes = {n1: _batch_shape(phi1, grid.dim), n2: _batch_shape(phi2, grid.dim)}
+        shapes.update({n: _batch_shape(q, 1) for n, q in (("q1", q1), ("q2", q2)) if q is not None})
+        self.batch = _broadcast_batches(**shapes)
         self.B = math.prod(self.batch)
         self.grid = grid
+        self.phi = (phi1, phi2)
         self.dtype, self.device = phi1.dtype, phi1.device
         self.rows1, self.idx1 = _rows_and_index(phi1, grid, self.batch)
         self.rows2, self.idx2 = _rows_and_index(phi2, grid, self.batch)
         self.rows1, self.rows2 = self.rows1.contiguous(), self.rows2.contiguous()
-        self.pose1 = self._pose(q1)
-        self.pose2 = self._pose(q2)
+        P = grid.pose_size()
+        self.q1 = _flat_poses(q1, self.dtype, self.batch, P) if q1 is not None else None
+        self.q2 = _flat_poses(q2, self.dtype, self.batch, P) if q2 is not None else None
+        self.pose1 = _pose_rows(self.q1.detach(), grid) if q1 is not None else None
+        self.pose2 = _pose_rows(self.q2.detach(), grid) if q2 is not None else None
         self.dims, geo = _internal(grid)
         self.geo = _warp.geo_array(geo, phi1)
-        self.geo_list = geo
+        self._dummy_pose = torch.zeros((1, 12), device=self.device, dtype=self.dtype)
 
-    def _pose(self, q):
-        if q is None:
-            return None
-        return pose_matrix(q.to(self.dtype), self.grid).expand(*self.batch, 12).reshape(-1, 12).contiguous()
+    def operand(self, which):
+        """(rows, idx, pose-or-dummy, posed flag) of operand 1 or 2, as the kernels take them."""
+        rows, idx, pose = (self.rows1, self.idx1, self.pose1) if which == 1 else (self.rows2, self.idx2, self.pose2)
+        return [rows, idx, pose if pose is not None else self._dummy_pose, int(pose is not None)]
 
-    # ---------------------------------------------------------------- boxes
     def full_box(self):
         d = self.dims
-        box = torch.tensor([0, d[0], 0, d[1], 0, d[2]], dtype=torch.int32, device=self.device)
-        return box.expand(self.B, 6).contiguous()
+        box = torch.tensor([0, d[0], 0, d[1], 0, d[2]], dtype=torch.int32)
+        return box.to(self.device).expand(self.B, 6).contiguous()
 
-    def support_box(self, which, threshold):
-        """Node box [i0, i1, j0, j1, k0, k1) per batch item that holds every node x where the
-        (posed) operand can be below ``threshold``: phi'(x) < t needs a body node with phi < t
-        within one cell of p (interpolation is a convex combination), or, past the grid
-        border, within t - min(phi) of it (the extension grows at slope 1).
-
-        Args:
-            which: 1 or 2.
-            threshold: float, or a (B,) tensor of per-item thresholds.
-        Returns:
-            (B, 6) int32 node box in the world grid, and (B, 6) body-frame box
-            ``[lo (3), hi (3)]`` [m] for the kernels' per-line clipping.
-        """
-        rows, idx, pose = (self.rows1, self.idx1, self.pose1) if which == 1 else (self.rows2, self.idx2, self.pose2)
-        dims = self.dims
-        lo = torch.tensor(self.geo_list[:3], dtype=self.dtype, device=self.device)
-        h = torch.tensor(self.geo_list[3:], dtype=self.dtype, device=self.device)
-        vol = rows.detach().reshape(-1, *dims)
-        # Per-axis min profiles: a node slab along axis d holds a node below t iff its
-        # profile value is below t, so per-item thresholds cost O(B * n_d), not O(B * N).
-        profiles = []
-        for d in range(3):
-            other = tuple(a for a in (1, 2, 3) if a != d + 1)
-            profiles.append(vol.amin(dim=other))  # (R, n_d)
-        rmin = profiles[0].amin(dim=1)
-        per_item = isinstance(threshold, torch.Tensor)
-        if per_item:
-            rows_of = idx.long()
-            profiles = [pr[rows_of] for pr in profiles]
-            rmin = rmin[rows_of]
-            t = threshold.detach().to(self.dtype).reshape(-1, 1)
+    def shrink_box(self, box, which, threshold):
+        """Shrink ``box`` (B, 6) in place to where operand ``which`` can be below ``threshold``
+        (a float or a (B,) tensor); return the (B, 6) body-frame boxes for per-line clipping.
+        See ``support_box_kernel`` for why nothing that could pass is dropped."""
+        rows, idx, pose, posed = self.operand(which)
+        prof = _profiles(self.phi[which - 1], rows, self.dims)
+        if isinstance(threshold, torch.Tensor):
+            thr = threshold.detach().to(self.dtype).contiguous()
         else:
-            t = float(threshold)
-        lo_idx, hi_idx = [], []
-        for d in range(3):
-            m = profiles[d] < t  # (R or B, n_d)
-            ar = torch.arange(dims[d], device=self.device)
-            lo_idx.append(torch.where(m, ar, dims[d]).amin(dim=1))
-            hi_idx.append(torch.where(m, ar, -1).amax(dim=1))
-        first = torch.stack(lo_idx, dim=1)  # (R, 3)
-        last = torch.stack(hi_idx, dim=1)
-        empty = (last < first).any(dim=1)
-        tt = t[:, 0] if per_item else torch.full_like(rmin, t)
-        ext = torch.clamp(tt - rmin, min=0.0)[:, None]
-        body_lo = lo + (first.to(self.dtype) - 1) * h - torch.where(first == 0, ext, 0.0)
-        body_hi = lo + (last.to(self.dtype) + 1) * h + torch.where(last == torch.tensor(dims, device=self.device) - 1, ext, 0.0)
-        if dims[0] == 1:  # degenerate axis: keep it exactly at its node
-            body_lo[:, 0] = lo[0]
-            body_hi[:, 0] = lo[0]
-        if not per_item:
-            body_lo, body_hi, empty = body_lo[idx.long()], body_hi[idx.long()], empty[idx.long()]
-        body = torch.cat([body_lo, body_hi], dim=1)
-        if pose is not None:
-            R = pose[:, :9].detach().reshape(-1, 3, 3)
-            r = pose[:, 9:12].detach()
-            center = 0.5 * (body_lo + body_hi)
-            half = 0.5 * (body_hi - body_lo)
-            wc = torch.einsum("bij,bj->bi", R, center) + r
-            wh = torch.einsum("bij,bj->bi", R.abs(), half)
-            w_lo, w_hi = wc - wh, wc + wh
-        else:
-            w_lo, w_hi = body_lo, body_hi
-        n = torch.tensor(dims, device=self.device)
-        i_lo = torch.clamp(torch.floor((w_lo - lo) / h).long(), min=0)
-        i_hi = torch.minimum(torch.ceil((w_hi - lo) / h).long() + 1, n)
-        if dims[0] == 1:
-            i_lo[:, 0], i_hi[:, 0] = 0, 1
-        i_hi = torch.where(empty[:, None], i_lo, i_hi)
-        box = torch.stack([i_lo[:, 0], i_hi[:, 0], i_lo[:, 1], i_hi[:, 1], i_lo[:, 2], i_hi[:, 2]], dim=1)
-        return box.to(torch.int32), body.contiguous()
-
-    @staticmethod
-    def intersect(a, b):
-        lo = torch.maximum(a[:, 0::2], b[:, 0::2])
-        hi = torch.minimum(a[:, 1::2], b[:, 1::2])
-        hi = torch.maximum(hi, lo)
-        return torch.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1], lo[:, 2], hi[:, 2]], dim=1).contiguous()
+            thr = torch.full((self.B,), float(threshold), device=self.device, dtype=self.dtype)
+        body = torch.empty((self.B, 6), device=self.device, dtype=self.dtype)
+        if self.B:
+            _warp.launch(
+                _warp.kernels().support_box_kernel,
+                self.B,
+                [prof, idx, pose, posed, thr, self.geo, _warp.wp().vec3i(*self.dims), box, body],
+                self.device,
+            )
+        return body
 
     def line_count(self, box, stride=1):
         """Threads per item: the exact maximum on the CPU, the whole grid on CUDA (no host sync)."""
@@ -454,7 +441,7 @@ class _Cull:
         self.cull1, self.cull2 = int(body1 is not None), int(body2 is not None)
         self.skip = min(float(skip), 1e30)
 
-    def args(self, dtype=None):
+    def args(self):
         return [self.body1, self.cull1, self.body2, self.cull2]
 
 
@@ -462,65 +449,56 @@ class _Integrate(torch.autograd.Function):
     """Value and pose gradient in one launch; backward rescales them and launches the phi adjoint."""
 
     @staticmethod
-    def forward(ctx, rows1, rows2, pose1, pose2, pair, box, cull, mode, sharpness, scale):
+    def forward(ctx, rows1, rows2, qf1, qf2, pair, box, cull, mode, sharpness, scale):
         wp = _warp.wp()
         K = _warp.kernels()
         B = pair.B
-        want_pose = (pose1 is not None and ctx.needs_input_grad[2]) or (pose2 is not None and ctx.needs_input_grad[3])
+        want_pose = (qf1 is not None and ctx.needs_input_grad[2]) or (qf2 is not None and ctx.needs_input_grad[3])
         lines = pair.line_count(box)
         partial = torch.zeros((B, lines, 25 if want_pose else 1), device=pair.device, dtype=pair.dtype)
-        dummy = torch.zeros((1, 12), device=pair.device, dtype=pair.dtype)
         if B > 0:
             _warp.launch(
                 K.integrate_pair_kernel,
                 (B, lines),
                 [
-                    _warp.arr(rows1), _warp.arr(pair.idx1), _warp.arr(pose1 if pose1 is not None else dummy),
-                    int(pose1 is not None),
-                    _warp.arr(rows2), _warp.arr(pair.idx2), _warp.arr(pose2 if pose2 is not None else dummy),
-                    int(pose2 is not None),
-                    pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), *cull.args(pair.dtype), int(mode),
-                    _warp.scalar(sharpness, pair.dtype), _warp.scalar(cull.skip, pair.dtype),
-                    int(want_pose), _warp.arr(partial),
-                ],  # fmt: skip
+                    *pair.operand(1), *pair.operand(2), pair.geo, wp.vec3i(*pair.dims), box, *cull.args(),
+                    int(mode), _warp.scalar(sharpness, pair.dtype), _warp.scalar(cull.skip, pair.dtype),
+                    int(want_pose), partial,
+                ],
                 pair.device,
             )
-        sums = partial.sum(dim=1, dtype=torch.float64).to(pair.dtype) if B > 0 else partial[:, 0]
-        value = sums[:, 0] * scale
-        g1 = _pose_grad(pose1, sums[:, 1:13]) * scale if want_pose and pose1 is not None else None
-        g2 = _pose_grad(pose2, sums[:, 13:25]) * scale if want_pose and pose2 is not None else None
-        ctx.save_for_backward(rows1, rows2, pose1, pose2, box)
+        sums = partial.sum(dim=1, dtype=torch.float64).to(pair.dtype)
+        g1 = g2 = None
+        if want_pose and qf1 is not None:
+            g1 = _pose_grad(qf1.detach(), pair.pose1, sums, 1, pair.grid, scale)
+        if want_pose and qf2 is not None:
+            g2 = _pose_grad(qf2.detach(), pair.pose2, sums, 13, pair.grid, scale)
+        ctx.save_for_backward(box)
         ctx.g1, ctx.g2 = g1, g2
         ctx.pair, ctx.cull, ctx.mode, ctx.sharpness, ctx.scale = pair, cull, mode, sharpness, scale
-        return value
+        return sums[:, 0] * scale
 
     @staticmethod
     def backward(ctx, grad_value):
         wp = _warp.wp()
         K = _warp.kernels()
-        rows1, rows2, pose1, pose2, box = ctx.saved_tensors
+        (box,) = ctx.saved_tensors
         pair = ctx.pair
         grad_value = grad_value.contiguous()
         want1, want2 = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_rows1 = grad_rows2 = None
-        if want1 or want2:
-            g1 = torch.zeros_like(rows1) if want1 else torch.zeros((1, 1), device=pair.device, dtype=pair.dtype)
-            g2 = torch.zeros_like(rows2) if want2 else torch.zeros((1, 1), device=pair.device, dtype=pair.dtype)
-            dummy = torch.zeros((1, 12), device=pair.device, dtype=pair.dtype)
+        if (want1 or want2) and pair.B > 0:
+            g1 = torch.zeros_like(pair.rows1) if want1 else pair.rows1.new_zeros((1, 1))
+            g2 = torch.zeros_like(pair.rows2) if want2 else pair.rows2.new_zeros((1, 1))
             gv = (grad_value * ctx.scale).to(pair.dtype).contiguous()
             _warp.launch(
                 K.integrate_pair_backward_kernel,
                 (pair.B, pair.line_count(box)),
                 [
-                    _warp.arr(rows1), _warp.arr(pair.idx1), _warp.arr(pose1 if pose1 is not None else dummy),
-                    int(pose1 is not None),
-                    _warp.arr(rows2), _warp.arr(pair.idx2), _warp.arr(pose2 if pose2 is not None else dummy),
-                    int(pose2 is not None),
-                    pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), *ctx.cull.args(pair.dtype), int(ctx.mode),
-                    _warp.scalar(ctx.sharpness, pair.dtype), _warp.scalar(ctx.cull.skip, pair.dtype),
-                    _warp.arr(gv), int(want1), int(want2),
-                    _warp.arr(g1), _warp.arr(g2),
-                ],  # fmt: skip
+                    *pair.operand(1), *pair.operand(2), pair.geo, wp.vec3i(*pair.dims), box, *ctx.cull.args(),
+                    int(ctx.mode), _warp.scalar(ctx.sharpness, pair.dtype), _warp.scalar(ctx.cull.skip, pair.dtype),
+                    gv, int(want1), int(want2), g1, g2,
+                ],
                 pair.device,
             )
             grad_rows1 = g1 if want1 else None
@@ -531,25 +509,18 @@ class _Integrate(torch.autograd.Function):
 
 
 def _integral(mode, phi1, phi2, grid, sharpness, q1, q2, names):
-    pair = _Pair(phi1, phi2, grid, q1, q2, names)
     a = _check_sharpness(sharpness, grid)
-    from warp_sdf.kernels import sdf_ops as K  # noqa: F401  (constants only)
-
+    pair = _Pair(phi1, phi2, grid, q1, q2, names)
     box = pair.full_box()
     cull = _Cull(pair)
     if q1 is not None or q2 is not None:
         # Cull on the posed operands: where phi_i' >= delta its sigmoid factor is < CULL_EPS.
-        # (The goal region is not culled on: its factor sigmoid(a phi_goal) is ~1 outside it.)
+        # (Not on a posed goal region: its factor sigmoid(a phi_goal) is ~1 outside it.)
         delta = _CULL_Z / a
-        body1 = body2 = None
-        if q1 is not None:
-            b1, body1 = pair.support_box(1, delta)
-            box = pair.intersect(box, b1)
-        if q2 is not None and mode == 0:
-            b2, body2 = pair.support_box(2, delta)
-            box = pair.intersect(box, b2)
+        body1 = pair.shrink_box(box, 1, delta) if q1 is not None else None
+        body2 = pair.shrink_box(box, 2, delta) if q2 is not None and mode == 0 else None
         cull = _Cull(pair, body1, body2, skip=delta)
-    value = _Integrate.apply(pair.rows1, pair.rows2, pair.pose1, pair.pose2, pair, box, cull, mode, a, grid.cell_volume)
+    value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, box, cull, mode, a, grid.cell_volume)
     return value.reshape(pair.batch)
 
 
@@ -618,15 +589,9 @@ def contact(phi1, phi2, grid: Grid, q1=None, q2=None) -> torch.Tensor:
     cull = _Cull(pair)
     if q1 is not None or q2 is not None:
         coarse, _ = _min_search(pair, box, cull, stride=4)
-        slack = 1e-5 * max(grid.spacing) + 1e-6 * coarse.abs()
-        thr = coarse + slack
-        body1 = body2 = None
-        if q1 is not None:
-            b1, body1 = pair.support_box(1, thr)
-            box = pair.intersect(box, b1)
-        if q2 is not None:
-            b2, body2 = pair.support_box(2, thr)
-            box = pair.intersect(box, b2)
+        thr = coarse + (1e-5 * max(grid.spacing) + 1e-6 * coarse.abs())  # slack for rounding
+        body1 = pair.shrink_box(box, 1, thr) if q1 is not None else None
+        body2 = pair.shrink_box(box, 2, thr) if q2 is not None else None
         cull = _Cull(pair, body1, body2)
     _, arg = _min_search(pair, box, cull, stride=1)
     d = pair.dims
@@ -634,29 +599,23 @@ def contact(phi1, phi2, grid: Grid, q1=None, q2=None) -> torch.Tensor:
     j = (arg // d[2]) % d[1]
     i = arg // (d[1] * d[2])
     node_box = torch.stack([i, i + 1, j, j + 1, k, k + 1], dim=1).to(torch.int32).contiguous()
-    value = _Integrate.apply(pair.rows1, pair.rows2, pair.pose1, pair.pose2, pair, node_box, _Cull(pair), 2, 1.0, 1.0)
+    value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, node_box, _Cull(pair), 2, 1.0, 1.0)
     return value.reshape(pair.batch)
 
 
 def _min_search(pair, box, cull, stride):
-    wp = _warp.wp()
-    K = _warp.kernels()
+    """(min, argmin node) per item of |phi1'| + |phi2'| over every stride-th node of box; no gradient."""
     lines = pair.line_count(box, stride)
     line_min = torch.full((pair.B, lines), float("inf"), device=pair.device, dtype=pair.dtype)
     line_arg = torch.zeros((pair.B, lines), device=pair.device, dtype=torch.int32)
-    dummy = torch.zeros((1, 12), device=pair.device, dtype=pair.dtype)
     if pair.B > 0:
         _warp.launch(
-            K.min_pair_kernel,
+            _warp.kernels().min_pair_kernel,
             (pair.B, lines),
             [
-                _warp.arr(pair.rows1.detach()), _warp.arr(pair.idx1),
-                _warp.arr(pair.pose1.detach() if pair.pose1 is not None else dummy), int(pair.pose1 is not None),
-                _warp.arr(pair.rows2.detach()), _warp.arr(pair.idx2),
-                _warp.arr(pair.pose2.detach() if pair.pose2 is not None else dummy), int(pair.pose2 is not None),
-                pair.geo, wp.vec3i(*pair.dims), _warp.arr(box), *cull.args(pair.dtype), int(stride),
-                _warp.arr(line_min), _warp.arr(line_arg),
-            ],  # fmt: skip
+                *pair.operand(1), *pair.operand(2), pair.geo, _warp.wp().vec3i(*pair.dims), box, *cull.args(),
+                int(stride), line_min, line_arg,
+            ],
             pair.device,
         )
     best, which = line_min.min(dim=1)

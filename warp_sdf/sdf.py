@@ -174,7 +174,7 @@ def sdf_mesh(grid: Grid, mesh, plane_z: float = 0.0, device=None, dtype=torch.fl
     not watertight (open seams, holes: the inside stays inside away from the
     hole) and for several bodies; inconsistent face winding is repaired first
     (vertices welded, then trimesh's per-component winding fix and outward
-    orientation), since a
+    orientation, cavities of nested closed bodies facing inwards), since a
     winding number needs consistently oriented faces. One Warp launch over all
     points. No gradient (a mesh is input data, not a network output).
 
@@ -214,10 +214,20 @@ def _oriented(mesh):
     fixed = []
     for part in parts:
         trimesh.repair.fix_winding(part)
-        # outward: a closed-ish body with negative signed volume is inside-out
+        # outward first: a body with negative signed volume is inside-out
         if part.volume < 0:
             part.invert()
         fixed.append(part)
+    # A body nested inside an odd number of others bounds a cavity: its faces point inwards.
+    if len(fixed) > 1:
+        closed = [p for p in fixed if p.is_watertight]
+        for part in fixed:
+            probe = part.vertices[:1] + 1e-9
+            depth = sum(
+                1 for other in closed if other is not part and other.volume > part.volume and bool(other.contains(probe)[0])
+            )
+            if depth % 2 == 1:
+                part.invert()
     return trimesh.util.concatenate(fixed) if len(fixed) > 1 else fixed[0]
 
 

@@ -343,3 +343,22 @@ def test_gradient_to_one_input_only(device):
     q = inp.q1.to(device).requires_grad_(True)
     (transform(inp.phi1.to(device), grid, q) * w.to(device)).sum().backward()
     torch.testing.assert_close(q.grad.cpu(), q_r.grad, rtol=1e-8, atol=1e-9 * float(q_r.grad.abs().max()))
+
+
+@pytest.mark.parametrize("shape, phi_batch, q_batch", [((17, 23), (), (5,)), ((12, 14), (2, 1), (3,)), ((9, 11, 13), (3,), (2, 1))])
+def test_reference_transform_equals_sampling_at_pose_points(shape, phi_batch, q_batch):
+    """The reference's fast path (normalised affine coordinates) equals the plain
+    sample-at-R^T(x - r) path, values and gradients."""
+    inp = R.make_inputs(shape, batch=q_batch, phi_batch=phi_batch, seed=23, skew=True)
+    batch = torch.broadcast_shapes(phi_batch, q_batch)
+    q = (inp.q1 * 1.3).requires_grad_(True)
+    phi = inp.phi1.clone().requires_grad_(True)
+    w = torch.rand((*batch, *shape), generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    a = R.transform_ref(phi, inp.grid, q)
+    ga = torch.autograd.grad((a * w).sum(), (phi, q))
+    phi_b = phi.reshape((1,) * (len(batch) - len(phi_batch)) + tuple(phi.shape))
+    b = R.sample_ref(phi_b, inp.grid, R.pose_points_ref(inp.grid, q.expand(*batch, q.shape[-1])))
+    gb = torch.autograd.grad((b * w).sum(), (phi, q))
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-13)
+    for x, y in zip(ga, gb):
+        torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-12)

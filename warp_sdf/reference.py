@@ -171,6 +171,13 @@ def sample_ref(phi: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Ten
 def transform_ref(phi: torch.Tensor, grid: Grid, q: torch.Tensor | None) -> torch.Tensor:
     """Reference ``T(q)[phi](x) = phi(R(q)^T (x - r(q)))`` on the nodes of ``grid``.
 
+    The sample points are formed directly in ``grid_sample``'s normalised, flipped
+    coordinates, ``u = x M + c`` with one batched matrix product (``M``, ``c`` fold
+    the pose, the ``[lo, hi] -> [-1, 1]`` map and the axis flip), then clamped to
+    ``[-1, 1]``; the extension adds the world length of ``u - clamp(u)``. This is
+    :func:`sample_ref` at :func:`pose_points_ref` with fewer full-size temporaries
+    (tests check the two agree).
+
     Args:
         phi: ``(*Bphi, *grid.shape)``.
         grid: the grid X (input and output).
@@ -183,12 +190,28 @@ def transform_ref(phi: torch.Tensor, grid: Grid, q: torch.Tensor | None) -> torc
         return phi
     g = grid.dim
     bphi = phi.shape[: phi.dim() - g]
-    bq = q.shape[:-1]
-    batch = torch.broadcast_shapes(bphi, bq)
-    q = q.to(phi.dtype).expand(*batch, q.shape[-1])
-    p = pose_points_ref(grid, q)  # (*batch, *G, d)
-    phi = phi.reshape((1,) * (len(batch) - len(bphi)) + tuple(phi.shape))
-    return sample_ref(phi, grid, p)
+    batch = torch.broadcast_shapes(bphi, q.shape[:-1])
+    n = math.prod(batch)
+    q = q.to(phi.dtype).expand(*batch, q.shape[-1]).reshape(n, q.shape[-1])
+    r, rot = _pose_parts(q, g)  # (n, d), (n, d, d)
+    lo = torch.tensor(grid.lo, dtype=phi.dtype, device=phi.device)
+    hi = torch.tensor(grid.hi, dtype=phi.dtype, device=phi.device)
+    scale = 2 / (hi - lo)
+    # u_a = s_a ((x - r) R)_a - s_a lo_a - 1, then reverse the axis order for grid_sample
+    m = (rot * scale).flip(-1)
+    c = ((-(r[:, None, :] @ rot)[:, 0, :] - lo) * scale - 1).flip(-1)
+    x = grid.points(device=phi.device, dtype=phi.dtype).reshape(1, -1, g)
+    u = torch.baddbmm(c[:, None, :], x.expand(n, -1, -1), m)  # (n, N, d)
+    uc = u.clamp(-1, 1)
+    outside = torch.linalg.vector_norm((u - uc) / scale.flip(-1), dim=-1)  # world length, zero grad at 0
+    if math.prod(bphi) == 1:  # one SDF for the whole batch: one image, all points
+        img = phi.reshape(1, 1, *grid.shape)
+        uc = uc.reshape(1, *([1] * (g - 1)), -1, g)
+    else:
+        img = phi.expand(*batch, *grid.shape).reshape(n, 1, *grid.shape)
+        uc = uc.reshape(n, *([1] * (g - 1)), -1, g)
+    val = F.grid_sample(img, uc, mode="bilinear", padding_mode="border", align_corners=True)
+    return (val.reshape(n, -1) + outside).reshape(*batch, *grid.shape)
 
 
 def default_sharpness(grid: Grid) -> float:

@@ -829,6 +829,11 @@ def support_box_kernel(
 
 
 # ----------------------------------------------------------------------------- overloads
+#: (kernel key, scalar type) -> the concrete overload, launched directly with array
+#: descriptors (skips per-launch type inference).
+OVERLOADS = {}
+
+
 def _declare_overloads():
     """Declare the float32 and float64 overloads of every generic kernel up front.
 
@@ -855,7 +860,7 @@ def _declare_overloads():
                     types[arg.label] = wp.array(dtype=scalar, ndim=t.ndim)
                 elif t is Any:
                     types[arg.label] = scalar
-            wp.overload(kernel, types)
+            OVERLOADS[(kernel.key, scalar)] = wp.overload(kernel, types)
 
 
 _declare_overloads()

@@ -47,13 +47,29 @@ def wp_device(device: torch.device):
 
 
 def launch(kernel, dim, inputs, device: torch.device):
-    """Launch on the Warp device matching ``device``; on CUDA, on torch's current stream."""
+    """Launch on the Warp device matching ``device``; on CUDA, on torch's current stream.
+
+    Generic kernels run as their concrete float32 / float64 overload (picked by
+    the first floating-point tensor argument), and torch tensors are passed as
+    raw array descriptors (``from_torch(return_ctype=True)``): no wp.array
+    objects and no type inference per launch, which dominate small launches.
+    """
     w = wp()
-    inputs = [arr(v) if isinstance(v, torch.Tensor) else v for v in inputs]
+    K = kernels()
+    scalar = None
+    args = []
+    for v in inputs:
+        if isinstance(v, torch.Tensor):
+            if scalar is None and v.is_floating_point():
+                scalar = w.float64 if v.dtype == torch.float64 else w.float32
+            args.append(w.from_torch(v.detach(), return_ctype=True))
+        else:
+            args.append(v)
+    concrete = K.OVERLOADS.get((kernel.key, scalar), kernel)
     if device.type == "cuda":
-        w.launch(kernel, dim=dim, inputs=inputs, device=wp_device(device), stream=w.stream_from_torch(device))
+        w.launch(concrete, dim=dim, inputs=args, device=wp_device(device), stream=w.stream_from_torch(device))
     else:
-        w.launch(kernel, dim=dim, inputs=inputs, device="cpu")
+        w.launch(concrete, dim=dim, inputs=args, device="cpu")
 
 
 @functools.lru_cache(maxsize=64)

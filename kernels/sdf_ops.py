@@ -380,6 +380,20 @@ def posed_value(
 
 
 @wp.func
+def negligible(mode: int, which: int, v: Any, skip: Any):
+    """Whether operand ``which`` at value v makes the integrand provably < CULL_EPS.
+
+    skip = log(1/CULL_EPS - 1) / a: sigmoid(-a v) < CULL_EPS for v > skip (the object
+    factors), sigmoid(a v) < CULL_EPS for v < -skip (the goal-region factor).
+    """
+    if mode == MODE_CONTACT:
+        return False
+    if which == 1 or mode == MODE_COLLISION:
+        return v > skip
+    return v < -skip
+
+
+@wp.func
 def integrand(mode: int, v1: Any, v2: Any, a: Any):
     """(f, df/dv1, df/dv2) of the pair integrand."""
     one = type(v1)(1.0)
@@ -458,10 +472,18 @@ def integrate_pair_kernel(
     for k in range(kc, kd):
         n = (i * n1 + j) * n2 + k
         x0, x1, x2 = node_world(geo, i, j, k)
+        # An integrand below CULL_EPS is skipped: test the cheap factor first (an unposed
+        # operand is one read), then the posed one.
+        if posed2 == 0:
+            if negligible(mode, 2, phi2[r2, n], skip):
+                continue
         v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)
-        if mode != MODE_CONTACT and v1 > skip:
-            continue  # sigmoid(-a v1) < CULL_EPS: the integrand is provably negligible
+        if negligible(mode, 1, v1, skip):
+            continue
         v2, b0, b1, b2, p20, p21, p22 = posed_value(phi2, r2, posed2, pose2, b, n, x0, x1, x2, geo, dims)
+        if posed2 != 0:
+            if negligible(mode, 2, v2, skip):
+                continue
         f, d1, d2 = integrand(mode, v1, v2, sharpness)
         acc += f
         if want_grad != 0:
@@ -536,10 +558,18 @@ def integrate_pair_backward_kernel(
     for k in range(kc, kd):
         n = (i * n1 + j) * n2 + k
         x0, x1, x2 = node_world(geo, i, j, k)
+        # An integrand below CULL_EPS is skipped: test the cheap factor first (an unposed
+        # operand is one read), then the posed one.
+        if posed2 == 0:
+            if negligible(mode, 2, phi2[r2, n], skip):
+                continue
         v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, r1, posed1, pose1, b, n, x0, x1, x2, geo, dims)
-        if mode != MODE_CONTACT and v1 > skip:
-            continue  # sigmoid(-a v1) < CULL_EPS: the integrand is provably negligible
+        if negligible(mode, 1, v1, skip):
+            continue
         v2, b0, b1, b2, p20, p21, p22 = posed_value(phi2, r2, posed2, pose2, b, n, x0, x1, x2, geo, dims)
+        if posed2 != 0:
+            if negligible(mode, 2, v2, skip):
+                continue
         f, d1, d2 = integrand(mode, v1, v2, sharpness)
         if want1 != 0:
             if posed1 != 0:

@@ -33,24 +33,23 @@ def _build_parser() -> argparse.ArgumentParser:
         if cmd not in groups:
             p = commands.add_parser(cmd, help=f"{cmd} subcommands")
             groups[cmd] = p.add_subparsers(dest="subcommand", required=True)
-        sp = groups[cmd].add_parser(sub, help=help_text, description=help_text)
-        sp.set_defaults(_module=module)
-        # argument definitions are cheap to import only for the chosen subcommand
-        sp.set_defaults(_needs_args=True)
+        groups[cmd].add_parser(sub, help=help_text, description=help_text, add_help=False)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = _build_parser()
-    # Parse once to find the route, then again with the module's own arguments.
-    known, _ = parser.parse_known_args(argv)
-    module = importlib.import_module(known._module)
-    parser = argparse.ArgumentParser(prog=f"warp-sdf {known.command} {known.subcommand}",
-                                     description=_ROUTES[(known.command, known.subcommand)][1])
-    module.add_arguments(parser, known.subcommand)
+    route = tuple(argv[:2])
+    if len(route) < 2 or route not in _ROUTES:
+        # no (or an unknown) subcommand: let the top-level parser print help or the error
+        _build_parser().parse_args(argv)
+        return 2
+    module_name, help_text = _ROUTES[route]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"warp-sdf {route[0]} {route[1]}", description=help_text)
+    module.add_arguments(parser, route[1])
     args = parser.parse_args(argv[2:])
-    args.subcommand = known.subcommand
+    args.command, args.subcommand = route
     return int(module.run(args) or 0)
 
 

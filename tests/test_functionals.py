@@ -371,7 +371,9 @@ def test_gradcheck(impl, device, name, shape, fused):
         qq = (a[2], a[3]) if fused else (None, None)
         return _call(name, fn, a[0], a[1], grid, sharp, *qq)
 
-    assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-7, rtol=1e-4)
+    # the reference is plain autograd: a fast (random-direction) gradcheck suffices there
+    fast = impl == "ref"
+    assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-7, rtol=1e-4, fast_mode=fast)
 
 
 @pytest.mark.parametrize("impl", ["warp", "ref"])

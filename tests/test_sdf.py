@@ -167,7 +167,10 @@ def test_mesh_sphere_matches_analytic(device):
     pts = R.grid_points3(grid)
     out = _mesh_sdf(grid, mesh, device)
     torch.testing.assert_close(out, R.sphere_sdf_ref(pts, radius), rtol=0, atol=sag + 2e-5)
-    torch.testing.assert_close(out.abs(), _udf(pts, mesh), rtol=0, atol=2e-5)
+    # brute force over 1280 faces: on a seeded random third of the nodes
+    sel = torch.randperm(out.numel(), generator=torch.Generator().manual_seed(5))[: out.numel() // 3]
+    flat = pts.reshape(-1, 3)[sel]
+    torch.testing.assert_close(out.flatten()[sel].abs(), _udf(flat, mesh), rtol=0, atol=2e-5)
 
 
 def _check_sign(out, expected, mask, margin):

@@ -41,6 +41,11 @@ def impl(request):
     return R.transform_ref if request.param == "ref" else _warp("transform")
 
 
+@pytest.fixture(params=["warp", "ref"])
+def impl_name(request):
+    return request.param
+
+
 def _identity(grid, dtype=torch.float64, device="cpu"):
     q = [0.0, 0.0, 0.0] if grid.dim == 2 else [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     return torch.tensor(q, dtype=dtype, device=device)
@@ -258,7 +263,7 @@ def test_transform_matches_reference(device, shape, phi_batch, q_batch, skew, dt
 
 # --------------------------------------------------------------------------- gradcheck, differences
 @pytest.mark.parametrize("shape", [(5, 6), (4, 5, 6)])
-def test_gradcheck(impl, device, shape):
+def test_gradcheck(impl_name, device, shape):
     """torch.autograd.gradcheck in float64 w.r.t. q and phi, poses chosen so no sample
     sits within 2e-3 cells of a cell face (interpolation gradients jump there)."""
     grid = R.make_grid(shape, extent=0.3, skew=True)
@@ -266,7 +271,12 @@ def test_gradcheck(impl, device, shape):
     q = _poses_away_from_faces(grid, (2,), gen, margin=2e-3).to(device).requires_grad_(True)
     phi = (R.random_sdf(grid, 2, gen) + 0.01 * torch.randn((2, *shape), generator=gen, dtype=torch.float64))
     phi = phi.to(device).requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda p, qq: impl(p, grid, qq), (phi, q), eps=1e-6, atol=1e-6, rtol=1e-4)
+    impl = R.transform_ref if impl_name == "ref" else _warp("transform")
+    # the reference is plain autograd: a fast (random-direction) gradcheck suffices there
+    fast = impl_name == "ref"
+    assert torch.autograd.gradcheck(
+        lambda p, qq: impl(p, grid, qq), (phi, q), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=fast
+    )
 
 
 @pytest.mark.parametrize("shape", [(24, 20), (10, 12, 9)])

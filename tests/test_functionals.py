@@ -429,3 +429,26 @@ def test_non_contiguous_inputs(device, name):
             out = _call(name, fn, phi1, phi2, grid, None)
             ref = _call(name, REFS[name], inp.phi1.expand(3, *grid.shape), inp.phi2, grid, None)
         torch.testing.assert_close(out.cpu(), ref, rtol=1e-5, atol=1e-5 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("name", ["collision", "goal"])
+@pytest.mark.parametrize("shape", [(60, 52), (20, 18, 22)])
+@pytest.mark.parametrize("cells", [0.2, 1.0, 50.0])
+def test_fused_culling_across_sharpness(device, name, shape, cells):
+    """The fused path's culling must follow the sharpness: a soft sigmoid (0.2 / h, its
+    tail reaches across the grid) and a very sharp one (50 / h) both match the
+    float64 reference within 1e-5 relative, values and pose gradients."""
+    fn = _warp(name)
+    inp = R.make_inputs(shape, batch=(3,), seed=111, phi_batch=(), skew=True)
+    grid = inp.grid
+    a = cells / min(grid.spacing)
+    q2 = _close_poses(inp, torch.Generator().manual_seed(112))
+    q_k = inp.q1.clone().to(device).requires_grad_(True)
+    out = fn(inp.phi1.to(device), inp.phi2.to(device), grid, sharpness=a, q1=q_k, q2=q2.to(device))
+    out.sum().backward()
+    q_r = inp.q1.clone().requires_grad_(True)
+    ref = REFS[name](inp.phi1, inp.phi2, grid, sharpness=a, q1=q_r, q2=q2)
+    ref.sum().backward()
+    torch.testing.assert_close(out.detach().cpu(), ref.detach(), rtol=1e-5, atol=1e-5 * float(ref.abs().max()))
+    g = q_r.grad
+    torch.testing.assert_close(q_k.grad.cpu(), g, rtol=1e-5, atol=1e-5 * float(g.abs().max()))

@@ -178,6 +178,19 @@ def test_hang_values(tmp_path):
         # some node lies within half a cell diagonal of the mug's surface; the far corner is far
         h = max(grid.spacing)
         assert np.abs(scene["sdf_mug"]).min() <= 0.5 * math.sqrt(3) * h and scene["sdf_mug"][0, 0, 0] > 0.1
+    # the --rerun recording of a hang dataset: the labelled poses and labels of the first scene
+    from warp_sdf import viz
+
+    datagen.record_dataset(tmp_path / "hang", tmp_path / "hang.rrd", scene_count=1)
+    data = viz.read_recording(tmp_path / "hang.rrd")
+    first = next(iter(ds.scenes()))
+    tr = data["/hang/train/scene_00000/world/mug"]
+    got = np.array([tr["Transform3D:translation"][k][0] for k in np.argsort(tr["step"])])
+    np.testing.assert_allclose(got, first["mug_pose"][:, :3], atol=1e-6)
+    sc = data["/hang/train/scene_00000/plots/success"]
+    np.testing.assert_array_equal([sc["Scalars:scalars"][k][0] for k in np.argsort(sc["step"])],
+                                  first["success"].astype(float))
+    assert "/hang/train/scene_00000/world/hook/mesh" in data
 
 
 def test_shard_plan_and_rngs():

@@ -8,7 +8,6 @@ Signs of mesh SDFs are checked at nodes more than one cell from the surface.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -103,7 +102,6 @@ def test_l_shape(device, where):
 
 
 def test_csg_ops(device):
-    a = ws.sdf_sphere(GRID3, 0.08, device=device, dtype=torch.float64) if hasattr(ws, "sdf_sphere") else None
     for name in ("sdf_union", "sdf_intersection", "sdf_difference"):
         _warp(name)
     pts = R.grid_points3(GRID3).to(device)

@@ -221,6 +221,7 @@ RANDOM_CASES = [
     ((12, 14), (2, 1), (3,), True),  # broadcasting -> (2, 3)
     ((64, 64), (), (), False),  # no batch
     ((140, 140), (), (16,), False),  # the paper's 2D grid
+    ((32, 30), (), (1024,), True),  # a large batch of poses
     ((9, 11, 13), (), (4,), True),
     ((16, 12, 10), (2,), (2,), False),
     ((8, 9, 10), (3,), (2, 1), True),  # broadcasting -> (2, 3)

@@ -356,6 +356,9 @@ def _profiles(phi, rows, dims):
     return prof
 
 
+_FULL_BOX: dict = {}
+
+
 class _Pair:
     """Validated, flattened operands of a pair functional, and the culling boxes of the fused path."""
 
@@ -397,9 +400,13 @@ class _Pair:
         return [rows, idx, pose if pose is not None else self._dummy_pose, int(pose is not None)]
 
     def full_box(self):
-        d = self.dims
-        box = torch.tensor([0, d[0], 0, d[1], 0, d[2]], dtype=torch.int32)
-        return box.to(self.device).expand(self.B, 6).contiguous()
+        """(B, 6) node box of the whole grid (a fresh tensor: the support kernel shrinks it in place)."""
+        key = (tuple(self.dims), str(self.device))
+        row = _FULL_BOX.get(key)
+        if row is None:
+            d = self.dims
+            row = _FULL_BOX[key] = torch.tensor([[0, d[0], 0, d[1], 0, d[2]]], dtype=torch.int32).to(self.device)
+        return row.expand(self.B, 6).contiguous()
 
     def shrink_box(self, box, which, threshold):
         """Shrink ``box`` (B, 6) in place to where operand ``which`` can be below ``threshold``

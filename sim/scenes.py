@@ -72,7 +72,9 @@ class PushSceneConfig:
         upright: lock the object's roll and pitch with a D6 joint to the world (x, y, z
             and yaw stay free, the table carries the weight and gives the friction).
             The pusher acts below the centre of mass, so tipping is not part of the
-            task.
+            task. Off by default: in XPBD the lock can blow up for small, light
+            boxes (angular velocity ~1e6 rad/s seen for a 4.6 x 7.1 cm box); free
+            bodies tilt less than 1 degree in the benchmark pushes.
         sleep_speed: an object that the pusher does not touch in a substep and moves
             slower than this [m/s] (and turns slower than ``sleep_speed / 0.1 m``) is
             put to sleep for that substep: its pose is kept, its velocity zeroed. XPBD
@@ -90,7 +92,7 @@ class PushSceneConfig:
     contact_tol: float = 1e-3
     rigid_gap: float = 0.01
     voxel_pitch: float = 0.005
-    upright: bool = True
+    upright: bool = False
     sleep_speed: float = 0.005
 
     def __post_init__(self):

@@ -65,7 +65,9 @@ def test_off_centre_push_turns_with_the_torque_and_mirrors():
 
 
 def test_untouched_object_stays_at_rest():
-    """Creep bound: 5 s with the pusher moving 20 cm away leaves the object within 1e-5 m, 1e-5 rad (objects sleep below 5 mm/s when untouched, as in Bullet)."""
+    """Creep bound: 5 s with the pusher at least 15 cm away leaves the object within 1e-4 m and
+    1e-4 rad of its start (the settling onto the table in the first substeps), and it does not
+    move at all after the first control step (untouched objects slower than 5 mm/s sleep)."""
     shapes = [BOX, S.l_shape(0.1, 0.08, 0.04, 0.03, 0.05)]
     poses0 = np.array([[0.05, -0.1, 0.3], [-0.1, 0.1, -1.0]])
     steps = 50
@@ -75,8 +77,9 @@ def test_untouched_object_stays_at_rest():
     poses, touch = sim.push_episodes(shapes, [0.02, 0.015], path, poses0, pusher_xy0=path[:, 0])
     assert not touch.any()
     drift = np.abs(poses - poses0[:, None, :])
-    assert drift[..., :2].max() < 1e-5
-    assert drift[..., 2].max() < 1e-5
+    assert drift[..., :2].max() < 1e-4
+    assert drift[..., 2].max() < 1e-4
+    np.testing.assert_array_equal(poses[:, 1:], np.broadcast_to(poses[:, 1:2], poses[:, 1:].shape))
 
 
 def test_contact_flag_switches_on_at_touch():
@@ -241,3 +244,18 @@ def test_hang_arguments_are_checked():
         sim.hang_tests([MUG, MUG], HOOK, np.tile(np.r_[0, 0, 0.5, 0, 0, 0, 1.0], (3, 1)))
     with pytest.raises(ValueError, match="settle_time"):
         SC.HangSceneConfig(settle_time=0.0)
+
+
+def test_lowest_z_of_primitives_is_exact():
+    box = S.Primitive("box", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), (0.05, 0.03, 0.02))
+    cap = S.capsule_between((0.0, 0.0, 0.0), (0.1, 0.0, 0.0), 0.01)
+    s = math.sin(math.pi / 4)
+    poses = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],  # upright
+                      [0.0, 0.0, 1.0, s, 0.0, 0.0, s]])  # 90 deg about x: the y half extent points down
+    np.testing.assert_allclose(SC.lowest_z([box], poses), [1.0 - 0.02, 1.0 - 0.03], atol=1e-12)
+    # capsule along x from the origin: rotating 90 deg about y sends its far end to z = -0.1
+    q = np.array([0.0, s, 0.0, s])
+    np.testing.assert_allclose(SC.lowest_z([cap], np.r_[0.0, 0.0, 1.0, q][None]), [1.0 - 0.1 - 0.01], atol=1e-12)
+    # a mug standing on its bottom: lowest point is its bottom, body_height / 2 below the origin
+    np.testing.assert_allclose(SC.lowest_z(MUG.primitives, np.r_[0.0, 0.0, 0.5, 0, 0, 0, 1.0][None]),
+                               [0.5 - MUG.body_height / 2], atol=1e-12)

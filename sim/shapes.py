@@ -476,14 +476,11 @@ class GoalRegion:
         if grid.dim != 2:
             raise ValueError(f"grid must be 2D for a goal region, got a {grid.dim}D grid")
         kwargs = {} if device is None else {"device": device}
-        phi = warp_sdf.sdf_box(grid, half_extents=(self.half_extent, self.half_extent), **kwargs)
-        # sdf_box is centred at the origin; shift with the transform op.
-        if self.center != (0.0, 0.0):
-            import torch
-
-            q = torch.tensor([self.center[0], self.center[1], 0.0], dtype=phi.dtype, device=phi.device)
-            phi = warp_sdf.transform(phi, grid, q)
-        return phi
+        # sdf_box is centred at the origin: evaluate it on the grid shifted by -center,
+        # which is exact (no resampling)
+        c = np.asarray(self.center, dtype=np.float64)
+        shifted = type(grid)(lo=np.asarray(grid.lo) - c, hi=np.asarray(grid.hi) - c, shape=grid.shape)
+        return warp_sdf.sdf_box(shifted, half_extents=(self.half_extent, self.half_extent), **kwargs)
 
 
 def goal_region(seed=None, *, center=None, half_extent: float = GOAL_HALF_EXTENT,

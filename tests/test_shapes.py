@@ -256,3 +256,14 @@ def test_mug_sdf_on_3d_grid_matches_analytic():
     assert np.all(phi[out] >= ref[out] - h)
     near = np.abs(ref) < 0.004
     np.testing.assert_allclose(phi[near], ref[near], atol=h + 1e-3)
+
+
+def test_goal_region_sdf_is_the_shifted_square():
+    ws = _require_sdf_mesh()
+    grid = ws.Grid(lo=(-0.35, -0.35), hi=(0.35, 0.35), shape=(140, 140))
+    goal = S.goal_region(center=(0.1, -0.05))
+    phi = goal.sdf(grid).detach().cpu().double().numpy().reshape(-1)
+    pts = grid.points().detach().cpu().double().numpy().reshape(-1, 2)
+    d = np.abs(pts - np.array([0.1, -0.05])) - goal.half_extent
+    ref = np.linalg.norm(np.maximum(d, 0), axis=1) + np.minimum(d.max(1), 0)
+    np.testing.assert_allclose(phi, ref, atol=1e-6)

@@ -16,6 +16,8 @@ _EXPORTS = {
     "hang_test": "scenes",
     "hang_tests": "scenes",
     "PushSceneConfig": "scenes",
+    "PushBatch": "scenes",
+    "HangResult": "scenes",
     "HangSceneConfig": "scenes",
     # shapes.py
     "PushShape": "shapes",
@@ -26,6 +28,7 @@ _EXPORTS = {
     "sample_mug": "shapes",
     "sample_hook": "shapes",
     "goal_region": "shapes",
+    "GoalRegion": "shapes",
     # check.py
     "check_push_plan": "check",
     "check_hang_plan": "check",

@@ -453,3 +453,53 @@ def test_fused_culling_across_sharpness(device, name, shape, cells):
     torch.testing.assert_close(out.detach().cpu(), ref.detach(), rtol=1e-5, atol=1e-5 * float(ref.abs().max()))
     g = q_r.grad
     torch.testing.assert_close(q_k.grad.cpu(), g, rtol=1e-5, atol=1e-5 * float(g.abs().max()))
+
+
+def test_no_state_carried_between_calls(device):
+    """Results do not depend on earlier calls: a fused goal with the object deep inside the
+    region (value ~0), then goal and collision calls, fused and unfused, on fresh and on
+    reused tensors, and a random interleaving of ops and shapes, each against the reference."""
+    fns = {n: _warp(n) for n in NAMES}
+    grid = GRID2
+    region = _box(grid, (0.155, 0.155)).to(device)
+    body = _box(grid, (0.05, 0.035)).to(device)
+    inside = _pose(grid, (0.02, -0.03)).to(device)
+    outside = _pose(grid, (0.305, 0.3)).to(device)
+    world_outside = _box(grid, (0.05, 0.035), (0.305, 0.3)).to(device)
+
+    def check(name, phi1, phi2, q1=None):
+        out = _call(name, fns[name], phi1, phi2, grid, SHARP, q1)
+        ref = _call(name, REFS[name], phi1.cpu(), phi2.cpu(), grid, SHARP, None if q1 is None else q1.cpu())
+        torch.testing.assert_close(out.cpu(), ref, rtol=1e-5, atol=1e-5 * grid.cell_volume)
+
+    check("goal", body, region, inside)
+    check("goal", body, region, outside)
+    check("goal", body.clone(), region.clone(), outside)
+    check("goal", world_outside, region)
+    check("collision", world_outside, region)
+    check("contact", world_outside, region)
+
+    # a seeded random interleaving of ops, shapes, dtypes, fused and unfused
+    gen = torch.Generator().manual_seed(121)
+    setups = [R.make_inputs(s, batch=(2,), seed=122 + i, phi_batch=()) for i, s in enumerate([(30, 26), (12, 10, 14)])]
+    for _ in range(24):
+        inp = setups[int(torch.randint(2, (), generator=gen))]
+        name = NAMES[int(torch.randint(3, (), generator=gen))]
+        fused = bool(torch.randint(2, (), generator=gen))
+        scale = 0.3 + 1.4 * float(torch.rand((), generator=gen))
+        q1 = inp.q1.clone()
+        q1[..., : inp.grid.dim] *= scale
+        a = (1.0 + 9.0 * float(torch.rand((), generator=gen))) / min(inp.grid.spacing)
+        if fused:
+            args_k = (inp.phi1.to(device), inp.phi2.to(device), inp.grid, a, q1.to(device), inp.q2.to(device))
+            args_r = (inp.phi1, inp.phi2, inp.grid, a, q1, inp.q2)
+        else:
+            p1, p2 = R.transform_ref(inp.phi1, inp.grid, q1), R.transform_ref(inp.phi2, inp.grid, inp.q2)
+            args_k = (p1.to(device), p2.to(device), inp.grid, a)
+            args_r = (p1, p2, inp.grid, a)
+        out = _call(name, fns[name], *args_k)
+        ref = _call(name, REFS[name], *args_r)
+        floor = min(inp.grid.spacing) if name == "contact" else inp.grid.cell_volume
+        torch.testing.assert_close(
+            out.cpu(), ref, rtol=1e-5, atol=1e-5 * max(float(ref.abs().max()), floor), msg=lambda m: f"{name} fused={fused}: {m}"
+        )

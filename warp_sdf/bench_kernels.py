@@ -13,7 +13,9 @@ Gradients: transform, with respect to phi and q; unfused functionals, with
 respect to both dense SDFs; fused functionals, with respect to both poses
 (the planner's inner loop).
 
-Timings are medians over repeats; nothing here asserts on time.
+Timings are the minimum over repeats (at least 3, up to ``max_repeats`` within
+``min_time`` seconds): on a shared machine the minimum is the least noisy
+estimate of the cost. Nothing here asserts on time.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ import argparse
 import json
 import math
 import platform
-import statistics
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
@@ -73,7 +74,8 @@ def _time(fn, device, min_time, max_repeats):
         fn()
         _sync(device)
         times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    # the minimum: on a shared, noisy machine it is the best estimate of the cost itself
+    return min(times) * 1e3
 
 
 def _cases(op, inp, ws, ref, a):

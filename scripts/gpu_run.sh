@@ -4,6 +4,7 @@
 set -u
 R=$PWD
 cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; } && python3 -m pip install -q --no-index --no-deps --target /root/site "$(cat NAME)" 2>&1 | tail -1
+python3 -m pip install -q --no-index --no-deps --target /root/site /root/w/trimesh-*.whl 2>&1 | tail -1
 cd "$R" && python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /root/site --upgrade . 2>&1 | tail -1
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
 cd /tmp

@@ -406,7 +406,7 @@ class _Pair:
         if row is None:
             d = self.dims
             row = _FULL_BOX[key] = torch.tensor([[0, d[0], 0, d[1], 0, d[2]]], dtype=torch.int32).to(self.device)
-        return row.expand(self.B, 6).contiguous()
+        return row.expand(self.B, 6).clone()  # never the cached row itself: it is shrunk in place
 
     def shrink_box(self, box, which, threshold):
         """Shrink ``box`` (B, 6) in place to where operand ``which`` can be below ``threshold``

@@ -78,8 +78,19 @@ def test_push_values(push_ref):
     # pushes aimed at the object do touch it and move it
     contact = ds.array("step.contact")
     assert 0.2 < contact.mean() < 0.95
-    moved = [np.linalg.norm(s["object_pose"][-1, :2] - s["object_pose0"][:2]) for s in scenes]
-    assert min(moved) > 0.002 and max(moved) > 0.01
+    # per push: touched -> the object moved along the push direction; untouched -> it stayed (creep bound)
+    moved = []
+    for s in scenes:
+        for k in np.unique(s["push_index"]):
+            rows = s["push_index"] == k
+            d = s["object_pose"][rows][-1, :2] - s["object_pose"][rows][0, :2]
+            u = s["pusher_xy"][rows][-1] - s["pusher_xy"][rows][0]
+            if s["contact"][rows].any():
+                assert np.dot(d, u / np.linalg.norm(u)) > 0
+                moved.append(np.linalg.norm(d))
+            else:
+                assert np.linalg.norm(d) < 1e-3
+    assert moved and max(moved) > 0.01
 
 
 def test_push_first_push_matches_single_episode(push_ref):

@@ -107,8 +107,9 @@ class PushSceneConfig:
         if self.friction < 0:
             raise ValueError(f"friction must be >= 0, got {self.friction}")
         for name in ("substeps", "iterations"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
 
     @property
     def sim_dt(self) -> float:
@@ -133,10 +134,13 @@ class HangSceneConfig:
             penetrates the hook or the ground deeper than this [m].
         rigid_gap: contact detection distance beyond touching [m].
         voxel_pitch: voxel size for decomposing a non-convex trimesh input [m].
+        max_final_speed: a mug faster than this at the end is not held (a swinging mug
+            is far slower; a solver blow-up is not) [m/s].
     """
 
     settle_time: float = 1.0
     sim_dt: float = 1.0 / 300.0
+    max_final_speed: float = 2.0
     iterations: int = 4
     friction: float = 0.5
     density: float = 1000.0
@@ -220,6 +224,11 @@ def _greedy_boxes(occ: np.ndarray) -> list[tuple[tuple[int, int, int], tuple[int
     return boxes
 
 
+# (mesh content hash, voxel pitch) -> primitives: decomposing a mesh is costly, and
+# datagen / plan checking drop the same mug many times
+_COLLISION_CACHE: dict = {}
+
+
 def collision_model(shape, voxel_pitch: float = 0.002):
     """Collision primitives of a shape in its own frame.
 
@@ -241,15 +250,25 @@ def collision_model(shape, voxel_pitch: float = 0.002):
         raise TypeError(f"shape must be a trimesh.Trimesh or a warp_sdf.sim.shapes object, got {type(shape).__name__}")
     if len(shape.faces) == 0:
         raise ValueError("shape mesh has no faces")
+    key = (shape.identifier_hash, float(voxel_pitch))
+    if key in _COLLISION_CACHE:
+        return _COLLISION_CACHE[key]
     hull = shape.convex_hull
-    if shape.is_convex or abs(hull.volume - abs(shape.volume)) <= 1e-3 * hull.volume:
-        return (Primitive("convex", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), (), np.asarray(hull.vertices)),)
+    if shape.is_watertight and (shape.is_convex or abs(hull.volume - abs(shape.volume)) <= 1e-3 * hull.volume):
+        prims = (Primitive("convex", (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0), (), np.asarray(hull.vertices)),)
+        _COLLISION_CACHE[key] = prims
+        return prims
     pitch = float(voxel_pitch)
     lo, hi = shape.bounds
     n = np.maximum(np.ceil((hi - lo) / pitch).astype(int), 1)
     origin = 0.5 * (lo + hi) - 0.5 * n * pitch
     centres = origin + pitch * (np.stack(np.meshgrid(*[np.arange(m) for m in n], indexing="ij"), -1) + 0.5)
-    inside = shape.contains(centres.reshape(-1, 3)).reshape(tuple(n))
+    # Inside test by the kernel core's winding-number sign: one Warp launch, robust for
+    # meshes that are not watertight (trimesh's ray-based contains() takes minutes here
+    # and is undefined on open meshes).
+    from warp_sdf.sdf import mesh_sdf_at_points
+
+    inside = (mesh_sdf_at_points(shape, centres.reshape(-1, 3)) < 0.0).reshape(tuple(n))
     if not inside.any():
         raise ValueError(f"voxel_pitch={pitch} m is too coarse for this mesh (no voxel centre inside)")
     prims = []
@@ -259,7 +278,11 @@ def collision_model(shape, voxel_pitch: float = 0.002):
         c = 0.5 * (a + b)
         prims.append(Primitive("box", (float(c[0]), float(c[1]), float(c[2]), 0.0, 0.0, 0.0, 1.0),
                                tuple(float(v) for v in 0.5 * (b - a))))
-    return tuple(prims)
+    prims = tuple(prims)
+    if len(_COLLISION_CACHE) > 64:
+        _COLLISION_CACHE.clear()
+    _COLLISION_CACHE[key] = prims
+    return prims
 
 
 def lowest_z(prims, poses) -> np.ndarray:
@@ -658,8 +681,8 @@ def push_episodes(shapes, pusher_radii, pusher_xy, object_poses0, *, pusher_xy0=
     return batch.run(path)
 
 
-def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0, 0.0), dt: float = 0.1,
-                 friction: float = 0.5, *, pusher_xy0=None, config: PushSceneConfig | None = None,
+def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0, 0.0), dt: float | None = None,
+                 friction: float | None = None, *, pusher_xy0=None, config: PushSceneConfig | None = None,
                  return_contact: bool = False):
     """Push one object on the table with a kinematic spherical pusher.
 
@@ -669,11 +692,12 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
         pusher_radius: sphere radius [m]; the centre moves at height ``pusher_radius``.
         pusher_xy: (T, 2) pusher centre at the end of each control step of ``dt`` [m].
         object_pose0: planar start pose (x, y, yaw) of the shape's own origin [m, rad].
-        dt: control step [s].
-        friction: Coulomb coefficient of table-object and pusher-object contacts.
+        dt: control step [s]; None: ``config.dt`` (0.1 s by default).
+        friction: Coulomb coefficient of table-object and pusher-object contacts; None:
+            ``config.friction`` (0.5 by default).
         pusher_xy0: (2,) pusher start centre [m]; ``pusher_xy[0]`` when None.
-        config: :class:`PushSceneConfig` for the remaining physics (substeps, ...);
-            ``dt`` and ``friction`` given here override it.
+        config: :class:`PushSceneConfig` for the physics (substeps, ...); ``dt`` and
+            ``friction``, when given here, override its fields.
         return_contact: also return the (T,) contact flags.
 
     Returns:
@@ -687,10 +711,7 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
     if pose0.shape != (3,):
         raise ValueError(f"object_pose0 must be (x, y, theta), got shape {pose0.shape}")
     p0 = None if pusher_xy0 is None else np.asarray(pusher_xy0, dtype=np.float64).reshape(1, 2)
-    if config is None:
-        config = PushSceneConfig(dt=float(dt), friction=float(friction))
-    else:
-        config = _merge_config(config, PushSceneConfig, dt=float(dt), friction=float(friction))
+    config = _merge_config(config, PushSceneConfig, dt=dt, friction=friction)
     poses, touch = push_episodes([shape], [float(pusher_radius)], path[None], pose0[None],
                                  pusher_xy0=p0, config=config)
     return (poses[0], touch[0]) if return_contact else poses[0]
@@ -729,7 +750,8 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
     Returns:
         :class:`HangResult`. A mug is held when, after ``config.settle_time``, its
         lowest point is above ``config.ground_clearance`` (the hook is the only other
-        support; a mug still swinging on the bar counts as held).
+        support; a mug still swinging on the bar counts as held), it is within its own
+        size of the hook's bounding box and slower than ``config.max_final_speed``.
     """
     import newton
     import warp as wp
@@ -815,11 +837,20 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
             solver.step(s0, s1, control, contacts, h)
             s0, s1 = s1, s0
         final = s0.body_q.numpy()[mug_body].astype(np.float64)
+        final_speed = np.linalg.norm(s0.body_qd.numpy()[mug_body][:, :3].astype(np.float64), axis=1)
     lowest = np.zeros(n)
     for idxs in groups.values():
         lowest[idxs] = lowest_z(mug_hulls[idxs[0]], final[idxs])
     finite = np.all(np.isfinite(final), axis=1)
-    held = finite & (lowest > cfg.ground_clearance)
+    # Held: above the ground, and really on the hook: near it and not flying (a solver
+    # blow-up can fling a mug upwards, which must not count as hanging).
+    near = np.zeros(n, dtype=bool)
+    for i in range(n):
+        hlo, hhi = (np.asarray(b, dtype=np.float64) for b in hook_list[i].bounds)
+        mlo, mhi = (np.asarray(b, dtype=np.float64) for b in mug_list[i].bounds)
+        gap = np.linalg.norm(np.maximum(np.maximum(hlo - final[i, :3], final[i, :3] - hhi), 0.0))
+        near[i] = gap <= np.linalg.norm(mhi - mlo)
+    held = finite & (lowest > cfg.ground_clearance) & near & (final_speed < cfg.max_final_speed)
     return HangResult(success=held & start_free, start_collision_free=start_free, final_pose=final,
                       lowest_z=lowest)
 

@@ -213,23 +213,34 @@ def test_ring_trimesh_hangs_on_bar_and_falls_beside():
     assert res.final_pose[0, 2] == pytest.approx(0.30 - (0.03 - 0.005) + HOOK.bar_radius, abs=3e-3)
 
 
+def _along_bar(hook, fraction):
+    """The point at ``fraction`` of the bar's arc length from the post (whole polyline)."""
+    pl = hook.bar_polyline()
+    seg = np.linalg.norm(np.diff(pl, axis=0), axis=1)
+    target = fraction * seg.sum()
+    k = min(int(np.searchsorted(np.cumsum(seg), target)), len(seg) - 1)
+    t = (target - (np.cumsum(seg)[k] - seg[k])) / seg[k]
+    return pl[k] + t * (pl[k + 1] - pl[k])
+
+
 def test_hang_is_deterministic_and_batched_equals_single():
     rng = np.random.default_rng(3)
     mugs = [S.sample_mug(rng) for _ in range(2)]
     hooks = [S.sample_hook(rng, family=f) for f in ("angled", "curved")]
     poses = []
     for m, h in zip(mugs, hooks):
-        pl = h.bar_polyline()
-        poses.append(_threaded_pose(m, pl[0] + 0.6 * (pl[1] - pl[0])))
-        poses.append(_threaded_pose(m, pl[0] + 0.6 * (pl[1] - pl[0]) + np.array([0.0, 0.09, 0.0])))
+        point = _along_bar(h, 0.6)
+        poses.append(_threaded_pose(m, point))
+        poses.append(_threaded_pose(m, point + np.array([0.0, 0.09, 0.0])))
     poses = np.array(poses)
     ml = [mugs[0], mugs[0], mugs[1], mugs[1]]
     hl = [hooks[0], hooks[0], hooks[1], hooks[1]]
     a = sim.hang_tests(ml, hl, poses)
     b = sim.hang_tests(ml, hl, poses)
     np.testing.assert_array_equal(a.final_pose, b.final_pose)
-    assert a.success[0] and not a.success[1] and not a.success[3]  # threaded holds, beside falls
-    for i in (0, 2, 3):
+    np.testing.assert_array_equal(a.start_collision_free, [True, True, True, True])
+    np.testing.assert_array_equal(a.success, [True, False, True, False])  # threaded holds, beside falls
+    for i in range(4):
         single = sim.hang_tests(ml[i], hl[i], poses[i : i + 1])
         assert single.success[0] == a.success[i]
         np.testing.assert_allclose(single.final_pose[0], a.final_pose[i], atol=1e-5)
@@ -259,3 +270,42 @@ def test_lowest_z_of_primitives_is_exact():
     # a mug standing on its bottom: lowest point is its bottom, body_height / 2 below the origin
     np.testing.assert_allclose(SC.lowest_z(MUG.primitives, np.r_[0.0, 0.0, 0.5, 0, 0, 0, 1.0][None]),
                                [0.5 - MUG.body_height / 2], atol=1e-12)
+
+
+def test_push_episode_takes_friction_and_dt_from_config():
+    """push_episode's dt / friction default to the config's, so a config alone changes the physics."""
+    # a fast push (0.6 m/s for 0.2 s), then the pusher stops and the box slides on
+    x = np.r_[np.linspace(-0.06, 0.0, 2), np.zeros(10)]
+    path = np.stack([x, np.zeros(12)], axis=1)
+    slippery = sim.push_episode(BOX, 0.02, path, pusher_xy0=(-0.12, 0.0), config=SC.PushSceneConfig(friction=0.05))
+    grippy = sim.push_episode(BOX, 0.02, path, pusher_xy0=(-0.12, 0.0), config=SC.PushSceneConfig(friction=0.9))
+    explicit = sim.push_episode(BOX, 0.02, path, pusher_xy0=(-0.12, 0.0), friction=0.9,
+                                config=SC.PushSceneConfig(friction=0.05))
+    # sliding distance ~ v^2 / (2 mu g): far longer on the slippery table
+    assert slippery[-1, 0] > grippy[-1, 0] + 0.02
+    np.testing.assert_allclose(explicit, grippy, atol=1e-9)  # an explicit argument overrides the config
+
+
+def test_trimesh_mug_collision_model_keeps_the_handle_hole():
+    """A plain (non-convex) trimesh mug decomposes into boxes quickly (winding-number inside
+    test) and the handle's hole stays open while the wall and handle are covered."""
+    import time
+
+    mug = S.sample_mug(1)
+    t0 = time.perf_counter()
+    prims = SC.collision_model(mug.mesh(), voxel_pitch=0.004)
+    assert time.perf_counter() - t0 < 60.0  # trimesh's contains() took minutes here
+    boxes = [p for p in prims if p.kind == "box"]
+    assert len(boxes) == len(prims) > 10
+
+    def covered(point):
+        return any(np.all(np.abs(point - np.asarray(p.pose[:3])) <= np.asarray(p.params)) for p in boxes)
+
+    # the hole: halfway between the body's outer wall and the handle's tube, at the handle's height
+    tube_inner = mug.handle_center[0] + mug.handle_arc_radius - mug.handle_tube_radius
+    hole = np.array([0.5 * (mug.body_radius + tube_inner), 0.0, mug.handle_center[2]])
+    assert not covered(hole)
+    wall = np.array([mug.body_radius - 0.5 * mug.wall_thickness, 0.0, 0.0])
+    handle = np.asarray(mug.handle_points()[len(mug.handle_points()) // 2])
+    assert covered(wall) and covered(handle)
+    assert SC.collision_model(mug.mesh(), voxel_pitch=0.004) is prims  # cached per mesh content

@@ -663,13 +663,27 @@ def mesh_sdf_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), max_dist: 
 
 # ----------------------------------------------------------------------------- poses
 @wp.kernel(enable_backward=False)
-def pose_matrix_kernel(q: wp.array2d(dtype=Any), se3: int, out: wp.array2d(dtype=Any)):
+def pose_matrix_kernel(
+    q: wp.array2d(dtype=Any), se3: int, out: wp.array2d(dtype=Any), flags: wp.array(dtype=wp.int32), slot: int
+):
     """Poses q (B, 3 | 7) -> world_T_body rows [R (9), r (3)] in the internal 3D layout.
 
     SE(2) [x, y, theta] rotates about the degenerate axis 0 and translates by
-    (0, x, y); SE(3) [x, y, z, qx, qy, qz, qw] normalises the quaternion.
+    (0, x, y); SE(3) [x, y, z, qx, qy, qz, qw] normalises the quaternion. The
+    same pass validates: flags[slot] gets bit 1 for a NaN / infinite entry, bit
+    2 for a zero quaternion (read by the caller with one sync for all poses).
     """
     b = wp.tid()
+    bad = int(0)
+    for m in range(q.shape[1]):
+        v = q[b, m]
+        if not wp.isfinite(v):
+            bad = bad | 1
+    if se3 != 0:
+        if q[b, 3] * q[b, 3] + q[b, 4] * q[b, 4] + q[b, 5] * q[b, 5] + q[b, 6] * q[b, 6] < type(q[b, 0])(1.0e-24):
+            bad = bad | 2
+    if bad != 0:
+        wp.atomic_or(flags, slot, bad)
     zero = type(q[b, 0])(0.0)
     one = type(q[b, 0])(1.0)
     two = type(q[b, 0])(2.0)

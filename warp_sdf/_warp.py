@@ -16,6 +16,11 @@ __all__ = ["wp", "kernels", "arr", "launch", "geo_array", "geo_values", "scalar"
 
 
 @functools.lru_cache(maxsize=None)
+def _wp_device_cached(device: str):
+    return wp().device_from_torch(device)
+
+
+@functools.lru_cache(maxsize=None)
 def wp():
     import warp
 
@@ -43,7 +48,21 @@ def scalar(x: float, dtype: torch.dtype):
 
 
 def wp_device(device: torch.device):
-    return wp().device_from_torch(device)
+    return _wp_device_cached(str(device))
+
+
+_STREAMS: dict = {}
+
+
+def _stream(device: torch.device):
+    """The Warp stream wrapping torch's current CUDA stream (wrappers are cached: making one
+    per launch costs more than the launch)."""
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device_index, ts.cuda_stream)
+    s = _STREAMS.get(key)
+    if s is None:
+        s = _STREAMS[key] = wp().stream_from_torch(ts)
+    return s
 
 
 def launch(kernel, dim, inputs, device: torch.device):
@@ -67,7 +86,7 @@ def launch(kernel, dim, inputs, device: torch.device):
             args.append(v)
     concrete = K.OVERLOADS.get((kernel.key, scalar), kernel)
     if device.type == "cuda":
-        w.launch(concrete, dim=dim, inputs=args, device=wp_device(device), stream=w.stream_from_torch(device))
+        w.launch(concrete, dim=dim, inputs=args, device=wp_device(device), stream=_stream(device))
     else:
         w.launch(concrete, dim=dim, inputs=args, device="cpu")
 

@@ -120,6 +120,40 @@ def _cases(op, inp, ws, ref, a):
     return fw, fr, lw, lr, nbytes
 
 
+def transform_kernel_ms(inp, device, repeats=20):
+    """GPU time of the dense ``transform_sdf_kernel`` launch alone [ms] (no Python, no
+    validation): CUDA events around back-to-back launches; on the CPU the launch's wall time."""
+    from warp_sdf import _warp, ops
+
+    wp = _warp.wp()
+    K = _warp.kernels()
+    grid = inp.grid
+    batch = tuple(inp.q1.shape[:-1])
+    rows, idx = ops._rows_and_index(inp.phi1, grid, batch)
+    qf = ops._flat_poses(inp.q1, inp.phi1.dtype, batch, grid.pose_size())
+    flags = torch.zeros(1, dtype=torch.int32, device=device)
+    pose = ops._pose_rows(qf, grid, flags, 0)
+    dims, geo = ops._internal(grid)
+    geo_t = _warp.geo_array(geo, inp.phi1)
+    out = torch.empty((idx.shape[0], rows.shape[1]), device=device, dtype=rows.dtype)
+    args = [rows.contiguous(), idx, pose, geo_t, wp.vec3i(*dims), out]
+
+    def once():
+        _warp.launch(K.transform_sdf_kernel, (idx.shape[0], rows.shape[1]), args, device)
+
+    once()
+    _sync(device)
+    if device.type == "cuda":
+        start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        for _ in range(repeats):
+            once()
+        stop.record()
+        stop.synchronize()
+        return start.elapsed_time(stop) / repeats
+    return _time(once, device, 0.2, repeats)
+
+
 def _fwd_bwd(fwd, leaves):
     def step():
         for t in leaves:
@@ -154,6 +188,9 @@ def run_benchmark(cfg: BenchKernelsConfig, progress=print) -> list[dict]:
                 row["speedup_fwd"] = row["ref_fwd_ms"] / row["warp_fwd_ms"]
                 row["speedup_fwdbwd"] = row["ref_fwdbwd_ms"] / row["warp_fwdbwd_ms"]
                 row["warp_fwd_gbps"] = nbytes / (row["warp_fwd_ms"] * 1e-3) / 1e9
+                if op == "transform":
+                    row["kernel_ms"] = transform_kernel_ms(inp, device)
+                    row["kernel_gbps"] = nbytes / (row["kernel_ms"] * 1e-3) / 1e9
                 if op.endswith("_fused"):
                     with torch.no_grad():
                         v_fused = fw().double()
@@ -252,7 +289,15 @@ def run(args) -> int:
     machine = _machine(device)
     for r in rows:
         r["fraction_of_copy_bw"] = r["warp_fwd_gbps"] / machine["copy_gbps"]
+        if "kernel_gbps" in r:
+            r["kernel_fraction_of_copy_bw"] = r["kernel_gbps"] / machine["copy_gbps"]
     print(f"device copy: {machine['copy_gbps']:.0f} GB/s (read + write)")
+    for r in rows:
+        if "kernel_ms" in r:
+            print(
+                f"transform kernel alone {'x'.join(map(str, r['shape']))} batch {r['batch']}: {r['kernel_ms']:.3f} ms, "
+                f"{r['kernel_gbps']:.0f} GB/s = {100 * r['kernel_fraction_of_copy_bw']:.1f}% of device copy"
+            )
     out = {"config": asdict(cfg), "machine": machine, "results": rows}
     with open(args.json, "w") as f:
         json.dump(out, f, indent=2)

@@ -3,7 +3,7 @@
 Each public function validates its inputs, flattens batches to rows, and calls a
 private ``torch.autograd.Function`` that launches the Warp kernels of
 ``warp_sdf.kernels.sdf_ops``. A call costs a handful of launches and one
-device sync (input validation), so the ops stay cheap inside a planner's
+device sync (the pose kernel validates the poses and the caller reads its flags), so the ops stay cheap inside a planner's
 loop on the GPU too. Poses are turned into ``world_T_body`` rows by a kernel;
 the kernels sum ``dF/dR``, ``dF/dr`` per grid line, and one more kernel maps
 those through the pose parameterisation (SE(2) angle; SE(3) quaternion and
@@ -50,7 +50,7 @@ def _check_same_device(**tensors):
 
 
 def _check_pose(q, grid, name):
-    """Type and shape of a pose tensor (values are checked by :func:`_check_pose_values`)."""
+    """Type and shape of a pose tensor (values are checked by ``pose_matrix_kernel``)."""
     _check_tensor(q, name)
     size = grid.pose_size()
     if q.dim() == 0 or q.shape[-1] != size:
@@ -60,26 +60,13 @@ def _check_pose(q, grid, name):
         )
 
 
-def _check_pose_values(grid, **poses):
-    """NaN / infinite entries and zero quaternions, for all poses with one device sync."""
-    names = [n for n, q in poses.items() if q is not None]
-    if not names:
-        return
-    flags = []
-    for n in names:
-        q = poses[n].detach()
-        bad_finite = ~torch.isfinite(q).all()
-        if grid.dim == 3:
-            bad_quat = (torch.linalg.vector_norm(q[..., 3:], dim=-1) < 1e-12).any()
-        else:
-            bad_quat = torch.zeros((), dtype=torch.bool, device=q.device)
-        flags.append(torch.stack([bad_finite, bad_quat]))
-    flags = torch.stack(flags).tolist()  # the one sync
-    for n, (bad_finite, bad_quat) in zip(names, flags):
-        if bad_finite:
-            raise ValueError(f"{n} contains NaN or infinite values")
-        if bad_quat:
-            raise ValueError(f"{n} has a zero quaternion (its last four entries have norm 0)")
+def _raise_pose_flags(flags, names):
+    """Raise for the validation bits that pose_matrix_kernel set (one device sync for all poses)."""
+    for name, bits in zip(names, flags.tolist()):
+        if bits & 1:
+            raise ValueError(f"{name} contains NaN or infinite values")
+        if bits & 2:
+            raise ValueError(f"{name} has a zero quaternion (its last four entries have norm 0)")
 
 
 def _check_sharpness(sharpness, grid):
@@ -130,12 +117,14 @@ def _flat_poses(q, dtype, batch, size):
     return q.to(dtype).expand(*batch, size).reshape(-1, size).contiguous()
 
 
-def _pose_rows(qf, grid):
+def _pose_rows(qf, grid, flags, slot):
     """world_T_body rows (B, 12) of flat poses, one Warp launch, no autograd (gradients go
-    through :func:`_pose_grad`)."""
+    through :func:`_pose_grad`). Validation bits go to ``flags[slot]``."""
     out = torch.empty((qf.shape[0], 12), device=qf.device, dtype=qf.dtype)
     if qf.shape[0]:
-        _warp.launch(_warp.kernels().pose_matrix_kernel, qf.shape[0], [qf, int(grid.dim == 3), out], qf.device)
+        _warp.launch(
+            _warp.kernels().pose_matrix_kernel, qf.shape[0], [qf, int(grid.dim == 3), out, flags, int(slot)], qf.device
+        )
     return out
 
 
@@ -168,11 +157,10 @@ def _internal(grid):
 # ============================================================================ transform
 class _Transform(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, rows, idx, qf, grid, dims, geo):
+    def forward(ctx, rows, idx, qf, pose, grid, dims, geo):
         wp = _warp.wp()
         K = _warp.kernels()
         B, N = idx.shape[0], rows.shape[1]
-        pose = _pose_rows(qf.detach(), grid)
         out = torch.empty((B, N), device=rows.device, dtype=rows.dtype)
         if B > 0:
             _warp.launch(K.transform_sdf_kernel, (B, N), [rows, idx, pose, geo, wp.vec3i(*dims), out], rows.device)
@@ -203,7 +191,7 @@ class _Transform(torch.autograd.Function):
         grad_q = None
         if want_pose:
             grad_q = _pose_grad(qf.detach(), pose, partial.sum(dim=1), 0, ctx.grid)
-        return (grad_rows if want_phi else None), None, grad_q, None, None, None
+        return (grad_rows if want_phi else None), None, grad_q, None, None, None, None
 
 
 def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
@@ -230,12 +218,14 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     grid.check_sdf(phi, "phi")
     _check_pose(q, grid, "q")
     _check_same_device(phi=phi, q=q)
-    _check_pose_values(grid, q=q)
     batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), q=_batch_shape(q, 1))
     rows, idx = _rows_and_index(phi, grid, batch)
     qf = _flat_poses(q, phi.dtype, batch, grid.pose_size())
+    flags = torch.zeros(1, dtype=torch.int32, device=phi.device)
+    pose = _pose_rows(qf.detach(), grid, flags, 0)
+    _raise_pose_flags(flags, ["q"])
     dims, geo = _internal(grid)
-    out = _Transform.apply(rows.contiguous(), idx, qf, grid, dims, _warp.geo_array(geo, phi))
+    out = _Transform.apply(rows.contiguous(), idx, qf, pose, grid, dims, _warp.geo_array(geo, phi))
     return out.reshape(*batch, *grid.shape)
 
 
@@ -374,7 +364,6 @@ class _Pair:
         if q2 is not None:
             _check_pose(q2, grid, "q2")
         _check_same_device(**{n1: phi1, n2: phi2, "q1": q1, "q2": q2})
-        _check_pose_values(grid, q1=q1, q2=q2)
         shapes = {n1: _batch_shape(phi1, grid.dim), n2: _batch_shape(phi2, grid.dim)}
         shapes.update({n: _batch_shape(q, 1) for n, q in (("q1", q1), ("q2", q2)) if q is not None})
         self.batch = _broadcast_batches(**shapes)
@@ -388,8 +377,11 @@ class _Pair:
         P = grid.pose_size()
         self.q1 = _flat_poses(q1, self.dtype, self.batch, P) if q1 is not None else None
         self.q2 = _flat_poses(q2, self.dtype, self.batch, P) if q2 is not None else None
-        self.pose1 = _pose_rows(self.q1.detach(), grid) if q1 is not None else None
-        self.pose2 = _pose_rows(self.q2.detach(), grid) if q2 is not None else None
+        flags = torch.zeros(2, dtype=torch.int32, device=self.device)
+        self.pose1 = _pose_rows(self.q1.detach(), grid, flags, 0) if q1 is not None else None
+        self.pose2 = _pose_rows(self.q2.detach(), grid, flags, 1) if q2 is not None else None
+        if q1 is not None or q2 is not None:
+            _raise_pose_flags(flags, ["q1", "q2"])
         self.dims, geo = _internal(grid)
         self.geo = _warp.geo_array(geo, phi1)
         self._dummy_pose = torch.zeros((1, 12), device=self.device, dtype=self.dtype)

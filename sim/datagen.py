@@ -622,6 +622,8 @@ def generate(kind: str, config, seed: int, out, workers: int = 1, use_ray: bool 
     todo = [t for t in tasks if t.index in set(pending)]
     if max_shards is not None:
         todo = todo[: max(0, int(max_shards))]
+    writer.add_run({"workers": workers, "ray": bool(use_ray), "cpu_count": os.cpu_count(),
+                    "started_at": time.strftime("%Y-%m-%dT%H:%M:%S"), "planned_now": len(todo)})
     cfg = dataclasses.asdict(config)
     threads = 1 if (workers > 1 or use_ray) else None
     jobs = [(kind, cfg, int(seed), t, str(writer.root), writer.id, compress, threads) for t in todo]
@@ -662,8 +664,8 @@ def generate(kind: str, config, seed: int, out, workers: int = 1, use_ray: bool 
         if bar is not None:
             bar.close()
     seconds = time.perf_counter() - t0
-    writer.add_run({"workers": workers, "ray": bool(use_ray), "shards": done, "seconds": round(seconds, 2),
-                    "cpu_count": os.cpu_count(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    writer.update_run({"shards": done, "seconds": round(seconds, 2),
+                       "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S")})
     left = writer.pending([t.index for t in tasks])
     if not left and not writer.manifest.get("complete"):
         writer.finish(_summary(kind, writer.manifest))

@@ -375,10 +375,16 @@ class DatasetWriter:
         self._write_manifest()
 
     def add_run(self, info: Mapping[str, Any]) -> None:
-        """Append one run's facts (workers, wall time, shards done) to ``manifest["runs"]``."""
+        """Append one run's facts (workers, start time, source) to ``manifest["runs"]``."""
         entry = dict(info)
         entry.setdefault("source", source_revision())
         self.manifest.setdefault("runs", []).append(_jsonable(entry))
+        self._write_manifest()
+
+    def update_run(self, info: Mapping[str, Any]) -> None:
+        """Update the last ``manifest["runs"]`` entry (e.g. with its wall time when it ends)."""
+        runs = self.manifest.setdefault("runs", [{}])
+        runs[-1].update(_jsonable(dict(info)))
         self._write_manifest()
 
     def finish(self, summary: Mapping[str, Any] | None = None) -> None:

@@ -42,8 +42,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable
 
 import numpy as np
 
@@ -59,6 +58,7 @@ __all__ = [
     "generate_push_shard",
     "generate_hang_shard",
     "generate",
+    "record_dataset",
     "add_arguments",
     "run",
 ]

@@ -136,11 +136,15 @@ class HangSceneConfig:
         voxel_pitch: voxel size for decomposing a non-convex trimesh input [m].
         max_final_speed: a mug faster than this at the end is not held (a swinging mug
             is far slower; a solver blow-up is not) [m/s].
+        skip_decided: stop simulating a mug once its outcome is decided: a start in
+            collision (fails by definition; final pose and lowest z NaN) or a mug that
+            reached the ground (it cannot end on the hook; final pose where it landed).
     """
 
     settle_time: float = 1.0
     sim_dt: float = 1.0 / 300.0
     max_final_speed: float = 2.0
+    skip_decided: bool = True
     iterations: int = 4
     friction: float = 0.5
     density: float = 1000.0
@@ -720,14 +724,18 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
 # ============================================================================ hanging
 
 
+_PARK_HEIGHT = 1000.0  # [m] above its world: where a mug that starts in collision waits
+
+
 class HangResult(NamedTuple):
     """Outcome of a batch of drop tests.
 
     Attributes:
         success: (N,) bool, held by the hook at the end AND the start was collision-free.
         start_collision_free: (N,) bool, no mug primitive penetrated hook or ground at release.
-        final_pose: (N, 7) mug pose at the end [x, y, z, qx, qy, qz, qw].
-        lowest_z: (N,) height of the mug's lowest point at the end [m].
+        final_pose: (N, 7) mug pose at the end [x, y, z, qx, qy, qz, qw]; with
+            ``skip_decided``, where a mug reached the ground, NaN for a start in collision.
+        lowest_z: (N,) height of the mug's lowest point at the end [m] (NaN likewise).
     """
 
     success: np.ndarray
@@ -829,18 +837,57 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
             cross = (w0 >= 0) != (w1 >= 0)  # mug vs hook / ground (not mug vs itself)
             bad = deep & cross
             start_free[np.where(w0[bad] >= 0, w0[bad], w1[bad])] = False
+        # Mugs whose outcome is decided (a start in collision; a mug that reached the
+        # ground, which can no longer end on the hook) are parked far above their world,
+        # where they touch nothing and cost next to nothing, instead of being simulated on.
+        grounded = np.zeros(n, dtype=bool)
+        decided = ~start_free if cfg.skip_decided else np.zeros(n, dtype=bool)
+        parked_pose = np.full((n, 7), np.nan)
+
+        def park(which):
+            bq = s0.body_q.numpy()
+            parked_pose[which] = bq[mug_body[which]]
+            bq[mug_body[which], 2] += _PARK_HEIGHT
+            s0.body_q.assign(bq)
+            bqd = s0.body_qd.numpy()
+            bqd[mug_body[which]] = 0.0
+            s0.body_qd.assign(bqd)
+
+        if decided.any():
+            park(decided)
+        check_every = max(1, int(round(0.05 / cfg.sim_dt)))
         h = cfg.sim_dt
         for k in range(cfg.step_count):
-            if k > 0:
-                pipeline.collide(s0, contacts)
+            if decided.all():
+                break
+            pipeline.collide(s0, contacts)
             s0.clear_forces()
             solver.step(s0, s1, control, contacts, h)
             s0, s1 = s1, s0
+            if cfg.skip_decided and (k + 1) % check_every == 0:
+                now = s0.body_q.numpy()[mug_body].astype(np.float64)
+                low = np.full(n, np.inf)
+                for idxs in groups.values():
+                    low[idxs] = lowest_z(mug_hulls[idxs[0]], now[idxs])
+                new = (low < cfg.ground_clearance) & ~decided
+                if new.any():
+                    grounded |= new
+                    decided |= new
+                    park(new)
         final = s0.body_q.numpy()[mug_body].astype(np.float64)
         final_speed = np.linalg.norm(s0.body_qd.numpy()[mug_body][:, :3].astype(np.float64), axis=1)
     lowest = np.zeros(n)
     for idxs in groups.values():
         lowest[idxs] = lowest_z(mug_hulls[idxs[0]], final[idxs])
+    if cfg.skip_decided:
+        # parked mugs: the pose at which their outcome was decided (NaN for starts in collision)
+        final[decided] = parked_pose[decided]
+        final[~start_free] = np.nan
+        lowest = np.zeros(n)
+        for idxs in groups.values():
+            lowest[idxs] = lowest_z(mug_hulls[idxs[0]], np.nan_to_num(final[idxs]))
+        lowest[~start_free] = np.nan
+        final_speed[decided] = 0.0
     finite = np.all(np.isfinite(final), axis=1)
     # Held: above the ground, and really on the hook: near it and not flying (a solver
     # blow-up can fling a mug upwards, which must not count as hanging).
@@ -850,7 +897,7 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
         mlo, mhi = (np.asarray(b, dtype=np.float64) for b in mug_list[i].bounds)
         gap = np.linalg.norm(np.maximum(np.maximum(hlo - final[i, :3], final[i, :3] - hhi), 0.0))
         near[i] = gap <= np.linalg.norm(mhi - mlo)
-    held = finite & (lowest > cfg.ground_clearance) & near & (final_speed < cfg.max_final_speed)
+    held = finite & (lowest > cfg.ground_clearance) & near & (final_speed < cfg.max_final_speed) & ~grounded
     return HangResult(success=held & start_free, start_collision_free=start_free, final_pose=final,
                       lowest_z=lowest)
 

@@ -233,6 +233,21 @@ def copy_bandwidth_gbps(device, nbytes=1 << 30):
     return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
 
 
+def to_markdown(rows: list[dict]) -> str:
+    """The results as a markdown table (what docs/benchmarks.md shows)."""
+    head = ("| op | size | batch | Warp fwd ms | ref fwd ms | x | Warp f+b ms | ref f+b ms | x | Warp GB/s | "
+            "fused vs full (rel) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n")
+    lines = []
+    for r in rows:
+        rel = f"{r['fused_vs_full_rel']:.1e}" if "fused_vs_full_rel" in r else ""
+        lines.append(
+            f"| {r['op']} | {'x'.join(map(str, r['shape']))} | {r['batch']} | {r['warp_fwd_ms']:.3f} | "
+            f"{r['ref_fwd_ms']:.3f} | {r['speedup_fwd']:.1f} | {r['warp_fwdbwd_ms']:.3f} | {r['ref_fwdbwd_ms']:.3f} | "
+            f"{r['speedup_fwdbwd']:.1f} | {r['warp_fwd_gbps']:.2f} | {rel} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
 def _machine(device):
     info = {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version()}
     info["torch"] = torch.__version__
@@ -259,6 +274,7 @@ def _machine(device):
 
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--json", required=True, help="write the results here")
+    parser.add_argument("--markdown", default=None, help="also write the table as markdown here")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--threads", type=int, default=2, help="torch threads for the reference")
     parser.add_argument("--ops", default=",".join(OPS), help="comma-separated subset of: " + ",".join(OPS))
@@ -302,4 +318,8 @@ def run(args) -> int:
     with open(args.json, "w") as f:
         json.dump(out, f, indent=2)
     print(f"wrote {args.json}")
+    if args.markdown:
+        with open(args.markdown, "w") as f:
+            f.write(to_markdown(rows))
+        print(f"wrote {args.markdown}")
     return 0

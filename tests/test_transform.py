@@ -275,8 +275,11 @@ def test_gradcheck(impl_name, device, shape):
     impl = R.transform_ref if impl_name == "ref" else _warp("transform")
     # the reference is plain autograd: a fast (random-direction) gradcheck suffices there
     fast = impl_name == "ref"
+    # CUDA's grid_sample backward (the reference) and Warp's atomic scatter add in a
+    # varying order: allow round-off-level non-determinism there
+    nondet = 1e-10 if device == "cuda" else 0.0
     assert torch.autograd.gradcheck(
-        lambda p, qq: impl(p, grid, qq), (phi, q), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=fast
+        lambda p, qq: impl(p, grid, qq), (phi, q), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=fast, nondet_tol=nondet
     )
 
 

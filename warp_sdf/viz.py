@@ -175,35 +175,10 @@ def log_polygon(rec, entity: str, polygon, z: float = 0.0, color=(40, 200, 80)) 
     rec.log(entity, rr.LineStrips3D([strip], colors=[color]), static=True)
 
 
-def _transform_fallback(phi, grid, pose) -> np.ndarray:
-    # Bilinear resample with the project's outside extension; used only while the
-    # kernel core's warp_sdf.transform is not importable.
-    phi = np.asarray(phi, dtype=np.float64)
-    pts = grid.points(dtype=__import__("torch").float64).numpy()
-    x, y, th = (float(v) for v in pose)
-    c, s = math.cos(th), math.sin(th)
-    rel = pts - np.array([x, y])
-    body = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], axis=-1)
-    lo, hi, h = np.array(grid.lo), np.array(grid.hi), np.array(grid.spacing)
-    cl = np.clip(body, lo, hi)
-    extra = np.linalg.norm(body - cl, axis=-1)
-    f = (cl - lo) / h
-    i0 = np.clip(np.floor(f).astype(int), 0, np.array(grid.shape) - 2)
-    t = f - i0
-    a00 = phi[i0[..., 0], i0[..., 1]]
-    a10 = phi[i0[..., 0] + 1, i0[..., 1]]
-    a01 = phi[i0[..., 0], i0[..., 1] + 1]
-    a11 = phi[i0[..., 0] + 1, i0[..., 1] + 1]
-    tx, ty = t[..., 0], t[..., 1]
-    val = (1 - tx) * (1 - ty) * a00 + tx * (1 - ty) * a10 + (1 - tx) * ty * a01 + tx * ty * a11
-    return val + extra
-
-
 def render_sdf_2d(phi0, grid, pose) -> np.ndarray:
     """Render the observation T(q)[phi_0] on ``grid`` for an SE(2) pose.
 
-    Uses ``warp_sdf.transform`` (the kernel core); a numpy bilinear fallback with
-    the same outside extension is used only if the core is not importable.
+    Uses ``warp_sdf.transform`` (the kernel core).
 
     Args:
         phi0: (nx, ny) body-frame SDF [m] on ``grid``.
@@ -216,14 +191,11 @@ def render_sdf_2d(phi0, grid, pose) -> np.ndarray:
 
     import warp_sdf as ws
 
-    transform = getattr(ws, "transform", None)
-    if transform is not None:
-        phi_t = torch.as_tensor(np.asarray(phi0), dtype=torch.float32)
-        q = torch.as_tensor(np.asarray(pose, dtype=np.float32))
-        with torch.no_grad():
-            out = transform(phi_t, grid, q)
-        return out.detach().cpu().numpy().astype(np.float32)
-    return _transform_fallback(phi0, grid, pose).astype(np.float32)
+    phi_t = torch.as_tensor(np.asarray(phi0), dtype=torch.float32)
+    q = torch.as_tensor(np.asarray(pose, dtype=np.float32))
+    with torch.no_grad():
+        out = ws.transform(phi_t, grid, q)
+    return out.detach().cpu().numpy().astype(np.float32)
 
 
 def record_push_episode(rec, prefix: str, scene: Mapping[str, Any], grid=None, object_mesh=None,

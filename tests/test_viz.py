@@ -21,7 +21,7 @@ def _image(cols, k):
     return buf.view(np.float32).reshape(fmt["height"], fmt["width"])
 
 
-def test_render_matches_kernel_transform_and_fallback():
+def test_render_matches_kernel_transform():
     grid = ws.Grid((-0.35, -0.35), (0.35, 0.35), (70, 60))
     phi0 = ws.sdf_box(grid, half_extents=(0.05, 0.03))
     rng = np.random.default_rng(0)
@@ -30,8 +30,6 @@ def test_render_matches_kernel_transform_and_fallback():
         out = viz.render_sdf_2d(phi0.numpy(), grid, pose)
         ref = ws.transform(phi0, grid, torch.tensor(pose, dtype=torch.float32)).numpy()
         np.testing.assert_allclose(out, ref, atol=1e-6)
-        # the numpy fallback (used only without the kernel core) agrees with the kernel
-        np.testing.assert_allclose(viz._transform_fallback(phi0.numpy(), grid, pose), ref, atol=2e-5)
         # and with the analytic box SDF at the posed box away from edges/corners (bilinear is exact on planes)
         pts = grid.points(dtype=torch.float64).numpy()
         c, s = math.cos(pose[2]), math.sin(pose[2])

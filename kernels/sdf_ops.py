@@ -357,6 +357,45 @@ def line_range(
 
 
 @wp.func
+def pair_line(
+    box: wp.array2d(dtype=wp.int32),
+    b: int,
+    line: int,
+    stride: int,
+    cull1: int,
+    pose1: wp.array2d(dtype=Any),
+    body1: wp.array2d(dtype=Any),
+    cull2: int,
+    pose2: wp.array2d(dtype=Any),
+    body2: wp.array2d(dtype=Any),
+    geo: wp.array(dtype=Any),
+):
+    """Line ``line`` of item b's box (every stride-th line / node): (i, j, k_start, k_end).
+
+    k_start..k_end (half-open, step ``stride``) is the line clipped to both operands'
+    posed body boxes; k_end <= k_start when the line is outside the box or clipped away.
+    """
+    i0 = box[b, 0]
+    i1 = box[b, 1]
+    j0 = box[b, 2]
+    j1 = box[b, 3]
+    k0 = box[b, 4]
+    k1 = box[b, 5]
+    nj = (j1 - j0 + stride - 1) // stride
+    if nj <= 0 or i1 <= i0 or k1 <= k0:
+        return 0, 0, 0, 0
+    i = i0 + (line // nj) * stride
+    j = j0 + (line % nj) * stride
+    if i >= i1:
+        return 0, 0, 0, 0
+    xa0, xa1, xa2 = node_world(geo, i, j, 0)
+    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
+    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
+    ks = k0 + ((kc - k0 + stride - 1) // stride) * stride
+    return i, j, ks, kd
+
+
+@wp.func
 def posed_value(
     phi: wp.array2d(dtype=Any),
     row: int,
@@ -443,18 +482,8 @@ def integrate_pair_kernel(
     Lines past the box of item b exit at once.
     """
     b, line = wp.tid()
-    i0 = box[b, 0]
-    i1 = box[b, 1]
-    j0 = box[b, 2]
-    j1 = box[b, 3]
-    k0 = box[b, 4]
-    k1 = box[b, 5]
-    nj = j1 - j0
-    if nj <= 0 or i1 <= i0 or k1 <= k0:
-        return
-    i = i0 + line // nj
-    j = j0 + line % nj
-    if i >= i1:
+    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, body1, cull2, pose2, body2, geo)
+    if kd <= kc:
         return
     n1 = dims[1]
     n2 = dims[2]
@@ -466,9 +495,6 @@ def integrate_pair_kernel(
     M1 = wp.outer(G1, G1)
     G2 = wp.vector(zero, zero, zero)
     M2 = wp.outer(G2, G2)
-    xa0, xa1, xa2 = node_world(geo, i, j, 0)
-    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
-    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
     for k in range(kc, kd):
         n = (i * n1 + j) * n2 + k
         x0, x1, x2 = node_world(geo, i, j, k)
@@ -534,27 +560,14 @@ def integrate_pair_backward_kernel(
     through its interpolation weights; an unposed one adds to its node.
     """
     b, line = wp.tid()
-    i0 = box[b, 0]
-    i1 = box[b, 1]
-    j0 = box[b, 2]
-    j1 = box[b, 3]
-    k0 = box[b, 4]
-    k1 = box[b, 5]
-    nj = j1 - j0
-    if nj <= 0 or i1 <= i0 or k1 <= k0:
-        return
-    i = i0 + line // nj
-    j = j0 + line % nj
-    if i >= i1:
+    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, body1, cull2, pose2, body2, geo)
+    if kd <= kc:
         return
     n1 = dims[1]
     n2 = dims[2]
     r1 = idx1[b]
     r2 = idx2[b]
     gv = grad_value[b]
-    xa0, xa1, xa2 = node_world(geo, i, j, 0)
-    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
-    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
     for k in range(kc, kd):
         n = (i * n1 + j) * n2 + k
         x0, x1, x2 = node_world(geo, i, j, k)
@@ -609,18 +622,8 @@ def min_pair_kernel(
     Lines with no node leave line_min at its initial value (the caller fills +inf).
     """
     b, line = wp.tid()
-    i0 = box[b, 0]
-    i1 = box[b, 1]
-    j0 = box[b, 2]
-    j1 = box[b, 3]
-    k0 = box[b, 4]
-    k1 = box[b, 5]
-    nj = (j1 - j0 + stride - 1) // stride
-    if nj <= 0 or i1 <= i0 or k1 <= k0:
-        return
-    i = i0 + (line // nj) * stride
-    j = j0 + (line % nj) * stride
-    if i >= i1:
+    i, j, ks, kd = pair_line(box, b, line, stride, cull1, pose1, body1, cull2, pose2, body2, geo)
+    if kd <= ks:
         return
     n1 = dims[1]
     n2 = dims[2]
@@ -629,10 +632,6 @@ def min_pair_kernel(
     best = line_min[b, line]
     arg = int(-1)
     zero = type(best)(0.0)
-    xa0, xa1, xa2 = node_world(geo, i, j, 0)
-    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
-    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
-    ks = k0 + ((kc - k0 + stride - 1) // stride) * stride
     for kk in range(ks, kd, stride):
         n = (i * n1 + j) * n2 + kk
         x0, x1, x2 = node_world(geo, i, j, kk)

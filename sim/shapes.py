@@ -809,11 +809,10 @@ class HookShape:
     def bounds(self) -> np.ndarray:
         """(2, 3) axis-aligned bounds [m]."""
         pl = self.bar_polyline()
-        r = max(self.post_radius, self.bar_radius)
         lo = np.minimum([-self.post_radius, -self.post_radius, 0.0], pl.min(0) - self.bar_radius)
         hi = np.maximum([self.post_radius, self.post_radius, self.post_height + self.post_radius],
                         pl.max(0) + self.bar_radius)
-        return np.stack([lo, hi + 0 * r])
+        return np.stack([lo, hi])
 
     def mesh(self):
         """Watertight mesh in world coordinates (marching cubes of :meth:`sdf_points`)."""

@@ -23,11 +23,16 @@ its object outside the object's bounding circle to the next start (these
 transfer steps are simulated but not stored). Stored per step: object pose,
 pusher position, contact flag, push index.
 
-Hanging (paper sec. 7.1): per scene a mug and a hook; rounds of
-``poses_per_scene`` mug poses drawn uniformly in the box X around the hook
-(position uniform, orientation uniform on SO(3)) are dropped in Newton until a
-round holds at least one success (or ``max_rounds``); that round's poses and
-labels are stored.
+Hanging (paper sec. 7.1): per scene a mug and a hook; mug poses are drawn
+uniformly in the box X around the hook (position uniform, orientation uniform on
+SO(3)) in chunks of ``poses_per_scene`` and dropped in Newton until a chunk holds a
+success; that chunk's poses and labels are stored, so every stored scene has at
+least one success. Uniform poses succeed in about 1 % of drops, and a few mug /
+hook pairs (a handle hole narrower than the bar) never do: a pair without a
+success after ``max_drops`` drops is replaced by a fresh draw of mug and hook
+(``scene.redraws`` counts them; pair k > 0 draws from its own stream, see
+:func:`hang_pair_rng`). The scenes of a shard are searched together, each batched
+Newton call holding about ``round_drops`` drops.
 
 Stored: poses, labels, shape parameters and body-frame SDFs (``shape.sdf(grid)``,
 computed with the kernel core), never rendered grids.
@@ -57,6 +62,7 @@ __all__ = [
     "plan_shards",
     "generate_push_shard",
     "generate_hang_shard",
+    "hang_pair_rng",
     "generate",
     "record_dataset",
     "add_arguments",
@@ -124,10 +130,14 @@ class HangDatagenConfig:
         name: preset name.
         splits: split -> scene count (paper: 1600 train / 400 test / 150 eval).
         scenes_per_shard: scenes per shard.
-        poses_per_scene: labelled mug poses stored per scene (paper: 20).
-        max_rounds: rounds of ``poses_per_scene`` drops at most while looking
-            for a first success; a scene without one is stored with
-            ``found_success = False``.
+        poses_per_scene: labelled mug poses stored per scene (paper: 20); poses are
+            drawn and labelled in chunks of this size.
+        max_drops: drops of one mug / hook pair without a success before the pair
+            is replaced by a fresh draw.
+        max_redraws: fresh draws per scene at most; a scene still without a success
+            after them is stored with ``found_success = False`` (its last chunk).
+        round_drops: drops per batched Newton call while searching (the active
+            scenes share it; at least one chunk per scene).
         grid_half_extent: half side of the cube X around the hook's bar [m];
             mug positions are drawn uniformly in it and the SDFs live on it.
         grid_shape: 3D node counts of X_h.
@@ -138,7 +148,9 @@ class HangDatagenConfig:
     splits: dict = field(default_factory=lambda: {"train": 1600, "test": 400, "eval": 150})
     scenes_per_shard: int = 25
     poses_per_scene: int = 20
-    max_rounds: int = 10
+    max_drops: int = 1000
+    max_redraws: int = 20
+    round_drops: int = 2000
     grid_half_extent: float = 0.16
     grid_shape: tuple = (48, 48, 48)
     sdf_dtype: str = "float32"
@@ -160,7 +172,8 @@ def hang_config(name: str) -> HangDatagenConfig:
         return HangDatagenConfig()
     if name == "small":
         return HangDatagenConfig(name="small", splits={"train": 4, "test": 2}, scenes_per_shard=2,
-                                 poses_per_scene=6, max_rounds=3, grid_shape=(20, 20, 20))
+                                 poses_per_scene=6, max_drops=60, max_redraws=2, round_drops=120,
+                                 grid_shape=(20, 20, 20))
     raise ValueError(f"config must be 'small' or 'paper', got {name!r}")
 
 
@@ -470,43 +483,94 @@ def _run_hangs(mugs, hooks, poses):
             np.asarray(res.final_pose, np.float64))
 
 
+def hang_pair_rng(seed: int, task: ShardTask, scene: int, redraw: int) -> np.random.Generator:
+    """The random stream of a hanging scene's ``redraw``-th mug / hook pair.
+
+    Its first draws are ``sim.sample_mug`` then ``sim.sample_hook``; the pair's poses
+    follow. Pair 0 is the scene's own stream (:func:`_scene_rngs`); a redrawn pair
+    k > 0 has the child sequence ``(task.index, scene, k)`` of ``seed``.
+
+    Args:
+        seed: the dataset seed.
+        task: the scene's shard.
+        scene: index of the scene within the shard.
+        redraw: ``scene.redraws`` of the stored scene for the stored pair.
+    """
+    if redraw == 0:
+        return _scene_rngs(seed, task)[scene]
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(task.index), int(scene), int(redraw))))
+
+
 def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
                         progress: Callable[[int], None] | None = None) -> dict:
-    """Label one shard of hanging scenes. Returns ``{"scene": {...}}``."""
+    """Label one shard of hanging scenes. Returns ``{"scene": {...}}``.
+
+    Per scene, chunks of ``poses_per_scene`` uniform poses are drawn and dropped until
+    a chunk holds a success (see the module docstring); all active scenes of the shard
+    share each batched Newton call.
+    """
     from warp_sdf import sim
 
-    rngs = _scene_rngs(seed, task)
     n, p = task.scene_count, config.poses_per_scene
-    mugs, hooks, grids = [], [], []
-    for rng in rngs:
-        mugs.append(sim.sample_mug(rng))
-        hooks.append(sim.sample_hook(rng))
-        grids.append(_hang_grid(config, hooks[-1]))
+    if config.max_drops < p or config.round_drops < p:
+        raise ValueError(f"max_drops and round_drops must be >= poses_per_scene={p}, "
+                         f"got {config.max_drops} and {config.round_drops}")
+    if config.max_redraws < 0:
+        raise ValueError(f"max_redraws must be >= 0, got {config.max_redraws}")
+    rngs = _scene_rngs(seed, task)
+    mugs, hooks, grids = [None] * n, [None] * n, [None] * n
+
+    def draw(i):
+        mugs[i] = sim.sample_mug(rngs[i])
+        hooks[i] = sim.sample_hook(rngs[i])
+        grids[i] = _hang_grid(config, hooks[i])
+
+    for i in range(n):
+        draw(i)
     poses = np.zeros((n, p, 7))
     success = np.zeros((n, p), bool)
     free = np.zeros((n, p), bool)
     final = np.zeros((n, p, 7))
-    rounds = np.zeros(n, np.int32)
+    drops = np.zeros(n, np.int64)        # drops of the current pair
+    total = np.zeros(n, np.int64)        # drops of all pairs
+    redraws = np.zeros(n, np.int32)
+    found = np.zeros(n, bool)
     active = list(range(n))
-    for _ in range(config.max_rounds):
-        if not active:
-            break
-        batch = []
+    while active:
+        per_scene = max(1, config.round_drops // (p * len(active)))
+        batch, counts = [], []
         for i in active:
+            c = min(per_scene, -(-(config.max_drops - drops[i]) // p))
             region = _hang_region(hooks[i])
             lo = np.maximum(region[0], grids[i].lo)
             hi = np.minimum(region[1], grids[i].hi)
-            q = np.concatenate([rngs[i].uniform(lo, hi, size=(p, 3)), _uniform_quaternions(rngs[i], p)], axis=1)
+            q = np.concatenate([rngs[i].uniform(lo, hi, size=(c * p, 3)), _uniform_quaternions(rngs[i], c * p)], axis=1)
             batch.append(q)
-        q_all = np.concatenate(batch)
-        s_all, f_all, final_all = _run_hangs([mugs[i] for i in active for _ in range(p)],
-                                  [hooks[i] for i in active for _ in range(p)], q_all)
-        still = []
+            counts.append(c)
+        s_all, f_all, final_all = _run_hangs([mugs[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
+                                             [hooks[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
+                                             np.concatenate(batch))
+        still, at = [], 0
         for j, i in enumerate(active):
-            sl = slice(j * p, (j + 1) * p)
-            poses[i], success[i], free[i], final[i] = batch[j], s_all[sl], f_all[sl], final_all[sl]
-            rounds[i] += 1
-            if not success[i].any():
+            c = counts[j]
+            s = s_all[at:at + c * p].reshape(c, p)
+            hit = np.flatnonzero(s.any(axis=1))
+            k = int(hit[0]) if len(hit) else c - 1  # the chunk to keep: the first success, else the last
+            sl = slice(at + k * p, at + (k + 1) * p)
+            poses[i], success[i], free[i], final[i] = batch[j][k * p:(k + 1) * p], s_all[sl], f_all[sl], final_all[sl]
+            at += c * p
+            used = (k + 1) * p if len(hit) else c * p
+            drops[i] += used
+            total[i] += used
+            if len(hit):
+                found[i] = True
+            elif drops[i] < config.max_drops:
+                still.append(i)
+            elif redraws[i] < config.max_redraws:
+                redraws[i] += 1
+                rngs[i] = hang_pair_rng(seed, task, i, int(redraws[i]))
+                draw(i)
+                drops[i] = 0
                 still.append(i)
         active = still
         if progress:
@@ -516,8 +580,10 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
         "final_pose": final.astype(np.float32),
         "success": success,
         "collision_free": free,
-        "rounds": rounds,
-        "found_success": success.any(axis=1),
+        "drops": drops,
+        "total_drops": total,
+        "redraws": redraws,
+        "found_success": found,
         "grid_lo": np.array([g.lo for g in grids], np.float32),
         "grid_hi": np.array([g.hi for g in grids], np.float32),
         # the mug observed with its own frame at the centre of X (pose (c, identity)):
@@ -552,7 +618,8 @@ def _shard_stats(kind: str, data: dict) -> dict:
                 "left_table": int(sc["left_table"].sum())}
     return {"poses": int(sc["success"].size), "successes": int(sc["success"].sum()),
             "collision_free": int(sc["collision_free"].sum()), "found_success": int(sc["found_success"].sum()),
-            "rounds": int(sc["rounds"].sum())}
+            "drops": int(sc["drops"].sum()), "total_drops": int(sc["total_drops"].sum()),
+            "redraws": int(sc["redraws"].sum())}
 
 
 def _shard_job(kind: str, config_dict: dict, seed: int, task: ShardTask, root: str, ds_id: str,
@@ -704,7 +771,7 @@ def _summary(kind: str, manifest: dict) -> dict:
     out = {"scenes": sum(s["scene_count"] for s in shards), "bytes": sum(s["bytes"] for s in shards),
            "shard_seconds": round(sum(s.get("seconds", 0.0) for s in shards), 2)}
     keys = ("steps", "contact_steps", "left_table") if kind == "push" else (
-        "poses", "successes", "collision_free", "found_success", "rounds")
+        "poses", "successes", "collision_free", "found_success", "drops", "total_drops", "redraws")
     for k in keys:
         out[k] = sum(s.get(k, 0) for s in shards)
     return out

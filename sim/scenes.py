@@ -289,6 +289,45 @@ def collision_model(shape, voxel_pitch: float = 0.002):
     return prims
 
 
+def _quat_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices of (..., 4) unit quaternions (x, y, z, w)."""
+    x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+# id(prims) -> (prims, per-kind arrays) for lowest_z, which the drop tests call every
+# few substeps on the same collision models
+_LOWEST_CACHE: dict = {}
+
+
+def _lowest_table(prims):
+    key = id(prims)
+    hit = _LOWEST_CACHE.get(key)
+    if hit is not None and hit[0] is prims:
+        return hit[1]
+    cache = isinstance(prims, tuple)  # a list could change after caching
+    table = {}
+    for kind in ("box", "sphere", "capsule", "cylinder"):
+        ps = [p for p in prims if p.kind == kind]
+        if ps:
+            pose = np.array([p.pose for p in ps], dtype=np.float64)
+            params = np.array([tuple(p.params) + (0.0,) * (3 - len(p.params)) for p in ps], dtype=np.float64)
+            table[kind] = (pose[:, :3], _quat_matrix(pose[:, 3:] / np.linalg.norm(pose[:, 3:], axis=1, keepdims=True)),
+                           params)
+    table["convex"] = [(np.asarray(p.pose[:3], dtype=np.float64),
+                        _quat_matrix(np.asarray(p.pose[3:], dtype=np.float64) / np.linalg.norm(p.pose[3:])),
+                        np.asarray(p.vertices, dtype=np.float64)) for p in prims if p.kind == "convex"]
+    if cache:
+        if len(_LOWEST_CACHE) > 256:
+            _LOWEST_CACHE.clear()
+        _LOWEST_CACHE[key] = (prims, table)  # holding prims keeps its id unique
+    return table
+
+
 def lowest_z(prims, poses) -> np.ndarray:
     """Height of the lowest point of a collision model placed at each of ``poses``.
 
@@ -297,32 +336,35 @@ def lowest_z(prims, poses) -> np.ndarray:
         poses: (N, 7) body poses [x, y, z, qx, qy, qz, qw].
 
     Returns:
-        (N,) lowest z over all primitives [m] (exact for the primitives).
+        (N,) lowest z over all primitives [m] (exact for the primitives); NaN where a
+        pose is NaN or has a zero quaternion.
     """
     poses = np.atleast_2d(np.asarray(poses, dtype=np.float64))
-    q = poses[:, 3:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = poses[:, 3:] / np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+    r2 = _quat_matrix(q)[:, 2, :]  # (N, 3): world z of a body-frame vector is r2 . v
     best = np.full(len(poses), np.inf)
-    ez = np.array([0.0, 0.0, 1.0])
-    for p in prims:
-        pp = np.asarray(p.pose, dtype=np.float64)
-        qw = _quat_mul(q, np.broadcast_to(pp[3:], q.shape))  # world rotation of the primitive
-        c = poses[:, :3] + _quat_rotate(q, np.broadcast_to(pp[:3], (len(q), 3)))
-        if p.kind == "convex":
-            v = np.asarray(p.vertices, dtype=np.float64)
-            z = (c[:, None, 2] + _quat_rotate(qw[:, None, :], v[None])[..., 2]).min(1)
-        else:
-            # rows of R^T e_z: the world z-axis in the primitive frame
-            axes = np.stack([_quat_rotate(qw, np.broadcast_to(e, (len(q), 3)))[:, 2] for e in np.eye(3)], 1)
-            if p.kind == "box":
-                z = c[:, 2] - np.abs(axes) @ np.asarray(p.params[:3])
-            elif p.kind == "sphere":
-                z = c[:, 2] - p.params[0]
-            elif p.kind == "capsule":
-                z = c[:, 2] - np.abs(axes[:, 2]) * p.params[1] - p.params[0]
-            else:  # cylinder along local z
-                az = np.clip(np.abs(axes[:, 2]), 0.0, 1.0)
-                z = c[:, 2] - az * p.params[1] - np.sqrt(1.0 - az**2) * p.params[0]
-        best = np.minimum(best, z)
+    table = _lowest_table(prims)
+    for kind in ("box", "sphere", "capsule", "cylinder"):
+        if kind not in table:
+            continue
+        pos, rot, par = table[kind]
+        cz = poses[:, 2:3] + r2 @ pos.T  # (N, P) primitive centres' heights
+        # (N, P, 3): the world z-axis in each primitive's frame (row 2 of R_body R_prim)
+        ax = np.einsum("ni,pij->npj", r2, rot)
+        if kind == "box":
+            z = cz - (np.abs(ax) * par[None]).sum(-1)
+        elif kind == "sphere":
+            z = cz - par[None, :, 0]
+        elif kind == "capsule":
+            z = cz - np.abs(ax[..., 2]) * par[None, :, 1] - par[None, :, 0]
+        else:  # cylinder along local z
+            az = np.clip(np.abs(ax[..., 2]), 0.0, 1.0)
+            z = cz - az * par[None, :, 1] - np.sqrt(1.0 - az**2) * par[None, :, 0]
+        best = np.minimum(best, z.min(axis=1))
+    for pos, rot, verts in table["convex"]:
+        cz = poses[:, 2] + r2 @ pos
+        best = np.minimum(best, cz + (r2 @ rot @ verts.T).min(axis=1))
     return best
 
 
@@ -505,8 +547,8 @@ class PushBatch:
             self.state0, self.state1 = model.state(), model.state()
             self.control = model.control()
             # The kinematic pusher slides on the table: drop static-kinematic pairs.
-            self.pipeline = newton.CollisionPipeline(model, include_static_kinematic_pairs=False)
-            self.contacts = self.pipeline.contacts()
+            self.collider = _Collider(model, None, include_static_kinematic_pairs=False)
+            self.contacts = self.collider.contacts
         # model world w holds input scene order[w]; bodies 2w (object) and 2w + 1 (pusher)
         slot = np.empty(n, dtype=np.int64)
         slot[np.asarray(order)] = np.arange(n)
@@ -604,7 +646,7 @@ class PushBatch:
                 self.state0.body_q.assign(q)
                 self.state0.body_qd.assign(qd)
                 self.state0.clear_forces()
-                self.pipeline.collide(self.state0, self.contacts)
+                self.contacts = self.collider.collide(self.state0)
                 touching = self._touching()
                 touch |= touching
                 # XPBD updates state_in in place too: keep the pre-step object poses
@@ -726,6 +768,118 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
 
 _PARK_HEIGHT = 1000.0  # [m] above its world: where a mug that starts in collision waits
 
+# Contact slots per world for the drop tests. Newton's automatic estimate (600 per world
+# for a mug of 25 primitives next to a hook) sizes XPBD's contact solve, which runs one
+# thread per slot whether used or not: at 2,000 worlds that launch took 75 % of a drop
+# test. A drop world holds about 12 contacts (deep starts included); a buffer that
+# overflows grows (see _Collider), so this is a speed setting, not a limit.
+_HANG_CONTACTS_PER_WORLD = 48
+
+
+class _Collider:
+    """A Newton collision pipeline whose contact buffer grows instead of dropping contacts.
+
+    ``collide(state)`` runs the pipeline; when the narrow phase found more contacts
+    than the buffer holds (Newton then reports ``rigid_contact_count >
+    rigid_contact_max``), the pipeline is rebuilt with 4x the slots and the same state
+    is collided again, so a step never runs on a truncated contact set.
+
+    Args:
+        model: the finalized Newton model.
+        capacity: initial contact slots; None for Newton's own estimate.
+        **kwargs: further :class:`newton.CollisionPipeline` options.
+    """
+
+    def __init__(self, model, capacity: int | None = None, **kwargs):
+        self.model, self.kwargs = model, kwargs
+        self._build(capacity)
+
+    def _build(self, capacity):
+        import newton
+
+        self.pipeline = newton.CollisionPipeline(self.model, rigid_contact_max=capacity, **self.kwargs)
+        self.contacts = self.pipeline.contacts()
+        self.capacity = int(self.contacts.rigid_contact_max)
+
+    def collide(self, state):
+        while True:
+            self.pipeline.collide(state, self.contacts)
+            if int(self.contacts.rigid_contact_count.numpy()[0]) <= self.capacity:
+                return self.contacts
+            self._build(4 * self.capacity)
+
+
+def _simulate_drops(model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls, capacity: int):
+    """Release every mug at its pose and step until settled; see :func:`hang_tests`.
+
+    Returns (final poses, final speeds, start collision-free, grounded, decided,
+    parked poses), all indexed by input scene.
+    """
+    import newton
+
+    n = len(poses)
+    solver = newton.solvers.SolverXPBD(model, iterations=int(cfg.iterations))
+    s0, s1 = model.state(), model.state()
+    control = model.control()
+    collider = _Collider(model, int(capacity))
+    q = s0.body_q.numpy()
+    q[mug_body] = poses
+    s0.body_q.assign(q)
+    qd = s0.body_qd.numpy()
+    qd[:] = 0.0
+    s0.body_qd.assign(qd)
+    # start collision: any contact of a mug primitive with a non-mug shape, deeper than the tolerance
+    contacts = collider.collide(s0)
+    c0, c1, d = _contact_separation(model, s0, contacts)
+    start_free = np.ones(n, dtype=bool)
+    if len(d):
+        deep = d < -cfg.collision_tol
+        w0, w1 = is_mug_shape[c0], is_mug_shape[c1]
+        cross = (w0 >= 0) != (w1 >= 0)  # mug vs hook / ground (not mug vs itself)
+        bad = deep & cross
+        start_free[np.where(w0[bad] >= 0, w0[bad], w1[bad])] = False
+    # Mugs whose outcome is decided (a start in collision; a mug that reached the
+    # ground, which can no longer end on the hook) are parked far above their world,
+    # where they touch nothing and cost next to nothing, instead of being simulated on.
+    grounded = np.zeros(n, dtype=bool)
+    decided = ~start_free if cfg.skip_decided else np.zeros(n, dtype=bool)
+    parked_pose = np.full((n, 7), np.nan)
+
+    def park(which):
+        bq = s0.body_q.numpy()
+        parked_pose[which] = bq[mug_body[which]]
+        bq[mug_body[which], 2] += _PARK_HEIGHT
+        s0.body_q.assign(bq)
+        bqd = s0.body_qd.numpy()
+        bqd[mug_body[which]] = 0.0
+        s0.body_qd.assign(bqd)
+
+    if decided.any():
+        park(decided)
+    check_every = max(1, int(round(0.05 / cfg.sim_dt)))
+    h = cfg.sim_dt
+    for k in range(cfg.step_count):
+        if decided.all():
+            break
+        contacts = collider.collide(s0)
+        s0.clear_forces()
+        solver.step(s0, s1, control, contacts, h)
+        s0, s1 = s1, s0
+        if cfg.skip_decided and (k + 1) % check_every == 0:
+            now = s0.body_q.numpy()[mug_body].astype(np.float64)
+            low = np.full(n, np.inf)
+            for idxs in groups.values():
+                low[idxs] = lowest_z(mug_hulls[idxs[0]], now[idxs])
+            new = (low < cfg.ground_clearance) & ~decided
+            if new.any():
+                grounded |= new
+                decided |= new
+                park(new)
+    final = s0.body_q.numpy()[mug_body].astype(np.float64)
+    final_speed = np.linalg.norm(s0.body_qd.numpy()[mug_body][:, :3].astype(np.float64), axis=1)
+    return final, final_speed, start_free, grounded, decided, parked_pose
+
+
 
 class HangResult(NamedTuple):
     """Outcome of a batch of drop tests.
@@ -808,74 +962,16 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
                 hull_of[i] = mprims
         builder.add_ground_plane(cfg=scfg)
         model = builder.finalize(device=_DEVICE)
-        solver = newton.solvers.SolverXPBD(model, iterations=int(cfg.iterations))
-        s0, s1 = model.state(), model.state()
-        control = model.control()
-        pipeline = newton.CollisionPipeline(model)
-        contacts = pipeline.contacts()
         # model world w (body w) holds input scene order[w]
         mug_body = np.empty(n, dtype=np.int64)
         mug_body[np.asarray(order)] = np.arange(n)
-        q = s0.body_q.numpy()
-        q[mug_body] = poses
-        s0.body_q.assign(q)
-        qd = s0.body_qd.numpy()
-        qd[:] = 0.0
-        s0.body_qd.assign(qd)
         shape_body = model.shape_body.numpy()
         is_mug_shape = np.full(model.shape_count, -1, dtype=np.int64)
         body_scene = np.asarray(order)
         is_mug_shape[shape_body >= 0] = body_scene[shape_body[shape_body >= 0]]
         mug_hulls = hull_of
-        # start collision: any contact of a mug primitive with a non-mug shape, deeper than the tolerance
-        pipeline.collide(s0, contacts)
-        c0, c1, d = _contact_separation(model, s0, contacts)
-        start_free = np.ones(n, dtype=bool)
-        if len(d):
-            deep = d < -cfg.collision_tol
-            w0, w1 = is_mug_shape[c0], is_mug_shape[c1]
-            cross = (w0 >= 0) != (w1 >= 0)  # mug vs hook / ground (not mug vs itself)
-            bad = deep & cross
-            start_free[np.where(w0[bad] >= 0, w0[bad], w1[bad])] = False
-        # Mugs whose outcome is decided (a start in collision; a mug that reached the
-        # ground, which can no longer end on the hook) are parked far above their world,
-        # where they touch nothing and cost next to nothing, instead of being simulated on.
-        grounded = np.zeros(n, dtype=bool)
-        decided = ~start_free if cfg.skip_decided else np.zeros(n, dtype=bool)
-        parked_pose = np.full((n, 7), np.nan)
-
-        def park(which):
-            bq = s0.body_q.numpy()
-            parked_pose[which] = bq[mug_body[which]]
-            bq[mug_body[which], 2] += _PARK_HEIGHT
-            s0.body_q.assign(bq)
-            bqd = s0.body_qd.numpy()
-            bqd[mug_body[which]] = 0.0
-            s0.body_qd.assign(bqd)
-
-        if decided.any():
-            park(decided)
-        check_every = max(1, int(round(0.05 / cfg.sim_dt)))
-        h = cfg.sim_dt
-        for k in range(cfg.step_count):
-            if decided.all():
-                break
-            pipeline.collide(s0, contacts)
-            s0.clear_forces()
-            solver.step(s0, s1, control, contacts, h)
-            s0, s1 = s1, s0
-            if cfg.skip_decided and (k + 1) % check_every == 0:
-                now = s0.body_q.numpy()[mug_body].astype(np.float64)
-                low = np.full(n, np.inf)
-                for idxs in groups.values():
-                    low[idxs] = lowest_z(mug_hulls[idxs[0]], now[idxs])
-                new = (low < cfg.ground_clearance) & ~decided
-                if new.any():
-                    grounded |= new
-                    decided |= new
-                    park(new)
-        final = s0.body_q.numpy()[mug_body].astype(np.float64)
-        final_speed = np.linalg.norm(s0.body_qd.numpy()[mug_body][:, :3].astype(np.float64), axis=1)
+        final, final_speed, start_free, grounded, decided, parked_pose = _simulate_drops(
+            model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls, n * _HANG_CONTACTS_PER_WORLD)
     lowest = np.zeros(n)
     for idxs in groups.values():
         lowest[idxs] = lowest_z(mug_hulls[idxs[0]], final[idxs])

@@ -19,7 +19,7 @@ from warp_sdf.sim import datagen, storage
 PUSH = datagen.PushDatagenConfig(name="test", splits={"train": 4}, scenes_per_shard=2, grid_shape=(40, 40),
                                  push_steps=5, max_pushes=2)
 HANG = datagen.HangDatagenConfig(name="test", splits={"train": 2, "test": 1}, scenes_per_shard=2, poses_per_scene=4,
-                                 max_rounds=2, grid_shape=(14, 14, 14))
+                                 max_drops=8, max_redraws=1, round_drops=8, grid_shape=(14, 14, 14))
 
 
 def _arrays(root):
@@ -160,7 +160,8 @@ def test_hang_values(tmp_path):
     tasks = datagen.plan_shards(HANG)
     for scene in ds.scenes():
         info = next(s for s in ds.shards if s.name == scene["shard"])
-        rng = datagen._scene_rngs(3, tasks[info.index])[scene["index"] - info.first_scene]
+        # the stored pair: the scene's own stream, or its redraw-th fresh draw
+        rng = datagen.hang_pair_rng(3, tasks[info.index], scene["index"] - info.first_scene, int(scene["redraws"]))
         mug, hook = sim.sample_mug(rng), sim.sample_hook(rng)
         assert scene["mug.body_radius"] == pytest.approx(mug.body_radius, rel=1e-12)
         assert scene["hook.family"] == hook.family
@@ -172,9 +173,18 @@ def test_hang_values(tmp_path):
         # labels: success needs a collision-free start; found_success summarises them
         assert not np.any(scene["success"] & ~scene["collision_free"])
         assert bool(scene["found_success"]) == bool(scene["success"].any())
-        assert 1 <= scene["rounds"] <= HANG.max_rounds
+        # search bookkeeping: drops of the stored pair in whole chunks, within the budget;
+        # a scene without a success used every drop of every pair
+        p = HANG.poses_per_scene
+        assert scene["drops"] % p == 0 and p <= scene["drops"] <= HANG.max_drops
+        assert 0 <= scene["redraws"] <= HANG.max_redraws
+        assert scene["drops"] <= scene["total_drops"] <= (HANG.max_redraws + 1) * HANG.max_drops
+        assert scene["total_drops"] == scene["redraws"] * HANG.max_drops + scene["drops"]
         if not scene["found_success"]:
-            assert scene["rounds"] == HANG.max_rounds
+            assert scene["redraws"] == HANG.max_redraws and scene["drops"] == HANG.max_drops
+        else:
+            # the stored chunk is the first one with a success: its last success is in it
+            assert scene["success"].any()
         # relabelling the stored poses in Newton reproduces the stored labels
         res = sim.hang_tests([mug] * len(q), [hook] * len(q), q)
         np.testing.assert_array_equal(res.start_collision_free, scene["collision_free"])

@@ -272,6 +272,67 @@ def test_lowest_z_of_primitives_is_exact():
                                [0.5 - MUG.body_height / 2], atol=1e-12)
 
 
+def test_lowest_z_matches_dense_surface_samples():
+    # every primitive kind under random rotations: the exact lowest point against the
+    # lowest of many points sampled on the primitive's surface (a bound from above)
+    import trimesh
+
+    rng = np.random.default_rng(0)
+    prims = (
+        S.Primitive("box", (0.01, -0.02, 0.03, 0.0, 0.0, 0.0, 1.0), (0.05, 0.03, 0.02)),
+        S.Primitive("sphere", (0.0, 0.04, 0.0, 0.0, 0.0, 0.0, 1.0), (0.015,)),
+        S.capsule_between((0.0, 0.0, 0.0), (0.07, 0.02, -0.01), 0.008),
+        S.Primitive("cylinder", (-0.03, 0.0, 0.01, 0.2, 0.1, 0.0, 0.9746794), (0.02, 0.04)),
+        S.Primitive("convex", (0.02, 0.0, -0.01, 0.0, 0.0, 0.0, 1.0), (),
+                    trimesh.creation.icosphere(1, radius=0.02).vertices * [1.0, 0.5, 1.5]),
+    )
+    q = rng.normal(size=(64, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    poses = np.concatenate([rng.normal(scale=0.1, size=(64, 3)), q], axis=1)
+    for p in prims:
+        exact = SC.lowest_z((p,), poses)
+        if p.kind == "convex":
+            pts = np.asarray(p.vertices)
+        else:
+            m = {"box": lambda: trimesh.creation.box(2 * np.asarray(p.params)),
+                 "sphere": lambda: trimesh.creation.icosphere(4, radius=p.params[0]),
+                 "capsule": lambda: trimesh.creation.capsule(2 * p.params[1], p.params[0], count=[64, 64]),
+                 "cylinder": lambda: trimesh.creation.cylinder(p.params[0], 2 * p.params[1], sections=256)}[p.kind]()
+            pts = np.asarray(m.vertices)
+        pp = np.asarray(p.pose)
+        body = np.stack([_rot(pp[3:], v) for v in pts]) + pp[:3]
+        sampled = np.array([(np.stack([_rot(pose[3:], v) for v in body])[:, 2]).min() + pose[2] for pose in poses])
+        assert np.all(exact <= sampled + 1e-12), p.kind
+        np.testing.assert_allclose(exact, sampled, atol=2e-4, err_msg=p.kind)
+    # a tuple of all of them: the minimum over the parts; NaN for a zero quaternion
+    both = SC.lowest_z(prims, poses)
+    np.testing.assert_allclose(both, np.min([SC.lowest_z((p,), poses) for p in prims], axis=0), atol=1e-15)
+    assert np.isnan(SC.lowest_z(prims, np.zeros((1, 7))))[0]
+
+
+def test_hang_contact_buffer_grows_instead_of_dropping_contacts(monkeypatch):
+    # one contact slot per world: every collide overflows at first, the buffer grows,
+    # and the drops end exactly as with the default buffer
+    bar = np.array([0.1, 0.0, 0.30])
+    poses = np.stack([_threaded_pose(MUG, bar), _threaded_pose(MUG, bar) + np.r_[0.0, 0.12, 0.0, 0, 0, 0, 0],
+                      np.r_[bar - _rot(Q_ACROSS, np.array([MUG.body_radius - 0.0025, 0.0, 0.0])), Q_ACROSS]])
+    ref = sim.hang_tests(MUG, HOOK, poses)
+    grown = []
+    real = SC._Collider._build
+
+    def build(self, capacity):
+        real(self, capacity)
+        grown.append(self.capacity)
+
+    monkeypatch.setattr(SC, "_HANG_CONTACTS_PER_WORLD", 1)
+    monkeypatch.setattr(SC._Collider, "_build", build)
+    small = sim.hang_tests(MUG, HOOK, poses)
+    assert grown[0] == 3 and len(grown) > 1 and grown == sorted(grown)
+    np.testing.assert_array_equal(small.success, ref.success)
+    np.testing.assert_array_equal(small.start_collision_free, ref.start_collision_free)
+    np.testing.assert_array_equal(small.final_pose, ref.final_pose)
+
+
 def test_push_episode_takes_friction_and_dt_from_config():
     """push_episode's dt / friction default to the config's, so a config alone changes the physics."""
     # a fast push (0.6 m/s for 0.2 s), then the pusher stops and the box slides on

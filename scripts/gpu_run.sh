@@ -8,7 +8,7 @@ R=$PWD
 stage=${1:-all}
 if [ ! -d /root/site/warp ]; then
   cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; } && python3 -m pip install -q --no-index --no-deps --target /root/site "$(cat NAME)" 2>&1 | tail -1
-  python3 -m pip install -q --no-index --no-deps --target /root/site /root/w/trimesh-*.whl 2>&1 | tail -1
+  python3 -m pip install -q --no-index --no-deps --target /root/site /root/w/trimesh-*.whl /root/w/rtree-*.whl 2>&1 | tail -1
 fi
 cd "$R" && python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /root/site --upgrade . 2>&1 | tail -1
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
@@ -20,5 +20,5 @@ if [ "$stage" = bench ] || [ "$stage" = all ]; then
   python3 -m warp_sdf.cli bench kernels --device cuda --threads 16 --json "$OUT/bench_cuda.json" --markdown "$OUT/bench_cuda.md" 2>&1 | grep -v -i -E "warn|^Module" | tee "$OUT/bench_cuda.txt"
 fi
 if [ "$stage" = tests ] || [ "$stage" = all ]; then
-  rm -rf /tmp/tests_gpu && cp -r "$R/tests" /tmp/tests_gpu && cd /tmp/tests_gpu && python3 -m pytest -q -x -k cuda test_transform.py test_functionals.py test_errors.py test_optimise.py -p no:cacheprovider 2>&1 | tail -5 | tee "$OUT/pytest_cuda.txt"
+  rm -rf /tmp/tests_gpu && cp -r "$R/tests" /tmp/tests_gpu && cd /tmp/tests_gpu && python3 -m pytest -q -k cuda test_transform.py test_functionals.py test_errors.py test_optimise.py test_sdf.py -p no:cacheprovider 2>&1 | tail -5 | tee "$OUT/pytest_cuda.txt"
 fi

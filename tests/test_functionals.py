@@ -374,7 +374,10 @@ def test_gradcheck(impl, device, name, shape, fused):
 
     # the reference is plain autograd: a fast (random-direction) gradcheck suffices there
     fast = impl == "ref"
-    assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-7, rtol=1e-4, fast_mode=fast)
+    # on CUDA, grid_sample's backward (the reference) and the phi adjoints scatter with
+    # atomic adds, whose summation order varies between runs: allow float64 rounding
+    nondet = 1e-10 if args[0].device.type == "cuda" else 0.0
+    assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-7, rtol=1e-4, fast_mode=fast, nondet_tol=nondet)
 
 
 @pytest.mark.parametrize("impl", ["warp", "ref"])

@@ -65,30 +65,85 @@ def _stream(device: torch.device):
     return s
 
 
+# (concrete kernel, device, per-argument dtype and rank) -> a recorded warp Launch
+_LAUNCHES: dict = {}
+
+
 def launch(kernel, dim, inputs, device: torch.device):
     """Launch on the Warp device matching ``device``; on CUDA, on torch's current stream.
 
     Generic kernels run as their concrete float32 / float64 overload (picked by
     the first floating-point tensor argument), and torch tensors are passed as
-    raw array descriptors (``from_torch(return_ctype=True)``): no wp.array
-    objects and no type inference per launch, which dominate small launches.
+    raw array descriptors (``from_torch(return_ctype=True)``). The first launch
+    of a kernel with a given device and argument signature (dtype and rank of
+    every tensor) goes through ``wp.launch``, which checks every argument, and is
+    recorded (``record_cmd=True``); later launches with the same signature replay
+    that record with the new arguments and dimensions, skipping ``wp.launch``'s
+    per-call argument binding, which dominates small launches on the GPU.
     """
     w = wp()
-    K = kernels()
     scalar = None
-    args = []
+    sig = []
     for v in inputs:
         if isinstance(v, torch.Tensor):
             if scalar is None and v.is_floating_point():
                 scalar = w.float64 if v.dtype == torch.float64 else w.float32
-            args.append(w.from_torch(v.detach(), return_ctype=True))
+            sig.append((v.dtype, v.dim()))
         else:
-            args.append(v)
-    concrete = K.OVERLOADS.get((kernel.key, scalar), kernel)
-    if device.type == "cuda":
-        w.launch(concrete, dim=dim, inputs=args, device=wp_device(device), stream=_stream(device))
+            sig.append(type(v))
+    concrete = kernels().OVERLOADS.get((kernel.key, scalar), kernel)
+    cuda = device.type == "cuda"
+    key = (concrete, str(device), tuple(sig))
+    cmd = _LAUNCHES.get(key)
+    if cmd is None:
+        # first launch of this signature: through wp.launch, which checks every argument
+        args = [w.from_torch(v.detach(), return_ctype=True) if isinstance(v, torch.Tensor) else v for v in inputs]
+        wdev = wp_device(device) if cuda else "cpu"
+        cmd = w.launch(concrete, dim=dim, inputs=args, device=wdev, stream=_stream(device) if cuda else None,
+                       record_cmd=True)
+        if len(_LAUNCHES) > 512:
+            _LAUNCHES.clear()
+        _LAUNCHES[key] = cmd
     else:
-        w.launch(concrete, dim=dim, inputs=args, device="cpu")
+        cmd.set_dim(dim)
+        for i, v in enumerate(inputs):
+            if isinstance(v, torch.Tensor):
+                cmd.set_param_at_index_from_ctype(i, _descriptor(v))
+            elif isinstance(v, (int, float)):
+                cmd.set_param_at_index_from_ctype(i, v)  # into the recorded ctypes scalar
+            elif hasattr(v, "value") and not hasattr(v, "_length_"):
+                cmd.set_param_at_index_from_ctype(i, v.value)  # a Warp scalar (wp.float32(x), ...)
+            else:
+                cmd.set_param_at_index(i, v)
+    cmd.launch(_stream(device) if cuda else None)
+
+
+_DESCRIPTORS: dict = {}
+
+
+def _descriptor(t: torch.Tensor):
+    """Warp's array descriptor of a tensor with a scalar dtype (what ``from_torch(return_ctype=True)``
+    builds, without its dtype lookups and gradient handling: the kernels here take plain arrays).
+
+    Descriptors are cached by (address, shape, strides, item size), which is all they
+    hold, so a hit is right even when the memory now belongs to another tensor."""
+    key = (t.data_ptr(), t.shape, t.stride(), t.element_size())
+    d = _DESCRIPTORS.get(key)
+    if d is None:
+        size = key[3]
+        d = _array_t()(key[0], 0, len(key[1]), key[1], [s * size for s in key[2]])
+        if len(_DESCRIPTORS) > 4096:
+            _DESCRIPTORS.clear()
+        _DESCRIPTORS[key] = d
+    return d
+
+
+@functools.lru_cache(maxsize=None)
+def _array_t():
+    wp()
+    from warp._src.types import array_t
+
+    return array_t
 
 
 @functools.lru_cache(maxsize=64)

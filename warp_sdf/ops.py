@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from warp_sdf import _warp
@@ -83,11 +84,34 @@ def _check_sharpness(sharpness, grid):
 
 def _broadcast_batches(**shapes):
     """Broadcast batch shapes, or a ValueError naming the arguments whose batches clash."""
+    out = _broadcast_fast(shapes.values())
+    if out is not None:
+        return out
     try:
         return torch.broadcast_shapes(*shapes.values())
     except RuntimeError:
         desc = ", ".join(f"{n} {tuple(v)}" for n, v in shapes.items())
         raise ValueError(f"batch shapes do not broadcast: {desc}") from None
+
+
+def _broadcast_fast(shapes):
+    """NumPy broadcasting of tuples in plain Python (torch's is slow for a per-call check); None on a clash."""
+    shapes = list(shapes)
+    n = max(len(s) for s in shapes)
+    out = []
+    for k in range(n):
+        d = 1
+        for s in shapes:
+            j = len(s) - n + k
+            if j < 0:
+                continue
+            v = s[j]
+            if v != 1:
+                if d != 1 and v != d:
+                    return None
+                d = v
+        out.append(d)
+    return torch.Size(out)
 
 
 def _batch_shape(t, trailing):
@@ -347,6 +371,19 @@ def _profiles(phi, rows, dims):
 
 
 _FULL_BOX: dict = {}
+_CONSTANTS: dict = {}
+
+
+def _constant(kind, shape, value, device, dtype):
+    """A cached read-only tensor filled with ``value`` (placeholders and thresholds the
+    kernels only read): one allocation and fill per distinct (shape, value), not per call."""
+    key = (kind, tuple(shape), float(value), str(device), dtype)
+    t = _CONSTANTS.get(key)
+    if t is None:
+        if len(_CONSTANTS) > 256:
+            _CONSTANTS.clear()
+        t = _CONSTANTS[key] = torch.full(tuple(shape), float(value), device=device, dtype=dtype)
+    return t
 
 
 class _Pair:
@@ -384,7 +421,7 @@ class _Pair:
             _raise_pose_flags(flags, ["q1", "q2"])
         self.dims, geo = _internal(grid)
         self.geo = _warp.geo_array(geo, phi1)
-        self._dummy_pose = torch.zeros((1, 12), device=self.device, dtype=self.dtype)
+        self._dummy_pose = _constant("pose", (1, 12), 0.0, self.device, self.dtype)
 
     def operand(self, which):
         """(rows, idx, pose-or-dummy, posed flag) of operand 1 or 2, as the kernels take them."""
@@ -409,7 +446,7 @@ class _Pair:
         if isinstance(threshold, torch.Tensor):
             thr = threshold.detach().to(self.dtype).contiguous()
         else:
-            thr = torch.full((self.B,), float(threshold), device=self.device, dtype=self.dtype)
+            thr = _constant("threshold", (self.B,), threshold, self.device, self.dtype)
         body = torch.empty((self.B, 6), device=self.device, dtype=self.dtype)
         if self.B:
             _warp.launch(
@@ -423,9 +460,12 @@ class _Pair:
     def line_count(self, box, stride=1):
         """Threads per item: the exact maximum on the CPU, the whole grid on CUDA (no host sync)."""
         if box.device.type == "cpu":
-            ni = torch.div(box[:, 1] - box[:, 0] + stride - 1, stride, rounding_mode="floor")
-            nj = torch.div(box[:, 3] - box[:, 2] + stride - 1, stride, rounding_mode="floor")
-            return max(int((ni.clamp(min=0) * nj.clamp(min=0)).max()) if box.shape[0] else 0, 1)
+            if box.shape[0] == 0:
+                return 1
+            b = box.numpy()
+            ni = np.maximum((b[:, 1] - b[:, 0] + stride - 1) // stride, 0)
+            nj = np.maximum((b[:, 3] - b[:, 2] + stride - 1) // stride, 0)
+            return max(int((ni * nj).max()), 1)
         return -(-self.dims[0] // stride) * -(-self.dims[1] // stride)
 
 
@@ -434,7 +474,7 @@ class _Cull:
     grid line to them) and a value above which operand 1 makes the integrand negligible."""
 
     def __init__(self, pair, body1=None, body2=None, skip=float("inf")):
-        dummy = torch.zeros((1, 6), device=pair.device, dtype=pair.dtype)
+        dummy = _constant("body", (1, 6), 0.0, pair.device, pair.dtype)
         self.body1 = body1 if body1 is not None else dummy
         self.body2 = body2 if body2 is not None else dummy
         self.cull1, self.cull2 = int(body1 is not None), int(body2 is not None)

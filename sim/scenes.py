@@ -82,6 +82,9 @@ class PushSceneConfig:
             centre of mass creep (L-shapes: about 1-2 mm/s at 10-20 substeps). An object
             this slow would stop within sleep_speed^2 / (2 friction g) (2.5 um at the
             defaults) anyway. 0 disables sleeping (Bullet, used by the paper, sleeps too).
+        start_overlap_tol: a batch whose pusher starts inside its object deeper than
+            this raises ValueError (a kinematic pusher inside a body would eject it
+            violently) [m].
     """
 
     dt: float = 0.1
@@ -94,8 +97,11 @@ class PushSceneConfig:
     voxel_pitch: float = 0.005
     upright: bool = False
     sleep_speed: float = 0.005
+    start_overlap_tol: float = 1e-3
 
     def __post_init__(self):
+        if self.start_overlap_tol < 0:
+            raise ValueError(f"start_overlap_tol must be >= 0 [m], got {self.start_overlap_tol}")
         if self.sleep_speed < 0:
             raise ValueError(f"sleep_speed must be >= 0 [m/s], got {self.sleep_speed}")
         _check_positive("dt", self.dt)
@@ -578,6 +584,15 @@ class PushBatch:
         self._theta_prev = poses0[:, 2].copy()
         self._pusher_xy = pxy0.copy()
         self.time = 0.0
+        with wp.ScopedDevice(_DEVICE):
+            self.contacts = self.collider.collide(self.state0)
+        sep = self._pusher_separation()
+        inside = np.flatnonzero(sep < -cfg.start_overlap_tol)
+        if len(inside):
+            raise ValueError(
+                f"the pusher starts inside its object in world(s) {inside[:8].tolist()}"
+                f"{' ...' if len(inside) > 8 else ''} (up to {-1e3 * sep[inside].min():.1f} mm deep): "
+                "start it outside the object (pusher_xy0)")
 
     # -- state access ------------------------------------------------------------------
     def object_body_q(self) -> np.ndarray:
@@ -596,16 +611,20 @@ class PushBatch:
         """(N, 2) current pusher centres [m]."""
         return self._pusher_xy.copy()
 
-    def _touching(self) -> np.ndarray:
+    def _pusher_separation(self) -> np.ndarray:
+        """(N,) smallest signed pusher-object separation in the current contact set [m]
+        (inf where they are farther apart than the contact detection gap)."""
         s0, s1, d = _contact_separation(self.model, self.state0, self.contacts)
-        touch = np.zeros(self.world_count, dtype=bool)
+        sep = np.full(self.world_count, np.inf)
         if len(d):
-            close = d <= self.config.contact_tol
             pw0, pw1 = self._shape_pusher_world[s0], self._shape_pusher_world[s1]
             ow0, ow1 = self._shape_object_world[s0], self._shape_object_world[s1]
-            hit = close & (((pw0 >= 0) & (ow1 == pw0)) | ((pw1 >= 0) & (ow0 == pw1)))
-            touch[np.where(pw0[hit] >= 0, pw0[hit], pw1[hit])] = True
-        return touch
+            pair = ((pw0 >= 0) & (ow1 == pw0)) | ((pw1 >= 0) & (ow0 == pw1))
+            np.minimum.at(sep, np.where(pw0[pair] >= 0, pw0[pair], pw1[pair]), d[pair])
+        return sep
+
+    def _touching(self) -> np.ndarray:
+        return self._pusher_separation() <= self.config.contact_tol
 
     # -- stepping ----------------------------------------------------------------------
     def step(self, pusher_xy) -> tuple[np.ndarray, np.ndarray]:

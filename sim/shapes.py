@@ -622,8 +622,27 @@ class MugShape:
             raise ValueError(f"wall_thickness must be below body_radius, got {self.wall_thickness} >= {self.body_radius}")
         if not 0 < self.handle_half_angle < math.pi:
             raise ValueError(f"handle_half_angle must be in (0, pi) [rad], got {self.handle_half_angle}")
+        # the handle must be a loop with a hole, attached to the body
+        if self.handle_tube_radius >= self.handle_arc_radius:
+            raise ValueError(f"handle_tube_radius must be below handle_arc_radius (else the handle has no hole), "
+                             f"got {self.handle_tube_radius} >= {self.handle_arc_radius}")
+        reach = self.handle_arc_radius * math.sin(self.handle_half_angle)
+        if abs(self.handle_height) + reach > 0.5 * self.body_height + 1e-12:
+            raise ValueError(f"the handle's ends (handle_height {self.handle_height} +- {reach:.4f} m) must lie on the "
+                             f"body (|z| <= body_height / 2 = {0.5 * self.body_height})")
+        if self.hole_width <= 0:
+            raise ValueError(f"the handle encloses no hole (inner width {self.hole_width:.4f} m): increase "
+                             "handle_arc_radius or handle_half_angle, or thin the tube or the wall")
 
     # -- geometry ------------------------------------------------------------
+    @property
+    def hole_width(self) -> float:
+        """Width of the handle's hole along x at the handle's height: from the body's outer
+        wall to the arc's inner edge [m] (the widest disk through it has at most this
+        diameter, so a bar thicker than this cannot thread the handle)."""
+        a, r, w = self.handle_arc_radius, self.handle_tube_radius, self.wall_thickness
+        return a * (1.0 - math.cos(self.handle_half_angle)) - r - 0.5 * w
+
     @property
     def handle_center(self) -> np.ndarray:
         """Centre of the handle arc in the body frame [m] (x, 0, z)."""

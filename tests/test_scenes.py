@@ -146,6 +146,18 @@ def test_push_batch_step_api_and_errors():
         SC.PushSceneConfig(substeps=0)
 
 
+def test_pusher_starting_inside_the_object_is_refused():
+    half = 0.5 * BOX.params["size_x"]
+    r = 0.02
+    touching = np.array([[-(half + r) + 0.0005, 0.0]])  # 0.5 mm deep: touching, allowed
+    SC.PushBatch([BOX], r, np.zeros((1, 3)), touching)
+    inside = np.array([[-(half + r) + 0.0005, 0.0], [-(half + r) + 0.01, 0.0]])
+    with pytest.raises(ValueError, match=r"inside its object in world\(s\) \[1\]"):
+        SC.PushBatch([BOX, BOX], r, np.zeros((2, 3)), inside)
+    with pytest.raises(ValueError, match="inside its object"):
+        sim.push_episode(BOX, r, np.zeros((3, 2)), pusher_xy0=(0.0, 0.0))
+
+
 # ---------------------------------------------------------------------------------- hanging
 
 HOOK = S.HookShape("straight", post_height=0.35, post_radius=0.01, bar_height=0.30, bar_length=0.15,

@@ -133,6 +133,15 @@ def test_shape_arguments_are_checked():
         S.sample_hook(0, family="spiral")
     with pytest.raises(ValueError, match="wall_thickness"):
         S.MugShape(0.03, 0.08, 0.04, 0.02, 0.005, 1.5, 0.0)
+    # handles: a tube as thick as the arc, ends off the body, no hole between arc and wall
+    with pytest.raises(ValueError, match="handle_tube_radius"):
+        S.MugShape(0.04, 0.09, 0.005, 0.03, 0.031, 1.5, 0.0)
+    with pytest.raises(ValueError, match="must lie on the body"):
+        S.MugShape(0.04, 0.09, 0.005, 0.03, 0.005, 1.5, 0.03)
+    with pytest.raises(ValueError, match="no hole"):
+        S.MugShape(0.04, 0.09, 0.005, 0.01, 0.005, 0.5, 0.0)
+    # every sampled mug has a hole (the widest disk through it is at most hole_width across)
+    assert min(S.sample_mug(i).hole_width for i in range(200)) > 0.004
 
 
 # ---------------------------------------------------------------------------------- mugs and hooks

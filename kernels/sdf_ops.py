@@ -33,6 +33,7 @@ import warp as wp
 
 __all__ = [
     "transform_sdf_kernel",
+    "transform_threads",
     "transform_sdf_backward_kernel",
     "integrate_pair_kernel",
     "integrate_pair_backward_kernel",
@@ -230,17 +231,48 @@ def transform_sdf_kernel(
     dims: wp.vec3i,
     out: wp.array2d(dtype=Any),
 ):
-    """out[b, n] = phi_{phi_idx[b]}(R_b^T (x_n - r_b)); one thread per output node."""
-    b, n = wp.tid()
+    """out[b, n] = phi_{phi_idx[b]}(R_b^T (x_n - r_b)); one thread per output node.
+
+    Threads walk the output grid in tiles of 4 x 8 x 8 nodes (1 x 16 x 16 on a 2D
+    grid), 256 threads each, so that a warp's and a block's gathers land in a compact
+    (rotated) region of phi and reuse cache lines; in plain row order a rotated grid
+    makes neighbouring threads read rows 16 KB apart. Launch dim (B, tiles * 256), see
+    ``TRANSFORM_TILE``; threads past the grid's edge return.
+    """
+    b, t = wp.tid()
+    n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    k = n % n2
-    j = (n // n2) % n1
-    i = n // (n1 * n2)
+    tile = t // 256
+    r = t % 256
+    i = int(0)
+    j = int(0)
+    k = int(0)
+    if n0 == 1:
+        nt2 = (n2 + 15) // 16
+        j = (tile // nt2) * 16 + r // 16
+        k = (tile % nt2) * 16 + r % 16
+    else:
+        nt1 = (n1 + 7) // 8
+        nt2 = (n2 + 7) // 8
+        i = (tile // (nt1 * nt2)) * 4 + r // 64
+        j = ((tile // nt2) % nt1) * 8 + (r // 8) % 8
+        k = (tile % nt2) * 8 + r % 8
+    if i >= n0 or j >= n1 or k >= n2:
+        return
+    n = (i * n1 + j) * n2 + k
     x0, x1, x2 = node_world(geo, i, j, k)
     p0, p1, p2 = body_point(pose, b, x0, x1, x2)
     v, g0, g1, g2 = sdf_sample(phi, phi_idx[b], p0, p1, p2, geo, dims)
     out[b, n] = v
+
+
+def transform_threads(dims) -> int:
+    """Threads per item of ``transform_sdf_kernel`` on internal grid dims (n0, n1, n2)."""
+    n0, n1, n2 = (int(d) for d in dims)
+    if n0 == 1:
+        return -(-n1 // 16) * -(-n2 // 16) * 256
+    return -(-n0 // 4) * -(-n1 // 8) * -(-n2 // 8) * 256
 
 
 @wp.kernel(enable_backward=False)

@@ -139,7 +139,7 @@ def transform_kernel_ms(inp, device, repeats=20):
     args = [rows.contiguous(), idx, pose, geo_t, wp.vec3i(*dims), out]
 
     def once():
-        _warp.launch(K.transform_sdf_kernel, (idx.shape[0], rows.shape[1]), args, device)
+        _warp.launch(K.transform_sdf_kernel, (idx.shape[0], K.transform_threads(dims)), args, device)
 
     once()
     _sync(device)

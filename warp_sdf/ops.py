@@ -187,7 +187,8 @@ class _Transform(torch.autograd.Function):
         B, N = idx.shape[0], rows.shape[1]
         out = torch.empty((B, N), device=rows.device, dtype=rows.dtype)
         if B > 0:
-            _warp.launch(K.transform_sdf_kernel, (B, N), [rows, idx, pose, geo, wp.vec3i(*dims), out], rows.device)
+            _warp.launch(K.transform_sdf_kernel, (B, K.transform_threads(dims)), [rows, idx, pose, geo, wp.vec3i(*dims), out],
+                         rows.device)
         ctx.save_for_backward(rows, idx, qf, pose)
         ctx.grid, ctx.dims, ctx.geo = grid, dims, geo
         return out

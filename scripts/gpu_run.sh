@@ -17,6 +17,7 @@ nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 if [ "$stage" = bench ] || [ "$stage" = all ]; then
   python3 "$R/scripts/cuda_check.py" 2>&1 | grep -v -i -E "warn|^Module" | tee "$OUT/cuda_check.txt"
   python3 "$R/scripts/cuda_profile.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module" | tail -150
+  python3 "$R/scripts/transform_probe.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
   python3 -m warp_sdf.cli bench kernels --device cuda --threads 16 --json "$OUT/bench_cuda.json" --markdown "$OUT/bench_cuda.md" 2>&1 | grep -v -i -E "warn|^Module" | tee "$OUT/bench_cuda.txt"
 fi
 if [ "$stage" = tests ] || [ "$stage" = all ]; then

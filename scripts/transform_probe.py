@@ -1,0 +1,173 @@
+"""Where the dense transform kernel's time goes on CUDA: the production kernel against stripped variants.
+
+Usage (device machine, Warp installed; see gpu_run.sh): python3 scripts/transform_probe.py [OUT_DIR]
+
+3D 64^3, batch 64, float32 (16.8 M outputs, 67 MB written). Kernel time from CUDA
+events around 20 back-to-back launches of each variant:
+
+- write: ``out[b, n] = 1`` (the launch and the writes alone);
+- copy: ``out[b, n] = phi[n]`` (plus a coalesced read);
+- gather: the trilinear gather at the rotated point, scalar float32 arguments (no
+  ``geo`` array, no out-of-grid extension, no tiling);
+- production: ``transform_sdf_kernel`` through ``warp_sdf._warp.launch``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import torch
+import warp as wp
+
+
+@wp.kernel
+def write_k(out: wp.array2d(dtype=float)):
+    b, n = wp.tid()
+    out[b, n] = 1.0
+
+
+@wp.kernel
+def copy_k(phi: wp.array2d(dtype=float), out: wp.array2d(dtype=float)):
+    b, n = wp.tid()
+    out[b, n] = phi[0, n]
+
+
+@wp.kernel
+def gather_k(phi: wp.array2d(dtype=float), pose: wp.array2d(dtype=float), lo: float, h: float, m: int,
+             out: wp.array2d(dtype=float)):
+    b, n = wp.tid()
+    k = n % m
+    j = (n // m) % m
+    i = n // (m * m)
+    x0 = lo + h * float(i) - pose[b, 9]
+    x1 = lo + h * float(j) - pose[b, 10]
+    x2 = lo + h * float(k) - pose[b, 11]
+    p0 = pose[b, 0] * x0 + pose[b, 3] * x1 + pose[b, 6] * x2
+    p1 = pose[b, 1] * x0 + pose[b, 4] * x1 + pose[b, 7] * x2
+    p2 = pose[b, 2] * x0 + pose[b, 5] * x1 + pose[b, 8] * x2
+    u0 = wp.clamp((p0 - lo) / h, 0.0, float(m - 1) - 1e-3)
+    u1 = wp.clamp((p1 - lo) / h, 0.0, float(m - 1) - 1e-3)
+    u2 = wp.clamp((p2 - lo) / h, 0.0, float(m - 1) - 1e-3)
+    a = int(u0)
+    c = int(u1)
+    e = int(u2)
+    f0 = u0 - float(a)
+    f1 = u1 - float(c)
+    f2 = u2 - float(e)
+    base = (a * m + c) * m + e
+    s1 = m
+    s0 = m * m
+    v000 = phi[0, base]
+    v001 = phi[0, base + 1]
+    v010 = phi[0, base + s1]
+    v011 = phi[0, base + s1 + 1]
+    v100 = phi[0, base + s0]
+    v101 = phi[0, base + s0 + 1]
+    v110 = phi[0, base + s0 + s1]
+    v111 = phi[0, base + s0 + s1 + 1]
+    a00 = v000 + f2 * (v001 - v000)
+    a01 = v010 + f2 * (v011 - v010)
+    a10 = v100 + f2 * (v101 - v100)
+    a11 = v110 + f2 * (v111 - v110)
+    b0 = a00 + f1 * (a01 - a00)
+    b1 = a10 + f1 * (a11 - a10)
+    out[b, n] = b0 + f0 * (b1 - b0)
+
+
+def main(out_dir=None):
+    from warp_sdf import _warp, ops
+    from warp_sdf import reference as ref
+
+    dev = torch.device("cuda")
+    inp = ref.make_inputs((64, 64, 64), batch=(64,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
+    grid = inp.grid
+    B, N = 64, grid.node_count
+    rows, idx = ops._rows_and_index(inp.phi1, grid, (B,))
+    rows = rows.contiguous()
+    qf = ops._flat_poses(inp.q1, torch.float32, (B,), 7)
+    flags = torch.zeros(1, dtype=torch.int32, device=dev)
+    pose = ops._pose_rows(qf, grid, flags, 0)
+    dims, geo = ops._internal(grid)
+    geo_t = _warp.geo_array(geo, inp.phi1)
+    out = torch.empty((B, N), device=dev)
+    wdev = _warp.wp_device(dev)
+    stream = _warp._stream(dev)
+    K = _warp.kernels()
+    lo, h = float(grid.lo[0]), float(grid.spacing[0])
+
+    def arr(t):
+        return wp.from_torch(t.detach())
+
+    o, r, p = arr(out), arr(rows), arr(pose)
+    variants = {
+        "write": lambda: wp.launch(write_k, (B, N), [o], device=wdev, stream=stream),
+        "copy": lambda: wp.launch(copy_k, (B, N), [r, o], device=wdev, stream=stream),
+        "gather": lambda: wp.launch(gather_k, (B, N), [r, p, lo, h, 64, o], device=wdev, stream=stream),
+        "production": lambda: _warp.launch(K.transform_sdf_kernel, (B, K.transform_threads(dims)),
+                                           [rows, idx, pose, geo_t, wp.vec3i(*dims), out], dev),
+    }
+    lines = []
+    for name, fn in variants.items():
+        fn()
+        torch.cuda.synchronize()
+        start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        for _ in range(20):
+            fn()
+        stop.record()
+        stop.synchronize()
+        ms = start.elapsed_time(stop) / 20
+        line = f"{name:10s} {ms:7.4f} ms  {out.numel() * 4 / (ms * 1e-3) / 1e9:7.1f} GB/s of writes"
+        print(line, flush=True)
+        lines.append(line)
+    # host-time breakdown of one fused collision forward+backward, 2D 140x140 batch 1024
+    import time
+
+    inp2 = ref.make_inputs((140, 140), batch=(1024,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
+    g2 = inp2.grid
+    q1 = inp2.q1.detach().clone().requires_grad_(True)
+    q2 = inp2.q2.detach().clone().requires_grad_(True)
+    a = 4.0 / min(g2.spacing)
+
+    def pair():
+        return ops._Pair(inp2.phi1, inp2.phi2, g2, q1, q2, ("phi1", "phi2"))
+
+    def boxes(pr):
+        box = pr.full_box()
+        d = ops._CULL_Z / a
+        return box, ops._Cull(pr, pr.shrink_box(box, 1, d), pr.shrink_box(box, 2, d), skip=d)
+
+    def step(parts):
+        t = [time.perf_counter()]
+        pr = pair()
+        t.append(time.perf_counter())
+        box, cull = boxes(pr)
+        t.append(time.perf_counter())
+        v = ops._Integrate.apply(pr.rows1, pr.rows2, pr.q1, pr.q2, pr, box, cull, 0, a, g2.cell_volume)
+        t.append(time.perf_counter())
+        v.sum().backward()
+        t.append(time.perf_counter())
+        torch.cuda.synchronize()
+        t.append(time.perf_counter())
+        for k in range(5):
+            parts[k].append(t[k + 1] - t[k])
+
+    parts = [[], [], [], [], []]
+    for _ in range(5):
+        step([[], [], [], [], []])
+    for _ in range(30):
+        q1.grad = q2.grad = None
+        step(parts)
+    for name, ts in zip(("_Pair (validate, pose kernels, flag sync)", "support boxes", "_Integrate forward",
+                         "backward (sum + engine)", "sync at the end"), parts):
+        if ts:
+            line = f"fused collision 2D b1024 host: {name:45s} {1e3 * min(ts):7.3f} ms"
+            print(line, flush=True)
+            lines.append(line)
+    if out_dir:
+        with open(f"{out_dir}/transform_probe.txt", "w") as f:
+            f.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else None)

@@ -106,7 +106,9 @@ def bench_hang(n: int, seed: int = 0) -> dict:
     tb = time.perf_counter()
     hang_tests(ml, hl, poses, config=replace(cfg, settle_time=cfg.sim_dt))
     build = time.perf_counter() - tb
-    return {"worlds": n, "scene_s": n * cfg.settle_time, "build_s": build, "step_s": (t1 - t0) - build,
+    # (a batch whose mugs are all decided early, e.g. one world, can finish within the
+    # noise of the build estimate: the difference is clamped at zero)
+    return {"worlds": n, "scene_s": n * cfg.settle_time, "build_s": build, "step_s": max(0.0, (t1 - t0) - build),
             "total_s": t1 - t0, "success_fraction": float(res.success.mean()),
             "collision_free_fraction": float(res.start_collision_free.mean()), "sim_dt": cfg.sim_dt,
             "settle_time": cfg.settle_time}

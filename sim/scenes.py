@@ -793,6 +793,7 @@ _PARK_HEIGHT = 1000.0  # [m] above its world: where a mug that starts in collisi
 # test. A drop world holds about 12 contacts (deep starts included); a buffer that
 # overflows grows (see _Collider), so this is a speed setting, not a limit.
 _HANG_CONTACTS_PER_WORLD = 48
+_HANG_CONTACTS_MIN = 1024  # a few deep starts in a small batch need no growth (and no Newton warning)
 
 
 class _Collider:
@@ -990,7 +991,8 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
         is_mug_shape[shape_body >= 0] = body_scene[shape_body[shape_body >= 0]]
         mug_hulls = hull_of
         final, final_speed, start_free, grounded, decided, parked_pose = _simulate_drops(
-            model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls, n * _HANG_CONTACTS_PER_WORLD)
+            model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls,
+            max(_HANG_CONTACTS_MIN, n * _HANG_CONTACTS_PER_WORLD))
     lowest = np.zeros(n)
     for idxs in groups.values():
         lowest[idxs] = lowest_z(mug_hulls[idxs[0]], final[idxs])

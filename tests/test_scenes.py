@@ -337,6 +337,7 @@ def test_hang_contact_buffer_grows_instead_of_dropping_contacts(monkeypatch):
         grown.append(self.capacity)
 
     monkeypatch.setattr(SC, "_HANG_CONTACTS_PER_WORLD", 1)
+    monkeypatch.setattr(SC, "_HANG_CONTACTS_MIN", 0)
     monkeypatch.setattr(SC._Collider, "_build", build)
     small = sim.hang_tests(MUG, HOOK, poses)
     assert grown[0] == 3 and len(grown) > 1 and grown == sorted(grown)

@@ -237,7 +237,7 @@ def transform_sdf_kernel(
     grid), 256 threads each, so that a warp's and a block's gathers land in a compact
     (rotated) region of phi and reuse cache lines; in plain row order a rotated grid
     makes neighbouring threads read rows 16 KB apart. Launch dim (B, tiles * 256), see
-    ``TRANSFORM_TILE``; threads past the grid's edge return.
+    :func:`transform_threads`; threads past the grid's edge return.
     """
     b, t = wp.tid()
     n0 = dims[0]

@@ -133,7 +133,7 @@ class HangDatagenConfig:
         poses_per_scene: labelled mug poses stored per scene (paper: 20); poses are
             drawn and labelled in chunks of this size.
         max_drops: drops of one mug / hook pair without a success before the pair
-            is replaced by a fresh draw.
+            is replaced by a fresh draw (a multiple of ``poses_per_scene``).
         max_redraws: fresh draws per scene at most; a scene still without a success
             after them is stored with ``found_success = False`` (its last chunk).
         round_drops: drops per batched Newton call while searching (the active
@@ -486,9 +486,13 @@ def _run_hangs(mugs, hooks, poses):
 def hang_pair_rng(seed: int, task: ShardTask, scene: int, redraw: int) -> np.random.Generator:
     """The random stream of a hanging scene's ``redraw``-th mug / hook pair.
 
-    Its first draws are ``sim.sample_mug`` then ``sim.sample_hook``; the pair's poses
-    follow. Pair 0 is the scene's own stream (:func:`_scene_rngs`); a redrawn pair
-    k > 0 has the child sequence ``(task.index, scene, k)`` of ``seed``.
+    Its first draws are ``sim.sample_mug`` then ``sim.sample_hook``. The pair's poses
+    follow in batches (positions, then orientations, per batched Newton call) whose
+    sizes depend on the shard's search (``round_drops`` and how many of its scenes are
+    still searching), so the poses are deterministic for a config but are not a
+    function of this stream alone. Pair 0 is the scene's own stream
+    (:func:`_scene_rngs`); a redrawn pair k > 0 has the child sequence
+    ``(task.index, scene, k)`` of ``seed``.
 
     Args:
         seed: the dataset seed.
@@ -515,6 +519,9 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
     if config.max_drops < p or config.round_drops < p:
         raise ValueError(f"max_drops and round_drops must be >= poses_per_scene={p}, "
                          f"got {config.max_drops} and {config.round_drops}")
+    if config.max_drops % p:
+        raise ValueError(f"max_drops must be a multiple of poses_per_scene={p} (drops come in chunks of it), "
+                         f"got {config.max_drops}")
     if config.max_redraws < 0:
         raise ValueError(f"max_redraws must be >= 0, got {config.max_redraws}")
     rngs = _scene_rngs(seed, task)

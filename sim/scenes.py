@@ -799,10 +799,11 @@ _HANG_CONTACTS_MIN = 1024  # a few deep starts in a small batch need no growth (
 class _Collider:
     """A Newton collision pipeline whose contact buffer grows instead of dropping contacts.
 
-    ``collide(state)`` runs the pipeline; when the narrow phase found more contacts
-    than the buffer holds (Newton then reports ``rigid_contact_count >
-    rigid_contact_max``), the pipeline is rebuilt with 4x the slots and the same state
-    is collided again, so a step never runs on a truncated contact set.
+    ``collide(state)`` runs the pipeline; when the buffer ends up full (Newton then
+    reports ``rigid_contact_count >= rigid_contact_max``: some paths count the
+    contacts they drop, others stop counting at the capacity), the pipeline is rebuilt
+    with 4x the slots and the same state is collided again, so a step never runs on a
+    truncated contact set.
 
     Args:
         model: the finalized Newton model.
@@ -824,7 +825,9 @@ class _Collider:
     def collide(self, state):
         while True:
             self.pipeline.collide(state, self.contacts)
-            if int(self.contacts.rigid_contact_count.numpy()[0]) <= self.capacity:
+            # A full buffer may have dropped contacts without counting them (Newton skips
+            # a pair once the count reaches the capacity), so full counts as overflow.
+            if int(self.contacts.rigid_contact_count.numpy()[0]) < self.capacity:
                 return self.contacts
             self._build(4 * self.capacity)
 

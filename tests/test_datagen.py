@@ -214,6 +214,16 @@ def test_hang_values(tmp_path):
     assert "/hang/train/scene_00000/world/hook/mesh" in data
 
 
+def test_hang_search_budget_is_checked():
+    task = datagen.plan_shards(HANG)[0]
+    with pytest.raises(ValueError, match="multiple of poses_per_scene"):
+        datagen.generate_hang_shard(dataclasses.replace(HANG, max_drops=10), 0, task)
+    with pytest.raises(ValueError, match="max_drops and round_drops"):
+        datagen.generate_hang_shard(dataclasses.replace(HANG, round_drops=2), 0, task)
+    with pytest.raises(ValueError, match="max_redraws"):
+        datagen.generate_hang_shard(dataclasses.replace(HANG, max_redraws=-1), 0, task)
+
+
 def test_shard_plan_and_rngs():
     paper = datagen.push_config("paper")
     tasks = datagen.plan_shards(paper)

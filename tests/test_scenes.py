@@ -346,6 +346,33 @@ def test_hang_contact_buffer_grows_instead_of_dropping_contacts(monkeypatch):
     np.testing.assert_array_equal(small.final_pose, ref.final_pose)
 
 
+def test_collider_treats_a_full_contact_buffer_as_overflow():
+    # Newton stops counting at the capacity on some paths, so a buffer that ends up
+    # exactly full may have dropped contacts: 9 slots grow to 36, which these resting
+    # boxes and capsules fill exactly (36 of their 48 contacts), and must grow again
+    import newton
+    import warp as wp
+
+    with wp.ScopedDevice("cpu"):
+        b = newton.ModelBuilder()
+        for i in range(6):
+            body = b.add_body(xform=wp.transform((0.3 * i, 0.0, 0.045), wp.quat_identity()))
+            b.add_shape_box(body, hx=0.05, hy=0.05, hz=0.05)
+            body = b.add_body(xform=wp.transform((0.3 * i, 0.5, 0.015), wp.quat_identity()))
+            b.add_shape_capsule(body, radius=0.02, half_height=0.05)
+        b.add_ground_plane()
+        model = b.finalize(device="cpu")
+        state = model.state()
+        true_count = int(SC._Collider(model, None).collide(state).rigid_contact_count.numpy()[0])
+        pipe = newton.CollisionPipeline(model, rigid_contact_max=36)
+        c = pipe.contacts()
+        pipe.collide(state, c)
+        assert int(c.rigid_contact_count.numpy()[0]) == 36 < true_count  # truncated, not over-counted
+        col = SC._Collider(model, 9)
+        got = col.collide(state)
+        assert int(got.rigid_contact_count.numpy()[0]) == true_count and col.capacity > true_count
+
+
 def test_push_episode_takes_friction_and_dt_from_config():
     """push_episode's dt / friction default to the config's, so a config alone changes the physics."""
     # a fast push (0.6 m/s for 0.2 s), then the pusher stops and the box slides on

@@ -376,3 +376,32 @@ def test_reference_transform_equals_sampling_at_pose_points(shape, phi_batch, q_
     torch.testing.assert_close(a, b, rtol=0, atol=1e-13)
     for x, y in zip(ga, gb):
         torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-12)
+
+
+def test_recorded_launches_keep_no_tensors_alive():
+    # the first launch of a signature is recorded for replay: the record must hold raw
+    # descriptors only, or the first call's buffers (outputs, per-line sums) would stay
+    # allocated until the next call of that signature
+    import gc
+    import weakref
+
+    from warp_sdf import _warp
+
+    _warp._LAUNCHES.clear()
+    grid = ws.Grid((-1.0, -1.0), (1.0, 1.0), (9, 11))
+    phi = torch.randn(3, 9, 11, dtype=torch.float64)
+    q = torch.tensor([[0.1, -0.2, 0.3], [0.0, 0.1, -1.0], [0.2, 0.2, 2.0]], dtype=torch.float64)
+    out = ws.transform(phi, grid, q)
+    expected = R.transform_ref(phi, grid, q)
+    torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12)
+    refs = [weakref.ref(out), weakref.ref(phi)]
+    del out, phi
+    gc.collect()
+    assert all(r() is None for r in refs)
+    # nor any view of their storage (from_torch's descriptors keep a detached view alive)
+    for cmd in _warp._LAUNCHES.values():
+        for p in list(cmd.params) + list(cmd.fwd_args or []):
+            assert not isinstance(getattr(p, "_ref", None), torch.Tensor)
+    # a replay with other tensors of the same signature gives their result
+    phi2 = torch.randn(3, 9, 11, dtype=torch.float64)
+    torch.testing.assert_close(ws.transform(phi2, grid, q), R.transform_ref(phi2, grid, q), rtol=1e-12, atol=1e-12)

@@ -9,6 +9,7 @@ gradient on autograd leaves); CUDA launches go on torch's current stream.
 from __future__ import annotations
 
 import functools
+import threading
 
 import torch
 
@@ -67,6 +68,24 @@ def _stream(device: torch.device):
 
 # (concrete kernel, device, per-argument dtype and rank) -> a recorded warp Launch
 _LAUNCHES: dict = {}
+_LAUNCH_LOCK = threading.Lock()  # a recorded Launch is shared: set its parameters and launch atomically
+
+
+@functools.lru_cache(maxsize=None)
+def _scalar_types() -> frozenset:
+    wp()
+    from warp._src.types import scalar_types
+
+    return frozenset(scalar_types)
+
+
+def _signature(v):
+    """What a recorded launch depends on for one argument: dtype and rank of arrays, else the type."""
+    if isinstance(v, torch.Tensor):
+        return (v.dtype, v.dim())
+    if hasattr(v, "dtype") and hasattr(v, "ndim") and hasattr(v, "ptr"):  # a wp.array
+        return ("wp.array", v.dtype, v.ndim)
+    return type(v)
 
 
 def launch(kernel, dim, inputs, device: torch.device):
@@ -74,48 +93,49 @@ def launch(kernel, dim, inputs, device: torch.device):
 
     Generic kernels run as their concrete float32 / float64 overload (picked by
     the first floating-point tensor argument), and torch tensors are passed as
-    raw array descriptors (``from_torch(return_ctype=True)``). The first launch
-    of a kernel with a given device and argument signature (dtype and rank of
-    every tensor) goes through ``wp.launch``, which checks every argument, and is
+    raw array descriptors (:func:`_descriptor`, no tensor references kept). The
+    first launch of a kernel with a given device and argument signature (dtype
+    and rank of every array, type of every other argument) goes through
+    ``wp.launch``, which resolves the overload and packs the scalars, and is
     recorded (``record_cmd=True``); later launches with the same signature replay
     that record with the new arguments and dimensions, skipping ``wp.launch``'s
-    per-call argument binding, which dominates small launches on the GPU.
+    per-call argument binding, which dominates small launches on the GPU. Replays
+    hold a lock, since the record is shared between threads.
     """
     w = wp()
     scalar = None
-    sig = []
     for v in inputs:
-        if isinstance(v, torch.Tensor):
-            if scalar is None and v.is_floating_point():
-                scalar = w.float64 if v.dtype == torch.float64 else w.float32
-            sig.append((v.dtype, v.dim()))
-        else:
-            sig.append(type(v))
+        if isinstance(v, torch.Tensor) and v.is_floating_point():
+            scalar = w.float64 if v.dtype == torch.float64 else w.float32
+            break
     concrete = kernels().OVERLOADS.get((kernel.key, scalar), kernel)
     cuda = device.type == "cuda"
-    key = (concrete, str(device), tuple(sig))
-    cmd = _LAUNCHES.get(key)
-    if cmd is None:
-        # first launch of this signature: through wp.launch, which checks every argument
-        args = [w.from_torch(v.detach(), return_ctype=True) if isinstance(v, torch.Tensor) else v for v in inputs]
-        wdev = wp_device(device) if cuda else "cpu"
-        cmd = w.launch(concrete, dim=dim, inputs=args, device=wdev, stream=_stream(device) if cuda else None,
-                       record_cmd=True)
-        if len(_LAUNCHES) > 512:
-            _LAUNCHES.clear()
-        _LAUNCHES[key] = cmd
-    else:
-        cmd.set_dim(dim)
-        for i, v in enumerate(inputs):
-            if isinstance(v, torch.Tensor):
-                cmd.set_param_at_index_from_ctype(i, _descriptor(v))
-            elif isinstance(v, (int, float)):
-                cmd.set_param_at_index_from_ctype(i, v)  # into the recorded ctypes scalar
-            elif hasattr(v, "value") and not hasattr(v, "_length_"):
-                cmd.set_param_at_index_from_ctype(i, v.value)  # a Warp scalar (wp.float32(x), ...)
-            else:
-                cmd.set_param_at_index(i, v)
-    cmd.launch(_stream(device) if cuda else None)
+    key = (concrete, str(device), tuple(_signature(v) for v in inputs))
+    stream = _stream(device) if cuda else None
+    with _LAUNCH_LOCK:
+        cmd = _LAUNCHES.get(key)
+        if cmd is None:
+            args = [_descriptor(v) if isinstance(v, torch.Tensor) else v for v in inputs]
+            wdev = wp_device(device) if cuda else "cpu"
+            cmd = w.launch(concrete, dim=dim, inputs=args, device=wdev, stream=stream, record_cmd=True)
+            if cmd is None:  # an empty launch records nothing (and launches nothing)
+                return
+            if len(_LAUNCHES) > 512:
+                _LAUNCHES.clear()
+            _LAUNCHES[key] = cmd
+        else:
+            cmd.set_dim(dim)
+            scalars = _scalar_types()
+            for i, v in enumerate(inputs):
+                if isinstance(v, torch.Tensor):
+                    cmd.set_param_at_index_from_ctype(i, _descriptor(v))
+                elif isinstance(v, (int, float)):
+                    cmd.set_param_at_index_from_ctype(i, v)  # into the recorded ctypes scalar
+                elif type(v) in scalars:
+                    cmd.set_param_at_index_from_ctype(i, v.value)  # a Warp scalar (wp.float32(x), ...)
+                else:
+                    cmd.set_param_at_index(i, v)  # vectors, wp.arrays: Warp's own packing
+        cmd.launch(stream)
 
 
 _DESCRIPTORS: dict = {}

@@ -2,7 +2,7 @@
 # The CUDA checks, profile and benchmark, run on the device machine after the Warp wheel
 # parts are in /root/w (../shared/scripts/split-warp-wheel.sh here, then carry .whl/a,
 # .whl/b, .whl/c in three calls; .whl/c also holds the trimesh wheel).
-# Usage there: bash scripts/gpu_run.sh [bench|tests|all]   (writes into $OUT)
+# Usage there: bash scripts/gpu_run.sh [bench|tests|probe|all]   (writes into $OUT)
 set -u
 R=$PWD
 stage=${1:-all}
@@ -19,6 +19,9 @@ if [ "$stage" = bench ] || [ "$stage" = all ]; then
   python3 "$R/scripts/cuda_profile.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module" | tail -150
   python3 "$R/scripts/transform_probe.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
   python3 -m warp_sdf.cli bench kernels --device cuda --threads 16 --json "$OUT/bench_cuda.json" --markdown "$OUT/bench_cuda.md" 2>&1 | grep -v -i -E "warn|^Module" | tee "$OUT/bench_cuda.txt"
+fi
+if [ "$stage" = probe ]; then
+  python3 "$R/scripts/transform_probe.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
 fi
 if [ "$stage" = tests ] || [ "$stage" = all ]; then
   rm -rf /tmp/tests_gpu && cp -r "$R/tests" /tmp/tests_gpu && cd /tmp/tests_gpu && python3 -m pytest -q -k cuda test_transform.py test_functionals.py test_errors.py test_optimise.py test_sdf.py -p no:cacheprovider 2>&1 | tail -5 | tee "$OUT/pytest_cuda.txt"

@@ -405,3 +405,23 @@ def test_recorded_launches_keep_no_tensors_alive():
     # a replay with other tensors of the same signature gives their result
     phi2 = torch.randn(3, 9, 11, dtype=torch.float64)
     torch.testing.assert_close(ws.transform(phi2, grid, q), R.transform_ref(phi2, grid, q), rtol=1e-12, atol=1e-12)
+
+
+def test_recorded_launch_signatures_separate_wp_array_dtypes():
+    # wp.array arguments are part of a record's signature by dtype and rank: a float32
+    # launch must not be replayed for float64 arrays of the same kernel
+    import numpy as np
+    import warp as wp
+
+    from warp_sdf import _warp
+
+    K = _warp.kernels()
+    cpu = torch.device("cpu")
+    for dtype in (wp.float32, wp.float64, wp.float32):
+        q = wp.array(np.array([[0.1, 0.2, 0.5]]), dtype=dtype)
+        out = wp.zeros((1, 12), dtype=dtype)
+        flags = wp.zeros(1, dtype=wp.int32)
+        _warp.launch(K.pose_matrix_kernel, 1, [q, 0, out, flags, 0], cpu)
+        rows = out.numpy()[0]
+        np.testing.assert_allclose(rows[[4, 5, 7, 8, 10, 11]],
+                                   [math.cos(0.5), -math.sin(0.5), math.sin(0.5), math.cos(0.5), 0.1, 0.2], rtol=1e-6)

@@ -28,3 +28,24 @@ def test_cli_bench_kernels_help():
         [sys.executable, "-m", "warp_sdf.cli", "bench", "kernels", "--help"], capture_output=True, text=True
     )
     assert out.returncode == 0 and "--json" in out.stdout
+
+
+def test_cli_bench_kernels_runs_and_reports_targets(tmp_path):
+    # one real target case at a tiny time budget: the table, the JSON and the target check
+    import json
+
+    out = tmp_path / "bench.json"
+    res = subprocess.run(
+        [sys.executable, "-m", "warp_sdf.cli", "bench", "kernels", "--ops", "collision_fused", "--dims", "2d",
+         "--batches-2d", "64", "--min-time", "0.01", "--threads", "1", "--json", str(out)],
+        capture_output=True, text=True,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "collision_fused" in res.stdout and "targets:" in res.stdout
+    data = json.loads(out.read_text())
+    (row,) = data["results"]
+    assert row["op"] == "collision_fused" and row["batch"] == 64 and row["fused_vs_full_rel"] <= 1e-5
+    whats = {t["what"]: t for t in data["targets"]}
+    speed = whats["collision_fused 2d batch 64 f+b speed-up"]
+    assert speed["threshold"] == 5.0 and speed["met"] == (row["speedup_fwdbwd"] >= 5.0)
+    assert whats["collision_fused 2d batch 64 fused vs full (rel), at most"]["met"]

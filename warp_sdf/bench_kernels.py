@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import subprocess
 import time
@@ -225,6 +226,43 @@ def _format_row(r):
     )
 
 
+# The performance targets (fused f+b speed-up over the reference; dense transform share
+# of device-copy bandwidth), per device type: (op, dim, batch, threshold)
+TARGETS = {
+    "cpu": [("collision_fused", "2d", 64, 5.0), ("goal_fused", "2d", 64, 5.0),
+            ("collision_fused", "3d", 8, 5.0), ("goal_fused", "3d", 8, 5.0)],
+    "cuda": [(op, dim, b, 10.0) for dim, b in (("2d", 1024), ("3d", 64))
+             for op in ("collision_fused", "goal_fused", "contact_fused")],
+}
+BANDWIDTH_TARGET = {"cuda": ("transform", "3d", 64, 0.25)}
+
+
+def check_targets(rows: list[dict], device_type: str) -> list[dict]:
+    """The targets measured in ``rows`` (absent cases are skipped): one dict per target with
+    ``what``, ``value``, ``threshold`` and ``met``."""
+    by = {(r["op"], r["dim"], r["batch"]): r for r in rows}
+    out = []
+    for op, dim, b, x in TARGETS.get(device_type, []):
+        r = by.get((op, dim, b))
+        if r is not None:
+            out.append({"what": f"{op} {dim} batch {b} f+b speed-up", "value": r["speedup_fwdbwd"], "threshold": x,
+                        "met": r["speedup_fwdbwd"] >= x})
+            if device_type == "cpu" and "fused_vs_full_rel" in r:  # ... while equal to the full grid
+                out.append({"what": f"{op} {dim} batch {b} fused vs full (rel), at most", "value": r["fused_vs_full_rel"],
+                            "threshold": 1e-5, "met": r["fused_vs_full_rel"] <= 1e-5})
+    if device_type in BANDWIDTH_TARGET:
+        op, dim, b, frac = BANDWIDTH_TARGET[device_type]
+        r = by.get((op, dim, b))
+        if r is not None and "fraction_of_copy_bw" in r:
+            out.append({"what": f"{op} {dim} batch {b} forward, share of device copy", "value": r["fraction_of_copy_bw"],
+                        "threshold": frac, "met": r["fraction_of_copy_bw"] >= frac})
+            if "kernel_fraction_of_copy_bw" in r:
+                out.append({"what": f"{op} {dim} batch {b} kernel alone, share of device copy",
+                            "value": r["kernel_fraction_of_copy_bw"], "threshold": frac,
+                            "met": r["kernel_fraction_of_copy_bw"] >= frac})
+    return out
+
+
 def copy_bandwidth_gbps(device, nbytes=1 << 30):
     """Device-to-device copy rate [GB/s], counting bytes read and written (the bandwidth reference)."""
     src = torch.empty(nbytes // 4, dtype=torch.float32, device=device)
@@ -267,7 +305,8 @@ def _machine(device):
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
         ).stdout.strip()
     except Exception:
-        info["commit"] = "unknown"
+        # no git checkout (e.g. a copied working tree on a GPU machine): say which source it is
+        info["commit"] = os.environ.get("WARP_SDF_COMMIT", "unknown")
     info["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
     return info
 
@@ -314,7 +353,13 @@ def run(args) -> int:
                 f"transform kernel alone {'x'.join(map(str, r['shape']))} batch {r['batch']}: {r['kernel_ms']:.3f} ms, "
                 f"{r['kernel_gbps']:.0f} GB/s = {100 * r['kernel_fraction_of_copy_bw']:.1f}% of device copy"
             )
-    out = {"config": asdict(cfg), "machine": machine, "results": rows}
+    targets = check_targets(rows, device.type)
+    if targets:
+        print("targets:")
+        for t in targets:
+            rel = "<=" if t["what"].endswith("at most") else ">="
+            print(f"  {t['what']}: {t['value']:.3g} (target {rel} {t['threshold']:g}) {'met' if t['met'] else 'NOT met'}")
+    out = {"config": asdict(cfg), "machine": machine, "results": rows, "targets": targets}
     with open(args.json, "w") as f:
         json.dump(out, f, indent=2)
     print(f"wrote {args.json}")

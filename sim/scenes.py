@@ -785,7 +785,7 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
 # ============================================================================ hanging
 
 
-_PARK_HEIGHT = 1000.0  # [m] above its world: where a mug that starts in collision waits
+_PARK_HEIGHT = 1000.0  # [m] above its world: where a mug whose outcome is decided waits
 
 # Contact slots per world for the drop tests. Newton's automatic estimate (600 per world
 # for a mug of 25 primitives next to a hook) sizes XPBD's contact solve, which runs one
@@ -903,7 +903,6 @@ def _simulate_drops(model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls
     return final, final_speed, start_free, grounded, decided, parked_pose
 
 
-
 class HangResult(NamedTuple):
     """Outcome of a batch of drop tests.
 
@@ -996,27 +995,24 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
         final, final_speed, start_free, grounded, decided, parked_pose = _simulate_drops(
             model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls,
             max(_HANG_CONTACTS_MIN, n * _HANG_CONTACTS_PER_WORLD))
-    lowest = np.zeros(n)
-    for idxs in groups.values():
-        lowest[idxs] = lowest_z(mug_hulls[idxs[0]], final[idxs])
     if cfg.skip_decided:
         # parked mugs: the pose at which their outcome was decided (NaN for starts in collision)
         final[decided] = parked_pose[decided]
         final[~start_free] = np.nan
-        lowest = np.zeros(n)
-        for idxs in groups.values():
-            lowest[idxs] = lowest_z(mug_hulls[idxs[0]], np.nan_to_num(final[idxs]))
-        lowest[~start_free] = np.nan
         final_speed[decided] = 0.0
     finite = np.all(np.isfinite(final), axis=1)
     # Held: above the ground, and really on the hook: near it and not flying (a solver
-    # blow-up can fling a mug upwards, which must not count as hanging).
+    # blow-up can fling a mug upwards, which must not count as hanging). Per group of
+    # worlds, which share one mug and one hook. lowest_z is NaN for a NaN pose.
+    lowest = np.zeros(n)
     near = np.zeros(n, dtype=bool)
-    for i in range(n):
-        hlo, hhi = (np.asarray(b, dtype=np.float64) for b in hook_list[i].bounds)
-        mlo, mhi = (np.asarray(b, dtype=np.float64) for b in mug_list[i].bounds)
-        gap = np.linalg.norm(np.maximum(np.maximum(hlo - final[i, :3], final[i, :3] - hhi), 0.0))
-        near[i] = gap <= np.linalg.norm(mhi - mlo)
+    for idxs in groups.values():
+        lowest[idxs] = lowest_z(mug_hulls[idxs[0]], final[idxs])
+        hlo, hhi = (np.asarray(b, dtype=np.float64) for b in hook_list[idxs[0]].bounds)
+        mlo, mhi = (np.asarray(b, dtype=np.float64) for b in mug_list[idxs[0]].bounds)
+        p = final[idxs, :3]
+        gap = np.linalg.norm(np.maximum(np.maximum(hlo - p, p - hhi), 0.0), axis=1)
+        near[idxs] = gap <= np.linalg.norm(mhi - mlo)
     held = finite & (lowest > cfg.ground_clearance) & near & (final_speed < cfg.max_final_speed) & ~grounded
     return HangResult(success=held & start_free, start_collision_free=start_free, final_pose=final,
                       lowest_z=lowest)

@@ -83,33 +83,20 @@ def _check_sharpness(sharpness, grid):
 
 
 def _broadcast_batches(**shapes):
-    """Broadcast batch shapes, or a ValueError naming the arguments whose batches clash."""
-    out = _broadcast_fast(shapes.values())
-    if out is not None:
-        return out
-    try:
-        return torch.broadcast_shapes(*shapes.values())
-    except RuntimeError:
-        desc = ", ".join(f"{n} {tuple(v)}" for n, v in shapes.items())
-        raise ValueError(f"batch shapes do not broadcast: {desc}") from None
-
-
-def _broadcast_fast(shapes):
-    """NumPy broadcasting of tuples in plain Python (torch's is slow for a per-call check); None on a clash."""
-    shapes = list(shapes)
-    n = max(len(s) for s in shapes)
+    """NumPy broadcasting of the batch shapes (in plain Python: torch's helper is slow for a
+    per-call check), or a ValueError naming the arguments whose batches clash."""
+    values = list(shapes.values())
+    n = max(len(s) for s in values)
     out = []
     for k in range(n):
         d = 1
-        for s in shapes:
+        for s in values:
             j = len(s) - n + k
-            if j < 0:
-                continue
-            v = s[j]
-            if v != 1:
-                if d != 1 and v != d:
-                    return None
-                d = v
+            if j >= 0 and s[j] != 1:
+                if d != 1 and s[j] != d:
+                    desc = ", ".join(f"{name} {tuple(v)}" for name, v in shapes.items())
+                    raise ValueError(f"batch shapes do not broadcast: {desc}")
+                d = s[j]
         out.append(d)
     return torch.Size(out)
 

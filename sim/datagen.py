@@ -538,10 +538,8 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
     success = np.zeros((n, p), bool)
     free = np.zeros((n, p), bool)
     final = np.zeros((n, p, 7))
-    drops = np.zeros(n, np.int64)        # drops of the current pair
-    total = np.zeros(n, np.int64)        # drops of all pairs
+    drops = np.zeros(n, np.int64)  # drops of the current pair, in whole chunks
     redraws = np.zeros(n, np.int32)
-    found = np.zeros(n, bool)
     active = list(range(n))
     while active:
         per_scene = max(1, config.round_drops // (p * len(active)))
@@ -566,19 +564,17 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
             sl = slice(at + k * p, at + (k + 1) * p)
             poses[i], success[i], free[i], final[i] = batch[j][k * p:(k + 1) * p], s_all[sl], f_all[sl], final_all[sl]
             at += c * p
-            used = (k + 1) * p if len(hit) else c * p
-            drops[i] += used
-            total[i] += used
+            drops[i] += (k + 1) * p  # up to the first successful chunk, else all c
             if len(hit):
-                found[i] = True
-            elif drops[i] < config.max_drops:
-                still.append(i)
-            elif redraws[i] < config.max_redraws:
+                continue  # done
+            if drops[i] >= config.max_drops:
+                if redraws[i] == config.max_redraws:
+                    continue  # given up: stored with found_success False
                 redraws[i] += 1
                 rngs[i] = hang_pair_rng(seed, task, i, int(redraws[i]))
                 draw(i)
                 drops[i] = 0
-                still.append(i)
+            still.append(i)
         active = still
         if progress:
             progress(0)
@@ -588,9 +584,10 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
         "success": success,
         "collision_free": free,
         "drops": drops,
-        "total_drops": total,
+        # every replaced pair used exactly max_drops (a multiple of the chunk size)
+        "total_drops": redraws.astype(np.int64) * config.max_drops + drops,
         "redraws": redraws,
-        "found_success": found,
+        "found_success": success.any(axis=1),
         "grid_lo": np.array([g.lo for g in grids], np.float32),
         "grid_hi": np.array([g.hi for g in grids], np.float32),
         # the mug observed with its own frame at the centre of X (pose (c, identity)):

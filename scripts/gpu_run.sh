@@ -2,7 +2,7 @@
 # The CUDA checks, profile and benchmark, run on the device machine after the Warp wheel
 # parts are in /root/w (../shared/scripts/split-warp-wheel.sh here, then carry .whl/a,
 # .whl/b, .whl/c in three calls; .whl/c also holds the trimesh and rtree wheels).
-# Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|probe|all]   (writes into $OUT;
+# Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|host|probe|all]   (writes into $OUT;
 # the copied tree has no .git, so pass the commit for the JSON by hand)
 set -u
 R=$PWD
@@ -20,6 +20,9 @@ if [ "$stage" = bench ] || [ "$stage" = all ]; then
   python3 "$R/scripts/cuda_profile.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module" | tail -150
   python3 "$R/scripts/transform_probe.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
   WARP_SDF_COMMIT=${WARP_SDF_COMMIT:-unknown} python3 -m warp_sdf.cli bench kernels --device cuda --threads 16 --json "$OUT/bench_cuda.json" --markdown "$OUT/bench_cuda.md" 2>&1 | grep -v -i -E "warn|^Module" | tee "$OUT/bench_cuda.txt"
+fi
+if [ "$stage" = host ] || [ "$stage" = tests ]; then
+  python3 "$R/scripts/host_probe.py" cuda "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
 fi
 if [ "$stage" = probe ]; then
   python3 "$R/scripts/transform_probe.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"

@@ -41,8 +41,9 @@ __all__ = [
     "sample_sdf_kernel",
     "mesh_sdf_kernel",
     "pose_matrix_kernel",
-    "pose_grad_kernel",
-    "support_box_kernel",
+    "box_kernel",
+    "sum_lines_kernel",
+    "min_lines_kernel",
     "MODE_COLLISION",
     "MODE_GOAL",
     "MODE_CONTACT",
@@ -343,7 +344,8 @@ def sample_sdf_kernel(
 def line_range(
     cull: int,
     pose: wp.array2d(dtype=Any),
-    body: wp.array2d(dtype=Any),
+    body: wp.array3d(dtype=Any),
+    which: int,
     b: int,
     x0: Any,
     x1: Any,
@@ -353,7 +355,7 @@ def line_range(
 ):
     """Clip the line x(k) = (x0, x1, lo2 + k h2), k in [k0, k1), to the posed body box.
 
-    body[b] = [lo (3), hi (3)] is a box in the body frame outside which the
+    body[which, b] = [lo (3), hi (3)] is a box in the body frame outside which the
     operand is provably above the cull threshold; along the line the body
     point p(k) = R^T (x(k) - r) moves linearly, so each body axis bounds k to a
     slab, as in ray-box clipping. No-op when cull == 0.
@@ -372,9 +374,9 @@ def line_range(
         if m == 2:
             pm = pa2
         d = h2 * pose[b, 6 + m]  # d p_m / dk = h2 * (R^T e2)_m = h2 * R[2, m]
-        slack = type(x0)(1.0e-6) * (wp.abs(body[b, 3 + m] - body[b, m]) + h2)
-        lo = body[b, m] - slack
-        hi = body[b, 3 + m] + slack
+        slack = type(x0)(1.0e-6) * (wp.abs(body[which, b, 3 + m] - body[which, b, m]) + h2)
+        lo = body[which, b, m] - slack
+        hi = body[which, b, 3 + m] + slack
         if wp.abs(d) < type(x0)(1.0e-20):
             if pm < lo or pm > hi:
                 return k0, k0
@@ -389,6 +391,16 @@ def line_range(
 
 
 @wp.func
+def box_lines(box: wp.array2d(dtype=wp.int32), b: int, stride: int):
+    """Number of lines (every stride-th i and j) of item b's box; 0 for an empty box."""
+    ni = (box[b, 1] - box[b, 0] + stride - 1) // stride
+    nj = (box[b, 3] - box[b, 2] + stride - 1) // stride
+    if ni <= 0 or nj <= 0 or box[b, 5] <= box[b, 4]:
+        return 0
+    return ni * nj
+
+
+@wp.func
 def pair_line(
     box: wp.array2d(dtype=wp.int32),
     b: int,
@@ -396,33 +408,26 @@ def pair_line(
     stride: int,
     cull1: int,
     pose1: wp.array2d(dtype=Any),
-    body1: wp.array2d(dtype=Any),
     cull2: int,
     pose2: wp.array2d(dtype=Any),
-    body2: wp.array2d(dtype=Any),
+    body: wp.array3d(dtype=Any),
     geo: wp.array(dtype=Any),
 ):
-    """Line ``line`` of item b's box (every stride-th line / node): (i, j, k_start, k_end).
+    """Line ``line < box_lines(box, b, stride)`` of item b's box: (i, j, k_start, k_end).
 
     k_start..k_end (half-open, step ``stride``) is the line clipped to both operands'
-    posed body boxes; k_end <= k_start when the line is outside the box or clipped away.
+    posed body boxes body[0, b], body[1, b]; k_end <= k_start when it is clipped away.
     """
     i0 = box[b, 0]
-    i1 = box[b, 1]
     j0 = box[b, 2]
-    j1 = box[b, 3]
     k0 = box[b, 4]
     k1 = box[b, 5]
-    nj = (j1 - j0 + stride - 1) // stride
-    if nj <= 0 or i1 <= i0 or k1 <= k0:
-        return 0, 0, 0, 0
+    nj = (box[b, 3] - j0 + stride - 1) // stride
     i = i0 + (line // nj) * stride
     j = j0 + (line % nj) * stride
-    if i >= i1:
-        return 0, 0, 0, 0
     xa0, xa1, xa2 = node_world(geo, i, j, 0)
-    ka, kb = line_range(cull1, pose1, body1, b, xa0, xa1, geo, k0, k1)
-    kc, kd = line_range(cull2, pose2, body2, b, xa0, xa1, geo, ka, kb)
+    ka, kb = line_range(cull1, pose1, body, 0, b, xa0, xa1, geo, k0, k1)
+    kc, kd = line_range(cull2, pose2, body, 1, b, xa0, xa1, geo, ka, kb)
     ks = k0 + ((kc - k0 + stride - 1) // stride) * stride
     return i, j, ks, kd
 
@@ -497,9 +502,8 @@ def integrate_pair_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
-    body1: wp.array2d(dtype=Any),
+    body: wp.array3d(dtype=Any),
     cull1: int,
-    body2: wp.array2d(dtype=Any),
     cull2: int,
     mode: int,
     sharpness: Any,
@@ -510,13 +514,14 @@ def integrate_pair_kernel(
     """Sum of the pair integrand over the nodes of box[b] = [i0, i1, j0, j1, k0, k1) (half-open).
 
     One thread per line (i, j) of the box; partial[b, line] receives
-    [sum f, G1 (3), M1 (9), G2 (3), M2 (9)] (the pose sums only when want_grad).
-    Lines past the box of item b exit at once.
+    [sum f, G1 (3), M1 (9), G2 (3), M2 (9)] (the pose sums only when want_grad),
+    zeros for a line clipped away, so every line of the box is written (the
+    caller sums them with :func:`sum_lines_kernel`). Lines past the box exit at once.
     """
     b, line = wp.tid()
-    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, body1, cull2, pose2, body2, geo)
-    if kd <= kc:
+    if line >= box_lines(box, b, 1):
         return
+    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, cull2, pose2, body, geo)
     n1 = dims[1]
     n2 = dims[2]
     r1 = idx1[b]
@@ -573,9 +578,8 @@ def integrate_pair_backward_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
-    body1: wp.array2d(dtype=Any),
+    body: wp.array3d(dtype=Any),
     cull1: int,
-    body2: wp.array2d(dtype=Any),
     cull2: int,
     mode: int,
     sharpness: Any,
@@ -592,9 +596,9 @@ def integrate_pair_backward_kernel(
     through its interpolation weights; an unposed one adds to its node.
     """
     b, line = wp.tid()
-    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, body1, cull2, pose2, body2, geo)
-    if kd <= kc:
+    if line >= box_lines(box, b, 1):
         return
+    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, cull2, pose2, body, geo)
     n1 = dims[1]
     n2 = dims[2]
     r1 = idx1[b]
@@ -641,9 +645,8 @@ def min_pair_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
-    body1: wp.array2d(dtype=Any),
+    body: wp.array3d(dtype=Any),
     cull1: int,
-    body2: wp.array2d(dtype=Any),
     cull2: int,
     stride: int,
     line_min: wp.array2d(dtype=Any),
@@ -651,19 +654,19 @@ def min_pair_kernel(
 ):
     """Per line of box[b] (every stride-th node per axis): min of |phi1'| + |phi2'| and its node index.
 
-    Lines with no node leave line_min at its initial value (the caller fills +inf).
+    A line clipped away gets (1e38, -1); every line of the box is written (the caller
+    reduces them with :func:`min_lines_kernel`).
     """
     b, line = wp.tid()
-    i, j, ks, kd = pair_line(box, b, line, stride, cull1, pose1, body1, cull2, pose2, body2, geo)
-    if kd <= ks:
+    if line >= box_lines(box, b, stride):
         return
+    i, j, ks, kd = pair_line(box, b, line, stride, cull1, pose1, cull2, pose2, body, geo)
     n1 = dims[1]
     n2 = dims[2]
     r1 = idx1[b]
     r2 = idx2[b]
-    best = line_min[b, line]
+    best = type(geo[0])(1.0e38)
     arg = int(-1)
-    zero = type(best)(0.0)
     for kk in range(ks, kd, stride):
         n = (i * n1 + j) * n2 + kk
         x0, x1, x2 = node_world(geo, i, j, kk)
@@ -673,9 +676,8 @@ def min_pair_kernel(
         if u < best:
             best = u
             arg = n
-    if arg >= 0:
-        line_min[b, line] = best
-        line_arg[b, line] = arg
+    line_min[b, line] = best
+    line_arg[b, line] = arg
 
 
 # ----------------------------------------------------------------------------- meshes
@@ -693,18 +695,9 @@ def mesh_sdf_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), max_dist: 
 
 
 # ----------------------------------------------------------------------------- poses
-@wp.kernel(enable_backward=False)
-def pose_matrix_kernel(
-    q: wp.array2d(dtype=Any), se3: int, out: wp.array2d(dtype=Any), flags: wp.array(dtype=wp.int32), slot: int
-):
-    """Poses q (B, 3 | 7) -> world_T_body rows [R (9), r (3)] in the internal 3D layout.
-
-    SE(2) [x, y, theta] rotates about the degenerate axis 0 and translates by
-    (0, x, y); SE(3) [x, y, z, qx, qy, qz, qw] normalises the quaternion. The
-    same pass validates: flags[slot] gets bit 1 for a NaN / infinite entry, bit
-    2 for a zero quaternion (read by the caller with one sync for all poses).
-    """
-    b = wp.tid()
+@wp.func
+def pose_row(q: wp.array2d(dtype=Any), b: int, se3: int, out: wp.array2d(dtype=Any), flags: wp.array(dtype=wp.int32), slot: int):
+    """Pose q[b] (3 | 7) -> out[b] = [R (9), r (3)]; sets validation bits in flags[slot]."""
     bad = int(0)
     for m in range(q.shape[1]):
         v = q[b, m]
@@ -754,38 +747,57 @@ def pose_matrix_kernel(
 
 
 @wp.kernel(enable_backward=False)
-def pose_grad_kernel(
-    q: wp.array2d(dtype=Any),
-    pose: wp.array2d(dtype=Any),
-    sums: wp.array2d(dtype=Any),
-    offset: int,
+def pose_matrix_kernel(
+    q1: wp.array2d(dtype=Any),
+    q2: wp.array2d(dtype=Any),
     se3: int,
-    scale: Any,
+    out1: wp.array2d(dtype=Any),
+    out2: wp.array2d(dtype=Any),
+    flags: wp.array(dtype=wp.int32),
+):
+    """Poses q1, q2 (B, 3 | 7) -> world_T_body rows [R (9), r (3)] in the internal 3D layout.
+
+    Launch dim (operands, B): row 0 converts q1 into out1, row 1 (if launched) q2
+    into out2, so both operands of a pair cost one launch. SE(2) [x, y, theta]
+    rotates about the degenerate axis 0 and translates by (0, x, y); SE(3)
+    [x, y, z, qx, qy, qz, qw] normalises the quaternion. The same pass validates:
+    flags[operand] gets bit 1 for a NaN / infinite entry, bit 2 for a zero
+    quaternion (read by the caller with one sync for all poses).
+    """
+    which, b = wp.tid()
+    if which == 0:
+        pose_row(q1, b, se3, out1, flags, 0)
+    else:
+        pose_row(q2, b, se3, out2, flags, 1)
+
+
+@wp.func
+def pose_grad_row(
+    q: wp.array2d(dtype=Any), pose: wp.array2d(dtype=Any), b: int, G: Any, M: Any, se3: int, scale: Any,
     dq: wp.array2d(dtype=Any),
 ):
-    """dF/dq from the summed line sums G = sums[b, offset:+3], M = sums[b, offset+3:+12].
+    """dq[b] = scale * dF/dq from the line sums G = sum c g (3) and M = sum c x g^T (3x3).
 
     dF/dR = M - r G^T and dF/dr = -R G, then the chain rule through the
     parameterisation: dR/dtheta for SE(2); for SE(3) dR/dQ of the unit
     quaternion and the projection (I - Q Q^T) / |u| of its normalisation.
     """
-    b = wp.tid()
-    G0 = sums[b, offset + 0]
-    G1 = sums[b, offset + 1]
-    G2 = sums[b, offset + 2]
+    G0 = G[0]
+    G1 = G[1]
+    G2 = G[2]
     r0 = pose[b, 9]
     r1 = pose[b, 10]
     r2 = pose[b, 11]
     # dR[j][i] = M[j][i] - r_j G_i
-    d00 = sums[b, offset + 3] - r0 * G0
-    d01 = sums[b, offset + 4] - r0 * G1
-    d02 = sums[b, offset + 5] - r0 * G2
-    d10 = sums[b, offset + 6] - r1 * G0
-    d11 = sums[b, offset + 7] - r1 * G1
-    d12 = sums[b, offset + 8] - r1 * G2
-    d20 = sums[b, offset + 9] - r2 * G0
-    d21 = sums[b, offset + 10] - r2 * G1
-    d22 = sums[b, offset + 11] - r2 * G2
+    d00 = M[0, 0] - r0 * G0
+    d01 = M[0, 1] - r0 * G1
+    d02 = M[0, 2] - r0 * G2
+    d10 = M[1, 0] - r1 * G0
+    d11 = M[1, 1] - r1 * G1
+    d12 = M[1, 2] - r1 * G2
+    d20 = M[2, 0] - r2 * G0
+    d21 = M[2, 1] - r2 * G1
+    d22 = M[2, 2] - r2 * G2
     # dr_j = -sum_i R[j][i] G_i
     e0 = -(pose[b, 0] * G0 + pose[b, 1] * G1 + pose[b, 2] * G2)
     e1 = -(pose[b, 3] * G0 + pose[b, 4] * G1 + pose[b, 5] * G2)
@@ -818,32 +830,30 @@ def pose_grad_kernel(
 
 
 # ----------------------------------------------------------------------------- culling boxes
-@wp.kernel(enable_backward=False)
-def support_box_kernel(
+@wp.func
+def shrink_to_support(
     profile: wp.array2d(dtype=Any),
-    phi_idx: wp.array(dtype=wp.int32),
+    row: int,
     pose: wp.array2d(dtype=Any),
-    posed: int,
-    threshold: wp.array(dtype=Any),
+    t: Any,
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
-    body: wp.array2d(dtype=Any),
+    body: wp.array3d(dtype=Any),
+    which: int,
+    b: int,
 ):
-    """Shrink box[b] (half-open node ranges, world grid) to where operand b can be below threshold[b].
+    """Shrink box[b] (half-open node ranges, world grid) to where the operand posed by
+    pose[b] can be below t, and write its body-frame box to body[which, b].
 
     profile[row] holds, per axis d and node slab s along d, the minimum of the
     SDF over that slab (axes concatenated: n0, then n1, then n2 entries). A
     value below t at p needs a node below t within one cell of clamp(p)
     (interpolation is a convex combination), and past the grid border the
     extension adds |p - clamp(p)|, so p lies within t - min(phi) of the grid.
-    The body-frame box of such points is written to body[b]; posed by
-    pose[b], its world AABB intersects box[b]. An operand never below t empties
-    box[b].
+    Posed, the body box's world AABB intersects box[b]. An operand never below t
+    empties box[b].
     """
-    b = wp.tid()
-    row = phi_idx[b]
-    t = threshold[b]
     offset = int(0)
     empty = int(0)
     blo = wp.vector(geo[0], geo[1], geo[2])
@@ -874,19 +884,14 @@ def support_box_kernel(
             if last == n - 1:
                 bhi[d] = bhi[d] + ext
     for d in range(3):
-        body[b, d] = blo[d]
-        body[b, 3 + d] = bhi[d]
+        body[which, b, d] = blo[d]
+        body[which, b, 3 + d] = bhi[d]
     if empty != 0:
         box[b, 1] = box[b, 0]
         box[b, 3] = box[b, 2]
         box[b, 5] = box[b, 4]
-        return
-    for d in range(3):
-        c = type(t)(0.5) * (blo[d] + bhi[d])
-        e = type(t)(0.5) * (bhi[d] - blo[d])
-        wc = c
-        we = e
-        if posed != 0:
+    else:
+        for d in range(3):
             wc = pose[b, 9 + d]
             we = type(t)(0.0)
             for m in range(3):
@@ -894,13 +899,159 @@ def support_box_kernel(
                 em = type(t)(0.5) * (bhi[m] - blo[m])
                 wc += pose[b, 3 * d + m] * cm
                 we += wp.abs(pose[b, 3 * d + m]) * em
-        if dims[d] > 1:
-            i_lo = wp.max(int(wp.floor((wc - we - geo[d]) / geo[3 + d])), 0)
-            i_hi = wp.min(int(wp.ceil((wc + we - geo[d]) / geo[3 + d])) + 1, dims[d])
-            a0 = wp.max(box[b, 2 * d], i_lo)
-            a1 = wp.min(box[b, 2 * d + 1], i_hi)
-            box[b, 2 * d] = a0
-            box[b, 2 * d + 1] = wp.max(a1, a0)
+            if dims[d] > 1:
+                i_lo = wp.max(int(wp.floor((wc - we - geo[d]) / geo[3 + d])), 0)
+                i_hi = wp.min(int(wp.ceil((wc + we - geo[d]) / geo[3 + d])) + 1, dims[d])
+                a0 = wp.max(box[b, 2 * d], i_lo)
+                a1 = wp.min(box[b, 2 * d + 1], i_hi)
+                box[b, 2 * d] = a0
+                box[b, 2 * d + 1] = wp.max(a1, a0)
+
+
+@wp.kernel(enable_backward=False)
+def box_kernel(
+    profile1: wp.array2d(dtype=Any),
+    idx1: wp.array(dtype=wp.int32),
+    pose1: wp.array2d(dtype=Any),
+    threshold1: wp.array(dtype=Any),
+    cull1: int,
+    profile2: wp.array2d(dtype=Any),
+    idx2: wp.array(dtype=wp.int32),
+    pose2: wp.array2d(dtype=Any),
+    threshold2: wp.array(dtype=Any),
+    cull2: int,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    box: wp.array2d(dtype=wp.int32),
+    body: wp.array3d(dtype=Any),
+):
+    """box[b] = the whole grid, shrunk (:func:`shrink_to_support`) to where posed operand 1
+    can be below threshold1[b] (if cull1) and operand 2 below threshold2[b] (if cull2);
+    their body-frame boxes go to body[0, b] and body[1, b]. One thread per item."""
+    b = wp.tid()
+    box[b, 0] = 0
+    box[b, 1] = dims[0]
+    box[b, 2] = 0
+    box[b, 3] = dims[1]
+    box[b, 4] = 0
+    box[b, 5] = dims[2]
+    if cull1 != 0:
+        shrink_to_support(profile1, idx1[b], pose1, threshold1[b], geo, dims, box, body, 0, b)
+    if cull2 != 0:
+        shrink_to_support(profile2, idx2[b], pose2, threshold2[b], geo, dims, box, body, 1, b)
+
+
+# ----------------------------------------------------------------------------- per-item reductions
+#: float64 accumulators of one partial row (value + two operands' G, M)
+vec25d = wp.types.vector(length=25, dtype=wp.float64)
+
+
+@wp.func
+def partial_G(tot: vec25d, col: int, like: Any):
+    return wp.vector(type(like)(tot[col]), type(like)(tot[col + 1]), type(like)(tot[col + 2]))
+
+
+@wp.func
+def partial_M(tot: vec25d, col: int, like: Any):
+    o = col + 3
+    return wp.matrix(
+        type(like)(tot[o + 0]), type(like)(tot[o + 1]), type(like)(tot[o + 2]),
+        type(like)(tot[o + 3]), type(like)(tot[o + 4]), type(like)(tot[o + 5]),
+        type(like)(tot[o + 6]), type(like)(tot[o + 7]), type(like)(tot[o + 8]),
+        shape=(3, 3),
+    )
+
+
+@wp.kernel(enable_backward=False)
+def sum_lines_kernel(
+    partial: wp.array3d(dtype=Any),
+    box: wp.array2d(dtype=wp.int32),
+    value_col: int,
+    q1: wp.array2d(dtype=Any),
+    pose1: wp.array2d(dtype=Any),
+    col1: int,
+    q2: wp.array2d(dtype=Any),
+    pose2: wp.array2d(dtype=Any),
+    col2: int,
+    se3: int,
+    scale: Any,
+    value: wp.array(dtype=Any),
+    dq1: wp.array2d(dtype=Any),
+    dq2: wp.array2d(dtype=Any),
+):
+    """Per item, sum partial[b, line, :] over the lines of box[b] (in float64) and finish:
+    value[b] = scale * sum[value_col]; dq1[b] (dq2[b]) = scale * dF/dq of the pose whose
+    G, M sums start at column col1 (col2), via :func:`pose_grad_row`. A negative column
+    skips that output.
+
+    Tiled: one block per item (launch dim (B, block_dim)); each thread sums every
+    block_dim-th line, then a block reduction (``wp.tile_sum``, fixed order) adds the
+    threads' sums, so the result is deterministic. On the CPU block_dim is 1.
+    """
+    b, lane = wp.tid()
+    C = partial.shape[2]
+    lines = box_lines(box, b, 1)
+    acc = vec25d()
+    for line in range(lane, lines, wp.block_dim()):
+        for c in range(C):
+            acc[c] += wp.float64(partial[b, line, c])
+    S = wp.tile_sum(wp.tile(acc, preserve_type=True))
+    if lane == 0:
+        tot = S[0]
+        if value_col >= 0:
+            value[b] = scale * type(scale)(tot[value_col])
+        if col1 >= 0:
+            pose_grad_row(q1, pose1, b, partial_G(tot, col1, scale), partial_M(tot, col1, scale), se3, scale, dq1)
+        if col2 >= 0:
+            pose_grad_row(q2, pose2, b, partial_G(tot, col2, scale), partial_M(tot, col2, scale), se3, scale, dq2)
+
+
+@wp.kernel(enable_backward=False)
+def min_lines_kernel(
+    line_min: wp.array2d(dtype=Any),
+    line_arg: wp.array2d(dtype=wp.int32),
+    box: wp.array2d(dtype=wp.int32),
+    stride: int,
+    dims: wp.vec3i,
+    slack_abs: Any,
+    slack_rel: Any,
+    threshold: wp.array(dtype=Any),
+    node_box: wp.array2d(dtype=wp.int32),
+):
+    """Per item, the minimum of line_min[b, :] over the lines of box[b] and its node:
+    threshold[b] = min + slack_abs + slack_rel |min| (an upper bound for a culled exact
+    pass) and node_box[b] = the one-node box [i, i+1, j, j+1, k, k+1] of the argmin.
+    Ties go to the smallest node index among the threads' first minima (deterministic).
+    Tiled like :func:`sum_lines_kernel`."""
+    b, lane = wp.tid()
+    lines = box_lines(box, b, stride)
+    best = type(slack_abs)(1.0e38)
+    arg = int(2147483647)
+    for line in range(lane, lines, wp.block_dim()):
+        v = line_min[b, line]
+        if v < best:
+            best = v
+            arg = line_arg[b, line]
+    gbest = wp.tile_min(wp.tile(best))[0]
+    cand = int(2147483647)
+    if best == gbest:
+        cand = arg
+    node = wp.tile_min(wp.tile(cand))[0]
+    if lane == 0:
+        threshold[b] = gbest + slack_abs + slack_rel * wp.abs(gbest)
+        if node < 0 or node == 2147483647:
+            node = 0
+        n1 = dims[1]
+        n2 = dims[2]
+        k = node % n2
+        j = (node // n2) % n1
+        i = node // (n1 * n2)
+        node_box[b, 0] = i
+        node_box[b, 1] = i + 1
+        node_box[b, 2] = j
+        node_box[b, 3] = j + 1
+        node_box[b, 4] = k
+        node_box[b, 5] = k + 1
 
 
 # ----------------------------------------------------------------------------- overloads
@@ -924,8 +1075,9 @@ def _declare_overloads():
         integrate_pair_backward_kernel,
         min_pair_kernel,
         pose_matrix_kernel,
-        pose_grad_kernel,
-        support_box_kernel,
+        box_kernel,
+        sum_lines_kernel,
+        min_lines_kernel,
     ):
         for scalar in (wp.float32, wp.float64):
             types = {}

@@ -49,7 +49,7 @@ def main(dev="cuda", out_dir=None):
     flags = torch.zeros(2, dtype=torch.int32, device=device)
     small = torch.ones(16, device=device)
     say(f"device {dev}: {torch.cuda.get_device_name() if device.type == 'cuda' else 'cpu'}")
-    say(f"  warp launch (pose_matrix, B=1024)   {per_call_us(lambda: _warp.launch(K.pose_matrix_kernel, 1024, [q, 0, out, flags, 0], device), device):8.1f} us")
+    say(f"  warp launch (pose_matrix, B=1024)   {per_call_us(lambda: _warp.launch(K.pose_matrix_kernel, (1, 1024), [q, q, 0, out, out, flags], device), device):8.1f} us")
     say(f"  torch.empty (16)                    {per_call_us(lambda: torch.empty(16, device=device), device):8.1f} us")
     say(f"  torch.zeros (16)                    {per_call_us(lambda: torch.zeros(16, device=device), device):8.1f} us")
     say(f"  torch add (16)                      {per_call_us(lambda: small + small, device):8.1f} us")

@@ -85,8 +85,7 @@ def main(out_dir=None):
     rows, idx = ops._rows_and_index(inp.phi1, grid, (B,))
     rows = rows.contiguous()
     qf = ops._flat_poses(inp.q1, torch.float32, (B,), 7)
-    flags = torch.zeros(1, dtype=torch.int32, device=dev)
-    pose = ops._pose_rows(qf, grid, flags, 0)
+    (pose,) = ops._pose_rows(grid, ["q"], qf)
     dims, geo = ops._internal(grid)
     geo_t = _warp.geo_array(geo, inp.phi1)
     out = torch.empty((B, N), device=dev)
@@ -133,9 +132,8 @@ def main(out_dir=None):
         return ops._Pair(inp2.phi1, inp2.phi2, g2, q1, q2, ("phi1", "phi2"))
 
     def boxes(pr):
-        box = pr.full_box()
         d = ops._CULL_Z / a
-        return box, ops._Cull(pr, pr.shrink_box(box, 1, d), pr.shrink_box(box, 2, d), skip=d)
+        return pr.cull(d, d, skip=d)
 
     def step(parts):
         t = [time.perf_counter()]
@@ -158,44 +156,12 @@ def main(out_dir=None):
     for _ in range(30):
         q1.grad = q2.grad = None
         step(parts)
-    for name, ts in zip(("_Pair (validate, pose kernels, flag sync)", "support boxes", "_Integrate forward",
+    for name, ts in zip(("_Pair (validate, pose kernel, flag sync)", "culling boxes", "_Integrate forward",
                          "backward (sum + engine)", "sync at the end"), parts):
         if ts:
             line = f"fused collision 2D b1024 host: {name:45s} {1e3 * min(ts):7.3f} ms"
             print(line, flush=True)
             lines.append(line)
-    # host cost of the primitives a call is made of (min over 200 calls, synced at the end)
-    def host_us(fn, n=200):
-        fn()
-        torch.cuda.synchronize()
-        best = float("inf")
-        for _ in range(n):
-            t = time.perf_counter()
-            fn()
-            best = min(best, time.perf_counter() - t)
-        torch.cuda.synchronize()
-        return 1e6 * best
-
-    small = torch.zeros(1024, 3, device=dev)
-    flags = torch.zeros(2, dtype=torch.int32, device=dev)
-    rows12 = torch.empty(1024, 12, device=dev)
-    prim = {
-        "warp launch (pose_matrix_kernel, replayed)": lambda: _warp.launch(
-            K.pose_matrix_kernel, 1024, [small, 0, rows12, flags, 0], dev),
-        "warp launch (wp.launch, no record)": lambda: wp.launch(
-            K.OVERLOADS[(K.pose_matrix_kernel.key, wp.float32)], 1024,
-            [wp.from_torch(small), 0, wp.from_torch(rows12), wp.from_torch(flags), 0], device=wdev, stream=stream),
-        "torch.empty (1024, 12)": lambda: torch.empty(1024, 12, device=dev),
-        "torch.zeros (1024, 140, 25)": lambda: torch.zeros(1024, 140, 25, device=dev),
-        "small.sum() (a reduction)": lambda: small.sum(),
-        "flags.tolist() (sync + copy)": lambda: flags.tolist(),
-        "torch.cuda.current_stream()": lambda: torch.cuda.current_stream(dev),
-        "_warp._stream(dev)": lambda: _warp._stream(dev),
-    }
-    for name, fn in prim.items():
-        line = f"host cost: {name:45s} {host_us(fn):8.1f} us"
-        print(line, flush=True)
-        lines.append(line)
     if out_dir:
         with open(f"{out_dir}/transform_probe.txt", "w") as f:
             f.write("\n".join(lines) + "\n")

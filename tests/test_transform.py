@@ -420,8 +420,8 @@ def test_recorded_launch_signatures_separate_wp_array_dtypes():
     for dtype in (wp.float32, wp.float64, wp.float32):
         q = wp.array(np.array([[0.1, 0.2, 0.5]]), dtype=dtype)
         out = wp.zeros((1, 12), dtype=dtype)
-        flags = wp.zeros(1, dtype=wp.int32)
-        _warp.launch(K.pose_matrix_kernel, 1, [q, 0, out, flags, 0], cpu)
+        flags = wp.zeros(2, dtype=wp.int32)
+        _warp.launch(K.pose_matrix_kernel, (1, 1), [q, q, 0, out, out, flags], cpu)
         rows = out.numpy()[0]
         np.testing.assert_allclose(rows[[4, 5, 7, 8, 10, 11]],
                                    [math.cos(0.5), -math.sin(0.5), math.sin(0.5), math.cos(0.5), 0.1, 0.2], rtol=1e-6)

@@ -88,7 +88,11 @@ def _signature(v):
     return type(v)
 
 
-def launch(kernel, dim, inputs, device: torch.device):
+#: threads per block of the tiled (per-item reduction) kernels on CUDA; on the CPU a block is one thread
+TILE_BLOCK = 256
+
+
+def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
     """Launch on the Warp device matching ``device``; on CUDA, on torch's current stream.
 
     Generic kernels run as their concrete float32 / float64 overload (picked by
@@ -101,6 +105,10 @@ def launch(kernel, dim, inputs, device: torch.device):
     that record with the new arguments and dimensions, skipping ``wp.launch``'s
     per-call argument binding, which dominates small launches on the GPU. Replays
     hold a lock, since the record is shared between threads.
+
+    ``tiled``: a block-cooperative kernel (``wp.tile_*``), launched with a trailing
+    block dimension of :data:`TILE_BLOCK` threads on CUDA and 1 on the CPU, as
+    ``wp.launch_tiled`` does.
     """
     w = wp()
     scalar = None
@@ -110,29 +118,51 @@ def launch(kernel, dim, inputs, device: torch.device):
             break
     concrete = kernels().OVERLOADS.get((kernel.key, scalar), kernel)
     cuda = device.type == "cuda"
-    key = (concrete, str(device), tuple(_signature(v) for v in inputs))
+    block_dim = None
+    if tiled:
+        block_dim = TILE_BLOCK if cuda else 1
+        dim = (*((dim,) if isinstance(dim, int) else tuple(dim)), block_dim)
+    key = (concrete, str(device), block_dim, tuple(_signature(v) for v in inputs))
     stream = _stream(device) if cuda else None
     with _LAUNCH_LOCK:
         cmd = _LAUNCHES.get(key)
         if cmd is None:
             args = [_descriptor(v) if isinstance(v, torch.Tensor) else v for v in inputs]
             wdev = wp_device(device) if cuda else "cpu"
-            cmd = w.launch(concrete, dim=dim, inputs=args, device=wdev, stream=stream, record_cmd=True)
+            cmd = w.launch(concrete, dim=dim, inputs=args, device=wdev, stream=stream, record_cmd=True,
+                           block_dim=block_dim)
             if cmd is None:  # an empty launch records nothing (and launches nothing)
                 return
+            cmd.wsdf_dim = dim
+            cmd.wsdf_last = [
+                a if isinstance(v, torch.Tensor) else v if isinstance(v, (int, float)) else None
+                for a, v in zip(args, inputs)
+            ]
             if len(_LAUNCHES) > 512:
                 _LAUNCHES.clear()
             _LAUNCHES[key] = cmd
         else:
-            cmd.set_dim(dim)
+            # replay: re-set only what changed since this record's last launch (descriptors are
+            # cached per tensor layout, so an unchanged tensor gives the identical object)
+            if dim != cmd.wsdf_dim:
+                cmd.set_dim(dim)
+                cmd.wsdf_dim = dim
+            last = cmd.wsdf_last
             scalars = _scalar_types()
             for i, v in enumerate(inputs):
                 if isinstance(v, torch.Tensor):
-                    cmd.set_param_at_index_from_ctype(i, _descriptor(v))
+                    d = _descriptor(v)
+                    if last[i] is not d:
+                        cmd.set_param_at_index_from_ctype(i, d)
+                        last[i] = d
                 elif isinstance(v, (int, float)):
-                    cmd.set_param_at_index_from_ctype(i, v)  # into the recorded ctypes scalar
+                    if last[i] != v or type(last[i]) is not type(v):
+                        cmd.set_param_at_index_from_ctype(i, v)  # into the recorded ctypes scalar
+                        last[i] = v
                 elif type(v) in scalars:
-                    cmd.set_param_at_index_from_ctype(i, v.value)  # a Warp scalar (wp.float32(x), ...)
+                    if last[i] != v.value:
+                        cmd.set_param_at_index_from_ctype(i, v.value)  # a Warp scalar (wp.float32(x), ...)
+                        last[i] = v.value
                 else:
                     cmd.set_param_at_index(i, v)  # vectors, wp.arrays: Warp's own packing
         cmd.launch(stream)

@@ -124,32 +124,54 @@ def _rows_and_index(phi, grid, batch_shape):
 
 
 def _flat_poses(q, dtype, batch, size):
-    """(*Bq, P) -> (B, P) contiguous in dtype; differentiable (expand / reshape)."""
+    """(*Bq, P) -> (B, P) contiguous in dtype; differentiable (expand / reshape). A pose that
+    already has the broadcast shape, dtype and layout is used as it is (no autograd nodes)."""
+    if q.dtype == dtype and q.shape == (*batch, size) and q.is_contiguous():
+        return q if q.dim() == 2 else q.reshape(-1, size)
     return q.to(dtype).expand(*batch, size).reshape(-1, size).contiguous()
 
 
-def _pose_rows(qf, grid, flags, slot):
-    """world_T_body rows (B, 12) of flat poses, one Warp launch, no autograd (gradients go
-    through :func:`_pose_grad`). Validation bits go to ``flags[slot]``."""
-    out = torch.empty((qf.shape[0], 12), device=qf.device, dtype=qf.dtype)
+def _pose_rows(grid, names, *qs):
+    """world_T_body rows (B, 12) of one or two flat pose tensors (B, P), in one Warp launch
+    and with no autograd (gradients go through ``sum_lines_kernel``). The same launch
+    validates the poses; one device sync reads its flags and raises for bad values."""
+    qf = qs[0]
+    rows = [torch.empty((q.shape[0], 12), device=q.device, dtype=q.dtype) for q in qs]
     if qf.shape[0]:
+        flags = torch.zeros(2, dtype=torch.int32, device=qf.device)
+        q2 = qs[1] if len(qs) > 1 else qf
+        r2 = rows[1] if len(qs) > 1 else rows[0]
         _warp.launch(
-            _warp.kernels().pose_matrix_kernel, qf.shape[0], [qf, int(grid.dim == 3), out, flags, int(slot)], qf.device
+            _warp.kernels().pose_matrix_kernel, (len(qs), qf.shape[0]),
+            [qf, q2, int(grid.dim == 3), rows[0], r2, flags], qf.device,
         )
-    return out
+        _raise_pose_flags(flags, names)
+    return rows
 
 
-def _pose_grad(qf, pose, sums, offset, grid, scale=1.0):
-    """dF/dq (B, P) from summed kernel line sums G, M at sums[:, offset:offset + 12]."""
-    dq = torch.empty_like(qf)
-    if qf.shape[0]:
+def _sum_lines(partial, box, value_col, grads, se3, scale, dtype, device):
+    """The tiled per-item reduction of ``partial`` (B, L, C) over box lines (``sum_lines_kernel``):
+    value (B,) (None when value_col < 0) and, for each (q, pose, column) in ``grads`` (at most
+    two; None entries skipped), dF/dq (B, P)."""
+    B = partial.shape[0]
+    value = torch.empty(B, device=device, dtype=dtype) if value_col >= 0 else _constant("v", (1,), 0.0, device, dtype)
+    args, outs = [], []
+    for g in (list(grads) + [None, None])[:2]:
+        if g is None:
+            args += [_constant("q", (1, 7), 0.0, device, dtype), _constant("pose", (1, 12), 0.0, device, dtype), -1]
+            outs.append(None)
+        else:
+            q, pose, col = g
+            args += [q, pose, int(col)]
+            outs.append(torch.empty_like(q))
+    dq = [o if o is not None else _constant("dq", (1, 7), 0.0, device, dtype) for o in outs]
+    if B:
         _warp.launch(
-            _warp.kernels().pose_grad_kernel,
-            qf.shape[0],
-            [qf, pose, sums, int(offset), int(grid.dim == 3), _warp.scalar(scale, qf.dtype), dq],
-            qf.device,
+            _warp.kernels().sum_lines_kernel, B,
+            [partial, box, int(value_col), *args, int(se3), _warp.scalar(scale, dtype), value, dq[0], dq[1]],
+            device, tiled=True,
         )
-    return dq
+    return (value if value_col >= 0 else None), outs[0], outs[1]
 
 
 def _internal(grid):
@@ -192,7 +214,7 @@ class _Transform(torch.autograd.Function):
         grad_out = grad_out.clone(memory_format=torch.contiguous_format) if not grad_out.is_contiguous() else grad_out
         grad_rows = torch.zeros_like(rows) if want_phi else rows.new_zeros((1, 1))
         lines = dims[0] * dims[1]
-        partial = rows.new_zeros((B, lines if want_pose else 1, 12))
+        partial = rows.new_empty((B, lines if want_pose else 1, 12))  # every line is written
         if B > 0 and (want_phi or want_pose):
             _warp.launch(
                 K.transform_sdf_backward_kernel,
@@ -202,7 +224,9 @@ class _Transform(torch.autograd.Function):
             )
         grad_q = None
         if want_pose:
-            grad_q = _pose_grad(qf.detach(), pose, partial.sum(dim=1), 0, ctx.grid)
+            box = _full_box(B, dims, rows.device)
+            _, grad_q, _ = _sum_lines(partial, box, -1, [(qf.detach(), pose, 0)], ctx.grid.dim == 3, 1.0,
+                                      rows.dtype, rows.device)
         return (grad_rows if want_phi else None), None, grad_q, None, None, None, None
 
 
@@ -233,9 +257,7 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), q=_batch_shape(q, 1))
     rows, idx = _rows_and_index(phi, grid, batch)
     qf = _flat_poses(q, phi.dtype, batch, grid.pose_size())
-    flags = torch.zeros(1, dtype=torch.int32, device=phi.device)
-    pose = _pose_rows(qf.detach(), grid, flags, 0)
-    _raise_pose_flags(flags, ["q"])
+    (pose,) = _pose_rows(grid, ["q"], qf.detach())
     dims, geo = _internal(grid)
     out = _Transform.apply(rows.contiguous(), idx, qf, pose, grid, dims, _warp.geo_array(geo, phi))
     return out.reshape(*batch, *grid.shape)
@@ -358,7 +380,6 @@ def _profiles(phi, rows, dims):
     return prof
 
 
-_FULL_BOX: dict = {}
 _CONSTANTS: dict = {}
 
 
@@ -371,6 +392,18 @@ def _constant(kind, shape, value, device, dtype):
         if len(_CONSTANTS) > 256:
             _CONSTANTS.clear()
         t = _CONSTANTS[key] = torch.full(tuple(shape), float(value), device=device, dtype=dtype)
+    return t
+
+
+def _full_box(B, dims, device):
+    """(B, 6) int32 node box of the whole grid, cached and read-only (the kernels never write it)."""
+    key = ("box", B, tuple(dims), str(device), torch.int32)
+    t = _CONSTANTS.get(key)
+    if t is None:
+        if len(_CONSTANTS) > 256:
+            _CONSTANTS.clear()
+        row = torch.tensor([[0, dims[0], 0, dims[1], 0, dims[2]]], dtype=torch.int32)
+        t = _CONSTANTS[key] = row.expand(B, 6).contiguous().to(device)
     return t
 
 
@@ -402,11 +435,10 @@ class _Pair:
         P = grid.pose_size()
         self.q1 = _flat_poses(q1, self.dtype, self.batch, P) if q1 is not None else None
         self.q2 = _flat_poses(q2, self.dtype, self.batch, P) if q2 is not None else None
-        flags = torch.zeros(2, dtype=torch.int32, device=self.device)
-        self.pose1 = _pose_rows(self.q1.detach(), grid, flags, 0) if q1 is not None else None
-        self.pose2 = _pose_rows(self.q2.detach(), grid, flags, 1) if q2 is not None else None
-        if q1 is not None or q2 is not None:
-            _raise_pose_flags(flags, ["q1", "q2"])
+        posed = [(n, q) for n, q in (("q1", self.q1), ("q2", self.q2)) if q is not None]
+        rows = _pose_rows(grid, [n for n, _ in posed], *[q.detach() for _, q in posed]) if posed else []
+        got = dict(zip([n for n, _ in posed], rows))
+        self.pose1, self.pose2 = got.get("q1"), got.get("q2")
         self.dims, geo = _internal(grid)
         self.geo = _warp.geo_array(geo, phi1)
         self._dummy_pose = _constant("pose", (1, 12), 0.0, self.device, self.dtype)
@@ -417,33 +449,39 @@ class _Pair:
         return [rows, idx, pose if pose is not None else self._dummy_pose, int(pose is not None)]
 
     def full_box(self):
-        """(B, 6) node box of the whole grid (a fresh tensor: the support kernel shrinks it in place)."""
-        key = (tuple(self.dims), str(self.device))
-        row = _FULL_BOX.get(key)
-        if row is None:
-            d = self.dims
-            row = _FULL_BOX[key] = torch.tensor([[0, d[0], 0, d[1], 0, d[2]]], dtype=torch.int32).to(self.device)
-        return row.expand(self.B, 6).clone()  # never the cached row itself: it is shrunk in place
+        """(B, 6) node box of the whole grid (cached, read-only)."""
+        return _full_box(self.B, self.dims, self.device)
 
-    def shrink_box(self, box, which, threshold):
-        """Shrink ``box`` (B, 6) in place to where operand ``which`` can be below ``threshold``
-        (a float or a (B,) tensor); return the (B, 6) body-frame boxes for per-line clipping.
-        See ``support_box_kernel`` for why nothing that could pass is dropped."""
-        rows, idx, pose, posed = self.operand(which)
-        prof = _profiles(self.phi[which - 1], rows, self.dims)
-        if isinstance(threshold, torch.Tensor):
-            thr = threshold.detach().to(self.dtype).contiguous()
-        else:
-            thr = _constant("threshold", (self.B,), threshold, self.device, self.dtype)
-        body = torch.empty((self.B, 6), device=self.device, dtype=self.dtype)
+    def cull(self, threshold1=None, threshold2=None, skip=float("inf")):
+        """The (box, :class:`_Cull`) of the fused path: the grid shrunk (one ``box_kernel``
+        launch) to where posed operand 1 can be below ``threshold1`` and operand 2 below
+        ``threshold2`` (floats, (B,) tensors or None for no culling on that operand), and
+        their body-frame boxes for per-line clipping. See ``shrink_to_support`` for why
+        nothing that could pass is dropped."""
+        if threshold1 is None and threshold2 is None:
+            return self.full_box(), _Cull(self)
+        box = torch.empty((self.B, 6), device=self.device, dtype=torch.int32)
+        body = torch.empty((2, self.B, 6), device=self.device, dtype=self.dtype)
+        args = []
+        for which, thr in ((1, threshold1), (2, threshold2)):
+            rows, idx, pose, posed = self.operand(which)
+            if thr is None:
+                args += [_constant("profile", (1, 1), 0.0, self.device, self.dtype), idx, pose,
+                         _constant("threshold", (1,), 0.0, self.device, self.dtype), 0]
+                continue
+            if not posed:
+                raise AssertionError("culling needs a posed operand")
+            if isinstance(thr, torch.Tensor):
+                thr = thr.detach().to(self.dtype).contiguous()
+            else:
+                thr = _constant("threshold", (self.B,), thr, self.device, self.dtype)
+            args += [_profiles(self.phi[which - 1], rows, self.dims), idx, pose, thr, 1]
         if self.B:
             _warp.launch(
-                _warp.kernels().support_box_kernel,
-                self.B,
-                [prof, idx, pose, posed, thr, self.geo, _warp.wp().vec3i(*self.dims), box, body],
-                self.device,
+                _warp.kernels().box_kernel, self.B,
+                [*args, self.geo, _warp.wp().vec3i(*self.dims), box, body], self.device,
             )
-        return body
+        return box, _Cull(self, body, int(threshold1 is not None), int(threshold2 is not None), skip)
 
     def line_count(self, box, stride=1):
         """Threads per item: the exact maximum on the CPU, the whole grid on CUDA (no host sync)."""
@@ -459,30 +497,32 @@ class _Pair:
 
 class _Cull:
     """Where the kernels may skip work: per-item body boxes of the posed operands (clip each
-    grid line to them) and a value above which operand 1 makes the integrand negligible."""
+    grid line to them; ``body`` is (2, B, 6)) and a value above which operand 1 makes the
+    integrand negligible."""
 
-    def __init__(self, pair, body1=None, body2=None, skip=float("inf")):
-        dummy = _constant("body", (1, 6), 0.0, pair.device, pair.dtype)
-        self.body1 = body1 if body1 is not None else dummy
-        self.body2 = body2 if body2 is not None else dummy
-        self.cull1, self.cull2 = int(body1 is not None), int(body2 is not None)
+    def __init__(self, pair, body=None, cull1=0, cull2=0, skip=float("inf")):
+        self.body = body if body is not None else _constant("body", (2, 1, 6), 0.0, pair.device, pair.dtype)
+        self.cull1, self.cull2 = int(cull1), int(cull2)
         self.skip = min(float(skip), 1e30)
 
     def args(self):
-        return [self.body1, self.cull1, self.body2, self.cull2]
+        return [self.body, self.cull1, self.cull2]
 
 
 class _Integrate(torch.autograd.Function):
-    """Value and pose gradient in one launch; backward rescales them and launches the phi adjoint."""
+    """Value and pose gradient in one pass; backward rescales them and launches the phi adjoint."""
 
     @staticmethod
     def forward(ctx, rows1, rows2, qf1, qf2, pair, box, cull, mode, sharpness, scale):
         wp = _warp.wp()
         K = _warp.kernels()
         B = pair.B
-        want_pose = (qf1 is not None and ctx.needs_input_grad[2]) or (qf2 is not None and ctx.needs_input_grad[3])
+        want1 = qf1 is not None and ctx.needs_input_grad[2]
+        want2 = qf2 is not None and ctx.needs_input_grad[3]
+        want_pose = want1 or want2
         lines = pair.line_count(box)
-        partial = torch.zeros((B, lines, 25 if want_pose else 1), device=pair.device, dtype=pair.dtype)
+        # every line of each item's box is written by the kernel (zeros where clipped away)
+        partial = torch.empty((B, lines, 25 if want_pose else 1), device=pair.device, dtype=pair.dtype)
         if B > 0:
             _warp.launch(
                 K.integrate_pair_kernel,
@@ -494,16 +534,12 @@ class _Integrate(torch.autograd.Function):
                 ],
                 pair.device,
             )
-        sums = partial.sum(dim=1, dtype=torch.float64).to(pair.dtype)
-        g1 = g2 = None
-        if want_pose and qf1 is not None:
-            g1 = _pose_grad(qf1.detach(), pair.pose1, sums, 1, pair.grid, scale)
-        if want_pose and qf2 is not None:
-            g2 = _pose_grad(qf2.detach(), pair.pose2, sums, 13, pair.grid, scale)
+        grads = [(qf1.detach(), pair.pose1, 1) if want1 else None, (qf2.detach(), pair.pose2, 13) if want2 else None]
+        value, g1, g2 = _sum_lines(partial, box, 0, grads, pair.grid.dim == 3, scale, pair.dtype, pair.device)
         ctx.save_for_backward(box)
         ctx.g1, ctx.g2 = g1, g2
         ctx.pair, ctx.cull, ctx.mode, ctx.sharpness, ctx.scale = pair, cull, mode, sharpness, scale
-        return sums[:, 0] * scale
+        return value
 
     @staticmethod
     def backward(ctx, grad_value):
@@ -538,17 +574,14 @@ class _Integrate(torch.autograd.Function):
 def _integral(mode, phi1, phi2, grid, sharpness, q1, q2, names):
     a = _check_sharpness(sharpness, grid)
     pair = _Pair(phi1, phi2, grid, q1, q2, names)
-    box = pair.full_box()
-    cull = _Cull(pair)
-    if q1 is not None or q2 is not None:
-        # Cull on the posed operands: where phi_i' >= delta its sigmoid factor is < CULL_EPS.
-        # (Not on a posed goal region: its factor sigmoid(a phi_goal) is ~1 outside it.)
-        delta = _CULL_Z / a
-        body1 = pair.shrink_box(box, 1, delta) if q1 is not None else None
-        body2 = pair.shrink_box(box, 2, delta) if q2 is not None and mode == 0 else None
-        cull = _Cull(pair, body1, body2, skip=delta)
+    # Cull on the posed operands: where phi_i' >= delta its sigmoid factor is < CULL_EPS.
+    # (Not on a posed goal region: its factor sigmoid(a phi_goal) is ~1 outside it.)
+    delta = _CULL_Z / a
+    thr1 = delta if q1 is not None else None
+    thr2 = delta if q2 is not None and mode == 0 else None
+    box, cull = pair.cull(thr1, thr2, skip=delta if thr1 is not None or thr2 is not None else float("inf"))
     value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, box, cull, mode, a, grid.cell_volume)
-    return value.reshape(pair.batch)
+    return value if value.shape == pair.batch else value.reshape(pair.batch)
 
 
 def collision(phi1, phi2, grid: Grid, sharpness=None, q1=None, q2=None) -> torch.Tensor:
@@ -612,39 +645,39 @@ def contact(phi1, phi2, grid: Grid, q1=None, q2=None) -> torch.Tensor:
         ``(*B,)`` [m].
     """
     pair = _Pair(phi1, phi2, grid, q1, q2, ("phi1", "phi2"))
-    box = pair.full_box()
-    cull = _Cull(pair)
+    box, cull = pair.full_box(), _Cull(pair)
     if q1 is not None or q2 is not None:
-        coarse, _ = _min_search(pair, box, cull, stride=4)
-        thr = coarse + (1e-5 * max(grid.spacing) + 1e-6 * coarse.abs())  # slack for rounding
-        body1 = pair.shrink_box(box, 1, thr) if q1 is not None else None
-        body2 = pair.shrink_box(box, 2, thr) if q2 is not None else None
-        cull = _Cull(pair, body1, body2)
-    _, arg = _min_search(pair, box, cull, stride=1)
-    d = pair.dims
-    k = arg % d[2]
-    j = (arg // d[2]) % d[1]
-    i = arg // (d[1] * d[2])
-    node_box = torch.stack([i, i + 1, j, j + 1, k, k + 1], dim=1).to(torch.int32).contiguous()
+        coarse, _ = _min_search(pair, box, cull, stride=4)  # an upper bound U (+ rounding slack)
+        box, cull = pair.cull(coarse if q1 is not None else None, coarse if q2 is not None else None)
+    _, node_box = _min_search(pair, box, cull, stride=1)
     value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, node_box, _Cull(pair), 2, 1.0, 1.0)
-    return value.reshape(pair.batch)
+    return value if value.shape == pair.batch else value.reshape(pair.batch)
 
 
 def _min_search(pair, box, cull, stride):
-    """(min, argmin node) per item of |phi1'| + |phi2'| over every stride-th node of box; no gradient."""
+    """Per item, over every stride-th node of box, the minimum of |phi1'| + |phi2'| plus a
+    rounding slack (B,) and the one-node box (B, 6) of its argmin; no gradient. Two
+    launches: ``min_pair_kernel`` per line, ``min_lines_kernel`` per item."""
     lines = pair.line_count(box, stride)
-    line_min = torch.full((pair.B, lines), float("inf"), device=pair.device, dtype=pair.dtype)
-    line_arg = torch.zeros((pair.B, lines), device=pair.device, dtype=torch.int32)
+    line_min = torch.empty((pair.B, lines), device=pair.device, dtype=pair.dtype)  # every box line is written
+    line_arg = torch.empty((pair.B, lines), device=pair.device, dtype=torch.int32)
+    bound = torch.empty(pair.B, device=pair.device, dtype=pair.dtype)
+    node_box = torch.empty((pair.B, 6), device=pair.device, dtype=torch.int32)
     if pair.B > 0:
+        wp, K = _warp.wp(), _warp.kernels()
+        dims = wp.vec3i(*pair.dims)
         _warp.launch(
-            _warp.kernels().min_pair_kernel,
+            K.min_pair_kernel,
             (pair.B, lines),
-            [
-                *pair.operand(1), *pair.operand(2), pair.geo, _warp.wp().vec3i(*pair.dims), box, *cull.args(),
-                int(stride), line_min, line_arg,
-            ],
+            [*pair.operand(1), *pair.operand(2), pair.geo, dims, box, *cull.args(), int(stride), line_min, line_arg],
             pair.device,
         )
-    best, which = line_min.min(dim=1)
-    arg = torch.gather(line_arg, 1, which[:, None])[:, 0].long()
-    return best, arg
+        slack = 1e-5 * max(pair.grid.spacing)
+        _warp.launch(
+            K.min_lines_kernel,
+            pair.B,
+            [line_min, line_arg, box, int(stride), dims, _warp.scalar(slack, pair.dtype),
+             _warp.scalar(1e-6, pair.dtype), bound, node_box],
+            pair.device, tiled=True,
+        )
+    return bound, node_box

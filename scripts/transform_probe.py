@@ -8,7 +8,11 @@ events around 20 back-to-back launches of each variant:
 - write: ``out[b, n] = 1`` (the launch and the writes alone);
 - copy: ``out[b, n] = phi[n]`` (plus a coalesced read);
 - gather: the trilinear gather at the rotated point, scalar float32 arguments (no
-  ``geo`` array, no out-of-grid extension, no tiling);
+  ``geo`` array, no out-of-grid extension, no tiling); gather_tiled: the same over
+  the production kernel's 4 x 8 x 8 output tiles;
+- quad_rowmajor / quad_bricked: the source repacked (make_quads) so that each node
+  holds its four (j, k) cell corners as one vec4, row-major or in 4 x 4 x 4 bricks:
+  two 16-byte loads per point instead of eight 4-byte ones;
 - production: ``transform_sdf_kernel`` through ``warp_sdf._warp.launch``.
 """
 
@@ -74,6 +78,89 @@ def gather_k(phi: wp.array2d(dtype=float), pose: wp.array2d(dtype=float), lo: fl
     out[b, n] = b0 + f0 * (b1 - b0)
 
 
+@wp.func
+def tiled_point(b: int, t: int, pose: wp.array2d(dtype=float), lo: float, h: float, m: int):
+    """Output node (4 x 8 x 8 tiles, as the production kernel) and its rotated point in cell units."""
+    nt = (m + 7) // 8
+    tile = t // 256
+    r = t % 256
+    i = (tile // (nt * nt)) * 4 + r // 64
+    j = ((tile // nt) % nt) * 8 + (r // 8) % 8
+    k = (tile % nt) * 8 + r % 8
+    x0 = lo + h * float(i) - pose[b, 9]
+    x1 = lo + h * float(j) - pose[b, 10]
+    x2 = lo + h * float(k) - pose[b, 11]
+    p0 = pose[b, 0] * x0 + pose[b, 3] * x1 + pose[b, 6] * x2
+    p1 = pose[b, 1] * x0 + pose[b, 4] * x1 + pose[b, 7] * x2
+    p2 = pose[b, 2] * x0 + pose[b, 5] * x1 + pose[b, 8] * x2
+    u0 = wp.clamp((p0 - lo) / h, 0.0, float(m - 1) - 1e-3)
+    u1 = wp.clamp((p1 - lo) / h, 0.0, float(m - 1) - 1e-3)
+    u2 = wp.clamp((p2 - lo) / h, 0.0, float(m - 1) - 1e-3)
+    return (i * m + j) * m + k, u0, u1, u2
+
+
+@wp.func
+def lerp8(f0: float, f1: float, f2: float, lo4: wp.vec4, hi4: wp.vec4):
+    """Trilinear from two corner quads (v00, v01, v10, v11) at i and i + 1 (axes 1, 2 inside a quad)."""
+    a00 = lo4[0] + f2 * (lo4[1] - lo4[0])
+    a01 = lo4[2] + f2 * (lo4[3] - lo4[2])
+    a10 = hi4[0] + f2 * (hi4[1] - hi4[0])
+    a11 = hi4[2] + f2 * (hi4[3] - hi4[2])
+    b0 = a00 + f1 * (a01 - a00)
+    b1 = a10 + f1 * (a11 - a10)
+    return b0 + f0 * (b1 - b0)
+
+
+@wp.kernel
+def gather_tiled_k(phi: wp.array2d(dtype=float), pose: wp.array2d(dtype=float), lo: float, h: float, m: int,
+                   out: wp.array2d(dtype=float)):
+    b, t = wp.tid()
+    n, u0, u1, u2 = tiled_point(b, t, pose, lo, h, m)
+    a = int(u0)
+    c = int(u1)
+    e = int(u2)
+    base = (a * m + c) * m + e
+    s0 = m * m
+    lo4 = wp.vec4(phi[0, base], phi[0, base + 1], phi[0, base + m], phi[0, base + m + 1])
+    hi4 = wp.vec4(phi[0, base + s0], phi[0, base + s0 + 1], phi[0, base + s0 + m], phi[0, base + s0 + m + 1])
+    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+
+
+@wp.kernel
+def make_quads_k(phi: wp.array2d(dtype=float), m: int, brick: int, quads: wp.array(dtype=wp.vec4)):
+    """quads[node] = (phi[n], phi[n + 1], phi[n + m], phi[n + m + 1]) (clamped at the far faces), stored
+    row-major (brick 0) or in 4 x 4 x 4 bricks (brick 1)."""
+    n = wp.tid()
+    k = n % m
+    j = (n // m) % m
+    i = n // (m * m)
+    k1 = wp.min(k + 1, m - 1)
+    j1 = wp.min(j + 1, m - 1)
+    q = wp.vec4(phi[0, n], phi[0, (i * m + j) * m + k1], phi[0, (i * m + j1) * m + k], phi[0, (i * m + j1) * m + k1])
+    quads[quad_index(i, j, k, m, brick)] = q
+
+
+@wp.func
+def quad_index(i: int, j: int, k: int, m: int, brick: int):
+    if brick == 0:
+        return (i * m + j) * m + k
+    nb = m // 4
+    return (((i // 4) * nb + j // 4) * nb + k // 4) * 64 + ((i % 4) * 4 + j % 4) * 4 + k % 4
+
+
+@wp.kernel
+def gather_quad_k(quads: wp.array(dtype=wp.vec4), brick: int, pose: wp.array2d(dtype=float), lo: float, h: float,
+                  m: int, out: wp.array2d(dtype=float)):
+    b, t = wp.tid()
+    n, u0, u1, u2 = tiled_point(b, t, pose, lo, h, m)
+    a = int(u0)
+    c = int(u1)
+    e = int(u2)
+    lo4 = quads[quad_index(a, c, e, m, brick)]
+    hi4 = quads[quad_index(a + 1, c, e, m, brick)]
+    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+
+
 def main(out_dir=None):
     from warp_sdf import _warp, ops
     from warp_sdf import reference as ref
@@ -98,14 +185,34 @@ def main(out_dir=None):
         return wp.from_torch(t.detach())
 
     o, r, p = arr(out), arr(rows), arr(pose)
+    quads = [wp.empty(N, dtype=wp.vec4, device=wdev) for _ in range(2)]
+    for brick in (0, 1):
+        wp.launch(make_quads_k, N, [r, 64, brick, quads[brick]], device=wdev, stream=stream)
+    T = K.transform_threads(dims)
     variants = {
         "write": lambda: wp.launch(write_k, (B, N), [o], device=wdev, stream=stream),
         "copy": lambda: wp.launch(copy_k, (B, N), [r, o], device=wdev, stream=stream),
         "gather": lambda: wp.launch(gather_k, (B, N), [r, p, lo, h, 64, o], device=wdev, stream=stream),
+        "gather_tiled": lambda: wp.launch(gather_tiled_k, (B, T), [r, p, lo, h, 64, o], device=wdev, stream=stream),
+        "make_quads": lambda: wp.launch(make_quads_k, N, [r, 64, 0, quads[0]], device=wdev, stream=stream),
+        "quad_rowmajor": lambda: wp.launch(gather_quad_k, (B, T), [quads[0], 0, p, lo, h, 64, o], device=wdev,
+                                           stream=stream),
+        "quad_bricked": lambda: wp.launch(gather_quad_k, (B, T), [quads[1], 1, p, lo, h, 64, o], device=wdev,
+                                          stream=stream),
         "production": lambda: _warp.launch(K.transform_sdf_kernel, (B, K.transform_threads(dims)),
                                            [rows, idx, pose, geo_t, wp.vec3i(*dims), out], dev),
     }
     lines = []
+    ref_out = None
+    for name in ("gather_tiled", "quad_rowmajor", "quad_bricked"):
+        variants[name]()
+        torch.cuda.synchronize()
+        if ref_out is None:
+            ref_out = out.clone()
+        else:
+            line = f"{name:14s} max |diff| to gather_tiled: {float((out - ref_out).abs().max()):.2e}"
+            print(line, flush=True)
+            lines.append(line)
     for name, fn in variants.items():
         fn()
         torch.cuda.synchronize()

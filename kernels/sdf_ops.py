@@ -34,6 +34,8 @@ import warp as wp
 __all__ = [
     "transform_sdf_kernel",
     "transform_threads",
+    "make_quads_kernel",
+    "transform_quads_kernel",
     "transform_sdf_backward_kernel",
     "integrate_pair_kernel",
     "integrate_pair_backward_kernel",
@@ -274,6 +276,91 @@ def transform_threads(dims) -> int:
     if n0 == 1:
         return -(-n1 // 16) * -(-n2 // 16) * 256
     return -(-n0 // 4) * -(-n1 // 8) * -(-n2 // 8) * 256
+
+
+@wp.kernel(enable_backward=False)
+def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, quads: wp.array2d(dtype=wp.vec4)):
+    """quads[row, n] = (phi[n], phi[n + (0,0,1)], phi[n + (0,1,0)], phi[n + (0,1,1)]): the four
+    corners in axes 1, 2 of the cell at node n (clamped at the far faces, which no cell
+    reads). One thread per (row, node). float32 only (a vec4 is 16 bytes: one load)."""
+    row, n = wp.tid()
+    n1 = dims[1]
+    n2 = dims[2]
+    k = n % n2
+    j = (n // n2) % n1
+    i = n // (n1 * n2)
+    k1 = wp.min(k + 1, n2 - 1)
+    j1 = wp.min(j + 1, n1 - 1)
+    quads[row, n] = wp.vec4(
+        phi[row, n], phi[row, (i * n1 + j) * n2 + k1], phi[row, (i * n1 + j1) * n2 + k], phi[row, (i * n1 + j1) * n2 + k1]
+    )
+
+
+@wp.kernel(enable_backward=False)
+def transform_quads_kernel(
+    quads: wp.array2d(dtype=wp.vec4),
+    phi_idx: wp.array(dtype=wp.int32),
+    pose: wp.array2d(dtype=wp.float32),
+    geo: wp.array(dtype=wp.float32),
+    dims: wp.vec3i,
+    out: wp.array2d(dtype=wp.float32),
+):
+    """:func:`transform_sdf_kernel` reading corner quads (:func:`make_quads_kernel`): one 16-byte
+    load per cell slab (2 in 3D, 1 in 2D) instead of 4 scalar loads each, with the same
+    arithmetic in the same order, so the result is bit-identical. Same launch and tiling."""
+    b, t = wp.tid()
+    n0 = dims[0]
+    n1 = dims[1]
+    n2 = dims[2]
+    tile = t // 256
+    r = t % 256
+    i = int(0)
+    j = int(0)
+    k = int(0)
+    if n0 == 1:
+        nt2 = (n2 + 15) // 16
+        j = (tile // nt2) * 16 + r // 16
+        k = (tile % nt2) * 16 + r % 16
+    else:
+        nt1 = (n1 + 7) // 8
+        nt2 = (n2 + 7) // 8
+        i = (tile // (nt1 * nt2)) * 4 + r // 64
+        j = ((tile // nt2) % nt1) * 8 + (r // 8) % 8
+        k = (tile % nt2) * 8 + r % 8
+    if i >= n0 or j >= n1 or k >= n2:
+        return
+    row = phi_idx[b]
+    x0, x1, x2 = node_world(geo, i, j, k)
+    p0, p1, p2 = body_point(pose, b, x0, x1, x2)
+    c1, cj, f1, in1 = cell_coord(p1, geo[1], geo[4], n1)
+    c2, ck, f2, in2 = cell_coord(p2, geo[2], geo[5], n2)
+    c0 = geo[0]
+    val = float(0.0)
+    if n0 == 1:
+        q = quads[row, cj * n2 + ck]
+        a0 = q[0] + f2 * (q[1] - q[0])
+        a1 = q[2] + f2 * (q[3] - q[2])
+        val = a0 + f1 * (a1 - a0)
+    else:
+        cc0, ci, f0, in0 = cell_coord(p0, geo[0], geo[3], n0)
+        c0 = cc0
+        base = (ci * n1 + cj) * n2 + ck
+        q = quads[row, base]
+        u = quads[row, base + n1 * n2]
+        a00 = q[0] + f2 * (q[1] - q[0])
+        a01 = q[2] + f2 * (q[3] - q[2])
+        a10 = u[0] + f2 * (u[1] - u[0])
+        a11 = u[2] + f2 * (u[3] - u[2])
+        b0 = a00 + f1 * (a01 - a00)
+        b1 = a10 + f1 * (a11 - a10)
+        val = b0 + f0 * (b1 - b0)
+    d0 = p0 - c0
+    d1 = p1 - c1
+    d2 = p2 - c2
+    dn = wp.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if dn > float(0.0):
+        val = val + dn
+    out[b, (i * n1 + j) * n2 + k] = val
 
 
 @wp.kernel(enable_backward=False)

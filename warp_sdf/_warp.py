@@ -79,10 +79,28 @@ def _scalar_types() -> frozenset:
     return frozenset(scalar_types)
 
 
+class VecView:
+    """A float tensor ``(..., L)`` handed to a kernel as an array of length-L vectors (the last
+    dimension folded into the dtype, e.g. ``wp.array2d(dtype=wp.vec4)`` from ``(R, N, 4)``)."""
+
+    __slots__ = ("t",)
+
+    def __init__(self, t: torch.Tensor):
+        if t.stride(-1) != 1:
+            raise ValueError("a vector view needs a unit stride in the last dimension")
+        self.t = t
+
+
+def vec4_view(t: torch.Tensor) -> VecView:
+    return VecView(t)
+
+
 def _signature(v):
     """What a recorded launch depends on for one argument: dtype and rank of arrays, else the type."""
     if isinstance(v, torch.Tensor):
         return (v.dtype, v.dim())
+    if isinstance(v, VecView):
+        return ("vec", v.t.dtype, v.t.shape[-1], v.t.dim() - 1)
     if hasattr(v, "dtype") and hasattr(v, "ndim") and hasattr(v, "ptr"):  # a wp.array
         return ("wp.array", v.dtype, v.ndim)
     return type(v)
@@ -127,7 +145,7 @@ def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
     with _LAUNCH_LOCK:
         cmd = _LAUNCHES.get(key)
         if cmd is None:
-            args = [_descriptor(v) if isinstance(v, torch.Tensor) else v for v in inputs]
+            args = [_descriptor(v) if isinstance(v, (torch.Tensor, VecView)) else v for v in inputs]
             wdev = wp_device(device) if cuda else "cpu"
             cmd = w.launch(concrete, dim=dim, inputs=args, device=wdev, stream=stream, record_cmd=True,
                            block_dim=block_dim)
@@ -135,7 +153,7 @@ def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
                 return
             cmd.wsdf_dim = dim
             cmd.wsdf_last = [
-                a if isinstance(v, torch.Tensor) else v if isinstance(v, (int, float)) else None
+                a if isinstance(v, (torch.Tensor, VecView)) else v if isinstance(v, (int, float)) else None
                 for a, v in zip(args, inputs)
             ]
             if len(_LAUNCHES) > 512:
@@ -150,7 +168,7 @@ def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
             last = cmd.wsdf_last
             scalars = _scalar_types()
             for i, v in enumerate(inputs):
-                if isinstance(v, torch.Tensor):
+                if isinstance(v, (torch.Tensor, VecView)):
                     d = _descriptor(v)
                     if last[i] is not d:
                         cmd.set_param_at_index_from_ctype(i, d)
@@ -171,13 +189,18 @@ def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
 _DESCRIPTORS: dict = {}
 
 
-def _descriptor(t: torch.Tensor):
-    """Warp's array descriptor of a tensor with a scalar dtype (what ``from_torch(return_ctype=True)``
-    builds, without its dtype lookups and gradient handling: the kernels here take plain arrays).
+def _descriptor(t):
+    """Warp's array descriptor of a tensor with a scalar dtype, or of a :class:`VecView` (what
+    ``from_torch(return_ctype=True)`` builds, without its dtype lookups and gradient
+    handling: the kernels here take plain arrays).
 
     Descriptors are cached by (address, shape, strides, item size), which is all they
     hold, so a hit is right even when the memory now belongs to another tensor."""
-    key = (t.data_ptr(), t.shape, t.stride(), t.element_size())
+    if isinstance(t, VecView):
+        v = t.t
+        key = (v.data_ptr(), v.shape[:-1], v.stride()[:-1], v.element_size())
+    else:
+        key = (t.data_ptr(), t.shape, t.stride(), t.element_size())
     d = _DESCRIPTORS.get(key)
     if d is None:
         size = key[3]

@@ -187,17 +187,61 @@ def _internal(grid):
     return dims, list(lo) + list(h)
 
 
+# ============================================================================ derived data
+import weakref
+
+# Data derived from an SDF tensor (min profiles, corner quads), reused while that tensor
+# object is alive and unmodified (its _version counts in-place writes). Keyed by id() with
+# a weak reference that drops the entry when the tensor dies (tensors can't be
+# WeakKeyDictionary keys: their == is elementwise).
+_DERIVED: dict = {}
+
+
+def _derived(phi, kind, dims, build):
+    """``build()`` for ``phi``, cached per (tensor, kind) while phi is alive and unmodified."""
+    key = (id(phi), kind)
+    hit = _DERIVED.get(key)
+    if hit is not None and hit[0]() is phi and hit[1] == phi._version and hit[2] == tuple(dims):
+        return hit[3]
+    value = build()
+    ref = weakref.ref(phi, lambda _, key=key: _DERIVED.pop(key, None))
+    _DERIVED[key] = (ref, phi._version, tuple(dims), value)
+    return value
+
+
+#: ``transform`` reads corner quads (``make_quads_kernel``) when each SDF row serves at least
+#: this many poses: the quads are 4x the SDF, so they pay off only when reused.
+QUAD_REUSE = 4
+
+
+def _quads(phi, rows, dims):
+    """(R, N) corner quads of float32 SDF rows as a (R, N, 4) tensor, cached per phi."""
+
+    def build():
+        q = torch.empty((rows.shape[0], rows.shape[1], 4), device=rows.device, dtype=torch.float32)
+        if rows.numel():
+            _warp.launch(_warp.kernels().make_quads_kernel, tuple(rows.shape),
+                         [rows.detach(), _warp.wp().vec3i(*dims), _warp.vec4_view(q)], rows.device)
+        return q
+
+    return _derived(phi, "quads", dims, build)
+
+
 # ============================================================================ transform
 class _Transform(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, rows, idx, qf, pose, grid, dims, geo):
+    def forward(ctx, rows, idx, qf, pose, grid, dims, geo, quads):
         wp = _warp.wp()
         K = _warp.kernels()
         B, N = idx.shape[0], rows.shape[1]
         out = torch.empty((B, N), device=rows.device, dtype=rows.dtype)
         if B > 0:
-            _warp.launch(K.transform_sdf_kernel, (B, K.transform_threads(dims)), [rows, idx, pose, geo, wp.vec3i(*dims), out],
-                         rows.device)
+            dim = (B, K.transform_threads(dims))
+            if quads is not None:
+                _warp.launch(K.transform_quads_kernel, dim, [_warp.vec4_view(quads), idx, pose, geo, wp.vec3i(*dims), out],
+                             rows.device)
+            else:
+                _warp.launch(K.transform_sdf_kernel, dim, [rows, idx, pose, geo, wp.vec3i(*dims), out], rows.device)
         ctx.save_for_backward(rows, idx, qf, pose)
         ctx.grid, ctx.dims, ctx.geo = grid, dims, geo
         return out
@@ -227,7 +271,7 @@ class _Transform(torch.autograd.Function):
             box = _full_box(B, dims, rows.device)
             _, grad_q, _ = _sum_lines(partial, box, -1, [(qf.detach(), pose, 0)], ctx.grid.dim == 3, 1.0,
                                       rows.dtype, rows.device)
-        return (grad_rows if want_phi else None), None, grad_q, None, None, None, None
+        return (grad_rows if want_phi else None), None, grad_q, None, None, None, None, None
 
 
 def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
@@ -259,7 +303,11 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     qf = _flat_poses(q, phi.dtype, batch, grid.pose_size())
     (pose,) = _pose_rows(grid, ["q"], qf.detach())
     dims, geo = _internal(grid)
-    out = _Transform.apply(rows.contiguous(), idx, qf, pose, grid, dims, _warp.geo_array(geo, phi))
+    rows = rows.contiguous()
+    quads = None
+    if phi.dtype == torch.float32 and idx.shape[0] >= QUAD_REUSE * rows.shape[0]:
+        quads = _quads(phi, rows, dims)
+    out = _Transform.apply(rows, idx, qf, pose, grid, dims, _warp.geo_array(geo, phi), quads)
     return out.reshape(*batch, *grid.shape)
 
 
@@ -358,26 +406,14 @@ def sample(phi: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
 
 
 # ============================================================================ pair functionals
-import weakref
-
-# Body-frame min profiles per SDF tensor, reused while that tensor object is alive and
-# unmodified (its _version counts in-place writes). Keyed by id() with a weak reference
-# that drops the entry when the tensor dies (tensors can't be WeakKeyDictionary keys:
-# their == is elementwise).
-_PROFILE_CACHE: dict = {}
-
-
 def _profiles(phi, rows, dims):
     """Per row, the minimum of the SDF over each node slab of each axis: (R, n0 + n1 + n2)."""
-    key = id(phi)
-    hit = _PROFILE_CACHE.get(key)
-    if hit is not None and hit[0]() is phi and hit[1] == phi._version and hit[2] == tuple(dims):
-        return hit[3]
-    vol = rows.detach().reshape(-1, *dims)
-    prof = torch.cat([vol.amin(dim=(2, 3)), vol.amin(dim=(1, 3)), vol.amin(dim=(1, 2))], dim=1).contiguous()
-    ref = weakref.ref(phi, lambda _, key=key: _PROFILE_CACHE.pop(key, None))
-    _PROFILE_CACHE[key] = (ref, phi._version, tuple(dims), prof)
-    return prof
+
+    def build():
+        vol = rows.detach().reshape(-1, *dims)
+        return torch.cat([vol.amin(dim=(2, 3)), vol.amin(dim=(1, 3)), vol.amin(dim=(1, 2))], dim=1).contiguous()
+
+    return _derived(phi, "profiles", dims, build)
 
 
 _CONSTANTS: dict = {}

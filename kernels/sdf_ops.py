@@ -1082,9 +1082,9 @@ def sum_lines_kernel(
     for line in range(lane, lines, wp.block_dim()):
         for c in range(C):
             acc[c] += wp.float64(partial[b, line, c])
-    S = wp.tile_sum(wp.tile(acc, preserve_type=True))
+    # every thread reads the sum: extracting from a tile is a block-wide barrier on CUDA
+    tot = wp.tile_sum(wp.tile(acc, preserve_type=True))[0]
     if lane == 0:
-        tot = S[0]
         if value_col >= 0:
             value[b] = scale * type(scale)(tot[value_col])
         if col1 >= 0:

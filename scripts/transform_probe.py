@@ -189,6 +189,13 @@ def main(out_dir=None):
     for brick in (0, 1):
         wp.launch(make_quads_k, N, [r, 64, brick, quads[brick]], device=wdev, stream=stream)
     T = K.transform_threads(dims)
+    qflat = [wp.array(ptr=qd.ptr, shape=(4 * N,), dtype=float, device=wdev) for qd in quads]
+    try:
+        sys.path.insert(0, __import__("os").path.dirname(__file__))
+        from transform_probe_native import gather_quad128_k
+    except Exception as e:  # pragma: no cover - diagnostic script
+        print("native variant unavailable:", e)
+        gather_quad128_k = None
     variants = {
         "write": lambda: wp.launch(write_k, (B, N), [o], device=wdev, stream=stream),
         "copy": lambda: wp.launch(copy_k, (B, N), [r, o], device=wdev, stream=stream),
@@ -202,10 +209,29 @@ def main(out_dir=None):
         "production": lambda: _warp.launch(K.transform_sdf_kernel, (B, K.transform_threads(dims)),
                                            [rows, idx, pose, geo_t, wp.vec3i(*dims), out], dev),
     }
+    pq = ops._quads(rows, dims)
+    variants["production_quads"] = lambda: _warp.launch(
+        K.transform_quads_kernel, (B, K.transform_threads(dims)),
+        [_warp.vec4_view(pq), idx, pose, geo_t, wp.vec3i(*dims), out], dev)
+    variants["production_call"] = lambda: ops.transform(inp.phi1, grid, inp.q1)
+    if gather_quad128_k is not None:
+        variants.update({
+            "quad128_rowmajor": lambda: wp.launch(gather_quad128_k, (B, T), [qflat[0], 0, p, lo, h, 64, o], device=wdev,
+                                                  stream=stream),
+            "quad128_bricked": lambda: wp.launch(gather_quad128_k, (B, T), [qflat[1], 1, p, lo, h, 64, o], device=wdev,
+                                                 stream=stream),
+        })
     lines = []
     ref_out = None
-    for name in ("gather_tiled", "quad_rowmajor", "quad_bricked"):
-        variants[name]()
+    for name in ("gather_tiled", "quad_rowmajor", "quad_bricked", "quad128_rowmajor", "quad128_bricked"):
+        if name not in variants:
+            continue
+        try:
+            variants[name]()
+        except Exception as e:  # pragma: no cover - a variant that fails to build is reported, not fatal
+            print(f"{name}: failed ({e})", flush=True)
+            del variants[name]
+            continue
         torch.cuda.synchronize()
         if ref_out is None:
             ref_out = out.clone()

@@ -506,3 +506,23 @@ def test_no_state_carried_between_calls(device):
         torch.testing.assert_close(
             out.cpu(), ref, rtol=1e-5, atol=1e-5 * max(float(ref.abs().max()), floor), msg=lambda m: f"{name} fused={fused}: {m}"
         )
+
+
+@pytest.mark.parametrize("name, posed", [("goal", (False, True)), ("goal", (True, False)), ("collision", (False, True)),
+                                         ("collision", (False, False))])
+def test_fused_calls_skip_negligible_nodes(monkeypatch, name, posed):
+    # any pose makes a call fused: its kernel skips nodes whose sigmoid factor is below
+    # CULL_EPS (skip = log(1/CULL_EPS - 1) / a), also when no operand's box is culled
+    # (a posed goal region alone); an unposed call sums every node (the full-grid value)
+    from warp_sdf import ops
+
+    seen = []
+    apply = ops._Integrate.apply
+    monkeypatch.setattr(ops._Integrate, "apply", lambda *a: seen.append(a[6].skip) or apply(*a))
+    inp = R.make_inputs((20, 22), batch=(3,), seed=5, phi_batch=())
+    a = 4.0 / min(inp.grid.spacing)
+    q1 = inp.q1 if posed[0] else None
+    q2 = inp.q2 if posed[1] else None
+    getattr(ws, name)(inp.phi1, inp.phi2, inp.grid, sharpness=a, q1=q1, q2=q2)
+    expect = ops._CULL_Z / a if any(posed) else 1e30
+    assert seen == [pytest.approx(expect)]

@@ -428,22 +428,26 @@ def test_recorded_launch_signatures_separate_wp_array_dtypes():
 
 
 @pytest.mark.parametrize("shape", [(33, 29), (12, 10, 14)])
-def test_corner_quad_path_is_bit_identical_and_follows_in_place_edits(device, shape, monkeypatch):
-    # float32 SDFs that serve many poses are read through cached corner quads; the result
-    # must equal the scalar gather exactly, and an in-place edit of phi must be seen
+def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monkeypatch):
+    # float32 SDFs that serve many poses are read through corner quads; the result must
+    # equal the scalar gather exactly, and an edit of phi, even one that bypasses the
+    # version counter, must be seen
     from warp_sdf import ops
 
     inp = R.make_inputs(shape, batch=(9,), seed=3, phi_batch=(), skew=True)
     phi = inp.phi1.to(device, torch.float32).clone()
     q = inp.q1.to(device, torch.float32)
+    calls = []
+    build = ops._quads
+    monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(1) or build(*a))
     with torch.no_grad():
         quad = ws.transform(phi, inp.grid, q)
-        assert (id(phi), "quads") in ops._DERIVED  # the quad path ran
+        assert calls  # the quad path ran
         monkeypatch.setattr(ops, "QUAD_REUSE", 10**9)
         scalar = ws.transform(phi, inp.grid, q)
         assert torch.equal(quad, scalar)
         monkeypatch.setattr(ops, "QUAD_REUSE", 4)
-        phi.mul_(2.0)
+        phi.data.mul_(2.0)
         edited = ws.transform(phi, inp.grid, q)
         monkeypatch.setattr(ops, "QUAD_REUSE", 10**9)
         assert torch.equal(edited, ws.transform(phi, inp.grid, q))

@@ -198,14 +198,18 @@ _DERIVED: dict = {}
 
 
 def _derived(phi, kind, dims, build):
-    """``build()`` for ``phi``, cached per (tensor, kind) while phi is alive and unmodified."""
+    """``build()`` for ``phi``, cached per (tensor, kind) while phi is alive and unmodified:
+    same object, version counter, storage address, shape, strides and dtype. (Writes that
+    bypass the version counter, such as through ``.data`` or a NumPy view, are not seen,
+    as with autograd's own saved-tensor checks.)"""
     key = (id(phi), kind)
+    state = (phi._version, phi.data_ptr(), tuple(phi.shape), phi.stride(), phi.dtype, tuple(dims))
     hit = _DERIVED.get(key)
-    if hit is not None and hit[0]() is phi and hit[1] == phi._version and hit[2] == tuple(dims):
-        return hit[3]
+    if hit is not None and hit[0]() is phi and hit[1] == state:
+        return hit[2]
     value = build()
     ref = weakref.ref(phi, lambda _, key=key: _DERIVED.pop(key, None))
-    _DERIVED[key] = (ref, phi._version, tuple(dims), value)
+    _DERIVED[key] = (ref, state, value)
     return value
 
 
@@ -214,17 +218,13 @@ def _derived(phi, kind, dims, build):
 QUAD_REUSE = 4
 
 
-def _quads(phi, rows, dims):
-    """(R, N) corner quads of float32 SDF rows as a (R, N, 4) tensor, cached per phi."""
-
-    def build():
-        q = torch.empty((rows.shape[0], rows.shape[1], 4), device=rows.device, dtype=torch.float32)
-        if rows.numel():
-            _warp.launch(_warp.kernels().make_quads_kernel, tuple(rows.shape),
-                         [rows.detach(), _warp.wp().vec3i(*dims), _warp.vec4_view(q)], rows.device)
-        return q
-
-    return _derived(phi, "quads", dims, build)
+def _quads(rows, dims):
+    """Corner quads (R, N, 4) of float32 SDF rows (R, N), built for this call (one launch)."""
+    q = torch.empty((rows.shape[0], rows.shape[1], 4), device=rows.device, dtype=torch.float32)
+    if rows.numel():
+        _warp.launch(_warp.kernels().make_quads_kernel, tuple(rows.shape),
+                     [rows.detach(), _warp.wp().vec3i(*dims), _warp.vec4_view(q)], rows.device)
+    return q
 
 
 # ============================================================================ transform
@@ -306,7 +306,7 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     rows = rows.contiguous()
     quads = None
     if phi.dtype == torch.float32 and idx.shape[0] >= QUAD_REUSE * rows.shape[0]:
-        quads = _quads(phi, rows, dims)
+        quads = _quads(rows, dims)
     out = _Transform.apply(rows, idx, qf, pose, grid, dims, _warp.geo_array(geo, phi), quads)
     return out.reshape(*batch, *grid.shape)
 
@@ -495,7 +495,7 @@ class _Pair:
         their body-frame boxes for per-line clipping. See ``shrink_to_support`` for why
         nothing that could pass is dropped."""
         if threshold1 is None and threshold2 is None:
-            return self.full_box(), _Cull(self)
+            return self.full_box(), _Cull(self, skip=skip)
         box = torch.empty((self.B, 6), device=self.device, dtype=torch.int32)
         body = torch.empty((2, self.B, 6), device=self.device, dtype=self.dtype)
         args = []
@@ -615,7 +615,7 @@ def _integral(mode, phi1, phi2, grid, sharpness, q1, q2, names):
     delta = _CULL_Z / a
     thr1 = delta if q1 is not None else None
     thr2 = delta if q2 is not None and mode == 0 else None
-    box, cull = pair.cull(thr1, thr2, skip=delta if thr1 is not None or thr2 is not None else float("inf"))
+    box, cull = pair.cull(thr1, thr2, skip=delta if q1 is not None or q2 is not None else float("inf"))
     value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, box, cull, mode, a, grid.cell_volume)
     return value if value.shape == pair.batch else value.reshape(pair.batch)
 

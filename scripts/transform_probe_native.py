@@ -1,0 +1,35 @@
+"""The 16-byte-load variant of transform_probe's corner-quad gather, in its own Warp module so that a
+CUDA compile failure of the native snippet leaves the other variants measurable."""
+
+import warp as wp
+
+from transform_probe import lerp8, quad_index, tiled_point
+
+_LOAD_QUAD = """
+#if defined(__CUDA_ARCH__)
+    const float4 v = __ldg(reinterpret_cast<const float4*>(q.data) + idx);
+    return wp::vec_t<4, float>(v.x, v.y, v.z, v.w);
+#else
+    const float* p = reinterpret_cast<const float*>(q.data) + 4 * idx;
+    return wp::vec_t<4, float>(p[0], p[1], p[2], p[3]);
+#endif
+"""
+
+
+@wp.func_native(_LOAD_QUAD)
+def load_quad(q: wp.array(dtype=float), idx: int) -> wp.vec4: ...
+
+
+@wp.kernel
+def gather_quad128_k(qflat: wp.array(dtype=float), brick: int, pose: wp.array2d(dtype=float), lo: float, h: float,
+                     m: int, out: wp.array2d(dtype=float)):
+    """gather_quad_k with explicit 16-byte loads (float4 __ldg): a wp.vec4 is only 4-byte aligned,
+    so plain vec4 reads may compile to four 4-byte loads."""
+    b, t = wp.tid()
+    n, u0, u1, u2 = tiled_point(b, t, pose, lo, h, m)
+    a = int(u0)
+    c = int(u1)
+    e = int(u2)
+    lo4 = load_quad(qflat, quad_index(a, c, e, m, brick))
+    hi4 = load_quad(qflat, quad_index(a + 1, c, e, m, brick))
+    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)

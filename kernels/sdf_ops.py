@@ -491,8 +491,9 @@ def box_lines(box: wp.array2d(dtype=wp.int32), b: int, stride: int):
 def pair_line(
     box: wp.array2d(dtype=wp.int32),
     b: int,
-    line: int,
+    row: int,
     stride: int,
+    segs: int,
     cull1: int,
     pose1: wp.array2d(dtype=Any),
     cull2: int,
@@ -500,11 +501,16 @@ def pair_line(
     body: wp.array3d(dtype=Any),
     geo: wp.array(dtype=Any),
 ):
-    """Line ``line < box_lines(box, b, stride)`` of item b's box: (i, j, k_start, k_end).
+    """Work row ``row < box_lines(box, b, stride) * segs`` of item b's box: (i, j, k_start, k_end).
 
-    k_start..k_end (half-open, step ``stride``) is the line clipped to both operands'
-    posed body boxes body[0, b], body[1, b]; k_end <= k_start when it is clipped away.
+    Row r is segment r % segs of line r // segs: each line (every stride-th i, j) is cut
+    into ``segs`` equal runs of k (more threads for the GPU; 1 on the CPU). k_start..k_end
+    (half-open, step ``stride``, aligned to the box start) is that run clipped to both
+    operands' posed body boxes body[0, b], body[1, b]; k_end <= k_start when it is
+    clipped away.
     """
+    line = row // segs
+    seg = row % segs
     i0 = box[b, 0]
     j0 = box[b, 2]
     k0 = box[b, 4]
@@ -512,10 +518,14 @@ def pair_line(
     nj = (box[b, 3] - j0 + stride - 1) // stride
     i = i0 + (line // nj) * stride
     j = j0 + (line % nj) * stride
+    nk = (k1 - k0 + stride - 1) // stride  # nodes of the line
+    per = (nk + segs - 1) // segs  # nodes per segment
+    sa = wp.min(k0 + seg * per * stride, k1)  # a segment past the end is empty
+    sb = wp.min(k1, sa + per * stride)
     xa0, xa1, xa2 = node_world(geo, i, j, 0)
-    ka, kb = line_range(cull1, pose1, body, 0, b, xa0, xa1, geo, k0, k1)
+    ka, kb = line_range(cull1, pose1, body, 0, b, xa0, xa1, geo, sa, sb)
     kc, kd = line_range(cull2, pose2, body, 1, b, xa0, xa1, geo, ka, kb)
-    ks = k0 + ((kc - k0 + stride - 1) // stride) * stride
+    ks = sa + ((kc - sa + stride - 1) // stride) * stride
     return i, j, ks, kd
 
 
@@ -589,6 +599,7 @@ def integrate_pair_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
+    segs: int,
     body: wp.array3d(dtype=Any),
     cull1: int,
     cull2: int,
@@ -600,15 +611,16 @@ def integrate_pair_kernel(
 ):
     """Sum of the pair integrand over the nodes of box[b] = [i0, i1, j0, j1, k0, k1) (half-open).
 
-    One thread per line (i, j) of the box; partial[b, line] receives
-    [sum f, G1 (3), M1 (9), G2 (3), M2 (9)] (the pose sums only when want_grad),
-    zeros for a line clipped away, so every line of the box is written (the
-    caller sums them with :func:`sum_lines_kernel`). Lines past the box exit at once.
+    One thread per work row (a segment of a line (i, j) of the box, :func:`pair_line`);
+    partial[b, row] receives [sum f, G1 (3), M1 (9), G2 (3), M2 (9)] (the pose sums
+    only when want_grad), zeros for a row clipped away, so every row of the box is
+    written (the caller sums them with :func:`sum_lines_kernel`). Rows past the box
+    exit at once.
     """
     b, line = wp.tid()
-    if line >= box_lines(box, b, 1):
+    if line >= box_lines(box, b, 1) * segs:
         return
-    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, cull2, pose2, body, geo)
+    i, j, kc, kd = pair_line(box, b, line, 1, segs, cull1, pose1, cull2, pose2, body, geo)
     n1 = dims[1]
     n2 = dims[2]
     r1 = idx1[b]
@@ -665,6 +677,7 @@ def integrate_pair_backward_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
+    segs: int,
     body: wp.array3d(dtype=Any),
     cull1: int,
     cull2: int,
@@ -683,9 +696,9 @@ def integrate_pair_backward_kernel(
     through its interpolation weights; an unposed one adds to its node.
     """
     b, line = wp.tid()
-    if line >= box_lines(box, b, 1):
+    if line >= box_lines(box, b, 1) * segs:
         return
-    i, j, kc, kd = pair_line(box, b, line, 1, cull1, pose1, cull2, pose2, body, geo)
+    i, j, kc, kd = pair_line(box, b, line, 1, segs, cull1, pose1, cull2, pose2, body, geo)
     n1 = dims[1]
     n2 = dims[2]
     r1 = idx1[b]
@@ -732,6 +745,7 @@ def min_pair_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     box: wp.array2d(dtype=wp.int32),
+    segs: int,
     body: wp.array3d(dtype=Any),
     cull1: int,
     cull2: int,
@@ -745,9 +759,9 @@ def min_pair_kernel(
     reduces them with :func:`min_lines_kernel`).
     """
     b, line = wp.tid()
-    if line >= box_lines(box, b, stride):
+    if line >= box_lines(box, b, stride) * segs:
         return
-    i, j, ks, kd = pair_line(box, b, line, stride, cull1, pose1, cull2, pose2, body, geo)
+    i, j, ks, kd = pair_line(box, b, line, stride, segs, cull1, pose1, cull2, pose2, body, geo)
     n1 = dims[1]
     n2 = dims[2]
     r1 = idx1[b]
@@ -1053,6 +1067,7 @@ def partial_M(tot: vec25d, col: int, like: Any):
 def sum_lines_kernel(
     partial: wp.array3d(dtype=Any),
     box: wp.array2d(dtype=wp.int32),
+    segs: int,
     value_col: int,
     q1: wp.array2d(dtype=Any),
     pose1: wp.array2d(dtype=Any),
@@ -1066,7 +1081,7 @@ def sum_lines_kernel(
     dq1: wp.array2d(dtype=Any),
     dq2: wp.array2d(dtype=Any),
 ):
-    """Per item, sum partial[b, line, :] over the lines of box[b] (in float64) and finish:
+    """Per item, sum partial[b, row, :] over the work rows of box[b] (lines x segs, in float64) and finish:
     value[b] = scale * sum[value_col]; dq1[b] (dq2[b]) = scale * dF/dq of the pose whose
     G, M sums start at column col1 (col2), via :func:`pose_grad_row`. A negative column
     skips that output.
@@ -1077,7 +1092,7 @@ def sum_lines_kernel(
     """
     b, lane = wp.tid()
     C = partial.shape[2]
-    lines = box_lines(box, b, 1)
+    lines = box_lines(box, b, 1) * segs
     acc = vec25d()
     for line in range(lane, lines, wp.block_dim()):
         for c in range(C):
@@ -1099,19 +1114,20 @@ def min_lines_kernel(
     line_arg: wp.array2d(dtype=wp.int32),
     box: wp.array2d(dtype=wp.int32),
     stride: int,
+    segs: int,
     dims: wp.vec3i,
     slack_abs: Any,
     slack_rel: Any,
     threshold: wp.array(dtype=Any),
     node_box: wp.array2d(dtype=wp.int32),
 ):
-    """Per item, the minimum of line_min[b, :] over the lines of box[b] and its node:
+    """Per item, the minimum of line_min[b, :] over the work rows of box[b] and its node:
     threshold[b] = min + slack_abs + slack_rel |min| (an upper bound for a culled exact
     pass) and node_box[b] = the one-node box [i, i+1, j, j+1, k, k+1] of the argmin.
     Ties go to the smallest node index among the threads' first minima (deterministic).
     Tiled like :func:`sum_lines_kernel`."""
     b, lane = wp.tid()
-    lines = box_lines(box, b, stride)
+    lines = box_lines(box, b, stride) * segs
     best = type(slack_abs)(1.0e38)
     arg = int(2147483647)
     for line in range(lane, lines, wp.block_dim()):

@@ -526,3 +526,28 @@ def test_fused_calls_skip_negligible_nodes(monkeypatch, name, posed):
     getattr(ws, name)(inp.phi1, inp.phi2, inp.grid, sharpness=a, q1=q1, q2=q2)
     expect = ops._CULL_Z / a if any(posed) else 1e30
     assert seen == [pytest.approx(expect)]
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("shape, per", [((37, 41), 5), ((14, 12, 23), 4), ((14, 12, 23), 100)])
+def test_line_segments_change_nothing(monkeypatch, name, shape, per):
+    # on a GPU each grid line is cut into runs of SEGMENT_NODES nodes (more threads); forced
+    # here on the CPU, values and pose / phi gradients equal those of whole lines (float64:
+    # only the summation order changes)
+    from warp_sdf import ops
+
+    inp = R.make_inputs(shape, batch=(4,), seed=11, phi_batch=())
+    gen = torch.Generator().manual_seed(12)
+    a = 4.0 / min(inp.grid.spacing)
+    q2 = _close_poses(inp, gen)
+    results = []
+    for segment in (None, per):
+        monkeypatch.setitem(ops.SEGMENT_NODES, "cpu", segment)
+        phi1 = inp.phi1.clone().requires_grad_(True)
+        q1 = inp.q1.clone().requires_grad_(True)
+        q2s = q2.clone().requires_grad_(True)
+        v = _call(name, _warp(name), phi1, inp.phi2, inp.grid, a, q1=q1, q2=q2s)
+        v.sum().backward()
+        results.append((v.detach(), q1.grad, q2s.grad, phi1.grad))
+    for x, y in zip(*results):
+        torch.testing.assert_close(y, x, rtol=1e-10, atol=1e-12 * float(x.abs().max()))

@@ -149,7 +149,7 @@ def _pose_rows(grid, names, *qs):
     return rows
 
 
-def _sum_lines(partial, box, value_col, grads, se3, scale, dtype, device):
+def _sum_lines(partial, box, segs, value_col, grads, se3, scale, dtype, device):
     """The tiled per-item reduction of ``partial`` (B, L, C) over box lines (``sum_lines_kernel``):
     value (B,) (None when value_col < 0) and, for each (q, pose, column) in ``grads`` (at most
     two; None entries skipped), dF/dq (B, P)."""
@@ -168,7 +168,7 @@ def _sum_lines(partial, box, value_col, grads, se3, scale, dtype, device):
     if B:
         _warp.launch(
             _warp.kernels().sum_lines_kernel, B,
-            [partial, box, int(value_col), *args, int(se3), _warp.scalar(scale, dtype), value, dq[0], dq[1]],
+            [partial, box, int(segs), int(value_col), *args, int(se3), _warp.scalar(scale, dtype), value, dq[0], dq[1]],
             device, tiled=True,
         )
     return (value if value_col >= 0 else None), outs[0], outs[1]
@@ -269,7 +269,7 @@ class _Transform(torch.autograd.Function):
         grad_q = None
         if want_pose:
             box = _full_box(B, dims, rows.device)
-            _, grad_q, _ = _sum_lines(partial, box, -1, [(qf.detach(), pose, 0)], ctx.grid.dim == 3, 1.0,
+            _, grad_q, _ = _sum_lines(partial, box, 1, -1, [(qf.detach(), pose, 0)], ctx.grid.dim == 3, 1.0,
                                       rows.dtype, rows.device)
         return (grad_rows if want_phi else None), None, grad_q, None, None, None, None, None
 
@@ -416,6 +416,11 @@ def _profiles(phi, rows, dims):
     return _derived(phi, "profiles", dims, build)
 
 
+#: Nodes per work row of the fused kernels, per device type: each grid line is cut into runs
+#: of about this many nodes so that a batch keeps enough threads in flight on a GPU; on the
+#: CPU (absent here) a line is one row.
+SEGMENT_NODES = {"cuda": 32}
+
 _CONSTANTS: dict = {}
 
 
@@ -519,16 +524,25 @@ class _Pair:
             )
         return box, _Cull(self, body, int(threshold1 is not None), int(threshold2 is not None), skip)
 
-    def line_count(self, box, stride=1):
-        """Threads per item: the exact maximum on the CPU, the whole grid on CUDA (no host sync)."""
+    def segments(self, stride=1):
+        """Work rows per grid line (``pair_line``): runs of about ``SEGMENT_NODES`` nodes on the
+        device types that list it, else 1 (the whole line)."""
+        per = SEGMENT_NODES.get(self.device.type)
+        if not per:
+            return 1
+        return max(1, -(-(-(-self.dims[2] // stride)) // per))
+
+    def line_count(self, box, stride=1, segs=1):
+        """Threads (work rows) per item: the exact maximum on the CPU, the whole grid on CUDA
+        (no host sync)."""
         if box.device.type == "cpu":
             if box.shape[0] == 0:
                 return 1
             b = box.numpy()
             ni = np.maximum((b[:, 1] - b[:, 0] + stride - 1) // stride, 0)
             nj = np.maximum((b[:, 3] - b[:, 2] + stride - 1) // stride, 0)
-            return max(int((ni * nj).max()), 1)
-        return -(-self.dims[0] // stride) * -(-self.dims[1] // stride)
+            return max(int((ni * nj).max()), 1) * segs
+        return -(-self.dims[0] // stride) * -(-self.dims[1] // stride) * segs
 
 
 class _Cull:
@@ -556,22 +570,23 @@ class _Integrate(torch.autograd.Function):
         want1 = qf1 is not None and ctx.needs_input_grad[2]
         want2 = qf2 is not None and ctx.needs_input_grad[3]
         want_pose = want1 or want2
-        lines = pair.line_count(box)
-        # every line of each item's box is written by the kernel (zeros where clipped away)
+        segs = pair.segments()
+        lines = pair.line_count(box, 1, segs)
+        # every work row of each item's box is written by the kernel (zeros where clipped away)
         partial = torch.empty((B, lines, 25 if want_pose else 1), device=pair.device, dtype=pair.dtype)
         if B > 0:
             _warp.launch(
                 K.integrate_pair_kernel,
                 (B, lines),
                 [
-                    *pair.operand(1), *pair.operand(2), pair.geo, wp.vec3i(*pair.dims), box, *cull.args(),
+                    *pair.operand(1), *pair.operand(2), pair.geo, wp.vec3i(*pair.dims), box, segs, *cull.args(),
                     int(mode), _warp.scalar(sharpness, pair.dtype), _warp.scalar(cull.skip, pair.dtype),
                     int(want_pose), partial,
                 ],
                 pair.device,
             )
         grads = [(qf1.detach(), pair.pose1, 1) if want1 else None, (qf2.detach(), pair.pose2, 13) if want2 else None]
-        value, g1, g2 = _sum_lines(partial, box, 0, grads, pair.grid.dim == 3, scale, pair.dtype, pair.device)
+        value, g1, g2 = _sum_lines(partial, box, segs, 0, grads, pair.grid.dim == 3, scale, pair.dtype, pair.device)
         ctx.save_for_backward(box)
         ctx.g1, ctx.g2 = g1, g2
         ctx.pair, ctx.cull, ctx.mode, ctx.sharpness, ctx.scale = pair, cull, mode, sharpness, scale
@@ -590,11 +605,12 @@ class _Integrate(torch.autograd.Function):
             g1 = torch.zeros_like(pair.rows1) if want1 else pair.rows1.new_zeros((1, 1))
             g2 = torch.zeros_like(pair.rows2) if want2 else pair.rows2.new_zeros((1, 1))
             gv = (grad_value * ctx.scale).to(pair.dtype).contiguous()
+            segs = pair.segments()
             _warp.launch(
                 K.integrate_pair_backward_kernel,
-                (pair.B, pair.line_count(box)),
+                (pair.B, pair.line_count(box, 1, segs)),
                 [
-                    *pair.operand(1), *pair.operand(2), pair.geo, wp.vec3i(*pair.dims), box, *ctx.cull.args(),
+                    *pair.operand(1), *pair.operand(2), pair.geo, wp.vec3i(*pair.dims), box, segs, *ctx.cull.args(),
                     int(ctx.mode), _warp.scalar(ctx.sharpness, pair.dtype), _warp.scalar(ctx.cull.skip, pair.dtype),
                     gv, int(want1), int(want2), g1, g2,
                 ],
@@ -694,8 +710,9 @@ def _min_search(pair, box, cull, stride):
     """Per item, over every stride-th node of box, the minimum of |phi1'| + |phi2'| plus a
     rounding slack (B,) and the one-node box (B, 6) of its argmin; no gradient. Two
     launches: ``min_pair_kernel`` per line, ``min_lines_kernel`` per item."""
-    lines = pair.line_count(box, stride)
-    line_min = torch.empty((pair.B, lines), device=pair.device, dtype=pair.dtype)  # every box line is written
+    segs = pair.segments(stride)
+    lines = pair.line_count(box, stride, segs)
+    line_min = torch.empty((pair.B, lines), device=pair.device, dtype=pair.dtype)  # every box row is written
     line_arg = torch.empty((pair.B, lines), device=pair.device, dtype=torch.int32)
     bound = torch.empty(pair.B, device=pair.device, dtype=pair.dtype)
     node_box = torch.empty((pair.B, 6), device=pair.device, dtype=torch.int32)
@@ -705,14 +722,15 @@ def _min_search(pair, box, cull, stride):
         _warp.launch(
             K.min_pair_kernel,
             (pair.B, lines),
-            [*pair.operand(1), *pair.operand(2), pair.geo, dims, box, *cull.args(), int(stride), line_min, line_arg],
+            [*pair.operand(1), *pair.operand(2), pair.geo, dims, box, segs, *cull.args(), int(stride), line_min,
+             line_arg],
             pair.device,
         )
         slack = 1e-5 * max(pair.grid.spacing)
         _warp.launch(
             K.min_lines_kernel,
             pair.B,
-            [line_min, line_arg, box, int(stride), dims, _warp.scalar(slack, pair.dtype),
+            [line_min, line_arg, box, int(stride), segs, dims, _warp.scalar(slack, pair.dtype),
              _warp.scalar(1e-6, pair.dtype), bound, node_box],
             pair.device, tiled=True,
         )

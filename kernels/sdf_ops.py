@@ -45,7 +45,8 @@ __all__ = [
     "pose_matrix_kernel",
     "box_kernel",
     "sum_lines_kernel",
-    "min_lines_kernel",
+    "min_bound_kernel",
+    "min_node_kernel",
     "MODE_COLLISION",
     "MODE_GOAL",
     "MODE_CONTACT",
@@ -756,7 +757,7 @@ def min_pair_kernel(
     """Per line of box[b] (every stride-th node per axis): min of |phi1'| + |phi2'| and its node index.
 
     A line clipped away gets (1e38, -1); every line of the box is written (the caller
-    reduces them with :func:`min_lines_kernel`).
+    reduces them with :func:`min_rows`).
     """
     b, line = wp.tid()
     if line >= box_lines(box, b, stride) * segs:
@@ -1108,29 +1109,14 @@ def sum_lines_kernel(
             pose_grad_row(q2, pose2, b, partial_G(tot, col2, scale), partial_M(tot, col2, scale), se3, scale, dq2)
 
 
-@wp.kernel(enable_backward=False)
-def min_lines_kernel(
-    line_min: wp.array2d(dtype=Any),
-    line_arg: wp.array2d(dtype=wp.int32),
-    box: wp.array2d(dtype=wp.int32),
-    stride: int,
-    segs: int,
-    dims: wp.vec3i,
-    slack_abs: Any,
-    slack_rel: Any,
-    threshold: wp.array(dtype=Any),
-    node_box: wp.array2d(dtype=wp.int32),
-):
-    """Per item, the minimum of line_min[b, :] over the work rows of box[b] and its node:
-    threshold[b] = min + slack_abs + slack_rel |min| (an upper bound for a culled exact
-    pass) and node_box[b] = the one-node box [i, i+1, j, j+1, k, k+1] of the argmin.
-    Ties go to the smallest node index among the threads' first minima (deterministic).
-    Tiled like :func:`sum_lines_kernel`."""
-    b, lane = wp.tid()
-    lines = box_lines(box, b, stride) * segs
-    best = type(slack_abs)(1.0e38)
+@wp.func
+def min_rows(line_min: wp.array2d(dtype=Any), line_arg: wp.array2d(dtype=wp.int32), b: int, rows: int, lane: int):
+    """Block reduction of item b's first ``rows`` row minima: (min, node of the min). Ties go
+    to the smallest node index among the threads' first minima (deterministic); node is
+    2147483647 when no row has a node. Every thread of the block must call it."""
+    best = type(line_min[b, 0])(1.0e38)
     arg = int(2147483647)
-    for line in range(lane, lines, wp.block_dim()):
+    for line in range(lane, rows, wp.block_dim()):
         v = line_min[b, line]
         if v < best:
             best = v
@@ -1140,8 +1126,85 @@ def min_lines_kernel(
     if best == gbest:
         cand = arg
     node = wp.tile_min(wp.tile(cand))[0]
+    return gbest, node
+
+
+@wp.kernel(enable_backward=False)
+def min_bound_kernel(
+    line_min: wp.array2d(dtype=Any),
+    line_arg: wp.array2d(dtype=wp.int32),
+    box_in: wp.array2d(dtype=wp.int32),
+    stride: int,
+    segs: int,
+    slack_abs: Any,
+    slack_rel: Any,
+    profile1: wp.array2d(dtype=Any),
+    idx1: wp.array(dtype=wp.int32),
+    pose1: wp.array2d(dtype=Any),
+    cull1: int,
+    profile2: wp.array2d(dtype=Any),
+    idx2: wp.array(dtype=wp.int32),
+    pose2: wp.array2d(dtype=Any),
+    cull2: int,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    box: wp.array2d(dtype=wp.int32),
+    body: wp.array3d(dtype=Any),
+):
+    """Contact's coarse pass, finished per item: U = min of the rows of box_in[b] + slack_abs +
+    slack_rel |min| bounds the exact minimum, and box[b] = the grid shrunk to where posed
+    operand 1 (if cull1) and operand 2 (if cull2) can be below U (:func:`shrink_to_support`,
+    as :func:`box_kernel`). Tiled: one block per item (launch dim (B, block_dim))."""
+    b, lane = wp.tid()
+    gbest, node = min_rows(line_min, line_arg, b, box_lines(box_in, b, stride) * segs, lane)
     if lane == 0:
-        threshold[b] = gbest + slack_abs + slack_rel * wp.abs(gbest)
+        t = gbest + slack_abs + slack_rel * wp.abs(gbest)
+        box[b, 0] = 0
+        box[b, 1] = dims[0]
+        box[b, 2] = 0
+        box[b, 3] = dims[1]
+        box[b, 4] = 0
+        box[b, 5] = dims[2]
+        if cull1 != 0:
+            shrink_to_support(profile1, idx1[b], pose1, t, geo, dims, box, body, 0, b)
+        if cull2 != 0:
+            shrink_to_support(profile2, idx2[b], pose2, t, geo, dims, box, body, 1, b)
+
+
+@wp.kernel(enable_backward=False)
+def min_node_kernel(
+    line_min: wp.array2d(dtype=Any),
+    line_arg: wp.array2d(dtype=wp.int32),
+    box: wp.array2d(dtype=wp.int32),
+    segs: int,
+    phi1: wp.array2d(dtype=Any),
+    idx1: wp.array(dtype=wp.int32),
+    pose1: wp.array2d(dtype=Any),
+    posed1: int,
+    phi2: wp.array2d(dtype=Any),
+    idx2: wp.array(dtype=wp.int32),
+    pose2: wp.array2d(dtype=Any),
+    posed2: int,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    q1: wp.array2d(dtype=Any),
+    want1: int,
+    q2: wp.array2d(dtype=Any),
+    want2: int,
+    se3: int,
+    node_box: wp.array2d(dtype=wp.int32),
+    value: wp.array(dtype=Any),
+    dq1: wp.array2d(dtype=Any),
+    dq2: wp.array2d(dtype=Any),
+):
+    """Contact's exact pass, finished per item: the argmin node x* of the rows of box[b], its
+    one-node box node_box[b] (for the phi adjoint), value[b] = |phi1'(x*)| + |phi2'(x*)|, and
+    dq1[b], dq2[b] (if want1 / want2) = the pose gradients of that term (sign(phi_i') times
+    the SDF gradient, through :func:`pose_grad_row`), the same sums as
+    :func:`integrate_pair_kernel` over the node box. Tiled like :func:`min_bound_kernel`."""
+    b, lane = wp.tid()
+    gbest, node = min_rows(line_min, line_arg, b, box_lines(box, b, 1) * segs, lane)
+    if lane == 0:
         if node < 0 or node == 2147483647:
             node = 0
         n1 = dims[1]
@@ -1155,6 +1218,19 @@ def min_lines_kernel(
         node_box[b, 3] = j + 1
         node_box[b, 4] = k
         node_box[b, 5] = k + 1
+        x0, x1, x2 = node_world(geo, i, j, k)
+        v1, a0, a1, a2, p10, p11, p12 = posed_value(phi1, idx1[b], posed1, pose1, b, node, x0, x1, x2, geo, dims)
+        v2, c0, c1, c2, p20, p21, p22 = posed_value(phi2, idx2[b], posed2, pose2, b, node, x0, x1, x2, geo, dims)
+        f, d1, d2 = integrand(MODE_CONTACT, v1, v2, v1)
+        value[b] = f
+        xv = wp.vector(x0, x1, x2)
+        one = type(v1)(1.0)
+        if want1 != 0:
+            G1 = d1 * wp.vector(a0, a1, a2)
+            pose_grad_row(q1, pose1, b, G1, wp.outer(xv, G1), se3, one, dq1)
+        if want2 != 0:
+            G2 = d2 * wp.vector(c0, c1, c2)
+            pose_grad_row(q2, pose2, b, G2, wp.outer(xv, G2), se3, one, dq2)
 
 
 # ----------------------------------------------------------------------------- overloads
@@ -1180,7 +1256,8 @@ def _declare_overloads():
         pose_matrix_kernel,
         box_kernel,
         sum_lines_kernel,
-        min_lines_kernel,
+        min_bound_kernel,
+        min_node_kernel,
     ):
         for scalar in (wp.float32, wp.float64):
             types = {}

@@ -57,13 +57,19 @@ _STREAMS: dict = {}
 
 def _stream(device: torch.device):
     """The Warp stream wrapping torch's current CUDA stream (wrappers are cached: making one
-    per launch costs more than the launch)."""
-    ts = torch.cuda.current_stream(device)
-    key = (ts.device_index, ts.cuda_stream)
+    per launch costs more than the launch). Looked up by torch's raw current-stream pointer,
+    which is several microseconds cheaper than ``torch.cuda.current_stream``."""
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    raw = _RAW_STREAM(index) if _RAW_STREAM is not None else torch.cuda.current_stream(index).cuda_stream
+    key = (index, raw)
     s = _STREAMS.get(key)
     if s is None:
+        ts = torch.cuda.current_stream(index)
         s = _STREAMS[key] = wp().stream_from_torch(ts)
     return s
+
+
+_RAW_STREAM = getattr(torch._C, "_cuda_getCurrentRawStream", None)
 
 
 # (concrete kernel, device, per-argument dtype and rank) -> a recorded warp Launch

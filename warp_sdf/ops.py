@@ -563,7 +563,12 @@ class _Integrate(torch.autograd.Function):
     """Value and pose gradient in one pass; backward rescales them and launches the phi adjoint."""
 
     @staticmethod
-    def forward(ctx, rows1, rows2, qf1, qf2, pair, box, cull, mode, sharpness, scale):
+    def forward(ctx, rows1, rows2, qf1, qf2, pair, box, cull, mode, sharpness, scale, pre=None):
+        ctx.save_for_backward(box)
+        ctx.pair, ctx.cull, ctx.mode, ctx.sharpness, ctx.scale = pair, cull, mode, sharpness, scale
+        if pre is not None:  # value and pose gradients already computed (contact's exact pass)
+            value, ctx.g1, ctx.g2 = pre
+            return value
         wp = _warp.wp()
         K = _warp.kernels()
         B = pair.B
@@ -586,10 +591,8 @@ class _Integrate(torch.autograd.Function):
                 pair.device,
             )
         grads = [(qf1.detach(), pair.pose1, 1) if want1 else None, (qf2.detach(), pair.pose2, 13) if want2 else None]
-        value, g1, g2 = _sum_lines(partial, box, segs, 0, grads, pair.grid.dim == 3, scale, pair.dtype, pair.device)
-        ctx.save_for_backward(box)
-        ctx.g1, ctx.g2 = g1, g2
-        ctx.pair, ctx.cull, ctx.mode, ctx.sharpness, ctx.scale = pair, cull, mode, sharpness, scale
+        value, ctx.g1, ctx.g2 = _sum_lines(partial, box, segs, 0, grads, pair.grid.dim == 3, scale, pair.dtype,
+                                           pair.device)
         return value
 
     @staticmethod
@@ -620,7 +623,7 @@ class _Integrate(torch.autograd.Function):
             grad_rows2 = g2 if want2 else None
         gp1 = grad_value[:, None] * ctx.g1 if ctx.g1 is not None and ctx.needs_input_grad[2] else None
         gp2 = grad_value[:, None] * ctx.g2 if ctx.g2 is not None and ctx.needs_input_grad[3] else None
-        return grad_rows1, grad_rows2, gp1, gp2, None, None, None, None, None, None
+        return grad_rows1, grad_rows2, gp1, gp2, None, None, None, None, None, None, None
 
 
 def _integral(mode, phi1, phi2, grid, sharpness, q1, q2, names):
@@ -683,12 +686,13 @@ def contact(phi1, phi2, grid: Grid, q1=None, q2=None) -> torch.Tensor:
 
     A hard minimum. Its gradient is the gradient of the minimising node's term
     ``|phi1'(x*)| + |phi2'(x*)|`` (exact wherever the minimiser is unique, which
-    is almost everywhere; at ties one minimiser is taken). The search runs in
-    Warp without gradients; on the fused path a stride-4 pass gives an upper
-    bound U and the exact pass then visits only the box where both
-    ``phi_i' <= U`` can hold. The value and gradient at x* come from the same
-    fused kernel as :func:`collision`. Differentiable in ``phi1``, ``phi2``,
-    ``q1``, ``q2``.
+    is almost everywhere; at ties the smallest node index among the minima is taken). The
+    search runs in Warp without gradients; on the fused path a stride-4 pass gives an
+    upper bound U and the exact pass then visits only the box where both
+    ``phi_i' <= U`` can hold. The exact pass's reduction kernel also evaluates the
+    value and the pose gradients at x*; gradients to ``phi1``/``phi2`` come from the
+    adjoint launch of :func:`collision` over the one-node box. Differentiable in
+    ``phi1``, ``phi2``, ``q1``, ``q2``.
 
     Args:
         phi1, phi2: ``(*B, *grid.shape)`` SDFs [m].
@@ -699,39 +703,75 @@ def contact(phi1, phi2, grid: Grid, q1=None, q2=None) -> torch.Tensor:
     pair = _Pair(phi1, phi2, grid, q1, q2, ("phi1", "phi2"))
     box, cull = pair.full_box(), _Cull(pair)
     if q1 is not None or q2 is not None:
-        coarse, _ = _min_search(pair, box, cull, stride=4)  # an upper bound U (+ rounding slack)
-        box, cull = pair.cull(coarse if q1 is not None else None, coarse if q2 is not None else None)
-    _, node_box = _min_search(pair, box, cull, stride=1)
-    value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, node_box, _Cull(pair), 2, 1.0, 1.0)
+        # stride-4 pass: an upper bound U (+ rounding slack), and the box where both can be <= U
+        box, cull = _min_bound(pair, box, stride=4)
+    pre, node_box = _min_node(pair, box, cull)
+    value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, node_box, _Cull(pair), 2, 1.0, 1.0, pre)
     return value if value.shape == pair.batch else value.reshape(pair.batch)
 
 
-def _min_search(pair, box, cull, stride):
-    """Per item, over every stride-th node of box, the minimum of |phi1'| + |phi2'| plus a
-    rounding slack (B,) and the one-node box (B, 6) of its argmin; no gradient. Two
-    launches: ``min_pair_kernel`` per line, ``min_lines_kernel`` per item."""
-    segs = pair.segments(stride)
+def _min_rows(pair, box, cull, stride, segs):
+    """Per work row of box (every stride-th node), the min of |phi1'| + |phi2'| and its node."""
     lines = pair.line_count(box, stride, segs)
     line_min = torch.empty((pair.B, lines), device=pair.device, dtype=pair.dtype)  # every box row is written
     line_arg = torch.empty((pair.B, lines), device=pair.device, dtype=torch.int32)
-    bound = torch.empty(pair.B, device=pair.device, dtype=pair.dtype)
+    _warp.launch(
+        _warp.kernels().min_pair_kernel,
+        (pair.B, lines),
+        [*pair.operand(1), *pair.operand(2), pair.geo, _warp.wp().vec3i(*pair.dims), box, segs, *cull.args(),
+         int(stride), line_min, line_arg],
+        pair.device,
+    )
+    return line_min, line_arg
+
+
+def _min_bound(pair, box, stride):
+    """Contact's coarse pass: the bound U over every stride-th node of box and the (box, cull)
+    where posed operands can be <= U, in two launches (``min_pair_kernel``, ``min_bound_kernel``)."""
+    out = torch.empty((pair.B, 6), device=pair.device, dtype=torch.int32)
+    body = torch.empty((2, pair.B, 6), device=pair.device, dtype=pair.dtype)
+    if pair.B == 0:
+        return out, _Cull(pair)
+    segs = pair.segments(stride)
+    line_min, line_arg = _min_rows(pair, box, _Cull(pair), stride, segs)
+    args = []
+    for which in (1, 2):
+        rows, idx, pose, posed = pair.operand(which)
+        prof = _profiles(pair.phi[which - 1], rows, pair.dims) if posed else \
+            _constant("profile", (1, 1), 0.0, pair.device, pair.dtype)
+        args += [prof, idx, pose, posed]
+    slack = 1e-5 * max(pair.grid.spacing)
+    _warp.launch(
+        _warp.kernels().min_bound_kernel, pair.B,
+        [line_min, line_arg, box, int(stride), segs, _warp.scalar(slack, pair.dtype), _warp.scalar(1e-6, pair.dtype),
+         *args, pair.geo, _warp.wp().vec3i(*pair.dims), out, body],
+        pair.device, tiled=True,
+    )
+    return out, _Cull(pair, body, pair.operand(1)[3], pair.operand(2)[3])
+
+
+def _min_node(pair, box, cull):
+    """Contact's exact pass over box: ((value, dq1, dq2), node box of the argmin) per item, in two
+    launches (``min_pair_kernel``, ``min_node_kernel``); dq_i is None for an unposed operand."""
     node_box = torch.empty((pair.B, 6), device=pair.device, dtype=torch.int32)
-    if pair.B > 0:
-        wp, K = _warp.wp(), _warp.kernels()
-        dims = wp.vec3i(*pair.dims)
+    value = torch.empty(pair.B, device=pair.device, dtype=pair.dtype)
+    dqs, args = [], []
+    for q, pose in ((pair.q1, pair.pose1), (pair.q2, pair.pose2)):
+        if q is None:
+            dqs.append(None)
+            args += [_constant("q", (1, 7), 0.0, pair.device, pair.dtype), 0]
+        else:
+            dqs.append(torch.empty_like(q))
+            args += [q.detach(), 1]
+    if pair.B:
+        segs = pair.segments()
+        line_min, line_arg = _min_rows(pair, box, cull, 1, segs)
+        dummy = _constant("dq", (1, 7), 0.0, pair.device, pair.dtype)
         _warp.launch(
-            K.min_pair_kernel,
-            (pair.B, lines),
-            [*pair.operand(1), *pair.operand(2), pair.geo, dims, box, segs, *cull.args(), int(stride), line_min,
-             line_arg],
-            pair.device,
-        )
-        slack = 1e-5 * max(pair.grid.spacing)
-        _warp.launch(
-            K.min_lines_kernel,
-            pair.B,
-            [line_min, line_arg, box, int(stride), segs, dims, _warp.scalar(slack, pair.dtype),
-             _warp.scalar(1e-6, pair.dtype), bound, node_box],
+            _warp.kernels().min_node_kernel, pair.B,
+            [line_min, line_arg, box, segs, *pair.operand(1), *pair.operand(2), pair.geo,
+             _warp.wp().vec3i(*pair.dims), *args, int(pair.grid.dim == 3), node_box, value,
+             dqs[0] if dqs[0] is not None else dummy, dqs[1] if dqs[1] is not None else dummy],
             pair.device, tiled=True,
         )
-    return bound, node_box
+    return (value, dqs[0], dqs[1]), node_box

@@ -59,8 +59,16 @@ def _stream(device: torch.device):
     """The Warp stream wrapping torch's current CUDA stream (wrappers are cached: making one
     per launch costs more than the launch). Looked up by torch's raw current-stream pointer,
     which is several microseconds cheaper than ``torch.cuda.current_stream``."""
+    global _RAW_STREAM
     index = device.index if device.index is not None else torch.cuda.current_device()
-    raw = _RAW_STREAM(index) if _RAW_STREAM is not None else torch.cuda.current_stream(index).cuda_stream
+    raw = None
+    if _RAW_STREAM is not None:
+        try:
+            raw = _RAW_STREAM(index)
+        except Exception:  # a torch without the private helper's signature: the public API
+            _RAW_STREAM = None
+    if raw is None:
+        raw = torch.cuda.current_stream(index).cuda_stream
     key = (index, raw)
     s = _STREAMS.get(key)
     if s is None:

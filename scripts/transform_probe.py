@@ -9,7 +9,9 @@ events around 20 back-to-back launches of each variant:
 - copy: ``out[b, n] = phi[n]`` (plus a coalesced read);
 - gather: the trilinear gather at the rotated point, scalar float32 arguments (no
   ``geo`` array, no out-of-grid extension, no tiling); gather_tiled: the same over
-  the production kernel's 4 x 8 x 8 output tiles;
+  the production kernel's 4 x 8 x 8 output tiles; gather_identity: the same at the
+  identity pose (neighbouring outputs read neighbouring nodes: the rotation's cost
+  to locality); math_only: its arithmetic with no loads (compute + writes);
 - quad_rowmajor / quad_bricked: the source repacked (make_quads) so that each node
   holds its four (j, k) cell corners as one vec4, row-major or in 4 x 4 x 4 bricks:
   two 16-byte loads per point instead of eight 4-byte ones;
@@ -127,6 +129,20 @@ def gather_tiled_k(phi: wp.array2d(dtype=float), pose: wp.array2d(dtype=float), 
 
 
 @wp.kernel
+def math_only_k(pose: wp.array2d(dtype=float), lo: float, h: float, m: int, out: wp.array2d(dtype=float)):
+    """gather_tiled_k's index and interpolation arithmetic on constant corner values: no loads."""
+    b, t = wp.tid()
+    n, u0, u1, u2 = tiled_point(b, t, pose, lo, h, m)
+    a = int(u0)
+    c = int(u1)
+    e = int(u2)
+    base = float((a * m + c) * m + e)
+    lo4 = wp.vec4(base, base + 1.0, base + 2.0, base + 3.0)
+    hi4 = wp.vec4(base + 4.0, base + 5.0, base + 6.0, base + 7.0)
+    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+
+
+@wp.kernel
 def make_quads_k(phi: wp.array2d(dtype=float), m: int, brick: int, quads: wp.array(dtype=wp.vec4)):
     """quads[node] = (phi[n], phi[n + 1], phi[n + m], phi[n + m + 1]) (clamped at the far faces), stored
     row-major (brick 0) or in 4 x 4 x 4 bricks (brick 1)."""
@@ -189,6 +205,9 @@ def main(out_dir=None):
     for brick in (0, 1):
         wp.launch(make_quads_k, N, [r, 64, brick, quads[brick]], device=wdev, stream=stream)
     T = K.transform_threads(dims)
+    ident = torch.zeros((B, 12), device=dev)
+    ident[:, [0, 4, 8]] = 1.0
+    p_id = arr(ident)
     qflat = [wp.array(ptr=qd.ptr, shape=(4 * N,), dtype=float, device=wdev) for qd in quads]
     try:
         sys.path.insert(0, __import__("os").path.dirname(__file__))
@@ -200,6 +219,9 @@ def main(out_dir=None):
         "write": lambda: wp.launch(write_k, (B, N), [o], device=wdev, stream=stream),
         "copy": lambda: wp.launch(copy_k, (B, N), [r, o], device=wdev, stream=stream),
         "gather": lambda: wp.launch(gather_k, (B, N), [r, p, lo, h, 64, o], device=wdev, stream=stream),
+        "math_only": lambda: wp.launch(math_only_k, (B, T), [p, lo, h, 64, o], device=wdev, stream=stream),
+        "gather_identity": lambda: wp.launch(gather_tiled_k, (B, T), [r, p_id, lo, h, 64, o], device=wdev,
+                                             stream=stream),
         "gather_tiled": lambda: wp.launch(gather_tiled_k, (B, T), [r, p, lo, h, 64, o], device=wdev, stream=stream),
         "make_quads": lambda: wp.launch(make_quads_k, N, [r, 64, 0, quads[0]], device=wdev, stream=stream),
         "quad_rowmajor": lambda: wp.launch(gather_quad_k, (B, T), [quads[0], 0, p, lo, h, 64, o], device=wdev,

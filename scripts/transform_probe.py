@@ -14,7 +14,11 @@ events around 20 back-to-back launches of each variant:
   to locality); math_only: its arithmetic with no loads (compute + writes);
 - quad_rowmajor / quad_bricked: the source repacked (make_quads) so that each node
   holds its four (j, k) cell corners as one vec4, row-major or in 4 x 4 x 4 bricks:
-  two 16-byte loads per point instead of eight 4-byte ones;
+  two 16-byte loads per point instead of eight 4-byte ones (quad128_*: the same with
+  explicit float4 loads, ``transform_probe_native.py``);
+- tex_point8: eight point-filtered fetches from a CUDA 3D texture (exact values, the
+  texture cache's 3D-local layout); tex_linear: one hardware-trilinear fetch
+  (approximate: 8-bit interpolation weights; its max |diff| shows by how much);
 - production: ``transform_sdf_kernel`` through ``warp_sdf._warp.launch``.
 """
 
@@ -211,9 +215,10 @@ def main(out_dir=None):
     qflat = [wp.array(ptr=qd.ptr, shape=(4 * N,), dtype=float, device=wdev) for qd in quads]
     try:
         sys.path.insert(0, __import__("os").path.dirname(__file__))
-        from transform_probe_native import gather_quad128_k
+        from transform_probe_native import gather_quad128_k, tex_linear_k, tex_point8_k, textures
+        tex_lin, tex_pt = textures(rows[0].reshape(64, 64, 64).cpu().numpy(), wdev)
     except Exception as e:  # pragma: no cover - diagnostic script
-        print("native variant unavailable:", e)
+        print("native / texture variants unavailable:", e)
         gather_quad128_k = None
     variants = {
         "write": lambda: wp.launch(write_k, (B, N), [o], device=wdev, stream=stream),
@@ -242,10 +247,13 @@ def main(out_dir=None):
                                                   stream=stream),
             "quad128_bricked": lambda: wp.launch(gather_quad128_k, (B, T), [qflat[1], 1, p, lo, h, 64, o], device=wdev,
                                                  stream=stream),
+            "tex_linear": lambda: wp.launch(tex_linear_k, (B, T), [tex_lin, p, lo, h, 64, o], device=wdev, stream=stream),
+            "tex_point8": lambda: wp.launch(tex_point8_k, (B, T), [tex_pt, p, lo, h, 64, o], device=wdev, stream=stream),
         })
     lines = []
     ref_out = None
-    for name in ("gather_tiled", "quad_rowmajor", "quad_bricked", "quad128_rowmajor", "quad128_bricked"):
+    for name in ("gather_tiled", "quad_rowmajor", "quad_bricked", "quad128_rowmajor", "quad128_bricked", "tex_point8",
+                 "tex_linear"):
         if name not in variants:
             continue
         try:

@@ -225,6 +225,31 @@ def node_world(geo: wp.array(dtype=Any), i: int, j: int, k: int):
     return geo[0] + geo[3] * type(geo[0])(i), geo[1] + geo[4] * type(geo[0])(j), geo[2] + geo[5] * type(geo[0])(k)
 
 
+@wp.func
+def tile_node(t: int, dims: wp.vec3i):
+    """Output node (i, j, k) of thread t of a transform launch: tiles of 4 x 8 x 8 nodes
+    (1 x 16 x 16 on a 2D grid), 256 threads each (:func:`transform_threads`). Past the
+    grid's edge an index reaches its axis' node count."""
+    n1 = dims[1]
+    n2 = dims[2]
+    tile = t // 256
+    r = t % 256
+    i = int(0)
+    j = int(0)
+    k = int(0)
+    if dims[0] == 1:
+        nt2 = (n2 + 15) // 16
+        j = (tile // nt2) * 16 + r // 16
+        k = (tile % nt2) * 16 + r % 16
+    else:
+        nt1 = (n1 + 7) // 8
+        nt2 = (n2 + 7) // 8
+        i = (tile // (nt1 * nt2)) * 4 + r // 64
+        j = ((tile // nt2) % nt1) * 8 + (r // 8) % 8
+        k = (tile % nt2) * 8 + r % 8
+    return i, j, k
+
+
 # ----------------------------------------------------------------------------- transform
 @wp.kernel(enable_backward=False)
 def transform_sdf_kernel(
@@ -247,21 +272,7 @@ def transform_sdf_kernel(
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    tile = t // 256
-    r = t % 256
-    i = int(0)
-    j = int(0)
-    k = int(0)
-    if n0 == 1:
-        nt2 = (n2 + 15) // 16
-        j = (tile // nt2) * 16 + r // 16
-        k = (tile % nt2) * 16 + r % 16
-    else:
-        nt1 = (n1 + 7) // 8
-        nt2 = (n2 + 7) // 8
-        i = (tile // (nt1 * nt2)) * 4 + r // 64
-        j = ((tile // nt2) % nt1) * 8 + (r // 8) % 8
-        k = (tile % nt2) * 8 + r % 8
+    i, j, k = tile_node(t, dims)
     if i >= n0 or j >= n1 or k >= n2:
         return
     n = (i * n1 + j) * n2 + k
@@ -313,21 +324,7 @@ def transform_quads_kernel(
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    tile = t // 256
-    r = t % 256
-    i = int(0)
-    j = int(0)
-    k = int(0)
-    if n0 == 1:
-        nt2 = (n2 + 15) // 16
-        j = (tile // nt2) * 16 + r // 16
-        k = (tile % nt2) * 16 + r % 16
-    else:
-        nt1 = (n1 + 7) // 8
-        nt2 = (n2 + 7) // 8
-        i = (tile // (nt1 * nt2)) * 4 + r // 64
-        j = ((tile // nt2) % nt1) * 8 + (r // 8) % 8
-        k = (tile % nt2) * 8 + r % 8
+    i, j, k = tile_node(t, dims)
     if i >= n0 or j >= n1 or k >= n2:
         return
     row = phi_idx[b]
@@ -1010,6 +1007,39 @@ def shrink_to_support(
                 box[b, 2 * d + 1] = wp.max(a1, a0)
 
 
+@wp.func
+def support_box(
+    profile1: wp.array2d(dtype=Any),
+    idx1: wp.array(dtype=wp.int32),
+    pose1: wp.array2d(dtype=Any),
+    t1: Any,
+    cull1: int,
+    profile2: wp.array2d(dtype=Any),
+    idx2: wp.array(dtype=wp.int32),
+    pose2: wp.array2d(dtype=Any),
+    t2: Any,
+    cull2: int,
+    geo: wp.array(dtype=Any),
+    dims: wp.vec3i,
+    box: wp.array2d(dtype=wp.int32),
+    body: wp.array3d(dtype=Any),
+    b: int,
+):
+    """box[b] = the whole grid, shrunk (:func:`shrink_to_support`) to where posed operand 1 can
+    be below t1 (if cull1) and operand 2 below t2 (if cull2); their body-frame boxes go to
+    body[0, b] and body[1, b]."""
+    box[b, 0] = 0
+    box[b, 1] = dims[0]
+    box[b, 2] = 0
+    box[b, 3] = dims[1]
+    box[b, 4] = 0
+    box[b, 5] = dims[2]
+    if cull1 != 0:
+        shrink_to_support(profile1, idx1[b], pose1, t1, geo, dims, box, body, 0, b)
+    if cull2 != 0:
+        shrink_to_support(profile2, idx2[b], pose2, t2, geo, dims, box, body, 1, b)
+
+
 @wp.kernel(enable_backward=False)
 def box_kernel(
     profile1: wp.array2d(dtype=Any),
@@ -1027,20 +1057,10 @@ def box_kernel(
     box: wp.array2d(dtype=wp.int32),
     body: wp.array3d(dtype=Any),
 ):
-    """box[b] = the whole grid, shrunk (:func:`shrink_to_support`) to where posed operand 1
-    can be below threshold1[b] (if cull1) and operand 2 below threshold2[b] (if cull2);
-    their body-frame boxes go to body[0, b] and body[1, b]. One thread per item."""
+    """:func:`support_box` at thresholds threshold1[b], threshold2[b]. One thread per item."""
     b = wp.tid()
-    box[b, 0] = 0
-    box[b, 1] = dims[0]
-    box[b, 2] = 0
-    box[b, 3] = dims[1]
-    box[b, 4] = 0
-    box[b, 5] = dims[2]
-    if cull1 != 0:
-        shrink_to_support(profile1, idx1[b], pose1, threshold1[b], geo, dims, box, body, 0, b)
-    if cull2 != 0:
-        shrink_to_support(profile2, idx2[b], pose2, threshold2[b], geo, dims, box, body, 1, b)
+    support_box(profile1, idx1, pose1, threshold1[b], cull1, profile2, idx2, pose2, threshold2[b], cull2, geo, dims,
+                box, body, b)
 
 
 # ----------------------------------------------------------------------------- per-item reductions
@@ -1153,22 +1173,12 @@ def min_bound_kernel(
 ):
     """Contact's coarse pass, finished per item: U = min of the rows of box_in[b] + slack_abs +
     slack_rel |min| bounds the exact minimum, and box[b] = the grid shrunk to where posed
-    operand 1 (if cull1) and operand 2 (if cull2) can be below U (:func:`shrink_to_support`,
-    as :func:`box_kernel`). Tiled: one block per item (launch dim (B, block_dim))."""
+    operand 1 (if cull1) and operand 2 (if cull2) can be below U (:func:`support_box`). Tiled: one block per item (launch dim (B, block_dim))."""
     b, lane = wp.tid()
     gbest, node = min_rows(line_min, line_arg, b, box_lines(box_in, b, stride) * segs, lane)
     if lane == 0:
         t = gbest + slack_abs + slack_rel * wp.abs(gbest)
-        box[b, 0] = 0
-        box[b, 1] = dims[0]
-        box[b, 2] = 0
-        box[b, 3] = dims[1]
-        box[b, 4] = 0
-        box[b, 5] = dims[2]
-        if cull1 != 0:
-            shrink_to_support(profile1, idx1[b], pose1, t, geo, dims, box, body, 0, b)
-        if cull2 != 0:
-            shrink_to_support(profile2, idx2[b], pose2, t, geo, dims, box, body, 1, b)
+        support_box(profile1, idx1, pose1, t, cull1, profile2, idx2, pose2, t, cull2, geo, dims, box, body, b)
 
 
 @wp.kernel(enable_backward=False)

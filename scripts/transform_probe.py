@@ -239,7 +239,7 @@ def main(out_dir=None):
     pq = ops._quads(rows, dims)
     variants["production_quads"] = lambda: _warp.launch(
         K.transform_quads_kernel, (B, K.transform_threads(dims)),
-        [_warp.vec4_view(pq), idx, pose, geo_t, wp.vec3i(*dims), out], dev)
+        [_warp.VecView(pq), idx, pose, geo_t, wp.vec3i(*dims), out], dev)
     variants["production_call"] = lambda: ops.transform(inp.phi1, grid, inp.q1)
     if gather_quad128_k is not None:
         variants.update({

@@ -105,10 +105,6 @@ class VecView:
         self.t = t
 
 
-def vec4_view(t: torch.Tensor) -> VecView:
-    return VecView(t)
-
-
 def _signature(v):
     """What a recorded launch depends on for one argument: dtype and rank of arrays, else the type."""
     if isinstance(v, torch.Tensor):

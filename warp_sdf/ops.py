@@ -223,7 +223,7 @@ def _quads(rows, dims):
     q = torch.empty((rows.shape[0], rows.shape[1], 4), device=rows.device, dtype=torch.float32)
     if rows.numel():
         _warp.launch(_warp.kernels().make_quads_kernel, tuple(rows.shape),
-                     [rows.detach(), _warp.wp().vec3i(*dims), _warp.vec4_view(q)], rows.device)
+                     [rows.detach(), _warp.wp().vec3i(*dims), _warp.VecView(q)], rows.device)
     return q
 
 
@@ -238,7 +238,7 @@ class _Transform(torch.autograd.Function):
         if B > 0:
             dim = (B, K.transform_threads(dims))
             if quads is not None:
-                _warp.launch(K.transform_quads_kernel, dim, [_warp.vec4_view(quads), idx, pose, geo, wp.vec3i(*dims), out],
+                _warp.launch(K.transform_quads_kernel, dim, [_warp.VecView(quads), idx, pose, geo, wp.vec3i(*dims), out],
                              rows.device)
             else:
                 _warp.launch(K.transform_sdf_kernel, dim, [rows, idx, pose, geo, wp.vec3i(*dims), out], rows.device)
@@ -493,6 +493,14 @@ class _Pair:
         """(B, 6) node box of the whole grid (cached, read-only)."""
         return _full_box(self.B, self.dims, self.device)
 
+    def support(self, which, culled):
+        """(min profiles or a placeholder, idx, pose-or-dummy) of operand ``which``, as the
+        box-shrinking kernels take them."""
+        rows, idx, pose, _ = self.operand(which)
+        prof = _profiles(self.phi[which - 1], rows, self.dims) if culled else \
+            _constant("profile", (1, 1), 0.0, self.device, self.dtype)
+        return [prof, idx, pose]
+
     def cull(self, threshold1=None, threshold2=None, skip=float("inf")):
         """The (box, :class:`_Cull`) of the fused path: the grid shrunk (one ``box_kernel``
         launch) to where posed operand 1 can be below ``threshold1`` and operand 2 below
@@ -505,18 +513,16 @@ class _Pair:
         body = torch.empty((2, self.B, 6), device=self.device, dtype=self.dtype)
         args = []
         for which, thr in ((1, threshold1), (2, threshold2)):
-            rows, idx, pose, posed = self.operand(which)
             if thr is None:
-                args += [_constant("profile", (1, 1), 0.0, self.device, self.dtype), idx, pose,
-                         _constant("threshold", (1,), 0.0, self.device, self.dtype), 0]
+                args += [*self.support(which, False), _constant("threshold", (1,), 0.0, self.device, self.dtype), 0]
                 continue
-            if not posed:
+            if not self.operand(which)[3]:
                 raise AssertionError("culling needs a posed operand")
             if isinstance(thr, torch.Tensor):
                 thr = thr.detach().to(self.dtype).contiguous()
             else:
                 thr = _constant("threshold", (self.B,), thr, self.device, self.dtype)
-            args += [_profiles(self.phi[which - 1], rows, self.dims), idx, pose, thr, 1]
+            args += [*self.support(which, True), thr, 1]
         if self.B:
             _warp.launch(
                 _warp.kernels().box_kernel, self.B,
@@ -736,10 +742,8 @@ def _min_bound(pair, box, stride):
     line_min, line_arg = _min_rows(pair, box, _Cull(pair), stride, segs)
     args = []
     for which in (1, 2):
-        rows, idx, pose, posed = pair.operand(which)
-        prof = _profiles(pair.phi[which - 1], rows, pair.dims) if posed else \
-            _constant("profile", (1, 1), 0.0, pair.device, pair.dtype)
-        args += [prof, idx, pose, posed]
+        posed = pair.operand(which)[3]
+        args += [*pair.support(which, bool(posed)), posed]
     slack = 1e-5 * max(pair.grid.spacing)
     _warp.launch(
         _warp.kernels().min_bound_kernel, pair.B,

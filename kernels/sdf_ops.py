@@ -32,6 +32,7 @@ from typing import Any
 import warp as wp
 
 __all__ = [
+    "RUN_LENGTH",
     "transform_sdf_kernel",
     "transform_threads",
     "make_quads_kernel",
@@ -225,29 +226,90 @@ def node_world(geo: wp.array(dtype=Any), i: int, j: int, k: int):
     return geo[0] + geo[3] * type(geo[0])(i), geo[1] + geo[4] * type(geo[0])(j), geo[2] + geo[5] * type(geo[0])(k)
 
 
+RUN_LENGTH = 8  # output nodes per thread of the transform kernels (a run along one axis)
+
+
 @wp.func
-def tile_node(t: int, dims: wp.vec3i):
-    """Output node (i, j, k) of thread t of a transform launch: tiles of 4 x 8 x 8 nodes
-    (1 x 16 x 16 on a 2D grid), 256 threads each (:func:`transform_threads`). Past the
-    grid's edge an index reaches its axis' node count."""
+def run_start(t: int, dims: wp.vec3i, run: int):
+    """First output node (i, j, k) of thread t's run, and the run's length (0: nothing to do).
+
+    Threads come in tiles of 64 that cover 8 x 8 nodes in axes (1, 2) (a warp: 4 x 8),
+    so that a warp's gathers land in a compact, rotated patch of phi. A thread walks
+    ``run`` nodes: along axis 0 in steps of 1 on a 3D grid; along axis 1 in steps of 8 on
+    a 2D grid (its tile then covers 8 run x 8 nodes). See :func:`transform_threads`."""
+    n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    tile = t // 256
-    r = t % 256
+    r = t % 64
+    tile = t // 64
+    nt2 = (n2 + 7) // 8
+    k = (tile % nt2) * 8 + r % 8
+    rest = tile // nt2
     i = int(0)
     j = int(0)
-    k = int(0)
-    if dims[0] == 1:
-        nt2 = (n2 + 15) // 16
-        j = (tile // nt2) * 16 + r // 16
-        k = (tile % nt2) * 16 + r % 16
+    count = int(0)
+    if n0 == 1:
+        j = rest * 8 * run + r // 8
+        if j < n1:
+            count = wp.min((n1 - 1 - j) // 8 + 1, run)
     else:
         nt1 = (n1 + 7) // 8
-        nt2 = (n2 + 7) // 8
-        i = (tile // (nt1 * nt2)) * 4 + r // 64
-        j = ((tile // nt2) % nt1) * 8 + (r // 8) % 8
-        k = (tile % nt2) * 8 + r % 8
-    return i, j, k
+        j = (rest % nt1) * 8 + r // 8
+        i = (rest // nt1) * run
+        if j < n1:
+            count = wp.min(n0 - i, run)
+    if k >= n2:
+        count = 0
+    return i, j, k, count
+
+
+@wp.func
+def cell_run(pose: wp.array2d(dtype=Any), b: int, geo: wp.array(dtype=Any), i: int, j: int, k: int, step: int,
+             axis: int):
+    """Node (i, j, k)'s body point in cell units, ``u = (R^T (x - r) - lo) / h``, and its change per
+    run step (``step`` nodes along ``axis``). Written as ``u = A idx + c`` with
+    ``A[a, c] = R[c, a] h_c / h_a``, so the identity pose gives the node indices exactly."""
+    y0 = geo[0] - pose[b, 9]
+    y1 = geo[1] - pose[b, 10]
+    y2 = geo[2] - pose[b, 11]
+    fi = type(y0)(i)
+    fj = type(y0)(j)
+    fk = type(y0)(k)
+    fs = type(y0)(step)
+    u = wp.vector(y0, y0, y0)
+    d = wp.vector(y0, y0, y0)
+    for a in range(3):
+        ha = geo[3 + a]
+        A0 = pose[b, a] * (geo[3] / ha)
+        A1 = pose[b, 3 + a] * (geo[4] / ha)
+        A2 = pose[b, 6 + a] * (geo[5] / ha)
+        c = (pose[b, a] * y0 + pose[b, 3 + a] * y1 + pose[b, 6 + a] * y2 - geo[a]) / ha
+        u[a] = A0 * fi + A1 * fj + A2 * fk + c
+        da = A0
+        if axis == 1:
+            da = A1
+        d[a] = da * fs
+    return u, d
+
+
+@wp.func
+def cell_axis(u: Any, n: int):
+    """u (cell units) clamped into the grid: (cell index in [0, n - 2], fraction, u - clamp(u))."""
+    cu = wp.clamp(u, type(u)(0.0), type(u)(n - 1))
+    c = wp.min(int(cu), n - 2)
+    return c, cu - type(u)(c), u - cu
+
+
+@wp.func
+def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, geo: wp.array(dtype=Any)):
+    """v + |p - clamp(p)| from the clamped-off parts e (cell units): the out-of-grid extension."""
+    w0 = e0 * geo[3]
+    w1 = e1 * geo[4]
+    w2 = e2 * geo[5]
+    ee = w0 * w0 + w1 * w1 + w2 * w2
+    if ee > type(v)(0.0):
+        return v + wp.sqrt(ee)
+    return v
 
 
 # ----------------------------------------------------------------------------- transform
@@ -258,36 +320,81 @@ def transform_sdf_kernel(
     pose: wp.array2d(dtype=Any),
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
+    run: int,
+    per_item: int,
     out: wp.array2d(dtype=Any),
 ):
-    """out[b, n] = phi_{phi_idx[b]}(R_b^T (x_n - r_b)); one thread per output node.
+    """out[b, n] = phi_{phi_idx[b]}(R_b^T (x_n - r_b)), with the out-of-grid extension.
 
-    Threads walk the output grid in tiles of 4 x 8 x 8 nodes (1 x 16 x 16 on a 2D
-    grid), 256 threads each, so that a warp's and a block's gathers land in a compact
-    (rotated) region of phi and reuse cache lines; in plain row order a rotated grid
-    makes neighbouring threads read rows 16 KB apart. Launch dim (B, tiles * 256), see
-    :func:`transform_threads`; threads past the grid's edge return.
-    """
-    b, t = wp.tid()
+    One thread per run of ``run`` output nodes (:func:`run_start`): the pose is turned
+    into cell units once per thread (:func:`cell_run`), and each node then costs three
+    multiply-adds to place, the clamp, eight loads (four in 2D) and the interpolation.
+    1D launch of ``B * per_item`` threads (:func:`transform_threads`), so finding a
+    thread's item and node takes 32-bit arithmetic only."""
+    tg = wp.tid()
+    b = tg // per_item
+    i, j, k, count = run_start(tg - b * per_item, dims, run)
+    if count == 0:
+        return
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    i, j, k = tile_node(t, dims)
-    if i >= n0 or j >= n1 or k >= n2:
-        return
-    n = (i * n1 + j) * n2 + k
-    x0, x1, x2 = node_world(geo, i, j, k)
-    p0, p1, p2 = body_point(pose, b, x0, x1, x2)
-    v, g0, g1, g2 = sdf_sample(phi, phi_idx[b], p0, p1, p2, geo, dims)
-    out[b, n] = v
-
-
-def transform_threads(dims) -> int:
-    """Threads per item of ``transform_sdf_kernel`` on internal grid dims (n0, n1, n2)."""
-    n0, n1, n2 = (int(d) for d in dims)
+    axis = int(0)
+    step = int(1)
+    nstep = n1 * n2
     if n0 == 1:
-        return -(-n1 // 16) * -(-n2 // 16) * 256
-    return -(-n0 // 4) * -(-n1 // 8) * -(-n2 // 8) * 256
+        axis = 1
+        step = 8
+        nstep = 8 * n2
+    u, d = cell_run(pose, b, geo, i, j, k, step, axis)
+    row = phi_idx[b]
+    n = (i * n1 + j) * n2 + k
+    zero = geo[0] * type(geo[0])(0.0)
+    for s in range(count):
+        fs = type(zero)(s)
+        c1, f1, e1 = cell_axis(u[1] + fs * d[1], n1)
+        c2, f2, e2 = cell_axis(u[2] + fs * d[2], n2)
+        e0 = zero
+        val = zero
+        if n0 == 1:
+            base = c1 * n2 + c2
+            v00 = phi[row, base]
+            v01 = phi[row, base + 1]
+            v10 = phi[row, base + n2]
+            v11 = phi[row, base + n2 + 1]
+            a0 = v00 + f2 * (v01 - v00)
+            a1 = v10 + f2 * (v11 - v10)
+            val = a0 + f1 * (a1 - a0)
+        else:
+            c0, f0, g0 = cell_axis(u[0] + fs * d[0], n0)
+            e0 = g0
+            s0 = n1 * n2
+            base = (c0 * n1 + c1) * n2 + c2
+            v000 = phi[row, base]
+            v001 = phi[row, base + 1]
+            v010 = phi[row, base + n2]
+            v011 = phi[row, base + n2 + 1]
+            v100 = phi[row, base + s0]
+            v101 = phi[row, base + s0 + 1]
+            v110 = phi[row, base + s0 + n2]
+            v111 = phi[row, base + s0 + n2 + 1]
+            a00 = v000 + f2 * (v001 - v000)
+            a01 = v010 + f2 * (v011 - v010)
+            a10 = v100 + f2 * (v101 - v100)
+            a11 = v110 + f2 * (v111 - v110)
+            b0 = a00 + f1 * (a01 - a00)
+            b1 = a10 + f1 * (a11 - a10)
+            val = b0 + f0 * (b1 - b0)
+        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, geo)
+
+
+def transform_threads(dims, run: int = RUN_LENGTH) -> int:
+    """Threads per item of the transform kernels on internal grid dims (n0, n1, n2)."""
+    n0, n1, n2 = (int(d) for d in dims)
+    nt2 = -(-n2 // 8)
+    if n0 == 1:
+        return 64 * nt2 * -(-n1 // (8 * run))
+    return 64 * nt2 * -(-n1 // 8) * -(-n0 // run)
 
 
 @wp.kernel(enable_backward=False)
@@ -315,50 +422,56 @@ def transform_quads_kernel(
     pose: wp.array2d(dtype=wp.float32),
     geo: wp.array(dtype=wp.float32),
     dims: wp.vec3i,
+    run: int,
+    per_item: int,
     out: wp.array2d(dtype=wp.float32),
 ):
     """:func:`transform_sdf_kernel` reading corner quads (:func:`make_quads_kernel`): one 16-byte
     load per cell slab (2 in 3D, 1 in 2D) instead of 4 scalar loads each, with the same
-    arithmetic in the same order, so the result is bit-identical. Same launch and tiling."""
-    b, t = wp.tid()
+    arithmetic in the same order, so the result is bit-identical. Same launch and runs."""
+    tg = wp.tid()
+    b = tg // per_item
+    i, j, k, count = run_start(tg - b * per_item, dims, run)
+    if count == 0:
+        return
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    i, j, k = tile_node(t, dims)
-    if i >= n0 or j >= n1 or k >= n2:
-        return
-    row = phi_idx[b]
-    x0, x1, x2 = node_world(geo, i, j, k)
-    p0, p1, p2 = body_point(pose, b, x0, x1, x2)
-    c1, cj, f1, in1 = cell_coord(p1, geo[1], geo[4], n1)
-    c2, ck, f2, in2 = cell_coord(p2, geo[2], geo[5], n2)
-    c0 = geo[0]
-    val = float(0.0)
+    axis = int(0)
+    step = int(1)
+    nstep = n1 * n2
     if n0 == 1:
-        q = quads[row, cj * n2 + ck]
-        a0 = q[0] + f2 * (q[1] - q[0])
-        a1 = q[2] + f2 * (q[3] - q[2])
-        val = a0 + f1 * (a1 - a0)
-    else:
-        cc0, ci, f0, in0 = cell_coord(p0, geo[0], geo[3], n0)
-        c0 = cc0
-        base = (ci * n1 + cj) * n2 + ck
-        q = quads[row, base]
-        u = quads[row, base + n1 * n2]
-        a00 = q[0] + f2 * (q[1] - q[0])
-        a01 = q[2] + f2 * (q[3] - q[2])
-        a10 = u[0] + f2 * (u[1] - u[0])
-        a11 = u[2] + f2 * (u[3] - u[2])
-        b0 = a00 + f1 * (a01 - a00)
-        b1 = a10 + f1 * (a11 - a10)
-        val = b0 + f0 * (b1 - b0)
-    d0 = p0 - c0
-    d1 = p1 - c1
-    d2 = p2 - c2
-    dn = wp.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    if dn > float(0.0):
-        val = val + dn
-    out[b, (i * n1 + j) * n2 + k] = val
+        axis = 1
+        step = 8
+        nstep = 8 * n2
+    u, d = cell_run(pose, b, geo, i, j, k, step, axis)
+    row = phi_idx[b]
+    n = (i * n1 + j) * n2 + k
+    for s in range(count):
+        fs = float(s)
+        c1, f1, e1 = cell_axis(u[1] + fs * d[1], n1)
+        c2, f2, e2 = cell_axis(u[2] + fs * d[2], n2)
+        e0 = float(0.0)
+        val = float(0.0)
+        if n0 == 1:
+            q = quads[row, c1 * n2 + c2]
+            a0 = q[0] + f2 * (q[1] - q[0])
+            a1 = q[2] + f2 * (q[3] - q[2])
+            val = a0 + f1 * (a1 - a0)
+        else:
+            c0, f0, g0 = cell_axis(u[0] + fs * d[0], n0)
+            e0 = g0
+            base = (c0 * n1 + c1) * n2 + c2
+            q = quads[row, base]
+            w = quads[row, base + n1 * n2]
+            a00 = q[0] + f2 * (q[1] - q[0])
+            a01 = q[2] + f2 * (q[3] - q[2])
+            a10 = w[0] + f2 * (w[1] - w[0])
+            a11 = w[2] + f2 * (w[3] - w[2])
+            b0 = a00 + f1 * (a01 - a00)
+            b1 = a10 + f1 * (a11 - a10)
+            val = b0 + f0 * (b1 - b0)
+        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, geo)
 
 
 @wp.kernel(enable_backward=False)
@@ -796,7 +909,8 @@ def mesh_sdf_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), max_dist: 
 # ----------------------------------------------------------------------------- poses
 @wp.func
 def pose_row(q: wp.array2d(dtype=Any), b: int, se3: int, out: wp.array2d(dtype=Any), flags: wp.array(dtype=wp.int32), slot: int):
-    """Pose q[b] (3 | 7) -> out[b] = [R (9), r (3)]; sets validation bits in flags[slot]."""
+    """Pose q[b] (3 | 7) -> out[b] = [R (9), r (3)]; sets validation bits in flags[slot] (and
+    writes the identity for a bad pose)."""
     bad = int(0)
     for m in range(q.shape[1]):
         v = q[b, m]
@@ -843,6 +957,14 @@ def pose_row(q: wp.array2d(dtype=Any), b: int, se3: int, out: wp.array2d(dtype=A
         out[b, 9] = q[b, 0]
         out[b, 10] = q[b, 1]
         out[b, 11] = q[b, 2]
+    if bad != 0:
+        # the caller raises once it reads the flags, maybe after later launches have read
+        # this row: an identity row keeps those launches' indices in bounds
+        for m in range(12):
+            out[b, m] = zero
+        out[b, 0] = one
+        out[b, 4] = one
+        out[b, 8] = one
 
 
 @wp.kernel(enable_backward=False)

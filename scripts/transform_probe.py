@@ -9,7 +9,8 @@ events around 20 back-to-back launches of each variant:
 - copy: ``out[b, n] = phi[n]`` (plus a coalesced read);
 - gather: the trilinear gather at the rotated point, scalar float32 arguments (no
   ``geo`` array, no out-of-grid extension, no tiling); gather_tiled: the same over
-  the production kernel's 4 x 8 x 8 output tiles; gather_identity: the same at the
+  4 x 8 x 8 output tiles (the production kernel's tiling before
+  it walked runs); gather_identity: the same at the
   identity pose (neighbouring outputs read neighbouring nodes: the rotation's cost
   to locality); math_only: its arithmetic with no loads (compute + writes);
 - quad_rowmajor / quad_bricked: the source repacked (make_quads) so that each node
@@ -19,7 +20,9 @@ events around 20 back-to-back launches of each variant:
 - tex_point8: eight point-filtered fetches from a CUDA 3D texture (exact values, the
   texture cache's 3D-local layout); tex_linear: one hardware-trilinear fetch
   (approximate: 8-bit interpolation weights; its max |diff| shows by how much);
-- production: ``transform_sdf_kernel`` through ``warp_sdf._warp.launch``.
+- production_run<R> / production_quads_run<R>: ``ops.transform_launch`` (the kernel
+  ``transform`` runs), R output nodes per thread, scalar loads or corner quads;
+  production_call: the whole ``transform`` call.
 """
 
 from __future__ import annotations
@@ -86,7 +89,7 @@ def gather_k(phi: wp.array2d(dtype=float), pose: wp.array2d(dtype=float), lo: fl
 
 @wp.func
 def tiled_point(b: int, t: int, pose: wp.array2d(dtype=float), lo: float, h: float, m: int):
-    """Output node (4 x 8 x 8 tiles, as the production kernel) and its rotated point in cell units."""
+    """Output node (4 x 8 x 8 tiles, one node per thread) and its rotated point in cell units."""
     nt = (m + 7) // 8
     tile = t // 256
     r = t % 256
@@ -192,7 +195,8 @@ def main(out_dir=None):
     rows, idx = ops._rows_and_index(inp.phi1, grid, (B,))
     rows = rows.contiguous()
     qf = ops._flat_poses(inp.q1, torch.float32, (B,), 7)
-    (pose,) = ops._pose_rows(grid, ["q"], qf)
+    (pose,), check = ops._pose_rows(grid, ["q"], qf)
+    check()
     dims, geo = ops._internal(grid)
     geo_t = _warp.geo_array(geo, inp.phi1)
     out = torch.empty((B, N), device=dev)
@@ -208,7 +212,7 @@ def main(out_dir=None):
     quads = [wp.empty(N, dtype=wp.vec4, device=wdev) for _ in range(2)]
     for brick in (0, 1):
         wp.launch(make_quads_k, N, [r, 64, brick, quads[brick]], device=wdev, stream=stream)
-    T = K.transform_threads(dims)
+    T = N  # the probe kernels' own 4 x 8 x 8 tiling (tiled_point): one thread per node at 64^3
     ident = torch.zeros((B, 12), device=dev)
     ident[:, [0, 4, 8]] = 1.0
     p_id = arr(ident)
@@ -233,13 +237,14 @@ def main(out_dir=None):
                                            stream=stream),
         "quad_bricked": lambda: wp.launch(gather_quad_k, (B, T), [quads[1], 1, p, lo, h, 64, o], device=wdev,
                                           stream=stream),
-        "production": lambda: _warp.launch(K.transform_sdf_kernel, (B, K.transform_threads(dims)),
-                                           [rows, idx, pose, geo_t, wp.vec3i(*dims), out], dev),
     }
     pq = ops._quads(rows, dims)
-    variants["production_quads"] = lambda: _warp.launch(
-        K.transform_quads_kernel, (B, K.transform_threads(dims)),
-        [_warp.VecView(pq), idx, pose, geo_t, wp.vec3i(*dims), out], dev)
+    for run in (1, 2, 4, 8, 16):
+        variants[f"production_run{run}"] = (lambda run=run: ops.transform_launch(rows, idx, pose, geo_t, dims, out,
+                                                                                 run=run))
+    for run in (4, 8, 16):
+        variants[f"production_quads_run{run}"] = (lambda run=run: ops.transform_launch(rows, idx, pose, geo_t, dims,
+                                                                                       out, pq, run=run))
     variants["production_call"] = lambda: ops.transform(inp.phi1, grid, inp.q1)
     if gather_quad128_k is not None:
         variants.update({
@@ -253,7 +258,7 @@ def main(out_dir=None):
     lines = []
     ref_out = None
     for name in ("gather_tiled", "quad_rowmajor", "quad_bricked", "quad128_rowmajor", "quad128_bricked", "tex_point8",
-                 "tex_linear"):
+                 "tex_linear", "production_run8", "production_quads_run8"):
         if name not in variants:
             continue
         try:
@@ -280,6 +285,7 @@ def main(out_dir=None):
         stop.synchronize()
         ms = start.elapsed_time(stop) / 20
         line = f"{name:10s} {ms:7.4f} ms  {out.numel() * 4 / (ms * 1e-3) / 1e9:7.1f} GB/s of writes"
+
         print(line, flush=True)
         lines.append(line)
     # host-time breakdown of one fused collision forward+backward, 2D 140x140 batch 1024
@@ -305,6 +311,7 @@ def main(out_dir=None):
         box, cull = boxes(pr)
         t.append(time.perf_counter())
         v = ops._Integrate.apply(pr.rows1, pr.rows2, pr.q1, pr.q2, pr, box, cull, 0, a, g2.cell_volume)
+        pr.check()
         t.append(time.perf_counter())
         v.sum().backward()
         t.append(time.perf_counter())
@@ -319,7 +326,7 @@ def main(out_dir=None):
     for _ in range(30):
         q1.grad = q2.grad = None
         step(parts)
-    for name, ts in zip(("_Pair (validate, pose kernel, flag sync)", "culling boxes", "_Integrate forward",
+    for name, ts in zip(("_Pair (validate, pose kernel)", "culling boxes", "_Integrate forward, flag check",
                          "backward (sum + engine)", "sync at the end"), parts):
         if ts:
             line = f"fused collision 2D b1024 host: {name:45s} {1e3 * min(ts):7.3f} ms"

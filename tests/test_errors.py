@@ -66,6 +66,47 @@ def test_transform_bad_pose(device, grid):
 
 
 @pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
+def test_bad_pose_checks_stay_right_over_many_calls(device, grid):
+    """An op reads its pose flags after it has queued its kernels (on CUDA through pinned
+    slots that are reused in turn): every bad call raises, and good calls in between give
+    the same values as before, for more calls than there are slots."""
+    from warp_sdf import ops
+
+    phi, phi2, q, q2 = _inputs(grid, device)
+    want_t = ws.transform(phi, grid, q)
+    want_c = ws.collision(phi, phi2, grid, q1=q, q2=q2)
+    bad = dict(_bad_poses(grid, device))["nan"]
+    for _ in range(ops._PoseCheck._RING + 6):
+        with pytest.raises(ValueError, match=r"\bq\b"):
+            ws.transform(phi, grid, bad)
+        with pytest.raises(ValueError, match=r"\bq2\b"):
+            ws.collision(phi, phi2, grid, q1=q, q2=bad)
+        assert torch.equal(ws.transform(phi, grid, q), want_t)
+    assert torch.equal(ws.collision(phi, phi2, grid, q1=q, q2=q2), want_c)
+
+
+@pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
+def test_bad_pose_rows_are_identity(device, grid):
+    """Kernels launched before the flags are read see the identity for a bad pose, not its
+    NaN / infinite / unnormalisable values, so their indices stay in bounds."""
+    from warp_sdf import ops
+
+    eye = torch.tensor([1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0], device=device)
+    for label, q in _bad_poses(grid, device):
+        if label == "wrong size":
+            continue
+        (rows,), check = ops._pose_rows(grid, ["q"], q)
+        bad_rows = ~torch.isfinite(q).all(-1)
+        if grid.dim == 3:
+            bad_rows |= q[:, 3:].abs().sum(-1) == 0
+        assert bad_rows.any(), label
+        assert torch.equal(rows[bad_rows], eye.expand(int(bad_rows.sum()), 12)), label
+        assert torch.isfinite(rows).all(), label
+        with pytest.raises(ValueError, match=r"\bq\b"):
+            check()
+
+
+@pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
 def test_transform_bad_phi(device, grid):
     transform = _warp("transform")
     phi, _, q, _ = _inputs(grid, device)

@@ -122,24 +122,27 @@ def _cases(op, inp, ws, ref, a):
 
 
 def transform_kernel_ms(inp, device, repeats=20):
-    """GPU time of the dense ``transform_sdf_kernel`` launch alone [ms] (no Python, no
-    validation): CUDA events around back-to-back launches; on the CPU the launch's wall time."""
+    """GPU time of the dense transform's launch alone [ms] (``ops.transform_launch``, the kernel
+    ``transform`` runs; no Python, no validation, no quad building): CUDA events around
+    back-to-back launches; on the CPU the launch's wall time."""
     from warp_sdf import _warp, ops
 
-    wp = _warp.wp()
-    K = _warp.kernels()
     grid = inp.grid
     batch = tuple(inp.q1.shape[:-1])
     rows, idx = ops._rows_and_index(inp.phi1, grid, batch)
     qf = ops._flat_poses(inp.q1, inp.phi1.dtype, batch, grid.pose_size())
-    (pose,) = ops._pose_rows(grid, ["q"], qf)
+    (pose,), check = ops._pose_rows(grid, ["q"], qf)
+    check()
     dims, geo = ops._internal(grid)
     geo_t = _warp.geo_array(geo, inp.phi1)
     out = torch.empty((idx.shape[0], rows.shape[1]), device=device, dtype=rows.dtype)
-    args = [rows.contiguous(), idx, pose, geo_t, wp.vec3i(*dims), out]
+    rows = rows.contiguous()
+    quads = None
+    if rows.dtype == torch.float32 and idx.shape[0] >= ops.QUAD_REUSE * rows.shape[0]:
+        quads = ops._quads(rows, dims)  # as transform() reads it (the quads are built once here)
 
     def once():
-        _warp.launch(K.transform_sdf_kernel, (idx.shape[0], K.transform_threads(dims)), args, device)
+        ops.transform_launch(rows, idx, pose, geo_t, dims, out, quads)
 
     once()
     _sync(device)

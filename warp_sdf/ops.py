@@ -133,10 +133,13 @@ def _flat_poses(q, dtype, batch, size):
 
 def _pose_rows(grid, names, *qs):
     """world_T_body rows (B, 12) of one or two flat pose tensors (B, P), in one Warp launch
-    and with no autograd (gradients go through ``sum_lines_kernel``). The same launch
-    validates the poses; one device sync reads its flags and raises for bad values."""
+    and with no autograd (gradients go through ``sum_lines_kernel``), and the
+    :class:`_PoseCheck` of their values: the same launch validates the poses (and writes
+    identity rows for bad ones, so that later launches stay in bounds); calling the check
+    raises for bad values. Returns ``(rows, check)``."""
     qf = qs[0]
     rows = [torch.empty((q.shape[0], 12), device=q.device, dtype=q.dtype) for q in qs]
+    flags = None
     if qf.shape[0]:
         flags = torch.zeros(2, dtype=torch.int32, device=qf.device)
         q2 = qs[1] if len(qs) > 1 else qf
@@ -145,8 +148,45 @@ def _pose_rows(grid, names, *qs):
             _warp.kernels().pose_matrix_kernel, (len(qs), qf.shape[0]),
             [qf, q2, int(grid.dim == 3), rows[0], r2, flags], qf.device,
         )
-        _raise_pose_flags(flags, names)
-    return rows
+    return rows, _PoseCheck(flags, names)
+
+
+class _PoseCheck:
+    """The validation flags of one pose launch, read as late as possible.
+
+    On CUDA the flags are copied into a pinned host slot and an event is recorded right
+    after the pose launch; calling the check waits for that event only, so an op can queue
+    its main kernels first and the GPU is never left idle while the host reads the flags
+    (a plain ``tolist`` there cost the dense transform ~0.1 ms per call). Ops call it
+    before they return, so a bad pose still raises from the call that passed it. On the
+    CPU the flags are read directly."""
+
+    _RING = 64  # pinned slots per device, reused in turn (an op's check is pending for one call)
+    _slots: dict = {}
+    _lock = __import__("threading").Lock()
+
+    def __init__(self, flags, names):
+        self.names = names
+        self.host, self.event = flags, None
+        if flags is not None and flags.device.type == "cuda":
+            index = flags.device.index if flags.device.index is not None else torch.cuda.current_device()
+            with _PoseCheck._lock:
+                ring = _PoseCheck._slots.get(index)
+                if ring is None:
+                    pinned = torch.zeros((self._RING, 2), dtype=torch.int32, pin_memory=True)
+                    ring = _PoseCheck._slots[index] = [pinned, [torch.cuda.Event() for _ in range(self._RING)], 0]
+                slot = ring[2]
+                ring[2] = (slot + 1) % self._RING
+            self.host, self.event = ring[0][slot], ring[1][slot]
+            self.host.copy_(flags, non_blocking=True)
+            self.event.record(torch.cuda.current_stream(index))
+
+    def __call__(self):
+        if self.host is None:
+            return
+        if self.event is not None:
+            self.event.synchronize()
+        _raise_pose_flags(self.host, self.names)
 
 
 def _sum_lines(partial, box, segs, value_col, grads, se3, scale, dtype, device):
@@ -228,20 +268,30 @@ def _quads(rows, dims):
 
 
 # ============================================================================ transform
+def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
+    """The forward transform launch into ``out`` (B, N): ``transform_quads_kernel`` when corner
+    quads are given, else ``transform_sdf_kernel``; ``run`` nodes per thread (default
+    ``RUN_LENGTH``). Shared by :func:`transform` and the kernel benchmarks."""
+    K = _warp.kernels()
+    B = idx.shape[0]
+    if B == 0:
+        return out
+    run = K.RUN_LENGTH if run is None else int(run)
+    per_item = K.transform_threads(dims, run)
+    args = [rows if quads is None else _warp.VecView(quads), idx, pose, geo, _warp.wp().vec3i(*dims), run, per_item,
+            out]
+    kernel = K.transform_sdf_kernel if quads is None else K.transform_quads_kernel
+    _warp.launch(kernel, (B * per_item,), args, rows.device)
+    return out
+
+
 class _Transform(torch.autograd.Function):
     @staticmethod
     def forward(ctx, rows, idx, qf, pose, grid, dims, geo, quads):
         wp = _warp.wp()
         K = _warp.kernels()
-        B, N = idx.shape[0], rows.shape[1]
-        out = torch.empty((B, N), device=rows.device, dtype=rows.dtype)
-        if B > 0:
-            dim = (B, K.transform_threads(dims))
-            if quads is not None:
-                _warp.launch(K.transform_quads_kernel, dim, [_warp.VecView(quads), idx, pose, geo, wp.vec3i(*dims), out],
-                             rows.device)
-            else:
-                _warp.launch(K.transform_sdf_kernel, dim, [rows, idx, pose, geo, wp.vec3i(*dims), out], rows.device)
+        out = torch.empty((idx.shape[0], rows.shape[1]), device=rows.device, dtype=rows.dtype)
+        transform_launch(rows, idx, pose, geo, dims, out, quads)
         ctx.save_for_backward(rows, idx, qf, pose)
         ctx.grid, ctx.dims, ctx.geo = grid, dims, geo
         return out
@@ -301,13 +351,14 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), q=_batch_shape(q, 1))
     rows, idx = _rows_and_index(phi, grid, batch)
     qf = _flat_poses(q, phi.dtype, batch, grid.pose_size())
-    (pose,) = _pose_rows(grid, ["q"], qf.detach())
+    (pose,), check = _pose_rows(grid, ["q"], qf.detach())
     dims, geo = _internal(grid)
     rows = rows.contiguous()
     quads = None
     if phi.dtype == torch.float32 and idx.shape[0] >= QUAD_REUSE * rows.shape[0]:
         quads = _quads(rows, dims)
     out = _Transform.apply(rows, idx, qf, pose, grid, dims, _warp.geo_array(geo, phi), quads)
+    check()
     return out.reshape(*batch, *grid.shape)
 
 
@@ -477,7 +528,9 @@ class _Pair:
         self.q1 = _flat_poses(q1, self.dtype, self.batch, P) if q1 is not None else None
         self.q2 = _flat_poses(q2, self.dtype, self.batch, P) if q2 is not None else None
         posed = [(n, q) for n, q in (("q1", self.q1), ("q2", self.q2)) if q is not None]
-        rows = _pose_rows(grid, [n for n, _ in posed], *[q.detach() for _, q in posed]) if posed else []
+        rows, self.check = [], _PoseCheck(None, ())
+        if posed:
+            rows, self.check = _pose_rows(grid, [n for n, _ in posed], *[q.detach() for _, q in posed])
         got = dict(zip([n for n, _ in posed], rows))
         self.pose1, self.pose2 = got.get("q1"), got.get("q2")
         self.dims, geo = _internal(grid)
@@ -642,6 +695,7 @@ def _integral(mode, phi1, phi2, grid, sharpness, q1, q2, names):
     thr2 = delta if q2 is not None and mode == 0 else None
     box, cull = pair.cull(thr1, thr2, skip=delta if q1 is not None or q2 is not None else float("inf"))
     value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, box, cull, mode, a, grid.cell_volume)
+    pair.check()
     return value if value.shape == pair.batch else value.reshape(pair.batch)
 
 
@@ -713,6 +767,7 @@ def contact(phi1, phi2, grid: Grid, q1=None, q2=None) -> torch.Tensor:
         box, cull = _min_bound(pair, box, stride=4)
     pre, node_box = _min_node(pair, box, cull)
     value = _Integrate.apply(pair.rows1, pair.rows2, pair.q1, pair.q2, pair, node_box, _Cull(pair), 2, 1.0, 1.0, pre)
+    pair.check()
     return value if value.shape == pair.batch else value.reshape(pair.batch)
 
 

@@ -452,3 +452,22 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
         monkeypatch.setattr(ops, "QUAD_REUSE", 10**9)
         assert torch.equal(edited, ws.transform(phi, inp.grid, q))
     assert not torch.equal(edited, quad)
+
+
+@pytest.mark.parametrize("shape", [(37, 23), (13, 10, 19)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_every_run_length_matches_the_reference(device, shape, dtype, monkeypatch):
+    # the kernels walk runs of nodes per thread (ops.TRANSFORM_RUN); grids whose sides are
+    # not multiples of the run or of the 8 x 8 thread tiles leave partial runs and tiles,
+    # which must give the same values as full ones
+    from warp_sdf import ops
+
+    inp = R.make_inputs(shape, batch=(5,), seed=7, skew=True)
+    phi, q = inp.phi1.to(device, dtype), inp.q1.to(device, dtype)
+    q[0, : inp.grid.dim] *= 3.0  # mostly out of the grid: the extension
+    expected = R.transform_ref(phi.double().cpu(), inp.grid, q.double().cpu())
+    atol = 1e-10 if dtype == torch.float64 else 2e-6
+    for run in (1, 3, 8, 32):
+        monkeypatch.setitem(ops.TRANSFORM_RUN, torch.device(device).type, run)
+        out = ws.transform(phi, inp.grid, q)
+        torch.testing.assert_close(out.double().cpu(), expected, rtol=0, atol=atol, msg=f"run {run}")

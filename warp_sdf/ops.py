@@ -268,15 +268,21 @@ def _quads(rows, dims):
 
 
 # ============================================================================ transform
+# Output nodes per thread of the transform kernels, per device type: on the CPU (one core
+# walks every thread) long runs amortise the per-thread setup; on CUDA shorter runs keep
+# enough threads in flight.
+TRANSFORM_RUN = {"cpu": 32, "cuda": 8}
+
+
 def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
     """The forward transform launch into ``out`` (B, N): ``transform_quads_kernel`` when corner
     quads are given, else ``transform_sdf_kernel``; ``run`` nodes per thread (default
-    ``RUN_LENGTH``). Shared by :func:`transform` and the kernel benchmarks."""
+    ``TRANSFORM_RUN`` of the device). Shared by :func:`transform` and the kernel benchmarks."""
     K = _warp.kernels()
     B = idx.shape[0]
     if B == 0:
         return out
-    run = K.RUN_LENGTH if run is None else int(run)
+    run = TRANSFORM_RUN.get(rows.device.type, K.RUN_LENGTH) if run is None else int(run)
     per_item = K.transform_threads(dims, run)
     args = [rows if quads is None else _warp.VecView(quads), idx, pose, geo, _warp.wp().vec3i(*dims), run, per_item,
             out]

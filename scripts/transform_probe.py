@@ -183,6 +183,41 @@ def gather_quad_k(quads: wp.array(dtype=wp.vec4), brick: int, pose: wp.array2d(d
     hi4 = quads[quad_index(a + 1, c, e, m, brick)]
     out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
 
+from warp_sdf.kernels.sdf_ops import cell_axis as K_cell_axis  # noqa: E402  (production helpers, for run_math_only_k)
+from warp_sdf.kernels.sdf_ops import cell_run as K_cell_run  # noqa: E402
+from warp_sdf.kernels.sdf_ops import outside_distance as K_outside_distance  # noqa: E402
+from warp_sdf.kernels.sdf_ops import run_start as K_run_start  # noqa: E402
+
+
+@wp.kernel
+def run_math_only_k(pose: wp.array2d(dtype=float), geo: wp.array(dtype=float), dims: wp.vec3i, run: int,
+                    per_item: int, out: wp.array2d(dtype=float)):
+    """The production run kernel (3D) with its eight loads replaced by values made from the
+    cell index: its arithmetic, index math and stores, no gathers."""
+    tg = wp.tid()
+    b = tg // per_item
+    i, j, k, count = K_run_start(tg - b * per_item, dims, run)
+    if count == 0:
+        return
+    n0 = dims[0]
+    n1 = dims[1]
+    n2 = dims[2]
+    u, d = K_cell_run(pose, b, geo, i, j, k, 1, 0)
+    n = (i * n1 + j) * n2 + k
+    for s in range(count):
+        fs = float(s)
+        c1, f1, e1 = K_cell_axis(u[1] + fs * d[1], n1)
+        c2, f2, e2 = K_cell_axis(u[2] + fs * d[2], n2)
+        c0, f0, e0 = K_cell_axis(u[0] + fs * d[0], n0)
+        v = float((c0 * n1 + c1) * n2 + c2)
+        a00 = v + f2
+        a01 = v + 2.0 * f2
+        a10 = v - f2
+        a11 = v + 3.0 * f2
+        b0 = a00 + f1 * (a01 - a00)
+        b1 = a10 + f1 * (a11 - a10)
+        out[b, n + s * n1 * n2] = K_outside_distance(b0 + f0 * (b1 - b0), e0, e1, e2, geo)
+
 
 def main(out_dir=None):
     from warp_sdf import _warp, ops
@@ -246,6 +281,21 @@ def main(out_dir=None):
         variants[f"production_quads_run{run}"] = (lambda run=run: ops.transform_launch(rows, idx, pose, geo_t, dims,
                                                                                        out, pq, run=run))
     variants["production_call"] = lambda: ops.transform(inp.phi1, grid, inp.q1)
+    pid = ident.to(pose.dtype)
+    variants["production_run8_identity"] = lambda: ops.transform_launch(rows, idx, pid, geo_t, dims, out, run=8)
+    per8 = K.transform_threads(dims, 8)
+    variants["production_run8_math_only"] = lambda: wp.launch(run_math_only_k, B * per8, [p, arr(geo_t), wp.vec3i(*dims),
+                                                                                            8, per8, o], device=wdev,
+                                                                                            stream=stream)
+    inp2d = ref.make_inputs((140, 140), batch=(1024,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
+    r2d, i2d = ops._rows_and_index(inp2d.phi1, inp2d.grid, (1024,))
+    (p2d,), c2d = ops._pose_rows(inp2d.grid, ["q"], ops._flat_poses(inp2d.q1, torch.float32, (1024,), 3))
+    c2d()
+    d2d, g2d = ops._internal(inp2d.grid)
+    out2d = torch.empty((1024, 140 * 140), device=dev)
+    for run in (4, 8, 16):
+        variants[f"production_2d_b1024_run{run}"] = (lambda run=run: ops.transform_launch(
+            r2d.contiguous(), i2d, p2d, _warp.geo_array(g2d, inp2d.phi1), d2d, out2d, run=run))
     if gather_quad128_k is not None:
         variants.update({
             "quad128_rowmajor": lambda: wp.launch(gather_quad128_k, (B, T), [qflat[0], 0, p, lo, h, 64, o], device=wdev,
@@ -284,7 +334,8 @@ def main(out_dir=None):
         stop.record()
         stop.synchronize()
         ms = start.elapsed_time(stop) / 20
-        line = f"{name:10s} {ms:7.4f} ms  {out.numel() * 4 / (ms * 1e-3) / 1e9:7.1f} GB/s of writes"
+        written = out2d.numel() if name.startswith("production_2d") else out.numel()
+        line = f"{name:10s} {ms:7.4f} ms  {written * 4 / (ms * 1e-3) / 1e9:7.1f} GB/s of writes"
 
         print(line, flush=True)
         lines.append(line)

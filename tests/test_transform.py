@@ -440,16 +440,17 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
     calls = []
     build = ops._quads
     monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(1) or build(*a))
+    monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})  # CUDA's default: never
     with torch.no_grad():
         quad = ws.transform(phi, inp.grid, q)
         assert calls  # the quad path ran
-        monkeypatch.setattr(ops, "QUAD_REUSE", 10**9)
+        monkeypatch.setattr(ops, "QUAD_REUSE", {})
         scalar = ws.transform(phi, inp.grid, q)
         assert torch.equal(quad, scalar)
-        monkeypatch.setattr(ops, "QUAD_REUSE", 4)
+        monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
         phi.data.mul_(2.0)
         edited = ws.transform(phi, inp.grid, q)
-        monkeypatch.setattr(ops, "QUAD_REUSE", 10**9)
+        monkeypatch.setattr(ops, "QUAD_REUSE", {})
         assert torch.equal(edited, ws.transform(phi, inp.grid, q))
     assert not torch.equal(edited, quad)
 

@@ -138,7 +138,7 @@ def transform_kernel_ms(inp, device, repeats=20):
     out = torch.empty((idx.shape[0], rows.shape[1]), device=device, dtype=rows.dtype)
     rows = rows.contiguous()
     quads = None
-    if rows.dtype == torch.float32 and idx.shape[0] >= ops.QUAD_REUSE * rows.shape[0]:
+    if ops._use_quads(rows, idx):
         quads = ops._quads(rows, dims)  # as transform() reads it (the quads are built once here)
 
     def once():

@@ -415,9 +415,29 @@ def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, quads: 
     )
 
 
+_LOAD_QUAD = """
+#if defined(__CUDA_ARCH__)
+    const float4 v = __ldg(reinterpret_cast<const float4*>(q.data) + idx);
+    return wp::vec_t<4, float>(v.x, v.y, v.z, v.w);
+#else
+    const float* p = reinterpret_cast<const float*>(q.data) + 4 * idx;
+    return wp::vec_t<4, float>(p[0], p[1], p[2], p[3]);
+#endif
+"""
+
+
+@wp.func_native(_LOAD_QUAD)
+def load_quad(q: wp.array(dtype=wp.float32), idx: int) -> wp.vec4:
+    """Quad ``idx`` of a flat float32 array of quads as one 16-byte load (``float4`` through the
+    read-only cache on CUDA). A ``wp.vec4`` element read would compile to four 4-byte loads,
+    since Warp aligns vectors to their scalar only; torch allocations are 16-byte aligned,
+    so ``idx * 16`` bytes is too. The array must be contiguous (it is: ``ops._quads``)."""
+    ...
+
+
 @wp.kernel(enable_backward=False)
 def transform_quads_kernel(
-    quads: wp.array2d(dtype=wp.vec4),
+    quads: wp.array(dtype=wp.float32),
     phi_idx: wp.array(dtype=wp.int32),
     pose: wp.array2d(dtype=wp.float32),
     geo: wp.array(dtype=wp.float32),
@@ -426,9 +446,10 @@ def transform_quads_kernel(
     per_item: int,
     out: wp.array2d(dtype=wp.float32),
 ):
-    """:func:`transform_sdf_kernel` reading corner quads (:func:`make_quads_kernel`): one 16-byte
-    load per cell slab (2 in 3D, 1 in 2D) instead of 4 scalar loads each, with the same
-    arithmetic in the same order, so the result is bit-identical. Same launch and runs."""
+    """:func:`transform_sdf_kernel` reading corner quads (:func:`make_quads_kernel`, here as one
+    flat float32 array ``(R * N * 4,)``): one 16-byte load per cell slab (2 in 3D, 1 in 2D,
+    :func:`load_quad`) instead of 4 scalar loads each, with the same arithmetic in the same
+    order, so the result is bit-identical. Same launch and runs."""
     tg = wp.tid()
     b = tg // per_item
     i, j, k, count = run_start(tg - b * per_item, dims, run)
@@ -445,7 +466,7 @@ def transform_quads_kernel(
         step = 8
         nstep = 8 * n2
     u, d = cell_run(pose, b, geo, i, j, k, step, axis)
-    row = phi_idx[b]
+    start = phi_idx[b] * (n0 * n1 * n2)
     n = (i * n1 + j) * n2 + k
     for s in range(count):
         fs = float(s)
@@ -454,7 +475,7 @@ def transform_quads_kernel(
         e0 = float(0.0)
         val = float(0.0)
         if n0 == 1:
-            q = quads[row, c1 * n2 + c2]
+            q = load_quad(quads, start + c1 * n2 + c2)
             a0 = q[0] + f2 * (q[1] - q[0])
             a1 = q[2] + f2 * (q[3] - q[2])
             val = a0 + f1 * (a1 - a0)
@@ -462,8 +483,8 @@ def transform_quads_kernel(
             c0, f0, g0 = cell_axis(u[0] + fs * d[0], n0)
             e0 = g0
             base = (c0 * n1 + c1) * n2 + c2
-            q = quads[row, base]
-            w = quads[row, base + n1 * n2]
+            q = load_quad(quads, start + base)
+            w = load_quad(quads, start + base + n1 * n2)
             a00 = q[0] + f2 * (q[1] - q[0])
             a01 = q[2] + f2 * (q[3] - q[2])
             a10 = w[0] + f2 * (w[1] - w[0])

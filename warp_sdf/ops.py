@@ -293,8 +293,7 @@ def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
         return out
     run = TRANSFORM_RUN.get(rows.device.type, K.RUN_LENGTH) if run is None else int(run)
     per_item = K.transform_threads(dims, run)
-    args = [rows if quads is None else _warp.VecView(quads), idx, pose, geo, _warp.wp().vec3i(*dims), run, per_item,
-            out]
+    args = [rows if quads is None else quads.view(-1), idx, pose, geo, _warp.wp().vec3i(*dims), run, per_item, out]
     kernel = K.transform_sdf_kernel if quads is None else K.transform_quads_kernel
     _warp.launch(kernel, (B * per_item,), args, rows.device)
     return out

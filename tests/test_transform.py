@@ -440,7 +440,8 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
     calls = []
     build = ops._quads
     monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(1) or build(*a))
-    monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})  # CUDA's default: never
+    monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
+    monkeypatch.setattr(ops, "QUAD_MIN_OUTPUTS", 0)  # these grids are below the default
     with torch.no_grad():
         quad = ws.transform(phi, inp.grid, q)
         assert calls  # the quad path ran

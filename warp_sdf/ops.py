@@ -261,10 +261,16 @@ def _derived(phi, kind, dims, build):
 QUAD_REUSE = {"cpu": 4, "cuda": 4}
 
 
+#: ... and when the call has at least this many outputs: below it the quad build's extra
+#: launch costs more host time than the quads save (CPU, 2D 4x4 batch 8: 25 us of 114).
+QUAD_MIN_OUTPUTS = 1 << 16
+
+
 def _use_quads(rows, idx):
     """Whether ``transform`` reads SDF rows (R, N) for batch index ``idx`` through corner quads."""
     reuse = QUAD_REUSE.get(rows.device.type)
-    return rows.dtype == torch.float32 and reuse is not None and idx.shape[0] >= reuse * rows.shape[0]
+    return (rows.dtype == torch.float32 and reuse is not None and idx.shape[0] >= reuse * rows.shape[0]
+            and idx.shape[0] * rows.shape[1] >= QUAD_MIN_OUTPUTS)
 
 
 def _quads(rows, dims):
@@ -371,7 +377,11 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     quads = None
     if _use_quads(rows, idx):
         quads = _quads(rows, dims)
-    out = _Transform.apply(rows, idx, qf, pose, grid, dims, _warp.geo_array(geo, phi), quads)
+    geo_t = _warp.geo_array(geo, phi)
+    if torch.is_grad_enabled() and (phi.requires_grad or q.requires_grad):
+        out = _Transform.apply(rows, idx, qf, pose, grid, dims, geo_t, quads)
+    else:  # no graph to record: the same launch without autograd's per-call cost
+        out = transform_launch(rows, idx, pose, geo_t, dims, rows.new_empty((idx.shape[0], rows.shape[1])), quads)
     check()
     return out.reshape(*batch, *grid.shape)
 

@@ -416,22 +416,24 @@ def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, quads: 
 
 
 _LOAD_QUAD = """
+    const size_t i = static_cast<size_t>(row) * static_cast<size_t>(count) + static_cast<size_t>(node);
 #if defined(__CUDA_ARCH__)
-    const float4 v = __ldg(reinterpret_cast<const float4*>(q.data) + idx);
+    const float4 v = __ldg(reinterpret_cast<const float4*>(q.data) + i);
     return wp::vec_t<4, float>(v.x, v.y, v.z, v.w);
 #else
-    const float* p = reinterpret_cast<const float*>(q.data) + 4 * idx;
+    const float* p = reinterpret_cast<const float*>(q.data) + 4 * i;
     return wp::vec_t<4, float>(p[0], p[1], p[2], p[3]);
 #endif
 """
 
 
 @wp.func_native(_LOAD_QUAD)
-def load_quad(q: wp.array(dtype=wp.float32), idx: int) -> wp.vec4:
-    """Quad ``idx`` of a flat float32 array of quads as one 16-byte load (``float4`` through the
-    read-only cache on CUDA). A ``wp.vec4`` element read would compile to four 4-byte loads,
-    since Warp aligns vectors to their scalar only; torch allocations are 16-byte aligned,
-    so ``idx * 16`` bytes is too. The array must be contiguous (it is: ``ops._quads``)."""
+def load_quad(q: wp.array(dtype=wp.float32), row: int, count: int, node: int) -> wp.vec4:
+    """Quad ``node`` of SDF row ``row`` (``count`` nodes per row) from a flat float32 array of
+    quads, as one 16-byte load (``float4`` through the read-only cache on CUDA); the offset is
+    computed in 64 bits, since ``rows * nodes * 4`` may pass 2^31. A ``wp.vec4`` element read
+    would compile to four 4-byte loads, since Warp aligns vectors to their scalar only; the
+    array must be contiguous and 16-byte aligned (``ops.transform_launch`` checks)."""
     ...
 
 
@@ -466,7 +468,8 @@ def transform_quads_kernel(
         step = 8
         nstep = 8 * n2
     u, d = cell_run(pose, b, geo, i, j, k, step, axis)
-    start = phi_idx[b] * (n0 * n1 * n2)
+    row = phi_idx[b]
+    count_n = n0 * n1 * n2
     n = (i * n1 + j) * n2 + k
     for s in range(count):
         fs = float(s)
@@ -475,7 +478,7 @@ def transform_quads_kernel(
         e0 = float(0.0)
         val = float(0.0)
         if n0 == 1:
-            q = load_quad(quads, start + c1 * n2 + c2)
+            q = load_quad(quads, row, count_n, c1 * n2 + c2)
             a0 = q[0] + f2 * (q[1] - q[0])
             a1 = q[2] + f2 * (q[3] - q[2])
             val = a0 + f1 * (a1 - a0)
@@ -483,8 +486,8 @@ def transform_quads_kernel(
             c0, f0, g0 = cell_axis(u[0] + fs * d[0], n0)
             e0 = g0
             base = (c0 * n1 + c1) * n2 + c2
-            q = load_quad(quads, start + base)
-            w = load_quad(quads, start + base + n1 * n2)
+            q = load_quad(quads, row, count_n, base)
+            w = load_quad(quads, row, count_n, base + n1 * n2)
             a00 = q[0] + f2 * (q[1] - q[0])
             a01 = q[2] + f2 * (q[3] - q[2])
             a10 = w[0] + f2 * (w[1] - w[0])

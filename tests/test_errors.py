@@ -85,6 +85,33 @@ def test_bad_pose_checks_stay_right_over_many_calls(device, grid):
     assert torch.equal(ws.collision(phi, phi2, grid, q1=q, q2=q2), want_c)
 
 
+def test_slot_ring_never_shares_a_pending_slot():
+    """The pinned flag slots of the deferred pose checks (``ops._SlotRing``): a slot is never
+    handed to two pending checks, however many are pending; released slots come back."""
+    from warp_sdf import ops
+
+    made = []
+    ring = ops._SlotRing(2, lambda: made.append(object()) or made[-1])
+    taken = [ring.acquire() for _ in range(4)]
+    slots = [s for _, s in taken]
+    assert len({id(s) for s in slots}) == 4  # two from the ring, two fresh
+    assert [i is None for i, _ in taken] == [False, False, True, True]
+    ring.release(taken[0][0])
+    i, s = ring.acquire()
+    assert i == taken[0][0] and s is slots[0]
+    for i, _ in taken[1:]:
+        ring.release(i)
+
+
+def test_sdf_dtype_must_be_a_kernel_dtype(device):
+    phi, phi2, q, q2 = _inputs(G2, device)
+    for bad in (torch.float16, torch.bfloat16):
+        with pytest.raises(TypeError, match=r"\bphi\b.*float32 or float64"):
+            ws.transform(phi.to(bad), G2, q)
+        with pytest.raises(TypeError, match=r"phi1.*float32 or float64"):
+            ws.collision(phi.to(bad), phi2.to(bad), G2, q1=q)
+
+
 @pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
 def test_bad_pose_rows_are_identity(device, grid):
     """Kernels launched before the flags are read see the identity for a bad pose, not its

@@ -458,18 +458,43 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
 
 @pytest.mark.parametrize("shape", [(37, 23), (13, 10, 19)])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_every_run_length_matches_the_reference(device, shape, dtype, monkeypatch):
+def test_every_run_length_matches_the_reference(device, shape, dtype):
     # the kernels walk runs of nodes per thread (ops.TRANSFORM_RUN); grids whose sides are
-    # not multiples of the run or of the 8 x 8 thread tiles leave partial runs and tiles,
-    # which must give the same values as full ones
+    # not multiples of the run or of the 8 x 8 thread tiles leave partial runs and tiles.
+    # Each launch writes into NaN (with a guard row after the batch), so a node that is
+    # missed or written twice out of place shows; float32 runs both the scalar and the
+    # corner-quad kernel
+    from warp_sdf import _warp, ops
+
+    inp = R.make_inputs(shape, batch=(5,), phi_batch=(), seed=7, skew=True)
+    grid = inp.grid
+    phi, q = inp.phi1.to(device, dtype), inp.q1.to(device, dtype)
+    q[0, : grid.dim] *= 3.0  # mostly out of the grid: the extension
+    expected = R.transform_ref(phi.double().cpu(), grid, q.double().cpu()).reshape(5, -1)
+    rows, idx = ops._rows_and_index(phi, grid, (5,))
+    (pose,), check = ops._pose_rows(grid, ["q"], ops._flat_poses(q, dtype, (5,), grid.pose_size()))
+    check()
+    dims, geo = ops._internal(grid)
+    geo_t = _warp.geo_array(geo, phi)
+    sources = [None] + ([ops._quads(rows.contiguous(), dims)] if dtype == torch.float32 else [])
+    atol = 1e-10 if dtype == torch.float64 else 2e-6
+    for quads in sources:
+        for run in (1, 3, 8, 16, 32):
+            out = torch.full((6, grid.node_count), math.nan, device=device, dtype=dtype)
+            ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run)
+            what = f"run {run}, {'quads' if quads is not None else 'scalar'}"
+            assert torch.isnan(out[5]).all(), what  # nothing past the batch
+            torch.testing.assert_close(out[:5].double().cpu(), expected, rtol=0, atol=atol, msg=what)
+
+
+def test_transform_batch_in_chunks(device, monkeypatch):
+    # a 1D launch has at most 2^31 threads (ops.LAUNCH_MAX_THREADS): a larger batch goes in
+    # chunks, which must give the same result as one launch (here with a tiny limit)
     from warp_sdf import ops
 
-    inp = R.make_inputs(shape, batch=(5,), seed=7, skew=True)
-    phi, q = inp.phi1.to(device, dtype), inp.q1.to(device, dtype)
-    q[0, : inp.grid.dim] *= 3.0  # mostly out of the grid: the extension
-    expected = R.transform_ref(phi.double().cpu(), inp.grid, q.double().cpu())
-    atol = 1e-10 if dtype == torch.float64 else 2e-6
-    for run in (1, 3, 8, 32):
-        monkeypatch.setitem(ops.TRANSFORM_RUN, torch.device(device).type, run)
-        out = ws.transform(phi, inp.grid, q)
-        torch.testing.assert_close(out.double().cpu(), expected, rtol=0, atol=atol, msg=f"run {run}")
+    inp = R.make_inputs((21, 18), batch=(7,), phi_batch=(), seed=2, skew=True)
+    whole = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
+    per_item = ops._warp.kernels().transform_threads((1, 21, 18), ops.TRANSFORM_RUN[torch.device(device).type])
+    monkeypatch.setattr(ops, "LAUNCH_MAX_THREADS", 2 * per_item + 5)  # chunks of 2 items
+    chunked = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
+    assert torch.equal(whole, chunked)

@@ -38,6 +38,14 @@ def _check_tensor(t, name):
         raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
 
 
+def _check_sdf(grid, phi, name):
+    """``grid.check_sdf`` plus the kernels' dtypes: float32 or float64 (a float16 or bfloat16
+    SDF would otherwise reach a kernel overload that does not exist, or be misread)."""
+    grid.check_sdf(phi, name)
+    if phi.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"{name} must be float32 or float64, got {phi.dtype}")
+
+
 def _check_grid(grid):
     if not isinstance(grid, Grid):
         raise TypeError(f"grid must be a warp_sdf.Grid, got {type(grid).__name__}")
@@ -62,8 +70,8 @@ def _check_pose(q, grid, name):
 
 
 def _raise_pose_flags(flags, names):
-    """Raise for the validation bits that pose_matrix_kernel set (one device sync for all poses)."""
-    for name, bits in zip(names, flags.tolist()):
+    """Raise for the validation bits that pose_matrix_kernel set (a list of ints, per name)."""
+    for name, bits in zip(names, flags):
         if bits & 1:
             raise ValueError(f"{name} contains NaN or infinite values")
         if bits & 2:
@@ -151,6 +159,31 @@ def _pose_rows(grid, names, *qs):
     return rows, _PoseCheck(flags, names)
 
 
+class _SlotRing:
+    """A fixed set of reusable slots (made by ``make``), handed out one pending user at a time:
+    :meth:`acquire` gives a free slot, or a fresh one when all are in use (so a slot is never
+    shared, whatever the number of pending users or threads); :meth:`release` returns it."""
+
+    def __init__(self, size, make):
+        self._make = make
+        self._slots = [make() for _ in range(size)]
+        self._free = list(range(size))
+        self._lock = __import__("threading").Lock()
+
+    def acquire(self):
+        """(index or None for a fresh slot, slot)."""
+        with self._lock:
+            if self._free:
+                i = self._free.pop()
+                return i, self._slots[i]
+        return None, self._make()
+
+    def release(self, index):
+        if index is not None:
+            with self._lock:
+                self._free.append(index)
+
+
 class _PoseCheck:
     """The validation flags of one pose launch, read as late as possible.
 
@@ -158,35 +191,50 @@ class _PoseCheck:
     after the pose launch; calling the check waits for that event only, so an op can queue
     its main kernels first and the GPU is never left idle while the host reads the flags
     (a plain ``tolist`` there cost the dense transform ~0.1 ms per call). Ops call it
-    before they return, so a bad pose still raises from the call that passed it. On the
-    CPU the flags are read directly."""
+    before they return, so a bad pose still raises from the call that passed it. The slot
+    (pinned flags + event, from a per-device :class:`_SlotRing`) is released once read, or
+    when the check is dropped unread. On the CPU the flags are read directly."""
 
-    _RING = 64  # pinned slots per device, reused in turn (an op's check is pending for one call)
-    _slots: dict = {}
+    _RING = 64  # pinned slots per device
+    _rings: dict = {}
     _lock = __import__("threading").Lock()
 
     def __init__(self, flags, names):
         self.names = names
-        self.host, self.event = flags, None
+        self.host, self.event, self._ring, self._slot = flags, None, None, None
         if flags is not None and flags.device.type == "cuda":
             index = flags.device.index if flags.device.index is not None else torch.cuda.current_device()
-            with _PoseCheck._lock:
-                ring = _PoseCheck._slots.get(index)
-                if ring is None:
-                    pinned = torch.zeros((self._RING, 2), dtype=torch.int32, pin_memory=True)
-                    ring = _PoseCheck._slots[index] = [pinned, [torch.cuda.Event() for _ in range(self._RING)], 0]
-                slot = ring[2]
-                ring[2] = (slot + 1) % self._RING
-            self.host, self.event = ring[0][slot], ring[1][slot]
+            ring = _PoseCheck._rings.get(index)
+            if ring is None:
+                with _PoseCheck._lock:
+                    ring = _PoseCheck._rings.get(index)
+                    if ring is None:
+                        ring = _PoseCheck._rings[index] = _SlotRing(self._RING, lambda: (
+                            torch.zeros(2, dtype=torch.int32, pin_memory=True), torch.cuda.Event()))
+            self._ring = ring
+            self._slot, (self.host, self.event) = ring.acquire()
             self.host.copy_(flags, non_blocking=True)
             self.event.record(torch.cuda.current_stream(index))
+
+    def _release(self):
+        if self._ring is not None:
+            ring, self._ring = self._ring, None
+            ring.release(self._slot)
 
     def __call__(self):
         if self.host is None:
             return
-        if self.event is not None:
-            self.event.synchronize()
-        _raise_pose_flags(self.host, self.names)
+        try:
+            if self.event is not None:
+                self.event.synchronize()
+            bits = self.host.tolist()
+        finally:
+            self.host = None  # read once: the slot may be handed out again now
+            self._release()
+        _raise_pose_flags(bits, self.names)
+
+    def __del__(self):
+        self._release()
 
 
 def _sum_lines(partial, box, segs, value_col, grads, se3, scale, dtype, device):
@@ -283,6 +331,9 @@ def _quads(rows, dims):
 
 
 # ============================================================================ transform
+#: Threads of one 1D Warp launch (wp.tid() is a 32-bit int): larger transform batches go in chunks.
+LAUNCH_MAX_THREADS = 2**31 - 1
+
 # Output nodes per thread of the transform kernels, per device type: long runs amortise the
 # per-thread setup (on an H100, 3D 64^3 batch 64 with quads: runs of 4 / 8 / 16 take
 # 0.147 / 0.119 / 0.109 ms); a 64^3 batch-64 call still has 1 M threads at 16.
@@ -292,16 +343,28 @@ TRANSFORM_RUN = {"cpu": 32, "cuda": 16}
 def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
     """The forward transform launch into ``out`` (B, N): ``transform_quads_kernel`` when corner
     quads are given, else ``transform_sdf_kernel``; ``run`` nodes per thread (default
-    ``TRANSFORM_RUN`` of the device). Shared by :func:`transform` and the kernel benchmarks."""
+    ``TRANSFORM_RUN`` of the device). Shared by :func:`transform` and the kernel benchmarks.
+    A 1D Warp launch has at most 2^31 threads, so a larger batch goes in chunks."""
     K = _warp.kernels()
     B = idx.shape[0]
     if B == 0:
         return out
     run = TRANSFORM_RUN.get(rows.device.type, K.RUN_LENGTH) if run is None else int(run)
     per_item = K.transform_threads(dims, run)
-    args = [rows if quads is None else quads.view(-1), idx, pose, geo, _warp.wp().vec3i(*dims), run, per_item, out]
-    kernel = K.transform_sdf_kernel if quads is None else K.transform_quads_kernel
-    _warp.launch(kernel, (B * per_item,), args, rows.device)
+    if quads is None:
+        src, kernel = rows, K.transform_sdf_kernel
+    else:
+        # load_quad reads 16 bytes at a time: the quads must be contiguous and 16-byte aligned
+        if not quads.is_contiguous() or quads.data_ptr() % 16:
+            raise RuntimeError("corner quads must be a contiguous, 16-byte aligned tensor")
+        src, kernel = quads.view(-1), K.transform_quads_kernel
+    chunk = max(1, LAUNCH_MAX_THREADS // per_item)
+    wdims = _warp.wp().vec3i(*dims)
+    for b0 in range(0, B, chunk):
+        b1 = min(B, b0 + chunk)
+        sl = slice(b0, b1) if (b0, b1) != (0, B) else slice(None)
+        _warp.launch(kernel, ((b1 - b0) * per_item,), [src, idx[sl], pose[sl], geo, wdims, run, per_item, out[sl]],
+                     rows.device)
     return out
 
 
@@ -365,7 +428,7 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
         ``(*broadcast(Bphi, Bq), *grid.shape)``, dtype of ``phi``.
     """
     _check_grid(grid)
-    grid.check_sdf(phi, "phi")
+    _check_sdf(grid, phi, "phi")
     _check_pose(q, grid, "q")
     _check_same_device(phi=phi, q=q)
     batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), q=_batch_shape(q, 1))
@@ -464,7 +527,7 @@ def sample(phi: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
         ``(*broadcast(Bphi, Bp), M)`` values [m].
     """
     _check_grid(grid)
-    grid.check_sdf(phi, "phi")
+    _check_sdf(grid, phi, "phi")
     _check_tensor(points, "points")
     _check_same_device(phi=phi, points=points)
     if points.dim() < 2 or points.shape[-1] != grid.dim:
@@ -529,8 +592,8 @@ class _Pair:
     def __init__(self, phi1, phi2, grid, q1, q2, names):
         n1, n2 = names
         _check_grid(grid)
-        grid.check_sdf(phi1, n1)
-        grid.check_sdf(phi2, n2)
+        _check_sdf(grid, phi1, n1)
+        _check_sdf(grid, phi2, n2)
         if phi1.dtype != phi2.dtype:
             raise TypeError(f"{n1} and {n2} must have the same dtype, got {phi1.dtype} and {phi2.dtype}")
         if q1 is not None:

@@ -301,11 +301,13 @@ def cell_axis(u: Any, n: int):
 
 
 @wp.func
-def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, geo: wp.array(dtype=Any)):
-    """v + |p - clamp(p)| from the clamped-off parts e (cell units): the out-of-grid extension."""
-    w0 = e0 * geo[3]
-    w1 = e1 * geo[4]
-    w2 = e2 * geo[5]
+def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, h: Any):
+    """v + |p - clamp(p)| from the clamped-off parts e (cell units) and the spacing h (a
+    3-vector, read from ``geo`` once per thread: the compiler can't hoist array loads past
+    the output stores): the out-of-grid extension."""
+    w0 = e0 * h[0]
+    w1 = e1 * h[1]
+    w2 = e2 * h[2]
     ee = w0 * w0 + w1 * w1 + w2 * w2
     if ee > type(v)(0.0):
         return v + wp.sqrt(ee)
@@ -347,6 +349,7 @@ def transform_sdf_kernel(
         step = 8
         nstep = 8 * n2
     u, d = cell_run(pose, b, geo, i, j, k, step, axis)
+    h = wp.vector(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     n = (i * n1 + j) * n2 + k
     zero = geo[0] * type(geo[0])(0.0)
@@ -385,7 +388,7 @@ def transform_sdf_kernel(
             b0 = a00 + f1 * (a01 - a00)
             b1 = a10 + f1 * (a11 - a10)
             val = b0 + f0 * (b1 - b0)
-        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, geo)
+        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, h)
 
 
 def transform_threads(dims, run: int = RUN_LENGTH) -> int:
@@ -468,6 +471,7 @@ def transform_quads_kernel(
         step = 8
         nstep = 8 * n2
     u, d = cell_run(pose, b, geo, i, j, k, step, axis)
+    h = wp.vec3(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     count_n = n0 * n1 * n2
     n = (i * n1 + j) * n2 + k
@@ -495,7 +499,7 @@ def transform_quads_kernel(
             b0 = a00 + f1 * (a01 - a00)
             b1 = a10 + f1 * (a11 - a10)
             val = b0 + f0 * (b1 - b0)
-        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, geo)
+        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, h)
 
 
 @wp.kernel(enable_backward=False)

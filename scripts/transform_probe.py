@@ -216,7 +216,7 @@ def run_math_only_k(pose: wp.array2d(dtype=float), geo: wp.array(dtype=float), d
         a11 = v + 3.0 * f2
         b0 = a00 + f1 * (a01 - a00)
         b1 = a10 + f1 * (a11 - a10)
-        out[b, n + s * n1 * n2] = K_outside_distance(b0 + f0 * (b1 - b0), e0, e1, e2, geo)
+        out[b, n + s * n1 * n2] = K_outside_distance(b0 + f0 * (b1 - b0), e0, e1, e2, wp.vec3(geo[3], geo[4], geo[5]))
 
 
 def main(out_dir=None):

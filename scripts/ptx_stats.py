@@ -1,0 +1,44 @@
+"""Compile the kernel module for a CUDA architecture through NVRTC (no GPU needed) and count,
+per kernel entry, its PTX lines, global loads / stores and 16-byte loads: an offline check
+of what a kernel change does to the CUDA code.
+
+Usage: python3 scripts/ptx_stats.py [ARCH=90] [NAME_FILTER=transform] [OUT_DIR=/tmp/warp_sdf_ptx]
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+
+def entries(ptx: str):
+    for part in re.split(r"\n(?=\.visible \.entry )", ptx):
+        m = re.match(r"\.visible \.entry (\w+)\(", part)
+        if m:
+            yield m.group(1), part
+
+
+def main(arch=90, name_filter="transform", out_dir="/tmp/warp_sdf_ptx"):
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    if not wp.get_cuda_toolkit_version():
+        sys.exit("this Warp build has no CUDA compiler (NVRTC)")
+    import warp_sdf.kernels.sdf_ops as K
+
+    (path,) = wp.compile_aot_module(K, arch=int(arch), module_dir=out_dir, use_ptx=True)
+    ptx = Path(path).read_text(errors="replace")
+    print(f"{'kernel':70s} {'lines':>6s} {'ld.global':>9s} {'v4 loads':>8s} {'st.global':>9s}")
+    for name, body in entries(ptx):
+        if name_filter in name:
+            loads = len(re.findall(r"\bld\.global\.", body))
+            stores = len(re.findall(r"\bst\.global\.", body))
+            v4 = body.count("ld.global.nc.v4.f32")
+            print(f"{name:70s} {body.count(chr(10)):6d} {loads:9d} {v4:8d} {stores:9d}")
+    return ptx
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])

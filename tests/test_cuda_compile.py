@@ -1,0 +1,27 @@
+"""The kernel module compiles for CUDA on any machine: Warp's NVRTC builds the PTX without a GPU,
+so a CUDA-only compile error (in a ``func_native`` snippet, say) shows in CI too."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+
+def test_kernels_compile_for_sm90(tmp_path):
+    import warp as wp
+
+    wp.init()
+    if not wp.get_cuda_toolkit_version():
+        pytest.skip("this Warp build has no CUDA compiler (NVRTC)")
+    import warp_sdf.kernels.sdf_ops as K
+
+    (path,) = wp.compile_aot_module(K, arch=90, module_dir=str(tmp_path), use_ptx=True)
+    ptx = Path(path).read_text(errors="replace")
+    bodies = {m.group(1): m.group(0) for m in re.finditer(r"\.visible \.entry (\w+)\((?:.|\n)*?\n\}", ptx)}
+    names = {re.sub(r"_[0-9a-f]{8}_cuda_kernel_forward$", "", n) for n in bodies}
+    assert {"transform_sdf_kernel", "transform_quads_kernel", "integrate_pair_kernel", "min_node_kernel"} <= names
+    quads = [b for n, b in bodies.items() if n.startswith("transform_quads_kernel")]
+    # load_quad's float4 read: one 16-byte load per quad (2D: 1, 3D: 2), not four 4-byte loads
+    assert quads and quads[0].count("ld.global.nc.v4.f32") == 3

@@ -267,7 +267,7 @@ def run_start(t: int, dims: wp.vec3i, run: int):
 def cell_run(pose: wp.array2d(dtype=Any), b: int, geo: wp.array(dtype=Any), i: int, j: int, k: int, step: int,
              axis: int):
     """Node (i, j, k)'s body point in cell units, ``u = (R^T (x - r) - lo) / h``, and its change per
-    run step (``step`` nodes along ``axis``). Written as ``u = A idx + c`` with
+    run step (``step`` nodes along ``axis``, 0, 1 or 2). Written as ``u = A idx + c`` with
     ``A[a, c] = R[c, a] h_c / h_a``, so the identity pose gives the node indices exactly."""
     y0 = geo[0] - pose[b, 9]
     y1 = geo[1] - pose[b, 10]
@@ -288,6 +288,8 @@ def cell_run(pose: wp.array2d(dtype=Any), b: int, geo: wp.array(dtype=Any), i: i
         da = A0
         if axis == 1:
             da = A1
+        elif axis == 2:
+            da = A2
         d[a] = da * fs
     return u, d
 
@@ -515,33 +517,111 @@ def transform_sdf_backward_kernel(
     grad_phi: wp.array2d(dtype=Any),
     partial: wp.array3d(dtype=Any),
 ):
-    """Adjoint of transform_sdf_kernel: one thread per line (i, j) of the output grid.
+    """Adjoint of the transform kernels: one thread per line (i, j) of the output grid.
 
-    Scatters grad_out into grad_phi (atomic, rows may be shared by several b) and
-    accumulates the pose-gradient sums G, M of this line into partial[b, line].
+    Walks the line in cell units as the forward does (:func:`cell_run` along axis 2), so
+    each node's cell, fractions and clamped-off parts are found once and serve both
+    adjoints: it scatters grad_out into grad_phi through the interpolation weights
+    (atomic, rows may be shared by several b) and accumulates the pose-gradient sums G, M
+    of this line (body-frame SDF gradient, with the extension's ``(p - clamp p) / |.|``)
+    into partial[b, line].
     """
     b, line = wp.tid()
+    n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
     i = line // n1
     j = line % n1
     row = phi_idx[b]
     zero = type(geo[0])(0.0)
+    one = type(geo[0])(1.0)
     G = wp.vector(zero, zero, zero)
     M = wp.outer(G, G)
+    u, d = cell_run(pose, b, geo, i, j, 0, 1, 2)
+    h = wp.vector(geo[3], geo[4], geo[5])
+    x0, x1, x2_0 = node_world(geo, i, j, 0)
+    s1 = n2
+    s0 = n1 * n2
     for k in range(n2):
         n = (i * n1 + j) * n2 + k
         c = grad_out[b, n]
         if c != zero:
-            x0, x1, x2 = node_world(geo, i, j, k)
-            p0, p1, p2 = body_point(pose, b, x0, x1, x2)
+            fk = type(zero)(k)
+            c1, f1, e1 = cell_axis(u[1] + fk * d[1], n1)
+            c2, f2, e2 = cell_axis(u[2] + fk * d[2], n2)
+            c0 = int(0)
+            f0 = zero
+            e0 = zero
+            if n0 != 1:
+                c0, f0, e0 = cell_axis(u[0] + fk * d[0], n0)
+            base = (c0 * n1 + c1) * n2 + c2
             if want_pose != 0:
-                v, g0, g1, g2 = sdf_sample(phi, row, p0, p1, p2, geo, dims)
+                g0 = zero
+                g1 = zero
+                g2 = zero
+                if n0 == 1:
+                    v00 = phi[row, base]
+                    v01 = phi[row, base + 1]
+                    v10 = phi[row, base + s1]
+                    v11 = phi[row, base + s1 + 1]
+                    a0 = v00 + f2 * (v01 - v00)
+                    a1 = v10 + f2 * (v11 - v10)
+                    g1 = (a1 - a0) / h[1]
+                    g2 = ((one - f1) * (v01 - v00) + f1 * (v11 - v10)) / h[2]
+                else:
+                    v000 = phi[row, base]
+                    v001 = phi[row, base + 1]
+                    v010 = phi[row, base + s1]
+                    v011 = phi[row, base + s1 + 1]
+                    v100 = phi[row, base + s0]
+                    v101 = phi[row, base + s0 + 1]
+                    v110 = phi[row, base + s0 + s1]
+                    v111 = phi[row, base + s0 + s1 + 1]
+                    a00 = v000 + f2 * (v001 - v000)
+                    a01 = v010 + f2 * (v011 - v010)
+                    a10 = v100 + f2 * (v101 - v100)
+                    a11 = v110 + f2 * (v111 - v110)
+                    b0 = a00 + f1 * (a01 - a00)
+                    b1 = a10 + f1 * (a11 - a10)
+                    g1 = ((one - f0) * (a01 - a00) + f0 * (a11 - a10)) / h[1]
+                    g2 = ((one - f0) * ((one - f1) * (v001 - v000) + f1 * (v011 - v010))
+                          + f0 * ((one - f1) * (v101 - v100) + f1 * (v111 - v110))) / h[2]
+                    if e0 == zero:
+                        g0 = (b1 - b0) / h[0]
+                if e1 != zero:
+                    g1 = zero
+                if e2 != zero:
+                    g2 = zero
+                w0 = e0 * h[0]
+                w1 = e1 * h[1]
+                w2 = e2 * h[2]
+                dn = wp.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+                if dn > zero:
+                    g0 = g0 + w0 / dn
+                    g1 = g1 + w1 / dn
+                    g2 = g2 + w2 / dn
                 gv = c * wp.vector(g0, g1, g2)
                 G += gv
-                M += wp.outer(wp.vector(x0, x1, x2), gv)
+                M += wp.outer(wp.vector(x0, x1, x2_0 + h[2] * fk), gv)
             if want_phi != 0:
-                sdf_scatter(grad_phi, row, p0, p1, p2, geo, dims, c)
+                w1a = one - f1
+                w2a = one - f2
+                if n0 == 1:
+                    wp.atomic_add(grad_phi, row, base, c * w1a * w2a)
+                    wp.atomic_add(grad_phi, row, base + 1, c * w1a * f2)
+                    wp.atomic_add(grad_phi, row, base + s1, c * f1 * w2a)
+                    wp.atomic_add(grad_phi, row, base + s1 + 1, c * f1 * f2)
+                else:
+                    q0 = c * (one - f0)
+                    q1 = c * f0
+                    wp.atomic_add(grad_phi, row, base, q0 * w1a * w2a)
+                    wp.atomic_add(grad_phi, row, base + 1, q0 * w1a * f2)
+                    wp.atomic_add(grad_phi, row, base + s1, q0 * f1 * w2a)
+                    wp.atomic_add(grad_phi, row, base + s1 + 1, q0 * f1 * f2)
+                    wp.atomic_add(grad_phi, row, base + s0, q1 * w1a * w2a)
+                    wp.atomic_add(grad_phi, row, base + s0 + 1, q1 * w1a * f2)
+                    wp.atomic_add(grad_phi, row, base + s0 + s1, q1 * f1 * w2a)
+                    wp.atomic_add(grad_phi, row, base + s0 + s1 + 1, q1 * f1 * f2)
     if want_pose != 0:
         store_pose_grad(partial, b, line, 0, G, M)
 

@@ -85,25 +85,19 @@ def cell_coord(p: Any, lo: Any, h: Any, n: int):
 
 
 @wp.func
-def sdf_sample(
-    phi: wp.array2d(dtype=Any), row: int, p0: Any, p1: Any, p2: Any, geo: wp.array(dtype=Any), dims: wp.vec3i
-):
-    """Value and gradient (body frame) of the extended, interpolated SDF at p."""
-    zero = type(p0)(0.0)
-    one = type(p0)(1.0)
-    n0 = dims[0]
-    n1 = dims[1]
+def cell_lerp(phi: wp.array2d(dtype=Any), row: int, base: int, f0: Any, f1: Any, f2: Any, dims: wp.vec3i, h: Any):
+    """Bilinear (``dims[0] == 1``) / trilinear interpolation of phi[row] in the cell whose
+    lowest node is ``base``, at fractions f: (value, and its gradient per unit length along
+    the three axes, ``h`` the spacing; 0 along the degenerate axis 0 in 2D)."""
+    zero = f0 * type(f0)(0.0)
+    one = type(f0)(1.0)
     n2 = dims[2]
-    c1, j, f1, in1 = cell_coord(p1, geo[1], geo[4], n1)
-    c2, k, f2, in2 = cell_coord(p2, geo[2], geo[5], n2)
+    s0 = dims[1] * n2
     val = zero
     g0 = zero
     g1 = zero
     g2 = zero
-    c0 = zero
-    if n0 == 1:
-        c0 = geo[0]
-        base = j * n2 + k
+    if dims[0] == 1:
         v00 = phi[row, base]
         v01 = phi[row, base + 1]
         v10 = phi[row, base + n2]
@@ -111,22 +105,17 @@ def sdf_sample(
         a0 = v00 + f2 * (v01 - v00)
         a1 = v10 + f2 * (v11 - v10)
         val = a0 + f1 * (a1 - a0)
-        g1 = (a1 - a0) / geo[4]
-        g2 = ((one - f1) * (v01 - v00) + f1 * (v11 - v10)) / geo[5]
+        g1 = (a1 - a0) / h[1]
+        g2 = ((one - f1) * (v01 - v00) + f1 * (v11 - v10)) / h[2]
     else:
-        cc0, i, f0, in0 = cell_coord(p0, geo[0], geo[3], n0)
-        c0 = cc0
-        s1 = n2
-        s0 = n1 * n2
-        base = i * s0 + j * s1 + k
         v000 = phi[row, base]
         v001 = phi[row, base + 1]
-        v010 = phi[row, base + s1]
-        v011 = phi[row, base + s1 + 1]
+        v010 = phi[row, base + n2]
+        v011 = phi[row, base + n2 + 1]
         v100 = phi[row, base + s0]
         v101 = phi[row, base + s0 + 1]
-        v110 = phi[row, base + s0 + s1]
-        v111 = phi[row, base + s0 + s1 + 1]
+        v110 = phi[row, base + s0 + n2]
+        v111 = phi[row, base + s0 + n2 + 1]
         # along axis 2
         a00 = v000 + f2 * (v001 - v000)
         a01 = v010 + f2 * (v011 - v010)
@@ -136,22 +125,74 @@ def sdf_sample(
         b0 = a00 + f1 * (a01 - a00)
         b1 = a10 + f1 * (a11 - a10)
         val = b0 + f0 * (b1 - b0)
-        g0 = in0 * (b1 - b0) / geo[3]
-        d1_0 = a01 - a00
-        d1_1 = a11 - a10
-        g1 = ((one - f0) * d1_0 + f0 * d1_1) / geo[4]
-        e00 = v001 - v000
-        e01 = v011 - v010
-        e10 = v101 - v100
-        e11 = v111 - v110
-        g2 = ((one - f0) * ((one - f1) * e00 + f1 * e01) + f0 * ((one - f1) * e10 + f1 * e11)) / geo[5]
-    g1 = in1 * g1
-    g2 = in2 * g2
-    d0 = p0 - c0
-    d1 = p1 - c1
-    d2 = p2 - c2
+        g0 = (b1 - b0) / h[0]
+        g1 = ((one - f0) * (a01 - a00) + f0 * (a11 - a10)) / h[1]
+        g2 = ((one - f0) * ((one - f1) * (v001 - v000) + f1 * (v011 - v010))
+              + f0 * ((one - f1) * (v101 - v100) + f1 * (v111 - v110))) / h[2]
+    return val, g0, g1, g2
+
+
+@wp.func
+def cell_scatter(grad_phi: wp.array2d(dtype=Any), row: int, base: int, f0: Any, f1: Any, f2: Any, dims: wp.vec3i,
+                 w: Any):
+    """Add w times :func:`cell_lerp`'s interpolation weights to grad_phi[row] (atomic: rows may
+    be shared by several batch items)."""
+    one = type(f0)(1.0)
+    n2 = dims[2]
+    s0 = dims[1] * n2
+    if dims[0] == 1:
+        wp.atomic_add(grad_phi, row, base, w * (one - f1) * (one - f2))
+        wp.atomic_add(grad_phi, row, base + 1, w * (one - f1) * f2)
+        wp.atomic_add(grad_phi, row, base + n2, w * f1 * (one - f2))
+        wp.atomic_add(grad_phi, row, base + n2 + 1, w * f1 * f2)
+    else:
+        w0 = w * (one - f0)
+        w1 = w * f0
+        wp.atomic_add(grad_phi, row, base, w0 * (one - f1) * (one - f2))
+        wp.atomic_add(grad_phi, row, base + 1, w0 * (one - f1) * f2)
+        wp.atomic_add(grad_phi, row, base + n2, w0 * f1 * (one - f2))
+        wp.atomic_add(grad_phi, row, base + n2 + 1, w0 * f1 * f2)
+        wp.atomic_add(grad_phi, row, base + s0, w1 * (one - f1) * (one - f2))
+        wp.atomic_add(grad_phi, row, base + s0 + 1, w1 * (one - f1) * f2)
+        wp.atomic_add(grad_phi, row, base + s0 + n2, w1 * f1 * (one - f2))
+        wp.atomic_add(grad_phi, row, base + s0 + n2 + 1, w1 * f1 * f2)
+
+
+@wp.func
+def world_cell(p0: Any, p1: Any, p2: Any, geo: wp.array(dtype=Any), dims: wp.vec3i):
+    """Body point p (world units) in the grid: (clamp(p), lowest node of its cell, fractions,
+    inside flags per axis); axis 0 of a 2D grid is fixed at lo0."""
+    zero = type(p0)(0.0)
+    c1, j, f1, in1 = cell_coord(p1, geo[1], geo[4], dims[1])
+    c2, k, f2, in2 = cell_coord(p2, geo[2], geo[5], dims[2])
+    c0 = geo[0]
+    i = int(0)
+    f0 = zero
+    in0 = zero
+    if dims[0] != 1:
+        cc0, ii, ff0, ii0 = cell_coord(p0, geo[0], geo[3], dims[0])
+        c0 = cc0
+        i = ii
+        f0 = ff0
+        in0 = ii0
+    return wp.vector(c0, c1, c2), (i * dims[1] + j) * dims[2] + k, wp.vector(f0, f1, f2), wp.vector(in0, in1, in2)
+
+
+@wp.func
+def sdf_sample(
+    phi: wp.array2d(dtype=Any), row: int, p0: Any, p1: Any, p2: Any, geo: wp.array(dtype=Any), dims: wp.vec3i
+):
+    """Value and gradient (body frame) of the extended, interpolated SDF at p."""
+    c, base, f, inside = world_cell(p0, p1, p2, geo, dims)
+    val, g0, g1, g2 = cell_lerp(phi, row, base, f[0], f[1], f[2], dims, wp.vector(geo[3], geo[4], geo[5]))
+    g0 = inside[0] * g0
+    g1 = inside[1] * g1
+    g2 = inside[2] * g2
+    d0 = p0 - c[0]
+    d1 = p1 - c[1]
+    d2 = p2 - c[2]
     dn = wp.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    if dn > zero:
+    if dn > type(p0)(0.0):
         val = val + dn
         g0 = g0 + d0 / dn
         g1 = g1 + d1 / dn
@@ -171,33 +212,8 @@ def sdf_scatter(
     w: Any,
 ):
     """Add w * d(sample)/d(phi[node]) to grad_phi (the interpolation weights at clamp(p))."""
-    one = type(p0)(1.0)
-    n0 = dims[0]
-    n1 = dims[1]
-    n2 = dims[2]
-    c1, j, f1, in1 = cell_coord(p1, geo[1], geo[4], n1)
-    c2, k, f2, in2 = cell_coord(p2, geo[2], geo[5], n2)
-    if n0 == 1:
-        base = j * n2 + k
-        wp.atomic_add(grad_phi, row, base, w * (one - f1) * (one - f2))
-        wp.atomic_add(grad_phi, row, base + 1, w * (one - f1) * f2)
-        wp.atomic_add(grad_phi, row, base + n2, w * f1 * (one - f2))
-        wp.atomic_add(grad_phi, row, base + n2 + 1, w * f1 * f2)
-    else:
-        c0, i, f0, in0 = cell_coord(p0, geo[0], geo[3], n0)
-        s1 = n2
-        s0 = n1 * n2
-        base = i * s0 + j * s1 + k
-        w0 = w * (one - f0)
-        w1 = w * f0
-        wp.atomic_add(grad_phi, row, base, w0 * (one - f1) * (one - f2))
-        wp.atomic_add(grad_phi, row, base + 1, w0 * (one - f1) * f2)
-        wp.atomic_add(grad_phi, row, base + s1, w0 * f1 * (one - f2))
-        wp.atomic_add(grad_phi, row, base + s1 + 1, w0 * f1 * f2)
-        wp.atomic_add(grad_phi, row, base + s0, w1 * (one - f1) * (one - f2))
-        wp.atomic_add(grad_phi, row, base + s0 + 1, w1 * (one - f1) * f2)
-        wp.atomic_add(grad_phi, row, base + s0 + s1, w1 * f1 * (one - f2))
-        wp.atomic_add(grad_phi, row, base + s0 + s1 + 1, w1 * f1 * f2)
+    c, base, f, inside = world_cell(p0, p1, p2, geo, dims)
+    cell_scatter(grad_phi, row, base, f[0], f[1], f[2], dims, w)
 
 
 @wp.func
@@ -316,6 +332,45 @@ def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, h: Any):
     return v
 
 
+@wp.func
+def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, pose: wp.array2d(dtype=Any),
+              geo: wp.array(dtype=Any)):
+    """Thread ``tg`` of a forward transform launch: (item b, run length (0: nothing to do),
+    first output node n, node step, the run's start and step in cell units (:func:`cell_run`))."""
+    b = tg // per_item
+    i, j, k, count = run_start(tg - b * per_item, dims, run)
+    n1 = dims[1]
+    n2 = dims[2]
+    axis = int(0)
+    step = int(1)
+    nstep = n1 * n2
+    if dims[0] == 1:
+        axis = 1
+        step = 8
+        nstep = 8 * n2
+    u, d = cell_run(pose, b, geo, i, j, k, step, axis)
+    return b, count, (i * n1 + j) * n2 + k, nstep, u, d
+
+
+@wp.func
+def run_cell(u: Any, d: Any, s: int, dims: wp.vec3i):
+    """Step ``s`` of a run (start u, step d, cell units): (lowest node of its cell, fractions,
+    clamped-off parts; both 0 along axis 0 of a 2D grid), see :func:`cell_axis`."""
+    fs = type(u[0])(s)
+    zero = u[0] * type(u[0])(0.0)
+    c1, f1, e1 = cell_axis(u[1] + fs * d[1], dims[1])
+    c2, f2, e2 = cell_axis(u[2] + fs * d[2], dims[2])
+    c0 = int(0)
+    f0 = zero
+    e0 = zero
+    if dims[0] != 1:
+        cc0, ff0, ee0 = cell_axis(u[0] + fs * d[0], dims[0])
+        c0 = cc0
+        f0 = ff0
+        e0 = ee0
+    return (c0 * dims[1] + c1) * dims[2] + c2, wp.vector(f0, f1, f2), wp.vector(e0, e1, e2)
+
+
 # ----------------------------------------------------------------------------- transform
 @wp.kernel(enable_backward=False)
 def transform_sdf_kernel(
@@ -335,62 +390,13 @@ def transform_sdf_kernel(
     multiply-adds to place, the clamp, eight loads (four in 2D) and the interpolation.
     1D launch of ``B * per_item`` threads (:func:`transform_threads`), so finding a
     thread's item and node takes 32-bit arithmetic only."""
-    tg = wp.tid()
-    b = tg // per_item
-    i, j, k, count = run_start(tg - b * per_item, dims, run)
-    if count == 0:
-        return
-    n0 = dims[0]
-    n1 = dims[1]
-    n2 = dims[2]
-    axis = int(0)
-    step = int(1)
-    nstep = n1 * n2
-    if n0 == 1:
-        axis = 1
-        step = 8
-        nstep = 8 * n2
-    u, d = cell_run(pose, b, geo, i, j, k, step, axis)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
     h = wp.vector(geo[3], geo[4], geo[5])
     row = phi_idx[b]
-    n = (i * n1 + j) * n2 + k
-    zero = geo[0] * type(geo[0])(0.0)
     for s in range(count):
-        fs = type(zero)(s)
-        c1, f1, e1 = cell_axis(u[1] + fs * d[1], n1)
-        c2, f2, e2 = cell_axis(u[2] + fs * d[2], n2)
-        e0 = zero
-        val = zero
-        if n0 == 1:
-            base = c1 * n2 + c2
-            v00 = phi[row, base]
-            v01 = phi[row, base + 1]
-            v10 = phi[row, base + n2]
-            v11 = phi[row, base + n2 + 1]
-            a0 = v00 + f2 * (v01 - v00)
-            a1 = v10 + f2 * (v11 - v10)
-            val = a0 + f1 * (a1 - a0)
-        else:
-            c0, f0, g0 = cell_axis(u[0] + fs * d[0], n0)
-            e0 = g0
-            s0 = n1 * n2
-            base = (c0 * n1 + c1) * n2 + c2
-            v000 = phi[row, base]
-            v001 = phi[row, base + 1]
-            v010 = phi[row, base + n2]
-            v011 = phi[row, base + n2 + 1]
-            v100 = phi[row, base + s0]
-            v101 = phi[row, base + s0 + 1]
-            v110 = phi[row, base + s0 + n2]
-            v111 = phi[row, base + s0 + n2 + 1]
-            a00 = v000 + f2 * (v001 - v000)
-            a01 = v010 + f2 * (v011 - v010)
-            a10 = v100 + f2 * (v101 - v100)
-            a11 = v110 + f2 * (v111 - v110)
-            b0 = a00 + f1 * (a01 - a00)
-            b1 = a10 + f1 * (a11 - a10)
-            val = b0 + f0 * (b1 - b0)
-        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, h)
+        base, f, e = run_cell(u, d, s, dims)
+        val, g0, g1, g2 = cell_lerp(phi, row, base, f[0], f[1], f[2], dims, h)
+        out[b, n + s * nstep] = outside_distance(val, e[0], e[1], e[2], h)
 
 
 def transform_threads(dims, run: int = RUN_LENGTH) -> int:
@@ -457,51 +463,30 @@ def transform_quads_kernel(
     flat float32 array ``(R * N * 4,)``): one 16-byte load per cell slab (2 in 3D, 1 in 2D,
     :func:`load_quad`) instead of 4 scalar loads each, with the same arithmetic in the same
     order, so the result is bit-identical. Same launch and runs."""
-    tg = wp.tid()
-    b = tg // per_item
-    i, j, k, count = run_start(tg - b * per_item, dims, run)
-    if count == 0:
-        return
-    n0 = dims[0]
-    n1 = dims[1]
-    n2 = dims[2]
-    axis = int(0)
-    step = int(1)
-    nstep = n1 * n2
-    if n0 == 1:
-        axis = 1
-        step = 8
-        nstep = 8 * n2
-    u, d = cell_run(pose, b, geo, i, j, k, step, axis)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
     h = wp.vec3(geo[3], geo[4], geo[5])
     row = phi_idx[b]
-    count_n = n0 * n1 * n2
-    n = (i * n1 + j) * n2 + k
+    n2 = dims[2]
+    nodes = dims[0] * dims[1] * n2
     for s in range(count):
-        fs = float(s)
-        c1, f1, e1 = cell_axis(u[1] + fs * d[1], n1)
-        c2, f2, e2 = cell_axis(u[2] + fs * d[2], n2)
-        e0 = float(0.0)
+        base, f, e = run_cell(u, d, s, dims)
         val = float(0.0)
-        if n0 == 1:
-            q = load_quad(quads, row, count_n, c1 * n2 + c2)
-            a0 = q[0] + f2 * (q[1] - q[0])
-            a1 = q[2] + f2 * (q[3] - q[2])
-            val = a0 + f1 * (a1 - a0)
+        if dims[0] == 1:
+            q = load_quad(quads, row, nodes, base)
+            a0 = q[0] + f[2] * (q[1] - q[0])
+            a1 = q[2] + f[2] * (q[3] - q[2])
+            val = a0 + f[1] * (a1 - a0)
         else:
-            c0, f0, g0 = cell_axis(u[0] + fs * d[0], n0)
-            e0 = g0
-            base = (c0 * n1 + c1) * n2 + c2
-            q = load_quad(quads, row, count_n, base)
-            w = load_quad(quads, row, count_n, base + n1 * n2)
-            a00 = q[0] + f2 * (q[1] - q[0])
-            a01 = q[2] + f2 * (q[3] - q[2])
-            a10 = w[0] + f2 * (w[1] - w[0])
-            a11 = w[2] + f2 * (w[3] - w[2])
-            b0 = a00 + f1 * (a01 - a00)
-            b1 = a10 + f1 * (a11 - a10)
-            val = b0 + f0 * (b1 - b0)
-        out[b, n + s * nstep] = outside_distance(val, e0, e1, e2, h)
+            q = load_quad(quads, row, nodes, base)
+            w = load_quad(quads, row, nodes, base + dims[1] * n2)
+            a00 = q[0] + f[2] * (q[1] - q[0])
+            a01 = q[2] + f[2] * (q[3] - q[2])
+            a10 = w[0] + f[2] * (w[1] - w[0])
+            a11 = w[2] + f[2] * (w[3] - w[2])
+            b0 = a00 + f[1] * (a01 - a00)
+            b1 = a10 + f[1] * (a11 - a10)
+            val = b0 + f[0] * (b1 - b0)
+        out[b, n + s * nstep] = outside_distance(val, e[0], e[1], e[2], h)
 
 
 @wp.kernel(enable_backward=False)
@@ -527,74 +512,33 @@ def transform_sdf_backward_kernel(
     into partial[b, line].
     """
     b, line = wp.tid()
-    n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
     i = line // n1
     j = line % n1
     row = phi_idx[b]
     zero = type(geo[0])(0.0)
-    one = type(geo[0])(1.0)
     G = wp.vector(zero, zero, zero)
     M = wp.outer(G, G)
     u, d = cell_run(pose, b, geo, i, j, 0, 1, 2)
     h = wp.vector(geo[3], geo[4], geo[5])
     x0, x1, x2_0 = node_world(geo, i, j, 0)
-    s1 = n2
-    s0 = n1 * n2
     for k in range(n2):
-        n = (i * n1 + j) * n2 + k
-        c = grad_out[b, n]
+        c = grad_out[b, (i * n1 + j) * n2 + k]
         if c != zero:
-            fk = type(zero)(k)
-            c1, f1, e1 = cell_axis(u[1] + fk * d[1], n1)
-            c2, f2, e2 = cell_axis(u[2] + fk * d[2], n2)
-            c0 = int(0)
-            f0 = zero
-            e0 = zero
-            if n0 != 1:
-                c0, f0, e0 = cell_axis(u[0] + fk * d[0], n0)
-            base = (c0 * n1 + c1) * n2 + c2
+            base, f, e = run_cell(u, d, k, dims)
             if want_pose != 0:
-                g0 = zero
-                g1 = zero
-                g2 = zero
-                if n0 == 1:
-                    v00 = phi[row, base]
-                    v01 = phi[row, base + 1]
-                    v10 = phi[row, base + s1]
-                    v11 = phi[row, base + s1 + 1]
-                    a0 = v00 + f2 * (v01 - v00)
-                    a1 = v10 + f2 * (v11 - v10)
-                    g1 = (a1 - a0) / h[1]
-                    g2 = ((one - f1) * (v01 - v00) + f1 * (v11 - v10)) / h[2]
-                else:
-                    v000 = phi[row, base]
-                    v001 = phi[row, base + 1]
-                    v010 = phi[row, base + s1]
-                    v011 = phi[row, base + s1 + 1]
-                    v100 = phi[row, base + s0]
-                    v101 = phi[row, base + s0 + 1]
-                    v110 = phi[row, base + s0 + s1]
-                    v111 = phi[row, base + s0 + s1 + 1]
-                    a00 = v000 + f2 * (v001 - v000)
-                    a01 = v010 + f2 * (v011 - v010)
-                    a10 = v100 + f2 * (v101 - v100)
-                    a11 = v110 + f2 * (v111 - v110)
-                    b0 = a00 + f1 * (a01 - a00)
-                    b1 = a10 + f1 * (a11 - a10)
-                    g1 = ((one - f0) * (a01 - a00) + f0 * (a11 - a10)) / h[1]
-                    g2 = ((one - f0) * ((one - f1) * (v001 - v000) + f1 * (v011 - v010))
-                          + f0 * ((one - f1) * (v101 - v100) + f1 * (v111 - v110))) / h[2]
-                    if e0 == zero:
-                        g0 = (b1 - b0) / h[0]
-                if e1 != zero:
+                v, g0, g1, g2 = cell_lerp(phi, row, base, f[0], f[1], f[2], dims, h)
+                # the interpolant's slope only along axes where p is inside; the extension's outside
+                if e[0] != zero:
+                    g0 = zero
+                if e[1] != zero:
                     g1 = zero
-                if e2 != zero:
+                if e[2] != zero:
                     g2 = zero
-                w0 = e0 * h[0]
-                w1 = e1 * h[1]
-                w2 = e2 * h[2]
+                w0 = e[0] * h[0]
+                w1 = e[1] * h[1]
+                w2 = e[2] * h[2]
                 dn = wp.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
                 if dn > zero:
                     g0 = g0 + w0 / dn
@@ -602,26 +546,9 @@ def transform_sdf_backward_kernel(
                     g2 = g2 + w2 / dn
                 gv = c * wp.vector(g0, g1, g2)
                 G += gv
-                M += wp.outer(wp.vector(x0, x1, x2_0 + h[2] * fk), gv)
+                M += wp.outer(wp.vector(x0, x1, x2_0 + h[2] * type(zero)(k)), gv)
             if want_phi != 0:
-                w1a = one - f1
-                w2a = one - f2
-                if n0 == 1:
-                    wp.atomic_add(grad_phi, row, base, c * w1a * w2a)
-                    wp.atomic_add(grad_phi, row, base + 1, c * w1a * f2)
-                    wp.atomic_add(grad_phi, row, base + s1, c * f1 * w2a)
-                    wp.atomic_add(grad_phi, row, base + s1 + 1, c * f1 * f2)
-                else:
-                    q0 = c * (one - f0)
-                    q1 = c * f0
-                    wp.atomic_add(grad_phi, row, base, q0 * w1a * w2a)
-                    wp.atomic_add(grad_phi, row, base + 1, q0 * w1a * f2)
-                    wp.atomic_add(grad_phi, row, base + s1, q0 * f1 * w2a)
-                    wp.atomic_add(grad_phi, row, base + s1 + 1, q0 * f1 * f2)
-                    wp.atomic_add(grad_phi, row, base + s0, q1 * w1a * w2a)
-                    wp.atomic_add(grad_phi, row, base + s0 + 1, q1 * w1a * f2)
-                    wp.atomic_add(grad_phi, row, base + s0 + s1, q1 * f1 * w2a)
-                    wp.atomic_add(grad_phi, row, base + s0 + s1 + 1, q1 * f1 * f2)
+                cell_scatter(grad_phi, row, base, f[0], f[1], f[2], dims, c)
     if want_pose != 0:
         store_pose_grad(partial, b, line, 0, G, M)
 

@@ -183,10 +183,10 @@ def gather_quad_k(quads: wp.array(dtype=wp.vec4), brick: int, pose: wp.array2d(d
     hi4 = quads[quad_index(a + 1, c, e, m, brick)]
     out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
 
-from warp_sdf.kernels.sdf_ops import cell_axis as K_cell_axis  # noqa: E402  (production helpers, for run_math_only_k)
-from warp_sdf.kernels.sdf_ops import cell_run as K_cell_run  # noqa: E402
+# the production run helpers, for run_math_only_k
 from warp_sdf.kernels.sdf_ops import outside_distance as K_outside_distance  # noqa: E402
-from warp_sdf.kernels.sdf_ops import run_start as K_run_start  # noqa: E402
+from warp_sdf.kernels.sdf_ops import run_cell as K_run_cell  # noqa: E402
+from warp_sdf.kernels.sdf_ops import run_setup as K_run_setup  # noqa: E402
 
 
 @wp.kernel
@@ -194,29 +194,18 @@ def run_math_only_k(pose: wp.array2d(dtype=float), geo: wp.array(dtype=float), d
                     per_item: int, out: wp.array2d(dtype=float)):
     """The production run kernel (3D) with its eight loads replaced by values made from the
     cell index: its arithmetic, index math and stores, no gathers."""
-    tg = wp.tid()
-    b = tg // per_item
-    i, j, k, count = K_run_start(tg - b * per_item, dims, run)
-    if count == 0:
-        return
-    n0 = dims[0]
-    n1 = dims[1]
-    n2 = dims[2]
-    u, d = K_cell_run(pose, b, geo, i, j, k, 1, 0)
-    n = (i * n1 + j) * n2 + k
+    b, count, n, nstep, u, d = K_run_setup(wp.tid(), per_item, dims, run, pose, geo)
     for s in range(count):
-        fs = float(s)
-        c1, f1, e1 = K_cell_axis(u[1] + fs * d[1], n1)
-        c2, f2, e2 = K_cell_axis(u[2] + fs * d[2], n2)
-        c0, f0, e0 = K_cell_axis(u[0] + fs * d[0], n0)
-        v = float((c0 * n1 + c1) * n2 + c2)
-        a00 = v + f2
-        a01 = v + 2.0 * f2
-        a10 = v - f2
-        a11 = v + 3.0 * f2
-        b0 = a00 + f1 * (a01 - a00)
-        b1 = a10 + f1 * (a11 - a10)
-        out[b, n + s * n1 * n2] = K_outside_distance(b0 + f0 * (b1 - b0), e0, e1, e2, wp.vec3(geo[3], geo[4], geo[5]))
+        base, f, e = K_run_cell(u, d, s, dims)
+        v = float(base)
+        a00 = v + f[2]
+        a01 = v + 2.0 * f[2]
+        a10 = v - f[2]
+        a11 = v + 3.0 * f[2]
+        b0 = a00 + f[1] * (a01 - a00)
+        b1 = a10 + f[1] * (a11 - a10)
+        out[b, n + s * nstep] = K_outside_distance(b0 + f[0] * (b1 - b0), e[0], e[1], e[2],
+                                                   wp.vec3(geo[3], geo[4], geo[5]))
 
 
 def main(out_dir=None):
@@ -227,13 +216,8 @@ def main(out_dir=None):
     inp = ref.make_inputs((64, 64, 64), batch=(64,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
     grid = inp.grid
     B, N = 64, grid.node_count
-    rows, idx = ops._rows_and_index(inp.phi1, grid, (B,))
-    rows = rows.contiguous()
-    qf = ops._flat_poses(inp.q1, torch.float32, (B,), 7)
-    (pose,), check = ops._pose_rows(grid, ["q"], qf)
+    _, rows, idx, _, pose, check, dims, geo_t, _ = ops._transform_operands(inp.phi1, grid, inp.q1)
     check()
-    dims, geo = ops._internal(grid)
-    geo_t = _warp.geo_array(geo, inp.phi1)
     out = torch.empty((B, N), device=dev)
     wdev = _warp.wp_device(dev)
     stream = _warp._stream(dev)
@@ -288,14 +272,12 @@ def main(out_dir=None):
                                                                                             8, per8, o], device=wdev,
                                                                                             stream=stream)
     inp2d = ref.make_inputs((140, 140), batch=(1024,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
-    r2d, i2d = ops._rows_and_index(inp2d.phi1, inp2d.grid, (1024,))
-    (p2d,), c2d = ops._pose_rows(inp2d.grid, ["q"], ops._flat_poses(inp2d.q1, torch.float32, (1024,), 3))
+    _, r2d, i2d, _, p2d, c2d, d2d, g2d, _ = ops._transform_operands(inp2d.phi1, inp2d.grid, inp2d.q1)
     c2d()
-    d2d, g2d = ops._internal(inp2d.grid)
     out2d = torch.empty((1024, 140 * 140), device=dev)
     for run in (4, 8, 16):
         variants[f"production_2d_b1024_run{run}"] = (lambda run=run: ops.transform_launch(
-            r2d.contiguous(), i2d, p2d, _warp.geo_array(g2d, inp2d.phi1), d2d, out2d, run=run))
+            r2d, i2d, p2d, g2d, d2d, out2d, run=run))
     if gather_quad128_k is not None:
         variants.update({
             "quad128_rowmajor": lambda: wp.launch(gather_quad128_k, (B, T), [qflat[0], 0, p, lo, h, 64, o], device=wdev,

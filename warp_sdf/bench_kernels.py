@@ -125,21 +125,12 @@ def transform_kernel_ms(inp, device, repeats=20):
     """GPU time of the dense transform's launch alone [ms] (``ops.transform_launch``, the kernel
     ``transform`` runs; no Python, no validation, no quad building): CUDA events around
     back-to-back launches; on the CPU the launch's wall time."""
-    from warp_sdf import _warp, ops
+    from warp_sdf import ops
 
-    grid = inp.grid
-    batch = tuple(inp.q1.shape[:-1])
-    rows, idx = ops._rows_and_index(inp.phi1, grid, batch)
-    qf = ops._flat_poses(inp.q1, inp.phi1.dtype, batch, grid.pose_size())
-    (pose,), check = ops._pose_rows(grid, ["q"], qf)
+    # as transform() prepares them (the quads, if any, are built once here)
+    _, rows, idx, _, pose, check, dims, geo_t, quads = ops._transform_operands(inp.phi1, inp.grid, inp.q1)
     check()
-    dims, geo = ops._internal(grid)
-    geo_t = _warp.geo_array(geo, inp.phi1)
     out = torch.empty((idx.shape[0], rows.shape[1]), device=device, dtype=rows.dtype)
-    rows = rows.contiguous()
-    quads = None
-    if ops._use_quads(rows, idx):
-        quads = ops._quads(rows, dims)  # as transform() reads it (the quads are built once here)
 
     def once():
         ops.transform_launch(rows, idx, pose, geo_t, dims, out, quads)

@@ -407,6 +407,20 @@ class _Transform(torch.autograd.Function):
         return (grad_rows if want_phi else None), None, grad_q, None, None, None, None, None
 
 
+def _transform_operands(phi, grid, q):
+    """What the transform launch takes, from validated inputs: (batch shape, SDF rows (R, N),
+    row index (B,), flat poses (B, P), pose rows (B, 12), their :class:`_PoseCheck`, internal
+    dims, geo tensor, corner quads or None). Shared by :func:`transform` and the benchmarks."""
+    batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), q=_batch_shape(q, 1))
+    rows, idx = _rows_and_index(phi, grid, batch)
+    qf = _flat_poses(q, phi.dtype, batch, grid.pose_size())
+    (pose,), check = _pose_rows(grid, ["q"], qf.detach())
+    dims, geo = _internal(grid)
+    rows = rows.contiguous()
+    quads = _quads(rows, dims) if _use_quads(rows, idx) else None
+    return batch, rows, idx, qf, pose, check, dims, _warp.geo_array(geo, phi), quads
+
+
 def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     """Rigidly transform an SDF: ``T(q)[phi](x) = phi(R(q)^T (x - r(q)))`` on the same grid.
 
@@ -431,16 +445,7 @@ def transform(phi: torch.Tensor, grid: Grid, q: torch.Tensor) -> torch.Tensor:
     _check_sdf(grid, phi, "phi")
     _check_pose(q, grid, "q")
     _check_same_device(phi=phi, q=q)
-    batch = _broadcast_batches(phi=_batch_shape(phi, grid.dim), q=_batch_shape(q, 1))
-    rows, idx = _rows_and_index(phi, grid, batch)
-    qf = _flat_poses(q, phi.dtype, batch, grid.pose_size())
-    (pose,), check = _pose_rows(grid, ["q"], qf.detach())
-    dims, geo = _internal(grid)
-    rows = rows.contiguous()
-    quads = None
-    if _use_quads(rows, idx):
-        quads = _quads(rows, dims)
-    geo_t = _warp.geo_array(geo, phi)
+    batch, rows, idx, qf, pose, check, dims, geo_t, quads = _transform_operands(phi, grid, q)
     if torch.is_grad_enabled() and (phi.requires_grad or q.requires_grad):
         out = _Transform.apply(rows, idx, qf, pose, grid, dims, geo_t, quads)
     else:  # no graph to record: the same launch without autograd's per-call cost

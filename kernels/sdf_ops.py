@@ -33,6 +33,7 @@ import warp as wp
 
 __all__ = [
     "RUN_LENGTH",
+    "TILE_WIDTH",
     "transform_sdf_kernel",
     "transform_threads",
     "make_quads_kernel",
@@ -245,32 +246,43 @@ def node_world(geo: wp.array(dtype=Any), i: int, j: int, k: int):
 RUN_LENGTH = 8  # output nodes per thread of the transform kernels (a run along one axis)
 
 
+TILE_WIDTH = 8  # nodes along axis 2 of a 64-thread tile of the transform kernels (8, 16 or 32)
+
+
 @wp.func
-def run_start(t: int, dims: wp.vec3i, run: int):
+def run_start(t: int, dims: wp.vec3i, run: int, tile: int):
     """First output node (i, j, k) of thread t's run, and the run's length (0: nothing to do).
 
-    Threads come in tiles of 64 that cover 8 x 8 nodes in axes (1, 2) (a warp: 4 x 8),
-    so that a warp's gathers land in a compact, rotated patch of phi. A thread walks
-    ``run`` nodes: along axis 0 in steps of 1 on a 3D grid; along axis 1 in steps of 8 on
-    a 2D grid (its tile then covers 8 run x 8 nodes). See :func:`transform_threads`."""
+    Threads come in tiles of 64 that cover ``tile`` x ``64 / tile`` nodes in axes (2, 1)
+    (``tile`` = 8, 16 or 32; at 8 a warp covers 8 x 4 nodes), so that a warp's gathers land
+    in a compact, rotated patch of phi while its stores stay in whole 32-byte sectors. A
+    thread walks ``run`` nodes: along axis 0 in steps of 1 on a 3D grid; along axis 1 in
+    steps of ``64 / tile`` on a 2D grid (its tile then covers ``tile`` x ``64 / tile`` runs).
+    See :func:`transform_threads`."""
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    r = t % 64
-    tile = t // 64
-    nt2 = (n2 + 7) // 8
-    k = (tile % nt2) * 8 + r % 8
-    rest = tile // nt2
+    shift = 3
+    if tile >= 16:
+        shift = 4
+    if tile >= 32:
+        shift = 5
+    rows = 64 >> shift  # the tile's extent along axis 1
+    r = t & 63
+    tl = t >> 6
+    nt2 = (n2 + tile - 1) >> shift
+    k = (tl % nt2) * tile + (r & (tile - 1))
+    rest = tl // nt2
     i = int(0)
     j = int(0)
     count = int(0)
     if n0 == 1:
-        j = rest * 8 * run + r // 8
+        j = rest * rows * run + (r >> shift)
         if j < n1:
-            count = wp.min((n1 - 1 - j) // 8 + 1, run)
+            count = wp.min((n1 - 1 - j) // rows + 1, run)
     else:
-        nt1 = (n1 + 7) // 8
-        j = (rest % nt1) * 8 + r // 8
+        nt1 = (n1 + rows - 1) // rows
+        j = (rest % nt1) * rows + (r >> shift)
         i = (rest // nt1) * run
         if j < n1:
             count = wp.min(n0 - i, run)
@@ -333,12 +345,12 @@ def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, h: Any):
 
 
 @wp.func
-def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, pose: wp.array2d(dtype=Any),
+def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, tile: int, pose: wp.array2d(dtype=Any),
               geo: wp.array(dtype=Any)):
     """Thread ``tg`` of a forward transform launch: (item b, run length (0: nothing to do),
     first output node n, node step, the run's start and step in cell units (:func:`cell_run`))."""
     b = tg // per_item
-    i, j, k, count = run_start(tg - b * per_item, dims, run)
+    i, j, k, count = run_start(tg - b * per_item, dims, run, tile)
     n1 = dims[1]
     n2 = dims[2]
     axis = int(0)
@@ -346,8 +358,8 @@ def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, pose: wp.array2d
     nstep = n1 * n2
     if dims[0] == 1:
         axis = 1
-        step = 8
-        nstep = 8 * n2
+        step = 64 // tile
+        nstep = step * n2
     u, d = cell_run(pose, b, geo, i, j, k, step, axis)
     return b, count, (i * n1 + j) * n2 + k, nstep, u, d
 
@@ -380,6 +392,7 @@ def transform_sdf_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     run: int,
+    tile: int,
     per_item: int,
     out: wp.array2d(dtype=Any),
 ):
@@ -390,7 +403,7 @@ def transform_sdf_kernel(
     multiply-adds to place, the clamp, eight loads (four in 2D) and the interpolation.
     1D launch of ``B * per_item`` threads (:func:`transform_threads`), so finding a
     thread's item and node takes 32-bit arithmetic only."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, tile, pose, geo)
     h = wp.vector(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     for s in range(count):
@@ -399,13 +412,16 @@ def transform_sdf_kernel(
         out[b, n + s * nstep] = outside_distance(val, e[0], e[1], e[2], h)
 
 
-def transform_threads(dims, run: int = RUN_LENGTH) -> int:
+def transform_threads(dims, run: int = RUN_LENGTH, tile: int = TILE_WIDTH) -> int:
     """Threads per item of the transform kernels on internal grid dims (n0, n1, n2)."""
+    if tile not in (8, 16, 32):
+        raise ValueError(f"tile must be 8, 16 or 32, got {tile}")
     n0, n1, n2 = (int(d) for d in dims)
-    nt2 = -(-n2 // 8)
+    rows = 64 // tile
+    nt2 = -(-n2 // tile)
     if n0 == 1:
-        return 64 * nt2 * -(-n1 // (8 * run))
-    return 64 * nt2 * -(-n1 // 8) * -(-n0 // run)
+        return 64 * nt2 * -(-n1 // (rows * run))
+    return 64 * nt2 * -(-n1 // rows) * -(-n0 // run)
 
 
 @wp.kernel(enable_backward=False)
@@ -427,12 +443,14 @@ def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, quads: 
 
 
 _LOAD_QUAD = """
-    const size_t i = static_cast<size_t>(row) * static_cast<size_t>(count) + static_cast<size_t>(node);
+    // the row's start in 64 bits (found once per thread: row and count are loop-invariant),
+    // then a 32-bit node offset, one wide multiply-add per load
+    const float* r = reinterpret_cast<const float*>(q.data) + 4 * static_cast<size_t>(row) * static_cast<size_t>(count);
 #if defined(__CUDA_ARCH__)
-    const float4 v = __ldg(reinterpret_cast<const float4*>(q.data) + i);
+    const float4 v = __ldg(reinterpret_cast<const float4*>(r) + node);
     return wp::vec_t<4, float>(v.x, v.y, v.z, v.w);
 #else
-    const float* p = reinterpret_cast<const float*>(q.data) + 4 * i;
+    const float* p = r + 4 * static_cast<long long>(node);
     return wp::vec_t<4, float>(p[0], p[1], p[2], p[3]);
 #endif
 """
@@ -448,6 +466,109 @@ def load_quad(q: wp.array(dtype=wp.float32), row: int, count: int, node: int) ->
     ...
 
 
+# float32 cell lookup without type conversions, for the quad kernel: on CUDA a float <-> int
+# conversion issues at 16 per clock per SM, an eighth of the float32 rate, and the plain
+# lookup (cell_axis) needs two per axis per node. For 0 <= x < 2^23, adding 2^23 rounding
+# down gives 2^23 + floor(x) exactly; its bits are 0x4B000000 + floor(x). On the CPU:
+# floorf. Both are exact, so the results are bit-identical to cell_axis.
+_FLOOR_F32 = """
+#if defined(__CUDA_ARCH__)
+    return __fadd_rd(x, 8388608.0f) - 8388608.0f;
+#else
+    return wp::floor(x);
+#endif
+"""
+_FLOOR_I32 = """
+#if defined(__CUDA_ARCH__)
+    return __float_as_int(__fadd_rd(x, 8388608.0f)) - 0x4B000000;
+#else
+    return static_cast<int>(wp::floor(x));
+#endif
+"""
+_STORE_F32 = """
+    reinterpret_cast<float*>(reinterpret_cast<char*>(out.data) + static_cast<size_t>(b) * out.strides[0])[n] = v;
+"""
+
+
+@wp.func_native(_FLOOR_F32)
+def floor_f32(x: wp.float32) -> wp.float32:
+    """floor(x) for 0 <= x < 2^23, without a conversion instruction on CUDA (an exact
+    round-down add of 2^23)."""
+    ...
+
+
+@wp.func_native(_FLOOR_I32)
+def floor_i32(x: wp.float32) -> int:
+    """int(floor(x)) for 0 <= x < 2^23, without a conversion instruction on CUDA (the bits of
+    the round-down sum x + 2^23)."""
+    ...
+
+
+@wp.func_native(_STORE_F32)
+def store_f32(out: wp.array2d(dtype=wp.float32), b: int, n: int, v: wp.float32):
+    """out[b, n] = v for an array with contiguous rows (``ops.transform_launch`` checks): no
+    negative-index wrap, and the row's address is found once per thread."""
+    ...
+
+
+@wp.func
+def quad_axis(u: wp.float32, top: wp.float32, last: int, lastf: wp.float32):
+    """:func:`cell_axis` for float32 without conversions: (cell index, fraction, u - clamp(u)),
+    ``top = n - 1``, ``last = n - 2`` (also as a float, ``lastf``)."""
+    cu = wp.clamp(u, 0.0, top)
+    return wp.min(floor_i32(cu), last), cu - wp.min(floor_f32(cu), lastf), u - cu
+
+
+@wp.func
+def quad_axis_inside(u: wp.float32):
+    """:func:`quad_axis` for a u inside the grid (:func:`run_inside`): (cell index, fraction)."""
+    return floor_i32(u), u - floor_f32(u)
+
+
+@wp.func
+def run_inside(u: Any, d: Any, count: int, dims: wp.vec3i):
+    """Whether every node of a run lies inside the grid, at least ``1e-3`` cell from its faces
+    (cell units; axis 0 of a 2D grid is not looked at): such a run needs no clamp and no
+    out-of-grid extension. A run is a segment, and ``u + s d`` is monotone in s, so its two
+    ends decide; the margin covers the loop computing a node an ulp off the ends computed
+    here (a fused multiply-add in one place and not in the other)."""
+    last = type(u[0])(count - 1)
+    lo = type(u[0])(1.0e-3)
+    ok = count > 0
+    for a in range(3):
+        if a > 0 or dims[0] != 1:
+            v0 = u[a]
+            v1 = u[a] + last * d[a]
+            if wp.min(v0, v1) < lo or wp.max(v0, v1) > type(v0)(dims[a] - 1) - lo:
+                ok = False
+    return ok
+
+
+@wp.func
+def quad_lerp3(quads: wp.array(dtype=wp.float32), row: int, nodes: int, base: int, slab: int, f0: wp.float32,
+               f1: wp.float32, f2: wp.float32):
+    """Trilinear interpolation from the two corner quads (slabs ``base``, ``base + slab``) of a
+    cell, in :func:`cell_lerp`'s order."""
+    q = load_quad(quads, row, nodes, base)
+    w = load_quad(quads, row, nodes, base + slab)
+    a00 = q[0] + f2 * (q[1] - q[0])
+    a01 = q[2] + f2 * (q[3] - q[2])
+    a10 = w[0] + f2 * (w[1] - w[0])
+    a11 = w[2] + f2 * (w[3] - w[2])
+    b0 = a00 + f1 * (a01 - a00)
+    b1 = a10 + f1 * (a11 - a10)
+    return b0 + f0 * (b1 - b0)
+
+
+@wp.func
+def quad_lerp2(quads: wp.array(dtype=wp.float32), row: int, nodes: int, base: int, f1: wp.float32, f2: wp.float32):
+    """Bilinear interpolation from a cell's corner quad, in :func:`cell_lerp`'s order."""
+    q = load_quad(quads, row, nodes, base)
+    a0 = q[0] + f2 * (q[1] - q[0])
+    a1 = q[2] + f2 * (q[3] - q[2])
+    return a0 + f1 * (a1 - a0)
+
+
 @wp.kernel(enable_backward=False)
 def transform_quads_kernel(
     quads: wp.array(dtype=wp.float32),
@@ -456,37 +577,65 @@ def transform_quads_kernel(
     geo: wp.array(dtype=wp.float32),
     dims: wp.vec3i,
     run: int,
+    tile: int,
     per_item: int,
     out: wp.array2d(dtype=wp.float32),
 ):
     """:func:`transform_sdf_kernel` reading corner quads (:func:`make_quads_kernel`, here as one
     flat float32 array ``(R * N * 4,)``): one 16-byte load per cell slab (2 in 3D, 1 in 2D,
     :func:`load_quad`) instead of 4 scalar loads each, with the same arithmetic in the same
-    order, so the result is bit-identical. Same launch and runs."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
+    order, so the result is bit-identical. Same launch and runs.
+
+    Made for throughput, since it carries the large batches: the cell lookup has no type
+    conversions (:func:`quad_axis`), a run wholly inside the grid (:func:`run_inside`, most
+    runs) skips the clamps and the extension, the run's node offset and its float step
+    count are carried from node to node, and the 2D / 3D choice is made once per thread."""
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, tile, pose, geo)
     h = wp.vec3(geo[3], geo[4], geo[5])
     row = phi_idx[b]
+    n1 = dims[1]
     n2 = dims[2]
-    nodes = dims[0] * dims[1] * n2
-    for s in range(count):
-        base, f, e = run_cell(u, d, s, dims)
-        val = float(0.0)
-        if dims[0] == 1:
-            q = load_quad(quads, row, nodes, base)
-            a0 = q[0] + f[2] * (q[1] - q[0])
-            a1 = q[2] + f[2] * (q[3] - q[2])
-            val = a0 + f[1] * (a1 - a0)
+    slab = n1 * n2
+    nodes = dims[0] * slab
+    top1 = float(n1 - 1)
+    top2 = float(n2 - 1)
+    fs = float(0.0)
+    o = n
+    if dims[0] == 1:
+        if run_inside(u, d, count, dims):
+            for s in range(count):
+                c1, f1 = quad_axis_inside(u[1] + fs * d[1])
+                c2, f2 = quad_axis_inside(u[2] + fs * d[2])
+                store_f32(out, b, o, quad_lerp2(quads, row, nodes, c1 * n2 + c2, f1, f2))
+                fs += 1.0
+                o += nstep
         else:
-            q = load_quad(quads, row, nodes, base)
-            w = load_quad(quads, row, nodes, base + dims[1] * n2)
-            a00 = q[0] + f[2] * (q[1] - q[0])
-            a01 = q[2] + f[2] * (q[3] - q[2])
-            a10 = w[0] + f[2] * (w[1] - w[0])
-            a11 = w[2] + f[2] * (w[3] - w[2])
-            b0 = a00 + f[1] * (a01 - a00)
-            b1 = a10 + f[1] * (a11 - a10)
-            val = b0 + f[0] * (b1 - b0)
-        out[b, n + s * nstep] = outside_distance(val, e[0], e[1], e[2], h)
+            for s in range(count):
+                c1, f1, e1 = quad_axis(u[1] + fs * d[1], top1, n1 - 2, top1 - 1.0)
+                c2, f2, e2 = quad_axis(u[2] + fs * d[2], top2, n2 - 2, top2 - 1.0)
+                val = quad_lerp2(quads, row, nodes, c1 * n2 + c2, f1, f2)
+                store_f32(out, b, o, outside_distance(val, 0.0, e1, e2, h))
+                fs += 1.0
+                o += nstep
+    else:
+        top0 = float(dims[0] - 1)
+        if run_inside(u, d, count, dims):
+            for s in range(count):
+                c0, f0 = quad_axis_inside(u[0] + fs * d[0])
+                c1, f1 = quad_axis_inside(u[1] + fs * d[1])
+                c2, f2 = quad_axis_inside(u[2] + fs * d[2])
+                store_f32(out, b, o, quad_lerp3(quads, row, nodes, (c0 * n1 + c1) * n2 + c2, slab, f0, f1, f2))
+                fs += 1.0
+                o += nstep
+        else:
+            for s in range(count):
+                c0, f0, e0 = quad_axis(u[0] + fs * d[0], top0, dims[0] - 2, top0 - 1.0)
+                c1, f1, e1 = quad_axis(u[1] + fs * d[1], top1, n1 - 2, top1 - 1.0)
+                c2, f2, e2 = quad_axis(u[2] + fs * d[2], top2, n2 - 2, top2 - 1.0)
+                val = quad_lerp3(quads, row, nodes, (c0 * n1 + c1) * n2 + c2, slab, f0, f1, f2)
+                store_f32(out, b, o, outside_distance(val, e0, e1, e2, h))
+                fs += 1.0
+                o += nstep
 
 
 @wp.kernel(enable_backward=False)

@@ -2,7 +2,7 @@
 # The CUDA checks, profile and benchmark, run on the device machine after the Warp wheel
 # parts are in /root/w (../shared/scripts/split-warp-wheel.sh here, then carry .whl/a,
 # .whl/b, .whl/c in three calls; .whl/c also holds the trimesh and rtree wheels).
-# Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|host|probe|all]   (writes into $OUT;
+# Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|host|probe|sweep|all]   (writes into $OUT;
 # the copied tree has no .git, so pass the commit for the JSON by hand)
 set -u
 R=$PWD
@@ -26,6 +26,9 @@ if [ "$stage" = host ] || [ "$stage" = tests ]; then
 fi
 if [ "$stage" = probe ]; then
   python3 "$R/scripts/transform_probe.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
+fi
+if [ "$stage" = sweep ]; then
+  python3 "$R/scripts/transform_sweep.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
 fi
 if [ "$stage" = tests ] || [ "$stage" = all ]; then
   rm -rf /tmp/tests_gpu && cp -r "$R/tests" /tmp/tests_gpu && cd /tmp/tests_gpu && python3 -m pytest -q -k cuda test_transform.py test_functionals.py test_errors.py test_optimise.py test_sdf.py -p no:cacheprovider 2>&1 | tail -5 | tee "$OUT/pytest_cuda.txt"

@@ -23,5 +23,10 @@ def test_kernels_compile_for_sm90(tmp_path):
     names = {re.sub(r"_[0-9a-f]{8}_cuda_kernel_forward$", "", n) for n in bodies}
     assert {"transform_sdf_kernel", "transform_quads_kernel", "integrate_pair_kernel", "min_node_kernel"} <= names
     quads = [b for n, b in bodies.items() if n.startswith("transform_quads_kernel")]
-    # load_quad's float4 read: one 16-byte load per quad (2D: 1, 3D: 2), not four 4-byte loads
-    assert quads and quads[0].count("ld.global.nc.v4.f32") == 3
+    # load_quad's float4 read: 16-byte loads of the quads (the compiler unrolls the run loops,
+    # so there are several copies), and no scalar load in the loops: the only 4-byte loads
+    # are the per-thread pose, geometry and row index
+    assert quads and quads[0].count("ld.global.nc.v4.f32") >= 3
+    assert len(re.findall(r"\bld\.global\.(?:nc\.)?[fs]32\b", quads[0])) <= 20
+    # the cell lookup's floor without conversions (kernels.sdf_ops.floor_i32 / floor_f32)
+    assert "add.rm.f32" in quads[0]

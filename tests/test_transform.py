@@ -18,6 +18,7 @@ Tolerances (stated once, used below):
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -436,7 +437,15 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
 
     inp = R.make_inputs(shape, batch=(9,), seed=3, phi_batch=(), skew=True)
     phi = inp.phi1.to(device, torch.float32).clone()
-    q = inp.q1.to(device, torch.float32)
+    # the random poses put most runs of nodes partly outside the grid; near-identity ones
+    # (and the identity) keep most runs inside, where the quad kernel skips the clamps
+    near = inp.q1.clone()
+    near[:, : inp.grid.dim] *= 0.02
+    near[:, inp.grid.dim: near.shape[1] - (inp.grid.dim == 3)] *= 0.05  # theta, or (qx, qy, qz)
+    ident = torch.zeros_like(near[:1])
+    if inp.grid.dim == 3:
+        ident[0, 6] = 1.0
+    q = torch.cat([inp.q1, near, ident]).to(device, torch.float32)
     calls = []
     build = ops._quads
     monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(1) or build(*a))
@@ -447,7 +456,8 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
         assert calls  # the quad path ran
         monkeypatch.setattr(ops, "QUAD_REUSE", {})
         scalar = ws.transform(phi, inp.grid, q)
-        assert torch.equal(quad, scalar)
+        torch.testing.assert_close(quad, scalar, rtol=0, atol=0)
+        torch.testing.assert_close(quad[-1], phi, rtol=0, atol=0)  # the identity, exact on nodes
         monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
         phi.data.mul_(2.0)
         edited = ws.transform(phi, inp.grid, q)
@@ -478,13 +488,14 @@ def test_every_run_length_matches_the_reference(device, shape, dtype):
     geo_t = _warp.geo_array(geo, phi)
     sources = [None] + ([ops._quads(rows.contiguous(), dims)] if dtype == torch.float32 else [])
     atol = 1e-10 if dtype == torch.float64 else 2e-6
-    for quads in sources:
-        for run in (1, 3, 8, 16, 32):
-            out = torch.full((6, grid.node_count), math.nan, device=device, dtype=dtype)
-            ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run)
-            what = f"run {run}, {'quads' if quads is not None else 'scalar'}"
-            assert torch.isnan(out[5]).all(), what  # nothing past the batch
-            torch.testing.assert_close(out[:5].double().cpu(), expected, rtol=0, atol=atol, msg=what)
+    for quads, run, tile in itertools.product(sources, (1, 3, 8, 16, 32), (8, 16, 32)):
+        if run not in (1, 16) and tile != 8:
+            continue
+        out = torch.full((6, grid.node_count), math.nan, device=device, dtype=dtype)
+        ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run, tile=tile)
+        what = f"run {run}, tile {tile}, {'quads' if quads is not None else 'scalar'}"
+        assert torch.isnan(out[5]).all(), what  # nothing past the batch
+        torch.testing.assert_close(out[:5].double().cpu(), expected, rtol=0, atol=atol, msg=what)
 
 
 def test_transform_batch_in_chunks(device, monkeypatch):
@@ -494,7 +505,8 @@ def test_transform_batch_in_chunks(device, monkeypatch):
 
     inp = R.make_inputs((21, 18), batch=(7,), phi_batch=(), seed=2, skew=True)
     whole = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
-    per_item = ops._warp.kernels().transform_threads((1, 21, 18), ops.TRANSFORM_RUN[torch.device(device).type])
+    per_item = ops._warp.kernels().transform_threads((1, 21, 18), ops.TRANSFORM_RUN[torch.device(device).type],
+                                                    ops.TRANSFORM_TILE[torch.device(device).type])
     monkeypatch.setattr(ops, "LAUNCH_MAX_THREADS", 2 * per_item + 5)  # chunks of 2 items
     chunked = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
     assert torch.equal(whole, chunked)

@@ -338,9 +338,13 @@ LAUNCH_MAX_THREADS = 2**31 - 1
 # per-thread setup (on an H100, 3D 64^3 batch 64 with quads: runs of 4 / 8 / 16 take
 # 0.147 / 0.119 / 0.109 ms); a 64^3 batch-64 call still has 1 M threads at 16.
 TRANSFORM_RUN = {"cpu": 32, "cuda": 16}
+# Width (along the grid's last axis) of the transform kernels' 64-thread tiles, per device
+# type (kernels.sdf_ops.run_start): 8 keeps a warp's rotated gathers compact, 32 makes each
+# warp store one whole 128-byte line.
+TRANSFORM_TILE = {"cpu": 8, "cuda": 8}
 
 
-def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
+def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None, tile=None):
     """The forward transform launch into ``out`` (B, N): ``transform_quads_kernel`` when corner
     quads are given, else ``transform_sdf_kernel``; ``run`` nodes per thread (default
     ``TRANSFORM_RUN`` of the device). Shared by :func:`transform` and the kernel benchmarks.
@@ -350,20 +354,23 @@ def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
     if B == 0:
         return out
     run = TRANSFORM_RUN.get(rows.device.type, K.RUN_LENGTH) if run is None else int(run)
-    per_item = K.transform_threads(dims, run)
+    tile = TRANSFORM_TILE.get(rows.device.type, K.TILE_WIDTH) if tile is None else int(tile)
+    per_item = K.transform_threads(dims, run, tile)
     if quads is None:
         src, kernel = rows, K.transform_sdf_kernel
     else:
         # load_quad reads 16 bytes at a time: the quads must be contiguous and 16-byte aligned
         if not quads.is_contiguous() or quads.data_ptr() % 16:
             raise RuntimeError("corner quads must be a contiguous, 16-byte aligned tensor")
+        if out.stride(1) != 1:
+            raise RuntimeError("the quad kernel writes rows of out as contiguous float32")
         src, kernel = quads.view(-1), K.transform_quads_kernel
     chunk = max(1, LAUNCH_MAX_THREADS // per_item)
     wdims = _warp.wp().vec3i(*dims)
     for b0 in range(0, B, chunk):
         b1 = min(B, b0 + chunk)
         sl = slice(b0, b1) if (b0, b1) != (0, B) else slice(None)
-        _warp.launch(kernel, ((b1 - b0) * per_item,), [src, idx[sl], pose[sl], geo, wdims, run, per_item, out[sl]],
+        _warp.launch(kernel, ((b1 - b0) * per_item,), [src, idx[sl], pose[sl], geo, wdims, run, tile, per_item, out[sl]],
                      rows.device)
     return out
 

@@ -1,0 +1,88 @@
+"""Launch shapes of the corner-quad transform kernel on CUDA: tile width x run length x block size.
+
+Usage (device machine, Warp installed; see gpu_run.sh): python3 scripts/transform_sweep.py [OUT_DIR]
+
+Times ``kernels.sdf_ops.transform_quads_kernel`` (what ``transform`` runs for large float32
+batches) on the benchmark's inputs, 3D 64^3 batch 64 and 2D 140x140 batch 1024, with CUDA
+events around 20 back-to-back launches, for every tile width (``run_start``: 8, 16, 32 nodes
+along the last axis), run length and block size; next to it, the same output written by
+``torch.fill_`` (a write floor) and the device copy the benchmark's targets are ratios of
+(``bench_kernels.copy_bandwidth_gbps``). Prints a table and writes ``transform_sweep.json``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import sys
+
+import torch
+import warp as wp
+
+
+def _events_ms(fn, repeats=20):
+    fn()
+    torch.cuda.synchronize()
+    start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    start.record()
+    for _ in range(repeats):
+        fn()
+    stop.record()
+    stop.synchronize()
+    return start.elapsed_time(stop) / repeats
+
+
+def main(out_dir=None):
+    from warp_sdf import _warp, ops
+    from warp_sdf import reference as ref
+    from warp_sdf.bench_kernels import copy_bandwidth_gbps
+
+    dev = torch.device("cuda")
+    K = _warp.kernels()
+    wdev = _warp.wp_device(dev)
+    stream = _warp._stream(dev)
+    copy = copy_bandwidth_gbps(dev)
+    print(f"{torch.cuda.get_device_name(dev)}: device copy {copy:.0f} GB/s (read + write)")
+    rows_out = []
+    for shape, B in (((64, 64, 64), 64), ((140, 140), 1024)):
+        inp = ref.make_inputs(shape, batch=(B,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
+        _, rows, idx, _, pose, check, dims, geo_t, quads = ops._transform_operands(inp.phi1, inp.grid, inp.q1)
+        check()
+        quads = ops._quads(rows, dims) if quads is None else quads
+        out = torch.empty((B, rows.shape[1]), device=dev)
+        nbytes = (rows.numel() + out.numel()) * 4
+        name = "x".join(map(str, shape)) + f" b{B}"
+        fill = _events_ms(lambda: out.fill_(1.0))
+        print(f"{name}: torch fill_ of the output {fill:.4f} ms; 25% of copy is {nbytes / (0.25 * copy * 1e9) * 1e3:.4f} ms")
+        rows_out.append({"case": name, "variant": "fill", "ms": fill})
+        expected = None
+        args = [wp.from_torch(quads.view(-1).detach()), wp.from_torch(idx.detach()), wp.from_torch(pose.detach()),
+                wp.from_torch(geo_t.detach()), wp.vec3i(*dims)]
+        wout = wp.from_torch(out)
+        for tile, run, block in itertools.product((8, 16, 32), (8, 16, 32), (128, 256, 512)):
+            per_item = K.transform_threads(dims, run, tile)
+
+            def launch():
+                wp.launch(K.transform_quads_kernel, (B * per_item,), args + [run, tile, per_item, wout], device=wdev,
+                          stream=stream, block_dim=block)
+
+            out.fill_(float("nan"))
+            launch()
+            torch.cuda.synchronize()
+            if expected is None:
+                expected = out.clone()
+            same = bool(torch.equal(out, expected))
+            ms = _events_ms(launch)
+            share = nbytes / (ms * 1e-3) / 1e9 / copy
+            print(f"{name}: tile {tile:2d} run {run:2d} block {block:3d}  {ms:.4f} ms  {100 * share:5.1f}% of copy"
+                  f"{'' if same else '  DIFFERS'}", flush=True)
+            rows_out.append({"case": name, "tile": tile, "run": run, "block": block, "ms": ms, "share_of_copy": share,
+                             "same_output": same})
+    if out_dir:
+        with open(f"{out_dir}/transform_sweep.json", "w") as f:
+            json.dump({"gpu": torch.cuda.get_device_name(dev), "copy_gbps": copy, "rows": rows_out}, f, indent=1)
+
+
+if __name__ == "__main__":
+    wp.config.quiet = True
+    main(*sys.argv[1:])

@@ -33,7 +33,11 @@ import warp as wp
 
 __all__ = [
     "RUN_LENGTH",
-    "TILE_WIDTH",
+    "LANES_ROWS",
+    "LANES_BLOCKS",
+    "QUADS_ROWS",
+    "QUADS_BRICKS",
+    "quad_count",
     "transform_sdf_kernel",
     "transform_threads",
     "make_quads_kernel",
@@ -246,43 +250,46 @@ def node_world(geo: wp.array(dtype=Any), i: int, j: int, k: int):
 RUN_LENGTH = 8  # output nodes per thread of the transform kernels (a run along one axis)
 
 
-TILE_WIDTH = 8  # nodes along axis 2 of a 64-thread tile of the transform kernels (8, 16 or 32)
+LANES_ROWS = 0  # lane order in a tile: quarter-warps are rows of 8 nodes along axis 2
+LANES_BLOCKS = 1  # quarter-warps are 2 x 4 blocks (axes 1, 2)
 
 
 @wp.func
-def run_start(t: int, dims: wp.vec3i, run: int, tile: int):
+def run_start(t: int, dims: wp.vec3i, run: int, lanes: int):
     """First output node (i, j, k) of thread t's run, and the run's length (0: nothing to do).
 
-    Threads come in tiles of 64 that cover ``tile`` x ``64 / tile`` nodes in axes (2, 1)
-    (``tile`` = 8, 16 or 32; at 8 a warp covers 8 x 4 nodes), so that a warp's gathers land
-    in a compact, rotated patch of phi while its stores stay in whole 32-byte sectors. A
-    thread walks ``run`` nodes: along axis 0 in steps of 1 on a 3D grid; along axis 1 in
-    steps of ``64 / tile`` on a 2D grid (its tile then covers ``tile`` x ``64 / tile`` runs).
-    See :func:`transform_threads`."""
+    Threads come in tiles of 64 that cover 8 x 8 nodes in axes (1, 2) (a warp: 4 x 8),
+    so that a warp's gathers land in a compact, rotated patch of phi while its stores
+    stay in whole 32-byte sectors. ``lanes`` orders the threads in a tile: ``LANES_ROWS``,
+    eight consecutive threads (a quarter-warp) along axis 2; ``LANES_BLOCKS``, a
+    quarter-warp as a 2 x 4 block, whose 16-byte gathers touch fewer cache lines under
+    a rotation (the warp covers the same 4 x 8 nodes). A thread walks ``run`` nodes:
+    along axis 0 in steps of 1 on a 3D grid; along axis 1 in steps of 8 on a 2D grid
+    (its tile then covers 8 runs x 8 nodes). See :func:`transform_threads`."""
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
-    shift = 3
-    if tile >= 16:
-        shift = 4
-    if tile >= 32:
-        shift = 5
-    rows = 64 >> shift  # the tile's extent along axis 1
     r = t & 63
     tl = t >> 6
-    nt2 = (n2 + tile - 1) >> shift
-    k = (tl % nt2) * tile + (r & (tile - 1))
+    rj = r >> 3
+    rk = r & 7
+    if lanes == 1:
+        qw = r >> 3  # quarter-warp 0..7: a 2 x 4 block
+        rj = 2 * (qw >> 1) + ((r >> 2) & 1)
+        rk = 4 * (qw & 1) + (r & 3)
+    nt2 = (n2 + 7) >> 3
+    k = (tl % nt2) * 8 + rk
     rest = tl // nt2
     i = int(0)
     j = int(0)
     count = int(0)
     if n0 == 1:
-        j = rest * rows * run + (r >> shift)
+        j = rest * 8 * run + rj
         if j < n1:
-            count = wp.min((n1 - 1 - j) // rows + 1, run)
+            count = wp.min((n1 - 1 - j) // 8 + 1, run)
     else:
-        nt1 = (n1 + rows - 1) // rows
-        j = (rest % nt1) * rows + (r >> shift)
+        nt1 = (n1 + 7) >> 3
+        j = (rest % nt1) * 8 + rj
         i = (rest // nt1) * run
         if j < n1:
             count = wp.min(n0 - i, run)
@@ -345,12 +352,12 @@ def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, h: Any):
 
 
 @wp.func
-def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, tile: int, pose: wp.array2d(dtype=Any),
+def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, lanes: int, pose: wp.array2d(dtype=Any),
               geo: wp.array(dtype=Any)):
     """Thread ``tg`` of a forward transform launch: (item b, run length (0: nothing to do),
     first output node n, node step, the run's start and step in cell units (:func:`cell_run`))."""
     b = tg // per_item
-    i, j, k, count = run_start(tg - b * per_item, dims, run, tile)
+    i, j, k, count = run_start(tg - b * per_item, dims, run, lanes)
     n1 = dims[1]
     n2 = dims[2]
     axis = int(0)
@@ -358,8 +365,8 @@ def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, tile: int, pose:
     nstep = n1 * n2
     if dims[0] == 1:
         axis = 1
-        step = 64 // tile
-        nstep = step * n2
+        step = 8
+        nstep = 8 * n2
     u, d = cell_run(pose, b, geo, i, j, k, step, axis)
     return b, count, (i * n1 + j) * n2 + k, nstep, u, d
 
@@ -392,7 +399,7 @@ def transform_sdf_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     run: int,
-    tile: int,
+    lanes: int,
     per_item: int,
     out: wp.array2d(dtype=Any),
 ):
@@ -403,7 +410,7 @@ def transform_sdf_kernel(
     multiply-adds to place, the clamp, eight loads (four in 2D) and the interpolation.
     1D launch of ``B * per_item`` threads (:func:`transform_threads`), so finding a
     thread's item and node takes 32-bit arithmetic only."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, tile, pose, geo)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, lanes, pose, geo)
     h = wp.vector(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     for s in range(count):
@@ -412,23 +419,54 @@ def transform_sdf_kernel(
         out[b, n + s * nstep] = outside_distance(val, e[0], e[1], e[2], h)
 
 
-def transform_threads(dims, run: int = RUN_LENGTH, tile: int = TILE_WIDTH) -> int:
+def transform_threads(dims, run: int = RUN_LENGTH) -> int:
     """Threads per item of the transform kernels on internal grid dims (n0, n1, n2)."""
-    if tile not in (8, 16, 32):
-        raise ValueError(f"tile must be 8, 16 or 32, got {tile}")
     n0, n1, n2 = (int(d) for d in dims)
-    rows = 64 // tile
-    nt2 = -(-n2 // tile)
+    nt2 = -(-n2 // 8)
     if n0 == 1:
-        return 64 * nt2 * -(-n1 // (rows * run))
-    return 64 * nt2 * -(-n1 // rows) * -(-n0 // run)
+        return 64 * nt2 * -(-n1 // (8 * run))
+    return 64 * nt2 * -(-n1 // 8) * -(-n0 // run)
+
+
+QUADS_ROWS = 0  # corner quads in node order
+QUADS_BRICKS = 1  # corner quads in bricks of 2 x 2 x 2 nodes: one 128-byte line each (3D only)
+
+
+def quad_count(dims, layout: int) -> int:
+    """Quads per SDF row for internal grid dims in a layout (bricks pad each axis to even)."""
+    n0, n1, n2 = (int(d) for d in dims)
+    if layout == QUADS_BRICKS:
+        return 8 * -(-n0 // 2) * -(-n1 // 2) * -(-n2 // 2)
+    return n0 * n1 * n2
+
+
+@wp.func
+def quad_index(i: int, j: int, k: int, dims: wp.vec3i, layout: int):
+    """Where node (i, j, k)'s quad lies in its row: node order, or ``QUADS_BRICKS``: brick
+    ``(i/2, j/2, k/2)`` (row-major over bricks), then ``(i%2, j%2, k%2)`` inside it."""
+    if layout == 1:
+        b1 = (dims[1] + 1) >> 1
+        b2 = (dims[2] + 1) >> 1
+        return ((((i >> 1) * b1 + (j >> 1)) * b2 + (k >> 1)) << 3) + ((i & 1) << 2) + ((j & 1) << 1) + (k & 1)
+    return (i * dims[1] + j) * dims[2] + k
+
+
+@wp.func
+def quad_slab(i: int, dims: wp.vec3i, layout: int):
+    """Offset from node (i, j, k)'s quad to node (i + 1, j, k)'s in a layout."""
+    if layout == 1:
+        if (i & 1) == 0:
+            return 4
+        return (((dims[1] + 1) >> 1) * ((dims[2] + 1) >> 1) << 3) - 4
+    return dims[1] * dims[2]
 
 
 @wp.kernel(enable_backward=False)
-def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, quads: wp.array2d(dtype=wp.vec4)):
-    """quads[row, n] = (phi[n], phi[n + (0,0,1)], phi[n + (0,1,0)], phi[n + (0,1,1)]): the four
-    corners in axes 1, 2 of the cell at node n (clamped at the far faces, which no cell
-    reads). One thread per (row, node). float32 only (a vec4 is 16 bytes: one load)."""
+def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, layout: int, quads: wp.array2d(dtype=wp.vec4)):
+    """quads[row, quad_index(node)] = (phi[n], phi[n + (0,0,1)], phi[n + (0,1,0)], phi[n + (0,1,1)]):
+    the four corners in axes 1, 2 of the cell at node n (clamped at the far faces, which no
+    cell reads), in node order or in bricks (:func:`quad_index`; padding is never read).
+    One thread per (row, node). float32 only (a vec4 is 16 bytes: one load)."""
     row, n = wp.tid()
     n1 = dims[1]
     n2 = dims[2]
@@ -437,7 +475,7 @@ def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, quads: 
     i = n // (n1 * n2)
     k1 = wp.min(k + 1, n2 - 1)
     j1 = wp.min(j + 1, n1 - 1)
-    quads[row, n] = wp.vec4(
+    quads[row, quad_index(i, j, k, dims, layout)] = wp.vec4(
         phi[row, n], phi[row, (i * n1 + j) * n2 + k1], phi[row, (i * n1 + j1) * n2 + k], phi[row, (i * n1 + j1) * n2 + k1]
     )
 
@@ -576,8 +614,9 @@ def transform_quads_kernel(
     pose: wp.array2d(dtype=wp.float32),
     geo: wp.array(dtype=wp.float32),
     dims: wp.vec3i,
+    layout: int,
     run: int,
-    tile: int,
+    lanes: int,
     per_item: int,
     out: wp.array2d(dtype=wp.float32),
 ):
@@ -590,13 +629,14 @@ def transform_quads_kernel(
     conversions (:func:`quad_axis`), a run wholly inside the grid (:func:`run_inside`, most
     runs) skips the clamps and the extension, the run's node offset and its float step
     count are carried from node to node, and the 2D / 3D choice is made once per thread."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, tile, pose, geo)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, lanes, pose, geo)
     h = wp.vec3(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     n1 = dims[1]
     n2 = dims[2]
-    slab = n1 * n2
-    nodes = dims[0] * slab
+    nodes = dims[0] * n1 * n2
+    if layout == 1:
+        nodes = 8 * ((dims[0] + 1) >> 1) * ((n1 + 1) >> 1) * ((n2 + 1) >> 1)
     top1 = float(n1 - 1)
     top2 = float(n2 - 1)
     fs = float(0.0)
@@ -624,7 +664,9 @@ def transform_quads_kernel(
                 c0, f0 = quad_axis_inside(u[0] + fs * d[0])
                 c1, f1 = quad_axis_inside(u[1] + fs * d[1])
                 c2, f2 = quad_axis_inside(u[2] + fs * d[2])
-                store_f32(out, b, o, quad_lerp3(quads, row, nodes, (c0 * n1 + c1) * n2 + c2, slab, f0, f1, f2))
+                val = quad_lerp3(quads, row, nodes, quad_index(c0, c1, c2, dims, layout), quad_slab(c0, dims, layout),
+                                 f0, f1, f2)
+                store_f32(out, b, o, val)
                 fs += 1.0
                 o += nstep
         else:
@@ -632,7 +674,8 @@ def transform_quads_kernel(
                 c0, f0, e0 = quad_axis(u[0] + fs * d[0], top0, dims[0] - 2, top0 - 1.0)
                 c1, f1, e1 = quad_axis(u[1] + fs * d[1], top1, n1 - 2, top1 - 1.0)
                 c2, f2, e2 = quad_axis(u[2] + fs * d[2], top2, n2 - 2, top2 - 1.0)
-                val = quad_lerp3(quads, row, nodes, (c0 * n1 + c1) * n2 + c2, slab, f0, f1, f2)
+                val = quad_lerp3(quads, row, nodes, quad_index(c0, c1, c2, dims, layout), quad_slab(c0, dims, layout),
+                                 f0, f1, f2)
                 store_f32(out, b, o, outside_distance(val, e0, e1, e2, h))
                 fs += 1.0
                 o += nstep

@@ -2,7 +2,7 @@
 # The CUDA checks, profile and benchmark, run on the device machine after the Warp wheel
 # parts are in /root/w (../shared/scripts/split-warp-wheel.sh here, then carry .whl/a,
 # .whl/b, .whl/c in three calls; .whl/c also holds the trimesh and rtree wheels).
-# Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|host|probe|sweep|all]   (writes into $OUT;
+# Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|host|probe|sweep|ncu|all]   (writes into $OUT;
 # the copied tree has no .git, so pass the commit for the JSON by hand)
 set -u
 R=$PWD
@@ -26,6 +26,16 @@ if [ "$stage" = host ] || [ "$stage" = tests ]; then
 fi
 if [ "$stage" = probe ]; then
   python3 "$R/scripts/transform_probe.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
+fi
+if [ "$stage" = ncu ]; then
+  # Nsight Compute sections of the production quad kernel (random poses, then the identity),
+  # and its SASS
+  ncu -k regex:transform_quads --launch-skip 2 --launch-count 2 --section SpeedOfLight --section Occupancy \
+    --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis --section SchedulerStats \
+    --section InstructionStats python3 "$R/scripts/ncu_transform.py" > "$OUT/ncu.txt" 2>&1
+  grep -v "^==PROF==" "$OUT/ncu.txt" | grep -E "transform_quads|Duration|Throughput|Registers Per|Achieved Occupancy|Theoretical Occupancy|Block Limit Reg|Issue Slots Busy|No Eligible|Warp Cycles Per Issued|L1/TEX Hit|L2 Hit|Executed Ipc A|Mem Busy|Max Bandwidth|ERR" | head -60
+  cubin=$(find /root/wcache -name "*sdf_ops*.cubin" | head -1)
+  cuobjdump -sass "$cubin" | awk '/Function : /{p=/transform_quads/} p' > "$OUT/sass_quads.txt"; wc -l "$OUT/sass_quads.txt"
 fi
 if [ "$stage" = sweep ]; then
   python3 "$R/scripts/transform_sweep.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module"

@@ -1,11 +1,12 @@
-"""Launch shapes of the corner-quad transform kernel on CUDA: tile width x run length x block size.
+"""Launch shapes of the corner-quad transform kernel on CUDA: quad layout x lane order x run length x block size.
 
 Usage (device machine, Warp installed; see gpu_run.sh): python3 scripts/transform_sweep.py [OUT_DIR]
 
 Times ``kernels.sdf_ops.transform_quads_kernel`` (what ``transform`` runs for large float32
 batches) on the benchmark's inputs, 3D 64^3 batch 64 and 2D 140x140 batch 1024, with CUDA
-events around 20 back-to-back launches, for every tile width (``run_start``: 8, 16, 32 nodes
-along the last axis), run length and block size; next to it, the same output written by
+events around 20 back-to-back launches, for each quad layout (node order, 2 x 2 x 2 bricks),
+lane order (``run_start``), run length and block size, at the benchmark's random poses and
+(3D) at the identity and at rotations about one axis; next to it, the same output written by
 ``torch.fill_`` (a write floor) and the device copy the benchmark's targets are ratios of
 (``bench_kernels.copy_bandwidth_gbps``). Prints a table and writes ``transform_sweep.json``.
 """
@@ -48,36 +49,51 @@ def main(out_dir=None):
         inp = ref.make_inputs(shape, batch=(B,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
         _, rows, idx, _, pose, check, dims, geo_t, quads = ops._transform_operands(inp.phi1, inp.grid, inp.q1)
         check()
-        quads = ops._quads(rows, dims) if quads is None else quads
+        qs = {layout: ops._quads(rows, dims, layout) for layout in ((0, 1) if len(shape) == 3 else (0,))}
         out = torch.empty((B, rows.shape[1]), device=dev)
         nbytes = (rows.numel() + out.numel()) * 4
         name = "x".join(map(str, shape)) + f" b{B}"
         fill = _events_ms(lambda: out.fill_(1.0))
         print(f"{name}: torch fill_ of the output {fill:.4f} ms; 25% of copy is {nbytes / (0.25 * copy * 1e9) * 1e3:.4f} ms")
         rows_out.append({"case": name, "variant": "fill", "ms": fill})
-        expected = None
-        args = [wp.from_torch(quads.view(-1).detach()), wp.from_torch(idx.detach()), wp.from_torch(pose.detach()),
-                wp.from_torch(geo_t.detach()), wp.vec3i(*dims)]
+        args = [None, wp.from_torch(idx.detach()), None, wp.from_torch(geo_t.detach()), wp.vec3i(*dims), None]
         wout = wp.from_torch(out)
-        for tile, run, block in itertools.product((8, 16, 32), (8, 16, 32), (128, 256, 512)):
-            per_item = K.transform_threads(dims, run, tile)
+        poses = {"random": pose}
+        if len(shape) == 3:  # internal pose rows: [R (3x3, row-major), r]
+            for name_p, axis in (("identity", None), ("about axis 0", 0), ("about axis 2", 2)):
+                p = pose.clone()
+                R = torch.eye(3, device=dev)
+                if axis is not None:
+                    c, s_ = 0.6, 0.8
+                    a, b_ = [x for x in range(3) if x != axis]
+                    R[a, a], R[a, b_], R[b_, a], R[b_, b_] = c, -s_, s_, c
+                p[:, :9] = R.reshape(1, 9)
+                poses[name_p] = p
+        expected = {}
+        configs = [("random", lay, lanes, r_, b) for lay, lanes, r_, b in itertools.product(qs, (0, 1), (16, 32), (64, 128))]
+        configs += [(p, lay, lanes, 16, 128) for p in poses if p != "random" for lay in qs for lanes in (0, 1)]
+        for which, layout, lanes, run, block in configs:
+            per_item = K.transform_threads(dims, run)
+            args[0] = wp.from_torch(qs[layout].t.view(-1).detach())
+            args[2] = wp.from_torch(poses[which].detach())
+            args[5] = layout
 
             def launch():
-                wp.launch(K.transform_quads_kernel, (B * per_item,), args + [run, tile, per_item, wout], device=wdev,
+                wp.launch(K.transform_quads_kernel, (B * per_item,), args + [run, lanes, per_item, wout], device=wdev,
                           stream=stream, block_dim=block)
 
             out.fill_(float("nan"))
             launch()
             torch.cuda.synchronize()
-            if expected is None:
-                expected = out.clone()
-            same = bool(torch.equal(out, expected))
+            if which not in expected:
+                expected[which] = out.clone()
+            diff = float((out - expected[which]).abs().max())  # NaN: a node missed
             ms = _events_ms(launch)
             share = nbytes / (ms * 1e-3) / 1e9 / copy
-            print(f"{name}: tile {tile:2d} run {run:2d} block {block:3d}  {ms:.4f} ms  {100 * share:5.1f}% of copy"
-                  f"{'' if same else '  DIFFERS'}", flush=True)
-            rows_out.append({"case": name, "tile": tile, "run": run, "block": block, "ms": ms, "share_of_copy": share,
-                             "same_output": same})
+            print(f"{name}: {which:12s} quads {'bricks' if layout else 'rows  '} lanes {lanes} run {run:2d} block {block:3d}  {ms:.4f} ms  "
+                  f"{100 * share:5.1f}% of copy  (max |diff| to the first {diff:.1e})", flush=True)
+            rows_out.append({"case": name, "pose": which, "layout": layout, "lanes": lanes, "run": run, "block": block, "ms": ms,
+                             "share_of_copy": share, "max_diff_to_first": diff})
     if out_dir:
         with open(f"{out_dir}/transform_sweep.json", "w") as f:
             json.dump({"gpu": torch.cuda.get_device_name(dev), "copy_gbps": copy, "rows": rows_out}, f, indent=1)

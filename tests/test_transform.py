@@ -428,8 +428,9 @@ def test_recorded_launch_signatures_separate_wp_array_dtypes():
                                    [math.cos(0.5), -math.sin(0.5), math.sin(0.5), math.cos(0.5), 0.1, 0.2], rtol=1e-6)
 
 
-@pytest.mark.parametrize("shape", [(33, 29), (12, 10, 14)])
-def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monkeypatch):
+@pytest.mark.parametrize("layout", [0, 1])  # quads in node order / in 2 x 2 x 2 bricks (3D)
+@pytest.mark.parametrize("shape", [(33, 29), (12, 10, 14), (11, 9, 13)])
+def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, layout, monkeypatch):
     # float32 SDFs that serve many poses are read through corner quads; the result must
     # equal the scalar gather exactly, and an edit of phi, even one that bypasses the
     # version counter, must be seen
@@ -451,18 +452,22 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
     monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(1) or build(*a))
     monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
     monkeypatch.setattr(ops, "QUAD_MIN_OUTPUTS", 0)  # these grids are below the default
+    monkeypatch.setattr(ops, "QUAD_LAYOUT", {torch.device(device).type: layout})
     with torch.no_grad():
         quad = ws.transform(phi, inp.grid, q)
         assert calls  # the quad path ran
         monkeypatch.setattr(ops, "QUAD_REUSE", {})
         scalar = ws.transform(phi, inp.grid, q)
-        torch.testing.assert_close(quad, scalar, rtol=0, atol=0)
+        # bit-identical on the CPU; on CUDA the compiler fuses multiply-adds differently in the
+        # two kernels (seen: 3 of 31920 values 1 ulp apart, out of the grid), so allow 2 ulps of |phi|
+        tol = 0.0 if torch.device(device).type == "cpu" else 2.4e-7
+        torch.testing.assert_close(quad, scalar, rtol=0, atol=tol)
         torch.testing.assert_close(quad[-1], phi, rtol=0, atol=0)  # the identity, exact on nodes
         monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
         phi.data.mul_(2.0)
         edited = ws.transform(phi, inp.grid, q)
         monkeypatch.setattr(ops, "QUAD_REUSE", {})
-        assert torch.equal(edited, ws.transform(phi, inp.grid, q))
+        torch.testing.assert_close(edited, ws.transform(phi, inp.grid, q), rtol=0, atol=2 * tol)
     assert not torch.equal(edited, quad)
 
 
@@ -486,14 +491,14 @@ def test_every_run_length_matches_the_reference(device, shape, dtype):
     check()
     dims, geo = ops._internal(grid)
     geo_t = _warp.geo_array(geo, phi)
-    sources = [None] + ([ops._quads(rows.contiguous(), dims)] if dtype == torch.float32 else [])
+    # corner quads in node order and in 2 x 2 x 2 bricks (odd sides: padded bricks)
+    sources = [None] + ([ops._quads(rows.contiguous(), dims, layout) for layout in (0, 1)]
+                        if dtype == torch.float32 else [])
     atol = 1e-10 if dtype == torch.float64 else 2e-6
-    for quads, run, tile in itertools.product(sources, (1, 3, 8, 16, 32), (8, 16, 32)):
-        if run not in (1, 16) and tile != 8:
-            continue
+    for quads, run, lanes in itertools.product(sources, (1, 3, 8, 16, 32), (0, 1)):
         out = torch.full((6, grid.node_count), math.nan, device=device, dtype=dtype)
-        ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run, tile=tile)
-        what = f"run {run}, tile {tile}, {'quads' if quads is not None else 'scalar'}"
+        ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run, lanes=lanes)
+        what = f"run {run}, lanes {lanes}, " + ("scalar" if quads is None else f"quads in layout {quads.layout}")
         assert torch.isnan(out[5]).all(), what  # nothing past the batch
         torch.testing.assert_close(out[:5].double().cpu(), expected, rtol=0, atol=atol, msg=what)
 
@@ -505,8 +510,7 @@ def test_transform_batch_in_chunks(device, monkeypatch):
 
     inp = R.make_inputs((21, 18), batch=(7,), phi_batch=(), seed=2, skew=True)
     whole = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
-    per_item = ops._warp.kernels().transform_threads((1, 21, 18), ops.TRANSFORM_RUN[torch.device(device).type],
-                                                    ops.TRANSFORM_TILE[torch.device(device).type])
+    per_item = ops._warp.kernels().transform_threads((1, 21, 18), ops.transform_run(torch.device(device).type, (1, 21, 18)))
     monkeypatch.setattr(ops, "LAUNCH_MAX_THREADS", 2 * per_item + 5)  # chunks of 2 items
     chunked = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
     assert torch.equal(whole, chunked)

@@ -120,7 +120,7 @@ def _signature(v):
 TILE_BLOCK = 256
 
 
-def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
+def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False, block_dim: int | None = None):
     """Launch on the Warp device matching ``device``; on CUDA, on torch's current stream.
 
     Generic kernels run as their concrete float32 / float64 overload (picked by
@@ -136,7 +136,8 @@ def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
 
     ``tiled``: a block-cooperative kernel (``wp.tile_*``), launched with a trailing
     block dimension of :data:`TILE_BLOCK` threads on CUDA and 1 on the CPU, as
-    ``wp.launch_tiled`` does.
+    ``wp.launch_tiled`` does. ``block_dim``: threads per block of a plain kernel on CUDA
+    (default Warp's 256; ignored on the CPU).
     """
     w = wp()
     scalar = None
@@ -146,7 +147,7 @@ def launch(kernel, dim, inputs, device: torch.device, tiled: bool = False):
             break
     concrete = kernels().OVERLOADS.get((kernel.key, scalar), kernel)
     cuda = device.type == "cuda"
-    block_dim = None
+    block_dim = int(block_dim) if (cuda and block_dim is not None and not tiled) else None
     if tiled:
         block_dim = TILE_BLOCK if cuda else 1
         dim = (*((dim,) if isinstance(dim, int) else tuple(dim)), block_dim)

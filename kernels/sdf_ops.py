@@ -443,11 +443,12 @@ def quad_count(dims, layout: int) -> int:
 @wp.func
 def quad_index(i: int, j: int, k: int, dims: wp.vec3i, layout: int):
     """Where node (i, j, k)'s quad lies in its row: node order, or ``QUADS_BRICKS``: brick
-    ``(i/2, j/2, k/2)`` (row-major over bricks), then ``(i%2, j%2, k%2)`` inside it."""
+    ``(i/2, j/2, k/2)`` (row-major over bricks), then ``(i%2, j%2, k%2)`` inside it, written
+    with ``a % 2 = a - 2 (a / 2)`` as one shift and one multiply-add per axis."""
     if layout == 1:
-        b1 = (dims[1] + 1) >> 1
-        b2 = (dims[2] + 1) >> 1
-        return ((((i >> 1) * b1 + (j >> 1)) * b2 + (k >> 1)) << 3) + ((i & 1) << 2) + ((j & 1) << 1) + (k & 1)
+        s1 = ((dims[2] + 1) >> 1) << 3  # quads per brick row (axis 2)
+        s0 = ((dims[1] + 1) >> 1) * s1  # quads per brick slab (axes 1, 2)
+        return (i >> 1) * (s0 - 8) + i * 4 + (j >> 1) * (s1 - 4) + j * 2 + (k >> 1) * 6 + k
     return (i * dims[1] + j) * dims[2] + k
 
 
@@ -455,9 +456,8 @@ def quad_index(i: int, j: int, k: int, dims: wp.vec3i, layout: int):
 def quad_slab(i: int, dims: wp.vec3i, layout: int):
     """Offset from node (i, j, k)'s quad to node (i + 1, j, k)'s in a layout."""
     if layout == 1:
-        if (i & 1) == 0:
-            return 4
-        return (((dims[1] + 1) >> 1) * ((dims[2] + 1) >> 1) << 3) - 4
+        s0 = ((dims[1] + 1) >> 1) * (((dims[2] + 1) >> 1) << 3)
+        return 4 + (i & 1) * (s0 - 8)
     return dims[1] * dims[2]
 
 

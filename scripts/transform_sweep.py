@@ -45,6 +45,7 @@ def main(out_dir=None):
     copy = copy_bandwidth_gbps(dev)
     print(f"{torch.cuda.get_device_name(dev)}: device copy {copy:.0f} GB/s (read + write)")
     rows_out = []
+    bounded = {}
     for shape, B in (((64, 64, 64), 64), ((140, 140), 1024)):
         inp = ref.make_inputs(shape, batch=(B,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
         _, rows, idx, _, pose, check, dims, geo_t, quads = ops._transform_operands(inp.phi1, inp.grid, inp.q1)
@@ -70,16 +71,28 @@ def main(out_dir=None):
                 p[:, :9] = R.reshape(1, 9)
                 poses[name_p] = p
         expected = {}
-        configs = [("random", lay, lanes, r_, b) for lay, lanes, r_, b in itertools.product(qs, (0, 1), (16, 32), (64, 128))]
-        configs += [(p, lay, lanes, 16, 128) for p in poses if p != "random" for lay in qs for lanes in (0, 1)]
-        for which, layout, lanes, run, block in configs:
+        # (pose, layout, lanes, run, block, min blocks per SM in __launch_bounds__ or 0)
+        configs = [("random", lay, lanes, r_, b, 0)
+                   for lay, lanes, r_, b in itertools.product(qs, (0, 1), (16, 32), (64, 128))]
+        configs += [(p, lay, lanes, 16, 128, 0) for p in poses if p != "random" for lay in qs for lanes in (0, 1)]
+        if len(shape) == 3:
+            configs += [("random", 1, 1, 16, 128, m) for m in (8, 10, 12, 16)]
+            configs += [("random", 1, 1, 16, 64, m) for m in (16, 20, 24)]
+        for which, layout, lanes, run, block, min_blocks in configs:
+            kernel = K.transform_quads_kernel
+            if min_blocks:  # the same kernel compiled under __launch_bounds__(block, min_blocks)
+                key = (block, min_blocks)
+                if key not in bounded:
+                    bounded[key] = wp.kernel(K.transform_quads_kernel.func, enable_backward=False, module="unique",
+                                             launch_bounds=key)
+                kernel = bounded[key]
             per_item = K.transform_threads(dims, run)
             args[0] = wp.from_torch(qs[layout].t.view(-1).detach())
             args[2] = wp.from_torch(poses[which].detach())
             args[5] = layout
 
             def launch():
-                wp.launch(K.transform_quads_kernel, (B * per_item,), args + [run, lanes, per_item, wout], device=wdev,
+                wp.launch(kernel, (B * per_item,), args + [run, lanes, per_item, wout], device=wdev,
                           stream=stream, block_dim=block)
 
             out.fill_(float("nan"))
@@ -90,9 +103,11 @@ def main(out_dir=None):
             diff = float((out - expected[which]).abs().max())  # NaN: a node missed
             ms = _events_ms(launch)
             share = nbytes / (ms * 1e-3) / 1e9 / copy
-            print(f"{name}: {which:12s} quads {'bricks' if layout else 'rows  '} lanes {lanes} run {run:2d} block {block:3d}  {ms:.4f} ms  "
+            print(f"{name}: {which:12s} quads {'bricks' if layout else 'rows  '} lanes {lanes} run {run:2d} block {block:3d}"
+                  f" bounds {min_blocks:2d}  {ms:.4f} ms  "
                   f"{100 * share:5.1f}% of copy  (max |diff| to the first {diff:.1e})", flush=True)
-            rows_out.append({"case": name, "pose": which, "layout": layout, "lanes": lanes, "run": run, "block": block, "ms": ms,
+            rows_out.append({"case": name, "pose": which, "layout": layout, "lanes": lanes, "run": run, "block": block,
+                             "min_blocks_per_sm": min_blocks, "ms": ms,
                              "share_of_copy": share, "max_diff_to_first": diff})
     if out_dir:
         with open(f"{out_dir}/transform_sweep.json", "w") as f:

@@ -10,7 +10,9 @@ Internal geometry (one layout for 2D and 3D):
 * Grids are 3D with node counts ``dims = (n0, n1, n2)``; a 2D grid ``(nx, ny)``
   is stored as ``(1, nx, ny)``: its world point ``(x, y)`` is ``(0, x, y)`` and
   axis 0 is degenerate (bilinear interpolation in axes 1, 2).
-* ``geo = [lo0, lo1, lo2, h0, h1, h2]``: lower corner and node spacing.
+* ``geo = [lo0, lo1, lo2, h0, h1, h2, ...]``: lower corner and node spacing, then the
+  spacing ratios ``h_c / h_a`` (9, row-major in (a, c)) and ``1 / h_a`` (3) that
+  :func:`cell_run` uses instead of dividing.
 * A node ``(i, j, k)`` has flat index ``(i * n1 + j) * n2 + k``.
 * An SDF batch is a 2D array ``phi[row, node]``; ``phi_idx[b]`` maps a batch
   item to its row, so broadcasting one SDF against many poses copies nothing.
@@ -314,11 +316,11 @@ def cell_run(pose: wp.array2d(dtype=Any), b: int, geo: wp.array(dtype=Any), i: i
     u = wp.vector(y0, y0, y0)
     d = wp.vector(y0, y0, y0)
     for a in range(3):
-        ha = geo[3 + a]
-        A0 = pose[b, a] * (geo[3] / ha)
-        A1 = pose[b, 3 + a] * (geo[4] / ha)
-        A2 = pose[b, 6 + a] * (geo[5] / ha)
-        c = (pose[b, a] * y0 + pose[b, 3 + a] * y1 + pose[b, 6 + a] * y2 - geo[a]) / ha
+        # geo[6 + 3a + c] = h_c / h_a and geo[15 + a] = 1 / h_a (ops' geo_array): no divisions
+        A0 = pose[b, a] * geo[6 + 3 * a]
+        A1 = pose[b, 3 + a] * geo[7 + 3 * a]
+        A2 = pose[b, 6 + a] * geo[8 + 3 * a]
+        c = (pose[b, a] * y0 + pose[b, 3 + a] * y1 + pose[b, 6 + a] * y2 - geo[a]) * geo[15 + a]
         u[a] = A0 * fi + A1 * fj + A2 * fk + c
         da = A0
         if axis == 1:

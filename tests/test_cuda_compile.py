@@ -25,8 +25,9 @@ def test_kernels_compile_for_sm90(tmp_path):
     quads = [b for n, b in bodies.items() if n.startswith("transform_quads_kernel")]
     # load_quad's float4 read: 16-byte loads of the quads (the compiler unrolls the run loops,
     # so there are several copies), and no scalar load in the loops: the only 4-byte loads
-    # are the per-thread pose, geometry and row index
+    # are the per-thread pose (12), geometry (18) and row index (1); quads read as scalars
+    # would add four per copy
     assert quads and quads[0].count("ld.global.nc.v4.f32") >= 3
-    assert len(re.findall(r"\bld\.global\.(?:nc\.)?[fs]32\b", quads[0])) <= 20
+    assert len(re.findall(r"\bld\.global\.(?:nc\.)?[fs]32\b", quads[0])) <= 31
     # the cell lookup's floor without conversions (kernels.sdf_ops.floor_i32 / floor_f32)
     assert "add.rm.f32" in quads[0]

@@ -236,9 +236,16 @@ def _geo_cached(geo: tuple, dtype: torch.dtype, device: str) -> torch.Tensor:
 
 
 def geo_array(geo, like: torch.Tensor) -> torch.Tensor:
-    """``[lo0, lo1, lo2, h0, h1, h2]`` as a (cached) tensor with the dtype and device of ``like``."""
-    return _geo_cached(tuple(float(v) for v in geo), like.dtype, str(like.device))
+    """``[lo0, lo1, lo2, h0, h1, h2]``, then the spacing ratios ``h_c / h_a`` (9, row-major in
+    (a, c)) and ``1 / h_a`` (3), as a (cached) tensor with the dtype and device of ``like``:
+    the kernels' grid geometry (``kernels.sdf_ops``), the ratios computed once here rather
+    than divided per thread."""
+    lo_h = tuple(float(v) for v in geo)[:6]
+    h = lo_h[3:]
+    full = lo_h + tuple(h[c] / h[a] for a in range(3) for c in range(3)) + tuple(1.0 / v for v in h)
+    return _geo_cached(full, like.dtype, str(like.device))
 
 
 def geo_values(geo: torch.Tensor) -> list[float]:
-    return [float(v) for v in geo.tolist()]
+    """``[lo0, lo1, lo2, h0, h1, h2]`` of a :func:`geo_array` tensor."""
+    return [float(v) for v in geo[:6].tolist()]

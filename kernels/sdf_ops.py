@@ -35,10 +35,6 @@ import warp as wp
 
 __all__ = [
     "RUN_LENGTH",
-    "LANES_ROWS",
-    "LANES_BLOCKS",
-    "QUADS_ROWS",
-    "QUADS_BRICKS",
     "quad_count",
     "transform_sdf_kernel",
     "transform_threads",
@@ -252,33 +248,25 @@ def node_world(geo: wp.array(dtype=Any), i: int, j: int, k: int):
 RUN_LENGTH = 8  # output nodes per thread of the transform kernels (a run along one axis)
 
 
-LANES_ROWS = 0  # lane order in a tile: quarter-warps are rows of 8 nodes along axis 2
-LANES_BLOCKS = 1  # quarter-warps are 2 x 4 blocks (axes 1, 2)
-
-
 @wp.func
-def run_start(t: int, dims: wp.vec3i, run: int, lanes: int):
+def run_start(t: int, dims: wp.vec3i, run: int):
     """First output node (i, j, k) of thread t's run, and the run's length (0: nothing to do).
 
-    Threads come in tiles of 64 that cover 8 x 8 nodes in axes (1, 2) (a warp: 4 x 8),
-    so that a warp's gathers land in a compact, rotated patch of phi while its stores
-    stay in whole 32-byte sectors. ``lanes`` orders the threads in a tile: ``LANES_ROWS``,
-    eight consecutive threads (a quarter-warp) along axis 2; ``LANES_BLOCKS``, a
-    quarter-warp as a 2 x 4 block, whose 16-byte gathers touch fewer cache lines under
-    a rotation (the warp covers the same 4 x 8 nodes). A thread walks ``run`` nodes:
-    along axis 0 in steps of 1 on a 3D grid; along axis 1 in steps of 8 on a 2D grid
-    (its tile then covers 8 runs x 8 nodes). See :func:`transform_threads`."""
+    Threads come in tiles of 64 that cover 8 x 8 nodes in axes (1, 2) (a warp: 4 x 8), so
+    that a warp's gathers land in a compact, rotated patch of phi while its stores stay in
+    whole 32-byte sectors. Inside a tile each quarter-warp (8 threads) covers a 2 x 4 block
+    rather than a row of 8: its 16-byte gathers touch fewer cache lines under a rotation
+    (H100, 3D 64^3 batch 64, with bricked quads: 0.094 against 0.096 ms). A thread walks
+    ``run`` nodes: along axis 0 in steps of 1 on a 3D grid; along axis 1 in steps of 8 on a
+    2D grid (its tile then covers 8 runs x 8 nodes). See :func:`transform_threads`."""
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
     r = t & 63
     tl = t >> 6
-    rj = r >> 3
-    rk = r & 7
-    if lanes == 1:
-        qw = r >> 3  # quarter-warp 0..7: a 2 x 4 block
-        rj = 2 * (qw >> 1) + ((r >> 2) & 1)
-        rk = 4 * (qw & 1) + (r & 3)
+    qw = r >> 3  # quarter-warp 0..7 of the tile: a 2 x 4 block
+    rj = 2 * (qw >> 1) + ((r >> 2) & 1)
+    rk = 4 * (qw & 1) + (r & 3)
     nt2 = (n2 + 7) >> 3
     k = (tl % nt2) * 8 + rk
     rest = tl // nt2
@@ -354,12 +342,12 @@ def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, h: Any):
 
 
 @wp.func
-def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, lanes: int, pose: wp.array2d(dtype=Any),
+def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, pose: wp.array2d(dtype=Any),
               geo: wp.array(dtype=Any)):
     """Thread ``tg`` of a forward transform launch: (item b, run length (0: nothing to do),
     first output node n, node step, the run's start and step in cell units (:func:`cell_run`))."""
     b = tg // per_item
-    i, j, k, count = run_start(tg - b * per_item, dims, run, lanes)
+    i, j, k, count = run_start(tg - b * per_item, dims, run)
     n1 = dims[1]
     n2 = dims[2]
     axis = int(0)
@@ -401,7 +389,6 @@ def transform_sdf_kernel(
     geo: wp.array(dtype=Any),
     dims: wp.vec3i,
     run: int,
-    lanes: int,
     per_item: int,
     out: wp.array2d(dtype=Any),
 ):
@@ -412,7 +399,7 @@ def transform_sdf_kernel(
     multiply-adds to place, the clamp, eight loads (four in 2D) and the interpolation.
     1D launch of ``B * per_item`` threads (:func:`transform_threads`), so finding a
     thread's item and node takes 32-bit arithmetic only."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, lanes, pose, geo)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
     h = wp.vector(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     for s in range(count):
@@ -430,45 +417,45 @@ def transform_threads(dims, run: int = RUN_LENGTH) -> int:
     return 64 * nt2 * -(-n1 // 8) * -(-n0 // run)
 
 
-QUADS_ROWS = 0  # corner quads in node order
-QUADS_BRICKS = 1  # corner quads in bricks of 2 x 2 x 2 nodes: one 128-byte line each (3D only)
-
-
-def quad_count(dims, layout: int) -> int:
-    """Quads per SDF row for internal grid dims in a layout (bricks pad each axis to even)."""
+def quad_count(dims) -> int:
+    """Corner quads per SDF row on internal grid dims: one per node in 2D; in 3D, bricks of
+    2 x 2 x 2 nodes (:func:`brick_index`), each axis padded to even."""
     n0, n1, n2 = (int(d) for d in dims)
-    if layout == QUADS_BRICKS:
-        return 8 * -(-n0 // 2) * -(-n1 // 2) * -(-n2 // 2)
-    return n0 * n1 * n2
+    if n0 == 1:
+        return n1 * n2
+    return 8 * -(-n0 // 2) * -(-n1 // 2) * -(-n2 // 2)
 
 
 @wp.func
-def quad_index(i: int, j: int, k: int, dims: wp.vec3i, layout: int):
-    """Where node (i, j, k)'s quad lies in its row: node order, or ``QUADS_BRICKS``: brick
-    ``(i/2, j/2, k/2)`` (row-major over bricks), then ``(i%2, j%2, k%2)`` inside it, written
-    with ``a % 2 = a - 2 (a / 2)`` as one shift and one multiply-add per axis."""
-    if layout == 1:
-        s1 = ((dims[2] + 1) >> 1) << 3  # quads per brick row (axis 2)
-        s0 = ((dims[1] + 1) >> 1) * s1  # quads per brick slab (axes 1, 2)
-        return (i >> 1) * (s0 - 8) + i * 4 + (j >> 1) * (s1 - 4) + j * 2 + (k >> 1) * 6 + k
-    return (i * dims[1] + j) * dims[2] + k
+def brick_strides(dims: wp.vec3i):
+    """(s0, s1): quads per brick slab (axes 1, 2) and per brick row (axis 2) of a 3D grid."""
+    s1 = ((dims[2] + 1) >> 1) << 3
+    return ((dims[1] + 1) >> 1) * s1, s1
 
 
 @wp.func
-def quad_slab(i: int, dims: wp.vec3i, layout: int):
-    """Offset from node (i, j, k)'s quad to node (i + 1, j, k)'s in a layout."""
-    if layout == 1:
-        s0 = ((dims[1] + 1) >> 1) * (((dims[2] + 1) >> 1) << 3)
-        return 4 + (i & 1) * (s0 - 8)
-    return dims[1] * dims[2]
+def brick_index(i: int, j: int, k: int, s0: int, s1: int):
+    """Where node (i, j, k)'s quad lies in a 3D row: brick ``(i/2, j/2, k/2)`` (row-major over
+    bricks, strides from :func:`brick_strides`), then ``(i%2, j%2, k%2)`` inside it; written
+    with ``a % 2 = a - 2 (a / 2)``, one shift and one multiply-add per axis. A brick is 8
+    quads, 128 bytes: one cache line, which a rotated gather of a warp then touches fewer
+    of than node order's lines of 8 quads along axis 2 (H100, 3D 64^3 batch 64: 0.094
+    against 0.104 ms)."""
+    return (i >> 1) * (s0 - 8) + i * 4 + (j >> 1) * (s1 - 4) + j * 2 + (k >> 1) * 6 + k
+
+
+@wp.func
+def brick_slab(i: int, s0: int):
+    """Offset from node (i, j, k)'s quad to node (i + 1, j, k)'s (:func:`brick_index`)."""
+    return 4 + (i & 1) * (s0 - 8)
 
 
 @wp.kernel(enable_backward=False)
-def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, layout: int, quads: wp.array2d(dtype=wp.vec4)):
-    """quads[row, quad_index(node)] = (phi[n], phi[n + (0,0,1)], phi[n + (0,1,0)], phi[n + (0,1,1)]):
-    the four corners in axes 1, 2 of the cell at node n (clamped at the far faces, which no
-    cell reads), in node order or in bricks (:func:`quad_index`; padding is never read).
-    One thread per (row, node). float32 only (a vec4 is 16 bytes: one load)."""
+def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, quads: wp.array2d(dtype=wp.vec4)):
+    """The corner quad of node n, (phi[n], phi[n + (0,0,1)], phi[n + (0,1,0)], phi[n + (0,1,1)]):
+    the four corners in axes 1, 2 of the cell at n (clamped at the far faces, which no cell
+    reads), at n in 2D and at :func:`brick_index` in 3D (the bricks' padding is never
+    read). One thread per (row, node). float32 only (a vec4 is 16 bytes: one load)."""
     row, n = wp.tid()
     n1 = dims[1]
     n2 = dims[2]
@@ -477,7 +464,11 @@ def make_quads_kernel(phi: wp.array2d(dtype=wp.float32), dims: wp.vec3i, layout:
     i = n // (n1 * n2)
     k1 = wp.min(k + 1, n2 - 1)
     j1 = wp.min(j + 1, n1 - 1)
-    quads[row, quad_index(i, j, k, dims, layout)] = wp.vec4(
+    at = n
+    if dims[0] != 1:
+        s0, s1 = brick_strides(dims)
+        at = brick_index(i, j, k, s0, s1)
+    quads[row, at] = wp.vec4(
         phi[row, n], phi[row, (i * n1 + j) * n2 + k1], phi[row, (i * n1 + j1) * n2 + k], phi[row, (i * n1 + j1) * n2 + k1]
     )
 
@@ -616,29 +607,26 @@ def transform_quads_kernel(
     pose: wp.array2d(dtype=wp.float32),
     geo: wp.array(dtype=wp.float32),
     dims: wp.vec3i,
-    layout: int,
     run: int,
-    lanes: int,
     per_item: int,
     out: wp.array2d(dtype=wp.float32),
 ):
     """:func:`transform_sdf_kernel` reading corner quads (:func:`make_quads_kernel`, here as one
-    flat float32 array ``(R * N * 4,)``): one 16-byte load per cell slab (2 in 3D, 1 in 2D,
-    :func:`load_quad`) instead of 4 scalar loads each, with the same arithmetic in the same
-    order, so the result is bit-identical. Same launch and runs.
+    flat float32 array ``(R * quad_count * 4,)``, bricked in 3D): one 16-byte load per cell
+    slab (2 in 3D, 1 in 2D, :func:`load_quad`) instead of 4 scalar loads each, with the same
+    arithmetic in the same order, so the result is bit-identical on the CPU (on CUDA the
+    compiler may fuse a multiply-add differently: seen 1 ulp). Same launch and runs.
 
     Made for throughput, since it carries the large batches: the cell lookup has no type
     conversions (:func:`quad_axis`), a run wholly inside the grid (:func:`run_inside`, most
     runs) skips the clamps and the extension, the run's node offset and its float step
     count are carried from node to node, and the 2D / 3D choice is made once per thread."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, lanes, pose, geo)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
     h = wp.vec3(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     n1 = dims[1]
     n2 = dims[2]
-    nodes = dims[0] * n1 * n2
-    if layout == 1:
-        nodes = 8 * ((dims[0] + 1) >> 1) * ((n1 + 1) >> 1) * ((n2 + 1) >> 1)
+    nodes = n1 * n2  # quads per row (quad_count)
     top1 = float(n1 - 1)
     top2 = float(n2 - 1)
     fs = float(0.0)
@@ -661,13 +649,14 @@ def transform_quads_kernel(
                 o += nstep
     else:
         top0 = float(dims[0] - 1)
+        s0, s1 = brick_strides(dims)
+        nodes = 8 * ((dims[0] + 1) >> 1) * (s0 >> 3)
         if run_inside(u, d, count, dims):
             for s in range(count):
                 c0, f0 = quad_axis_inside(u[0] + fs * d[0])
                 c1, f1 = quad_axis_inside(u[1] + fs * d[1])
                 c2, f2 = quad_axis_inside(u[2] + fs * d[2])
-                val = quad_lerp3(quads, row, nodes, quad_index(c0, c1, c2, dims, layout), quad_slab(c0, dims, layout),
-                                 f0, f1, f2)
+                val = quad_lerp3(quads, row, nodes, brick_index(c0, c1, c2, s0, s1), brick_slab(c0, s0), f0, f1, f2)
                 store_f32(out, b, o, val)
                 fs += 1.0
                 o += nstep
@@ -676,8 +665,7 @@ def transform_quads_kernel(
                 c0, f0, e0 = quad_axis(u[0] + fs * d[0], top0, dims[0] - 2, top0 - 1.0)
                 c1, f1, e1 = quad_axis(u[1] + fs * d[1], top1, n1 - 2, top1 - 1.0)
                 c2, f2, e2 = quad_axis(u[2] + fs * d[2], top2, n2 - 2, top2 - 1.0)
-                val = quad_lerp3(quads, row, nodes, quad_index(c0, c1, c2, dims, layout), quad_slab(c0, dims, layout),
-                                 f0, f1, f2)
+                val = quad_lerp3(quads, row, nodes, brick_index(c0, c1, c2, s0, s1), brick_slab(c0, s0), f0, f1, f2)
                 store_f32(out, b, o, outside_distance(val, e0, e1, e2, h))
                 fs += 1.0
                 o += nstep

@@ -428,9 +428,8 @@ def test_recorded_launch_signatures_separate_wp_array_dtypes():
                                    [math.cos(0.5), -math.sin(0.5), math.sin(0.5), math.cos(0.5), 0.1, 0.2], rtol=1e-6)
 
 
-@pytest.mark.parametrize("layout", [0, 1])  # quads in node order / in 2 x 2 x 2 bricks (3D)
-@pytest.mark.parametrize("shape", [(33, 29), (12, 10, 14), (11, 9, 13)])
-def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, layout, monkeypatch):
+@pytest.mark.parametrize("shape", [(33, 29), (12, 10, 14), (11, 9, 13)])  # odd sides: padded bricks
+def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monkeypatch):
     # float32 SDFs that serve many poses are read through corner quads; the result must
     # equal the scalar gather exactly, and an edit of phi, even one that bypasses the
     # version counter, must be seen
@@ -452,7 +451,6 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, layo
     monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(1) or build(*a))
     monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
     monkeypatch.setattr(ops, "QUAD_MIN_OUTPUTS", 0)  # these grids are below the default
-    monkeypatch.setattr(ops, "QUAD_LAYOUT", {torch.device(device).type: layout})
     with torch.no_grad():
         quad = ws.transform(phi, inp.grid, q)
         assert calls  # the quad path ran
@@ -491,14 +489,13 @@ def test_every_run_length_matches_the_reference(device, shape, dtype):
     check()
     dims, geo = ops._internal(grid)
     geo_t = _warp.geo_array(geo, phi)
-    # corner quads in node order and in 2 x 2 x 2 bricks (odd sides: padded bricks)
-    sources = [None] + ([ops._quads(rows.contiguous(), dims, layout) for layout in (0, 1)]
-                        if dtype == torch.float32 else [])
+    # corner quads: in 3D in 2 x 2 x 2 bricks, which odd sides pad
+    sources = [None] + ([ops._quads(rows.contiguous(), dims)] if dtype == torch.float32 else [])
     atol = 1e-10 if dtype == torch.float64 else 2e-6
-    for quads, run, lanes in itertools.product(sources, (1, 3, 8, 16, 32), (0, 1)):
+    for quads, run in itertools.product(sources, (1, 3, 8, 16, 32)):
         out = torch.full((6, grid.node_count), math.nan, device=device, dtype=dtype)
-        ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run, lanes=lanes)
-        what = f"run {run}, lanes {lanes}, " + ("scalar" if quads is None else f"quads in layout {quads.layout}")
+        ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run)
+        what = f"run {run}, {'quads' if quads is not None else 'scalar'}"
         assert torch.isnan(out[5]).all(), what  # nothing past the batch
         torch.testing.assert_close(out[:5].double().cpu(), expected, rtol=0, atol=atol, msg=what)
 

@@ -12,8 +12,6 @@ its normalisation) to ``dF/dq``.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import math
 
 import numpy as np
@@ -323,33 +321,15 @@ def _use_quads(rows, idx):
             and idx.shape[0] * rows.shape[1] >= QUAD_MIN_OUTPUTS)
 
 
-class Quads(NamedTuple):
-    """Corner quads of float32 SDF rows (``make_quads_kernel``): ``t`` (R, count, 4) in
-    ``layout`` (``kernels.sdf_ops.QUADS_ROWS`` or ``QUADS_BRICKS``)."""
-
-    t: torch.Tensor
-    layout: int
-
-
-#: Layout of the corner quads per device type (3D grids; 2D ones are always in node order):
-#: on an H100 a warp's rotated gathers touch fewer 128-byte lines in bricks of 2 x 2 x 2
-#: nodes (docs/benchmarks.md); the CPU gains nothing from it.
-QUAD_LAYOUT = {"cpu": 0, "cuda": 1}
-
-
-def _quads(rows, dims, layout=None):
-    """Corner quads of float32 SDF rows (R, N), built for this call (one launch)."""
+def _quads(rows, dims):
+    """Corner quads (R, quad_count, 4) of float32 SDF rows (R, N), built for this call (one
+    launch; in 3D bricked, ``kernels.sdf_ops.brick_index``)."""
     K = _warp.kernels()
-    if layout is None:
-        layout = QUAD_LAYOUT.get(rows.device.type, K.QUADS_ROWS)
-    if dims[0] == 1:
-        layout = K.QUADS_ROWS
-    count = K.quad_count(dims, layout)
-    q = torch.empty((rows.shape[0], count, 4), device=rows.device, dtype=torch.float32)
+    q = torch.empty((rows.shape[0], K.quad_count(dims), 4), device=rows.device, dtype=torch.float32)
     if rows.numel():
-        _warp.launch(K.make_quads_kernel, tuple(rows.shape),
-                     [rows.detach(), _warp.wp().vec3i(*dims), int(layout), _warp.VecView(q)], rows.device)
-    return Quads(q, int(layout))
+        _warp.launch(K.make_quads_kernel, tuple(rows.shape), [rows.detach(), _warp.wp().vec3i(*dims), _warp.VecView(q)],
+                     rows.device)
+    return q
 
 
 # ============================================================================ transform
@@ -362,12 +342,9 @@ LAUNCH_MAX_THREADS = 2**31 - 1
 # - TRANSFORM_RUN: output nodes per thread, (2D, 3D). Long runs amortise the per-thread setup:
 #   2D runs of 16 / 32 take 0.105 / 0.087 ms; in 3D 16 and 32 are within 3 %, and a 64^3
 #   batch-64 call still has 1 M threads at 16.
-# - TRANSFORM_LANES: order of the threads in a 64-thread tile (kernels.sdf_ops.run_start):
-#   quarter-warps as rows of 8 nodes or as 2 x 4 blocks.
 # - TRANSFORM_BLOCK: CUDA threads per block; 64 or 128 beat Warp's default 256 by 7-8 %
 #   (3D: 0.107 against 0.115 ms).
 TRANSFORM_RUN = {"cpu": (32, 32), "cuda": (32, 16)}
-TRANSFORM_LANES = {"cpu": 0, "cuda": 1}
 TRANSFORM_BLOCK = {"cuda": 128}
 
 
@@ -379,7 +356,7 @@ def transform_run(device_type: str, dims) -> int:
     return runs[0] if dims[0] == 1 else runs[1]
 
 
-def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None, lanes=None):
+def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
     """The forward transform launch into ``out`` (B, N): ``transform_quads_kernel`` when corner
     quads are given, else ``transform_sdf_kernel``; ``run`` nodes per thread (default
     ``TRANSFORM_RUN`` of the device). Shared by :func:`transform` and the kernel benchmarks.
@@ -389,26 +366,23 @@ def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None, lane
     if B == 0:
         return out
     run = transform_run(rows.device.type, dims) if run is None else int(run)
-    lanes = TRANSFORM_LANES.get(rows.device.type, K.LANES_ROWS) if lanes is None else int(lanes)
     per_item = K.transform_threads(dims, run)
     if quads is None:
         src, kernel = rows, K.transform_sdf_kernel
     else:
         # load_quad reads 16 bytes at a time: the quads must be contiguous and 16-byte aligned
-        qt = quads.t
-        if not qt.is_contiguous() or qt.data_ptr() % 16 or qt.shape[1] != K.quad_count(dims, quads.layout):
-            raise RuntimeError("corner quads must be a contiguous, 16-byte aligned tensor of the grid's layout")
+        if not quads.is_contiguous() or quads.data_ptr() % 16 or quads.shape[1] != K.quad_count(dims):
+            raise RuntimeError("corner quads must be a contiguous, 16-byte aligned (R, quad_count, 4) tensor")
         if out.stride(1) != 1:
             raise RuntimeError("the quad kernel writes rows of out as contiguous float32")
-        src, kernel = qt.view(-1), K.transform_quads_kernel
+        src, kernel = quads.view(-1), K.transform_quads_kernel
     chunk = max(1, LAUNCH_MAX_THREADS // per_item)
     wdims = _warp.wp().vec3i(*dims)
     for b0 in range(0, B, chunk):
         b1 = min(B, b0 + chunk)
         sl = slice(b0, b1) if (b0, b1) != (0, B) else slice(None)
-        head = [src, idx[sl], pose[sl], geo, wdims] + ([] if quads is None else [quads.layout])
-        _warp.launch(kernel, ((b1 - b0) * per_item,), head + [run, lanes, per_item, out[sl]], rows.device,
-                     block_dim=TRANSFORM_BLOCK.get(rows.device.type))
+        _warp.launch(kernel, ((b1 - b0) * per_item,), [src, idx[sl], pose[sl], geo, wdims, run, per_item, out[sl]],
+                     rows.device, block_dim=TRANSFORM_BLOCK.get(rows.device.type))
     return out
 
 

@@ -31,3 +31,20 @@ def test_kernels_compile_for_sm90(tmp_path):
     assert len(re.findall(r"\bld\.global\.(?:nc\.)?[fs]32\b", quads[0])) <= 31
     # the cell lookup's floor without conversions (kernels.sdf_ops.floor_i32 / floor_f32)
     assert "add.rm.f32" in quads[0]
+
+
+def test_quad_transform_kernel_keeps_its_occupancy(tmp_path):
+    # ptxas's register count of the quad kernel, from the cubin: at most 64 keeps 8 blocks of
+    # 128 threads per SM; an innocent-looking change once took it to 96 (5 blocks, 15 % slower)
+    import warp as wp
+
+    from warp_sdf.cubin import register_counts
+
+    wp.init()
+    if not wp.get_cuda_toolkit_version():
+        pytest.skip("this Warp build has no CUDA compiler (NVRTC)")
+    import warp_sdf.kernels.sdf_ops as K
+
+    (path,) = wp.compile_aot_module(K, arch=90, module_dir=str(tmp_path), use_ptx=False)
+    regs = {n: r for n, r in register_counts(Path(path).read_bytes()).items() if n.startswith("transform_quads_kernel")}
+    assert regs and max(regs.values()) <= 64, regs

@@ -600,7 +600,9 @@ def quad_lerp2(quads: wp.array(dtype=wp.float32), row: int, nodes: int, base: in
     return a0 + f1 * (a1 - a0)
 
 
-@wp.kernel(enable_backward=False)
+# its own Warp module: launched at ops.TRANSFORM_BLOCK threads per block, which Warp builds
+# as a separate copy of the module, so the rest of this module is not built twice
+@wp.kernel(enable_backward=False, module="unique")
 def transform_quads_kernel(
     quads: wp.array(dtype=wp.float32),
     phi_idx: wp.array(dtype=wp.int32),

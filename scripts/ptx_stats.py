@@ -39,12 +39,16 @@ def main(arch=90, name_filter="transform", out_dir="/tmp/warp_sdf_ptx", source=N
     else:
         import warp_sdf.kernels.sdf_ops as K
 
-    (path,) = wp.compile_aot_module(K, arch=int(arch), module_dir=out_dir, use_ptx=True)
-    (cubin,) = wp.compile_aot_module(K, arch=int(arch), module_dir=out_dir + "_cubin", use_ptx=False)
     from warp_sdf.cubin import register_counts
 
-    regs = register_counts(Path(cubin).read_bytes())
-    ptx = Path(path).read_text(errors="replace")
+    # the module, and the modules of kernels declared with module="unique" (the quad kernel)
+    modules = [K] + [k.module for k in vars(K).values() if isinstance(k, wp.Kernel) and k.module.name != K.__name__]
+    ptx, regs = "", {}
+    for module in modules:
+        (path,) = wp.compile_aot_module(module, arch=int(arch), module_dir=out_dir, use_ptx=True)
+        (cubin,) = wp.compile_aot_module(module, arch=int(arch), module_dir=out_dir + "_cubin", use_ptx=False)
+        regs.update(register_counts(Path(cubin).read_bytes()))
+        ptx += Path(path).read_text(errors="replace")
     print(f"{'kernel':70s} {'lines':>6s} {'ld.global':>9s} {'v4 loads':>8s} {'st.global':>9s} {'regs':>5s}")
     for name, body in entries(ptx):
         if name_filter in name:

@@ -194,7 +194,7 @@ def run_math_only_k(pose: wp.array2d(dtype=float), geo: wp.array(dtype=float), d
                     per_item: int, out: wp.array2d(dtype=float)):
     """The production run kernel (3D) with its eight loads replaced by values made from the
     cell index: its arithmetic, index math and stores, no gathers."""
-    b, count, n, nstep, u, d = K_run_setup(wp.tid(), per_item, dims, run, 8, pose, geo)
+    b, count, n, nstep, u, d = K_run_setup(wp.tid(), per_item, dims, run, pose, geo)
     for s in range(count):
         base, f, e = K_run_cell(u, d, s, dims)
         v = float(base)

@@ -17,8 +17,11 @@ def test_kernels_compile_for_sm90(tmp_path):
         pytest.skip("this Warp build has no CUDA compiler (NVRTC)")
     import warp_sdf.kernels.sdf_ops as K
 
-    (path,) = wp.compile_aot_module(K, arch=90, module_dir=str(tmp_path), use_ptx=True)
-    ptx = Path(path).read_text(errors="replace")
+    # the module, and the quad kernel's own module (kernels.sdf_ops: launched at another block size)
+    ptx = ""
+    for module in (K, K.transform_quads_kernel.module):
+        (path,) = wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path), use_ptx=True)
+        ptx += Path(path).read_text(errors="replace")
     bodies = {m.group(1): m.group(0) for m in re.finditer(r"\.visible \.entry (\w+)\((?:.|\n)*?\n\}", ptx)}
     names = {re.sub(r"_[0-9a-f]{8}_cuda_kernel_forward$", "", n) for n in bodies}
     assert {"transform_sdf_kernel", "transform_quads_kernel", "integrate_pair_kernel", "min_node_kernel"} <= names
@@ -45,6 +48,6 @@ def test_quad_transform_kernel_keeps_its_occupancy(tmp_path):
         pytest.skip("this Warp build has no CUDA compiler (NVRTC)")
     import warp_sdf.kernels.sdf_ops as K
 
-    (path,) = wp.compile_aot_module(K, arch=90, module_dir=str(tmp_path), use_ptx=False)
+    (path,) = wp.compile_aot_module(K.transform_quads_kernel.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     regs = {n: r for n, r in register_counts(Path(path).read_bytes()).items() if n.startswith("transform_quads_kernel")}
     assert regs and max(regs.values()) <= 64, regs

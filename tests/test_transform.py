@@ -469,6 +469,31 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
     assert not torch.equal(edited, quad)
 
 
+@pytest.mark.parametrize("shape", [(31, 27), (11, 9, 13)])
+def test_corner_quads_of_several_sdfs(device, shape, monkeypatch):
+    # a batch of SDFs, each posed several times: every row of quads (its own stride in the
+    # bricked layout, odd sides padded) must serve its own poses
+    from warp_sdf import ops
+
+    inp = R.make_inputs(shape, batch=(4, 10), phi_batch=(4, 1), seed=5, skew=True)
+    phi = inp.phi1.to(device, torch.float32)
+    q = inp.q1.to(device, torch.float32)
+    monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
+    monkeypatch.setattr(ops, "QUAD_MIN_OUTPUTS", 0)
+    calls = []
+    build = ops._quads
+    monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(a[0].shape[0]) or build(*a))
+    with torch.no_grad():
+        quad = ws.transform(phi, inp.grid, q)
+        assert calls == [4]  # four rows of quads
+        expected = R.transform_ref(phi.double().cpu(), inp.grid, q.double().cpu())
+        torch.testing.assert_close(quad.double().cpu(), expected, rtol=0, atol=2e-6)
+        monkeypatch.setattr(ops, "QUAD_REUSE", {})
+        scalar = ws.transform(phi, inp.grid, q)
+    tol = 0.0 if torch.device(device).type == "cpu" else 2.4e-7
+    torch.testing.assert_close(quad, scalar, rtol=0, atol=tol)
+
+
 @pytest.mark.parametrize("shape", [(37, 23), (13, 10, 19)])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_every_run_length_matches_the_reference(device, shape, dtype):

@@ -342,8 +342,9 @@ LAUNCH_MAX_THREADS = 2**31 - 1
 # - TRANSFORM_RUN: output nodes per thread, (2D, 3D). Long runs amortise the per-thread setup:
 #   2D runs of 16 / 32 take 0.105 / 0.087 ms; in 3D 16 and 32 are within 3 %, and a 64^3
 #   batch-64 call still has 1 M threads at 16.
-# - TRANSFORM_BLOCK: CUDA threads per block; 64 or 128 beat Warp's default 256 by 7-8 %
-#   (3D: 0.107 against 0.115 ms).
+# - TRANSFORM_BLOCK: CUDA threads per block of the quad kernel; 64 or 128 beat Warp's
+#   default 256 by 7-8 % (3D: 0.107 against 0.115 ms). (The scalar kernel, float64 and small
+#   batches, keeps 256: another block size builds another copy of its whole module.)
 TRANSFORM_RUN = {"cpu": (32, 32), "cuda": (32, 16)}
 TRANSFORM_BLOCK = {"cuda": 128}
 
@@ -382,7 +383,7 @@ def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
         b1 = min(B, b0 + chunk)
         sl = slice(b0, b1) if (b0, b1) != (0, B) else slice(None)
         _warp.launch(kernel, ((b1 - b0) * per_item,), [src, idx[sl], pose[sl], geo, wdims, run, per_item, out[sl]],
-                     rows.device, block_dim=TRANSFORM_BLOCK.get(rows.device.type))
+                     rows.device, block_dim=None if quads is None else TRANSFORM_BLOCK.get(rows.device.type))
     return out
 
 

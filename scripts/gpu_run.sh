@@ -34,7 +34,7 @@ if [ "$stage" = ncu ]; then
     --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis --section SchedulerStats \
     --section InstructionStats python3 "$R/scripts/ncu_transform.py" > "$OUT/ncu.txt" 2>&1
   grep -v "^==PROF==" "$OUT/ncu.txt" | grep -E "transform_quads|Duration|Throughput|Registers Per|Achieved Occupancy|Theoretical Occupancy|Block Limit Reg|Issue Slots Busy|No Eligible|Warp Cycles Per Issued|L1/TEX Hit|L2 Hit|Executed Ipc A|Mem Busy|Max Bandwidth|ERR" | head -60
-  cubin=$(find /root/wcache -name "*sdf_ops*.cubin" | head -1)
+  cubin=$(grep -l transform_quads_kernel $(find /root/wcache -name "*.cubin") | head -1)  # its own module
   cuobjdump -sass "$cubin" | awk '/Function : /{p=/transform_quads/} p' > "$OUT/sass_quads.txt"; wc -l "$OUT/sass_quads.txt"
 fi
 if [ "$stage" = sweep ]; then

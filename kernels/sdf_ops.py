@@ -576,28 +576,34 @@ def run_inside(u: Any, d: Any, count: int, dims: wp.vec3i):
 
 
 @wp.func
-def quad_lerp3(quads: wp.array(dtype=wp.float32), row: int, nodes: int, base: int, slab: int, f0: wp.float32,
-               f1: wp.float32, f2: wp.float32):
-    """Trilinear interpolation from the two corner quads (slabs ``base``, ``base + slab``) of a
-    cell, in :func:`cell_lerp`'s order."""
-    q = load_quad(quads, row, nodes, base)
-    w = load_quad(quads, row, nodes, base + slab)
-    a00 = q[0] + f2 * (q[1] - q[0])
-    a01 = q[2] + f2 * (q[3] - q[2])
-    a10 = w[0] + f2 * (w[1] - w[0])
-    a11 = w[2] + f2 * (w[3] - w[2])
-    b0 = a00 + f1 * (a01 - a00)
-    b1 = a10 + f1 * (a11 - a10)
+def quad_bilerp(q: wp.vec4, f1: wp.float32, f2: wp.float32):
+    """Bilinear interpolation of a corner quad (v00, v01, v10, v11) at fractions f1 (axis 1),
+    f2 (axis 2), in :func:`cell_lerp`'s order."""
+    a0 = q[0] + f2 * (q[1] - q[0])
+    a1 = q[2] + f2 * (q[3] - q[2])
+    return a0 + f1 * (a1 - a0)
+
+
+@wp.func
+def quads_trilerp(q: wp.vec4, w: wp.vec4, f0: wp.float32, f1: wp.float32, f2: wp.float32):
+    """Trilinear interpolation from a cell's corner quads at i (q) and i + 1 (w), in
+    :func:`cell_lerp`'s order."""
+    b0 = quad_bilerp(q, f1, f2)
+    b1 = quad_bilerp(w, f1, f2)
     return b0 + f0 * (b1 - b0)
 
 
 @wp.func
+def quad_lerp3(quads: wp.array(dtype=wp.float32), row: int, nodes: int, base: int, slab: int, f0: wp.float32,
+               f1: wp.float32, f2: wp.float32):
+    """Trilinear interpolation from the two corner quads (slabs ``base``, ``base + slab``) of a cell."""
+    return quads_trilerp(load_quad(quads, row, nodes, base), load_quad(quads, row, nodes, base + slab), f0, f1, f2)
+
+
+@wp.func
 def quad_lerp2(quads: wp.array(dtype=wp.float32), row: int, nodes: int, base: int, f1: wp.float32, f2: wp.float32):
-    """Bilinear interpolation from a cell's corner quad, in :func:`cell_lerp`'s order."""
-    q = load_quad(quads, row, nodes, base)
-    a0 = q[0] + f2 * (q[1] - q[0])
-    a1 = q[2] + f2 * (q[3] - q[2])
-    return a0 + f1 * (a1 - a0)
+    """Bilinear interpolation from a cell's corner quad."""
+    return quad_bilerp(load_quad(quads, row, nodes, base), f1, f2)
 
 
 # its own Warp module: launched at ops.TRANSFORM_BLOCK threads per block, which Warp builds

@@ -32,6 +32,8 @@ import sys
 import torch
 import warp as wp
 
+from warp_sdf.kernels.sdf_ops import quads_trilerp as K_quads_trilerp
+
 
 @wp.kernel
 def write_k(out: wp.array2d(dtype=float)):
@@ -108,18 +110,6 @@ def tiled_point(b: int, t: int, pose: wp.array2d(dtype=float), lo: float, h: flo
     return (i * m + j) * m + k, u0, u1, u2
 
 
-@wp.func
-def lerp8(f0: float, f1: float, f2: float, lo4: wp.vec4, hi4: wp.vec4):
-    """Trilinear from two corner quads (v00, v01, v10, v11) at i and i + 1 (axes 1, 2 inside a quad)."""
-    a00 = lo4[0] + f2 * (lo4[1] - lo4[0])
-    a01 = lo4[2] + f2 * (lo4[3] - lo4[2])
-    a10 = hi4[0] + f2 * (hi4[1] - hi4[0])
-    a11 = hi4[2] + f2 * (hi4[3] - hi4[2])
-    b0 = a00 + f1 * (a01 - a00)
-    b1 = a10 + f1 * (a11 - a10)
-    return b0 + f0 * (b1 - b0)
-
-
 @wp.kernel
 def gather_tiled_k(phi: wp.array2d(dtype=float), pose: wp.array2d(dtype=float), lo: float, h: float, m: int,
                    out: wp.array2d(dtype=float)):
@@ -132,7 +122,7 @@ def gather_tiled_k(phi: wp.array2d(dtype=float), pose: wp.array2d(dtype=float), 
     s0 = m * m
     lo4 = wp.vec4(phi[0, base], phi[0, base + 1], phi[0, base + m], phi[0, base + m + 1])
     hi4 = wp.vec4(phi[0, base + s0], phi[0, base + s0 + 1], phi[0, base + s0 + m], phi[0, base + s0 + m + 1])
-    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+    out[b, n] = K_quads_trilerp(lo4, hi4, u0 - float(a), u1 - float(c), u2 - float(e))
 
 
 @wp.kernel
@@ -146,7 +136,7 @@ def math_only_k(pose: wp.array2d(dtype=float), lo: float, h: float, m: int, out:
     base = float((a * m + c) * m + e)
     lo4 = wp.vec4(base, base + 1.0, base + 2.0, base + 3.0)
     hi4 = wp.vec4(base + 4.0, base + 5.0, base + 6.0, base + 7.0)
-    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+    out[b, n] = K_quads_trilerp(lo4, hi4, u0 - float(a), u1 - float(c), u2 - float(e))
 
 
 @wp.kernel
@@ -181,7 +171,7 @@ def gather_quad_k(quads: wp.array(dtype=wp.vec4), brick: int, pose: wp.array2d(d
     e = int(u2)
     lo4 = quads[quad_index(a, c, e, m, brick)]
     hi4 = quads[quad_index(a + 1, c, e, m, brick)]
-    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+    out[b, n] = K_quads_trilerp(lo4, hi4, u0 - float(a), u1 - float(c), u2 - float(e))
 
 # the production run helpers, for run_math_only_k
 from warp_sdf.kernels.sdf_ops import outside_distance as K_outside_distance  # noqa: E402

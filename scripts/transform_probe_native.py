@@ -3,7 +3,7 @@ CUDA compile failure of the native snippet leaves the other variants measurable.
 
 import warp as wp
 
-from transform_probe import lerp8, quad_index, tiled_point
+from transform_probe import K_quads_trilerp, quad_index, tiled_point
 
 _LOAD_QUAD = """
 #if defined(__CUDA_ARCH__)
@@ -32,7 +32,7 @@ def gather_quad128_k(qflat: wp.array(dtype=float), brick: int, pose: wp.array2d(
     e = int(u2)
     lo4 = load_quad(qflat, quad_index(a, c, e, m, brick))
     hi4 = load_quad(qflat, quad_index(a + 1, c, e, m, brick))
-    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+    out[b, n] = K_quads_trilerp(lo4, hi4, u0 - float(a), u1 - float(c), u2 - float(e))
 
 
 @wp.kernel
@@ -67,7 +67,7 @@ def tex_point8_k(tex: wp.Texture3D, pose: wp.array2d(dtype=float), lo: float, h:
                   wp.texture_sample(tex, wp.vec3f(x + 1.0, y, z + 1.0), dtype=float),
                   wp.texture_sample(tex, wp.vec3f(x, y + 1.0, z + 1.0), dtype=float),
                   wp.texture_sample(tex, wp.vec3f(x + 1.0, y + 1.0, z + 1.0), dtype=float))
-    out[b, n] = lerp8(u0 - float(a), u1 - float(c), u2 - float(e), lo4, hi4)
+    out[b, n] = K_quads_trilerp(lo4, hi4, u0 - float(a), u1 - float(c), u2 - float(e))
 
 
 def textures(phi_np, device):

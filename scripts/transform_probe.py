@@ -201,6 +201,7 @@ def run_math_only_k(pose: wp.array2d(dtype=float), geo: wp.array(dtype=float), d
 def main(out_dir=None):
     from warp_sdf import _warp, ops
     from warp_sdf import reference as ref
+    from warp_sdf.bench_kernels import events_ms
 
     dev = torch.device("cuda")
     inp = ref.make_inputs((64, 64, 64), batch=(64,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
@@ -297,15 +298,7 @@ def main(out_dir=None):
             print(line, flush=True)
             lines.append(line)
     for name, fn in variants.items():
-        fn()
-        torch.cuda.synchronize()
-        start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        for _ in range(20):
-            fn()
-        stop.record()
-        stop.synchronize()
-        ms = start.elapsed_time(stop) / 20
+        ms = events_ms(fn)
         written = out2d.numel() if name.startswith("production_2d") else out.numel()
         line = f"{name:10s} {ms:7.4f} ms  {written * 4 / (ms * 1e-3) / 1e9:7.1f} GB/s of writes"
 

@@ -23,18 +23,6 @@ import torch
 import warp as wp
 
 
-def _events_ms(fn, repeats=20):
-    fn()
-    torch.cuda.synchronize()
-    start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-    start.record()
-    for _ in range(repeats):
-        fn()
-    stop.record()
-    stop.synchronize()
-    return start.elapsed_time(stop) / repeats
-
-
 def _axis_rotations(pose):
     """Internal pose rows [R (3x3, row-major), r] of the identity and of 53-degree turns about
     axis 0 and axis 2, with the translations of ``pose``."""
@@ -53,7 +41,7 @@ def _axis_rotations(pose):
 def main(out_dir=None):
     from warp_sdf import _warp, ops
     from warp_sdf import reference as ref
-    from warp_sdf.bench_kernels import copy_bandwidth_gbps
+    from warp_sdf.bench_kernels import copy_bandwidth_gbps, events_ms
 
     dev = torch.device("cuda")
     K = _warp.kernels()
@@ -68,7 +56,7 @@ def main(out_dir=None):
         out = torch.empty((B, rows.shape[1]), device=dev)
         nbytes = (rows.numel() + out.numel()) * 4
         name = "x".join(map(str, shape)) + f" b{B}"
-        fill = _events_ms(lambda: out.fill_(1.0))
+        fill = events_ms(lambda: out.fill_(1.0))
         print(f"{name}: torch fill_ of the output {fill:.4f} ms; 25% of copy is "
               f"{nbytes / (0.25 * copy * 1e9) * 1e3:.4f} ms")
         rows_out.append({"case": name, "variant": "fill", "ms": fill})
@@ -90,7 +78,7 @@ def main(out_dir=None):
                 if which not in expected:
                     expected[which] = out.clone()
                 diff = float((out - expected[which]).abs().max())  # NaN: a node missed
-                ms = _events_ms(launch)
+                ms = events_ms(launch)
                 share = nbytes / (ms * 1e-3) / 1e9 / copy
                 print(f"{name}: {which:12s} run {run:2d} block {block:3d}  {ms:.4f} ms  {100 * share:5.1f}% of copy"
                       f"  (max |diff| to the first {diff:.1e})", flush=True)

@@ -121,6 +121,20 @@ def _cases(op, inp, ws, ref, a):
     return fw, fr, lw, lr, nbytes
 
 
+def events_ms(fn, repeats=20):
+    """GPU time of one ``fn()`` [ms]: CUDA events around ``repeats`` back-to-back calls, after
+    one warm-up call (the device work alone, as long as the host keeps ahead of it)."""
+    fn()
+    torch.cuda.synchronize()
+    start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    start.record()
+    for _ in range(repeats):
+        fn()
+    stop.record()
+    stop.synchronize()
+    return start.elapsed_time(stop) / repeats
+
+
 def transform_kernel_ms(inp, device, repeats=20):
     """GPU time of the dense transform's launch alone [ms] (``ops.transform_launch``, the kernel
     ``transform`` runs; no Python, no validation, no quad building): CUDA events around
@@ -135,16 +149,8 @@ def transform_kernel_ms(inp, device, repeats=20):
     def once():
         ops.transform_launch(rows, idx, pose, geo_t, dims, out, quads)
 
-    once()
-    _sync(device)
     if device.type == "cuda":
-        start, stop = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        for _ in range(repeats):
-            once()
-        stop.record()
-        stop.synchronize()
-        return start.elapsed_time(stop) / repeats
+        return events_ms(once, repeats)
     return _time(once, device, 0.2, repeats)
 
 

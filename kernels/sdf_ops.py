@@ -38,6 +38,7 @@ __all__ = [
     "quad_count",
     "transform_sdf_kernel",
     "transform_threads",
+    "transform_rcp",
     "make_quads_kernel",
     "transform_quads_kernel",
     "transform_sdf_backward_kernel",
@@ -249,7 +250,25 @@ RUN_LENGTH = 8  # output nodes per thread of the transform kernels (a run along 
 
 
 @wp.func
-def run_start(t: int, dims: wp.vec3i, run: int):
+def div_rcp(a: int, d: int, rd: wp.float64):
+    """(a // d, a % d) for 0 <= a < 2^31 and d >= 1, given rd = 1 / d in float64 (from the host,
+    :func:`transform_rcp`): a multiply and one correction, instead of an integer division (on
+    CUDA a division by a value not known at compile time is a ~25-instruction routine, and a
+    transform thread's setup needed three). Exact: the product is within a relative 2^-52 of
+    a / d, while a / d, unless it is an integer, lies a relative 1 / a > 2^-31 above the
+    integer below it and as far under the one above, so truncating gives floor(a / d); when d
+    divides a, the product may fall just under and truncate one low (d = 49, a = 49), and
+    then the remainder is d."""
+    q = int(wp.float64(a) * rd)
+    r = a - q * d
+    if r >= d:
+        q += 1
+        r -= d
+    return q, r
+
+
+@wp.func
+def run_start(t: int, dims: wp.vec3i, run: int, rcp: wp.vec3d):
     """First output node (i, j, k) of thread t's run, and the run's length (0: nothing to do).
 
     Threads come in tiles of 64 that cover 8 x 8 nodes in axes (1, 2) (a warp: 4 x 8), so
@@ -258,7 +277,8 @@ def run_start(t: int, dims: wp.vec3i, run: int):
     rather than a row of 8: its 16-byte gathers touch fewer cache lines under a rotation
     (H100, 3D 64^3 batch 64, with bricked quads: 0.094 against 0.096 ms). A thread walks
     ``run`` nodes: along axis 0 in steps of 1 on a 3D grid; along axis 1 in steps of 8 on a
-    2D grid (its tile then covers 8 runs x 8 nodes). See :func:`transform_threads`."""
+    2D grid (its tile then covers 8 runs x 8 nodes). See :func:`transform_threads`; ``rcp``
+    is :func:`transform_rcp`'s (the divisions go through :func:`div_rcp`)."""
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2]
@@ -268,19 +288,20 @@ def run_start(t: int, dims: wp.vec3i, run: int):
     rj = 2 * (qw >> 1) + ((r >> 2) & 1)
     rk = 4 * (qw & 1) + (r & 3)
     nt2 = (n2 + 7) >> 3
-    k = (tl % nt2) * 8 + rk
-    rest = tl // nt2
+    rest, tk = div_rcp(tl, nt2, rcp[1])
+    k = tk * 8 + rk
     i = int(0)
     j = int(0)
     count = int(0)
     if n0 == 1:
         j = rest * 8 * run + rj
         if j < n1:
-            count = wp.min((n1 - 1 - j) // 8 + 1, run)
+            count = wp.min(((n1 - 1 - j) >> 3) + 1, run)
     else:
         nt1 = (n1 + 7) >> 3
-        j = (rest % nt1) * 8 + rj
-        i = (rest // nt1) * run
+        ti, tj = div_rcp(rest, nt1, rcp[2])
+        j = tj * 8 + rj
+        i = ti * run
         if j < n1:
             count = wp.min(n0 - i, run)
     if k >= n2:
@@ -342,12 +363,12 @@ def outside_distance(v: Any, e0: Any, e1: Any, e2: Any, h: Any):
 
 
 @wp.func
-def run_setup(tg: int, per_item: int, dims: wp.vec3i, run: int, pose: wp.array2d(dtype=Any),
+def run_setup(tg: int, per_item: int, rcp: wp.vec3d, dims: wp.vec3i, run: int, pose: wp.array2d(dtype=Any),
               geo: wp.array(dtype=Any)):
     """Thread ``tg`` of a forward transform launch: (item b, run length (0: nothing to do),
     first output node n, node step, the run's start and step in cell units (:func:`cell_run`))."""
-    b = tg // per_item
-    i, j, k, count = run_start(tg - b * per_item, dims, run)
+    b, t = div_rcp(tg, per_item, rcp[0])
+    i, j, k, count = run_start(t, dims, run, rcp)
     n1 = dims[1]
     n2 = dims[2]
     axis = int(0)
@@ -390,6 +411,7 @@ def transform_sdf_kernel(
     dims: wp.vec3i,
     run: int,
     per_item: int,
+    rcp: wp.vec3d,
     out: wp.array2d(dtype=Any),
 ):
     """out[b, n] = phi_{phi_idx[b]}(R_b^T (x_n - r_b)), with the out-of-grid extension.
@@ -399,7 +421,7 @@ def transform_sdf_kernel(
     multiply-adds to place, the clamp, eight loads (four in 2D) and the interpolation.
     1D launch of ``B * per_item`` threads (:func:`transform_threads`), so finding a
     thread's item and node takes 32-bit arithmetic only."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, rcp, dims, run, pose, geo)
     h = wp.vector(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     for s in range(count):
@@ -415,6 +437,13 @@ def transform_threads(dims, run: int = RUN_LENGTH) -> int:
     if n0 == 1:
         return 64 * nt2 * -(-n1 // (8 * run))
     return 64 * nt2 * -(-n1 // 8) * -(-n0 // run)
+
+
+def transform_rcp(dims, per_item: int):
+    """The reciprocals :func:`run_start` divides by, in float64: (1 / per_item, 1 / tiles
+    along axis 2, 1 / tiles along axis 1) (:func:`div_rcp`)."""
+    n0, n1, n2 = (int(d) for d in dims)
+    return (1.0 / per_item, 1.0 / -(-n2 // 8), 1.0 / -(-n1 // 8))
 
 
 def quad_count(dims) -> int:
@@ -617,6 +646,7 @@ def transform_quads_kernel(
     dims: wp.vec3i,
     run: int,
     per_item: int,
+    rcp: wp.vec3d,
     out: wp.array2d(dtype=wp.float32),
 ):
     """:func:`transform_sdf_kernel` reading corner quads (:func:`make_quads_kernel`, here as one
@@ -629,7 +659,7 @@ def transform_quads_kernel(
     conversions (:func:`quad_axis`), a run wholly inside the grid (:func:`run_inside`, most
     runs) skips the clamps and the extension, the run's node offset and its float step
     count are carried from node to node, and the 2D / 3D choice is made once per thread."""
-    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, dims, run, pose, geo)
+    b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, rcp, dims, run, pose, geo)
     h = wp.vec3(geo[3], geo[4], geo[5])
     row = phi_idx[b]
     n1 = dims[1]

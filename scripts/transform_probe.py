@@ -181,10 +181,10 @@ from warp_sdf.kernels.sdf_ops import run_setup as K_run_setup  # noqa: E402
 
 @wp.kernel
 def run_math_only_k(pose: wp.array2d(dtype=float), geo: wp.array(dtype=float), dims: wp.vec3i, run: int,
-                    per_item: int, out: wp.array2d(dtype=float)):
+                    per_item: int, rcp: wp.vec3d, out: wp.array2d(dtype=float)):
     """The production run kernel (3D) with its eight loads replaced by values made from the
     cell index: its arithmetic, index math and stores, no gathers."""
-    b, count, n, nstep, u, d = K_run_setup(wp.tid(), per_item, dims, run, pose, geo)
+    b, count, n, nstep, u, d = K_run_setup(wp.tid(), per_item, rcp, dims, run, pose, geo)
     for s in range(count):
         base, f, e = K_run_cell(u, d, s, dims)
         v = float(base)
@@ -259,8 +259,9 @@ def main(out_dir=None):
     pid = ident.to(pose.dtype)
     variants["production_run8_identity"] = lambda: ops.transform_launch(rows, idx, pid, geo_t, dims, out, run=8)
     per8 = K.transform_threads(dims, 8)
+    rcp8 = wp.vec3d(*K.transform_rcp(dims, per8))
     variants["production_run8_math_only"] = lambda: wp.launch(run_math_only_k, B * per8, [p, arr(geo_t), wp.vec3i(*dims),
-                                                                                            8, per8, o], device=wdev,
+                                                                                            8, per8, rcp8, o], device=wdev,
                                                                                             stream=stream)
     inp2d = ref.make_inputs((140, 140), batch=(1024,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
     _, r2d, i2d, _, p2d, c2d, d2d, g2d, _ = ops._transform_operands(inp2d.phi1, inp2d.grid, inp2d.q1)

@@ -525,6 +525,47 @@ def test_every_run_length_matches_the_reference(device, shape, dtype):
         torch.testing.assert_close(out[:5].double().cpu(), expected, rtol=0, atol=atol, msg=what)
 
 
+def test_division_by_reciprocal_is_exact(device):
+    # run_start / run_setup divide thread indices by launch constants through a float64
+    # reciprocal and one correction (kernels.sdf_ops.div_rcp): exact for 0 <= a < 2^31,
+    # checked here next to every multiple it could round across, up to the largest index
+    import numpy as np
+    import warp as wp
+
+    from warp_sdf import _warp
+    from warp_sdf.kernels import sdf_ops as K
+
+    _warp.wp()
+
+    @wp.kernel
+    def div_k(a: wp.array(dtype=int), d: wp.array(dtype=int), rd: wp.array(dtype=wp.float64),
+              q: wp.array(dtype=int), r: wp.array(dtype=int)):
+        t = wp.tid()
+        qq, rr = K.div_rcp(a[t], d[t], rd[t])
+        q[t] = qq
+        r[t] = rr
+
+    top = 2**31 - 1
+    rng = np.random.default_rng(0)
+    ds, as_ = [], []
+    # (49, 103, 107: a = k d gives a product just under k, so the correction step is needed)
+    for d in [1, 2, 3, 7, 8, 18, 49, 64, 103, 107, 1152, 16384, 2**20 + 1, 3 * 2**20 - 7, 2**30, 2**30 + 3, top]:
+        ks = np.unique(np.concatenate([np.arange(0, 4), rng.integers(0, top // d + 1, 64), [top // d]]))
+        for a in np.concatenate([ks * d - 2, ks * d - 1, ks * d, ks * d + 1, ks * d + 2, [top]]):
+            if 0 <= a <= top:
+                ds.append(d)
+                as_.append(int(a))
+    a = np.array(as_, dtype=np.int64)
+    d = np.array(ds, dtype=np.int64)
+    dev = _warp.wp_device(torch.device(device))
+    arrs = [wp.array(a.astype(np.int32), dtype=int, device=dev), wp.array(d.astype(np.int32), dtype=int, device=dev),
+            wp.array(1.0 / d.astype(np.float64), dtype=wp.float64, device=dev)]
+    q, r = (wp.zeros(len(a), dtype=int, device=dev) for _ in range(2))
+    wp.launch(div_k, len(a), arrs + [q, r], device=dev)
+    np.testing.assert_array_equal(q.numpy(), a // d)
+    np.testing.assert_array_equal(r.numpy(), a % d)
+
+
 def test_transform_batch_in_chunks(device, monkeypatch):
     # a 1D launch has at most 2^31 threads (ops.LAUNCH_MAX_THREADS): a larger batch goes in
     # chunks, which must give the same result as one launch (here with a tiny limit)

@@ -368,6 +368,7 @@ def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
         return out
     run = transform_run(rows.device.type, dims) if run is None else int(run)
     per_item = K.transform_threads(dims, run)
+    rcp = _warp.wp().vec3d(*K.transform_rcp(dims, per_item))
     if quads is None:
         src, kernel = rows, K.transform_sdf_kernel
     else:
@@ -382,7 +383,7 @@ def transform_launch(rows, idx, pose, geo, dims, out, quads=None, run=None):
     for b0 in range(0, B, chunk):
         b1 = min(B, b0 + chunk)
         sl = slice(b0, b1) if (b0, b1) != (0, B) else slice(None)
-        _warp.launch(kernel, ((b1 - b0) * per_item,), [src, idx[sl], pose[sl], geo, wdims, run, per_item, out[sl]],
+        _warp.launch(kernel, ((b1 - b0) * per_item,), [src, idx[sl], pose[sl], geo, wdims, run, per_item, rcp, out[sl]],
                      rows.device, block_dim=None if quads is None else TRANSFORM_BLOCK.get(rows.device.type))
     return out
 

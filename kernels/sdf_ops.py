@@ -636,8 +636,11 @@ def quad_lerp2(quads: wp.array(dtype=wp.float32), row: int, nodes: int, base: in
 
 
 # its own Warp module: launched at ops.TRANSFORM_BLOCK threads per block, which Warp builds
-# as a separate copy of the module, so the rest of this module is not built twice
-@wp.kernel(enable_backward=False, module="unique")
+# as a separate copy of the module, so the rest of this module is not built twice. No
+# grid-stride loop (one thread per launch index, which ops.transform_launch keeps under
+# 2^31): its 64-bit index and loop took ptxas to 64 registers per thread, without it 48
+# (10 blocks of 128 per SM instead of 8)
+@wp.kernel(enable_backward=False, module="unique", grid_stride=False)
 def transform_quads_kernel(
     quads: wp.array(dtype=wp.float32),
     phi_idx: wp.array(dtype=wp.int32),

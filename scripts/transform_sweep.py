@@ -8,7 +8,9 @@ events around 20 back-to-back launches, for several run lengths and block sizes,
 benchmark's random poses and (3D) at the identity and at rotations about one axis; next to
 it, the same output written by ``torch.fill_`` (a write floor) and the device copy the
 benchmark's targets are ratios of (``bench_kernels.copy_bandwidth_gbps``). Prints a table and
-writes ``transform_sweep.json``. (The layouts and lane orders this chose between, node-order
+writes ``transform_sweep.json``. Then, at the production run and block, the same kernel built
+with other Warp kernel options (grid-stride loop on, register caps; ``OPTION_VARIANTS``),
+against the production build in the same run. (The layouts and lane orders this chose between, node-order
 quads and rows of 8 lanes, were measured with this script's version at 13708d6:
 docs/benchmarks.md.)
 """
@@ -38,6 +40,46 @@ def _axis_rotations(pose):
     return out
 
 
+# Warp kernel options the production quad kernel is rebuilt with for the last table, on top
+# of the production decorator's (grid_stride=False: 48 registers; with the loop, 64; 40 and
+# 32 are register caps, with or without spills)
+OPTION_VARIANTS = [
+    {"grid_stride": True},
+    {"cuda_max_registers": 40},
+    {"launch_bounds": (128, 16)},
+]
+
+
+def option_variants(K, cases, copy):
+    """Time the production quad kernel and its rebuilds with OPTION_VARIANTS on ``cases``
+    (name -> (launch, out, nbytes)); every variant must give the production result exactly."""
+    rows = []
+    prod = K.transform_quads_kernel
+    builds = [("production", prod)]
+    for opts in OPTION_VARIANTS:
+        full = {"grid_stride": prod.options.get("grid_stride"), **opts}
+        builds.append((repr(opts), wp.kernel(enable_backward=False, module="unique", **full)(prod.func)))
+    expected = {}
+    try:
+        for label, kernel in builds:
+            K.transform_quads_kernel = kernel
+            for name, (launch, out, nbytes) in cases.items():
+                out.fill_(float("nan"))
+                launch()
+                torch.cuda.synchronize()
+                if name not in expected:
+                    expected[name] = out.clone()
+                diff = float((out - expected[name]).abs().max())
+                ms = events_ms(launch)
+                share = nbytes / (ms * 1e-3) / 1e9 / copy
+                print(f"{name}: {label:34s} {ms:.4f} ms  {100 * share:5.1f}% of copy  (max |diff| {diff:.1e})",
+                      flush=True)
+                rows.append({"case": name, "options": label, "ms": ms, "share_of_copy": share, "max_diff": diff})
+    finally:
+        K.transform_quads_kernel = prod
+    return rows
+
+
 def main(out_dir=None):
     from warp_sdf import _warp, ops
     from warp_sdf import reference as ref
@@ -48,6 +90,7 @@ def main(out_dir=None):
     copy = copy_bandwidth_gbps(dev)
     print(f"{torch.cuda.get_device_name(dev)}: device copy {copy:.0f} GB/s (read + write)")
     rows_out = []
+    prod_cases = {}
     for shape, B in (((64, 64, 64), 64), ((140, 140), 1024)):
         inp = ref.make_inputs(shape, batch=(B,), phi_batch=(), seed=0, dtype=torch.float32, device=dev)
         _, rows, idx, _, pose, check, dims, geo_t, quads = ops._transform_operands(inp.phi1, inp.grid, inp.q1)
@@ -86,6 +129,9 @@ def main(out_dir=None):
                                  "share_of_copy": share, "max_diff_to_first": diff})
         finally:
             ops.TRANSFORM_BLOCK.update(saved)
+        prod_cases[name] = ((lambda rows=rows, idx=idx, pose=pose, geo_t=geo_t, dims=dims, out=out, quads=quads:
+                             ops.transform_launch(rows, idx, pose, geo_t, dims, out, quads)), out, nbytes)
+    rows_out += option_variants(K, prod_cases, copy)
     if out_dir:
         with open(f"{out_dir}/transform_sweep.json", "w") as f:
             json.dump({"gpu": torch.cuda.get_device_name(dev), "copy_gbps": copy, "rows": rows_out}, f, indent=1)

@@ -37,8 +37,9 @@ def test_kernels_compile_for_sm90(tmp_path):
 
 
 def test_quad_transform_kernel_keeps_its_occupancy(tmp_path):
-    # ptxas's register count of the quad kernel, from the cubin: at most 64 keeps 8 blocks of
-    # 128 threads per SM; an innocent-looking change once took it to 96 (5 blocks, 15 % slower)
+    # ptxas's register count of the quad kernel, from the cubin: at most 48 keeps 10 blocks of
+    # 128 threads per SM (64: 8); an innocent-looking change once took it to 96 (5 blocks,
+    # 15 % slower), and the grid-stride loop Warp emits by default costs 16
     import warp as wp
 
     from warp_sdf.cubin import register_counts
@@ -50,4 +51,4 @@ def test_quad_transform_kernel_keeps_its_occupancy(tmp_path):
 
     (path,) = wp.compile_aot_module(K.transform_quads_kernel.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     regs = {n: r for n, r in register_counts(Path(path).read_bytes()).items() if n.startswith("transform_quads_kernel")}
-    assert regs and max(regs.values()) <= 64, regs
+    assert regs and max(regs.values()) <= 48, regs

@@ -131,6 +131,15 @@ def main(out_dir=None):
             ops.TRANSFORM_BLOCK.update(saved)
         prod_cases[name] = ((lambda rows=rows, idx=idx, pose=pose, geo_t=geo_t, dims=dims, out=out, quads=quads:
                              ops.transform_launch(rows, idx, pose, geo_t, dims, out, quads)), out, nbytes)
+        # the production quad kernel against the scalar kernel (no quads), which the tests
+        # hold to the float64 reference
+        scalar = torch.empty_like(out)
+        ops.transform_launch(rows, idx, pose, geo_t, dims, scalar)
+        prod_cases[name][0]()
+        torch.cuda.synchronize()
+        vs = float((out - scalar).abs().max())
+        print(f"{name}: production quads vs the scalar kernel: max |diff| {vs:.1e}")
+        rows_out.append({"case": name, "variant": "quads vs scalar", "max_diff": vs})
     rows_out += option_variants(K, prod_cases, copy)
     if out_dir:
         with open(f"{out_dir}/transform_sweep.json", "w") as f:

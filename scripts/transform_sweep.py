@@ -1,6 +1,6 @@
 """Launch shapes of the corner-quad transform kernel on CUDA: run length x block size, per pose kind.
 
-Usage (device machine, Warp installed; see gpu_run.sh): python3 scripts/transform_sweep.py [OUT_DIR]
+Usage (device machine, Warp installed; see gpu_run.sh): [SWEEP_LEAN=1] python3 scripts/transform_sweep.py [OUT_DIR]
 
 Times ``kernels.sdf_ops.transform_quads_kernel`` (what ``transform`` runs for large float32
 batches) on the benchmark's inputs, 3D 64^3 batch 64 and 2D 140x140 batch 1024, with CUDA
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import sys
 
 import torch
@@ -53,6 +54,8 @@ OPTION_VARIANTS = [
 def option_variants(K, cases, copy):
     """Time the production quad kernel and its rebuilds with OPTION_VARIANTS on ``cases``
     (name -> (launch, out, nbytes)); every variant must give the production result exactly."""
+    from warp_sdf.bench_kernels import events_ms
+
     rows = []
     prod = K.transform_quads_kernel
     builds = [("production", prod)]
@@ -105,6 +108,8 @@ def main(out_dir=None):
         rows_out.append({"case": name, "variant": "fill", "ms": fill})
         poses = {"random": pose, **(_axis_rotations(pose) if len(shape) == 3 else {})}
         configs = [("random", r, b) for r, b in itertools.product((8, 16, 32), (64, 128, 256))]
+        if os.environ.get("SWEEP_LEAN"):  # the production shape only (short device time)
+            configs = [("random", ops.transform_run("cuda", dims), ops.TRANSFORM_BLOCK["cuda"])]
         configs += [(p, 16, 128) for p in poses if p != "random"]
         expected = {}
         saved = dict(ops.TRANSFORM_BLOCK)

@@ -420,7 +420,8 @@ def transform_sdf_kernel(
     into cell units once per thread (:func:`cell_run`), and each node then costs three
     multiply-adds to place, the clamp, eight loads (four in 2D) and the interpolation.
     1D launch of ``B * per_item`` threads (:func:`transform_threads`), so finding a
-    thread's item and node takes 32-bit arithmetic only."""
+    thread's item and node takes 32-bit arithmetic and float64 reciprocals (:func:`div_rcp`)
+    only, no integer division."""
     b, count, n, nstep, u, d = run_setup(wp.tid(), per_item, rcp, dims, run, pose, geo)
     h = wp.vector(geo[3], geo[4], geo[5])
     row = phi_idx[b]
@@ -430,20 +431,25 @@ def transform_sdf_kernel(
         out[b, n + s * nstep] = outside_distance(val, e[0], e[1], e[2], h)
 
 
+def _tiles(dims):
+    """8 x 8 thread tiles along axes 1 and 2 of internal grid dims (:func:`run_start`)."""
+    return -(-int(dims[1]) // 8), -(-int(dims[2]) // 8)
+
+
 def transform_threads(dims, run: int = RUN_LENGTH) -> int:
     """Threads per item of the transform kernels on internal grid dims (n0, n1, n2)."""
-    n0, n1, n2 = (int(d) for d in dims)
-    nt2 = -(-n2 // 8)
+    n0, n1 = int(dims[0]), int(dims[1])
+    nt1, nt2 = _tiles(dims)
     if n0 == 1:
         return 64 * nt2 * -(-n1 // (8 * run))
-    return 64 * nt2 * -(-n1 // 8) * -(-n0 // run)
+    return 64 * nt2 * nt1 * -(-n0 // run)
 
 
 def transform_rcp(dims, per_item: int):
     """The reciprocals :func:`run_start` divides by, in float64: (1 / per_item, 1 / tiles
     along axis 2, 1 / tiles along axis 1) (:func:`div_rcp`)."""
-    n0, n1, n2 = (int(d) for d in dims)
-    return (1.0 / per_item, 1.0 / -(-n2 // 8), 1.0 / -(-n1 // 8))
+    nt1, nt2 = _tiles(dims)
+    return (1.0 / per_item, 1.0 / nt2, 1.0 / nt1)
 
 
 def quad_count(dims) -> int:

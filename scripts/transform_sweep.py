@@ -51,11 +51,25 @@ OPTION_VARIANTS = [
 ]
 
 
+def checked_ms(launch, out, expected, key, nbytes, copy):
+    """Run ``launch`` once into a NaN-filled ``out`` and compare it with ``expected[key]`` (the
+    first result under that key, kept; NaN: a node missed), then time it with CUDA events:
+    (ms, share of the device copy, max |diff| to the first)."""
+    from warp_sdf.bench_kernels import events_ms
+
+    out.fill_(float("nan"))
+    launch()
+    torch.cuda.synchronize()
+    if key not in expected:
+        expected[key] = out.clone()
+    diff = float((out - expected[key]).abs().max())
+    ms = events_ms(launch)
+    return ms, nbytes / (ms * 1e-3) / 1e9 / copy, diff
+
+
 def option_variants(K, cases, copy):
     """Time the production quad kernel and its rebuilds with OPTION_VARIANTS on ``cases``
     (name -> (launch, out, nbytes)); every variant must give the production result exactly."""
-    from warp_sdf.bench_kernels import events_ms
-
     rows = []
     prod = K.transform_quads_kernel
     builds = [("production", prod)]
@@ -67,14 +81,7 @@ def option_variants(K, cases, copy):
         for label, kernel in builds:
             K.transform_quads_kernel = kernel
             for name, (launch, out, nbytes) in cases.items():
-                out.fill_(float("nan"))
-                launch()
-                torch.cuda.synchronize()
-                if name not in expected:
-                    expected[name] = out.clone()
-                diff = float((out - expected[name]).abs().max())
-                ms = events_ms(launch)
-                share = nbytes / (ms * 1e-3) / 1e9 / copy
+                ms, share, diff = checked_ms(launch, out, expected, name, nbytes, copy)
                 print(f"{name}: {label:34s} {ms:.4f} ms  {100 * share:5.1f}% of copy  (max |diff| {diff:.1e})",
                       flush=True)
                 rows.append({"case": name, "options": label, "ms": ms, "share_of_copy": share, "max_diff": diff})
@@ -120,14 +127,7 @@ def main(out_dir=None):
                 def launch():
                     ops.transform_launch(rows, idx, poses[which], geo_t, dims, out, quads, run=run)
 
-                out.fill_(float("nan"))
-                launch()
-                torch.cuda.synchronize()
-                if which not in expected:
-                    expected[which] = out.clone()
-                diff = float((out - expected[which]).abs().max())  # NaN: a node missed
-                ms = events_ms(launch)
-                share = nbytes / (ms * 1e-3) / 1e9 / copy
+                ms, share, diff = checked_ms(launch, out, expected, which, nbytes, copy)
                 print(f"{name}: {which:12s} run {run:2d} block {block:3d}  {ms:.4f} ms  {100 * share:5.1f}% of copy"
                       f"  (max |diff| to the first {diff:.1e})", flush=True)
                 rows_out.append({"case": name, "pose": which, "run": run, "block": block, "ms": ms,

@@ -1,35 +1,77 @@
 """The ``warp-sdf`` command line.
 
 Each subcommand lives in the module that implements it and exposes two
-functions, ``add_arguments(parser)`` and ``run(args) -> int``; this file only
-routes, importing the module lazily so that ``warp-sdf --help`` stays fast and
+functions, ``add_arguments(parser, subcommand)`` and ``run(args) -> int``; this file
+only routes, importing the module lazily so that ``warp-sdf --help`` stays fast and
 ``import warp_sdf`` never pulls in newton or rerun.
+
+Errors a user can cause print one line and a non-zero exit status, never a traceback:
+
+* 2: usage (a bad flag, a missing or malformed input file, an input the command cannot
+  use: :class:`warp_sdf.errors.UsageError`);
+* 1: the job failed (any other :class:`warp_sdf.errors.WarpSdfError`);
+* 130: interrupted (Ctrl-C); commands that resume say so.
+
+``--debug`` (or ``WARP_SDF_DEBUG=1``) shows the traceback instead; ``--verbose`` (or
+``WARP_SDF_VERBOSE=1``) keeps Warp's start-up banner and module-load lines, which are
+hidden by default.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import importlib.util
+import json
+import os
 import sys
 
-__all__ = ["main"]
+__all__ = ["main", "ROUTES"]
 
-# (command, subcommand) -> module implementing add_arguments / run
-_ROUTES: dict[tuple[str, str | None], tuple[str, str]] = {
-    ("bench", "kernels"): ("warp_sdf.bench_kernels", "Benchmark the Warp kernels against the plain-torch reference."),
-    ("bench", "sim"): ("warp_sdf.sim.bench", "Benchmark simulated scene-seconds per wall-second in Newton."),
-    ("datagen", "push"): ("warp_sdf.sim.datagen", "Generate the pushing dataset in Newton."),
-    ("datagen", "hang"): ("warp_sdf.sim.datagen", "Generate the mug-hanging dataset in Newton."),
-    ("check", "push"): ("warp_sdf.sim.check", "Execute a pusher trajectory open-loop and report goal coverage."),
-    ("check", "hang"): ("warp_sdf.sim.check", "Drop a mug from a pose and report hang success."),
+# (command, subcommand) -> (module implementing add_arguments / run, help, resumable)
+ROUTES: dict[tuple[str, str], tuple[str, str, bool]] = {
+    ("datagen", "push"): ("warp_sdf.sim.datagen", "Generate the pushing dataset in Newton.", True),
+    ("datagen", "hang"): ("warp_sdf.sim.datagen", "Generate the mug-hanging dataset in Newton.", True),
+    ("train", "dynamics"): ("warp_sdf.training.train", "Train the SDF-space pushing dynamics (F_flow, F, baselines).", True),
+    ("train", "hang"): ("warp_sdf.training.train", "Train the mug-hanging success model H_hang and its baselines.", True),
+    ("eval", "dynamics"): ("warp_sdf.training.evaluate", "One-step prediction error of a dynamics checkpoint (Table 2).", False),
+    ("eval", "hang"): ("warp_sdf.training.evaluate", "Classifier metrics of a hang checkpoint.", False),
+    ("check", "push"): ("warp_sdf.sim.check", "Execute a pusher trajectory open-loop and report goal coverage.", False),
+    ("check", "hang"): ("warp_sdf.sim.check", "Drop a mug from a pose and report hang success.", False),
+    ("bench", "kernels"): ("warp_sdf.bench_kernels", "Benchmark the Warp kernels against the plain-torch reference.", False),
+    ("bench", "sim"): ("warp_sdf.sim.bench", "Benchmark simulated scene-seconds per wall-second in Newton.", False),
+    ("bench", "train"): ("warp_sdf.training.bench", "Benchmark training throughput and where its time goes.", False),
 }
 
+DEBUG_ENV = "WARP_SDF_DEBUG"
+_EXIT_USAGE, _EXIT_FAILED, _EXIT_INTERRUPTED = 2, 1, 130
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="warp-sdf", description=__doc__.splitlines()[0])
+
+def _importable(module: str) -> bool:
+    if module in sys.modules:
+        return True
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ModuleNotFoundError, ValueError):
+        return False
+
+
+def _available_routes() -> dict[tuple[str, str], tuple[str, str, bool]]:
+    """The routes whose module is installed (a subcommand arrives with its module)."""
+    found = {}
+    for route, entry in ROUTES.items():
+        if _importable(entry[0]):
+            found[route] = entry
+    return found
+
+
+def _build_parser(routes) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="warp-sdf", description=__doc__.splitlines()[0],
+                                     epilog="Global flags (after the subcommand): --debug, --verbose.")
     commands = parser.add_subparsers(dest="command", required=True)
     groups: dict[str, argparse._SubParsersAction] = {}
-    for (cmd, sub), (module, help_text) in _ROUTES.items():
+    for (cmd, sub), (_module, help_text, _resumable) in routes.items():
         if cmd not in groups:
             p = commands.add_parser(cmd, help=f"{cmd} subcommands")
             groups[cmd] = p.add_subparsers(dest="subcommand", required=True)
@@ -37,20 +79,76 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _env_flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _describe_os_error(exc: OSError) -> str:
+    """One line naming the path and what to do, for the OS errors ordinary mistakes raise."""
+    path = exc.filename if exc.filename is not None else "?"
+    if isinstance(exc, FileNotFoundError):
+        return f"{path}: no such file or directory"
+    if isinstance(exc, NotADirectoryError):
+        return f"{path}: a part of this path is a file, not a directory (choose another path)"
+    if isinstance(exc, IsADirectoryError):
+        return f"{path}: is a directory, a file was expected"
+    if isinstance(exc, PermissionError):
+        return f"{path}: permission denied"
+    if exc.errno == errno.ENOSPC:
+        return f"{path}: no space left on the device (free some space and rerun the same command)"
+    return f"{path}: {exc.strerror or exc}"
+
+
+def _fail(prog: str, message: str, status: int) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return status
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    routes = _available_routes()
     route = tuple(argv[:2])
-    if len(route) < 2 or route not in _ROUTES:
+    if len(route) < 2 or route not in routes:
         # no (or an unknown) subcommand: let the top-level parser print help or the error
-        _build_parser().parse_args(argv)
-        return 2
-    module_name, help_text = _ROUTES[route]
+        _build_parser(routes).parse_args(argv)
+        return _EXIT_USAGE
+    module_name, help_text, resumable = routes[route]
+    prog = f"warp-sdf {route[0]} {route[1]}"
+    parser = argparse.ArgumentParser(prog=prog, description=help_text)
+    parser.add_argument("--debug", action="store_true",
+                        help=f"show the full traceback of an error (or set {DEBUG_ENV}=1)")
+    parser.add_argument("--verbose", action="store_true",
+                        help="show Warp's start-up banner and module-load lines (or set WARP_SDF_VERBOSE=1)")
     module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"warp-sdf {route[0]} {route[1]}", description=help_text)
     module.add_arguments(parser, route[1])
     args = parser.parse_args(argv[2:])
     args.command, args.subcommand = route
-    return int(module.run(args) or 0)
+    debug = args.debug or _env_flag(DEBUG_ENV)
+    if args.verbose:
+        os.environ["WARP_SDF_VERBOSE"] = "1"  # inherited by worker processes
+    if debug:
+        return int(module.run(args) or 0)
+    from warp_sdf.errors import UsageError, WarpSdfError
+
+    try:
+        from warp_sdf._quiet import init_warp
+
+        init_warp()
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        hint = "; rerun the same command to resume" if resumable else ""
+        print(f"\n{prog}: interrupted{hint}", file=sys.stderr)
+        return _EXIT_INTERRUPTED
+    except UsageError as exc:
+        return _fail(prog, str(exc), _EXIT_USAGE)
+    except WarpSdfError as exc:
+        return _fail(prog, str(exc), _EXIT_FAILED)
+    except json.JSONDecodeError as exc:  # a JSON input that the module did not name
+        return _fail(prog, f"malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})", _EXIT_USAGE)
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        return _fail(prog, _describe_os_error(exc), _EXIT_USAGE if exc.errno != errno.ENOSPC else _EXIT_FAILED)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -29,10 +29,13 @@ Reader::
 
     ds = open_dataset("out/push")
     ds.kind, ds.config, ds.seed, len(ds)
-    for scene in ds.scenes(split="train"):       # lazy: one shard in memory at a time
+    for scene in ds.scenes(split="train"):       # lazy: shards decoded as needed (LRU by bytes)
         scene["object_pose"]                      # (T, 3) for push datasets
     ds.array("scene.pusher_radius")               # concatenated over shards
     ds.verify()                                    # checksum every shard now
+    pairs = ds.push_pairs(history=1)              # random access to training samples
+    batch = pairs.read([3, 17, 5])                # dict of stacked arrays
+    hs = ds.hang_samples(split="train")           # (scene, pose index) samples of a hang split
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ import os
 import re
 import tempfile
 import zipfile
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping
@@ -58,6 +62,9 @@ __all__ = [
     "ShardError",
     "ShardInfo",
     "Dataset",
+    "PushPairs",
+    "HangSamples",
+    "DEFAULT_CACHE_BYTES",
     "DatasetWriter",
     "write_shard",
     "dataset_id",
@@ -418,6 +425,10 @@ def _read_manifest(root: Path) -> dict:
     return manifest
 
 
+#: Default budget of decoded shard arrays a :class:`Dataset` keeps in memory [bytes].
+DEFAULT_CACHE_BYTES = 1 << 30
+
+
 class Dataset:
     """Read-only view of a dataset directory. Use :func:`open_dataset`.
 
@@ -427,11 +438,29 @@ class Dataset:
     that is missing, a checksum mismatch, a shard whose embedded ``meta`` names
     another dataset, format or index: each raises :class:`ShardError` naming
     the shard.
+
+    Decoded arrays are kept in a least-recently-used cache of at most
+    ``cache_bytes`` (the entry in use always stays, however large). Arrays are
+    decoded member by member: a reader that needs only a shard's poses never
+    decompresses its SDFs. ``load_counts`` counts, per shard, how many times its
+    file was opened to decode arrays (a measure of cache thrashing).
+
+    A Dataset pickles without its cache or any open file (none is held between
+    calls), so it can be handed to ``torch.utils.data.DataLoader`` workers; each
+    worker reopens the shards it reads, lazily.
+
+    Global scene ids: scene ``j`` of the ``k``-th listed shard (in shard index
+    order) has id ``scene_start[k] + j``; they number the scenes of every split
+    in one sequence. For a one-split dataset (push) the id is the scene's index in
+    its split.
     """
 
-    def __init__(self, root, verify: str = "lazy", allow_partial: bool = False, cache_shards: int = 2):
+    def __init__(self, root, verify: str = "lazy", allow_partial: bool = False,
+                 cache_bytes: int = DEFAULT_CACHE_BYTES):
         if verify not in ("lazy", "eager", "none"):
             raise ValueError(f"verify must be 'lazy', 'eager' or 'none', got {verify!r}")
+        if not isinstance(cache_bytes, (int, np.integer)) or cache_bytes < 0:
+            raise ValueError(f"cache_bytes must be a non-negative int, got {cache_bytes!r}")
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"dataset directory {self.root} does not exist")
@@ -444,15 +473,34 @@ class Dataset:
             )
         self._verify = verify
         self._verified: set[str] = set()
-        self._cache: dict[str, dict[str, np.ndarray]] = {}
-        self._cache_size = max(1, int(cache_shards))
+        self.cache_bytes = int(cache_bytes)
+        self._reset_cache()
         fields = {f.name for f in dataclasses.fields(ShardInfo)}
         infos = [ShardInfo(name=k, **{f: v[f] for f in fields if f != "name"}) for k, v in self.manifest["shards"].items()]
         infos.sort(key=lambda s: s.index)
         self.shards: list[ShardInfo] = infos
+        self._position = {s.name: k for k, s in enumerate(infos)}
+        self.scene_start = np.concatenate([[0], np.cumsum([s.scene_count for s in infos])]).astype(np.int64)
         self._check_listing()
         if verify == "eager":
             self.verify()
+
+    def _reset_cache(self) -> None:
+        self._cache: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._cache_used = 0
+        self._meta_checked: set[str] = set()
+        self._key_lists: dict[str, list[str]] = {}
+        self.load_counts: dict[str, int] = {}
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        for k in ("_cache", "_cache_used", "_meta_checked", "_key_lists", "load_counts"):
+            state.pop(k, None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._reset_cache()
 
     # manifest fields
     @property
@@ -517,41 +565,98 @@ class Dataset:
             raise ShardError(info.name, f"checksum mismatch (sha256 {digest[:12]}..., manifest {info.sha256[:12]}...): corrupted or replaced")
         self._verified.add(info.name)
 
-    def load_shard(self, shard: str | int | ShardInfo) -> dict[str, np.ndarray]:
-        """All arrays of one shard as a dict (``scene.*``, ``step.*``, ``step_offsets``)."""
-        info = self._info(shard)
-        if info.name in self._cache:
-            return self._cache[info.name]
+    def _decode(self, info: ShardInfo, keys: set[str] | None) -> dict[str, np.ndarray]:
+        """Decode the members ``keys`` (all when None) of one shard from its file."""
         if self._verify != "none":
             self._verify_one(info)
         path = self.root / SHARD_DIR / info.name
+        self.load_counts[info.name] = self.load_counts.get(info.name, 0) + 1
         try:
             with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
+                files = set(z.files)
+                if "meta" not in files:
+                    raise ShardError(info.name, "has no 'meta' entry: not a warp-sdf shard")
+                if info.name not in self._meta_checked:
+                    self._check_meta(info, json.loads(str(z["meta"])))
+                    self._meta_checked.add(info.name)
+                want = files - {"meta"} if keys is None else set(keys)
+                absent = want - files
+                if absent:
+                    raise KeyError(f"{sorted(absent)} not in shard {info.name}; keys: {sorted(files - {'meta'})}")
+                return {k: z[k] for k in sorted(want)}
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
             raise ShardError(info.name, f"cannot be read as an npz shard: {e}") from None
-        if "meta" not in arrays:
-            raise ShardError(info.name, "has no 'meta' entry: not a warp-sdf shard")
-        meta = json.loads(str(arrays.pop("meta")))
+
+    def _check_meta(self, info: ShardInfo, meta: dict) -> None:
         expect = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "dataset_id": self.manifest["id"],
                   "index": info.index, "split": info.split, "scene_count": info.scene_count}
         for k, v in expect.items():
             if meta.get(k) != v:
                 raise ShardError(info.name, f"embedded meta {k}={meta.get(k)!r} but this dataset expects {v!r} (foreign shard)")
-        if len(self._cache) >= self._cache_size:
-            self._cache.pop(next(iter(self._cache)))
-        self._cache[info.name] = arrays
-        return arrays
+
+    def shard_keys(self, shard: str | int | ShardInfo) -> list[str]:
+        """Names of the arrays stored in one shard (read from the zip directory, none decoded)."""
+        info = self._info(shard)
+        names = self._key_lists.get(info.name)
+        if names is None:
+            path = self.root / SHARD_DIR / info.name
+            try:
+                with zipfile.ZipFile(path) as z:
+                    names = sorted(n[:-4] for n in z.namelist() if n.endswith(".npy") and n != "meta.npy")
+            except (zipfile.BadZipFile, OSError) as e:
+                raise ShardError(info.name, f"cannot be read as an npz shard: {e}") from None
+            self._key_lists[info.name] = names
+        return list(names)
+
+    def arrays(self, shard: str | int | ShardInfo, keys=None) -> dict[str, np.ndarray]:
+        """Some arrays of one shard, through the cache.
+
+        Args:
+            shard: shard name, index or :class:`ShardInfo`.
+            keys: array names (``scene.x``, ``step.x``, ``step_offsets``); None for all.
+        Returns:
+            dict name -> array: the cache's own arrays (copy before writing into them;
+            they are not made read-only because torch warns on such arrays).
+        """
+        info = self._info(shard)
+        entry = self._cache.get(info.name, {})
+        want = self.shard_keys(info) if keys is None else list(keys)
+        missing = [k for k in want if k not in entry]
+        if missing:
+            new = self._decode(info, set(missing))
+            self._cache_used += sum(v.nbytes for v in new.values())
+            entry.update(new)
+        self._cache[info.name] = entry
+        self._cache.move_to_end(info.name)
+        self._evict(keep=info.name)
+        return {k: entry[k] for k in want}
+
+    def is_cached(self, shard: str | int | ShardInfo, keys) -> bool:
+        """Whether the arrays ``keys`` of one shard are in the cache (reading them decodes nothing)."""
+        entry = self._cache.get(self._info(shard).name)
+        return entry is not None and all(k in entry for k in keys)
+
+    def _evict(self, keep: str) -> None:
+        while self._cache_used > self.cache_bytes and len(self._cache) > 1:
+            name = next(iter(self._cache))
+            if name == keep:  # the entry in use is the most recent, so this means only it is left
+                break
+            dropped = self._cache.pop(name)
+            self._cache_used -= sum(v.nbytes for v in dropped.values())
+
+    def load_shard(self, shard: str | int | ShardInfo) -> dict[str, np.ndarray]:
+        """All arrays of one shard as a dict (``scene.*``, ``step.*``, ``step_offsets``)."""
+        return self.arrays(shard, None)
 
     def _info(self, shard) -> ShardInfo:
         if isinstance(shard, ShardInfo):
             return shard
         if isinstance(shard, (int, np.integer)):
             shard = shard_name(int(shard))
-        for s in self.shards:
-            if s.name == shard:
-                return s
-        raise ValueError(f"shard must name a listed shard, got {shard!r}")
+        k = self._position.get(shard)
+        if k is None:
+            raise ValueError(f"shard must name a listed shard, got {shard!r}")
+        return self.shards[k]
 
     def scenes(self, split: str | None = None) -> Iterator[dict[str, Any]]:
         """Iterate scenes in order, one shard in memory at a time.
@@ -576,18 +681,376 @@ class Dataset:
         """One array concatenated over the shards of ``split`` (``scene.x`` or ``step.x``)."""
         parts = []
         for info in self._shards_of(split):
-            arrays = self.load_shard(info)
-            if key not in arrays:
-                raise KeyError(f"{key!r} not in shard {info.name}; keys: {sorted(arrays)}")
-            parts.append(arrays[key])
+            if key not in self.shard_keys(info):
+                raise KeyError(f"{key!r} not in shard {info.name}; keys: {self.shard_keys(info)}")
+            parts.append(self.arrays(info, [key])[key])
         if not parts:
             raise ValueError(f"no shards in split {split!r}")
         return np.concatenate(parts, axis=0)
+
+    # -- sample indices ------------------------------------------------------------------
+    def push_pairs(self, history: int = 1) -> "PushPairs":
+        """Index of the training samples of a push dataset (see :class:`PushPairs`)."""
+        return PushPairs(self, history)
+
+    def hang_samples(self, split: str | None = "train") -> "HangSamples":
+        """Index of the (scene, pose) samples of one split of a hang dataset (see :class:`HangSamples`)."""
+        return HangSamples(self, split)
 
     def __repr__(self) -> str:
         return f"Dataset({str(self.root)!r}, kind={self.kind!r}, scenes={len(self)}, shards={len(self.shards)})"
 
 
-def open_dataset(root, verify: str = "lazy", allow_partial: bool = False) -> Dataset:
+def open_dataset(root, verify: str = "lazy", allow_partial: bool = False,
+                 cache_bytes: int = DEFAULT_CACHE_BYTES) -> Dataset:
     """Open a dataset directory for reading (see :class:`Dataset`)."""
-    return Dataset(root, verify=verify, allow_partial=allow_partial)
+    return Dataset(root, verify=verify, allow_partial=allow_partial, cache_bytes=cache_bytes)
+
+
+# ---------------------------------------------------------------------------- sample indices
+
+
+def _as_indices(indices, n: int, what: str) -> np.ndarray:
+    idx = np.asarray(indices)
+    if idx.dtype == bool:
+        if idx.shape != (n,):
+            raise ValueError(f"a boolean mask of {what} must have shape ({n},), got {idx.shape}")
+        return np.flatnonzero(idx)
+    if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+        raise TypeError(f"indices of {what} must be a 1-D integer array or a boolean mask, got {idx.dtype} {idx.shape}")
+    idx = idx.astype(np.int64, copy=False)
+    if idx.size and (idx.min() < 0 or idx.max() >= n):
+        raise IndexError(f"indices of {what} must be in [0, {n}), got [{idx.min()}, {idx.max()}]")
+    return idx
+
+
+class _SampleIndex:
+    """Shared machinery of :class:`PushPairs` and :class:`HangSamples`.
+
+    A sample lives in shard ``self._shard[i]`` (position in ``dataset.shards``) at
+    local scene ``self._scene_local[i]``; ``scene_of[i]`` is its global scene id.
+    Reads group a batch's indices by shard, so each shard's arrays are fetched
+    once per batch, and return the samples in the order asked.
+    """
+
+    _what = "samples"
+
+    def __len__(self) -> int:
+        return len(self.scene_of)
+
+    def _view(self, idx: np.ndarray):
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        for k, v in self.__dict__.items():
+            if isinstance(v, np.ndarray) and v.shape[:1] == (len(self),) and k != "_keys":
+                setattr(new, k, v[idx])
+        return new
+
+    def subset(self, indices):
+        """A view on some samples (1-D integer indices into this index, or a boolean mask)."""
+        return self._view(_as_indices(indices, len(self), self._what))
+
+    def __getitem__(self, i):
+        """``index[i]``: one sample's dict without the batch dimension; a sequence of ints reads a batch."""
+        if isinstance(i, (int, np.integer)):
+            n = len(self)
+            if not -n <= i < n:
+                raise IndexError(f"sample {i} out of range for {n} {self._what}")
+            batch = self.read([int(i) % n])
+            return {k: v[0] for k, v in batch.items()}
+        return self.read(i)
+
+    def shards_of(self) -> np.ndarray:
+        """(N,) int: position in ``dataset.shards`` of each sample's shard."""
+        return self._shard.copy()
+
+    def shard_block_permutation(self, seed, shards_per_block: int = 2) -> np.ndarray:
+        """A shuffled order of all samples that visits the shards in blocks.
+
+        The shards are shuffled and cut into blocks of ``shards_per_block``; the
+        samples of a block are shuffled among themselves and the blocks follow
+        one another. Read in this order (e.g. as a DataLoader ``sampler``), a
+        cache that holds one block's arrays (``cache_bytes`` above
+        ``shards_per_block`` times a shard's decoded size) decodes every shard
+        once per pass, however large the dataset.
+
+        Args:
+            seed: int or :class:`numpy.random.Generator`.
+            shards_per_block: shards mixed together [>= 1].
+        Returns:
+            (N,) int64 permutation of ``range(len(self))``.
+        """
+        if not isinstance(shards_per_block, (int, np.integer)) or shards_per_block < 1:
+            raise ValueError(f"shards_per_block must be a positive int, got {shards_per_block!r}")
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        present = np.unique(self._shard)
+        order = rng.permutation(present)
+        parts = []
+        for b in range(0, len(order), shards_per_block):
+            sel = np.flatnonzero(np.isin(self._shard, order[b:b + shards_per_block]))
+            parts.append(rng.permutation(sel))
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+    def _groups(self, idx: np.ndarray, keys) -> list[tuple[int, np.ndarray]]:
+        """(shard position, positions in the batch) for each shard the batch touches.
+
+        Shards already in the dataset's cache come first, so that a batch which
+        straddles two blocks of :meth:`shard_block_permutation` uses the old
+        block's arrays before the new block's evict them.
+        """
+        shard = self._shard[idx]
+        order = np.argsort(shard, kind="stable")
+        bounds = np.flatnonzero(np.diff(shard[order])) + 1
+        groups = [(int(shard[part[0]]), part) for part in np.split(order, bounds) if len(part)]
+        ds = self.dataset
+        groups.sort(key=lambda g: not ds.is_cached(ds.shards[g[0]], keys))
+        return groups
+
+    def read(self, indices) -> dict[str, np.ndarray]:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+
+class PushPairs(_SampleIndex):
+    """Training samples of a push dataset: rows ``t - history .. t`` of one push.
+
+    A sample is the step ``t`` (object and pusher pose after it, contact during it)
+    with the ``history`` rows before it, all of one push of one scene (same
+    ``step.push_index``: the pusher jumps between pushes, so no sample spans two).
+    The first row of a push is therefore never a sample's last row.
+
+    Samples whose object footprint or pusher disc is not wholly inside the task
+    grid X_h (``config.grid_lo`` .. ``grid_hi``) at any of the rows used are left
+    out, since the rendered SDF would not hold the whole object there; ``skipped``
+    counts them by reason (``object_outside_grid`` first, then
+    ``pusher_outside_grid``), and ``candidates`` is the count before exclusion.
+
+    Build with :meth:`Dataset.push_pairs`. ``read(indices)`` returns a dict of
+    stacked arrays (B = len(indices)):
+
+    * ``scene`` (B,) int64: global scene id; ``row`` (B,) int64: row of step t within its scene
+    * ``sdf_object`` (B, H, W) f32: body-frame object SDF; ``sdf_pusher`` (B, H, W) f32
+    * ``object_pose`` (B, history + 1, 3) f32 [x, y, theta], rows t - history .. t
+    * ``pusher_xy`` (B, history + 1, 2) f32 [m], same rows
+    * ``contact`` (B,) bool: pusher and object touched during step t
+    * ``footprint`` (B, 8, 2) f32 (NaN-padded), ``footprint_count`` (B,) int32
+    * ``pusher_radius`` (B,) f32 [m]
+
+    Picklable (the dataset reopens lazily in a DataLoader worker).
+    """
+
+    _what = "push pairs"
+    _STEP_KEYS = ("step_offsets", "step.push_index", "step.object_pose", "step.pusher_xy", "step.contact")
+    _SCENE_KEYS = ("scene.footprint", "scene.footprint_count", "scene.pusher_radius")
+    _SDF_KEYS = ("scene.sdf_object", "scene.sdf_pusher")
+
+    def __init__(self, dataset: Dataset, history: int = 1):
+        if dataset.kind != "push":
+            raise DatasetError(f"{dataset.root} is a {dataset.kind!r} dataset; push pairs need a push dataset")
+        if isinstance(history, bool) or not isinstance(history, (int, np.integer)) or history < 1:
+            raise ValueError(f"history must be a positive int (rows before step t), got {history!r}")
+        self.dataset = dataset
+        self.history = h = int(history)
+        lo, hi = _grid_bounds(dataset.config, 2)
+        shard_l, row_l, scene_l, scene_g = [], [], [], []
+        skipped = {"object_outside_grid": 0, "pusher_outside_grid": 0}
+        candidates = 0
+        for k, info in enumerate(dataset.shards):
+            a = dataset.arrays(info, self._STEP_KEYS + self._SCENE_KEYS)
+            off = a["step_offsets"]
+            rows = int(off[-1])
+            if rows == 0:
+                continue
+            scene_of_row = np.searchsorted(off, np.arange(rows), side="right") - 1
+            push = a["step.push_index"].astype(np.int64)
+            new_run = np.ones(rows, bool)
+            new_run[1:] = (scene_of_row[1:] != scene_of_row[:-1]) | (push[1:] != push[:-1])
+            run_start = np.maximum.accumulate(np.where(new_run, np.arange(rows), 0))
+            valid = np.arange(rows) - run_start >= h
+            candidates += int(valid.sum())
+            obj_in = _footprint_inside(a["step.object_pose"], a["scene.footprint"][scene_of_row],
+                                       a["scene.footprint_count"][scene_of_row], lo, hi)
+            r = a["scene.pusher_radius"][scene_of_row].astype(np.float64)[:, None]
+            pxy = a["step.pusher_xy"].astype(np.float64)
+            pus_in = np.all((pxy - r >= lo) & (pxy + r <= hi), axis=1)
+            obj_ok, pus_ok = obj_in.copy(), pus_in.copy()
+            for j in range(1, h + 1):
+                obj_ok[j:] &= obj_in[:-j]
+                pus_ok[j:] &= pus_in[:-j]
+            skipped["object_outside_grid"] += int((valid & ~obj_ok).sum())
+            skipped["pusher_outside_grid"] += int((valid & obj_ok & ~pus_ok).sum())
+            t = np.flatnonzero(valid & obj_ok & pus_ok)
+            shard_l.append(np.full(len(t), k, np.int32))
+            row_l.append(t.astype(np.int64))
+            scene_l.append(scene_of_row[t].astype(np.int32))
+            scene_g.append(dataset.scene_start[k] + scene_of_row[t])
+        cat = (lambda parts, dt: np.concatenate(parts).astype(dt) if parts else np.zeros(0, dt))
+        self._shard = cat(shard_l, np.int32)
+        self._row = cat(row_l, np.int64)
+        self._scene_local = cat(scene_l, np.int32)
+        self.scene_of = cat(scene_g, np.int64)
+        self.skipped = skipped
+        self.candidates = candidates
+
+    def read(self, indices) -> dict[str, np.ndarray]:
+        """The samples ``indices`` (1-D ints into this index) as a dict of stacked arrays (see the class)."""
+        idx = _as_indices(indices, len(self), self._what)
+        b, h = len(idx), self.history
+        ds = self.dataset
+        out = None
+        keys = self._STEP_KEYS + self._SCENE_KEYS + self._SDF_KEYS
+        for k, pos in self._groups(idx, keys):
+            info = ds.shards[k]
+            a = ds.arrays(info, keys)
+            sel = idx[pos]
+            t = self._row[sel]
+            rows = t[:, None] + np.arange(-h, 1)[None, :]
+            s = self._scene_local[sel]
+            if out is None:
+                out = {
+                    "scene": np.zeros(b, np.int64),
+                    "row": np.zeros(b, np.int64),
+                    "sdf_object": np.zeros((b, *a["scene.sdf_object"].shape[1:]), a["scene.sdf_object"].dtype),
+                    "sdf_pusher": np.zeros((b, *a["scene.sdf_pusher"].shape[1:]), a["scene.sdf_pusher"].dtype),
+                    "object_pose": np.zeros((b, h + 1, 3), a["step.object_pose"].dtype),
+                    "pusher_xy": np.zeros((b, h + 1, 2), a["step.pusher_xy"].dtype),
+                    "contact": np.zeros(b, bool),
+                    "footprint": np.zeros((b, *a["scene.footprint"].shape[1:]), a["scene.footprint"].dtype),
+                    "footprint_count": np.zeros(b, a["scene.footprint_count"].dtype),
+                    "pusher_radius": np.zeros(b, a["scene.pusher_radius"].dtype),
+                }
+            out["scene"][pos] = self.scene_of[sel]
+            out["row"][pos] = t - a["step_offsets"][s]
+            out["sdf_object"][pos] = a["scene.sdf_object"][s]
+            out["sdf_pusher"][pos] = a["scene.sdf_pusher"][s]
+            out["object_pose"][pos] = a["step.object_pose"][rows]
+            out["pusher_xy"][pos] = a["step.pusher_xy"][rows]
+            out["contact"][pos] = a["step.contact"][t]
+            out["footprint"][pos] = a["scene.footprint"][s]
+            out["footprint_count"][pos] = a["scene.footprint_count"][s]
+            out["pusher_radius"][pos] = a["scene.pusher_radius"][s]
+        if out is None:
+            raise ValueError("read() needs at least one index")
+        return out
+
+    def __repr__(self) -> str:
+        return (f"PushPairs({len(self)} samples of {self.dataset.root}, history={self.history}, "
+                f"skipped={self.skipped})")
+
+
+class HangSamples(_SampleIndex):
+    """The (scene, pose index) samples of one split of a hang dataset.
+
+    Build with :meth:`Dataset.hang_samples` (``split=None``: every split).
+    ``read(indices)`` returns a dict of stacked arrays (B = len(indices)):
+
+    * ``scene`` (B,) int64 global scene id, ``pose_index`` (B,) int64 in [0, P)
+    * ``sdf_mug`` (B, *grid) f32: the mug in its own frame on the scene grid
+      shifted to its centre, as stored (render it at ``mug_pose`` with
+      :func:`warp_sdf.sim.tasks.mug_grid_pose`); ``sdf_hook`` (B, *grid) f32, world frame
+    * ``mug_pose`` (B, 7) f32 [x, y, z, qx, qy, qz, qw] start pose
+    * ``success`` (B,) bool, ``collision_free`` (B,) bool, and ``by_handle`` (B,)
+      bool where the dataset stores it
+    * ``grid_lo``, ``grid_hi`` (B, 3) f32: the scene's grid X_h [m]
+
+    Picklable (the dataset reopens lazily in a DataLoader worker).
+    """
+
+    _what = "hang samples"
+    _SMALL_KEYS = ("scene.mug_pose", "scene.success", "scene.collision_free", "scene.grid_lo", "scene.grid_hi")
+    _SDF_KEYS = ("scene.sdf_mug", "scene.sdf_hook")
+
+    def __init__(self, dataset: Dataset, split: str | None = "train"):
+        if dataset.kind != "hang":
+            raise DatasetError(f"{dataset.root} is a {dataset.kind!r} dataset; hang samples need a hang dataset")
+        self.dataset = dataset
+        self.split = split
+        infos = dataset._shards_of(split)
+        shard_l, scene_l, pose_l, scene_g = [], [], [], []
+        self._keys = None
+        for info in infos:
+            k = dataset._position[info.name]
+            keys = set(dataset.shard_keys(info))
+            has = "scene.by_handle" in keys
+            if self._keys is None:
+                self._keys = self._SMALL_KEYS + self._SDF_KEYS + (("scene.by_handle",) if has else ())
+            elif has != ("scene.by_handle" in self._keys):
+                raise DatasetError(f"{info.name}: some shards store scene.by_handle and others do not")
+            p = dataset.arrays(info, ["scene.success"])["scene.success"].shape[1]
+            n = info.scene_count
+            shard_l.append(np.full(n * p, k, np.int32))
+            scene_l.append(np.repeat(np.arange(n, dtype=np.int32), p))
+            pose_l.append(np.tile(np.arange(p, dtype=np.int64), n))
+            scene_g.append(dataset.scene_start[k] + np.repeat(np.arange(n, dtype=np.int64), p))
+        cat = (lambda parts, dt: np.concatenate(parts).astype(dt) if parts else np.zeros(0, dt))
+        self._shard = cat(shard_l, np.int32)
+        self._scene_local = cat(scene_l, np.int32)
+        self.pose_index = cat(pose_l, np.int64)
+        self.scene_of = cat(scene_g, np.int64)
+        self._keys = self._keys or ()
+
+    @property
+    def has_by_handle(self) -> bool:
+        """Whether the dataset stores the ``by_handle`` label."""
+        return "scene.by_handle" in self._keys
+
+    def read(self, indices) -> dict[str, np.ndarray]:
+        """The samples ``indices`` (1-D ints into this index) as a dict of stacked arrays (see the class)."""
+        idx = _as_indices(indices, len(self), self._what)
+        b = len(idx)
+        ds = self.dataset
+        out = None
+        for k, pos in self._groups(idx, self._keys):
+            a = ds.arrays(ds.shards[k], self._keys)
+            sel = idx[pos]
+            s, p = self._scene_local[sel], self.pose_index[sel]
+            if out is None:
+                out = {"scene": np.zeros(b, np.int64), "pose_index": np.zeros(b, np.int64)}
+                for key in self._keys:
+                    v = a[key]
+                    tail = v.shape[2:] if key in ("scene.mug_pose", "scene.success", "scene.collision_free",
+                                                  "scene.by_handle") else v.shape[1:]
+                    out[key[6:]] = np.zeros((b, *tail), v.dtype)
+            out["scene"][pos] = self.scene_of[sel]
+            out["pose_index"][pos] = p
+            for key in ("scene.mug_pose", "scene.success", "scene.collision_free", "scene.by_handle"):
+                if key in self._keys:
+                    out[key[6:]][pos] = a[key][s, p]
+            for key in ("scene.sdf_mug", "scene.sdf_hook", "scene.grid_lo", "scene.grid_hi"):
+                out[key[6:]][pos] = a[key][s]
+        if out is None:
+            raise ValueError("read() needs at least one index")
+        return out
+
+    def __repr__(self) -> str:
+        return f"HangSamples({len(self)} samples of {self.dataset.root}, split={self.split!r})"
+
+
+def _grid_bounds(config: Mapping[str, Any], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) of a push dataset's task grid from its stored config (flat or under ``task``)."""
+    src = config.get("task", config)
+    try:
+        lo = np.asarray(src["grid_lo"], np.float64)
+        hi = np.asarray(src["grid_hi"], np.float64)
+    except KeyError:
+        raise DatasetError(f"the dataset config has no grid_lo / grid_hi: {sorted(config)}") from None
+    if lo.shape != (dim,) or hi.shape != (dim,):
+        raise DatasetError(f"the dataset's grid must be {dim}D, got grid_lo {lo.tolist()}, grid_hi {hi.tolist()}")
+    return lo, hi
+
+
+def _footprint_inside(pose, footprint, count, lo, hi) -> np.ndarray:
+    """(T,) bool: every vertex of each row's footprint, posed, lies in the box [lo, hi].
+
+    Args:
+        pose: (T, 3) [x, y, theta]; footprint: (T, V, 2) body frame, NaN-padded;
+        count: (T,) vertices used; lo, hi: (2,) [m]. A polygon is inside a box
+        exactly when its vertices are (the box is convex).
+    """
+    q = np.asarray(pose, np.float64)
+    f = np.asarray(footprint, np.float64)
+    c, s = np.cos(q[:, 2])[:, None], np.sin(q[:, 2])[:, None]
+    wx = c * f[..., 0] - s * f[..., 1] + q[:, 0:1]
+    wy = s * f[..., 0] + c * f[..., 1] + q[:, 1:2]
+    used = np.arange(f.shape[1])[None, :] < np.asarray(count)[:, None]
+    ok = (wx >= lo[0]) & (wx <= hi[0]) & (wy >= lo[1]) & (wy <= hi[1])
+    return np.all(ok | ~used, axis=1)

@@ -8,6 +8,23 @@ import pytest
 import torch
 
 
+def pytest_addoption(parser):
+    parser.addoption(
+        "--run-ptx", action="store_true", default=False,
+        help="also run the tests marked ptx (PTX instruction counts, register ceilings of one "
+             "Warp / CUDA compiler version); WARP_SDF_RUN_PTX=1 does the same",
+    )
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--run-ptx") or os.environ.get("WARP_SDF_RUN_PTX", "") not in ("", "0"):
+        return
+    skip = pytest.mark.skip(reason="compiler-version-specific PTX check: run with --run-ptx")
+    for item in items:
+        if item.get_closest_marker("ptx") is not None:
+            item.add_marker(skip)
+
+
 def _devices():
     devs = ["cpu"]
     if torch.cuda.is_available():

@@ -13,11 +13,9 @@ import warp_sdf as ws
 from warp_sdf import reference as R
 
 
-def _warp(name):
-    fn = getattr(ws, name, None)
-    if fn is None:
-        pytest.skip(f"ws.{name} is not implemented yet")
-    return fn
+def _op(name):
+    """The public op ``ws.<name>``; a missing one fails the test (a removed API must not pass as a skip)."""
+    return getattr(ws, name)
 
 
 G2 = R.make_grid((12, 14), skew=True)
@@ -55,7 +53,7 @@ def _bad_poses(grid, device):
 # --------------------------------------------------------------------------- transform
 @pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
 def test_transform_bad_pose(device, grid):
-    transform = _warp("transform")
+    transform = _op("transform")
     phi = _inputs(grid, device)[0]
     for label, q in _bad_poses(grid, device):
         with pytest.raises(BAD, match=r"\bq\b"):
@@ -70,13 +68,13 @@ def test_bad_pose_checks_stay_right_over_many_calls(device, grid):
     """An op reads its pose flags after it has queued its kernels (on CUDA through pinned
     slots that are reused in turn): every bad call raises, and good calls in between give
     the same values as before, for more calls than there are slots."""
-    from warp_sdf import ops
+    from warp_sdf import _inputs as inputs_mod
 
     phi, phi2, q, q2 = _inputs(grid, device)
     want_t = ws.transform(phi, grid, q)
     want_c = ws.collision(phi, phi2, grid, q1=q, q2=q2)
     bad = dict(_bad_poses(grid, device))["nan"]
-    for _ in range(ops._PoseCheck._RING + 6):
+    for _ in range(inputs_mod.PoseCheck._RING + 6):
         with pytest.raises(ValueError, match=r"\bq\b"):
             ws.transform(phi, grid, bad)
         with pytest.raises(ValueError, match=r"\bq2\b"):
@@ -85,13 +83,59 @@ def test_bad_pose_checks_stay_right_over_many_calls(device, grid):
     assert torch.equal(ws.collision(phi, phi2, grid, q1=q, q2=q2), want_c)
 
 
+def _posed_calls(grid, phi, phi2):
+    """name -> op(q1, q2) for every op that takes poses; ``validate`` passed through."""
+    a = 4.0 / min(grid.spacing)
+    return {
+        "transform": lambda q1, q2, **kw: ws.transform(phi, grid, q1, **kw),
+        "collision": lambda q1, q2, **kw: ws.collision(phi, phi2, grid, sharpness=a, q1=q1, q2=q2, **kw),
+        "goal": lambda q1, q2, **kw: ws.goal(phi, phi2, grid, sharpness=a, q1=q1, q2=q2, **kw),
+        "contact": lambda q1, q2, **kw: ws.contact(phi, phi2, grid, q1=q1, q2=q2, **kw),
+    }
+
+
+@pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
+def test_validate_false_gives_identical_values_and_gradients(device, grid):
+    """``validate=False`` only skips reading the pose flags: on good poses every op gives the
+    same values and the same gradients (phi and both poses) bit for bit, while the default
+    still raises for a bad pose, and an unchecked bad pose is computed at the identity."""
+    phi, phi2, q1, q2 = _inputs(grid, device)
+    phi = phi.double()
+    phi2 = phi2.double()
+    q1, q2 = q1.double(), q2.double()
+    bad = dict(_bad_poses(grid, device))["nan"].double()
+    ident = torch.zeros_like(q1)
+    if grid.dim == 3:
+        ident[:, 6] = 1.0
+    for name in ("transform", "collision", "goal", "contact"):
+        results = []
+        for validate in (True, False):
+            p = phi.clone().requires_grad_(True)
+            a, b = q1.clone().requires_grad_(True), q2.clone().requires_grad_(True)
+            call = _posed_calls(grid, p, phi2)[name]
+            v = call(a, b, validate=validate)
+            w = torch.linspace(1.0, 2.0, v.numel(), dtype=v.dtype, device=device).reshape(v.shape)
+            (v * w).sum().backward()
+            results.append((v.detach(), p.grad, a.grad, b.grad if name != "transform" else torch.zeros(1)))
+        for x, y in zip(*results):
+            assert torch.equal(x, y), name
+        calls = _posed_calls(grid, phi, phi2)
+        with pytest.raises(ValueError, match=r"\bq1?\b"):
+            calls[name](bad, q2)
+        # unchecked, the NaN pose (item 1) is computed at the identity, the good item as before
+        unchecked = calls[name](bad, q2, validate=False)
+        fixed = bad.clone()
+        fixed[1] = ident[1]
+        assert torch.equal(unchecked, calls[name](fixed, q2)), name
+
+
 def test_slot_ring_never_shares_a_pending_slot():
-    """The pinned flag slots of the deferred pose checks (``ops._SlotRing``): a slot is never
+    """The pinned flag slots of the deferred pose checks (``_inputs.SlotRing``): a slot is never
     handed to two pending checks, however many are pending; released slots come back."""
-    from warp_sdf import ops
+    from warp_sdf import _inputs as inputs_mod
 
     made = []
-    ring = ops._SlotRing(2, lambda: made.append(object()) or made[-1])
+    ring = inputs_mod.SlotRing(2, lambda: made.append(object()) or made[-1])
     taken = [ring.acquire() for _ in range(4)]
     slots = [s for _, s in taken]
     assert len({id(s) for s in slots}) == 4  # two from the ring, two fresh
@@ -116,13 +160,13 @@ def test_sdf_dtype_must_be_a_kernel_dtype(device):
 def test_bad_pose_rows_are_identity(device, grid):
     """Kernels launched before the flags are read see the identity for a bad pose, not its
     NaN / infinite / unnormalisable values, so their indices stay in bounds."""
-    from warp_sdf import ops
+    from warp_sdf import _inputs as inputs_mod
 
     eye = torch.tensor([1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0], device=device)
     for label, q in _bad_poses(grid, device):
         if label == "wrong size":
             continue
-        (rows,), check = ops._pose_rows(grid, ["q"], q)
+        (rows,), check = inputs_mod.pose_rows(grid, ["q"], q)
         bad_rows = ~torch.isfinite(q).all(-1)
         if grid.dim == 3:
             bad_rows |= q[:, 3:].abs().sum(-1) == 0
@@ -135,7 +179,7 @@ def test_bad_pose_rows_are_identity(device, grid):
 
 @pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
 def test_transform_bad_phi(device, grid):
-    transform = _warp("transform")
+    transform = _op("transform")
     phi, _, q, _ = _inputs(grid, device)
     wrong_shape = torch.rand(2, *[n + 1 for n in grid.shape], device=device)
     transposed = phi.transpose(-1, -2).contiguous()
@@ -150,7 +194,7 @@ def test_transform_bad_phi(device, grid):
 
 
 def test_transform_unbroadcastable_batches(device):
-    transform = _warp("transform")
+    transform = _op("transform")
     phi, _, _, _ = _inputs(G2, device)  # batch (2,)
     q = R.random_poses(G2, (3,), torch.Generator().manual_seed(3), dtype=torch.float32, device=device)
     with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
@@ -159,7 +203,7 @@ def test_transform_unbroadcastable_batches(device):
 
 def test_transform_mixed_devices_meta():
     """A tensor on another device (here torch's 'meta' device, present on every machine)."""
-    transform = _warp("transform")
+    transform = _op("transform")
     phi, _, q, _ = _inputs(G2, "cpu")
     with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
         transform(phi.to("meta"), G2, q)
@@ -169,7 +213,7 @@ def test_transform_mixed_devices_meta():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device for a second device")
 def test_mixed_devices_cuda():
-    transform, collision = _warp("transform"), _warp("collision")
+    transform, collision = _op("transform"), _op("collision")
     phi1, phi2, q1, q2 = _inputs(G2, "cpu")
     with pytest.raises(BAD, match=r"\bphi\b|\bq\b"):
         transform(phi1.cuda(), G2, q1)
@@ -193,7 +237,7 @@ def _call(name, fn, phi1, phi2, grid, q1=None, q2=None, **kw):
 @pytest.mark.parametrize("name", FUNCS)
 @pytest.mark.parametrize("grid", [G2, G3], ids=["2d", "3d"])
 def test_functional_bad_pose(device, name, grid):
-    fn = _warp(name)
+    fn = _op(name)
     phi1, phi2, q1, q2 = _inputs(grid, device)
     for label, q in _bad_poses(grid, device):
         with pytest.raises(BAD, match=r"\bq1\b"):
@@ -206,7 +250,7 @@ def test_functional_bad_pose(device, name, grid):
 
 @pytest.mark.parametrize("name", FUNCS)
 def test_functional_bad_phi(device, name):
-    fn = _warp(name)
+    fn = _op(name)
     phi1, phi2, q1, q2 = _inputs(G2, device)
     wrong = torch.rand(2, 13, 14, device=device)
     with pytest.raises(BAD, match=r"\bphi1\b"):
@@ -224,7 +268,7 @@ def test_functional_bad_phi(device, name):
 
 @pytest.mark.parametrize("name", FUNCS)
 def test_functional_mixed_devices_meta(name):
-    fn = _warp(name)
+    fn = _op(name)
     phi1, phi2, q1, q2 = _inputs(G2, "cpu")
     with pytest.raises(BAD, match=r"phi1|phi2|phi_goal"):
         fn(phi1, phi2.to("meta"), G2)
@@ -235,7 +279,7 @@ def test_functional_mixed_devices_meta(name):
 @pytest.mark.parametrize("name", ["collision", "goal"])
 @pytest.mark.parametrize("sharpness", [0.0, -3.0, math.nan, torch.tensor(-1.0)])
 def test_non_positive_sharpness(device, name, sharpness):
-    fn = _warp(name)
+    fn = _op(name)
     phi1, phi2, q1, q2 = _inputs(G2, device)
     with pytest.raises(BAD, match="sharpness"):
         fn(phi1, phi2, G2, sharpness=sharpness)
@@ -245,7 +289,7 @@ def test_non_positive_sharpness(device, name, sharpness):
 
 @pytest.mark.parametrize("name", ["collision", "goal"])
 def test_non_numeric_sharpness(device, name):
-    fn = _warp(name)
+    fn = _op(name)
     phi1, phi2, _, _ = _inputs(G2, device)
     with pytest.raises(BAD, match="sharpness"):
         fn(phi1, phi2, G2, sharpness="sharp")
@@ -253,7 +297,7 @@ def test_non_numeric_sharpness(device, name):
 
 # --------------------------------------------------------------------------- meshes
 def test_sdf_mesh_empty(device):
-    sdf_mesh = _warp("sdf_mesh")
+    sdf_mesh = _op("sdf_mesh")
     with pytest.raises(ValueError, match="mesh"):
         sdf_mesh(G3, trimesh.Trimesh(), device=device)
     with pytest.raises(ValueError, match="mesh"):
@@ -261,7 +305,7 @@ def test_sdf_mesh_empty(device):
 
 
 def test_sdf_mesh_not_a_mesh(device):
-    sdf_mesh = _warp("sdf_mesh")
+    sdf_mesh = _op("sdf_mesh")
     with pytest.raises(TypeError, match="mesh"):
         sdf_mesh(G3, [[0, 0, 0], [1, 0, 0], [0, 1, 0]], device=device)
 
@@ -269,7 +313,7 @@ def test_sdf_mesh_not_a_mesh(device):
 @pytest.mark.parametrize("name", FUNCS)
 def test_functional_unbroadcastable_batches(device, name):
     """Batch shapes that do not broadcast (phi1 (2,) with phi2 (3,), or phi (2,) with q1 (3,))."""
-    fn = _warp(name)
+    fn = _op(name)
     phi1, phi2, q1, _ = _inputs(G2, device)  # batch (2,)
     other = R.make_inputs(G2.shape, batch=(3,), seed=4, skew=True, dtype=torch.float32, device=device)
     with pytest.raises(BAD, match=rf"phi1|{SECOND[name]}"):

@@ -33,15 +33,13 @@ NAMES = ["collision", "goal", "contact"]
 REFS = {"collision": R.collision_ref, "goal": R.goal_ref, "contact": R.contact_ref}
 
 
-def _warp(name):
-    fn = getattr(ws, name, None)
-    if fn is None:
-        pytest.skip(f"ws.{name} is not implemented yet")
-    return fn
+def _op(name):
+    """The public op ``ws.<name>``; a missing one fails the test (a removed API must not pass as a skip)."""
+    return getattr(ws, name)
 
 
 def _fn(name, impl):
-    return REFS[name] if impl == "ref" else _warp(name)
+    return REFS[name] if impl == "ref" else _op(name)
 
 
 def _call(name, fn, phi1, phi2, grid, sharpness, q1=None, q2=None):
@@ -200,7 +198,7 @@ def _inputs(shape, phi_batch, q_batch, skew):
 @pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_matches_reference(device, name, shape, phi_batch, q_batch, skew, fused, dtype):
-    fn = _warp(name)
+    fn = _op(name)
     inp, q2, gen = _inputs(shape, phi_batch, q_batch, skew)
     grid = inp.grid
     # explicit sharpness on some cases, the default 4 / min(spacing) on others
@@ -247,7 +245,7 @@ def test_fused_equals_unfused(device, name, shape, batch):
     """The fused path (poses inside the kernel, culled) equals transform-then-functional
     within 1e-5 relative, for values and (1e-4) for gradients w.r.t. the poses and SDFs;
     one object partly leaves the grid."""
-    fn, transform = _warp(name), _warp("transform")
+    fn, transform = _op(name), _op("transform")
     inp = R.make_inputs(shape, batch=batch, seed=51, phi_batch=(), dtype=torch.float32)
     gen = torch.Generator().manual_seed(52)
     q2 = _close_poses(inp, gen).float()
@@ -283,7 +281,7 @@ def test_fused_object_far_outside_grid(device, name, shape):
     border): fused equals unfused and the float64 reference, values and pose gradients,
     within 1e-5 relative to the batch's largest value, or to one cell (cell volume for
     the integrals, spacing for contact) where everything is ~0."""
-    fn, transform = _warp(name), _warp("transform")
+    fn, transform = _op(name), _op("transform")
     inp = R.make_inputs(shape, batch=(3,), seed=91, phi_batch=())
     grid = inp.grid
     q1 = inp.q1.clone()
@@ -313,12 +311,12 @@ def test_fused_object_far_outside_grid(device, name, shape):
 
 
 def test_default_sharpness_is_4_over_spacing(device):
-    fn = _warp("collision")
+    fn = _op("collision")
     inp = R.make_inputs((25, 31), seed=61, skew=True)
     grid = inp.grid
     phi2 = R.transform_ref(inp.phi2, grid, inp.q1 * 0.2)
     phi1, phi2 = inp.phi1.to(device), phi2.to(device)
-    for g in (fn, _warp("goal")):
+    for g in (fn, _op("goal")):
         a = g(phi1, phi2, grid, sharpness=4.0 / min(grid.spacing))
         torch.testing.assert_close(g(phi1, phi2, grid), a, rtol=1e-12, atol=0)
         assert abs(float(g(phi1, phi2, grid, sharpness=2.0 / min(grid.spacing))) - float(a)) > 1e-3 * float(a)
@@ -412,7 +410,7 @@ def test_central_differences_fused_pose(impl, device, name):
 @pytest.mark.parametrize("name", NAMES)
 def test_non_contiguous_inputs(device, name):
     """Expanded phi (stride 0), sliced phi and strided poses, fused and unfused, match the reference."""
-    fn = _warp(name)
+    fn = _op(name)
     inp = R.make_inputs((26, 22), batch=(3,), seed=101, phi_batch=(), skew=True)
     grid = inp.grid
     gen = torch.Generator().manual_seed(102)
@@ -442,7 +440,7 @@ def test_fused_culling_across_sharpness(device, name, shape, cells):
     """The fused path's culling must follow the sharpness: a soft sigmoid (0.2 / h, its
     tail reaches across the grid) and a very sharp one (50 / h) both match the
     float64 reference within 1e-5 relative, values and pose gradients."""
-    fn = _warp(name)
+    fn = _op(name)
     inp = R.make_inputs(shape, batch=(3,), seed=111, phi_batch=(), skew=True)
     grid = inp.grid
     a = cells / min(grid.spacing)
@@ -462,7 +460,7 @@ def test_no_state_carried_between_calls(device):
     """Results do not depend on earlier calls: a fused goal with the object deep inside the
     region (value ~0), then goal and collision calls, fused and unfused, on fresh and on
     reused tensors, and a random interleaving of ops and shapes, each against the reference."""
-    fns = {n: _warp(n) for n in NAMES}
+    fns = {n: _op(n) for n in NAMES}
     grid = GRID2
     region = _box(grid, (0.155, 0.155)).to(device)
     body = _box(grid, (0.05, 0.035)).to(device)
@@ -514,7 +512,7 @@ def test_fused_calls_skip_negligible_nodes(monkeypatch, name, posed):
     # any pose makes a call fused: its kernel skips nodes whose sigmoid factor is below
     # CULL_EPS (skip = log(1/CULL_EPS - 1) / a), also when no operand's box is culled
     # (a posed goal region alone); an unposed call sums every node (the full-grid value)
-    from warp_sdf import ops
+    from warp_sdf import _functionals as ops
 
     seen = []
     apply = ops._Integrate.apply
@@ -534,7 +532,7 @@ def test_line_segments_change_nothing(monkeypatch, name, shape, per):
     # on a GPU each grid line is cut into runs of SEGMENT_NODES nodes (more threads); forced
     # here on the CPU, values and pose / phi gradients equal those of whole lines (float64:
     # only the summation order changes)
-    from warp_sdf import ops
+    from warp_sdf import _functionals as ops
 
     inp = R.make_inputs(shape, batch=(4,), seed=11, phi_batch=())
     gen = torch.Generator().manual_seed(12)
@@ -546,7 +544,7 @@ def test_line_segments_change_nothing(monkeypatch, name, shape, per):
         phi1 = inp.phi1.clone().requires_grad_(True)
         q1 = inp.q1.clone().requires_grad_(True)
         q2s = q2.clone().requires_grad_(True)
-        v = _call(name, _warp(name), phi1, inp.phi2, inp.grid, a, q1=q1, q2=q2s)
+        v = _call(name, _op(name), phi1, inp.phi2, inp.grid, a, q1=q1, q2=q2s)
         v.sum().backward()
         results.append((v.detach(), q1.grad, q2s.grad, phi1.grad))
     for x, y in zip(*results):

@@ -17,11 +17,9 @@ import warp_sdf as ws
 from warp_sdf import reference as R
 
 
-def _warp(name):
-    fn = getattr(ws, name, None)
-    if fn is None:
-        pytest.skip(f"ws.{name} is not implemented yet")
-    return fn
+def _op(name):
+    """The public op ``ws.<name>``; a missing one fails the test (a removed API must not pass as a skip)."""
+    return getattr(ws, name)
 
 
 def _box(grid, he, centre):
@@ -36,7 +34,7 @@ def _functionals(path):
             lambda p, o, g, a, q: R.collision_ref(p, o, g, sharpness=a, q1=q),
             lambda p, r, g, a, q: R.goal_ref(p, r, g, sharpness=a, q1=q),
         )
-    transform, collision, goal = _warp("transform"), _warp("collision"), _warp("goal")
+    transform, collision, goal = _op("transform"), _op("collision"), _op("goal")
     if path == "fused":
         return (
             lambda p, o, g, a, q: collision(p, o, g, sharpness=a, q1=q),

@@ -16,10 +16,10 @@ def test_import_is_light():
 
 
 def test_subpackages_map_to_folders():
-    import warp_sdf.kernels.sdf_ops as k
+    import warp_sdf.kernels.transform as k
     import warp_sdf.sim as s
 
-    assert k.__file__.replace("\\", "/").endswith("kernels/sdf_ops.py")
+    assert k.__file__.replace("\\", "/").endswith("kernels/transform.py")
     assert s.__file__.replace("\\", "/").endswith("sim/__init__.py")
 
 

@@ -18,11 +18,9 @@ import warp_sdf as ws
 from warp_sdf import reference as R
 
 
-def _warp(name):
-    fn = getattr(ws, name, None)
-    if fn is None:
-        pytest.skip(f"ws.{name} is not implemented yet")
-    return fn
+def _op(name):
+    """The public op ``ws.<name>``; a missing one fails the test (a removed API must not pass as a skip)."""
+    return getattr(ws, name)
 
 
 GRID2 = R.make_grid((41, 47), extent=0.2, skew=True)
@@ -42,7 +40,7 @@ SHAPES = [
 @pytest.mark.parametrize("where", ["3d", "2d_z0", "2d_z"])
 def test_analytic_sdf_matches_formula(device, name, kwargs, ref, where):
     """3D grids, and on 2D grids the slice z = plane_z of the 3D shape."""
-    fn = _warp(name)
+    fn = _op(name)
     grid = GRID3 if where == "3d" else GRID2
     plane_z = 0.027 if where == "2d_z" else 0.0
     expected = ref(R.grid_points3(grid, plane_z))
@@ -59,7 +57,7 @@ def test_analytic_sdf_matches_formula(device, name, kwargs, ref, where):
 def test_box_2d_half_extents(device):
     """Two half extents on a 2D grid give the rectangle; three, the slice of the 3D box
     (positive everywhere when the plane misses the box)."""
-    fn = _warp("sdf_box")
+    fn = _op("sdf_box")
     pts = GRID2.points(dtype=torch.float64)
     torch.testing.assert_close(
         fn(GRID2, (0.1, 0.05), device=device, dtype=torch.float64).cpu(), R.box_sdf_ref(pts, (0.1, 0.05)), rtol=0, atol=1e-12
@@ -74,7 +72,7 @@ def test_box_2d_half_extents(device):
 @pytest.mark.parametrize("where", ["2d", "3d", "2d_slice"])
 def test_l_shape(device, where):
     """Exact outside; inside negative and between the exact SDF and the union-of-boxes bound."""
-    fn = _warp("sdf_l_shape")
+    fn = _op("sdf_l_shape")
     size, t = (0.22, 0.16), 0.05
     if where == "2d":
         grid, height, plane_z, kw = GRID2, None, 0.0, {}
@@ -103,7 +101,7 @@ def test_l_shape(device, where):
 
 def test_csg_ops(device):
     for name in ("sdf_union", "sdf_intersection", "sdf_difference"):
-        _warp(name)
+        _op(name)
     pts = R.grid_points3(GRID3).to(device)
     a = R.sphere_sdf_ref(pts, 0.08)
     b = R.box_sdf_ref(pts - torch.tensor([0.05, 0.0, 0.0], dtype=torch.float64, device=device), (0.06, 0.05, 0.04))
@@ -121,7 +119,7 @@ BOX_EXTENTS = (0.2, 0.14, 0.1)
 
 
 def _mesh_sdf(grid, mesh, device, plane_z=0.0):
-    fn = _warp("sdf_mesh")
+    fn = _op("sdf_mesh")
     kw = {"plane_z": plane_z} if grid.dim == 2 else {}
     out = fn(grid, mesh, device=device, **kw)
     assert out.shape == grid.shape and out.dtype == torch.float32

@@ -29,17 +29,15 @@ from warp_sdf import reference as R
 
 
 # --------------------------------------------------------------------------- helpers
-def _warp(name):
-    fn = getattr(ws, name, None)
-    if fn is None:
-        pytest.skip(f"ws.{name} is not implemented yet")
-    return fn
+def _op(name):
+    """The public op ``ws.<name>``; a missing one fails the test (a removed API must not pass as a skip)."""
+    return getattr(ws, name)
 
 
 @pytest.fixture(params=["warp", "ref"])
 def impl(request):
     """The transform under test: the Warp op or the reference."""
-    return R.transform_ref if request.param == "ref" else _warp("transform")
+    return R.transform_ref if request.param == "ref" else _op("transform")
 
 
 @pytest.fixture(params=["warp", "ref"])
@@ -180,7 +178,7 @@ def test_translation_by_whole_cells_shifts_nodes(impl, device):
 
 def test_se3_about_z_matches_se2_per_slice(device):
     """A 3D turn about z (with an in-plane shift) acts on every z-slice like the 2D transform."""
-    transform = _warp("transform")
+    transform = _op("transform")
     grid3 = R.make_grid((12, 14, 5), skew=True)
     grid2 = ws.Grid(lo=grid3.lo[:2], hi=grid3.hi[:2], shape=grid3.shape[:2])
     phi3 = R.make_inputs(grid3.shape, seed=8, skew=True).phi1.to(device)
@@ -233,7 +231,7 @@ RANDOM_CASES = [
 @pytest.mark.parametrize("shape, phi_batch, q_batch, skew", RANDOM_CASES)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_transform_matches_reference(device, shape, phi_batch, q_batch, skew, dtype):
-    transform = _warp("transform")
+    transform = _op("transform")
     seed = hash((shape, phi_batch, q_batch)) % 10_000
     inp = R.make_inputs(shape, batch=q_batch, seed=seed, phi_batch=phi_batch, skew=skew)
     gen = torch.Generator().manual_seed(seed + 1)
@@ -273,7 +271,7 @@ def test_gradcheck(impl_name, device, shape):
     q = _poses_away_from_faces(grid, (2,), gen, margin=2e-3).to(device).requires_grad_(True)
     phi = (R.random_sdf(grid, 2, gen) + 0.01 * torch.randn((2, *shape), generator=gen, dtype=torch.float64))
     phi = phi.to(device).requires_grad_(True)
-    impl = R.transform_ref if impl_name == "ref" else _warp("transform")
+    impl = R.transform_ref if impl_name == "ref" else _op("transform")
     # the reference is plain autograd: a fast (random-direction) gradcheck suffices there
     fast = impl_name == "ref"
     # CUDA's grid_sample backward (the reference) and Warp's atomic scatter add in a
@@ -313,7 +311,7 @@ def test_central_differences_wrt_pose(impl, device, shape):
 def test_non_contiguous_inputs(device, shape):
     """Strided / expanded / sliced phi and q (as a network or an optimiser may hand over)
     give the same values and gradients as contiguous copies."""
-    transform = _warp("transform")
+    transform = _op("transform")
     inp = R.make_inputs(shape, batch=(4,), seed=13, phi_batch=(), skew=True)
     grid = inp.grid
     big = torch.zeros((2, *[2 * n for n in shape]), dtype=torch.float64)
@@ -345,7 +343,7 @@ def test_non_contiguous_inputs(device, shape):
 
 def test_gradient_to_one_input_only(device):
     """Gradients flow when only phi (a network output) or only q (a planner) requires them."""
-    transform = _warp("transform")
+    transform = _op("transform")
     inp = R.make_inputs((15, 17), batch=(3,), seed=17, skew=True)
     grid = inp.grid
     w = torch.rand((3, 15, 17), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
@@ -433,7 +431,7 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
     # float32 SDFs that serve many poses are read through corner quads; the result must
     # equal the scalar gather exactly, and an edit of phi, even one that bypasses the
     # version counter, must be seen
-    from warp_sdf import ops
+    from warp_sdf import _transform as T
 
     inp = R.make_inputs(shape, batch=(9,), seed=3, phi_batch=(), skew=True)
     phi = inp.phi1.to(device, torch.float32).clone()
@@ -447,24 +445,24 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
         ident[0, 6] = 1.0
     q = torch.cat([inp.q1, near, ident]).to(device, torch.float32)
     calls = []
-    build = ops._quads
-    monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(1) or build(*a))
-    monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
-    monkeypatch.setattr(ops, "QUAD_MIN_OUTPUTS", 0)  # these grids are below the default
+    build = T.build_quads
+    monkeypatch.setattr(T, "build_quads", lambda *a: calls.append(1) or build(*a))
+    monkeypatch.setattr(T, "QUAD_REUSE", {torch.device(device).type: 4})
+    monkeypatch.setattr(T, "QUAD_MIN_OUTPUTS", 0)  # these grids are below the default
     with torch.no_grad():
         quad = ws.transform(phi, inp.grid, q)
         assert calls  # the quad path ran
-        monkeypatch.setattr(ops, "QUAD_REUSE", {})
+        monkeypatch.setattr(T, "QUAD_REUSE", {})
         scalar = ws.transform(phi, inp.grid, q)
         # bit-identical on the CPU; on CUDA the compiler fuses multiply-adds differently in the
         # two kernels (seen: 3 of 31920 values 1 ulp apart, out of the grid), so allow 2 ulps of |phi|
         tol = 0.0 if torch.device(device).type == "cpu" else 2.4e-7
         torch.testing.assert_close(quad, scalar, rtol=0, atol=tol)
         torch.testing.assert_close(quad[-1], phi, rtol=0, atol=0)  # the identity, exact on nodes
-        monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
+        monkeypatch.setattr(T, "QUAD_REUSE", {torch.device(device).type: 4})
         phi.data.mul_(2.0)
         edited = ws.transform(phi, inp.grid, q)
-        monkeypatch.setattr(ops, "QUAD_REUSE", {})
+        monkeypatch.setattr(T, "QUAD_REUSE", {})
         torch.testing.assert_close(edited, ws.transform(phi, inp.grid, q), rtol=0, atol=2 * tol)
     assert not torch.equal(edited, quad)
 
@@ -473,22 +471,22 @@ def test_corner_quad_path_is_bit_identical_and_follows_edits(device, shape, monk
 def test_corner_quads_of_several_sdfs(device, shape, monkeypatch):
     # a batch of SDFs, each posed several times: every row of quads (its own stride in the
     # bricked layout, odd sides padded) must serve its own poses
-    from warp_sdf import ops
+    from warp_sdf import _transform as T
 
     inp = R.make_inputs(shape, batch=(4, 10), phi_batch=(4, 1), seed=5, skew=True)
     phi = inp.phi1.to(device, torch.float32)
     q = inp.q1.to(device, torch.float32)
-    monkeypatch.setattr(ops, "QUAD_REUSE", {torch.device(device).type: 4})
-    monkeypatch.setattr(ops, "QUAD_MIN_OUTPUTS", 0)
+    monkeypatch.setattr(T, "QUAD_REUSE", {torch.device(device).type: 4})
+    monkeypatch.setattr(T, "QUAD_MIN_OUTPUTS", 0)
     calls = []
-    build = ops._quads
-    monkeypatch.setattr(ops, "_quads", lambda *a: calls.append(a[0].shape[0]) or build(*a))
+    build = T.build_quads
+    monkeypatch.setattr(T, "build_quads", lambda *a: calls.append(a[0].shape[0]) or build(*a))
     with torch.no_grad():
         quad = ws.transform(phi, inp.grid, q)
         assert calls == [4]  # four rows of quads
         expected = R.transform_ref(phi.double().cpu(), inp.grid, q.double().cpu())
         torch.testing.assert_close(quad.double().cpu(), expected, rtol=0, atol=2e-6)
-        monkeypatch.setattr(ops, "QUAD_REUSE", {})
+        monkeypatch.setattr(T, "QUAD_REUSE", {})
         scalar = ws.transform(phi, inp.grid, q)
     tol = 0.0 if torch.device(device).type == "cpu" else 2.4e-7
     torch.testing.assert_close(quad, scalar, rtol=0, atol=tol)
@@ -497,45 +495,41 @@ def test_corner_quads_of_several_sdfs(device, shape, monkeypatch):
 @pytest.mark.parametrize("shape", [(37, 23), (13, 10, 19)])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_every_run_length_matches_the_reference(device, shape, dtype):
-    # the kernels walk runs of nodes per thread (ops.TRANSFORM_RUN); grids whose sides are
+    # the kernels walk runs of nodes per thread (_transform.TRANSFORM_RUN); grids whose sides are
     # not multiples of the run or of the 8 x 8 thread tiles leave partial runs and tiles.
     # Each launch writes into NaN (with a guard row after the batch), so a node that is
     # missed or written twice out of place shows; float32 runs both the scalar and the
     # corner-quad kernel
-    from warp_sdf import _warp, ops
+    from warp_sdf._bench_api import transform_case
 
     inp = R.make_inputs(shape, batch=(5,), phi_batch=(), seed=7, skew=True)
     grid = inp.grid
     phi, q = inp.phi1.to(device, dtype), inp.q1.to(device, dtype)
     q[0, : grid.dim] *= 3.0  # mostly out of the grid: the extension
     expected = R.transform_ref(phi.double().cpu(), grid, q.double().cpu()).reshape(5, -1)
-    rows, idx = ops._rows_and_index(phi, grid, (5,))
-    (pose,), check = ops._pose_rows(grid, ["q"], ops._flat_poses(q, dtype, (5,), grid.pose_size()))
-    check()
-    dims, geo = ops._internal(grid)
-    geo_t = _warp.geo_array(geo, phi)
+    case = transform_case(phi, grid, q).without_quads()
     # corner quads: in 3D in 2 x 2 x 2 bricks, which odd sides pad
-    sources = [None] + ([ops._quads(rows.contiguous(), dims)] if dtype == torch.float32 else [])
+    cases = [case] + ([case.with_quads()] if dtype == torch.float32 else [])
     atol = 1e-10 if dtype == torch.float64 else 2e-6
-    for quads, run in itertools.product(sources, (1, 3, 8, 16, 32)):
+    for c, run in itertools.product(cases, (1, 3, 8, 16, 32)):
         out = torch.full((6, grid.node_count), math.nan, device=device, dtype=dtype)
-        ops.transform_launch(rows.contiguous(), idx, pose, geo_t, dims, out[:5], quads, run=run)
-        what = f"run {run}, {'quads' if quads is not None else 'scalar'}"
+        c.launch(out[:5], run=run)
+        what = f"run {run}, {'quads' if c.quads is not None else 'scalar'}"
         assert torch.isnan(out[5]).all(), what  # nothing past the batch
         torch.testing.assert_close(out[:5].double().cpu(), expected, rtol=0, atol=atol, msg=what)
 
 
 def test_division_by_reciprocal_is_exact(device):
     # run_start / run_setup divide thread indices by launch constants through a float64
-    # reciprocal and one correction (kernels.sdf_ops.div_rcp): exact for 0 <= a < 2^31,
+    # reciprocal and one correction (kernels.transform.div_rcp): exact for 0 <= a < 2^31,
     # checked here next to every multiple it could round across, up to the largest index
     import numpy as np
     import warp as wp
 
     from warp_sdf import _warp
-    from warp_sdf.kernels import sdf_ops as K
 
     _warp.wp()
+    from warp_sdf.kernels import transform as K
 
     @wp.kernel
     def div_k(a: wp.array(dtype=int), d: wp.array(dtype=int), rd: wp.array(dtype=wp.float64),
@@ -567,13 +561,14 @@ def test_division_by_reciprocal_is_exact(device):
 
 
 def test_transform_batch_in_chunks(device, monkeypatch):
-    # a 1D launch has at most 2^31 threads (ops.LAUNCH_MAX_THREADS): a larger batch goes in
-    # chunks, which must give the same result as one launch (here with a tiny limit)
-    from warp_sdf import ops
+    # a 1D launch has at most 2^31 threads (_transform.LAUNCH_MAX_THREADS): a larger batch goes
+    # in chunks, which must give the same result as one launch (here with a tiny limit)
+    from warp_sdf import _transform as T
+    from warp_sdf import _warp
 
     inp = R.make_inputs((21, 18), batch=(7,), phi_batch=(), seed=2, skew=True)
     whole = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
-    per_item = ops._warp.kernels().transform_threads((1, 21, 18), ops.transform_run(torch.device(device).type, (1, 21, 18)))
-    monkeypatch.setattr(ops, "LAUNCH_MAX_THREADS", 2 * per_item + 5)  # chunks of 2 items
+    per_item = _warp.kernels().transform_threads((1, 21, 18), T.transform_run(torch.device(device).type, (1, 21, 18)))
+    monkeypatch.setattr(T, "LAUNCH_MAX_THREADS", 2 * per_item + 5)  # chunks of 2 items
     chunked = ws.transform(inp.phi1.to(device), inp.grid, inp.q1.to(device))
     assert torch.equal(whole, chunked)

@@ -23,19 +23,20 @@ def _wp_device_cached(device: str):
 
 @functools.lru_cache(maxsize=None)
 def wp():
-    import warp
+    """The ``warp`` module, initialised quietly (:func:`warp_sdf._quiet.init_warp`: no banner or
+    module-load lines unless ``WARP_SDF_VERBOSE`` is set)."""
+    from warp_sdf._quiet import init_warp
 
-    warp.config.quiet = True
-    warp.init()
-    return warp
+    return init_warp()
 
 
 @functools.lru_cache(maxsize=None)
 def kernels():
+    """The :mod:`warp_sdf.kernels` package (importing it declares every kernel's overloads)."""
     wp()
-    from warp_sdf.kernels import sdf_ops
+    import warp_sdf.kernels
 
-    return sdf_ops
+    return warp_sdf.kernels
 
 
 def arr(t: torch.Tensor):
@@ -238,7 +239,7 @@ def _geo_cached(geo: tuple, dtype: torch.dtype, device: str) -> torch.Tensor:
 def geo_array(geo, like: torch.Tensor) -> torch.Tensor:
     """``[lo0, lo1, lo2, h0, h1, h2]``, then the spacing ratios ``h_c / h_a`` (9, row-major in
     (a, c)) and ``1 / h_a`` (3), as a (cached) tensor with the dtype and device of ``like``:
-    the kernels' grid geometry (``kernels.sdf_ops``), the ratios computed once here rather
+    the kernels' grid geometry (:mod:`warp_sdf.kernels`), the ratios computed once here rather
     than divided per thread."""
     lo_h = tuple(float(v) for v in geo)[:6]
     h = lo_h[3:]

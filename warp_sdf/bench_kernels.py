@@ -136,18 +136,16 @@ def events_ms(fn, repeats=20):
 
 
 def transform_kernel_ms(inp, device, repeats=20):
-    """GPU time of the dense transform's launch alone [ms] (``ops.transform_launch``, the kernel
-    ``transform`` runs; no Python, no validation, no quad building): CUDA events around
-    back-to-back launches; on the CPU the launch's wall time."""
-    from warp_sdf import ops
+    """GPU time of the dense transform's launch alone [ms] (the kernel ``transform`` runs; no
+    Python, no validation, no quad building): CUDA events around back-to-back launches; on
+    the CPU the launch's wall time."""
+    from warp_sdf._bench_api import transform_case
 
-    # as transform() prepares them (the quads, if any, are built once here)
-    _, rows, idx, _, pose, check, dims, geo_t, quads = ops._transform_operands(inp.phi1, inp.grid, inp.q1)
-    check()
-    out = torch.empty((idx.shape[0], rows.shape[1]), device=device, dtype=rows.dtype)
+    case = transform_case(inp.phi1, inp.grid, inp.q1)  # as transform() prepares it, quads built once
+    out = case.new_out()
 
     def once():
-        ops.transform_launch(rows, idx, pose, geo_t, dims, out, quads)
+        case.launch(out)
 
     if device.type == "cuda":
         return events_ms(once, repeats)

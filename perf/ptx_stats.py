@@ -1,17 +1,18 @@
-"""Compile the kernel module for a CUDA architecture through NVRTC (no GPU needed) and report,
+"""Compile the kernel modules for a CUDA architecture through NVRTC (no GPU needed) and report,
 per kernel entry, its PTX lines, global loads / stores, 16-byte loads and registers per thread
 (from the cubin's EIATTR_REGCOUNT; ptxas's count, which sets the occupancy): an offline check
 of what a kernel change does to the CUDA code.
 
-Usage: python3 scripts/ptx_stats.py [ARCH=90] [NAME_FILTER=transform] [OUT_DIR=/tmp/warp_sdf_ptx] [SDF_OPS_PY]
+Usage: python3 perf/ptx_stats.py [ARCH=90] [NAME_FILTER=transform] [OUT_DIR=/tmp/warp_sdf_ptx]
 
-SDF_OPS_PY: compile that file instead of the installed ``warp_sdf.kernels.sdf_ops`` (for
-comparing another commit's kernels: ``git show <sha>:kernels/sdf_ops.py > /tmp/x.py``).
+To compare another commit's kernels, run it with that commit's tree on ``PYTHONPATH`` (e.g.
+``git worktree add /tmp/old <sha>``, then ``PYTHONPATH=/tmp/old/...`` of an install of it).
+The opt-in test ``pytest --run-ptx tests/test_cuda_compile.py`` holds the quad kernel to
+the counts this reports.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import sys
 from pathlib import Path
@@ -24,25 +25,23 @@ def entries(ptx: str):
             yield m.group(1), part
 
 
-def main(arch=90, name_filter="transform", out_dir="/tmp/warp_sdf_ptx", source=None):
-    import warp as wp
+def main(arch=90, name_filter="transform", out_dir="/tmp/warp_sdf_ptx"):
+    from warp_sdf import _warp
 
-    wp.config.quiet = True
-    wp.init()
+    wp = _warp.wp()
     if not wp.get_cuda_toolkit_version():
         sys.exit("this Warp build has no CUDA compiler (NVRTC)")
-    if source:
-        spec = importlib.util.spec_from_file_location(f"sdf_ops_{Path(source).stem}", source)
-        K = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = K
-        spec.loader.exec_module(K)
-    else:
-        import warp_sdf.kernels.sdf_ops as K
-
+    import warp_sdf.kernels as K
     from warp_sdf.cubin import register_counts
+    from warp_sdf.kernels import mesh, pairs, sampling, transform
 
-    # the module, and the modules of kernels declared with module="unique" (the quad kernel)
-    modules = [K] + [k.module for k in vars(K).values() if isinstance(k, wp.Kernel) and k.module.name != K.__name__]
+    # one Warp module per file of kernels/, and the modules of kernels declared with
+    # module="unique" (the quad kernel)
+    modules = [sampling, transform, pairs, mesh]
+    modules += [k.module for m in modules for k in vars(m).values()
+                if isinstance(k, wp.Kernel) and k.module.name != m.__name__]
+    modules = list({id(m): m for m in modules}.values())
+    assert any(getattr(m, "name", "").startswith("transform_quads") for m in modules), K.transform_quads_kernel
     ptx, regs = "", {}
     for module in modules:
         (path,) = wp.compile_aot_module(module, arch=int(arch), module_dir=out_dir, use_ptx=True)

@@ -1,7 +1,7 @@
 """Unit host costs on a device: what one launch, one small torch op, one sync and one autograd
 backward cost, so that a fused call's wall time can be read as a count of such steps.
 
-Usage: python3 scripts/host_probe.py [cuda|cpu] [OUT_DIR]
+Usage: python3 perf/host_probe.py [cuda|cpu] [OUT_DIR]
 
 Each line is the synced wall time of N back-to-back repetitions divided by N (min over
 5 tries). Nothing asserts on time.
@@ -31,12 +31,11 @@ def per_call_us(fn, device, n=200):
 
 
 def main(dev="cuda", out_dir=None):
-    from warp_sdf import _warp, ops
-    from warp_sdf import reference as ref
     import warp_sdf as ws
+    from warp_sdf import reference as ref
+    from warp_sdf._bench_api import pose_kernel_launcher
 
     device = torch.device(dev)
-    K = _warp.kernels()
     lines = []
 
     def say(s):
@@ -45,11 +44,10 @@ def main(dev="cuda", out_dir=None):
 
     q = torch.zeros((1024, 3), device=device)
     q[:, 2] = 0.3
-    out = torch.empty((1024, 12), device=device)
     flags = torch.zeros(2, dtype=torch.int32, device=device)
     small = torch.ones(16, device=device)
     say(f"device {dev}: {torch.cuda.get_device_name() if device.type == 'cuda' else 'cpu'}")
-    say(f"  warp launch (pose_matrix, B=1024)   {per_call_us(lambda: _warp.launch(K.pose_matrix_kernel, (1, 1024), [q, q, 0, out, out, flags], device), device):8.1f} us")
+    say(f"  warp launch (pose_matrix, B=1024)   {per_call_us(pose_kernel_launcher(q), device):8.1f} us")
     say(f"  torch.empty (16)                    {per_call_us(lambda: torch.empty(16, device=device), device):8.1f} us")
     say(f"  torch.zeros (16)                    {per_call_us(lambda: torch.zeros(16, device=device), device):8.1f} us")
     say(f"  torch add (16)                      {per_call_us(lambda: small + small, device):8.1f} us")

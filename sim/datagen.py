@@ -52,6 +52,7 @@ from typing import Any, Callable
 import numpy as np
 
 from warp_sdf.sim import storage
+from warp_sdf.sim.tasks import mug_body_grid
 
 __all__ = [
     "PushDatagenConfig",
@@ -459,13 +460,6 @@ def _hang_grid(config: HangDatagenConfig, hook):
     return ws.Grid(tuple(c - h), tuple(c + h), config.grid_shape)
 
 
-def _shifted_grid(grid):
-    import warp_sdf as ws
-
-    c = 0.5 * (np.asarray(grid.lo) + np.asarray(grid.hi))
-    return ws.Grid(tuple(np.asarray(grid.lo) - c), tuple(np.asarray(grid.hi) - c), grid.shape)
-
-
 def _uniform_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     """(n, 4) xyzw quaternions uniform on SO(3) (Shoemake)."""
     u1, u2, u3 = rng.random(n), rng.random(n), rng.random(n)
@@ -591,8 +585,9 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
         "grid_lo": np.array([g.lo for g in grids], np.float32),
         "grid_hi": np.array([g.hi for g in grids], np.float32),
         # the mug observed with its own frame at the centre of X (pose (c, identity)):
-        # sampled on X shifted by -c, i.e. in the mug's frame
-        "sdf_mug": np.stack([_sdf_numpy(m, _shifted_grid(grids[i]), config.sdf_dtype) for i, m in enumerate(mugs)]),
+        # sampled on X shifted by -c, i.e. in the mug's frame (the frame rule of sim.tasks)
+        "sdf_mug": np.stack([_sdf_numpy(m, mug_body_grid(grids[i].lo, grids[i].hi, grids[i].shape), config.sdf_dtype)
+                             for i, m in enumerate(mugs)]),
         "sdf_hook": np.stack([_sdf_numpy(h, grids[i], config.sdf_dtype) for i, h in enumerate(hooks)]),
     }
     scene.update(_stack_params([_params_of(m, "mug") for m in mugs]))

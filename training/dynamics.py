@@ -1,0 +1,276 @@
+"""The dynamics job: F_flow / F and the baselines on push datasets, plugged into the training loop.
+
+``warp-sdf train dynamics --data DIR --out RUN [--model flow|direct|occupancy|pointcloud]``.
+Loss: eq. (5) on X_h as the mean squared SDF error over the grid nodes, in mm^2
+(:func:`warp_sdf.training.functionals.dynamics_loss`). Validation: RMSE [mm] on the
+held-out scenes, pooled over nodes and samples (``sqrt(mean_samples mean_x err^2)``),
+for all samples, contact steps and no-contact steps, with the identity model's
+numbers on the same samples beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from warp_sdf.errors import UsageError
+from warp_sdf.training import checkpoint as ckpt
+from warp_sdf.training.data import epoch_order, grid_of, render_push_batch, split_scenes
+from warp_sdf.training.functionals import dynamics_loss
+from warp_sdf.training.models import MODEL_KINDS, build_dynamics_model, parameter_count
+from warp_sdf.training.train import TrainConfig, add_config_arguments, all_reduce_sum, resolve_config
+
+__all__ = [
+    "DynamicsTrainConfig",
+    "DynamicsTask",
+    "REPRESENTATION",
+    "open_push_dataset",
+    "manifest_sha256",
+    "load_dynamics_model",
+    "add_train_arguments",
+    "config_from_args",
+]
+
+#: input representation each model kind is rendered in
+REPRESENTATION = {"flow": "sdf", "direct": "sdf", "occupancy": "occupancy", "pointcloud": "points", "identity": "sdf"}
+
+
+@dataclass
+class DynamicsTrainConfig(TrainConfig):
+    """The dynamics job's config (units m; see :class:`TrainConfig` for the shared fields).
+
+    Attributes:
+        history: l, past object observations the model sees (paper: 1).
+        point_count: points per object and time for the point-cloud model.
+        channels: U-Net widths per level (flow, direct, occupancy) or decoder widths
+            (pointcloud); empty for the model's default.
+        point_feature: PointNet global feature width.
+    """
+
+    job: str = "dynamics"
+    model: str = "flow"
+    history: int = 1
+    point_count: int = 128
+    channels: tuple = ()
+    point_feature: int = 256
+
+
+def open_push_dataset(root):
+    """Open a push dataset, with one-line errors naming the directory."""
+    from warp_sdf.sim.storage import DatasetError, open_dataset
+
+    try:
+        ds = open_dataset(root)
+    except DatasetError as e:
+        raise UsageError(str(e)) from None
+    except (OSError, ValueError, KeyError) as e:
+        raise UsageError(f"{root}: not a readable warp-sdf dataset ({e})") from None
+    if ds.kind != "push":
+        raise UsageError(f"{root} is a {ds.kind!r} dataset; the dynamics job needs a push dataset "
+                         "(warp-sdf datagen push)")
+    return ds
+
+
+def manifest_sha256(ds) -> str:
+    """sha256 of the dataset's manifest.json (what exactly the model was trained on)."""
+    from warp_sdf.sim.storage import MANIFEST, sha256_file
+
+    return sha256_file(Path(ds.root) / MANIFEST)
+
+
+def _grid_meta(grid) -> dict:
+    return {"lo": list(grid.lo), "hi": list(grid.hi), "shape": list(grid.shape)}
+
+
+def model_spec(config: DynamicsTrainConfig, grid) -> dict:
+    """What :func:`load_dynamics_model` needs to rebuild the model."""
+    return {"kind": config.model, "history": config.history, "channels": list(config.channels),
+            "point_count": config.point_count, "point_feature": config.point_feature,
+            "representation": REPRESENTATION[config.model], "grid": _grid_meta(grid)}
+
+
+def build_from_spec(spec: dict) -> torch.nn.Module:
+    g = spec["grid"]
+    return build_dynamics_model(spec["kind"], g["lo"], g["hi"], g["shape"], history=spec["history"],
+                                channels=tuple(spec["channels"]) or None, point_feature=spec.get("point_feature", 256))
+
+
+def load_dynamics_model(ck: ckpt.Checkpoint, device="cpu") -> tuple[torch.nn.Module, dict]:
+    """Rebuild a checkpoint's model in eval mode on ``device``: ``(model, spec)``."""
+    spec = ck.meta.get("model_spec")
+    if not isinstance(spec, dict) or spec.get("kind") not in MODEL_KINDS:
+        raise ckpt.CheckpointError(f"{ck.path}: dynamics checkpoint without a usable model_spec")
+    model = build_from_spec(spec)
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise ckpt.CheckpointError(f"{ck.path}: weights do not fit its model_spec ({str(e).splitlines()[0]})") from None
+    return model.to(device).eval(), spec
+
+
+class DynamicsTask:
+    """The dynamics job for :func:`warp_sdf.training.train.train` (see the module docstring)."""
+
+    job = "dynamics"
+    primary_metric = "val_rmse_mm"
+    primary_mode = "min"
+    train_metric_names = ("rmse_mm",)
+    val_metric_names = ("val_rmse_mm", "val_rmse_contact_mm", "val_rmse_free_mm", "val_identity_rmse_contact_mm",
+                        "val_identity_rmse_free_mm", "val_ratio_contact")
+
+    def setup(self, config: DynamicsTrainConfig, device, rank: int, world: int) -> None:
+        if config.model not in MODEL_KINDS:
+            raise UsageError(f"--model must be one of {', '.join(MODEL_KINDS)}, got {config.model!r}")
+        self.config, self.device, self.rank, self.world = config, torch.device(device), rank, world
+        self.ds = open_push_dataset(config.data)
+        self.grid = grid_of(self.ds.config)
+        pairs = self.ds.push_pairs(history=config.history)
+        if len(pairs) == 0:
+            raise UsageError(f"{config.data}: no training pairs (all {pairs.candidates} candidates skipped: {pairs.skipped})")
+        self.pairs = pairs
+        self.train_scenes, self.val_scenes = split_scenes(pairs.scene_of, config.val_fraction, config.split_seed)
+        self.train_pairs = pairs.subset(np.isin(pairs.scene_of, self.train_scenes))
+        val_all = np.flatnonzero(np.isin(pairs.scene_of, self.val_scenes))
+        rng = np.random.default_rng(np.random.SeedSequence([config.split_seed, 0x7A1]))
+        if len(val_all) > config.val_max_samples:
+            val_all = np.sort(rng.choice(val_all, config.val_max_samples, replace=False))
+        self.val_pairs = pairs.subset(val_all)
+        if len(self.train_pairs) == 0:
+            raise UsageError(f"{config.data}: no training pairs left after holding out {len(self.val_scenes)} scenes")
+        self.reps = (REPRESENTATION[config.model],)
+        self._lock = threading.Lock()  # the dataset's cache is shared by the prefetch thread and validation
+        self._order = _EpochOrders(self.train_pairs, config.seed)
+        self._identity = None
+        self.manifest_sha = manifest_sha256(self.ds)
+
+    def train_size(self) -> int:
+        return len(self.train_pairs)
+
+    def build_model(self) -> torch.nn.Module:
+        return build_from_spec(model_spec(self.config, self.grid))
+
+    def read(self, positions):
+        idx = np.concatenate([self._order(e)[p] for e, p in positions])
+        with self._lock:
+            return self.train_pairs.read(idx)
+
+    def prepare(self, raw, generator):
+        return render_push_batch(raw, self.grid, self.device, self.reps, self.config.point_count, generator)
+
+    def loss(self, model, batch):
+        inputs, target, _ = batch
+        loss = dynamics_loss(model(inputs), target)
+        return loss, {"rmse_mm": loss.detach().sqrt()}
+
+    def validate(self, model) -> dict[str, float]:
+        n = len(self.val_pairs)
+        if n == 0:
+            return {}
+        sums = torch.zeros(6, dtype=torch.float64, device=self.device)  # model c/f, identity c/f, count c/f
+        bs = max(1, self.config.batch_size)
+        mine = np.array_split(np.arange(n), self.world)[self.rank]
+        for i in range(0, len(mine), bs):
+            with self._lock:
+                raw = self.val_pairs.read(mine[i:i + bs])
+            inputs, target, contact = render_push_batch(raw, self.grid, self.device, self.reps, self.config.point_count)
+            mse = (model(inputs) - target).square().flatten(1).mean(1).double()
+            mse_id = (inputs["object_sdf"][:, -1] - target).square().flatten(1).mean(1).double()
+            c = contact.bool()
+            sums += torch.stack([mse[c].sum(), mse[~c].sum(), mse_id[c].sum(), mse_id[~c].sum(),
+                                 c.sum().double(), (~c).sum().double()])
+        s = all_reduce_sum(sums).cpu().tolist()
+        mm = lambda total, count: math.sqrt(total / count) * 1e3 if count else None  # noqa: E731
+        out = {"val_rmse_mm": mm(s[0] + s[1], s[4] + s[5]), "val_rmse_contact_mm": mm(s[0], s[4]),
+               "val_rmse_free_mm": mm(s[1], s[5]), "val_identity_rmse_contact_mm": mm(s[2], s[4]),
+               "val_identity_rmse_free_mm": mm(s[3], s[5])}
+        c, ic = out["val_rmse_contact_mm"], out["val_identity_rmse_contact_mm"]
+        out["val_ratio_contact"] = c / ic if c is not None and ic else None
+        return out
+
+    def meta(self) -> dict:
+        ds = self.ds
+        return {
+            "model_spec": dict(model_spec(self.config, self.grid), parameters=parameter_count(self.build_model())),
+            "dataset": {"id": ds.manifest["id"], "root": str(Path(ds.root).resolve()), "kind": ds.kind, "seed": ds.seed,
+                        "manifest_sha256": self.manifest_sha, "config_name": ds.config.get("name"),
+                        "grid": _grid_meta(self.grid), "scenes": len(ds), "pairs": len(self.pairs),
+                        "candidates": int(self.pairs.candidates), "skipped": dict(self.pairs.skipped),
+                        "source": ds.manifest.get("source")},
+            "split": {"seed": self.config.split_seed, "val_fraction": self.config.val_fraction,
+                      "train_scenes": len(self.train_scenes), "val_scenes": len(self.val_scenes),
+                      "train_pairs": len(self.train_pairs), "val_pairs_used": len(self.val_pairs)},
+        }
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {"split.train_scenes": torch.from_numpy(self.train_scenes),
+                "split.val_scenes": torch.from_numpy(self.val_scenes)}
+
+    def check_resume(self, meta: dict, tensors: dict) -> None:
+        d = meta.get("dataset", {})
+        if d.get("id") != self.ds.manifest["id"] or d.get("manifest_sha256") != self.manifest_sha:
+            raise UsageError(f"--resume: the run was trained on dataset {d.get('id')} (manifest sha256 "
+                             f"{str(d.get('manifest_sha256'))[:12]}...), but {self.config.data} is "
+                             f"{self.ds.manifest['id']} ({self.manifest_sha[:12]}...)")
+        if not torch.equal(tensors["split.val_scenes"], torch.from_numpy(self.val_scenes)):
+            raise UsageError("--resume: the scene split differs from the checkpoint's")
+
+
+class _EpochOrders:
+    def __init__(self, pairs, seed):
+        self.pairs, self.seed, self.cache = pairs, seed, {}
+
+    def __call__(self, epoch: int) -> np.ndarray:
+        if epoch not in self.cache:
+            if len(self.cache) >= 2:
+                self.cache.pop(min(self.cache))
+            self.cache[epoch] = epoch_order(self.pairs, epoch, self.seed)
+        return self.cache[epoch]
+
+
+_HELP = {
+    "model": "model kind",
+    "data": "push dataset directory (warp-sdf datagen push)",
+    "seed": "seed of the initialisation and sample order",
+    "max_steps": "optimiser steps (the schedule spans them)",
+    "batch_size": "samples per step over all processes",
+    "lr": "peak learning rate (AdamW)",
+    "weight_decay": "AdamW weight decay",
+    "warmup_steps": "linear warm-up steps",
+    "min_lr_ratio": "final learning rate / peak (cosine)",
+    "grad_clip": "gradient norm clip (0: off)",
+    "val_fraction": "share of scenes held out for validation",
+    "split_seed": "seed of the scene split",
+    "val_every": "validate every N steps",
+    "val_max_samples": "validation samples at most",
+    "checkpoint_every": "write RUN/last.pt every N steps",
+    "log_every": "CSV / rerun row every N steps",
+    "history": "past object observations l",
+    "point_count": "points per object and time (pointcloud)",
+    "channels": "network widths, comma-separated (empty: default)",
+    "point_feature": "PointNet feature width",
+}
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """The config flags of ``warp-sdf train dynamics``."""
+    add_config_arguments(parser, DynamicsTrainConfig, _HELP, choices={"model": MODEL_KINDS})
+
+
+def config_from_args(args, resume_from: Path | None = None) -> DynamicsTrainConfig:
+    """Resolve the config: defaults, the checkpoint's (on ``--resume``), the flags given."""
+    stored = None
+    if resume_from is not None and Path(resume_from).exists():
+        stored = ckpt.load_checkpoint(resume_from, job="dynamics").meta["config"]
+    if args.data is None and stored is None:
+        raise UsageError("--data DIR is required (a push dataset from warp-sdf datagen push)")
+    config = resolve_config(DynamicsTrainConfig, args, stored, job="dynamics")
+    config.data = str(Path(config.data).resolve())
+    config.channels = tuple(config.channels)
+    return config

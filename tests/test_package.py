@@ -42,10 +42,29 @@ def test_cli_bench_kernels_runs_and_reports_targets(tmp_path):
     )
     assert res.returncode == 0, res.stderr[-2000:]
     assert "collision_fused" in res.stdout and "targets:" in res.stdout
+    # units in the header, a legend under the table, no Warp module-load lines in it, progress on stderr
+    assert "[ms]" in res.stdout and "speedup: ref time / Warp time" in res.stdout
+    assert "Module " not in res.stdout and "bench kernels" in res.stderr
     data = json.loads(out.read_text())
     (row,) = data["results"]
+    assert isinstance(row["stable"], bool) and (row["stable"] or row["unstable"])
     assert row["op"] == "collision_fused" and row["batch"] == 64 and row["fused_vs_full_rel"] <= 1e-5
     whats = {t["what"]: t for t in data["targets"]}
     speed = whats["collision_fused 2d batch 64 f+b speed-up"]
     assert speed["threshold"] == 5.0 and speed["met"] == (row["speedup_fwdbwd"] >= 5.0)
     assert whats["collision_fused 2d batch 64 fused vs full (rel), at most"]["met"]
+
+
+def test_bench_timing_repeats_until_stable_or_says_not():
+    import time
+
+    from warp_sdf import bench_kernels as bk
+
+    assert bk._stable([1.0, 1.04, 1.02, 3.0]) and not bk._stable([1.0, 1.06, 1.2]) and not bk._stable([1.0, 1.0])
+    cpu = __import__("torch").device("cpu")
+    # each call twice as long as the one before: the best three never come within 5 %
+    delays = iter([0.001 * 2 ** i for i in range(20)])
+    ms, stable = bk._time(lambda: time.sleep(next(delays)), cpu, min_time=0.0, max_repeats=3, max_time=0.05)
+    assert not stable and ms >= 2.0  # the first timed call slept 2 ms (after a 1 ms warm-up)
+    ms, stable = bk._time(lambda: None, cpu, min_time=0.0, max_repeats=3, max_time=5.0)
+    assert stable

@@ -13,19 +13,23 @@ Gradients: transform, with respect to phi and q; unfused functionals, with
 respect to both dense SDFs; fused functionals, with respect to both poses
 (the planner's inner loop).
 
-Timings are the minimum over repeats (at least 3, up to ``max_repeats`` within
-``min_time`` seconds): on a shared machine the minimum is the least noisy
-estimate of the cost. Nothing here asserts on time.
+Timings are the minimum over repeats: on a shared machine the minimum is the least
+noisy estimate of the cost. A measurement repeats its case (at least 3 times, for
+``min_time`` seconds or ``max_repeats`` calls) until its timing is stable, the best
+``STABLE_BEST`` repeats within ``STABLE_SPREAD`` of each other, or ``max_time`` seconds have
+passed; a case with a measurement that never settled is marked "unstable (machine busy)"
+in the table and ``"stable": false`` in the JSON. Progress (one step per case) goes to
+stderr, the table to stdout. Nothing here asserts on time.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -55,9 +59,15 @@ class BenchKernelsConfig:
     ops: tuple = OPS
     dims: tuple = ("2d", "3d")
     batches: dict = field(default_factory=dict)  # override: {"2d": [1, 64], ...}
-    min_time: float = 0.3  # seconds of repeats per measurement
-    max_repeats: int = 20
+    min_time: float = 0.3  # seconds of repeats per measurement, once stable ...
+    max_repeats: int = 20  # ... or this many repeats, once stable
+    max_time: float = 3.0  # seconds after which an unstable measurement stops (and says so)
     seed: int = 0
+
+
+#: A timing is stable when its best STABLE_BEST repeats lie within a relative STABLE_SPREAD.
+STABLE_BEST = 3
+STABLE_SPREAD = 0.05
 
 
 def _sync(device):
@@ -65,18 +75,35 @@ def _sync(device):
         torch.cuda.synchronize(device)
 
 
-def _time(fn, device, min_time, max_repeats):
+def _stable(times) -> bool:
+    """Whether the best :data:`STABLE_BEST` of ``times`` lie within :data:`STABLE_SPREAD` of the best."""
+    if len(times) < STABLE_BEST:
+        return False
+    best = sorted(times)[:STABLE_BEST]
+    return best[-1] - best[0] <= STABLE_SPREAD * best[0]
+
+
+def _time(fn, device, min_time, max_repeats, max_time=None):
+    """(milliseconds, stable) of ``fn``: the minimum over repeats after a warm-up call. Repeats
+    until stable (:func:`_stable`) and ``min_time`` seconds or ``max_repeats`` calls are done,
+    or, unstable, until ``max_time`` seconds (default ``10 * min_time``) have passed."""
+    max_time = 10 * min_time if max_time is None else max_time
     fn()  # warm-up (and first-use compilation)
     _sync(device)
     times = []
     start = time.perf_counter()
-    while len(times) < max_repeats and (len(times) < 3 or time.perf_counter() - start < min_time):
+    while True:
         t0 = time.perf_counter()
         fn()
         _sync(device)
         times.append(time.perf_counter() - t0)
+        elapsed = time.perf_counter() - start
+        if len(times) >= 3 and (elapsed >= min_time or len(times) >= max_repeats) and _stable(times):
+            break
+        if elapsed >= max_time:
+            break
     # the minimum: on a shared, noisy machine it is the best estimate of the cost itself
-    return min(times) * 1e3
+    return min(times) * 1e3, _stable(times)
 
 
 def _cases(op, inp, ws, ref, a):
@@ -136,9 +163,9 @@ def events_ms(fn, repeats=20):
 
 
 def transform_kernel_ms(inp, device, repeats=20):
-    """GPU time of the dense transform's launch alone [ms] (the kernel ``transform`` runs; no
-    Python, no validation, no quad building): CUDA events around back-to-back launches; on
-    the CPU the launch's wall time."""
+    """(GPU time of the dense transform's launch alone [ms], stable) (the kernel ``transform``
+    runs; no Python, no validation, no quad building): CUDA events around back-to-back
+    launches (taken as stable); on the CPU the launch's wall time (:func:`_time`)."""
     from warp_sdf._bench_api import transform_case
 
     case = transform_case(inp.phi1, inp.grid, inp.q1)  # as transform() prepares it, quads built once
@@ -148,7 +175,7 @@ def transform_kernel_ms(inp, device, repeats=20):
         case.launch(out)
 
     if device.type == "cuda":
-        return events_ms(once, repeats)
+        return events_ms(once, repeats), True
     return _time(once, device, 0.2, repeats)
 
 
@@ -162,65 +189,101 @@ def _fwd_bwd(fwd, leaves):
     return step
 
 
-def run_benchmark(cfg: BenchKernelsConfig, progress=print) -> list[dict]:
+def _case_list(cfg: BenchKernelsConfig):
+    """(dim, shape, batch, op) of every case, in run order."""
+    out = []
+    for dim in cfg.dims:
+        shape, batches = SIZES[dim]
+        for B in tuple(cfg.batches.get(dim, batches)):
+            out += [(dim, shape, B, op) for op in cfg.ops]
+    return out
+
+
+def run_benchmark(cfg: BenchKernelsConfig, progress=print, bar=None) -> list[dict]:
+    """Every case of ``cfg``: one result dict per case, passed to ``progress`` as a formatted
+    table row when done; ``bar`` (a tqdm bar, optional) advances one step per case."""
     import warp_sdf as ws
     from warp_sdf import reference as ref
 
     device = torch.device(cfg.device)
     torch.set_num_threads(cfg.threads)
     rows = []
-    for dim in cfg.dims:
-        shape, batches = SIZES[dim]
-        batches = tuple(cfg.batches.get(dim, batches))
-        for B in batches:
+    inp = key = None
+    for dim, shape, B, op in _case_list(cfg):
+        if bar is not None:
+            bar.set_postfix_str(f"{op} {dim} batch {B}", refresh=True)
+        if key != (dim, B):
+            key = (dim, B)
             inp = ref.make_inputs(shape, batch=(B,), phi_batch=(), seed=cfg.seed, dtype=torch.float32, device=device)
-            a = 4.0 / min(inp.grid.spacing)
-            for op in cfg.ops:
-                fw, fr, lw, lr, nbytes = _cases(op, inp, ws, ref, a)
-                row = {"op": op, "dim": dim, "shape": list(shape), "batch": B, "bytes": nbytes}
-                with torch.no_grad():
-                    row["warp_fwd_ms"] = _time(fw, device, cfg.min_time, cfg.max_repeats)
-                    row["ref_fwd_ms"] = _time(fr, device, cfg.min_time, cfg.max_repeats)
-                row["warp_fwdbwd_ms"] = _time(_fwd_bwd(fw, lw), device, cfg.min_time, cfg.max_repeats)
-                row["ref_fwdbwd_ms"] = _time(_fwd_bwd(fr, lr), device, cfg.min_time, cfg.max_repeats)
-                row["speedup_fwd"] = row["ref_fwd_ms"] / row["warp_fwd_ms"]
-                row["speedup_fwdbwd"] = row["ref_fwdbwd_ms"] / row["warp_fwdbwd_ms"]
-                row["warp_fwd_gbps"] = nbytes / (row["warp_fwd_ms"] * 1e-3) / 1e9
-                if op == "transform":
-                    row["kernel_ms"] = transform_kernel_ms(inp, device)
-                    row["kernel_gbps"] = nbytes / (row["kernel_ms"] * 1e-3) / 1e9
-                if op.endswith("_fused"):
-                    with torch.no_grad():
-                        v_fused = fw().double()
-                        base = op.split("_")[0]
-                        kw = {} if base == "contact" else {"sharpness": a}
-                        v_full = getattr(ws, base)(
-                            ws.transform(inp.phi1, inp.grid, inp.q1), ws.transform(inp.phi2, inp.grid, inp.q2),
-                            inp.grid, **kw,
-                        ).double()
-                        v_ref = fr().double()
-                    scale = v_full.abs().max().clamp(min=1e-30)
-                    row["fused_vs_full_rel"] = float(((v_fused - v_full).abs().max() / scale))
-                    row["warp_vs_ref_rel"] = float(((v_fused - v_ref).abs().max() / v_ref.abs().max().clamp(min=1e-30)))
-                rows.append(row)
-                progress(_format_row(row))
+        a = 4.0 / min(inp.grid.spacing)
+        fw, fr, lw, lr, nbytes = _cases(op, inp, ws, ref, a)
+        row = {"op": op, "dim": dim, "shape": list(shape), "batch": B, "bytes": nbytes}
+        unstable = []  # the names of the measurements that never settled
+        with torch.no_grad():
+            for name, fn in (("warp_fwd_ms", fw), ("ref_fwd_ms", fr)):
+                row[name], stable = _time(fn, device, cfg.min_time, cfg.max_repeats, cfg.max_time)
+                unstable += [] if stable else [name]
+        for name, fn in (("warp_fwdbwd_ms", _fwd_bwd(fw, lw)), ("ref_fwdbwd_ms", _fwd_bwd(fr, lr))):
+            row[name], stable = _time(fn, device, cfg.min_time, cfg.max_repeats, cfg.max_time)
+            unstable += [] if stable else [name]
+        row["speedup_fwd"] = row["ref_fwd_ms"] / row["warp_fwd_ms"]
+        row["speedup_fwdbwd"] = row["ref_fwdbwd_ms"] / row["warp_fwdbwd_ms"]
+        row["warp_fwd_gbps"] = nbytes / (row["warp_fwd_ms"] * 1e-3) / 1e9
+        if op == "transform":
+            row["kernel_ms"], stable = transform_kernel_ms(inp, device)
+            unstable += [] if stable else ["kernel_ms"]
+            row["kernel_gbps"] = nbytes / (row["kernel_ms"] * 1e-3) / 1e9
+        if op.endswith("_fused"):
+            with torch.no_grad():
+                v_fused = fw().double()
+                base = op.split("_")[0]
+                kw = {} if base == "contact" else {"sharpness": a}
+                v_full = getattr(ws, base)(
+                    ws.transform(inp.phi1, inp.grid, inp.q1), ws.transform(inp.phi2, inp.grid, inp.q2),
+                    inp.grid, **kw,
+                ).double()
+                v_ref = fr().double()
+            scale = v_full.abs().max().clamp(min=1e-30)
+            row["fused_vs_full_rel"] = float(((v_fused - v_full).abs().max() / scale))
+            row["warp_vs_ref_rel"] = float(((v_fused - v_ref).abs().max() / v_ref.abs().max().clamp(min=1e-30)))
+        row["stable"] = not unstable
+        if unstable:
+            row["unstable"] = unstable
+        rows.append(row)
+        progress(_format_row(row))
+        if bar is not None:
+            bar.update(1)
     return rows
 
 
+UNSTABLE_NOTE = "unstable (machine busy)"
 HEADER = (
-    f"{'op':<16}{'size':>12}{'batch':>6} | {'warp fwd':>9}{'ref fwd':>9}{'x':>7} | "
-    f"{'warp f+b':>9}{'ref f+b':>9}{'x':>7} | {'GB/s':>7} | {'fused-full':>10}"
+    f"{'op':<16}{'size':>12}{'batch':>6} | {'Warp fwd':>9}{'ref fwd':>9}{'speedup':>8} | "
+    f"{'Warp f+b':>9}{'ref f+b':>9}{'speedup':>8} | {'Warp fwd':>9} | {'fused-full':>10} | note\n"
+    f"{'':<16}{'[nodes]':>12}{'':>6} | {'[ms]':>9}{'[ms]':>9}{'[x]':>8} | "
+    f"{'[ms]':>9}{'[ms]':>9}{'[x]':>8} | {'[GB/s]':>9} | {'[rel]':>10} |"
 )
+LEGEND = f"""\
+Warp fwd, ref fwd: one forward call of the Warp op and of the plain-torch reference
+  (warp_sdf.reference), synced wall time, the minimum over repeats [ms].
+Warp f+b, ref f+b: forward + backward [ms] (transform: gradients to phi and q; unfused
+  functionals: to both dense SDFs; *_fused: to both poses).
+speedup: ref time / Warp time.
+Warp fwd [GB/s]: the bytes the op must move (SDFs read, dense output written) / Warp fwd time.
+fused-full: |fused (culled) value - full-grid value| / max |full-grid value|, *_fused only.
+{UNSTABLE_NOTE}: a timing whose best {STABLE_BEST} repeats stayed more than \
+{100 * STABLE_SPREAD:.0f} % apart for its whole time cap."""
 
 
 def _format_row(r):
     size = "x".join(map(str, r["shape"]))
     rel = f"{r['fused_vs_full_rel']:.1e}" if "fused_vs_full_rel" in r else ""
+    note = "" if r.get("stable", True) else UNSTABLE_NOTE
     return (
         f"{r['op']:<16}{size:>12}{r['batch']:>6} | {r['warp_fwd_ms']:>9.3f}{r['ref_fwd_ms']:>9.3f}"
-        f"{r['speedup_fwd']:>7.1f} | {r['warp_fwdbwd_ms']:>9.3f}{r['ref_fwdbwd_ms']:>9.3f}"
-        f"{r['speedup_fwdbwd']:>7.1f} | {r['warp_fwd_gbps']:>7.2f} | {rel:>10}"
-    )
+        f"{r['speedup_fwd']:>8.1f} | {r['warp_fwdbwd_ms']:>9.3f}{r['ref_fwdbwd_ms']:>9.3f}"
+        f"{r['speedup_fwdbwd']:>8.1f} | {r['warp_fwd_gbps']:>9.2f} | {rel:>10} | {note}"
+    ).rstrip()
 
 
 # The performance targets (fused f+b speed-up over the reference; dense transform share
@@ -264,21 +327,23 @@ def copy_bandwidth_gbps(device, nbytes=1 << 30):
     """Device-to-device copy rate [GB/s], counting bytes read and written (the bandwidth reference)."""
     src = torch.empty(nbytes // 4, dtype=torch.float32, device=device)
     dst = torch.empty_like(src)
-    ms = _time(lambda: dst.copy_(src), device, 0.3, 20)
+    ms, _ = _time(lambda: dst.copy_(src), device, 0.3, 20)
     return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
 
 
 def to_markdown(rows: list[dict]) -> str:
     """The results as a markdown table (what docs/benchmarks.md shows)."""
-    head = ("| op | size | batch | Warp fwd ms | ref fwd ms | x | Warp f+b ms | ref f+b ms | x | Warp GB/s | "
-            "fused vs full (rel) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n")
+    head = ("| op | size | batch | Warp fwd [ms] | ref fwd [ms] | speedup | Warp f+b [ms] | ref f+b [ms] | speedup | "
+            "Warp fwd [GB/s] | fused vs full (rel) | note |\n"
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n")
     lines = []
     for r in rows:
         rel = f"{r['fused_vs_full_rel']:.1e}" if "fused_vs_full_rel" in r else ""
+        note = "" if r.get("stable", True) else UNSTABLE_NOTE
         lines.append(
             f"| {r['op']} | {'x'.join(map(str, r['shape']))} | {r['batch']} | {r['warp_fwd_ms']:.3f} | "
             f"{r['ref_fwd_ms']:.3f} | {r['speedup_fwd']:.1f} | {r['warp_fwdbwd_ms']:.3f} | {r['ref_fwdbwd_ms']:.3f} | "
-            f"{r['speedup_fwdbwd']:.1f} | {r['warp_fwd_gbps']:.2f} | {rel} |"
+            f"{r['speedup_fwdbwd']:.1f} | {r['warp_fwd_gbps']:.2f} | {rel} | {note} |"
         )
     return head + "\n".join(lines) + "\n"
 
@@ -317,7 +382,11 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--dims", default="2d,3d", help="2d, 3d or both")
     parser.add_argument("--batches-2d", default=None, help="override, e.g. 1,64")
     parser.add_argument("--batches-3d", default=None, help="override, e.g. 1,8")
-    parser.add_argument("--min-time", type=float, default=0.3, help="seconds of repeats per measurement")
+    parser.add_argument("--min-time", type=float, default=0.3,
+                        help="seconds of repeats per measurement once its timing is stable")
+    parser.add_argument("--max-time", type=float, default=None,
+                        help="seconds after which a measurement that is not stable stops and is marked "
+                             "unstable (default 10 x --min-time)")
 
 
 def run(args) -> int:
@@ -333,11 +402,26 @@ def run(args) -> int:
     cfg = BenchKernelsConfig(
         device=args.device, threads=args.threads, ops=ops, dims=tuple(args.dims.split(",")),
         batches=batches, min_time=args.min_time,
+        max_time=10 * args.min_time if args.max_time is None else args.max_time,
     )
     device = torch.device(cfg.device)
+    from tqdm import tqdm
+
+    from warp_sdf import _warp
+
+    _warp.wp()  # initialised (quietly) before the table starts
+    rule = "-" * len(HEADER.splitlines()[0])
     print(HEADER)
-    print("-" * len(HEADER))
-    rows = run_benchmark(cfg)
+    print(rule, flush=True)
+    with tqdm(total=len(_case_list(cfg)), desc="bench kernels", unit="case", file=sys.stderr,
+              dynamic_ncols=True) as bar:
+        rows = run_benchmark(cfg, progress=lambda line: bar.write(line, file=sys.stdout), bar=bar)
+    print(rule)
+    print(LEGEND)
+    unstable = [r for r in rows if not r["stable"]]
+    if unstable:
+        print(f"{len(unstable)} of {len(rows)} cases {UNSTABLE_NOTE}: their times are upper bounds; "
+              "rerun on a quieter machine")
     machine = _machine(device)
     for r in rows:
         r["fraction_of_copy_bw"] = r["warp_fwd_gbps"] / machine["copy_gbps"]

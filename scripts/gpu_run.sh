@@ -4,7 +4,7 @@
 # .whl/b, .whl/c in three calls; .whl/c also holds the trimesh and rtree wheels).
 # Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|host|ncu|all]   (writes into $OUT;
 # the copied tree has no .git, so pass the commit for the JSON by hand). The performance
-# tools it calls are in perf/ (perf/README.md); perf/gpu_ab.sh A/Bs an older tree after it.
+# tools it calls are in tools/perf/ (tools/perf/README.md); tools/perf/gpu_ab.sh A/Bs an older tree after it.
 set -u
 R=$PWD
 stage=${1:-all}
@@ -18,18 +18,18 @@ cd /tmp
 nvidia-smi --query-gpu=name --format=csv,noheader | tee "$OUT/gpu.txt"
 if [ "$stage" = bench ] || [ "$stage" = all ]; then
   python3 "$R/scripts/cuda_check.py" 2>&1 | grep -v -i -E "warn|^Module" | tee "$OUT/cuda_check.txt"
-  python3 "$R/perf/cuda_profile.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module" | tail -150
+  python3 "$R/tools/perf/cuda_profile.py" "$OUT" 2>&1 | grep -v -i -E "warn|^Module" | tail -150
   WARP_SDF_COMMIT=${WARP_SDF_COMMIT:-unknown} python3 -m warp_sdf.cli bench kernels --device cuda --threads 16 --json "$OUT/bench_cuda.json" --markdown "$OUT/bench_cuda.md" 2>&1 | grep -v -i -E "warn|^Module" | tee "$OUT/bench_cuda.txt"
 fi
 if [ "$stage" = host ] || [ "$stage" = tests ]; then
-  python3 "$R/perf/host_probe.py" cuda "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
+  python3 "$R/tools/perf/host_probe.py" cuda "$OUT" 2>&1 | grep -v -i -E "warn|^Module"
 fi
 if [ "$stage" = ncu ]; then
   # Nsight Compute sections of the production quad kernel (random poses, then the identity),
   # and its SASS
   ncu -k regex:transform_quads --launch-skip 2 --launch-count 2 --section SpeedOfLight --section Occupancy \
     --section LaunchStats --section WarpStateStats --section MemoryWorkloadAnalysis --section SchedulerStats \
-    --section InstructionStats python3 "$R/perf/ncu_transform.py" > "$OUT/ncu.txt" 2>&1
+    --section InstructionStats python3 "$R/tools/perf/ncu_transform.py" > "$OUT/ncu.txt" 2>&1
   grep -v "^==PROF==" "$OUT/ncu.txt" | grep -E "transform_quads|Duration|Throughput|Registers Per|Achieved Occupancy|Theoretical Occupancy|Block Limit Reg|Issue Slots Busy|No Eligible|Warp Cycles Per Issued|L1/TEX Hit|L2 Hit|Executed Ipc A|Mem Busy|Max Bandwidth|ERR" | head -60
   cubin=$(grep -l transform_quads_kernel $(find /root/wcache -name "*.cubin") | head -1)  # its own module
   cuobjdump -sass "$cubin" | awk '/Function : /{p=/transform_quads/} p' > "$OUT/sass_quads.txt"; wc -l "$OUT/sass_quads.txt"

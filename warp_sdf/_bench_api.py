@@ -1,9 +1,9 @@
-"""Internal entry points for the kernel benchmark and the performance tools (``perf/``).
+"""Internal entry points for the kernel benchmark and the performance tools (``tools/perf/``).
 
 Not public API, and not for planners: a benchmark that times a kernel alone needs the
 operands an op would launch it with, prepared once, outside the timed loop. These
 functions give it exactly those (validated and laid out by the ops' own code), so that
-``warp_sdf.bench_kernels``, ``perf/*.py`` and the tests never reach into the ops' private
+``warp_sdf.bench_kernels``, ``tools/perf/*.py`` and the tests never reach into the ops' private
 names. Changing what they return means updating those callers, nothing else.
 """
 

@@ -1,6 +1,6 @@
 """What ptxas made of a kernel: registers per thread from a cubin (no GPU, no CUDA tools needed).
 
-Used by ``scripts/ptx_stats.py`` and ``tests/test_cuda_compile.py``: a kernel's register count
+Used by ``tools/perf/ptx_stats.py`` and ``tests/test_cuda_compile.py``: a kernel's register count
 sets how many threads an SM holds, and a change that raises it can cost more than it saves
 (the quad transform kernel at 96 registers ran 15 % slower than at 64 on an H100).
 """

@@ -1,7 +1,7 @@
 """Where a fused functional's call spends its time on CUDA: wall time, GPU kernel time, host hot spots.
 
 Usage (device machine, after the Warp wheel is installed; see scripts/gpu_run.sh):
-    python3 perf/cuda_profile.py [OUT_DIR]
+    python3 tools/perf/cuda_profile.py [OUT_DIR]
 
 For the benchmark's target cases (2D 140x140 batch 1024, 3D 64^3 batch 64; fused
 collision / goal / contact forward+backward with respect to both poses; dense transform

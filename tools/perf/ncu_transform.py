@@ -1,7 +1,7 @@
 """Launch the production transform kernel a few times for Nsight Compute (device machine).
 
 Usage: ncu -k regex:transform_quads --launch-skip 2 --launch-count 2 --section ... \\
-           python3 perf/ncu_transform.py
+           python3 tools/perf/ncu_transform.py
 (``bash scripts/gpu_run.sh ncu`` runs it so.) Launches the corner-quad kernel that
 ``transform`` runs on the benchmark's 3D 64^3 batch-64 inputs: two warm-up launches, then
 one at the benchmark's random poses and one at the identity.

@@ -3,7 +3,7 @@
 # Here:   rm -rf old_tree && mkdir old_tree && git archive <sha> | tar -x -C old_tree
 #         (old_tree/ is git-ignored: name it in the run's carry, with .whl/c for the last wheel part)
 # There:  bash scripts/gpu_run.sh tests   (installs Warp and the working tree into /root/site), then
-#         bash perf/gpu_ab.sh            (writes $OUT/ab_<tree>.json, $OUT/ab_new.json and their tables)
+#         bash tools/perf/gpu_ab.sh            (writes $OUT/ab_<tree>.json, $OUT/ab_new.json and their tables)
 set -u
 R=$PWD
 # every *_tree/ present (old_tree, head_tree, ...) against the working tree ("new"), in one run

@@ -1,7 +1,7 @@
 """Unit host costs on a device: what one launch, one small torch op, one sync and one autograd
 backward cost, so that a fused call's wall time can be read as a count of such steps.
 
-Usage: python3 perf/host_probe.py [cuda|cpu] [OUT_DIR]
+Usage: python3 tools/perf/host_probe.py [cuda|cpu] [OUT_DIR]
 
 Each line is the synced wall time of N back-to-back repetitions divided by N (min over
 5 tries). Nothing asserts on time.

@@ -3,7 +3,7 @@ per kernel entry, its PTX lines, global loads / stores, 16-byte loads and regist
 (from the cubin's EIATTR_REGCOUNT; ptxas's count, which sets the occupancy): an offline check
 of what a kernel change does to the CUDA code.
 
-Usage: python3 perf/ptx_stats.py [ARCH=90] [NAME_FILTER=transform] [OUT_DIR=/tmp/warp_sdf_ptx]
+Usage: python3 tools/perf/ptx_stats.py [ARCH=90] [NAME_FILTER=transform] [OUT_DIR=/tmp/warp_sdf_ptx]
 
 To compare another commit's kernels, run it with that commit's tree on ``PYTHONPATH`` (e.g.
 ``git worktree add /tmp/old <sha>``, then ``PYTHONPATH=/tmp/old/...`` of an install of it).

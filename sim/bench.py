@@ -3,8 +3,8 @@
 For pushing and for drop tests, at several world counts (default 1, 16, 256, 1024), in one
 process and in several processes at once (default: one per core), it builds the scenes
 the data generation builds (a fresh shape per pushing scene; one mug / hook pair per 20
-drop poses, as in the hang dataset), simulates them with the default
-:class:`~warp_sdf.sim.scenes.PushSceneConfig` / :class:`~warp_sdf.sim.scenes.HangSceneConfig`,
+drop poses, as in the hang dataset), simulates them with the tasks' physics
+(:meth:`~warp_sdf.sim.tasks.PushTask.scene_config`, :meth:`~warp_sdf.sim.tasks.HangTask.scene_config`),
 and reports build time, stepping time and scene-seconds per wall-second (including the
 build). It prints a table, writes JSON, and never asserts on time.
 """
@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str | None = None
     parser.add_argument("--worlds", default="1,16,256,1024", help="comma-separated world counts")
     parser.add_argument("--processes", default=None,
                         help="comma-separated process counts (default: 1 and the number of cores)")
-    parser.add_argument("--push-steps", type=int, default=20, help="control steps per push episode (dt 0.1 s)")
+    parser.add_argument("--push-steps", type=int, default=20, help="control steps per push episode (of the push task's dt)")
     parser.add_argument("--push-episode-s", type=float, default=6.0,
                         help="assumed mean push-episode length for the paper-scale estimate [s]")
     parser.add_argument("--tasks", default="push,hang", help="push, hang or both")
@@ -53,15 +53,18 @@ def _push_inputs(n: int, seed: int, steps: int):
     aim = poses0[:, :2] + rng.normal(scale=0.02, size=(n, 2))
     d = (aim - start) / np.linalg.norm(aim - start, axis=1, keepdims=True)
     speed = rng.uniform(0.05, 0.2, n)
-    path = start[:, None] + (0.1 * speed[:, None, None] * np.arange(1, steps + 1)[None, :, None]) * d[:, None]
+    from warp_sdf.sim.tasks import PushTask
+
+    path = start[:, None] + (PushTask().dt * speed[:, None, None] * np.arange(1, steps + 1)[None, :, None]) * d[:, None]
     return shapes, radii, path, poses0, start
 
 
 def bench_push(n: int, seed: int = 0, steps: int = 20) -> dict:
     """Time ``n`` pushing worlds for ``steps`` control steps; returns timings [s]."""
-    from warp_sdf.sim.scenes import PushBatch, PushSceneConfig
+    from warp_sdf.sim.scenes import PushBatch
+    from warp_sdf.sim.tasks import PushTask
 
-    cfg = PushSceneConfig()
+    cfg = PushTask().scene_config()
     shapes, radii, path, poses0, start = _push_inputs(n, seed, steps)
     t0 = time.perf_counter()
     batch = PushBatch(shapes, radii, poses0, start, cfg)
@@ -93,9 +96,10 @@ def _hang_inputs(n: int, seed: int, poses_per_scene: int = 20):
 
 def bench_hang(n: int, seed: int = 0) -> dict:
     """Time ``n`` drop tests (one mug / hook pair per 20 poses); returns timings [s]."""
-    from warp_sdf.sim.scenes import HangSceneConfig, hang_tests
+    from warp_sdf.sim.scenes import hang_tests
+    from warp_sdf.sim.tasks import HangTask
 
-    cfg = HangSceneConfig()
+    cfg = HangTask().scene_config()
     ml, hl, poses = _hang_inputs(n, seed)
     t0 = time.perf_counter()
     res = hang_tests(ml, hl, poses, config=cfg)
@@ -176,11 +180,14 @@ def run(args) -> int:
                 rows.append(row)
                 print(f"{task:5s} worlds={n:5d} procs={p} build={row['build_s']:7.2f}s step={row['step_s']:7.2f}s "
                       f"scene-s/wall-s={row['scene_s_per_wall_s']:9.1f}", flush=True)
-    from warp_sdf.sim.scenes import HangSceneConfig, PushSceneConfig
+    from dataclasses import asdict
 
+    from warp_sdf.sim.tasks import HangTask, PushTask
+
+    push_cfg, hang_cfg = PushTask().scene_config(), HangTask().scene_config()
     estimates = {}
     for task, count, per in (("push", PAPER_PUSH_SCENES, args.push_episode_s),
-                             ("hang", PAPER_HANG_DROPS, HangSceneConfig().settle_time)):
+                             ("hang", PAPER_HANG_DROPS, hang_cfg.settle_time)):
         cand = [r for r in rows if r["task"] == task]
         if cand:
             best = max(cand, key=lambda r: r["scene_s_per_wall_s"])
@@ -200,8 +207,10 @@ def run(args) -> int:
                     "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
         "commit": _git_commit(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "push_config": PushSceneConfig().__dict__,
-        "hang_config": HangSceneConfig().__dict__,
+        "push_task": asdict(PushTask()),
+        "hang_task": asdict(HangTask()),
+        "push_config": asdict(push_cfg),
+        "hang_config": asdict(hang_cfg),
         "push_steps": args.push_steps,
         "rows": rows,
         "estimates": estimates,

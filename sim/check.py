@@ -26,6 +26,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from warp_sdf.sim.tasks import HangTask, PushTask
+
 __all__ = [
     "polygon_area",
     "triangulate_polygon",
@@ -281,8 +283,9 @@ def _get(scene, key, default=None):
     return getattr(scene, key, default)
 
 
-def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: float = 0.1,
-                    friction: float = 0.5, rec=None, prefix: str = "check/push") -> PushCheckResult:
+def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: float | None = None,
+                    friction: float | None = None, task: PushTask | None = None, rec=None,
+                    prefix: str = "check/push") -> PushCheckResult:
     """Execute a planned pusher trajectory open-loop in Newton and score it.
 
     Args:
@@ -292,7 +295,9 @@ def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: fl
         pusher_xy_plan: (T, 2) pusher centres at the end of each control step [m].
         goal: overrides ``scene["goal"]``.
         pusher_xy0: (2,) pusher start [m]; the plan's first waypoint when None.
-        dt: control step [s]; friction: Coulomb coefficient.
+        dt: control step [s]; friction: Coulomb coefficient; None: the task's.
+        task: the :class:`~warp_sdf.sim.tasks.PushTask` (physics, and the grid of the
+            recording unless the scene has ``grid``); None: ``PushTask()``.
         rec: optional rerun recording (:func:`warp_sdf.viz.new_recording`).
         prefix: entity prefix in the recording.
     Returns:
@@ -300,6 +305,9 @@ def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: fl
     """
     from warp_sdf import sim
 
+    task = PushTask() if task is None else task
+    dt = task.dt if dt is None else dt
+    friction = task.friction if friction is None else friction
     shape = _get(scene, "shape")
     if shape is None:
         raise ValueError("scene must provide 'shape' (a PushShape)")
@@ -318,7 +326,7 @@ def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: fl
     goal_poly = goal_polygon_of(goal)
     foot = footprint_of(shape)
     poses, contact = sim.push_episode(shape, float(radius), plan, object_pose0=pose0, dt=dt, friction=friction,
-                                      pusher_xy0=pusher_xy0, return_contact=True)
+                                      pusher_xy0=pusher_xy0, config=task.scene_config(), return_contact=True)
     poses = np.asarray(poses, dtype=np.float64)
     per_step = np.array([goal_coverage(foot, p, goal_poly) for p in poses])
     result = PushCheckResult(coverage=float(per_step[-1]), final_pose=poses[-1].copy(), poses=poses,
@@ -326,7 +334,7 @@ def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: fl
     if rec is not None:
         from warp_sdf import viz
 
-        grid = _get(scene, "grid")
+        grid = _get(scene, "grid") or task.grid()
         sc = {"object_pose": poses, "pusher_xy": plan, "contact": result.contact}
         if grid is not None:
             sc["sdf_object"] = shape.sdf(grid).detach().cpu().numpy()
@@ -338,13 +346,16 @@ def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: fl
     return result
 
 
-def check_hang_plan(mug, hook, pose, *, rec=None, prefix: str = "check/hang") -> HangCheckResult:
+def check_hang_plan(mug, hook, pose, *, task: HangTask | None = None, rec=None,
+                    prefix: str = "check/hang") -> HangCheckResult:
     """Drop the mug from planned pose(s) next to the static hook in Newton.
 
     Args:
         mug: :class:`warp_sdf.sim.MugShape` (or trimesh in the mug's frame).
         hook: :class:`warp_sdf.sim.HookShape` (or trimesh, world frame).
         pose: (7,) or (P, 7) SE(3) mug poses [x, y, z, qx, qy, qz, qw].
+        task: the :class:`~warp_sdf.sim.tasks.HangTask` whose drop-test physics to use;
+            None: ``HangTask()``.
         rec: optional rerun recording.
     Returns:
         :class:`HangCheckResult` with (P,) success and start collision-freeness.
@@ -356,7 +367,8 @@ def check_hang_plan(mug, hook, pose, *, rec=None, prefix: str = "check/hang") ->
         q = q[None]
     if q.ndim != 2 or q.shape[1] != 7:
         raise ValueError(f"pose must be (7,) or (P, 7) [x, y, z, qx, qy, qz, qw], got shape {np.shape(pose)}")
-    res = sim.hang_tests([mug] * len(q), [hook] * len(q), q)
+    task = HangTask() if task is None else task
+    res = sim.hang_tests([mug] * len(q), [hook] * len(q), q, config=task.scene_config())
     out = HangCheckResult(success=np.asarray(res.success, bool),
                           collision_free=np.asarray(res.start_collision_free, bool),
                           final_pose=np.asarray(res.final_pose, np.float64))
@@ -421,15 +433,18 @@ def load_plan(path) -> dict:
          "goal": {"center": [x, y], "half_extent": 0.075} | {"polygon": [[x, y], ...]},
          "pusher_xy0": [x, y],                          # optional, default pusher_xy[0]
          "pusher_xy": [[x, y], ...],                    # (T, 2), end of each control step
-         "dt": 0.1}                                     # optional
+         "task_config": {PushTask fields},              # optional, default PushTask()
+         "dt": 0.1}                                     # optional, short for task_config.dt
 
         {"task": "hang",
          "mug": {MugShape fields} | {"seed": 5},
          "hook": {HookShape fields} | {"seed": 6},
-         "mug_pose": [x, y, z, qx, qy, qz, qw]  or  "mug_poses": [[...], ...]}
+         "mug_pose": [x, y, z, qx, qy, qz, qw]  or  "mug_poses": [[...], ...],
+         "task_config": {HangTask fields}}              # optional, default HangTask()
 
     Returns:
-        The decoded dict with ``shape`` / ``goal`` / ``mug`` / ``hook`` resolved to objects.
+        The decoded dict with ``shape`` / ``goal`` / ``mug`` / ``hook`` resolved to objects
+        and ``task_config`` to a :class:`~warp_sdf.sim.tasks.PushTask` / ``HangTask``.
     """
     from warp_sdf.sim import shapes
 
@@ -443,6 +458,12 @@ def load_plan(path) -> dict:
                 raise ValueError(f"{path}: push plan is missing {key!r}")
         out["shape"] = _push_shape_from(raw["shape"])
         out["goal"] = _goal_from(raw["goal"])
+        task = dict(raw.get("task_config") or {})
+        if "dt" in raw:
+            if "dt" in task and float(task["dt"]) != float(raw["dt"]):
+                raise ValueError(f"{path}: 'dt' ({raw['dt']}) and 'task_config.dt' ({task['dt']}) differ")
+            task["dt"] = raw["dt"]
+        out["task_config"] = PushTask.from_mapping(task)
     else:
         for key in ("mug", "hook"):
             if key not in raw:
@@ -451,6 +472,7 @@ def load_plan(path) -> dict:
             raise ValueError(f"{path}: hang plan needs 'mug_pose' or 'mug_poses'")
         out["mug"] = _dataclass_from(shapes.MugShape, shapes.sample_mug, raw["mug"], "mug")
         out["hook"] = _dataclass_from(shapes.HookShape, shapes.sample_hook, raw["hook"], "hook")
+        out["task_config"] = HangTask.from_mapping(raw.get("task_config") or {})
     return out
 
 
@@ -473,20 +495,17 @@ def run(args) -> int:
 
         rec = viz.new_recording(args.rerun, application_id=f"warp_sdf_check_{args.subcommand}",
                                 config={k: v for k, v in json.loads(Path(args.plan).read_text()).items()})
+    task = plan["task_config"]
     if args.subcommand == "push":
-        import warp_sdf as ws
-
         scene = {"shape": plan["shape"], "pusher_radius": float(plan["pusher_radius"]),
-                 "object_pose0": plan["object_pose0"], "goal": plan["goal"],
-                 "grid": ws.Grid((-0.35, -0.35), (0.35, 0.35), (140, 140))}
-        res = check_push_plan(scene, plan["pusher_xy"], pusher_xy0=plan.get("pusher_xy0"),
-                              dt=float(plan.get("dt", 0.1)), rec=rec)
+                 "object_pose0": plan["object_pose0"], "goal": plan["goal"]}
+        res = check_push_plan(scene, plan["pusher_xy"], pusher_xy0=plan.get("pusher_xy0"), task=task, rec=rec)
         out = res.to_json()
         print(f"coverage {res.coverage:.4f} (final pose {np.round(res.final_pose, 4).tolist()}, "
               f"{int(res.contact.sum())} contact steps of {len(res.poses)})")
     else:
         pose = plan.get("mug_poses", plan.get("mug_pose"))
-        res = check_hang_plan(plan["mug"], plan["hook"], pose, rec=rec)
+        res = check_hang_plan(plan["mug"], plan["hook"], pose, task=task, rec=rec)
         out = res.to_json()
         print(f"hang success {res.success.tolist()}, start collision-free {res.collision_free.tolist()}")
     if rec is not None:

@@ -52,7 +52,7 @@ from typing import Any, Callable
 import numpy as np
 
 from warp_sdf.sim import storage
-from warp_sdf.sim.tasks import mug_body_grid
+from warp_sdf.sim.tasks import HangTask, PushTask, mug_body_grid
 
 __all__ = [
     "PushDatagenConfig",
@@ -74,20 +74,17 @@ __all__ = [
 # ---------------------------------------------------------------------------- configs
 
 
-@dataclass
-class PushDatagenConfig:
-    """Pushing dataset job (units m, s, rad).
+@dataclass(frozen=True)
+class PushDatagenConfig(PushTask):
+    """Pushing dataset job (units m, s, rad): the task (:class:`~warp_sdf.sim.tasks.PushTask`:
+    ``grid_lo``, ``grid_hi``, ``grid_shape``, ``dt``, ``friction``, ``table_half_extent``,
+    ``pusher_speed``) and the job's own fields.
 
     Attributes:
         name: preset name ("small" or "paper").
         splits: split name -> scene count (paper: 14,975 scenes).
         scenes_per_shard: scenes per shard (also per batched Newton call).
-        grid_lo, grid_hi, grid_shape: the 2D grid X_h of the body-frame SDFs.
-        table_half_extent: the table is |x|, |y| <= this; the episode ends once
-            the object's centre leaves it [m].
         start_half_extent: start positions are uniform in |x|, |y| <= this [m].
-        dt: control step [s].
-        pusher_speed: pusher speed along a push [m/s].
         approach_gap: free distance between the pusher and the object's
             bounding circle at the start of a push [m].
         push_steps: moving steps per push; rest_steps: still steps after it.
@@ -105,13 +102,7 @@ class PushDatagenConfig:
     name: str = "paper"
     splits: dict = field(default_factory=lambda: {"train": 14975})
     scenes_per_shard: int = 512
-    grid_lo: tuple = (-0.35, -0.35)
-    grid_hi: tuple = (0.35, 0.35)
-    grid_shape: tuple = (140, 140)
-    table_half_extent: float = 0.3
     start_half_extent: float = 0.12
-    dt: float = 0.1
-    pusher_speed: float = 0.1
     approach_gap: float = 0.01
     push_steps: int = 20
     rest_steps: int = 2
@@ -123,9 +114,11 @@ class PushDatagenConfig:
     sdf_dtype: str = "float32"
 
 
-@dataclass
-class HangDatagenConfig:
-    """Mug-hanging dataset job (units m, rad).
+@dataclass(frozen=True)
+class HangDatagenConfig(HangTask):
+    """Mug-hanging dataset job (units m, rad): the task (:class:`~warp_sdf.sim.tasks.HangTask`:
+    ``grid_half_extent``, ``grid_shape``, ``pose_margin``, the drop-test physics) and the
+    job's own fields.
 
     Attributes:
         name: preset name.
@@ -139,9 +132,6 @@ class HangDatagenConfig:
             after them is stored with ``found_success = False`` (its last chunk).
         round_drops: drops per batched Newton call while searching (the active
             scenes share it; at least one chunk per scene).
-        grid_half_extent: half side of the cube X around the hook's bar [m];
-            mug positions are drawn uniformly in it and the SDFs live on it.
-        grid_shape: 3D node counts of X_h.
         sdf_dtype: dtype of the stored SDFs.
     """
 
@@ -152,8 +142,6 @@ class HangDatagenConfig:
     max_drops: int = 1000
     max_redraws: int = 20
     round_drops: int = 2000
-    grid_half_extent: float = 0.16
-    grid_shape: tuple = (48, 48, 48)
     sdf_dtype: str = "float32"
 
 
@@ -265,12 +253,6 @@ def _sdf_numpy(shape, grid, dtype) -> np.ndarray:
 # ---------------------------------------------------------------------------- pushing
 
 
-def _push_grid(config: PushDatagenConfig):
-    import warp_sdf as ws
-
-    return ws.Grid(config.grid_lo, config.grid_hi, config.grid_shape)
-
-
 def _pusher_sdf(grid, radius: float, dtype) -> np.ndarray:
     """Body-frame SDF of the spherical pusher on the 2D grid: the slice through its centre (a disc)."""
     import warp_sdf as ws
@@ -286,7 +268,7 @@ def _plan_push(rng: np.random.Generator, centre: np.ndarray, radius_obj: float, 
     perp = np.array([-d[1], d[0]])
     offset = config.offset_noise * radius_obj * rng.standard_normal()
     start = centre - d * (radius_obj + pusher_radius + config.approach_gap) + perp * offset
-    step = config.pusher_speed * config.dt
+    step = config.step_length
     k = np.arange(1, config.push_steps + 1)[:, None]
     moving = start + d * step * k
     path = np.concatenate([moving, np.repeat(moving[-1:], config.rest_steps, axis=0)], axis=0)
@@ -298,7 +280,7 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
     """Simulate one shard of push episodes. Returns ``{"scene": {...}, "step": {...}, "step_offsets": ...}``."""
     from warp_sdf import sim
 
-    grid = _push_grid(config)
+    grid = config.grid()
     rngs = _scene_rngs(seed, task)
     n = task.scene_count
     shapes, radii, pose0, heading = [], np.zeros(n), np.zeros((n, 3)), np.zeros(n)
@@ -315,7 +297,7 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
     # queue of waypoints (push, rest, then a transfer around the object to the next
     # push's start, clear of it). Only push and rest steps are stored.
     plans = [_plan_push(rngs[i], pose0[i, :2], r_obj[i], radii[i], heading[i], config) for i in range(n)]
-    batch = _push_batch(shapes, radii, pose0, np.stack([pl[0] for pl in plans]), config.dt)
+    batch = _push_batch(shapes, radii, pose0, np.stack([pl[0] for pl in plans]), config)
     mode = ["push"] * n
     queue = [list(pl[1]) for pl in plans]
     pending: list[Any] = [None] * n
@@ -407,11 +389,11 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
     return {"scene": scene, "step": step, "step_offsets": offsets}
 
 
-def _push_batch(shapes, radii, pose0, pusher_xy0, dt):
-    """N worlds of one Newton model (:class:`warp_sdf.sim.scenes.PushBatch`)."""
-    from warp_sdf.sim.scenes import PushBatch, PushSceneConfig
+def _push_batch(shapes, radii, pose0, pusher_xy0, task: PushTask):
+    """N worlds of one Newton model (:class:`warp_sdf.sim.scenes.PushBatch`) with the task's physics."""
+    from warp_sdf.sim.scenes import PushBatch
 
-    return PushBatch(shapes, radii, pose0, pusher_xy0, PushSceneConfig(dt=float(dt)))
+    return PushBatch(shapes, radii, pose0, pusher_xy0, task.scene_config())
 
 
 def _transfer_path(p_from, p_to, centre, clearance: float, spacing: float) -> np.ndarray:
@@ -446,20 +428,6 @@ def _transfer_path(p_from, p_to, centre, clearance: float, spacing: float) -> np
 # ---------------------------------------------------------------------------- hanging
 
 
-def _hang_region(hook) -> np.ndarray:
-    """(2, 3) box X in which mug positions are drawn: the hook's ``pose_region()`` [m]."""
-    return np.asarray(hook.pose_region(), dtype=np.float64)
-
-
-def _hang_grid(config: HangDatagenConfig, hook):
-    """The 3D grid X_h: a cube of half side ``grid_half_extent`` centred on the pose region."""
-    import warp_sdf as ws
-
-    c = _hang_region(hook).mean(axis=0)
-    h = config.grid_half_extent
-    return ws.Grid(tuple(c - h), tuple(c + h), config.grid_shape)
-
-
 def _uniform_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     """(n, 4) xyzw quaternions uniform on SO(3) (Shoemake)."""
     u1, u2, u3 = rng.random(n), rng.random(n), rng.random(n)
@@ -468,11 +436,11 @@ def _uniform_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
                      b * np.sin(2 * np.pi * u3), b * np.cos(2 * np.pi * u3)], axis=1)
 
 
-def _run_hangs(mugs, hooks, poses):
+def _run_hangs(mugs, hooks, poses, task: HangTask):
     """One batched Newton call of drop tests: success, start collision-free (N,) bool, final poses (N, 7)."""
     from warp_sdf import sim
 
-    res = sim.hang_tests(mugs, hooks, poses)
+    res = sim.hang_tests(mugs, hooks, poses, config=task.scene_config())
     return (np.asarray(res.success, bool), np.asarray(res.start_collision_free, bool),
             np.asarray(res.final_pose, np.float64))
 
@@ -524,7 +492,7 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
     def draw(i):
         mugs[i] = sim.sample_mug(rngs[i])
         hooks[i] = sim.sample_hook(rngs[i])
-        grids[i] = _hang_grid(config, hooks[i])
+        grids[i] = config.grid(hooks[i])
 
     for i in range(n):
         draw(i)
@@ -540,7 +508,7 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
         batch, counts = [], []
         for i in active:
             c = min(per_scene, -(-(config.max_drops - drops[i]) // p))
-            region = _hang_region(hooks[i])
+            region = config.pose_region(hooks[i])
             lo = np.maximum(region[0], grids[i].lo)
             hi = np.minimum(region[1], grids[i].hi)
             q = np.concatenate([rngs[i].uniform(lo, hi, size=(c * p, 3)), _uniform_quaternions(rngs[i], c * p)], axis=1)
@@ -548,7 +516,7 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
             counts.append(c)
         s_all, f_all, final_all = _run_hangs([mugs[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
                                              [hooks[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
-                                             np.concatenate(batch))
+                                             np.concatenate(batch), config)
         still, at = [], 0
         for j, i in enumerate(active):
             c = counts[j]
@@ -802,7 +770,7 @@ def record_dataset(root, path, scene_count: int = 3, image_every: int = 1) -> No
         if ds.kind == "push":
             shape = sim.sample_push_shape(rng)
             radius = float(scene["pusher_radius"])
-            viz.record_push_episode(rec, prefix, scene, grid=_push_grid(config), object_mesh=shape.mesh(),
+            viz.record_push_episode(rec, prefix, scene, grid=config.grid(), object_mesh=shape.mesh(),
                                     pusher_radius=radius, image_every=image_every)
         else:
             mug, hook = sim.sample_mug(rng), sim.sample_hook(rng)

@@ -520,6 +520,14 @@ class Dataset:
         return self.manifest["versions"]
 
     @property
+    def task(self):
+        """The task settings of a push or hang dataset (:class:`warp_sdf.sim.tasks.PushTask` /
+        :class:`~warp_sdf.sim.tasks.HangTask`), read from its config: the grid X_h, ``dt``, ..."""
+        from warp_sdf.sim.tasks import task_from_config
+
+        return task_from_config(self.kind, self.config)
+
+    @property
     def splits(self) -> list[str]:
         seen: list[str] = []
         for s in self.shards:
@@ -819,7 +827,7 @@ class PushPairs(_SampleIndex):
     The first row of a push is therefore never a sample's last row.
 
     Samples whose object footprint or pusher disc is not wholly inside the task
-    grid X_h (``config.grid_lo`` .. ``grid_hi``) at any of the rows used are left
+    grid X_h (``dataset.task.grid_lo`` .. ``grid_hi``) at any of the rows used are left
     out, since the rendered SDF would not hold the whole object there; ``skipped``
     counts them by reason (``object_outside_grid`` first, then
     ``pusher_outside_grid``), and ``candidates`` is the count before exclusion.
@@ -850,7 +858,8 @@ class PushPairs(_SampleIndex):
             raise ValueError(f"history must be a positive int (rows before step t), got {history!r}")
         self.dataset = dataset
         self.history = h = int(history)
-        lo, hi = _grid_bounds(dataset.config, 2)
+        task = dataset.task
+        lo, hi = np.asarray(task.grid_lo, np.float64), np.asarray(task.grid_hi, np.float64)
         shard_l, row_l, scene_l, scene_g = [], [], [], []
         skipped = {"object_outside_grid": 0, "pusher_outside_grid": 0}
         candidates = 0
@@ -1023,19 +1032,6 @@ class HangSamples(_SampleIndex):
 
     def __repr__(self) -> str:
         return f"HangSamples({len(self)} samples of {self.dataset.root}, split={self.split!r})"
-
-
-def _grid_bounds(config: Mapping[str, Any], dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) of a push dataset's task grid from its stored config (flat or under ``task``)."""
-    src = config.get("task", config)
-    try:
-        lo = np.asarray(src["grid_lo"], np.float64)
-        hi = np.asarray(src["grid_hi"], np.float64)
-    except KeyError:
-        raise DatasetError(f"the dataset config has no grid_lo / grid_hi: {sorted(config)}") from None
-    if lo.shape != (dim,) or hi.shape != (dim,):
-        raise DatasetError(f"the dataset's grid must be {dim}D, got grid_lo {lo.tolist()}, grid_hi {hi.tolist()}")
-    return lo, hi
 
 
 def _footprint_inside(pose, footprint, count, lo, hi) -> np.ndarray:

@@ -1,5 +1,13 @@
 """The two tasks' fixed settings and frame rules, shared by data generation, checks, training and planning.
 
+:class:`PushTask` and :class:`HangTask` hold what a dataset, a learned model, a
+plan and a check of one task must agree on: the grid X_h, the control period,
+friction, the table, the pusher's speed, the drop-test physics. The dataset
+job configs (:class:`warp_sdf.sim.datagen.PushDatagenConfig`, ...) extend them
+with the job's own fields, so every dataset manifest's ``config`` holds the task's
+fields (read them back with ``Dataset.task``); ``warp-sdf check`` reads the
+same objects (a plan file may carry a ``"task"`` object).
+
 Hang frame rule (docs/datasets.md, "hang"). A hang scene stores the hook's SDF in
 world coordinates on the scene grid X_h = [lo, hi] (centre ``c``) and the mug's
 SDF in the mug's own frame on X_h shifted by ``-c`` (:func:`mug_body_grid`),
@@ -20,15 +28,159 @@ with any leading batch dimensions.
 
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
 
 import numpy as np
 
+from warp_sdf.sim.scenes import HangSceneConfig, PushSceneConfig
+
 __all__ = [
+    "PushTask",
+    "HangTask",
+    "task_from_config",
     "mug_grid_pose",
     "mug_centred_pose",
     "mug_body_grid",
 ]
+
+
+# ---------------------------------------------------------------------------- task settings
+
+
+def _tuple_fields(cls, d: Mapping[str, Any]) -> dict:
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
+
+
+@dataclass(frozen=True)
+class PushTask:
+    """Planar pushing (paper sec. 7.2): what data, models, plans and checks share (units m, s).
+
+    Attributes:
+        grid_lo, grid_hi, grid_shape: the 2D grid X_h on which SDFs are sampled
+            (paper: 140 x 140 over [-0.35, 0.35]^2, 5 mm nodes).
+        dt: control period [s]: one pusher waypoint, one stored row, one model step.
+        friction: Coulomb coefficient of table-object and pusher-object contacts.
+        table_half_extent: the table is |x|, |y| <= this [m]; a data episode ends
+            once the object's centre leaves it.
+        pusher_speed: pusher speed along a push in the data [m/s]
+            (``pusher_speed * dt`` per step).
+    """
+
+    grid_lo: tuple = (-0.35, -0.35)
+    grid_hi: tuple = (0.35, 0.35)
+    grid_shape: tuple = (140, 140)
+    dt: float = PushSceneConfig.dt
+    friction: float = PushSceneConfig.friction
+    table_half_extent: float = 0.3
+    pusher_speed: float = 0.1
+
+    def __post_init__(self):
+        if len(self.grid_lo) != 2 or len(self.grid_hi) != 2 or len(self.grid_shape) != 2:
+            raise ValueError(f"a push task's grid is 2D, got grid_lo={self.grid_lo}, grid_hi={self.grid_hi}, "
+                             f"grid_shape={self.grid_shape}")
+        for name in ("dt", "table_half_extent", "pusher_speed"):
+            _positive_number(name, getattr(self, name))
+        if not float(self.friction) >= 0:
+            raise ValueError(f"friction must be >= 0, got {self.friction!r}")
+
+    def grid(self):
+        """X_h as a :class:`warp_sdf.Grid`."""
+        import warp_sdf as ws
+
+        return ws.Grid(self.grid_lo, self.grid_hi, self.grid_shape)
+
+    @property
+    def step_length(self) -> float:
+        """Pusher travel per control step along a data push [m]."""
+        return float(self.pusher_speed) * float(self.dt)
+
+    def scene_config(self, **overrides) -> PushSceneConfig:
+        """The Newton scene physics of this task (``dt``, ``friction``; the rest at its defaults)."""
+        return PushSceneConfig(**{"dt": float(self.dt), "friction": float(self.friction), **overrides})
+
+    def task(self) -> "PushTask":
+        """The task fields alone (a job config that extends the task returns its task part)."""
+        return PushTask(**{f.name: getattr(self, f.name) for f in dataclasses.fields(PushTask)})
+
+    @classmethod
+    def from_mapping(cls, d: Mapping[str, Any]) -> "PushTask":
+        """The task from a mapping holding its fields (a dataset's ``config``, a plan's ``"task"``);
+        other keys are ignored, missing ones take their defaults."""
+        return cls(**_tuple_fields(cls, d))
+
+
+@dataclass(frozen=True)
+class HangTask:
+    """Mug hanging (paper sec. 7.1): the scene grid around the hook and the drop-test physics (units m, s).
+
+    Attributes:
+        grid_half_extent: half side of the cube X_h, centred on the hook's pose
+            region (the box in which mug positions are drawn) [m].
+        grid_shape: 3D node counts of X_h (paper: 48^3).
+        pose_margin: the pose region is the bar's bounding box grown by this [m]
+            (:meth:`warp_sdf.sim.HookShape.pose_region`).
+        settle_time, sim_dt, friction: drop-test physics
+            (:class:`warp_sdf.sim.scenes.HangSceneConfig`).
+    """
+
+    grid_half_extent: float = 0.16
+    grid_shape: tuple = (48, 48, 48)
+    pose_margin: float = 0.06
+    settle_time: float = HangSceneConfig.settle_time
+    sim_dt: float = HangSceneConfig.sim_dt
+    friction: float = HangSceneConfig.friction
+
+    def __post_init__(self):
+        if len(self.grid_shape) != 3:
+            raise ValueError(f"a hang task's grid is 3D, got grid_shape={self.grid_shape}")
+        for name in ("grid_half_extent", "settle_time", "sim_dt"):
+            _positive_number(name, getattr(self, name))
+        if not float(self.pose_margin) >= 0 or not float(self.friction) >= 0:
+            raise ValueError(f"pose_margin and friction must be >= 0, got {self.pose_margin!r}, {self.friction!r}")
+
+    def pose_region(self, hook) -> np.ndarray:
+        """(2, 3) box in which mug positions are drawn for ``hook`` [m]."""
+        return np.asarray(hook.pose_region(margin=float(self.pose_margin)), dtype=np.float64)
+
+    def grid(self, hook):
+        """The scene grid X_h of ``hook``: a cube of half side ``grid_half_extent`` centred on its pose region."""
+        import warp_sdf as ws
+
+        c = self.pose_region(hook).mean(axis=0)
+        h = float(self.grid_half_extent)
+        return ws.Grid(tuple(c - h), tuple(c + h), self.grid_shape)
+
+    def scene_config(self, **overrides) -> HangSceneConfig:
+        """The drop-test physics of this task."""
+        return HangSceneConfig(**{"settle_time": float(self.settle_time), "sim_dt": float(self.sim_dt),
+                                  "friction": float(self.friction), **overrides})
+
+    def task(self) -> "HangTask":
+        """The task fields alone."""
+        return HangTask(**{f.name: getattr(self, f.name) for f in dataclasses.fields(HangTask)})
+
+    @classmethod
+    def from_mapping(cls, d: Mapping[str, Any]) -> "HangTask":
+        """The task from a mapping holding its fields; other keys ignored, missing ones at their defaults."""
+        return cls(**_tuple_fields(cls, d))
+
+
+def task_from_config(kind: str, config: Mapping[str, Any]):
+    """The :class:`PushTask` / :class:`HangTask` of a dataset's stored ``config``."""
+    if kind == "push":
+        return PushTask.from_mapping(config)
+    if kind == "hang":
+        return HangTask.from_mapping(config)
+    raise ValueError(f"kind must be 'push' or 'hang', got {kind!r}")
+
+
+def _positive_number(name: str, value) -> float:
+    from warp_sdf.sim.shapes import _positive
+
+    return _positive(name, value)
 
 
 # ---------------------------------------------------------------------------- hang frame rule

@@ -107,3 +107,38 @@ def test_frame_helpers_numpy_torch_and_gradient():
     with pytest.raises(ValueError, match="mug_pose"):
         tasks.mug_grid_pose(np.zeros(6), lo[0], hi[0])
 
+
+
+def test_task_objects_are_shared_by_datagen_datasets_and_checks(tmp_path):
+    import dataclasses
+    import json
+
+    from warp_sdf.sim import check, datagen, storage
+
+    push = datagen.push_config("small")
+    assert isinstance(push, tasks.PushTask) and push.task() == tasks.PushTask(grid_shape=(48, 48))
+    assert push.scene_config().dt == push.dt and push.scene_config().friction == push.friction
+    assert push.step_length == pytest.approx(push.pusher_speed * push.dt)
+    hang = datagen.hang_config("paper")
+    assert hang.task() == tasks.HangTask()
+    assert hang.scene_config().settle_time == hang.settle_time
+    # a dataset's config holds the task's fields: Dataset.task reads them back
+    w = storage.DatasetWriter(tmp_path / "p", "push", dataclasses.replace(push, dt=0.2), 0, planned_shards=1)
+    w.record(w.write_shard_file(0, "train", 0, {"a": np.zeros(1)}))
+    w.finish()
+    assert storage.open_dataset(tmp_path / "p").task == tasks.PushTask(grid_shape=(48, 48), dt=0.2)
+    assert datagen._config_from_dict("push", storage.open_dataset(tmp_path / "p").config) == dataclasses.replace(
+        push, dt=0.2)
+    # a plan file may carry the task; "dt" is short for task_config.dt
+    plan = {"task": "push", "shape": {"seed": 1}, "pusher_radius": 0.02, "object_pose0": [0, 0, 0],
+            "goal": {"center": [0.2, 0.0]}, "pusher_xy": [[-0.1, 0.0]], "task_config": {"friction": 0.3}, "dt": 0.2}
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    assert check.load_plan(tmp_path / "plan.json")["task_config"] == tasks.PushTask(friction=0.3, dt=0.2)
+    plan["task_config"]["dt"] = 0.1
+    (tmp_path / "plan.json").write_text(json.dumps(plan))
+    with pytest.raises(ValueError, match="differ"):
+        check.load_plan(tmp_path / "plan.json")
+    with pytest.raises(ValueError, match="2D"):
+        tasks.PushTask(grid_shape=(4, 4, 4))
+    with pytest.raises(ValueError, match="dt"):
+        tasks.PushTask(dt=0.0)

@@ -1,0 +1,183 @@
+"""The batched augmented-Lagrangian solver on analytic problems with closed-form solutions.
+
+Every test solves a whole batch of different problems at once and compares each
+problem's solution (and multipliers) with its closed form.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from warp_sdf.planning.solver import Evaluation, SolverConfig, Structure, max_violation, rank_problems, solve
+
+
+def _circle(p):
+    """min |x - p|^2 s.t. |x|^2 = 1: x* = p / |p|, lam* = |p| - 1 (for h = |x|^2 - 1)."""
+
+    def fn(x, idx):
+        return Evaluation(cost=x - p[idx], eq=(x.square().sum(1) - 1)[:, None], ineq=x[:, :0])
+
+    return fn
+
+
+def _qp(a, w, b):
+    """min 1/2 |x - a|^2 s.t. w.x <= b: x* = a - s w, s = max(0, w.a - b) / |w|^2 = kap*."""
+
+    def fn(x, idx):
+        return Evaluation(cost=(x - a[idx]) / 2 ** 0.5, eq=x[:, :0], ineq=((w[idx] * x).sum(1) - b[idx])[:, None])
+
+    return fn
+
+
+def test_projection_onto_circle_batch():
+    g = torch.Generator().manual_seed(1)
+    B = 12
+    p = torch.randn(B, 2, generator=g, dtype=torch.float64) * 2
+    p[0] = torch.tensor([0.3, -0.2], dtype=torch.float64)  # inside the circle: lam* < 0
+    x0 = torch.randn(B, 2, generator=g, dtype=torch.float64)
+    x0 = torch.where((x0 * p).sum(1, keepdim=True) < 0, -x0, x0)  # same half-plane as p (else the saddle can attract)
+    res = solve(_circle(p), x0, SolverConfig(outer_iterations=15))
+    x_ref = p / p.norm(dim=1, keepdim=True)
+    torch.testing.assert_close(res.x, x_ref, atol=2e-5, rtol=0)
+    torch.testing.assert_close(res.lam[:, 0], p.norm(dim=1) - 1, atol=1e-3, rtol=0)
+    assert bool(res.feasible.all())
+    assert float(res.violation.max()) <= 1e-6
+    torch.testing.assert_close(res.cost, (x_ref - p).square().sum(1), atol=1e-4, rtol=0)
+
+
+def test_qp_with_inequality_batch():
+    g = torch.Generator().manual_seed(2)
+    B, D = 16, 5
+    a = torch.randn(B, D, generator=g, dtype=torch.float64)
+    w = torch.randn(B, D, generator=g, dtype=torch.float64)
+    b = torch.randn(B, generator=g, dtype=torch.float64) * 0.5
+    s = ((w * a).sum(1) - b).clamp_min(0) / w.square().sum(1)
+    assert 3 <= int((s > 0).sum()) <= B - 3  # both active and inactive constraints in the batch
+    res = solve(_qp(a, w, b), torch.zeros(B, D, dtype=torch.float64), SolverConfig())
+    torch.testing.assert_close(res.x, a - s[:, None] * w, atol=1e-5, rtol=0)
+    torch.testing.assert_close(res.kap[:, 0], s, atol=5e-4, rtol=0)
+    assert bool(res.feasible.all())
+    # an inactive constraint: solved in the first inner loops (Gauss-Newton is exact on a quadratic);
+    # convergence is declared once the cost stopped changing between two outer iterations
+    assert int(res.outer[s == 0].max()) <= 3 < int(res.outer[s > 0].max())
+
+
+def test_batch_equals_one_by_one():
+    g = torch.Generator().manual_seed(3)
+    B, D = 6, 4
+    a = torch.randn(B, D, generator=g, dtype=torch.float64)
+    w = torch.randn(B, D, generator=g, dtype=torch.float64)
+    b = torch.randn(B, generator=g, dtype=torch.float64) * 0.5
+    x0 = torch.randn(B, D, generator=g, dtype=torch.float64)
+    cfg = SolverConfig()
+    batch = solve(_qp(a, w, b), x0, cfg)
+    for i in range(B):
+        one = solve(_qp(a[i:i + 1], w[i:i + 1], b[i:i + 1]), x0[i:i + 1], cfg)
+        torch.testing.assert_close(batch.x[i], one.x[0], atol=1e-9, rtol=0)
+        assert int(batch.iterations[i]) == int(one.iterations[0])
+
+
+def test_converged_problems_stop_changing():
+    """A problem that starts at its solution stops after one outer iteration; the others run on."""
+    g = torch.Generator().manual_seed(4)
+    B, D = 5, 3
+    a = torch.randn(B, D, generator=g, dtype=torch.float64)
+    w = torch.randn(B, D, generator=g, dtype=torch.float64)
+    b = (w * a).sum(1) + 1.0  # every constraint inactive at a
+    b[1:] = (w[1:] * a[1:]).sum(1) - 1.0  # active for problems 1..4
+    x0 = torch.randn(B, D, generator=g, dtype=torch.float64)
+    x0[0] = a[0]
+    seen = []
+    res = solve(_qp(a, w, b), x0, SolverConfig(), progress=lambda info: seen.append(info["active"]))
+    torch.testing.assert_close(res.x[0], a[0], atol=0, rtol=0)  # never moved
+    assert int(res.outer[0]) == 1 and int(res.outer[1:].min()) > 1
+    assert bool(res.converged[0])
+    assert max(seen) == B and min(seen) < B  # later steps evaluated fewer rows
+
+
+def test_pruning_keeps_the_best():
+    g = torch.Generator().manual_seed(5)
+    B = 8
+    p = torch.randn(B, 2, generator=g, dtype=torch.float64) * 2
+    x0 = p / p.norm(dim=1, keepdim=True) + 0.3 * torch.randn(B, 2, generator=g, dtype=torch.float64)
+    cfg = SolverConfig(prune=((1, 3),), stop_when_feasible=False)
+    res = solve(_circle(p), x0, cfg)
+    assert int((~res.pruned).sum()) == 3
+    assert int(res.outer[res.pruned].max()) == 1
+    # the survivors are solved
+    keep = ~res.pruned
+    torch.testing.assert_close(res.x[keep], (p / p.norm(dim=1, keepdim=True))[keep], atol=2e-5, rtol=0)
+
+
+def _chain(n, target):
+    """A trajectory-like problem: min sum_t |x_t - x_{t-1}|^2 s.t. x_0 = 0 ... fixed start 0,
+    x_n = target (eq), |x_t - x_{t-1}| <= 0.4 (ineq, per step). Straight line at equal steps."""
+
+    def fn(x, idx):
+        prev = torch.cat([torch.zeros_like(x[:, :1]), x[:, :-1]], 1)
+        d = x - prev
+        return Evaluation(cost=d, eq=(x[:, -1:] - target[idx, None]), ineq=d.abs() - 0.4)
+
+    # residuals: n cost (step t depends on t-1, t), 1 eq (x_n), n ineq (t-1, t)
+    M = 2 * n + 1
+    support = torch.zeros(M, n, dtype=torch.bool)
+    group = torch.zeros(M, dtype=torch.long)
+    for t in range(n):
+        for base, gbase in ((0, 0), (n + 1, 3)):
+            support[base + t, t] = True
+            if t:
+                support[base + t, t - 1] = True
+            group[base + t] = gbase + t % 2
+    support[n, n - 1] = True
+    group[n] = 2
+    return fn, Structure(group, support)
+
+
+def test_structured_jacobian_matches_dense():
+    n = 10
+    target = torch.tensor([1.0, 2.0, -3.0], dtype=torch.float64)
+    fn, structure = _chain(n, target)
+    x0 = torch.zeros(3, n, dtype=torch.float64)
+    cfg = SolverConfig()
+    sparse = solve(fn, x0, cfg, structure=structure)
+    dense = solve(fn, x0, cfg)
+    ref = target[:, None] * torch.arange(1, n + 1, dtype=torch.float64) / n
+    torch.testing.assert_close(sparse.x, ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(sparse.x, dense.x, atol=1e-8, rtol=0)
+    assert sparse.backward_passes * 4 < dense.backward_passes  # 5 groups instead of 21 residuals
+
+
+def test_infeasible_problem_reports_its_violation():
+    """|x|^2 = 1 and x_0 >= 2 cannot both hold: not feasible, violation stays near its least value."""
+
+    def fn(x, idx):
+        return Evaluation(cost=x * 0.0, eq=(x.square().sum(1) - 1)[:, None], ineq=(2.0 - x[:, :1]))
+
+    res = solve(fn, torch.tensor([[1.5, 0.5], [0.5, -0.5]], dtype=torch.float64), SolverConfig(outer_iterations=6))
+    assert not bool(res.feasible.any())
+    # no point has a max violation below 0.697 (|x0^2 - 1| = 2 - x0 at x0 = (sqrt(13) - 1) / 2, x1 = 0);
+    # the AL ends near a compromise of the two (its multipliers grow without bound)
+    assert 0.69 <= float(res.violation.min()) <= 1.0
+    x = res.x
+    again = torch.maximum((x.square().sum(1) - 1).abs(), (2.0 - x[:, 0]).clamp_min(0))
+    torch.testing.assert_close(res.violation, again, atol=1e-12, rtol=0)
+    assert torch.isfinite(res.x).all()
+
+
+def test_rank_and_violation_helpers():
+    eq = torch.tensor([[0.0, -0.3], [0.01, 0.0], [0.0, 0.0]])
+    ineq = torch.tensor([[-1.0], [0.2], [0.05]])
+    torch.testing.assert_close(max_violation(eq, ineq), torch.tensor([0.3, 0.2, 0.05]))
+    order = rank_problems(torch.tensor([0.3, 0.0, 0.0, 0.1]), torch.tensor([1.0, 5.0, 2.0, 0.0]), tol=1e-3)
+    assert order.tolist() == [2, 1, 3, 0]
+
+
+def test_bad_evaluation_shapes_raise():
+    def fn(x, idx):
+        return Evaluation(cost=x.sum(1), eq=x[:, :0], ineq=x[:, :0])
+
+    with pytest.raises(ValueError, match="cost"):
+        solve(fn, torch.zeros(2, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="x0"):
+        solve(fn, torch.zeros(2, dtype=torch.float64))

@@ -1,0 +1,433 @@
+"""A batched constrained solver on torch: augmented Lagrangian with an inner Gauss-Newton loop.
+
+Solves B independent problems at once::
+
+    min_x  sum_i c_i(x_b)^2   s.t.   h(x_b) = 0,   g(x_b) <= 0           (b = 1 .. B)
+
+with per-problem multipliers ``lam`` (equalities), ``kap`` (inequalities) and penalty
+``mu``. The problem is a callable ``fn(x, index) -> Evaluation`` evaluated on the *active*
+rows only (``x`` is ``(b, D)``, ``index`` the ``(b,)`` problem indices of those rows), so
+converged and pruned problems cost nothing: a planner's network runs only for the
+problems still moving.
+
+Method: the PHR augmented Lagrangian (Nocedal & Wright, sec. 17.3-17.4) written as a
+sum of squares, so that the inner problem is a nonlinear least-squares problem::
+
+    M_b(x) = sum c^2 + mu/2 sum (h + lam/mu)^2 + mu/2 sum max(0, g + kap/mu)^2   (+ const)
+
+Outer iteration k: minimise M_b approximately (inner loop), then ``lam <- lam + mu h``,
+``kap <- max(0, kap + mu g)``, and ``mu <- mu_growth * mu`` (capped at ``mu_max``) for
+the problems whose violation did not fall below ``violation_shrink`` times the previous.
+
+Inner loop: Levenberg-Marquardt, i.e. damped Gauss-Newton on the residual vector ``R`` of ``M = |R|^2``, in coordinates scaled by
+``x_scale`` (metres and radians move at their own scale) and with a trust-region cap
+``max_step`` on each scaled coordinate. Per problem the step solves
+``(J^T J + d I) dz = -J^T R``; it is accepted when M decreases, and the damping d
+adapts to the ratio of actual to predicted decrease (Nielsen's rule). Why Gauss-Newton:
+the merit is a sum of squares, so J^T J is a good curvature model and the inner loop
+needs few iterations, which is what a planner whose cost is a network evaluation needs.
+(Adam was tried first: it moves every coordinate by about its step size per iteration,
+so it needs hundreds of iterations, and its precision is floored by the step size,
+which keeps the multipliers from settling: on the unit tests' circle projection it
+ended 0.19 from the solution after 1000 steps where this loop is within 1e-5 after
+about 100. L-BFGS would need line-search evaluations and stalls on the kinks of the
+hard-minimum contact term.) Jacobians come from
+backward passes, one per *group* of residuals whose supports (the variables each
+depends on) are disjoint (:class:`Structure`): a trajectory's residual at step t
+depends on steps t-1 and t only, so a handful of backward passes give the whole
+Jacobian however long the trajectory. Without a structure every residual is its own
+group (exact, M backward passes: fine for small problems). A rejected trial point
+costs one forward evaluation; the Jacobian is only needed where a step is accepted.
+
+Stopping rule, per problem:
+
+* inner loop: at most ``inner_iterations`` trial steps; stops earlier when an accepted
+  step decreased M, or the Gauss-Newton model predicts a decrease, by less than
+  ``inner_rtol * M + inner_atol``, or the step
+  ``max |dz|`` fell below ``step_tol``, or the damping exceeded ``damping_max``;
+* outer loop: *converged* when the maximum violation ``max(|h|, max(g, 0))`` is at most
+  ``violation_tol`` and (``stop_when_feasible``, or the cost changed by less than
+  ``cost_rtol`` relative since the previous outer iteration); otherwise it runs
+  ``outer_iterations`` outer iterations. Converged problems stop changing.
+* pruning (optional): after outer iteration ``k`` of ``prune = ((k, keep), ...)`` only
+  the ``keep`` best problems of the batch (feasible first, by cost; then by violation,
+  :func:`rank_problems`) stay active; the others are frozen and flagged ``pruned``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import torch
+
+__all__ = ["Evaluation", "Structure", "SolverConfig", "SolveResult", "solve", "max_violation", "rank_problems"]
+
+@dataclass
+class Evaluation:
+    """What a problem returns for its active rows.
+
+    Attributes:
+        cost: ``(b, m_c)`` cost residuals c; the objective is ``sum c^2``.
+        eq: ``(b, m_eq)`` equality residuals h (feasible: 0); ``m_eq`` may be 0.
+        ineq: ``(b, m_in)`` inequality values g (feasible: <= 0); ``m_in`` may be 0.
+    """
+
+    cost: torch.Tensor
+    eq: torch.Tensor
+    ineq: torch.Tensor
+
+    def stacked(self) -> torch.Tensor:
+        """``(b, m_c + m_eq + m_in)``: cost, eq, ineq side by side (the residual order of :class:`Structure`)."""
+        return torch.cat([self.cost, self.eq, self.ineq], dim=1)
+
+
+@dataclass
+class Structure:
+    """Sparsity of the Jacobian of the stacked residuals ``[cost, eq, ineq]`` (shared by all problems).
+
+    Attributes:
+        group: ``(M,)`` int64: residuals of one group must depend on disjoint variables,
+            so one backward pass of their sum gives each of their gradients.
+        support: ``(M, D)`` bool: the variables each residual may depend on.
+    """
+
+    group: torch.Tensor
+    support: torch.Tensor
+
+    @staticmethod
+    def dense(m: int, d: int, device=None) -> "Structure":
+        """Every residual its own group, full support (exact for any problem; M backward passes)."""
+        return Structure(torch.arange(m, device=device), torch.ones(m, d, dtype=torch.bool, device=device))
+
+
+@dataclass
+class SolverConfig:
+    """Augmented-Lagrangian solver settings (the method is in the module docstring).
+
+    Attributes:
+        outer_iterations: multiplier updates at most.
+        inner_iterations: trial steps (evaluations) per outer iteration at most.
+        mu0, mu_growth, mu_max: initial penalty, its growth factor, its cap.
+        violation_shrink: the violation must fall below this fraction of the previous
+            outer iteration's, else the penalty grows.
+        violation_tol: a problem is feasible when its maximum violation is at most this.
+        cost_rtol: outer convergence: relative change of the cost between outer iterations.
+        stop_when_feasible: stop a problem as soon as it is feasible after an outer iteration.
+        damping0: initial Levenberg-Marquardt damping (relative to the scaled J^T J).
+        damping_max: the inner loop of a problem stops when its damping exceeds this.
+        max_step: cap on each scaled coordinate of a step (|dx_i| <= max_step * x_scale_i).
+        step_tol: inner stop when the largest scaled step coordinate is below this.
+        inner_rtol, inner_atol: inner stop when an accepted step decreases M by less
+            than ``inner_rtol * M + inner_atol``.
+        prune: ``((after_outer_iteration, keep), ...)``.
+    """
+
+    outer_iterations: int = 10
+    inner_iterations: int = 20
+    mu0: float = 1.0
+    mu_growth: float = 4.0
+    mu_max: float = 1e8
+    violation_shrink: float = 0.25
+    violation_tol: float = 1e-6
+    cost_rtol: float = 1e-6
+    stop_when_feasible: bool = False
+    damping0: float = 1e-3
+    damping_max: float = 1e10
+    max_step: float = 1.0
+    step_tol: float = 1e-9
+    inner_rtol: float = 1e-10
+    inner_atol: float = 0.0
+    prune: tuple = ()
+
+    def __post_init__(self):
+        if self.outer_iterations < 1 or self.inner_iterations < 1:
+            raise ValueError("outer_iterations and inner_iterations must be >= 1")
+        if not (self.mu0 > 0 and self.mu_growth >= 1 and self.max_step > 0 and self.damping0 > 0):
+            raise ValueError("mu0 > 0, mu_growth >= 1, max_step > 0 and damping0 > 0 required")
+        for k, keep in self.prune:
+            if int(k) < 1 or int(keep) < 1:
+                raise ValueError(f"prune entries are (after_outer_iteration >= 1, keep >= 1), got {(k, keep)}")
+
+
+@dataclass
+class SolveResult:
+    """Per-problem outcome of :func:`solve`.
+
+    Attributes:
+        x: ``(B, D)`` final iterate (the last accepted point).
+        cost: ``(B,)`` objective ``sum c^2`` at x.
+        violation: ``(B,)`` ``max(|h|, max(g, 0))`` at x.
+        eq, ineq: ``(B, m_eq)``, ``(B, m_in)`` constraint values at x.
+        iterations: ``(B,)`` trial steps taken (forward evaluations with a graph).
+        outer: ``(B,)`` outer iterations done.
+        feasible: ``(B,)`` violation <= violation_tol.
+        converged: ``(B,)`` stopped by the convergence rule (not by the iteration cap).
+        pruned: ``(B,)`` frozen by pruning.
+        lam, kap, mu: final multipliers and penalties.
+        seconds: wall time of the solve.
+        evaluations: problem rows evaluated with a graph, summed over iterations.
+        backward_passes: backward passes run (Jacobian groups times accepted iterations).
+        history: one dict per outer iteration.
+    """
+
+    x: torch.Tensor
+    cost: torch.Tensor
+    violation: torch.Tensor
+    eq: torch.Tensor
+    ineq: torch.Tensor
+    iterations: torch.Tensor
+    outer: torch.Tensor
+    feasible: torch.Tensor
+    converged: torch.Tensor
+    pruned: torch.Tensor
+    lam: torch.Tensor
+    kap: torch.Tensor
+    mu: torch.Tensor
+    seconds: float = 0.0
+    evaluations: int = 0
+    backward_passes: int = 0
+    history: list = field(default_factory=list)
+
+
+def max_violation(eq: torch.Tensor, ineq: torch.Tensor) -> torch.Tensor:
+    """``(b,)`` ``max(|h|, max(g, 0))`` per row (0 for a problem without constraints)."""
+    out = torch.zeros(eq.shape[0], dtype=eq.dtype, device=eq.device)
+    if eq.shape[1]:
+        out = torch.maximum(out, eq.abs().amax(dim=1))
+    if ineq.shape[1]:
+        out = torch.maximum(out, ineq.clamp_min(0).amax(dim=1))
+    return out
+
+
+def rank_problems(violation: torch.Tensor, cost: torch.Tensor, tol: float) -> torch.Tensor:
+    """Problem indices best first: the feasible ones (violation <= tol) by cost, then the rest by violation."""
+    feasible = violation <= tol
+    primary = torch.where(feasible, torch.zeros_like(violation), violation)
+    secondary = torch.where(feasible, cost, torch.zeros_like(cost))
+    order = torch.argsort(secondary, stable=True)
+    return order[torch.argsort(primary[order], stable=True)]
+
+
+def _check_eval(ev, b: int):
+    if not isinstance(ev, Evaluation):
+        raise TypeError(f"the problem must return an Evaluation, got {type(ev).__name__}")
+    for name in ("cost", "eq", "ineq"):
+        t = getattr(ev, name)
+        if t.dim() != 2 or t.shape[0] != b:
+            raise ValueError(f"Evaluation.{name} must be (b, m) with b={b}, got {tuple(t.shape)}")
+
+
+class _AL:
+    """The augmented Lagrangian's residual map from the raw values [c, h, g] (and their Jacobian)."""
+
+    def __init__(self, mc: int, me: int, mi: int):
+        self.mc, self.me, self.mi = mc, me, mi
+
+    def split(self, v):
+        mc, me = self.mc, self.me
+        return v[:, :mc], v[:, mc:mc + me], v[:, mc + me:]
+
+    def residual(self, v, lam, kap, mu):
+        """(b, M) R with M(x) = |R|^2, and the (b, M) factor dR/dv (diagonal)."""
+        c, h, g = self.split(v)
+        s = (0.5 * mu)[:, None].sqrt()
+        shifted = g + kap / mu[:, None]
+        act = (shifted > 0).to(v.dtype)
+        r = torch.cat([c, s * (h + lam / mu[:, None]), s * shifted * act], dim=1)
+        d = torch.cat([torch.ones_like(c), s.expand_as(h), s * act], dim=1)
+        return r, d
+
+
+def _values(ev: Evaluation, dtype):
+    return ev.stacked().to(dtype)
+
+
+def _jacobian(vals: torch.Tensor, xa: torch.Tensor, groups, support: torch.Tensor) -> torch.Tensor:
+    """(b, M, D) Jacobian of vals (b, M) w.r.t. xa (b, D), one backward pass per group."""
+    b, m = vals.shape
+    J = torch.zeros(b, m, xa.shape[1], dtype=vals.dtype, device=vals.device)
+    for k, rows in enumerate(groups):
+        out = vals[:, rows].sum()
+        if not out.requires_grad:
+            continue
+        (grad,) = torch.autograd.grad(out, xa, retain_graph=k + 1 < len(groups), allow_unused=True)
+        if grad is None:
+            continue
+        grad = torch.nan_to_num(grad.to(vals.dtype), nan=0.0, posinf=0.0, neginf=0.0)
+        J[:, rows, :] = grad[:, None, :] * support[rows][None]
+    return J
+
+
+def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tensor,
+          config: SolverConfig | None = None, *, x_scale: Optional[torch.Tensor] = None,
+          structure: Optional[Structure] = None,
+          progress: Optional[Callable[[dict], None]] = None) -> SolveResult:
+    """Solve B constrained problems in one batch.
+
+    Args:
+        fn: ``fn(x (b, D), index (b,) int64) -> Evaluation`` for the active rows; row b of
+            the output may depend on ``x[b]`` only, differentiably.
+        x0: ``(B, D)`` initial guesses (floating point).
+        config: :class:`SolverConfig`.
+        x_scale: ``(D,)`` or ``(B, D)`` typical size of a step in each coordinate
+            (default ones): the damping and ``max_step`` act on ``x / x_scale``.
+        structure: the Jacobian's sparsity (:class:`Structure`); dense when None.
+        progress: called after every trial step with a dict: ``outer``, ``inner``,
+            ``active`` (rows evaluated), ``best_violation``, ``best_cost``, ``evaluations``.
+    Returns:
+        :class:`SolveResult`.
+    """
+    cfg = config or SolverConfig()
+    if not isinstance(x0, torch.Tensor) or x0.dim() != 2 or not x0.is_floating_point():
+        raise ValueError(f"x0 must be a (B, D) floating-point tensor, got {getattr(x0, 'shape', type(x0))}")
+    t_start = time.perf_counter()
+    B, D = x0.shape
+    dev, dt = x0.device, x0.dtype
+    scale = torch.ones(D, dtype=dt, device=dev) if x_scale is None else torch.as_tensor(x_scale, dtype=dt, device=dev)
+    scale = scale.expand(B, D).clone()
+    all_idx = torch.arange(B, device=dev)
+    x = x0.detach().clone()
+
+    # first evaluation: sizes, and values + Jacobian at x0
+    xa = x.clone().requires_grad_(True)
+    ev = fn(xa, all_idx)
+    _check_eval(ev, B)
+    mc, me, mi = ev.cost.shape[1], ev.eq.shape[1], ev.ineq.shape[1]
+    M = mc + me + mi
+    al = _AL(mc, me, mi)
+    if structure is None:
+        structure = Structure.dense(M, D, dev)
+    if tuple(structure.support.shape) != (M, D) or tuple(structure.group.shape) != (M,):
+        raise ValueError(f"structure must have group (M,) and support (M, D) with M={M}, D={D}, got "
+                         f"{tuple(structure.group.shape)}, {tuple(structure.support.shape)}")
+    support = structure.support.to(dev)
+    gid = structure.group.to(dev)
+    groups = [(gid == g).nonzero().squeeze(1) for g in torch.unique(gid).tolist()]
+    vals = _values(ev, dt)
+    backward_passes = 0
+    J = _jacobian(vals, xa, groups, support)
+    backward_passes += len(groups)
+    V = vals.detach()  # raw values at the current x of every problem
+
+    lam = torch.zeros(B, me, dtype=dt, device=dev)
+    kap = torch.zeros(B, mi, dtype=dt, device=dev)
+    mu = torch.full((B,), float(cfg.mu0), dtype=dt, device=dev)
+    viol = max_violation(*al.split(V)[1:])
+    prev_viol = viol.clone()
+    prev_cost = al.split(V)[0].square().sum(1)
+
+    done = torch.zeros(B, dtype=torch.bool, device=dev)
+    converged = torch.zeros(B, dtype=torch.bool, device=dev)
+    pruned = torch.zeros(B, dtype=torch.bool, device=dev)
+    iterations = torch.zeros(B, dtype=torch.long, device=dev)
+    outer_done = torch.zeros(B, dtype=torch.long, device=dev)
+    damping = torch.full((B,), float(cfg.damping0), dtype=dt, device=dev)
+    nu = torch.full((B,), 2.0, dtype=dt, device=dev)
+    prune = {int(k): int(keep) for k, keep in cfg.prune}
+    evaluations = B
+    history = []
+
+    for k in range(cfg.outer_iterations):
+        active = ~done
+        if not bool(active.any()):
+            break
+        inner_active = active.clone()
+        damping[active] = damping[active].clamp(cfg.damping0, 1e3)  # carried over: it has learnt the curvature GN misses
+        nu[active] = 2.0
+        for i in range(cfg.inner_iterations):
+            idx = inner_active.nonzero().squeeze(1)
+            if idx.numel() == 0:
+                break
+            with torch.no_grad():
+                R, dR = al.residual(V[idx], lam[idx], kap[idx], mu[idx])
+                merit = R.square().sum(1)
+                Jr = J[idx] * dR[:, :, None] * scale[idx][:, None, :]  # dR/dz
+                A = Jr.transpose(1, 2) @ Jr
+                grad = Jr.transpose(1, 2) @ R[:, :, None]  # (b, D, 1), half the gradient of M in z
+                diag = torch.diagonal(A, dim1=1, dim2=2)
+                # Marquardt's scaling (damping times diag(J^T J)) plus a small floor for
+                # coordinates that no residual sees at this point
+                reg = damping[idx][:, None] * (diag + diag.mean(1, keepdim=True) * 1e-6 + 1e-30)
+                dz, info = torch.linalg.solve_ex(A + torch.diag_embed(reg), grad)
+                dz = torch.where((info == 0)[:, None], -dz.squeeze(2), torch.zeros_like(dz.squeeze(2)))
+                dz = torch.nan_to_num(dz, nan=0.0, posinf=0.0, neginf=0.0)
+                big = dz.abs().amax(1)
+                dz = dz * torch.clamp(cfg.max_step / big.clamp_min(1e-300), max=1.0)[:, None]
+                predicted = merit - (R + (Jr @ dz[:, :, None]).squeeze(2)).square().sum(1)
+                step = dz * scale[idx]
+            xa = (x[idx] + step).requires_grad_(True)
+            ev = fn(xa, idx)
+            vals = _values(ev, dt)
+            evaluations += int(idx.numel())
+            iterations[idx] += 1
+            with torch.no_grad():
+                R_new, _ = al.residual(vals.detach(), lam[idx], kap[idx], mu[idx])
+                merit_new = R_new.square().sum(1)
+                actual = merit - merit_new
+                ok = torch.isfinite(merit_new) & (actual > 0)
+                rho = actual / predicted.clamp_min(1e-300)
+            Jn = _jacobian(vals, xa, groups, support) if bool(ok.any()) else None
+            if Jn is not None:
+                backward_passes += len(groups)
+            with torch.no_grad():
+                acc = idx[ok]
+                if acc.numel():
+                    x[acc] = xa.detach()[ok]
+                    V[acc] = vals.detach()[ok]
+                    J[acc] = Jn[ok]
+                    f = torch.clamp(1 - (2 * rho[ok] - 1) ** 3, min=1 / 3)
+                    damping[acc] = damping[acc] * f
+                    nu[acc] = 2.0
+                rej = idx[~ok]
+                if rej.numel():
+                    damping[rej] = damping[rej] * nu[rej]
+                    nu[rej] = nu[rej] * 2
+                floor = cfg.inner_rtol * merit + cfg.inner_atol
+                small = (ok & (actual <= floor)) | (predicted <= floor)
+                stop = small | (big <= cfg.step_tol) | (damping[idx] > cfg.damping_max)
+                inner_active[idx[stop]] = False
+            if progress is not None:
+                with torch.no_grad():
+                    c_a, h_a, g_a = al.split(V[idx])
+                    v_a, cost_a = max_violation(h_a, g_a), c_a.square().sum(1)
+                    best = rank_problems(v_a, cost_a, cfg.violation_tol)[0]
+                progress({"outer": k, "inner": i, "active": int(idx.numel()), "best_violation": float(v_a[best]),
+                          "best_cost": float(cost_a[best]), "evaluations": evaluations})
+
+        idx = active.nonzero().squeeze(1)
+        with torch.no_grad():
+            c, h, g = al.split(V[idx])
+            v = max_violation(h, g)
+            cost = c.square().sum(1)
+            if me:
+                lam[idx] = lam[idx] + mu[idx, None] * h
+            if mi:
+                kap[idx] = (kap[idx] + mu[idx, None] * g).clamp_min(0)
+            grow = (v > cfg.violation_shrink * prev_viol[idx]) & (v > cfg.violation_tol)
+            mu[idx] = torch.where(grow, (mu[idx] * cfg.mu_growth).clamp_max(cfg.mu_max), mu[idx])
+            feas = v <= cfg.violation_tol
+            small = (cost - prev_cost[idx]).abs() <= cfg.cost_rtol * (cost.abs() + prev_cost[idx].abs() + 1e-300)
+            stop = feas & (small | cfg.stop_when_feasible)
+            converged[idx[stop]] = True
+            done[idx[stop]] = True
+            prev_viol[idx], prev_cost[idx], viol[idx] = v, cost, v
+            outer_done[idx] += 1
+            if (k + 1) in prune:
+                live = (~pruned & ~converged).nonzero().squeeze(1)
+                allc = al.split(V)[0].square().sum(1)
+                order = live[rank_problems(viol[live], allc[live], cfg.violation_tol)]
+                drop = order[prune[k + 1]:]
+                pruned[drop] = True
+                done[drop] = True
+        history.append({"outer": k, "active": int(idx.numel()), "best_violation": float(viol.min()),
+                        "mu_max": float(mu.max()), "evaluations": evaluations, "seconds": time.perf_counter() - t_start})
+
+    c, h, g = al.split(V)
+    viol = max_violation(h, g)
+    return SolveResult(x=x, cost=c.square().sum(1), violation=viol, eq=h.clone(), ineq=g.clone(),
+                       iterations=iterations, outer=outer_done, feasible=viol <= cfg.violation_tol,
+                       converged=converged, pruned=pruned, lam=lam, kap=kap, mu=mu,
+                       seconds=time.perf_counter() - t_start, evaluations=evaluations,
+                       backward_passes=backward_passes, history=history)

@@ -1,8 +1,8 @@
 import os
-import pathlib
 
-# A stable Warp kernel cache: kernels compile once per machine, not once per run.
-os.environ.setdefault("WARP_CACHE_PATH", str(pathlib.Path(__file__).resolve().parents[1] / ".warp_cache"))
+# Warp's kernel cache is left where Warp puts it (its user cache, or WARP_CACHE_PATH if
+# set): the tests and the command line share one cache, so kernels compile once per
+# machine, not once for the tests and again for the first real command.
 
 import pytest
 import torch

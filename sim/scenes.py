@@ -34,6 +34,8 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from warp_sdf.sim.geometry import positive
+
 __all__ = [
     "PushSceneConfig",
     "HangSceneConfig",
@@ -104,10 +106,10 @@ class PushSceneConfig:
             raise ValueError(f"start_overlap_tol must be >= 0 [m], got {self.start_overlap_tol}")
         if self.sleep_speed < 0:
             raise ValueError(f"sleep_speed must be >= 0 [m/s], got {self.sleep_speed}")
-        _check_positive("dt", self.dt)
-        _check_positive("density", self.density)
-        _check_positive("rigid_gap", self.rigid_gap)
-        _check_positive("voxel_pitch", self.voxel_pitch)
+        positive("dt", self.dt)
+        positive("density", self.density)
+        positive("rigid_gap", self.rigid_gap)
+        positive("voxel_pitch", self.voxel_pitch)
         if self.contact_tol < 0:
             raise ValueError(f"contact_tol must be >= 0 [m], got {self.contact_tol}")
         if self.friction < 0:
@@ -161,7 +163,7 @@ class HangSceneConfig:
 
     def __post_init__(self):
         for name in ("settle_time", "sim_dt", "density", "rigid_gap", "voxel_pitch"):
-            _check_positive(name, getattr(self, name))
+            positive(name, getattr(self, name))
         if int(self.iterations) < 1:
             raise ValueError(f"iterations must be a positive integer, got {self.iterations}")
         if self.friction < 0:
@@ -173,11 +175,6 @@ class HangSceneConfig:
     def step_count(self) -> int:
         """Substeps simulated per drop test."""
         return int(math.ceil(self.settle_time / self.sim_dt - 1e-9))
-
-
-def _check_positive(name, value):
-    if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
 # ============================================================================ small math

@@ -41,6 +41,8 @@ from typing import Sequence
 
 import numpy as np
 
+from warp_sdf.sim.geometry import polygon_area, polygon_centroid, positive, triangulate_polygon
+
 __all__ = [
     "Primitive",
     "PushShape",
@@ -88,16 +90,6 @@ def _rng(seed) -> np.random.Generator:
     if seed is None or isinstance(seed, (int, np.integer)):
         return np.random.default_rng(seed)
     raise TypeError(f"seed must be an int, None or a numpy.random.Generator, got {type(seed).__name__}")
-
-
-def _positive(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be a positive finite number [m], got {value!r}")
-    return v
 
 
 # ============================================================================ primitives
@@ -166,54 +158,6 @@ def capsule_between(p0, p1, radius: float) -> Primitive:
 # ============================================================================ prisms (pushing)
 
 
-def _polygon_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-
-
-def _polygon_centroid(poly: np.ndarray) -> np.ndarray:
-    x, y = poly[:, 0], poly[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
-    cross = x * yn - xn * y
-    a = 0.5 * cross.sum()
-    return np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * a)
-
-
-def _ear_clip(poly: np.ndarray) -> np.ndarray:
-    """Triangles (K, 3) of vertex indices of a simple counter-clockwise polygon."""
-    idx = list(range(len(poly)))
-    tris = []
-
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    guard = 0
-    while len(idx) > 3:
-        guard += 1
-        if guard > 10 * len(poly) ** 2:
-            raise ValueError("polygon is not simple (ear clipping found no ear)")
-        n = len(idx)
-        for k in range(n):
-            i0, i1, i2 = idx[k - 1], idx[k], idx[(k + 1) % n]
-            a, b, c = poly[i0], poly[i1], poly[i2]
-            if cross(a, b, c) <= 1e-15:
-                continue
-            inside = False
-            for j in idx:
-                if j in (i0, i1, i2):
-                    continue
-                p = poly[j]
-                if cross(a, b, p) >= 0 and cross(b, c, p) >= 0 and cross(c, a, p) >= 0:
-                    inside = True
-                    break
-            if not inside:
-                tris.append((i0, i1, i2))
-                idx.pop(k)
-                break
-    tris.append(tuple(idx))
-    return np.asarray(tris, dtype=np.int64)
-
-
 def _extrude(poly: np.ndarray, height: float):
     """Watertight prism over the CCW polygon ``poly`` (N, 2), z in [-height/2, height/2]."""
     import trimesh
@@ -223,7 +167,7 @@ def _extrude(poly: np.ndarray, height: float):
     verts = np.concatenate(
         [np.column_stack([poly, np.full(n, -h)]), np.column_stack([poly, np.full(n, h)])]
     )
-    cap = _ear_clip(poly)
+    cap = triangulate_polygon(poly, return_indices=True, keep_all_vertices=True)
     faces = [cap + n, cap[:, ::-1]]
     i = np.arange(n)
     j = (i + 1) % n
@@ -236,7 +180,7 @@ def _extrude(poly: np.ndarray, height: float):
 def _prism_primitive(part: np.ndarray, height: float) -> Primitive:
     """A convex prism over the convex polygon ``part`` as a box when it is an axis-aligned rectangle."""
     lo, hi = part.min(0), part.max(0)
-    is_rect = len(part) == 4 and np.isclose(abs(_polygon_area(part)), np.prod(hi - lo), rtol=1e-9, atol=1e-15)
+    is_rect = len(part) == 4 and np.isclose(abs(polygon_area(part)), np.prod(hi - lo), rtol=1e-9, atol=1e-15)
     if is_rect:
         c = 0.5 * (lo + hi)
         he = 0.5 * (hi - lo)
@@ -271,7 +215,7 @@ class PushShape:
     @property
     def area(self) -> float:
         """Footprint area [m^2]."""
-        return _polygon_area(self.footprint)
+        return polygon_area(self.footprint)
 
     @property
     def radius(self) -> float:
@@ -324,13 +268,13 @@ def _sdf_of_mesh(grid, mesh, plane_z, device):
 def _make_push_shape(kind: str, params: dict, polygon: np.ndarray, parts: Sequence[np.ndarray],
                      height: float) -> PushShape:
     polygon = np.asarray(polygon, dtype=np.float64)
-    if _polygon_area(polygon) < 0:
+    if polygon_area(polygon) < 0:
         polygon = polygon[::-1].copy()
-    c = _polygon_centroid(polygon)
+    c = polygon_centroid(polygon)
     parts_c = []
     for p in parts:
         p = np.asarray(p, dtype=np.float64) - c
-        parts_c.append(p if _polygon_area(p) > 0 else p[::-1].copy())
+        parts_c.append(p if polygon_area(p) > 0 else p[::-1].copy())
     return PushShape(kind=kind, params=params, footprint=polygon - c, convex_parts=tuple(parts_c),
                      height=float(height))
 
@@ -341,7 +285,7 @@ def _rect(x0, y0, x1, y1) -> np.ndarray:
 
 def box_shape(size_x: float, size_y: float, height: float = 0.06) -> PushShape:
     """A box of footprint ``size_x`` x ``size_y`` and ``height`` [m], centred."""
-    sx, sy, h = _positive("size_x", size_x), _positive("size_y", size_y), _positive("height", height)
+    sx, sy, h = positive("size_x", size_x, "m"), positive("size_y", size_y, "m"), positive("height", height, "m")
     r = _rect(-sx / 2, -sy / 2, sx / 2, sy / 2)
     return _make_push_shape("box", {"size_x": sx, "size_y": sy}, r, [r], h)
 
@@ -355,8 +299,8 @@ def l_shape(size_x: float, size_y: float, arm_x: float, arm_y: float, height: fl
         arm_y: thickness of the horizontal arm (< size_y) [m].
         height: prism height [m].
     """
-    sx, sy = _positive("size_x", size_x), _positive("size_y", size_y)
-    ax, ay, h = _positive("arm_x", arm_x), _positive("arm_y", arm_y), _positive("height", height)
+    sx, sy = positive("size_x", size_x, "m"), positive("size_y", size_y, "m")
+    ax, ay, h = positive("arm_x", arm_x, "m"), positive("arm_y", arm_y, "m"), positive("height", height, "m")
     if ax >= sx or ay >= sy:
         raise ValueError(f"arm_x < size_x and arm_y < size_y required, got arm_x={ax}, size_x={sx}, "
                          f"arm_y={ay}, size_y={sy}")
@@ -497,8 +441,8 @@ def goal_region(seed=None, *, center=None, half_extent: float = GOAL_HALF_EXTENT
     Returns:
         A :class:`GoalRegion`.
     """
-    h = _positive("half_extent", half_extent)
-    t = _positive("table_half_extent", table_half_extent)
+    h = positive("half_extent", half_extent, "m")
+    t = positive("table_half_extent", table_half_extent, "m")
     if center is None:
         lim = t - 2 * h
         if lim <= 0:
@@ -617,7 +561,7 @@ class MugShape:
 
     def __post_init__(self):
         for name in ("body_radius", "body_height", "wall_thickness", "handle_arc_radius", "handle_tube_radius"):
-            _positive(name, getattr(self, name))
+            positive(name, getattr(self, name), "m")
         if self.wall_thickness >= self.body_radius:
             raise ValueError(f"wall_thickness must be below body_radius, got {self.wall_thickness} >= {self.body_radius}")
         if not 0 < self.handle_half_angle < math.pi:
@@ -785,7 +729,7 @@ class HookShape:
         if self.family not in HOOK_FAMILIES:
             raise ValueError(f"family must be one of {HOOK_FAMILIES}, got {self.family!r}")
         for name in ("post_height", "post_radius", "bar_height", "bar_length", "bar_radius"):
-            _positive(name, getattr(self, name))
+            positive(name, getattr(self, name), "m")
         if self.bar_height > self.post_height:
             raise ValueError(f"bar_height must not exceed post_height, got {self.bar_height} > {self.post_height}")
 

@@ -34,6 +34,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from warp_sdf.sim.geometry import positive
 from warp_sdf.sim.scenes import HangSceneConfig, PushSceneConfig
 
 __all__ = [
@@ -82,7 +83,7 @@ class PushTask:
             raise ValueError(f"a push task's grid is 2D, got grid_lo={self.grid_lo}, grid_hi={self.grid_hi}, "
                              f"grid_shape={self.grid_shape}")
         for name in ("dt", "table_half_extent", "pusher_speed"):
-            _positive_number(name, getattr(self, name))
+            positive(name, getattr(self, name))
         if not float(self.friction) >= 0:
             raise ValueError(f"friction must be >= 0, got {self.friction!r}")
 
@@ -137,7 +138,7 @@ class HangTask:
         if len(self.grid_shape) != 3:
             raise ValueError(f"a hang task's grid is 3D, got grid_shape={self.grid_shape}")
         for name in ("grid_half_extent", "settle_time", "sim_dt"):
-            _positive_number(name, getattr(self, name))
+            positive(name, getattr(self, name))
         if not float(self.pose_margin) >= 0 or not float(self.friction) >= 0:
             raise ValueError(f"pose_margin and friction must be >= 0, got {self.pose_margin!r}, {self.friction!r}")
 
@@ -175,12 +176,6 @@ def task_from_config(kind: str, config: Mapping[str, Any]):
     if kind == "hang":
         return HangTask.from_mapping(config)
     raise ValueError(f"kind must be 'push' or 'hang', got {kind!r}")
-
-
-def _positive_number(name: str, value) -> float:
-    from warp_sdf.sim.shapes import _positive
-
-    return _positive(name, value)
 
 
 # ---------------------------------------------------------------------------- hang frame rule

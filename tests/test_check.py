@@ -8,11 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from warp_sdf.sim.check import (
+from warp_sdf.sim.check import goal_coverage
+from warp_sdf.sim.geometry import (
     clip_convex_polygon,
-    goal_coverage,
     polygon_area,
+    polygon_centroid,
     polygon_intersection_area,
+    positive,
     transform_polygon,
     triangulate_polygon,
 )
@@ -120,6 +122,36 @@ def test_clip_and_bad_input():
         goal_coverage(tri, [0, 0], sq)
     with pytest.raises(ValueError, match="goal_polygon"):
         goal_coverage(tri, [0, 0, 0], [[0, 0], [1, 1]])
+
+
+def test_triangulation_indices_centroid_and_positive():
+    L = _l_shape(0.1, 0.08, 0.03, 0.02)
+    # clockwise input, a repeated vertex and a collinear middle vertex
+    messy = np.concatenate([L[:1], L[:1], [[0.05, 0.0]], L[1:]])[::-1]
+    idx = triangulate_polygon(messy, return_indices=True)
+    tris = triangulate_polygon(messy)
+    np.testing.assert_array_equal(messy[idx], tris)
+    assert sum(polygon_area(t) for t in tris) == pytest.approx(polygon_area(L), rel=1e-12)
+    assert all(polygon_area(t) > 0 for t in tris)  # counter-clockwise
+    assert len(tris) == len(L) - 2  # the repeated and the collinear vertex are in no triangle
+    # for a prism's caps every vertex (but a repeat) must be in some triangle
+    caps = triangulate_polygon(messy, return_indices=True, keep_all_vertices=True)
+    assert len(np.unique(caps)) == len(messy) - 1 and len(caps) == len(messy) - 3
+    assert sum(polygon_area(t) for t in messy[caps]) == pytest.approx(polygon_area(L), rel=1e-12)
+    # the L's centroid from its two rectangles
+    a1, c1 = 0.1 * 0.02, np.array([0.05, 0.01])
+    a2, c2 = 0.03 * 0.06, np.array([0.015, 0.05])
+    np.testing.assert_allclose(polygon_centroid(L), (a1 * c1 + a2 * c2) / (a1 + a2), rtol=1e-12)
+    np.testing.assert_allclose(polygon_centroid(L[::-1]), polygon_centroid(L), rtol=1e-12)
+    assert positive("r", np.float32(0.5), "m") == 0.5
+    with pytest.raises(ValueError, match=r"r must be a positive finite number \[m\]"):
+        positive("r", -1, "m")
+    with pytest.raises(ValueError, match="r must"):
+        positive("r", float("nan"))
+    with pytest.raises(TypeError, match="r must be a number"):
+        positive("r", "0.1")
+    with pytest.raises(TypeError, match="r must be a number"):
+        positive("r", True)
 
 
 # ---------------------------------------------------------------------------- in Newton

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from warp_sdf.sim import shapes as S
+from warp_sdf.sim.geometry import polygon_area
 
 
 def _rotate(q, v):
@@ -57,7 +58,7 @@ def test_push_shape_mesh_is_closed_prism_of_footprint(kind):
     # origin at the footprint's area centroid: the mesh's centre of mass projects onto it
     np.testing.assert_allclose(mesh.center_mass, [0.0, 0.0, 0.0], atol=1e-9)
     # convex parts tile the footprint: areas add up, each part is CCW and convex
-    part_areas = [S._polygon_area(p) for p in shape.convex_parts]
+    part_areas = [polygon_area(p) for p in shape.convex_parts]
     assert all(a > 0 for a in part_areas)
     assert sum(part_areas) == pytest.approx(shape.area, rel=1e-9)
     for p in shape.convex_parts:

@@ -36,6 +36,8 @@ __all__ = [
     "load_dynamics_model",
     "add_train_arguments",
     "config_from_args",
+    "make_task",
+    "summary",
 ]
 
 #: input representation each model kind is rendered in
@@ -274,3 +276,16 @@ def config_from_args(args, resume_from: Path | None = None) -> DynamicsTrainConf
     config.data = str(Path(config.data).resolve())
     config.channels = tuple(config.channels)
     return config
+
+
+def make_task() -> DynamicsTask:
+    """The task object for :func:`warp_sdf.training.train.train`."""
+    return DynamicsTask()
+
+
+def summary(result: dict, config: DynamicsTrainConfig) -> str:
+    """One line of the final validation numbers."""
+    v = result.get("val") or {}
+    parts = [f"{k[4:]} {v[k]:.3f}" for k in ("val_rmse_mm", "val_rmse_contact_mm", "val_rmse_free_mm",
+                                              "val_identity_rmse_contact_mm") if v.get(k) is not None]
+    return "validation " + (", ".join(parts) if parts else "not run")

@@ -65,6 +65,7 @@ __all__ = [
     "options_from_args",
     "add_config_arguments",
     "resolve_config",
+    "JOBS",
     "add_arguments",
     "run",
 ]
@@ -226,20 +227,6 @@ def _step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed((int(seed) * 1_000_003 + int(step)) % (2**63))
 
 
-class _Order:
-    """Epoch permutations computed on demand (the two most recent kept)."""
-
-    def __init__(self, order_of_epoch: Callable[[int], np.ndarray]):
-        self._f, self._cache = order_of_epoch, {}
-
-    def __call__(self, epoch: int) -> np.ndarray:
-        if epoch not in self._cache:
-            if len(self._cache) >= 2:
-                self._cache.pop(min(self._cache))
-            self._cache[epoch] = self._f(epoch)
-        return self._cache[epoch]
-
-
 class _Curves:
     """``curves.csv`` (rank 0) and the rerun recording's scalars."""
 
@@ -309,6 +296,7 @@ def train(task: Task, config: TrainConfig, options: RunOptions, on_step: Callabl
     """
     rank, world, local_rank = distributed_env()
     device = resolve_device(options.device, local_rank)
+    threads_before = torch.get_num_threads()
     if options.threads:
         torch.set_num_threads(int(options.threads))
     out = Path(options.out)
@@ -464,6 +452,7 @@ def train(task: Task, config: TrainConfig, options: RunOptions, on_step: Callabl
             curves.close()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        torch.set_num_threads(threads_before)
     if world > 1:
         torch.distributed.barrier()
     return {"step": step, "stopped": stopped, "best": best, "val": val, "out": str(out)}
@@ -551,14 +540,22 @@ def resolve_config(cls: type, args, stored: dict | None = None, **fixed) -> Trai
     return cls(**values)
 
 
-def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
-    """Arguments of ``warp-sdf train <subcommand>``."""
-    if subcommand == "dynamics":
-        from warp_sdf.training import dynamics
+#: job name -> module providing add_train_arguments(parser), config_from_args(args, resume_from),
+#: make_task() and summary(result, config) -> str. The hang job adds its entry here.
+JOBS = {"dynamics": "warp_sdf.training.dynamics"}
 
-        dynamics.add_train_arguments(parser)
-    else:
-        raise UsageError(f"warp-sdf train {subcommand}: not provided by warp_sdf.training.train yet")
+
+def _job_module(subcommand: str):
+    import importlib
+
+    if subcommand not in JOBS:
+        raise UsageError(f"warp-sdf train {subcommand}: no such job here (jobs: {', '.join(sorted(JOBS))})")
+    return importlib.import_module(JOBS[subcommand])
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    """Arguments of ``warp-sdf train <subcommand>``: the job's config flags, then run control."""
+    _job_module(subcommand).add_train_arguments(parser)
     g = parser.add_argument_group("run control (not part of the config; may change on --resume)")
     g.add_argument("--out", required=True, metavar="RUN", help="run directory (checkpoints, curves.csv, train.rrd)")
     g.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda or cuda:N")
@@ -580,22 +577,18 @@ def options_from_args(args) -> RunOptions:
 
 def run(args) -> int:
     """Entry point of ``warp-sdf train <subcommand>``; returns the exit code."""
-    if args.subcommand != "dynamics":
-        raise UsageError(f"warp-sdf train {args.subcommand}: not provided by warp_sdf.training.train yet")
-    from warp_sdf.training import dynamics
-
+    job = _job_module(args.subcommand)
     options = options_from_args(args)
-    config = dynamics.config_from_args(args, resume_from=Path(options.out) / LAST if options.resume else None)
-    res = train(dynamics.DynamicsTask(), config, options)
-    rank = distributed_env()[0]
-    if rank == 0:
-        v = res["val"] or {}
-        msg = ", ".join(f"{k} {v[k]:.3f}" for k in ("val_rmse_mm", "val_rmse_contact_mm", "val_rmse_free_mm")
-                        if v.get(k) is not None)
-        state = {None: "done", "halt": "halted (resume with --resume)", "time": "time limit (resume with --resume)",
-                 "signal": "stopped by signal (resume with --resume)"}[res["stopped"]]
-        print(f"train dynamics {config.model}: step {res['step']}/{config.max_steps} {state}; {msg}; {res['out']}")
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        torch.distributed.destroy_process_group()
+    config = job.config_from_args(args, resume_from=Path(options.out) / LAST if options.resume else None)
+    try:
+        res = train(job.make_task(), config, options)
+        if distributed_env()[0] == 0:
+            state = {None: "done", "halt": "halted (continue with --resume)",
+                     "time": "time limit reached (continue with --resume)",
+                     "signal": "stopped by a signal (continue with --resume)"}[res["stopped"]]
+            print(f"train {args.subcommand} {config.model}: step {res['step']}/{config.max_steps} {state}; "
+                  f"{job.summary(res, config)}; {res['out']}")
+    finally:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     return 0
-

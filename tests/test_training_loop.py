@@ -1,0 +1,225 @@
+"""The dynamics jobs end to end on tiny real push datasets (warp-sdf datagen push, small preset).
+
+A real training run, exact resume after a kill, refusals, evaluation against an
+independent computation, and DistributedDataParallel with two gloo processes.
+"""
+
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import warp_sdf as ws
+from warp_sdf.errors import UsageError
+from warp_sdf.training import checkpoint as ckpt
+from warp_sdf.training.dynamics import DynamicsTask, DynamicsTrainConfig, load_dynamics_model
+from warp_sdf.training.evaluate import evaluate_dynamics
+from warp_sdf.training.train import RunOptions, train
+
+
+@pytest.fixture(scope="module")
+def push_data(tmp_path_factory):
+    from warp_sdf.sim import datagen
+
+    root = tmp_path_factory.mktemp("push")
+    cfg = dataclasses.replace(datagen.push_config("small"), splits={"train": 4})
+    datagen.generate("push", cfg, 3, root / "train", workers=1, progress=False)
+    datagen.generate("push", dataclasses.replace(cfg, splits={"train": 2}), 4, root / "eval", workers=1, progress=False)
+    return root
+
+
+def _config(push_data, **kw):
+    base = dict(data=str(push_data / "train"), max_steps=8, batch_size=4, lr=3e-3, warmup_steps=2, val_every=4,
+                checkpoint_every=2, log_every=1, val_fraction=0.25, val_max_samples=16, channels=(8, 16))
+    base.update(kw)
+    return DynamicsTrainConfig(**base)
+
+
+def _opts(out, **kw):
+    # one thread: on a shared, oversubscribed CPU two spinning threads run several times slower
+    return RunOptions(out=str(out), device="cpu", progress=False, threads=1, **kw)
+
+
+def _curves(run):
+    with open(run / "curves.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_training_run(push_data, tmp_path):
+    run = tmp_path / "run"
+    cfg = _config(push_data, max_steps=40, batch_size=8, val_every=20, checkpoint_every=20, val_max_samples=32,
+                  channels=(8, 16, 32, 32))
+    res = train(DynamicsTask(), cfg, _opts(run))
+    assert res["step"] == 40 and res["stopped"] is None
+    rows = _curves(run)
+    assert [int(r["step"]) for r in rows] == list(range(1, 41))
+    loss = np.array([float(r["train_loss"]) for r in rows])
+    assert np.isfinite(loss).all() and loss[-5:].mean() < 0.85 * loss[:5].mean()
+    val = rows[-1]
+    # F_flow starts at the identity (zero flow); 40 steps already predict contact steps better than it
+    assert 0 < float(val["val_rmse_contact_mm"]) < 0.9 * float(val["val_identity_rmse_contact_mm"])
+    assert (run / "train.rrd").stat().st_size > 0
+    last = ckpt.load_checkpoint(run / "last.pt", job="dynamics")
+    m = last.meta
+    assert m["step"] == 40 and m["config"]["model"] == "flow" and m["config_class"] == "DynamicsTrainConfig"
+    manifest = json.loads((push_data / "train" / "manifest.json").read_text())
+    assert m["dataset"]["id"] == manifest["id"] and len(m["dataset"]["manifest_sha256"]) == 64
+    assert "source" in m and isinstance(m["command"], list) and m["split"]["val_scenes"] == 1
+    assert torch.equal(last["tensors"]["split.val_scenes"].sort().values,
+                       last["tensors"]["split.val_scenes"]) and "optimizer" in last
+    final = ckpt.load_checkpoint(run / "model.pt")
+    assert "optimizer" not in final and "rng" not in final
+    model, spec = load_dynamics_model(final)
+    assert spec["kind"] == "flow" and spec["grid"]["shape"] == [48, 48]
+    # a second run into the same directory is refused unless it resumes
+    with pytest.raises(UsageError, match="pass --resume"):
+        train(DynamicsTask(), cfg, _opts(run))
+    with pytest.raises(UsageError, match="another config.*lr"):
+        train(DynamicsTask(), dataclasses.replace(cfg, lr=1e-2, max_steps=20), _opts(run, resume=True))
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_resume_after_kill_is_exact(push_data, tmp_path):
+    cfg = _config(push_data)
+    full = tmp_path / "full"
+    train(DynamicsTask(), cfg, _opts(full))
+
+    part = tmp_path / "part"
+
+    def kill_at_5(step, loss):
+        if step == 5:  # last checkpoint at step 4: step 5 is lost, as with a SIGKILL
+            raise _Killed()
+
+    with pytest.raises(_Killed):
+        train(DynamicsTask(), cfg, _opts(part), on_step=kill_at_5)
+    assert ckpt.load_checkpoint(part / "last.pt").meta["step"] == 4
+    r = train(DynamicsTask(), cfg, _opts(part, resume=True, halt_at_step=7))  # halted (checkpointed) at 7
+    assert r["stopped"] == "halt" and r["step"] == 7
+    train(DynamicsTask(), cfg, _opts(part, resume=True))
+
+    a, b = _curves(full), _curves(part)
+    assert [r["step"] for r in a] == [r["step"] for r in b]
+    for ra, rb in zip(a, b):
+        for k in ra:
+            if k.startswith("train_") or k.startswith("val_") or k == "lr":
+                assert ra[k] == rb[k], (ra["step"], k)  # same text = same float, bit for bit
+    wa = ckpt.load_checkpoint(full / "model.pt")["model"]
+    wb = ckpt.load_checkpoint(part / "model.pt")["model"]
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+@pytest.mark.parametrize("kind", ["direct", "occupancy", "pointcloud"])
+def test_baselines_train(push_data, tmp_path, kind):
+    cfg = _config(push_data, model=kind, max_steps=3, val_every=3, checkpoint_every=3,
+                  channels=(8, 8, 8) if kind == "pointcloud" else (8, 16), point_count=16)
+    res = train(DynamicsTask(), cfg, _opts(tmp_path / kind, rerun=False))
+    assert res["step"] == 3 and res["val"]["val_rmse_mm"] > 0
+    assert load_dynamics_model(ckpt.load_checkpoint(tmp_path / kind / "model.pt"))[1]["kind"] == kind
+
+
+def test_eval_against_direct_computation(push_data, tmp_path):
+    run = tmp_path / "run"
+    train(DynamicsTask(), _config(push_data, max_steps=4, val_every=4, checkpoint_every=4), _opts(run, rerun=False))
+    rrd = tmp_path / "eval.rrd"
+    res = evaluate_dynamics([str(run / "model.pt")], str(push_data / "eval"), device="cpu", batch_size=5,
+                            rerun=str(rrd), rerun_samples=2, progress=False)
+    json.dumps(res, allow_nan=False)  # no bare NaN anywhere
+    assert rrd.stat().st_size > 0
+    from warp_sdf.sim.storage import open_dataset
+
+    ds = open_dataset(push_data / "eval")
+    pairs = ds.push_pairs(1)
+    grid = ws.Grid(ds.config["grid_lo"], ds.config["grid_hi"], ds.config["grid_shape"])
+    model, _ = load_dynamics_model(ckpt.load_checkpoint(run / "model.pt"))
+    rm, ri, con = [], [], []
+    for i in range(len(pairs)):  # one sample at a time, each render on its own
+        b = pairs[i]
+        phi = torch.from_numpy(b["sdf_object"])
+        pq = torch.cat([torch.from_numpy(b["pusher_xy"]), torch.zeros(2, 1)], 1)
+        prev = ws.transform(phi, grid, torch.from_numpy(b["object_pose"][0]))
+        true = ws.transform(phi, grid, torch.from_numpy(b["object_pose"][1]))
+        push = ws.transform(torch.from_numpy(b["sdf_pusher"]), grid, pq)
+        with torch.no_grad():
+            pred = model({"object_sdf": prev[None, None], "pusher_sdf": push[None]})[0]
+        rm.append(float((pred - true).square().mean().sqrt()) * 1e3)
+        ri.append(float((prev - true).square().mean().sqrt()) * 1e3)
+        con.append(bool(b["contact"]))
+    rm, ri, con = np.array(rm), np.array(ri), np.array(con)
+    s = res["samples"]
+    assert s["evaluated"] == len(pairs) == s["contact"] + s["no_contact"] and s["contact"] == con.sum()
+    assert s["skipped_total"] == sum(pairs.skipped.values())
+    row, ident = res["models"][0], res["identity"]
+    for group, mask in (("contact", con), ("no_contact", ~con)):
+        np.testing.assert_allclose(ident[group]["rmse_mean_mm"], ri[mask].mean(), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(row[group]["rmse_mean_mm"], rm[mask].mean(), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(row[group]["rmse_std_mm"], rm[mask].std(), rtol=1e-3, atol=1e-5)
+    assert row["ratio_to_identity_contact"] == pytest.approx(rm[con].mean() / ri[con].mean(), rel=1e-4)
+    assert not row["same_seed_as_training"]
+
+
+def test_eval_refuses_mismatched_inputs(push_data, tmp_path, capsys):
+    run = tmp_path / "run"
+    train(DynamicsTask(), _config(push_data, max_steps=2, val_every=2, checkpoint_every=2), _opts(run, rerun=False))
+    ck = ckpt.load_checkpoint(run / "model.pt")
+    meta = dict(ck.meta)
+    meta["model_spec"] = dict(meta["model_spec"], grid={"lo": [-0.35, -0.35], "hi": [0.35, 0.35], "shape": [140, 140]})
+    other = tmp_path / "paper_grid.pt"
+    ckpt.save_checkpoint(other, meta, ck["model"])
+    with pytest.raises(UsageError, match=r"grid mismatch: checkpoint .*paper_grid\.pt.*shape=\[140, 140\].*"
+                                         r"dataset .*eval has X_h .*shape=\[48, 48\]"):
+        evaluate_dynamics([str(other)], str(push_data / "eval"), device="cpu", progress=False)
+    # a hang dataset given to the dynamics jobs
+    from warp_sdf.sim.storage import DatasetWriter
+
+    hang = tmp_path / "hang"
+    w = DatasetWriter(hang, "hang", {"name": "tiny"}, 0, planned_shards=1)
+    w.record(w.write_shard_file(0, "train", 0, {"x": np.zeros(1, np.float32)}))
+    w.finish()
+    with pytest.raises(UsageError, match=r"hang.* dataset.*needs a push dataset"):
+        evaluate_dynamics([str(run / "model.pt")], str(hang), device="cpu", progress=False)
+    with pytest.raises(UsageError, match="needs a push dataset"):
+        train(DynamicsTask(), _config(push_data, data=str(hang)), _opts(tmp_path / "r2"))
+    # the command line prints one line naming the file
+    from warp_sdf import cli
+
+    bad = tmp_path / "cut.pt"
+    bad.write_bytes((run / "model.pt").read_bytes()[:1000])
+    rc = cli.main(["eval", "dynamics", "--checkpoint", str(bad), "--data", str(push_data / "eval"),
+                   "--json", str(tmp_path / "o.json"), "--device", "cpu", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "cut.pt: truncated or corrupt checkpoint" in err[0]
+    assert not (tmp_path / "o.json").exists()
+
+
+@pytest.mark.slow
+def test_ddp_two_gloo_processes_match_one_process(push_data, tmp_path):
+    args = ["--data", str(push_data / "train"), "--max-steps", "4", "--batch-size", "4", "--lr", "3e-3",
+            "--warmup-steps", "2", "--val-every", "4", "--checkpoint-every", "4", "--log-every", "1",
+            "--val-fraction", "0.25", "--val-max-samples", "16", "--channels", "8,16", "--device", "cpu",
+            "--no-progress", "--no-rerun", "--threads", "1"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    one = subprocess.run([sys.executable, "-m", "warp_sdf.cli", "train", "dynamics", *args, "--out", str(tmp_path / "one")],
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                          "-m", "warp_sdf.cli", "train", "dynamics", *args, "--out", str(tmp_path / "two")],
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-3000:]
+    a, b = _curves(tmp_path / "one"), _curves(tmp_path / "two")
+    assert len(a) == len(b) == 4
+    la = np.array([float(r["train_loss"]) for r in a])
+    lb = np.array([float(r["train_loss"]) for r in b])
+    # the same global batches and the same mean gradient, summed in another order
+    np.testing.assert_allclose(lb, la, rtol=1e-4)
+    np.testing.assert_allclose(float(b[-1]["val_rmse_mm"]), float(a[-1]["val_rmse_mm"]), rtol=1e-4)
+    assert ckpt.load_checkpoint(tmp_path / "two" / "last.pt").meta["world_size"] == 2

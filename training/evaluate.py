@@ -1,0 +1,305 @@
+"""``warp-sdf eval dynamics``: one-step prediction error on an evaluation dataset (paper Table 2).
+
+For every sample (t-1, t) of the evaluation dataset that ``push_pairs`` keeps (object
+and pusher wholly inside X_h; the rest are counted as skipped), the model predicts
+the object's SDF at t on X_h and is compared with the rendered truth:
+
+    rmse_mm(sample) = 1000 * sqrt(mean over the nodes of X_h of (phi1_t - F[...])^2)
+
+reported as mean +- std over samples (the paper's numbers), median, and pooled
+(``sqrt`` of the mean squared error over all samples and nodes), for contact steps
+(the pusher touched the object during step t) and no-contact steps separately, for
+each checkpoint and for the identity model ``phi1_t = phi1_{t-1}`` on the same samples.
+
+Without ``--checkpoint`` the shipped F_flow checkpoint is used
+(:data:`SHIPPED_CHECKPOINT`). A dataset whose kind or grid does not match a
+checkpoint is refused with a message naming both. The JSON holds no NaN (missing
+numbers are null).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from warp_sdf.errors import UsageError
+from warp_sdf.training import checkpoint as ckpt
+from warp_sdf.training.data import grid_of, render_push_batch
+
+__all__ = ["SHIPPED_CHECKPOINT", "EVALUATORS", "evaluate_dynamics", "add_arguments", "run"]
+
+#: the F_flow checkpoint installed with the package (``warp-sdf eval dynamics`` without ``--checkpoint``)
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dynamics_flow.pt"
+
+
+def _file_sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _stats(rmse_mm: np.ndarray, mse_sum: float) -> dict:
+    n = int(rmse_mm.size)
+    if n == 0:
+        return {"count": 0, "rmse_mean_mm": None, "rmse_std_mm": None, "rmse_median_mm": None, "rmse_pooled_mm": None}
+    return {"count": n, "rmse_mean_mm": float(rmse_mm.mean()), "rmse_std_mm": float(rmse_mm.std()),
+            "rmse_median_mm": float(np.median(rmse_mm)), "rmse_pooled_mm": float(math.sqrt(mse_sum / n) * 1e3)}
+
+
+def _row(rmse: np.ndarray, mse: np.ndarray, contact: np.ndarray) -> dict:
+    return {"contact": _stats(rmse[contact], float(mse[contact].sum())),
+            "no_contact": _stats(rmse[~contact], float(mse[~contact].sum())),
+            "all": _stats(rmse, float(mse.sum()))}
+
+
+def _grid_desc(g: dict) -> str:
+    return f"lo={list(g['lo'])} hi={list(g['hi'])} shape={list(g['shape'])}"
+
+
+def _check_match(ck, ds, data_root) -> dict:
+    from warp_sdf.training.dynamics import _grid_meta
+
+    spec = ck.meta.get("model_spec") or {}
+    if ds.kind != "push":
+        raise UsageError(f"{data_root} is a {ds.kind!r} dataset, but {ck.path} is a dynamics ({spec.get('kind')}) "
+                         "checkpoint that needs a push dataset")
+    want = spec.get("grid")
+    have = _grid_meta(grid_of(ds.config))
+    same = want is not None and want["shape"] == have["shape"] and all(
+        math.isclose(a, b, abs_tol=1e-9) for k in ("lo", "hi") for a, b in zip(want[k], have[k]))
+    if not same:
+        raise UsageError(f"grid mismatch: checkpoint {ck.path} was trained on X_h {_grid_desc(want) if want else '?'}, "
+                         f"but dataset {data_root} has X_h {_grid_desc(have)}")
+    return have
+
+
+def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", batch_size: int = 64,
+                      max_samples: int | None = None, seed: int = 0, rerun: str | None = None,
+                      rerun_samples: int = 4, progress: bool = True) -> dict:
+    """Table 2 for some checkpoints on one push dataset (see the module docstring).
+
+    Args:
+        checkpoints: checkpoint files (dynamics job).
+        data: evaluation push dataset (a seed never used for training).
+        device: where to run the models and the rendering.
+        batch_size: samples per batch.
+        max_samples: evaluate a seeded random subset of this many samples (None: all).
+        seed: seed of that subset.
+        rerun: write a recording of a few contact samples (true, predicted, identity, error SDFs).
+        rerun_samples: how many.
+        progress: progress bar.
+    Returns:
+        the JSON-able result.
+    """
+    from warp_sdf.training.dynamics import REPRESENTATION, load_dynamics_model, manifest_sha256, open_push_dataset
+    from warp_sdf.training.train import resolve_device, run_provenance
+
+    dev = resolve_device(device)
+    ds = open_push_dataset(data)
+    loaded = []
+    for path in checkpoints:
+        ck = ckpt.load_checkpoint(path, job="dynamics")
+        grid_meta = _check_match(ck, ds, data)
+        model, spec = load_dynamics_model(ck, dev)
+        loaded.append((path, ck, model, spec))
+    grid = grid_of(ds.config)
+    histories = sorted({spec["history"] for _, _, _, spec in loaded})
+    if len(histories) != 1:
+        raise UsageError(f"checkpoints with different histories {histories} cannot share one sample set; "
+                         "evaluate them in separate runs")
+    pairs = ds.push_pairs(history=histories[0])
+    n_all = len(pairs)
+    if n_all == 0:
+        raise UsageError(f"{data}: no evaluation samples ({pairs.candidates} candidates, skipped {pairs.skipped})")
+    idx = np.arange(n_all)
+    if max_samples is not None and max_samples < n_all:
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xE7A1]))
+        idx = np.sort(rng.choice(n_all, int(max_samples), replace=False))
+    reps = tuple(sorted({REPRESENTATION[spec["kind"]] for _, _, _, spec in loaded}))
+    point_count = max([spec.get("point_count", 128) for _, _, _, spec in loaded] + [1])
+    rmse = {p: [] for p, *_ in loaded}
+    mse = {p: [] for p, *_ in loaded}
+    rmse_id, mse_id, contact_all = [], [], []
+    rec, shown = None, 0
+    if rerun:
+        from warp_sdf import viz
+
+        rec = viz.new_recording(rerun, application_id="warp_sdf_eval_dynamics")
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(idx), desc="eval dynamics", unit="sample", dynamic_ncols=True)
+    with torch.no_grad():
+        for i in range(0, len(idx), batch_size):
+            raw = pairs.read(idx[i:i + batch_size])
+            inputs, target, contact = render_push_batch(raw, grid, dev, reps, point_count)
+            prev = inputs["object_sdf"][:, -1]
+            e_id = (prev - target).square().flatten(1).mean(1).double()
+            mse_id.append(e_id.cpu())
+            rmse_id.append(e_id.sqrt().cpu() * 1e3)
+            contact_all.append(contact.bool().cpu())
+            preds = {}
+            for path, _ck, model, spec in loaded:
+                pred = model(inputs)
+                preds[path] = pred
+                e = (pred - target).square().flatten(1).mean(1).double()
+                mse[path].append(e.cpu())
+                rmse[path].append(e.sqrt().cpu() * 1e3)
+            if rec is not None and shown < rerun_samples:
+                shown = _record(rec, raw, inputs, target, contact, preds, loaded, grid, shown, rerun_samples, i)
+            if bar is not None:
+                bar.update(len(target))
+    if bar is not None:
+        bar.close()
+    if rec is not None:
+        rec.flush()
+    c = torch.cat(contact_all).numpy()
+    id_rmse, id_mse = torch.cat(rmse_id).numpy(), torch.cat(mse_id).numpy()
+    identity = _row(id_rmse, id_mse, c)
+    models = []
+    for path, ck, model, spec in loaded:
+        r, m = torch.cat(rmse[path]).numpy(), torch.cat(mse[path]).numpy()
+        row = _row(r, m, c)
+        ic, mc = identity["contact"]["rmse_mean_mm"], row["contact"]["rmse_mean_mm"]
+        train_ds = ck.meta.get("dataset", {})
+        models.append({
+            "checkpoint": str(path), "checkpoint_sha256": _file_sha256(path), "model": spec["kind"],
+            "step": ck.meta.get("step"), "parameters": spec.get("parameters"),
+            "trained_on": {"dataset_id": train_ds.get("id"), "seed": train_ds.get("seed"),
+                           "manifest_sha256": train_ds.get("manifest_sha256")},
+            "same_dataset_as_training": train_ds.get("id") == ds.manifest["id"],
+            "same_seed_as_training": train_ds.get("seed") == ds.seed,
+            "source": ck.meta.get("source"),
+            **row,
+            "ratio_to_identity_contact": (mc / ic) if (mc is not None and ic) else None,
+        })
+    result = {
+        "task": "eval dynamics",
+        "metric": "one-step RMSE of the object's SDF on X_h [mm]: per sample sqrt(mean over nodes of squared "
+                  "error), mean/std/median over samples, pooled = sqrt(mean over samples and nodes)",
+        "data": {"root": str(Path(data).resolve()), "id": ds.manifest["id"], "seed": ds.seed, "kind": ds.kind,
+                 "manifest_sha256": manifest_sha256(ds), "config_name": ds.config.get("name"), "grid": grid_meta,
+                 "scenes": len(ds), "history": histories[0]},
+        "samples": {"candidates": int(pairs.candidates), "skipped": dict(pairs.skipped),
+                    "skipped_total": int(sum(pairs.skipped.values())), "available": n_all,
+                    "evaluated": int(len(idx)), "contact": int(c.sum()), "no_contact": int((~c).sum()),
+                    "subset_seed": seed if len(idx) < n_all else None},
+        "identity": identity,
+        "models": models,
+        "device": str(dev),
+        **run_provenance(),
+    }
+    return _no_nan(result)
+
+
+def _record(rec, raw, inputs, target, contact, preds, loaded, grid, shown, limit, offset) -> int:
+    from warp_sdf import viz
+
+    for b in torch.nonzero(contact).flatten().tolist():
+        if shown >= limit:
+            break
+        base = f"eval/sample_{shown:02d}"
+        rec.set_time("sample", sequence=shown)
+        viz.log_sdf_image(rec, f"{base}/true_t", target[b])
+        viz.log_sdf_image(rec, f"{base}/identity_t-1", inputs["object_sdf"][b, -1])
+        viz.log_sdf_image(rec, f"{base}/pusher_t", inputs["pusher_sdf"][b, -1])
+        for path, _ck, _m, spec in loaded:
+            name = f"{spec['kind']}_{Path(path).stem}"
+            viz.log_sdf_image(rec, f"{base}/{name}/predicted", preds[path][b])
+            viz.log_sdf_image(rec, f"{base}/{name}/error", preds[path][b] - target[b])
+        shown += 1
+    return shown
+
+
+def _no_nan(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _no_nan(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_no_nan(v) for v in obj]
+    return obj
+
+
+def _fmt(s: dict) -> str:
+    if not s["count"]:
+        return "      -      "
+    return f"{s['rmse_mean_mm']:6.2f} +- {s['rmse_std_mm']:4.2f}"
+
+
+def print_table(result: dict, file=sys.stdout) -> None:
+    """The result as Table 2 (mean +- std [mm] over samples)."""
+    s = result["samples"]
+    print(f"one-step RMSE [mm] on {result['data']['root']} (seed {result['data']['seed']}): "
+          f"{s['evaluated']} samples ({s['contact']} contact, {s['no_contact']} no contact), "
+          f"{s['skipped_total']} skipped {s['skipped']}", file=file)
+    print(f"{'model':<28} {'contact':>15} {'no contact':>15}  ratio(contact)", file=file)
+    for m in result["models"]:
+        r = m["ratio_to_identity_contact"]
+        ratio = f"{r:.3f}" if r is not None else "-"
+        print(f"{m['model'] + ' (' + Path(m['checkpoint']).name + ')':<28} {_fmt(m['contact']):>15} "
+              f"{_fmt(m['no_contact']):>15}  {ratio}", file=file)
+    print(f"{'identity phi_t = phi_t-1':<28} {_fmt(result['identity']['contact']):>15} "
+          f"{_fmt(result['identity']['no_contact']):>15}", file=file)
+
+
+def add_dynamics_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", action="append", default=None, metavar="CKPT",
+                        help=f"dynamics checkpoint (repeat for several rows; default: the shipped "
+                             f"{SHIPPED_CHECKPOINT.name})")
+    parser.add_argument("--data", required=True, metavar="DIR", help="evaluation push dataset (an unseen seed)")
+    parser.add_argument("--json", required=True, metavar="OUT", help="write the result here")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--max-samples", type=int, default=None, help="a seeded random subset of this many samples")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the --max-samples subset")
+    parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record a few predicted vs true SDFs")
+    parser.add_argument("--rerun-samples", type=int, default=4)
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run_dynamics(args) -> int:
+    cks = args.checkpoint
+    if not cks:
+        if not SHIPPED_CHECKPOINT.exists():
+            raise UsageError(f"no shipped checkpoint at {SHIPPED_CHECKPOINT}; pass --checkpoint CKPT")
+        cks = [str(SHIPPED_CHECKPOINT)]
+    if len(set(cks)) != len(cks):
+        raise UsageError("--checkpoint: the same file is given twice")
+    result = evaluate_dynamics(cks, args.data, device=args.device, batch_size=args.batch_size,
+                               max_samples=args.max_samples, seed=args.seed, rerun=args.rerun,
+                               rerun_samples=args.rerun_samples, progress=not args.no_progress)
+    from warp_sdf.sim.storage import atomic_write_bytes
+
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, (json.dumps(result, indent=1, allow_nan=False) + "\n").encode())
+    print_table(result)
+    print(f"wrote {out}")
+    return 0
+
+
+#: subcommand -> (add_arguments, run); the hang job adds its entry.
+EVALUATORS = {"dynamics": (add_dynamics_arguments, run_dynamics)}
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    """Arguments of ``warp-sdf eval <subcommand>``."""
+    if subcommand not in EVALUATORS:
+        raise UsageError(f"warp-sdf eval {subcommand}: not provided here (have: {', '.join(sorted(EVALUATORS))})")
+    EVALUATORS[subcommand][0](parser)
+
+
+def run(args) -> int:
+    """Entry point of ``warp-sdf eval <subcommand>``; returns the exit code."""
+    return EVALUATORS[args.subcommand][1](args)

@@ -258,10 +258,10 @@ def run_benchmark(cfg: BenchKernelsConfig, progress=print, bar=None) -> list[dic
 
 UNSTABLE_NOTE = "unstable (machine busy)"
 HEADER = (
-    f"{'op':<16}{'size':>12}{'batch':>6} | {'Warp fwd':>9}{'ref fwd':>9}{'speedup':>8} | "
-    f"{'Warp f+b':>9}{'ref f+b':>9}{'speedup':>8} | {'Warp fwd':>9} | {'fused-full':>10} | note\n"
-    f"{'':<16}{'[nodes]':>12}{'':>6} | {'[ms]':>9}{'[ms]':>9}{'[x]':>8} | "
-    f"{'[ms]':>9}{'[ms]':>9}{'[x]':>8} | {'[GB/s]':>9} | {'[rel]':>10} |"
+    f"{'op':<16}{'size':>12}{'batch':>6} | {'Warp fwd':>10}{'ref fwd':>10}{'speedup':>8} | "
+    f"{'Warp f+b':>10}{'ref f+b':>10}{'speedup':>8} | {'Warp fwd':>9} | {'fused-full':>10} | note\n"
+    f"{'':<16}{'[nodes]':>12}{'':>6} | {'[ms]':>10}{'[ms]':>10}{'[x]':>8} | "
+    f"{'[ms]':>10}{'[ms]':>10}{'[x]':>8} | {'[GB/s]':>9} | {'[rel]':>10} |"
 )
 LEGEND = f"""\
 Warp fwd, ref fwd: one forward call of the Warp op and of the plain-torch reference
@@ -280,8 +280,8 @@ def _format_row(r):
     rel = f"{r['fused_vs_full_rel']:.1e}" if "fused_vs_full_rel" in r else ""
     note = "" if r.get("stable", True) else UNSTABLE_NOTE
     return (
-        f"{r['op']:<16}{size:>12}{r['batch']:>6} | {r['warp_fwd_ms']:>9.3f}{r['ref_fwd_ms']:>9.3f}"
-        f"{r['speedup_fwd']:>8.1f} | {r['warp_fwdbwd_ms']:>9.3f}{r['ref_fwdbwd_ms']:>9.3f}"
+        f"{r['op']:<16}{size:>12}{r['batch']:>6} | {r['warp_fwd_ms']:>10.3f}{r['ref_fwd_ms']:>10.3f}"
+        f"{r['speedup_fwd']:>8.1f} | {r['warp_fwdbwd_ms']:>10.3f}{r['ref_fwdbwd_ms']:>10.3f}"
         f"{r['speedup_fwdbwd']:>8.1f} | {r['warp_fwd_gbps']:>9.2f} | {rel:>10} | {note}"
     ).rstrip()
 

@@ -12,7 +12,6 @@ build). It prints a table, writes JSON, and never asserts on time.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import platform
@@ -215,6 +214,7 @@ def run(args) -> int:
         "rows": rows,
         "estimates": estimates,
     }
-    with open(args.json, "w") as f:
-        json.dump(out, f, indent=2)
+    from warp_sdf.sim.storage import write_json
+
+    write_json(args.json, out)  # strict JSON: NaN written as null
     return 0

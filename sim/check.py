@@ -20,18 +20,20 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
+from warp_sdf.errors import UsageError
 from warp_sdf.sim.geometry import as_polygon as _as_polygon
 from warp_sdf.sim.geometry import polygon_area, polygon_intersection_area, transform_polygon
+from warp_sdf.sim.storage import write_json
 from warp_sdf.sim.tasks import HangTask, PushTask
 
 __all__ = [
+    "PlanError",
     "goal_coverage",
     "footprint_of",
     "goal_polygon_of",
@@ -43,6 +45,10 @@ __all__ = [
     "add_arguments",
     "run",
 ]
+
+
+class PlanError(UsageError):
+    """A plan file cannot be used: missing, not JSON, or not a valid plan (the message names the file)."""
 
 
 # ---------------------------------------------------------------------------- coverage
@@ -308,31 +314,49 @@ def load_plan(path) -> dict:
     """
     from warp_sdf.sim import shapes
 
-    raw = json.loads(Path(path).read_text())
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise PlanError(f"plan file {path} does not exist") from None
+    except IsADirectoryError:
+        raise PlanError(f"plan file {path} is a directory, not a JSON file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise PlanError(f"cannot read plan file {path}: {e}") from None
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise PlanError(f"{path} is not valid JSON: {e.msg} at line {e.lineno}, column {e.colno}") from None
     if not isinstance(raw, dict) or raw.get("task") not in ("push", "hang"):
-        raise ValueError(f"{path}: a plan file is a JSON object with task 'push' or 'hang'")
+        raise PlanError(f"{path}: a plan file is a JSON object with task 'push' or 'hang'")
     out = dict(raw)
-    if raw["task"] == "push":
-        for key in ("shape", "pusher_radius", "object_pose0", "goal", "pusher_xy"):
-            if key not in raw:
-                raise ValueError(f"{path}: push plan is missing {key!r}")
-        out["shape"] = _push_shape_from(raw["shape"])
-        out["goal"] = _goal_from(raw["goal"])
-        task = dict(raw.get("task_config") or {})
-        if "dt" in raw:
-            if "dt" in task and float(task["dt"]) != float(raw["dt"]):
-                raise ValueError(f"{path}: 'dt' ({raw['dt']}) and 'task_config.dt' ({task['dt']}) differ")
-            task["dt"] = raw["dt"]
-        out["task_config"] = PushTask.from_mapping(task)
-    else:
-        for key in ("mug", "hook"):
-            if key not in raw:
-                raise ValueError(f"{path}: hang plan is missing {key!r}")
-        if "mug_pose" not in raw and "mug_poses" not in raw:
-            raise ValueError(f"{path}: hang plan needs 'mug_pose' or 'mug_poses'")
-        out["mug"] = _dataclass_from(shapes.MugShape, shapes.sample_mug, raw["mug"], "mug")
-        out["hook"] = _dataclass_from(shapes.HookShape, shapes.sample_hook, raw["hook"], "hook")
-        out["task_config"] = HangTask.from_mapping(raw.get("task_config") or {})
+    try:
+        if raw["task"] == "push":
+            for key in ("shape", "pusher_radius", "object_pose0", "goal", "pusher_xy"):
+                if key not in raw:
+                    raise PlanError(f"{path}: push plan is missing {key!r}")
+            out["shape"] = _push_shape_from(raw["shape"])
+            out["goal"] = _goal_from(raw["goal"])
+            task = dict(raw.get("task_config") or {})
+            if "dt" in raw:
+                if "dt" in task and float(task["dt"]) != float(raw["dt"]):
+                    raise PlanError(f"{path}: 'dt' ({raw['dt']}) and 'task_config.dt' ({task['dt']}) differ")
+                task["dt"] = raw["dt"]
+            out["task_config"] = PushTask.from_mapping(task)
+        else:
+            for key in ("mug", "hook"):
+                if key not in raw:
+                    raise PlanError(f"{path}: hang plan is missing {key!r}")
+            if "mug_pose" not in raw and "mug_poses" not in raw:
+                raise PlanError(f"{path}: hang plan needs 'mug_pose' or 'mug_poses'")
+            out["mug"] = _dataclass_from(shapes.MugShape, shapes.sample_mug, raw["mug"], "mug")
+            out["hook"] = _dataclass_from(shapes.HookShape, shapes.sample_hook, raw["hook"], "hook")
+            out["task_config"] = HangTask.from_mapping(raw.get("task_config") or {})
+    except PlanError:
+        raise
+    except KeyError as e:
+        raise PlanError(f"{path}: a field is missing: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise PlanError(f"{path}: {e}") from None
     return out
 
 
@@ -347,8 +371,8 @@ def run(args) -> int:
     """Entry point of ``warp-sdf check push|hang``; returns the exit code."""
     plan = load_plan(args.plan)
     if plan["task"] != args.subcommand:
-        print(f"{args.plan} is a {plan['task']!r} plan, not {args.subcommand!r}", file=sys.stderr)
-        return 2
+        raise PlanError(f"{args.plan} is a {plan['task']!r} plan, not {args.subcommand!r}: "
+                        f"run warp-sdf check {plan['task']}")
     rec = None
     if args.rerun:
         from warp_sdf import viz
@@ -372,5 +396,5 @@ def run(args) -> int:
         rec.flush()
         print(f"recording: {args.rerun}")
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+        write_json(args.json, out)  # strict JSON: a NaN pose (a start in collision) is null
     return 0

@@ -51,6 +51,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from warp_sdf.errors import UsageError
 from warp_sdf.sim import storage
 from warp_sdf.sim.tasks import HangTask, PushTask, mug_body_grid
 
@@ -805,8 +806,7 @@ def run(args) -> int:
         try:
             import ray  # noqa: F401
         except ImportError:
-            print("--ray needs ray: pip install 'warp-sdf[ray]'", file=sys.stderr)
-            return 2
+            raise UsageError("--ray needs ray: pip install 'warp-sdf[ray]'") from None
     res = generate(kind, config, args.seed, args.out, workers=args.workers, use_ray=args.ray,
                    max_shards=args.max_shards, compress=not args.no_compress, progress=not args.no_progress)
     ds_state = "complete" if res["complete"] else f"{res['pending']} shards pending (rerun to resume)"

@@ -34,6 +34,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from warp_sdf.errors import UsageError
 from warp_sdf.sim.geometry import positive
 
 __all__ = [
@@ -85,8 +86,8 @@ class PushSceneConfig:
             this slow would stop within sleep_speed^2 / (2 friction g) (2.5 um at the
             defaults) anyway. 0 disables sleeping (Bullet, used by the paper, sleeps too).
         start_overlap_tol: a batch whose pusher starts inside its object deeper than
-            this raises ValueError (a kinematic pusher inside a body would eject it
-            violently) [m].
+            this raises :class:`warp_sdf.errors.UsageError` (a ValueError; a kinematic
+            pusher inside a body would eject it violently) [m].
     """
 
     dt: float = 0.1
@@ -586,7 +587,7 @@ class PushBatch:
         sep = self._pusher_separation()
         inside = np.flatnonzero(sep < -cfg.start_overlap_tol)
         if len(inside):
-            raise ValueError(
+            raise UsageError(
                 f"the pusher starts inside its object in world(s) {inside[:8].tolist()}"
                 f"{' ...' if len(inside) > 8 else ''} (up to {-1e3 * sep[inside].min():.1f} mm deep): "
                 "start it outside the object (pusher_xy0)")

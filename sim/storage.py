@@ -44,6 +44,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import tempfile
@@ -55,10 +56,13 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
+from warp_sdf.errors import UsageError, WarpSdfError
+
 __all__ = [
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "DatasetError",
+    "DatasetConflictError",
     "ShardError",
     "ShardInfo",
     "Dataset",
@@ -74,6 +78,9 @@ __all__ = [
     "shard_name",
     "sha256_file",
     "atomic_write_bytes",
+    "json_safe",
+    "dumps_json",
+    "write_json",
 ]
 
 FORMAT_NAME = "warp-sdf-dataset"
@@ -84,8 +91,12 @@ _SHARD_RE = re.compile(r"^shard-(\d{5,})\.npz$")
 _TMP_PREFIX = ".tmp-"
 
 
-class DatasetError(RuntimeError):
-    """A dataset directory cannot be used as asked (missing manifest, config mismatch, ...)."""
+class DatasetError(WarpSdfError, RuntimeError):
+    """A dataset directory cannot be used as asked (missing manifest, incomplete, corrupted, ...)."""
+
+
+class DatasetConflictError(DatasetError, UsageError):
+    """The output directory cannot take this dataset: it holds another one, or it cannot be created there."""
 
 
 class ShardError(DatasetError):
@@ -130,14 +141,31 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    """The process's umask (read from /proc where possible: setting it to read it is racy)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically: temp file in the same dir, fsync, os.replace.
 
-    Readers see either the old file or the complete new one, never a prefix.
+    Readers see either the old file or the complete new one, never a prefix. The
+    file gets the mode of an ordinary new file (0666 less the umask, e.g. 0644).
     """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + path.name + ".", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; the result is an ordinary file: 0666 less the umask
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -190,6 +218,39 @@ def source_revision() -> dict[str, Any] | None:
     return {"commit": commit, "dirty": bool(status.strip())}
 
 
+def json_safe(obj: Any) -> Any:
+    """``obj`` with numpy values as Python ones, tuples as lists and NaN / inf floats as None.
+
+    JSON has no NaN: ``json.dumps`` would write a bare ``NaN`` that other tools reject.
+    """
+    obj = _jsonable(obj)
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def dumps_json(obj: Any, indent: int | None = 1) -> str:
+    """Strict JSON text of ``obj`` (:func:`json_safe`: NaN written as null), newline-terminated."""
+    return json.dumps(json_safe(obj), indent=indent, sort_keys=False, allow_nan=False) + "\n"
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write :func:`dumps_json` of ``obj`` to ``path`` atomically, mode 0644 (umask).
+
+    Raises:
+        UsageError: the file cannot be created there (a parent is missing or is a file).
+    """
+    path = Path(path)
+    try:
+        atomic_write_bytes(path, dumps_json(obj).encode())
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as e:
+        raise UsageError(f"cannot write {path}: {e.strerror or e}") from None
+
+
 def _jsonable(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {k: _jsonable(v) for k, v in dataclasses.asdict(obj).items()}
@@ -202,6 +263,22 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
+
+
+def _differences(a: Any, b: Any, prefix: str = "", limit: int = 6) -> str:
+    """The fields in which two JSON-like values differ, as ``"config.dt: 0.1 != 0.2, seed: 0 != 1"``."""
+    out: list[str] = []
+
+    def visit(x, y, key):
+        if isinstance(x, dict) and isinstance(y, dict):
+            for k in sorted(set(x) | set(y)):
+                visit(x.get(k, "<missing>"), y.get(k, "<missing>"), f"{key}.{k}" if key else str(k))
+        elif _jsonable(x) != _jsonable(y):
+            out.append(f"{key}: {json.dumps(_jsonable(x))} != {json.dumps(_jsonable(y))}")
+
+    visit(a, b, prefix)
+    more = f", and {len(out) - limit} more" if len(out) > limit else ""
+    return ", ".join(out[:limit]) + more if out else "no field differs (an id from another format)"
 
 
 def dataset_id(kind: str, config: Mapping[str, Any], seed: int) -> str:
@@ -310,15 +387,26 @@ class DatasetWriter:
         self.seed = int(seed)
         self.compress = bool(compress)
         self.id = dataset_id(kind, self.config, self.seed)
-        (self.root / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+        try:
+            (self.root / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            blocker = next((p for p in (self.root, *self.root.parents) if p.exists() and not p.is_dir()), self.root)
+            raise DatasetConflictError(f"cannot create the dataset directory {self.root}: {blocker} is a file, "
+                                       "not a directory; use another --out") from None
+        except PermissionError as e:
+            raise DatasetConflictError(f"cannot create the dataset directory {self.root}: permission denied "
+                                       f"({e.filename})") from None
         mpath = self.root / MANIFEST
         if mpath.exists():
             manifest = _read_manifest(self.root)
             if manifest.get("id") != self.id:
-                raise DatasetError(
-                    f"{self.root} already holds dataset {manifest.get('id')} (kind={manifest.get('kind')!r}, "
-                    f"seed={manifest.get('seed')}); this run is {self.id} (kind={kind!r}, seed={self.seed}) with "
-                    "a different kind, config or seed. Use another --out directory."
+                diff = _differences(
+                    {"kind": manifest.get("kind"), "seed": manifest.get("seed"), "config": manifest.get("config")},
+                    {"kind": kind, "seed": self.seed, "config": self.config})
+                raise DatasetConflictError(
+                    f"{self.root} already holds dataset {manifest.get('id')}, and this run is {self.id}, with a "
+                    f"different kind, config or seed (stored != this run) in {diff}. Use another --out "
+                    "directory, or rerun with the stored settings to resume."
                 )
             self.manifest = manifest
         else:
@@ -350,7 +438,8 @@ class DatasetWriter:
                     pass
 
     def _write_manifest(self) -> None:
-        atomic_write_bytes(self.root / MANIFEST, (json.dumps(self.manifest, indent=1, sort_keys=True) + "\n").encode())
+        text = json.dumps(json_safe(self.manifest), indent=1, sort_keys=True, allow_nan=False) + "\n"
+        atomic_write_bytes(self.root / MANIFEST, text.encode())
 
     def is_done(self, index: int) -> bool:
         """Whether shard ``index`` is listed and its file's checksum matches."""

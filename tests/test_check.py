@@ -239,10 +239,45 @@ def test_check_cli_push_and_hang(tmp_path):
     hang = {"task": "hang", "mug": {"seed": 11}, "hook": {"seed": 4}, "mug_pose": [0.0, 0.0, 0.2, 0, 0, 0, 1]}
     (tmp_path / "hang.json").write_text(json.dumps(hang))
     assert cli.main(["check", "hang", "--plan", str(tmp_path / "hang.json"), "--json", str(tmp_path / "h.json")]) == 0
-    h = json.loads((tmp_path / "h.json").read_text())
+    # strict JSON: the start in collision has no final pose, written null (never a bare NaN)
+    h = json.loads((tmp_path / "h.json").read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
     assert h["collision_free"] == [False] and h["success"] == [False]  # inside the post
-    with pytest.raises(ValueError, match="missing 'goal'"):
-        bad = dict(plan)
-        del bad["goal"]
-        (tmp_path / "bad.json").write_text(json.dumps(bad))
-        cli.main(["check", "push", "--plan", str(tmp_path / "bad.json")])
+    assert h["final_pose"] == [[None] * 7]
+    assert (tmp_path / "h.json").stat().st_mode & 0o777 == 0o666 & ~_umask()
+    bad = dict(plan)
+    del bad["goal"]
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    assert cli.main(["check", "push", "--plan", str(tmp_path / "bad.json")]) == 2
+    assert cli.main(["check", "hang", "--plan", str(tmp_path / "push.json")]) == 2  # a push plan
+
+
+def _umask():
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_plan_file_errors_name_the_file(tmp_path):
+    from warp_sdf.errors import UsageError, WarpSdfError
+    from warp_sdf.sim.check import PlanError, load_plan
+
+    cases = {"missing.json": (None, "does not exist"),
+             "broken.json": ('{"task": "push", "shape": ', "not valid JSON: Expecting value at line 1"),
+             "list.json": ("[1, 2]", "a JSON object with task 'push' or 'hang'"),
+             "nogoal.json": (json.dumps({"task": "push", "shape": {"seed": 1}, "pusher_radius": 0.02,
+                                         "object_pose0": [0, 0, 0], "pusher_xy": [[0, 0]]}), "missing 'goal'"),
+             "badbox.json": (json.dumps({"task": "push", "shape": {"kind": "box", "params": {"size_x": 0.1}},
+                                         "pusher_radius": 0.02, "object_pose0": [0, 0, 0], "goal": {"center": [0, 0]},
+                                         "pusher_xy": [[0, 0]]}), "size_y"),
+             "badmug.json": (json.dumps({"task": "hang", "mug": {"radius": 1}, "hook": {"seed": 1},
+                                         "mug_pose": [0, 0, 0, 0, 0, 0, 1]}), "radius")}
+    for name, (text, message) in cases.items():
+        path = tmp_path / name
+        if text is not None:
+            path.write_text(text)
+        with pytest.raises(PlanError, match=message) as e:
+            load_plan(path)
+        assert str(path) in str(e.value)
+        assert isinstance(e.value, UsageError) and isinstance(e.value, WarpSdfError)

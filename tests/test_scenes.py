@@ -154,7 +154,9 @@ def test_pusher_starting_inside_the_object_is_refused():
     inside = np.array([[-(half + r) + 0.0005, 0.0], [-(half + r) + 0.01, 0.0]])
     with pytest.raises(ValueError, match=r"inside its object in world\(s\) \[1\]"):
         SC.PushBatch([BOX, BOX], r, np.zeros((2, 3)), inside)
-    with pytest.raises(ValueError, match="inside its object"):
+    from warp_sdf.errors import UsageError
+
+    with pytest.raises(UsageError, match="inside its object"):  # one line from the CLI, exit status 2
         sim.push_episode(BOX, r, np.zeros((3, 2)), pusher_xy0=(0.0, 0.0))
 
 

@@ -376,3 +376,53 @@ def test_hang_samples_equal_sequential_reading(tmp_path):
         ds.push_pairs()
     with pytest.raises(storage.DatasetError, match="hang samples need a hang dataset"):
         storage.open_dataset(_push_like(tmp_path / "p")).hang_samples()
+
+
+# ---------------------------------------------------------------------------- what a user meets
+
+
+def test_files_are_written_with_the_umask_mode(tmp_path):
+    old = os.umask(0o022)
+    try:
+        _write(tmp_path / "a")
+        os.umask(0o077)
+        _write(tmp_path / "b")
+    finally:
+        os.umask(old)
+    for root, mode in ((tmp_path / "a", 0o644), (tmp_path / "b", 0o600)):
+        files = [root / "manifest.json", *sorted((root / "shards").iterdir())]
+        assert len(files) == 3
+        assert {f.stat().st_mode & 0o777 for f in files} == {mode}
+
+
+def test_other_dataset_message_names_the_fields_and_out_under_a_file(tmp_path):
+    from warp_sdf.errors import UsageError, WarpSdfError
+
+    _write(tmp_path / "ds", seed=3)
+    with pytest.raises(storage.DatasetConflictError, match=r"seed: 3 != 4") as e:
+        storage.DatasetWriter(tmp_path / "ds", "unit", _Cfg(), 4, planned_shards=2)
+    assert "config." not in str(e.value) and "kind:" not in str(e.value)  # only the seed differs
+    with pytest.raises(storage.DatasetConflictError, match=r"config\.scenes_per_shard: 3 != 4") as e:
+        storage.DatasetWriter(tmp_path / "ds", "unit", _Cfg(scenes_per_shard=4), 3, planned_shards=2)
+    assert "seed:" not in str(e.value) and "kind:" not in str(e.value)
+    assert isinstance(e.value, UsageError) and isinstance(e.value, storage.DatasetError)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(storage.DatasetConflictError, match="is a file, not a directory") as e:
+        storage.DatasetWriter(tmp_path / "file" / "ds", "unit", _Cfg(), 1, planned_shards=1)
+    assert str(tmp_path / "file") in str(e.value)
+    assert isinstance(e.value, WarpSdfError)
+
+
+def test_json_outputs_are_strict(tmp_path):
+    from warp_sdf.errors import UsageError
+
+    obj = {"a": float("nan"), "b": [1.0, float("inf"), np.float32("nan")], "c": np.array([np.nan, 2.0]),
+           "d": (np.int64(3),), "e": "NaN"}
+    text = storage.dumps_json(obj)
+    assert json.loads(text, parse_constant=lambda c: pytest.fail(f"bare {c} in JSON")) == {
+        "a": None, "b": [1.0, None, None], "c": [None, 2.0], "d": [3], "e": "NaN"}
+    storage.write_json(tmp_path / "out.json", obj)
+    assert (tmp_path / "out.json").read_text() == text
+    (tmp_path / "f").write_text("")
+    with pytest.raises(UsageError, match="cannot write"):
+        storage.write_json(tmp_path / "f" / "out.json", obj)

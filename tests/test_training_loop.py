@@ -223,3 +223,16 @@ def test_ddp_two_gloo_processes_match_one_process(push_data, tmp_path):
     np.testing.assert_allclose(lb, la, rtol=1e-4)
     np.testing.assert_allclose(float(b[-1]["val_rmse_mm"]), float(a[-1]["val_rmse_mm"]), rtol=1e-4)
     assert ckpt.load_checkpoint(tmp_path / "two" / "last.pt").meta["world_size"] == 2
+
+
+def test_bench_train_reports_phases(push_data, tmp_path):
+    from warp_sdf.training.bench import bench_train
+
+    res = bench_train(str(push_data / "train"), ["cpu"], batch_size=4, steps=2, warmup=1, channels=(8, 16))
+    json.dumps(res, allow_nan=False)
+    (r,) = res["results"]
+    assert r["device"] == "cpu" and res["grid"]["shape"] == [48, 48]
+    for k in ("read_ms", "render_ms", "step_ms", "serial_samples_per_s", "pipelined_samples_per_s"):
+        assert r[k] > 0, k
+    assert 0 < r["render_share"] < 1
+    assert r["serial_samples_per_s"] == pytest.approx(4e3 / (r["read_ms"] + r["render_ms"] + r["step_ms"]))

@@ -36,6 +36,7 @@ __all__ = [
     "load_dynamics_model",
     "add_train_arguments",
     "config_from_args",
+    "TRAIN_CONFIG",
     "make_task",
     "summary",
 ]
@@ -276,6 +277,10 @@ def config_from_args(args, resume_from: Path | None = None) -> DynamicsTrainConf
     config.data = str(Path(config.data).resolve())
     config.channels = tuple(config.channels)
     return config
+
+
+#: the job's config class (the job-module protocol of warp_sdf.training.train.JOBS)
+TRAIN_CONFIG = DynamicsTrainConfig
 
 
 def make_task() -> DynamicsTask:

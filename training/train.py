@@ -540,8 +540,9 @@ def resolve_config(cls: type, args, stored: dict | None = None, **fixed) -> Trai
     return cls(**values)
 
 
-#: job name -> module providing add_train_arguments(parser), config_from_args(args, resume_from),
-#: make_task() and summary(result, config) -> str. The hang job adds its entry here.
+#: job name -> module providing TRAIN_CONFIG (its TrainConfig subclass), add_train_arguments(parser),
+#: config_from_args(args, resume_from), make_task() and summary(result, config) -> str.
+#: The hang job adds its entry here.
 JOBS = {"dynamics": "warp_sdf.training.dynamics"}
 
 

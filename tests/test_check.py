@@ -281,3 +281,24 @@ def test_plan_file_errors_name_the_file(tmp_path):
             load_plan(path)
         assert str(path) in str(e.value)
         assert isinstance(e.value, UsageError) and isinstance(e.value, WarpSdfError)
+
+
+def test_the_example_plans_in_the_datasets_doc_succeed(tmp_path):
+    import re
+    from pathlib import Path
+
+    from warp_sdf import cli
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "datasets.md").read_text()
+    section = doc[doc.index("## Plan files"):]
+    plans = [json.loads(b) for b in re.findall(r"```json\n(.*?)```", section, flags=re.S)]
+    assert [p["task"] for p in plans] == ["push", "hang"]
+    for plan in plans:
+        (tmp_path / "plan.json").write_text(json.dumps(plan))
+        assert cli.main(["check", plan["task"], "--plan", str(tmp_path / "plan.json"),
+                         "--json", str(tmp_path / "out.json")]) == 0
+        out = json.loads((tmp_path / "out.json").read_text())
+        if plan["task"] == "push":
+            assert out["coverage"] > 0.99 and out["contact_steps"] > 5
+        else:
+            assert out["collision_free"] == [True] and out["success"] == [True]

@@ -36,12 +36,12 @@ PAPER = dict(grid_lo=(-0.35, -0.35), grid_hi=(0.35, 0.35), grid_shape=(140, 140)
 # ---------------------------------------------------------------------------- models
 
 
-def test_flow_model_is_small_and_starts_at_identity():
-    m = build_dynamics_model("flow", **PAPER)
+def test_flow_model_is_small_and_starts_at_identity(device):
+    m = build_dynamics_model("flow", **PAPER).to(device)
     assert parameter_count(m) < 1_000_000
     g = torch.Generator().manual_seed(1)
-    x = {"object_sdf": torch.randn(2, 1, 140, 140, generator=g) * 0.1,
-         "pusher_sdf": torch.randn(2, 2, 140, 140, generator=g) * 0.1}
+    x = {"object_sdf": (torch.randn(2, 1, 140, 140, generator=g) * 0.1).to(device),
+         "pusher_sdf": (torch.randn(2, 2, 140, 140, generator=g) * 0.1).to(device)}
     # zero-initialised head: an untrained F_flow is exactly phi1_t = phi1_{t-1}
     torch.testing.assert_close(m(x), x["object_sdf"][:, 0], rtol=0, atol=0)
     torch.testing.assert_close(IdentityDynamics()(x), x["object_sdf"][:, 0], rtol=0, atol=0)
@@ -92,10 +92,10 @@ class _StubModel(torch.nn.Module):
         return x["object_sdf"][:, -1] + 0.01 * torch.nn.functional.conv2d(h, self.w2, padding=1)[:, 0]
 
 
-def _tiny_scene():
+def _tiny_scene(device="cpu"):
     grid = ws.Grid((-0.2, -0.2), (0.2, 0.2), (24, 24))
-    box = ws.sdf_box(grid, half_extents=(0.05, 0.03), dtype=torch.float64)
-    disc = ws.sdf_sphere(grid, radius=0.02, dtype=torch.float64)
+    box = ws.sdf_box(grid, half_extents=(0.05, 0.03), dtype=torch.float64, device=device)
+    disc = ws.sdf_sphere(grid, radius=0.02, dtype=torch.float64, device=device)
     g = torch.Generator().manual_seed(7)
     # random poses: never on the lattice, where bilinear interpolation has kinks
     q1p = torch.cat([torch.rand(3, 2, generator=g, dtype=torch.float64) * 0.06 - 0.03,
@@ -103,7 +103,7 @@ def _tiny_scene():
     q1 = q1p + torch.rand(3, 3, generator=g, dtype=torch.float64) * 0.01
     q2p = torch.rand(3, 2, generator=g, dtype=torch.float64) * 0.1 - 0.05 + torch.tensor([-0.09, 0.0], dtype=torch.float64)
     q2 = q2p + torch.rand(3, 2, generator=g, dtype=torch.float64) * 0.01
-    return grid, box, disc, (q1p, q1, q2p, q2)
+    return grid, box, disc, tuple(q.to(device) for q in (q1p, q1, q2p, q2))
 
 
 def test_h_f_is_the_integral_of_eq5():
@@ -127,12 +127,12 @@ def test_h_f_is_the_integral_of_eq5():
     torch.testing.assert_close(dynamics_loss(pred, phi1), (H / area).mean() * 1e6, rtol=1e-12, atol=0)
 
 
-def test_h_f_poses_gradients_match_central_differences():
-    grid, box, disc, qs = _tiny_scene()
-    model = _StubModel()
+def test_h_f_poses_gradients_match_central_differences(device):
+    grid, box, disc, qs = _tiny_scene(device)
+    model = _StubModel().to(device)
     qs = [q.clone().requires_grad_(True) for q in qs]
     H = h_f_poses(model, box, disc, *qs, grid)
-    weights = torch.tensor([1.0, -0.7, 0.4], dtype=torch.float64)
+    weights = torch.tensor([1.0, -0.7, 0.4], dtype=torch.float64, device=device)
     (H * weights).sum().backward()
     eps = 1e-6
     for i, (q, name) in enumerate(zip(qs, ("q1_prev", "q1", "q2_prev", "q2"))):
@@ -195,7 +195,7 @@ def test_footprint_points_lie_evenly_on_the_polygon():
     torch.testing.assert_close(circ.norm(dim=-1), torch.tensor([[0.02] * 10, [0.03] * 10], dtype=torch.float64))
 
 
-def test_render_push_batch_matches_transform_and_representations():
+def test_render_push_batch_matches_transform_and_representations(device):
     grid = ws.Grid((-0.3, -0.3), (0.3, 0.3), (40, 40))
     fp, cnt = _square_batch(B=2)
     box = ws.sdf_box(grid, half_extents=(0.04, 0.02))
@@ -208,12 +208,15 @@ def test_render_push_batch_matches_transform_and_representations():
         "contact": np.array([True, False]), "footprint": fp, "footprint_count": cnt,
         "pusher_radius": np.array([0.015, 0.015], np.float32),
     }
-    inputs, target, contact = render_push_batch(batch, grid, "cpu", ("sdf", "occupancy", "points"), point_count=32)
+    inputs, target, contact = render_push_batch(batch, grid, device, ("sdf", "occupancy", "points"), point_count=32)
+    inputs = {k: v.cpu() for k, v in inputs.items()}
+    target, contact = target.cpu(), contact.cpu()
     q = torch.from_numpy(batch["object_pose"])
-    torch.testing.assert_close(inputs["object_sdf"][:, 0], ws.transform(box, grid, q[:, 0]), rtol=0, atol=0)
-    torch.testing.assert_close(target, ws.transform(box, grid, q[:, 1]), rtol=0, atol=0)
+    tol = 0.0 if device == "cpu" else 1e-6  # CPU reference; CUDA may round the interpolation differently
+    torch.testing.assert_close(inputs["object_sdf"][:, 0], ws.transform(box, grid, q[:, 0]), rtol=0, atol=tol)
+    torch.testing.assert_close(target, ws.transform(box, grid, q[:, 1]), rtol=0, atol=tol)
     pq = torch.cat([torch.from_numpy(batch["pusher_xy"]), torch.zeros(2, 2, 1)], -1)
-    torch.testing.assert_close(inputs["pusher_sdf"], ws.transform(disc, grid, pq), rtol=0, atol=0)
+    torch.testing.assert_close(inputs["pusher_sdf"], ws.transform(disc, grid, pq), rtol=0, atol=tol)
     torch.testing.assert_close(inputs["object_occupancy"], (inputs["object_sdf"] < 0).float(), rtol=0, atol=0)
     assert contact.tolist() == [True, False]
     # surface points, mapped back to the body frame by the inverse pose, lie on the footprint's edges

@@ -110,6 +110,7 @@ def test_push_first_push_matches_single_episode(push_ref):
     assert np.mean(contact == scene["contact"][rows][1:]) >= 0.9
 
 
+@pytest.mark.slow
 def test_push_determinism_across_workers(push_ref, tmp_path):
     datagen.generate("push", PUSH, 7, tmp_path / "w2", workers=2, progress=False)
     _assert_same(_arrays(push_ref), _arrays(tmp_path / "w2"))
@@ -140,6 +141,7 @@ def test_push_resume_after_interruption(push_ref, tmp_path):
         datagen.generate("push", PUSH, 8, root, progress=False)
 
 
+@pytest.mark.slow
 def test_push_ray_matches(push_ref, tmp_path):
     ray = pytest.importorskip("ray", reason="ray is an optional extra (pip install 'warp-sdf[ray]')")
     # Ray >= 2.5x removed local_mode (ray.init(local_mode=True) raises); a local
@@ -150,6 +152,7 @@ def test_push_ray_matches(push_ref, tmp_path):
     _assert_same(_arrays(push_ref), _arrays(tmp_path / "ray"))
 
 
+@pytest.mark.slow
 def test_hang_values(tmp_path):
     from warp_sdf import sim
 

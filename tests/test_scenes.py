@@ -94,6 +94,7 @@ def test_contact_flag_switches_on_at_touch():
     assert np.abs(poses[:first] - 0.0).max() < 1e-5  # untouched until then
 
 
+@pytest.mark.slow
 def test_trimesh_input_matches_push_shape():
     """A trimesh box (convex hull collision) behaves like the PushShape box (box primitive)."""
     mesh = trimesh.creation.box((0.10, 0.06, 0.06))
@@ -286,6 +287,7 @@ def test_lowest_z_of_primitives_is_exact():
                                [0.5 - MUG.body_height / 2], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_lowest_z_matches_dense_surface_samples():
     # every primitive kind under random rotations: the exact lowest point against the
     # lowest of many points sampled on the primitive's surface (a bound from above)

@@ -2,8 +2,9 @@
 
 ::
 
-    warp-sdf datagen push --config small|paper --seed S --out DIR [--workers N] [--ray] [--rerun FILE.rrd]
-    warp-sdf datagen hang --config small|paper --seed S --out DIR [--workers N] [--ray] [--rerun FILE.rrd]
+    warp-sdf datagen push --config small|paper --seed S --out DIR [--scenes N] [--workers N] [--ray] [--rerun FILE.rrd]
+    warp-sdf datagen hang --config small|paper --seed S --out DIR [--scenes SPLIT=N[,SPLIT=N]] [--workers N] [--ray]
+                          [--rerun FILE.rrd]
 
 A job is cut into shards of whole scenes; shard ``k`` draws every random number
 from ``np.random.SeedSequence(seed, spawn_key=(k,))`` (one child sequence per
@@ -68,6 +69,7 @@ __all__ = [
     "generate",
     "record_dataset",
     "add_arguments",
+    "parse_scenes",
     "run",
 ]
 
@@ -796,12 +798,57 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--rerun-scenes", type=int, default=3, help="scenes in the --rerun recording")
     parser.add_argument("--no-compress", action="store_true", help="store shards without deflate")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    if subcommand == "hang":
+        parser.add_argument("--scenes", default=None, metavar="SPLIT=N[,SPLIT=N]",
+                            help="scene counts of the splits to generate, replacing the preset's (e.g. eval=500, "
+                                 "or train=200,test=50); recorded in the config")
+    else:
+        parser.add_argument("--scenes", default=None, metavar="N",
+                            help="scene count, replacing the preset's; recorded in the config")
+
+
+def parse_scenes(kind: str, text: str, preset_splits) -> dict:
+    """The ``splits`` dict that ``--scenes TEXT`` asks for.
+
+    Push: ``N`` (or ``train=N``). Hang: ``SPLIT=N[,SPLIT=N]``; only the named splits
+    are generated, each one of the preset's split names.
+
+    Raises:
+        UsageError: a malformed value, an unknown split, a negative or all-zero count.
+    """
+    names = list(preset_splits)
+    text = str(text).strip()
+    out: dict[str, int] = {}
+    if kind == "push" and "=" not in text:
+        parts = [f"{names[0]}={text}"]
+    else:
+        parts = [p.strip() for p in text.split(",") if p.strip()]
+    for part in parts:
+        split, sep, count = part.partition("=")
+        split = split.strip()
+        if not sep or split not in names:
+            want = "N" if kind == "push" else f"SPLIT=N[,SPLIT=N] with SPLIT in {names}"
+            raise UsageError(f"--scenes {text!r}: expected {want}")
+        try:
+            n = int(count)
+        except ValueError:
+            raise UsageError(f"--scenes {text!r}: {count.strip()!r} is not a whole number of scenes") from None
+        if n < 0:
+            raise UsageError(f"--scenes {text!r}: a scene count must be >= 0, got {n}")
+        if split in out:
+            raise UsageError(f"--scenes {text!r}: split {split!r} given twice")
+        out[split] = n
+    if not out or sum(out.values()) == 0:
+        raise UsageError(f"--scenes {text!r}: at least one scene is needed")
+    return {k: out[k] for k in names if k in out}
 
 
 def run(args) -> int:
     """Entry point of ``warp-sdf datagen push|hang``; returns the exit code."""
     kind = args.subcommand
     config = _config_for(kind, args.config)
+    if getattr(args, "scenes", None) is not None:
+        config = dataclasses.replace(config, splits=parse_scenes(kind, args.scenes, config.splits))
     if args.ray:
         try:
             import ray  # noqa: F401

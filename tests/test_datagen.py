@@ -289,3 +289,26 @@ def test_cli_small_push_with_recording(tmp_path):
                                   scene["contact"].astype(float))
     assert f"{p}/sdf/object" in data and f"{p}/world/object/mesh" in data
     assert json.loads(data["/config"]["TextDocument:text"][0][0])["name"] == "small"
+
+
+def test_scenes_flag_overrides_the_preset_counts(tmp_path):
+    from warp_sdf import cli
+    from warp_sdf.errors import UsageError
+
+    out = tmp_path / "push3"
+    assert cli.main(["datagen", "push", "--config", "small", "--scenes", "3", "--out", str(out), "--no-progress"]) == 0
+    ds = storage.open_dataset(out)
+    assert len(ds) == 3 and ds.config["splits"] == {"train": 3} and ds.config["name"] == "small"
+    assert [s.scene_count for s in ds.shards] == [2, 1]
+    # the same scenes as the preset's first three (shard streams depend on (seed, shard) only)
+    ref = datagen.generate_push_shard(datagen.push_config("small"), 0, datagen.plan_shards(datagen.push_config("small"))[1])
+    np.testing.assert_array_equal(ds.load_shard(1)["scene.object_pose0"], ref["scene"]["object_pose0"][:1])
+    paper = datagen.hang_config("paper").splits
+    assert datagen.parse_scenes("hang", "eval=500", paper) == {"eval": 500}
+    assert datagen.parse_scenes("hang", "test=7, train=20", paper) == {"train": 20, "test": 7}
+    assert datagen.parse_scenes("push", "train=9", {"train": 14975}) == {"train": 9}
+    for bad, msg in [("val=3", "SPLIT=N"), ("eval=x", "whole number"), ("eval=-1", ">= 0"), ("eval=0", "at least one"),
+                     ("eval=1,eval=2", "twice")]:
+        with pytest.raises(UsageError, match=msg):
+            datagen.parse_scenes("hang", bad, paper)
+    assert cli.main(["datagen", "hang", "--config", "small", "--scenes", "val=3", "--out", str(tmp_path / "h")]) == 2

@@ -290,7 +290,14 @@ def run_dynamics(args) -> int:
 
 
 #: subcommand -> (add_arguments, run); the hang job adds its entry.
-EVALUATORS = {"dynamics": (add_dynamics_arguments, run_dynamics)}
+EVALUATORS = {"dynamics": (add_dynamics_arguments, run_dynamics),
+              "hang": (lambda parser: _hang_eval().add_arguments(parser), lambda args: _hang_eval().run(args))}
+
+
+def _hang_eval():
+    from warp_sdf.training import hang_eval
+
+    return hang_eval
 
 
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:

@@ -543,7 +543,7 @@ def resolve_config(cls: type, args, stored: dict | None = None, **fixed) -> Trai
 #: job name -> module providing TRAIN_CONFIG (its TrainConfig subclass), add_train_arguments(parser),
 #: config_from_args(args, resume_from), make_task() and summary(result, config) -> str.
 #: The hang job adds its entry here.
-JOBS = {"dynamics": "warp_sdf.training.dynamics"}
+JOBS = {"dynamics": "warp_sdf.training.dynamics", "hang": "warp_sdf.training.hang"}
 
 
 def _job_module(subcommand: str):

@@ -236,3 +236,36 @@ def test_bench_train_reports_phases(push_data, tmp_path):
         assert r[k] > 0, k
     assert 0 < r["render_share"] < 1
     assert r["serial_samples_per_s"] == pytest.approx(4e3 / (r["read_ms"] + r["render_ms"] + r["step_ms"]))
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_uninterrupted(push_data, tmp_path):
+    import signal
+    import time
+
+    cfg = _config(push_data, max_steps=12, val_every=6)
+    train(DynamicsTask(), cfg, _opts(tmp_path / "full", rerun=False))
+    args = ["train", "dynamics", "--data", cfg.data, "--max-steps", "12", "--batch-size", "4", "--lr", "3e-3",
+            "--warmup-steps", "2", "--val-every", "6", "--checkpoint-every", "2", "--log-every", "1",
+            "--val-fraction", "0.25", "--val-max-samples", "16", "--channels", "8,16", "--device", "cpu",
+            "--no-progress", "--no-rerun", "--threads", "1"]
+    run = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-m", "warp_sdf.cli", *args, "--out", str(run)],
+                         env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and p.poll() is None:  # kill it a few steps in, wherever it is
+            if (run / "curves.csv").exists() and len(_curves(run)) >= 5:
+                break
+            time.sleep(0.02)
+        p.send_signal(signal.SIGKILL)
+    finally:
+        p.wait(timeout=60)
+    assert p.returncode == -signal.SIGKILL, p.stderr.read()[-2000:]
+    step = ckpt.load_checkpoint(run / "last.pt").meta["step"]  # the last complete checkpoint
+    assert 2 <= step < 12
+    train(DynamicsTask(), cfg, _opts(run, resume=True, rerun=False))
+    a, b = _curves(tmp_path / "full"), _curves(run)
+    assert [r["step"] for r in a] == [r["step"] for r in b] == [str(s) for s in range(1, 13)]
+    for ra, rb in zip(a, b):
+        assert (ra["train_loss"], ra["val_rmse_mm"]) == (rb["train_loss"], rb["val_rmse_mm"]), ra["step"]

@@ -366,7 +366,7 @@ def train(task: Task, config: TrainConfig, options: RunOptions, on_step: Callabl
     stopped, val = None, {}
     pre = Prefetcher(read, range(step, config.max_steps), depth=2)
 
-    def save(kind: str):
+    def save(kind: str, window: dict):
         if rank != 0:
             return
         meta = dict(base_meta, step=step, best=best, val=val, log_window=window, epoch=step * config.batch_size // n)
@@ -375,6 +375,17 @@ def train(task: Task, config: TrainConfig, options: RunOptions, on_step: Callabl
             ckpt.save_checkpoint(out / LAST, meta, model.state_dict(), opt.state_dict(), ckpt.rng_state(), tens)
         else:
             ckpt.save_checkpoint(out / kind, meta, model.state_dict(), None, None, tens)
+
+    # The logging window's sums stay on the device (no host sync per step); a checkpoint stores them,
+    # so a run resumed mid-window writes the same CSV row as an uninterrupted one.
+    names = tuple(task.train_metric_names)
+    acc = torch.tensor([window["loss"], *[window["metrics"].get(k, 0.0) for k in names]], dtype=torch.float64,
+                       device=device)
+    count = int(window["count"])
+
+    def window_now() -> dict:  # every rank calls it (an all-reduce under DDP)
+        vals = (all_reduce_sum(acc) / world).tolist()
+        return {"loss": vals[0], "count": count, "metrics": dict(zip(names, vals[1:]))}
 
     try:
         net.train()
@@ -391,14 +402,10 @@ def train(task: Task, config: TrainConfig, options: RunOptions, on_step: Callabl
             opt.step()
             step += 1
             samples_window += config.batch_size
-            lv = float(all_reduce_sum(loss.detach().reshape(1))[0]) / world
-            window["loss"] += lv
-            window["count"] += 1
-            for k in task.train_metric_names:
-                mv = float(all_reduce_sum(metrics[k].detach().reshape(1).float())[0]) / world
-                window["metrics"][k] = window["metrics"].get(k, 0.0) + mv
+            acc += torch.stack([loss.detach().reshape(()), *[metrics[k].detach().reshape(()) for k in names]]).double()
+            count += 1
             if on_step is not None and rank == 0:
-                on_step(step, lv)
+                on_step(step, float(loss.detach()))
             do_val = step % config.val_every == 0 or step == config.max_steps
             if do_val:
                 net.eval()
@@ -408,42 +415,50 @@ def train(task: Task, config: TrainConfig, options: RunOptions, on_step: Callabl
                 pv = val.get(task.primary_metric)
                 if pv is not None and (best is None or (pv < best["value"] if task.primary_mode == "min" else pv > best["value"])):
                     best = {"step": step, "metric": task.primary_metric, "value": pv}
-                    save(BEST)
-            if step % config.log_every == 0 or do_val or step == config.max_steps:
-                if rank == 0 and window["count"]:
+                    save(BEST, {"loss": 0.0, "count": 0, "metrics": {}})
+            is_log = step % config.log_every == 0 or do_val or step == config.max_steps
+            if is_log:
+                w = window_now()
+                if rank == 0:
                     now = time.perf_counter()
                     row = {"step": step, "epoch": step * config.batch_size // n, "lr": _lr_at(step - 1, config),
-                           "elapsed_s": round(now - t0, 3), "samples_per_s": round(samples_window / max(now - t_window, 1e-9), 2),
-                           "train_loss": window["loss"] / window["count"]}
-                    for k in task.train_metric_names:
-                        row[f"train_{k}"] = window["metrics"].get(k, 0.0) / window["count"]
+                           "elapsed_s": round(now - t0, 3),
+                           "samples_per_s": round(samples_window / max(now - t_window, 1e-9), 2),
+                           "train_loss": w["loss"] / w["count"]}
+                    for k in names:
+                        row[f"train_{k}"] = w["metrics"][k] / w["count"]
                     if do_val:
                         row.update(val)
                     curves.write(row)
                     t_window, samples_window = now, 0
-                window = {"loss": 0.0, "count": 0, "metrics": {}}
+                    if bar is not None:
+                        post = {"loss": f"{row['train_loss']:.4g}"}
+                        if val.get(task.primary_metric) is not None:
+                            post[task.primary_metric] = f"{val[task.primary_metric]:.4g}"
+                        bar.set_postfix(post, refresh=False)
+                acc.zero_()
+                count = 0
             if bar is not None:
-                post = {"loss": f"{lv:.4g}"}
-                if val.get(task.primary_metric) is not None:
-                    post[task.primary_metric] = f"{val[task.primary_metric]:.4g}"
-                bar.set_postfix(post, refresh=False)
                 bar.update(1)
+            is_ckpt = step % config.checkpoint_every == 0 or step == config.max_steps
             if options.halt_at_step is not None and step >= options.halt_at_step:
                 stopped = "halt"
             elif options.time_limit is not None and time.perf_counter() - t0 >= options.time_limit:
                 stopped = "time"
             elif stop_flag["signal"]:
                 stopped = "signal"
-            if world > 1:  # every rank stops at the same step
+            if world > 1 and (is_log or is_ckpt):  # every rank stops at the same step
                 flag = all_reduce_sum(torch.tensor([1.0 if stopped else 0.0], device=device))
-                if float(flag[0]) > 0 and stopped is None:
-                    stopped = "signal"
-            if stopped or step % config.checkpoint_every == 0 or step == config.max_steps:
-                save(LAST)
+                stopped = stopped or ("signal" if float(flag[0]) > 0 else None)
+            elif world > 1 and stopped != "halt":
+                stopped = None  # time limit and signals are agreed on at the next log or checkpoint step
+            if stopped or is_ckpt:
+                w = window_now()
+                save(LAST, w)
             if stopped:
                 break
         if step >= config.max_steps:
-            save(FINAL)
+            save(FINAL, {"loss": 0.0, "count": 0, "metrics": {}})
     finally:
         pre.close()
         if bar is not None:

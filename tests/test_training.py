@@ -345,3 +345,37 @@ def test_checkpoint_failed_write_keeps_the_old_file(tmp_path):
         ckpt.save_checkpoint(path, {"job": "dynamics"}, {"w": object()})
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.pt"]
+
+
+# ---------------------------------------------------------------------------- the shipped checkpoint
+
+
+def test_shipped_flow_checkpoint_predicts_pushing():
+    from warp_sdf.training.dynamics import load_dynamics_model
+    from warp_sdf.training.evaluate import SHIPPED_CHECKPOINT
+
+    assert SHIPPED_CHECKPOINT.stat().st_size < 4_000_000
+    ck = ckpt.load_checkpoint(SHIPPED_CHECKPOINT, job="dynamics")
+    for key in ("config", "dataset", "split", "source", "command", "machine", "model_spec"):
+        assert key in ck.meta, key
+    assert len(ck.meta["dataset"]["manifest_sha256"]) == 64 and "optimizer" not in ck
+    model, spec = load_dynamics_model(ck)
+    assert spec["kind"] == "flow" and spec["grid"]["shape"] == [140, 140] and parameter_count(model) < 1_000_000
+    grid = ws.Grid(spec["grid"]["lo"], spec["grid"]["hi"], spec["grid"]["shape"])
+    box = ws.sdf_box(grid, half_extents=(0.04, 0.025))
+    disc = ws.sdf_sphere(grid, radius=0.02)
+    q1p = torch.tensor([[0.01, 0.003, 0.1]])
+    shifts = torch.tensor([0.0, 0.004, 0.008, 0.012])
+
+    def h_of_shift(q2p):  # H_F as a function of how far the object moves along +x in one step
+        q2 = q2p + torch.tensor([[0.01, 0.0]])  # the pusher moves 10 mm along +x
+        with torch.no_grad():
+            return torch.stack([h_f_poses(model, box, disc, q1p, q1p + torch.tensor([[d, 0.0, 0.0]]), q2p, q2, grid)[0]
+                                for d in shifts])
+
+    touching = h_of_shift(torch.tensor([[0.01 - 0.04 - 0.02 - 0.001, 0.003]]))  # 1 mm behind the box's -x face
+    far = h_of_shift(torch.tensor([[-0.25, 0.2]]))
+    # pushed: the object is predicted to move with the pusher (a shift of 8-12 mm fits 10x better than none)
+    assert touching[2:].min() < 0.1 * touching[0]
+    # not touched: it is predicted to stay
+    assert far[0] < 0.1 * far[2:].min()

@@ -203,6 +203,35 @@ def test_occupancy_and_pointcloud_forms(hang_data):
         h_hang(pn, q, torch.from_numpy(b["sdf_mug"][0]), torch.from_numpy(b["sdf_hook"][0]), grid)
 
 
+def test_scene_points_lie_on_the_stored_shapes(hang_data):
+    from warp_sdf.sim.storage import open_dataset
+    from warp_sdf.sim.tasks import mug_body_grid
+    from warp_sdf.training.hang import ScenePoints
+
+    ds = open_dataset(hang_data)
+    sp = ScenePoints(ds, ["eval"], 64)
+    hs = ds.hang_samples("eval")
+    b = hs.read([0])
+    scene = int(b["scene"][0])
+    mug, hook = sp.shapes(scene)
+    assert mug.body_radius == pytest.approx(float(ds.array("scene.mug.body_radius", "eval")[0]))
+    assert hook.family == str(ds.array("scene.hook.family", "eval")[0])
+    pm, ph = sp.points(scene)
+    assert pm.shape == ph.shape == (64, 3) and sp.points(scene)[0] is pm  # cached
+    # on the analytic surfaces (the meshes are marching cubes at 1.5 mm)
+    assert np.abs(mug.sdf_points(pm)).max() < 1e-3 and np.abs(hook.sdf_points(ph)).max() < 1e-3
+    assert ((ph >= b["grid_lo"][0]) & (ph <= b["grid_hi"][0])).all()
+    # and in the stored SDFs' frames: body frame for the mug, world frame for the hook
+    shape = b["sdf_mug"].shape[1:]
+    body = mug_body_grid(b["grid_lo"][0], b["grid_hi"][0], shape)
+    world = ws.Grid(b["grid_lo"][0], b["grid_hi"][0], shape)
+    on_mug = ws.sample(torch.from_numpy(b["sdf_mug"][0]), body, torch.from_numpy(pm)).abs()
+    on_hook = ws.sample(torch.from_numpy(b["sdf_hook"][0]), world, torch.from_numpy(ph)).abs()
+    spacing = max(world.spacing)  # 17 mm on the small preset's 20^3 grid: interpolation error only
+    assert float(on_mug.mean()) < 0.25 * spacing and float(on_hook.mean()) < 0.25 * spacing
+    assert float(ws.sample(torch.from_numpy(b["sdf_mug"][0]), body, torch.from_numpy(ph)).abs().mean()) > spacing
+
+
 # ---------------------------------------------------------------------------- training
 
 

@@ -305,12 +305,15 @@ class ScenePoints:
 
     def points(self, scene: int) -> tuple[np.ndarray, np.ndarray]:
         """``(mug (K, 3) body frame, hook (K, 3) world frame)`` float32 [m]."""
+        scene = int(scene)
+        with self._lock:  # one builder at a time: the prefetch thread and validation share the cache
+            if scene not in self._cache:
+                self._cache[scene] = self._build(scene)
+            return self._cache[scene]
+
+    def _build(self, scene: int) -> tuple[np.ndarray, np.ndarray]:
         import trimesh
 
-        scene = int(scene)
-        with self._lock:
-            if scene in self._cache:
-                return self._cache[scene]
         mug, hook = self.shapes(scene)
         split, row = self._rows[scene]
         lo, hi = self._tables[split]["scene.grid_lo"][row], self._tables[split]["scene.grid_hi"][row]
@@ -326,10 +329,7 @@ class ScenePoints:
             raise ValueError(f"scene {scene}: no surface point of the hook lies inside its grid X_h")
         if len(kept) < self.count:
             kept = kept[rng.integers(0, len(kept), self.count)]
-        out = (pm.astype(np.float32), kept[: self.count].astype(np.float32))
-        with self._lock:
-            self._cache[scene] = out
-        return out
+        return pm.astype(np.float32), kept[: self.count].astype(np.float32)
 
     def batch(self, scenes) -> dict[str, np.ndarray]:
         """``{"mug_points", "hook_points"}`` ``(B, K, 3)`` for the scene ids ``scenes``."""

@@ -54,6 +54,7 @@ import numpy as np
 
 from warp_sdf.errors import UsageError
 from warp_sdf.sim import storage
+from warp_sdf.sim.geometry import footprints_inside_box
 from warp_sdf.sim.tasks import HangTask, PushTask, mug_body_grid
 
 __all__ = [
@@ -90,7 +91,7 @@ class PushDatagenConfig(PushTask):
         start_half_extent: start positions are uniform in |x|, |y| <= this [m].
         approach_gap: free distance between the pusher and the object's
             bounding circle at the start of a push [m].
-        push_steps: moving steps per push; rest_steps: still steps after it.
+        push_steps: moving steps per push (paper: 10 of 21 mm); rest_steps: still steps after it.
         max_pushes: pushes per episode at most.
         heading_noise: std of a push's direction around the episode heading [rad].
         offset_noise: std of the lateral aim offset, as a fraction of the
@@ -99,6 +100,10 @@ class PushDatagenConfig(PushTask):
             next push's start (not stored) [m/s].
         transfer_clearance: extra distance from the object's bounding circle
             kept during a transfer [m].
+        stop_at_grid_edge: end a push, and its episode, at the step after which
+            the object's footprint would no longer lie wholly inside X_h (that
+            step is not stored): the rendered SDF there would not hold the whole
+            object.
         sdf_dtype: dtype of the stored SDFs.
     """
 
@@ -107,13 +112,14 @@ class PushDatagenConfig(PushTask):
     scenes_per_shard: int = 512
     start_half_extent: float = 0.12
     approach_gap: float = 0.01
-    push_steps: int = 20
+    push_steps: int = 10
     rest_steps: int = 2
     max_pushes: int = 8
     heading_noise: float = 0.5
     offset_noise: float = 0.35
     transfer_speed: float = 0.5
     transfer_clearance: float = 0.01
+    stop_at_grid_edge: bool = True
     sdf_dtype: str = "float32"
 
 
@@ -295,6 +301,15 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
         heading[i] = rng.uniform(-math.pi, math.pi)
     feet = [_footprint(s) for s in shapes]
     r_obj = np.array([float(s.radius) for s in shapes])  # bounding radius about the body origin [m]
+    vmax = max(len(f) for f in feet)
+    foot = np.full((n, max(vmax, 8), 2), np.nan, np.float32)
+    for i, f in enumerate(feet):
+        foot[i, : len(f)] = f
+    foot_count = np.array([len(f) for f in feet], np.int32)
+    if config.stop_at_grid_edge and not footprints_inside_box(pose0, foot, foot_count, config.grid_lo,
+                                                               config.grid_hi).all():
+        raise ValueError(f"start_half_extent={config.start_half_extent} m puts objects partly outside the grid "
+                         f"{config.grid_lo}..{config.grid_hi} at their start: shrink it or grow the grid")
 
     # One Newton model per shard, stepped continuously: every world follows its own
     # queue of waypoints (push, rest, then a transfer around the object to the next
@@ -305,6 +320,7 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
     queue = [list(pl[1]) for pl in plans]
     pending: list[Any] = [None] * n
     push_k = np.zeros(n, np.int64)
+    left_grid = np.zeros(n, bool)
     transfer_steps = np.zeros(n, np.int64)
     transfer_contacts = np.zeros(n, np.int64)
     rows: list[dict[str, list]] = [{"object_pose": [], "pusher_xy": [], "contact": [], "push_index": []}
@@ -328,10 +344,19 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
                 target[i] = queue[i][0]
         pose, touch = batch.step(target)
         step_count += 1
+        # the stored footprint (float32, as a reader sees it) wholly inside X_h after the step
+        inside = footprints_inside_box(pose, foot, foot_count, config.grid_lo, config.grid_hi)
         for i in range(n):
             if mode[i] == "done":
                 continue
             queue[i].pop(0)
+            if mode[i] == "push" and config.stop_at_grid_edge and not inside[i]:
+                # the object would leave X_h, where its rendered SDF is cut off: this row is
+                # not stored, the push and the episode end here
+                push_k[i] += 1
+                left_grid[i] = True
+                mode[i] = "done"
+                continue
             if mode[i] == "push":
                 add_row(i, pose[i], target[i], touch[i], push_k[i])
             else:
@@ -370,20 +395,17 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
     lengths = [sum(len(r["contact"]) for r in rows[i]) for i in range(n)]
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
 
-    vmax = max(len(f) for f in feet)
-    foot = np.full((n, max(vmax, 8), 2), np.nan, np.float32)
-    for i, f in enumerate(feet):
-        foot[i, : len(f)] = f
     scene = {
         "object_pose0": pose0.astype(np.float32),
         "pusher_radius": radii.astype(np.float32),
         "heading": heading.astype(np.float32),
         "left_table": left_table,
+        "left_grid": left_grid,
         "push_count": push_k.astype(np.int32),
         "transfer_steps": transfer_steps.astype(np.int32),
         "transfer_contacts": transfer_contacts.astype(np.int32),
         "footprint": foot,
-        "footprint_count": np.array([len(f) for f in feet], np.int32),
+        "footprint_count": foot_count,
         "sdf_object": np.stack([_sdf_numpy(s, grid, config.sdf_dtype) for s in shapes]),
         "sdf_pusher": np.stack([_pusher_sdf(grid, r, config.sdf_dtype) for r in radii]),
     }
@@ -585,7 +607,7 @@ def _shard_stats(kind: str, data: dict) -> dict:
     if kind == "push":
         st = data["step"]
         return {"steps": int(len(st["contact"])), "contact_steps": int(st["contact"].sum()),
-                "left_table": int(sc["left_table"].sum())}
+                "left_table": int(sc["left_table"].sum()), "left_grid": int(sc["left_grid"].sum())}
     return {"poses": int(sc["success"].size), "successes": int(sc["success"].sum()),
             "collision_free": int(sc["collision_free"].sum()), "found_success": int(sc["found_success"].sum()),
             "drops": int(sc["drops"].sum()), "total_drops": int(sc["total_drops"].sum()),
@@ -740,7 +762,7 @@ def _summary(kind: str, manifest: dict) -> dict:
     shards = manifest["shards"].values()
     out = {"scenes": sum(s["scene_count"] for s in shards), "bytes": sum(s["bytes"] for s in shards),
            "shard_seconds": round(sum(s.get("seconds", 0.0) for s in shards), 2)}
-    keys = ("steps", "contact_steps", "left_table") if kind == "push" else (
+    keys = ("steps", "contact_steps", "left_table", "left_grid") if kind == "push" else (
         "poses", "successes", "collision_free", "found_success", "drops", "total_drops", "redraws")
     for k in keys:
         out[k] = sum(s.get(k, 0) for s in shards)

@@ -23,6 +23,7 @@ __all__ = [
     "clip_convex_polygon",
     "polygon_intersection_area",
     "transform_polygon",
+    "footprints_inside_box",
 ]
 
 
@@ -205,3 +206,27 @@ def transform_polygon(poly_body, pose) -> np.ndarray:
         raise ValueError(f"pose must be an SE(2) [x, y, theta], got shape {q.shape}")
     c, s = math.cos(q[2]), math.sin(q[2])
     return p @ np.array([[c, s], [-s, c]]) + q[:2]
+
+
+def footprints_inside_box(pose, footprint, count, lo, hi) -> np.ndarray:
+    """Whether each posed footprint lies wholly inside the axis-aligned box [lo, hi].
+
+    A polygon is inside a box exactly when its vertices are (the box is convex).
+
+    Args:
+        pose: (N, 3) SE(2) poses [x, y, theta] [m, rad].
+        footprint: (N, V, 2) body-frame vertices, padded (e.g. with NaN) beyond ``count`` [m].
+        count: (N,) vertices used per footprint.
+        lo, hi: (2,) box corners [m].
+    Returns:
+        (N,) bool.
+    """
+    q = np.asarray(pose, np.float64)
+    f = np.asarray(footprint, np.float64)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    c, s = np.cos(q[:, 2])[:, None], np.sin(q[:, 2])[:, None]
+    wx = c * f[..., 0] - s * f[..., 1] + q[:, 0:1]
+    wy = s * f[..., 0] + c * f[..., 1] + q[:, 1:2]
+    used = np.arange(f.shape[1])[None, :] < np.asarray(count)[:, None]
+    ok = (wx >= lo[0]) & (wx <= hi[0]) & (wy >= lo[1]) & (wy <= hi[1])
+    return np.all(ok | ~used, axis=1)

@@ -57,6 +57,7 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 
 from warp_sdf.errors import UsageError, WarpSdfError
+from warp_sdf.sim.geometry import footprints_inside_box
 
 __all__ = [
     "FORMAT_NAME",
@@ -965,7 +966,7 @@ class PushPairs(_SampleIndex):
             run_start = np.maximum.accumulate(np.where(new_run, np.arange(rows), 0))
             valid = np.arange(rows) - run_start >= h
             candidates += int(valid.sum())
-            obj_in = _footprint_inside(a["step.object_pose"], a["scene.footprint"][scene_of_row],
+            obj_in = footprints_inside_box(a["step.object_pose"], a["scene.footprint"][scene_of_row],
                                        a["scene.footprint_count"][scene_of_row], lo, hi)
             r = a["scene.pusher_radius"][scene_of_row].astype(np.float64)[:, None]
             pxy = a["step.pusher_xy"].astype(np.float64)
@@ -1121,21 +1122,3 @@ class HangSamples(_SampleIndex):
 
     def __repr__(self) -> str:
         return f"HangSamples({len(self)} samples of {self.dataset.root}, split={self.split!r})"
-
-
-def _footprint_inside(pose, footprint, count, lo, hi) -> np.ndarray:
-    """(T,) bool: every vertex of each row's footprint, posed, lies in the box [lo, hi].
-
-    Args:
-        pose: (T, 3) [x, y, theta]; footprint: (T, V, 2) body frame, NaN-padded;
-        count: (T,) vertices used; lo, hi: (2,) [m]. A polygon is inside a box
-        exactly when its vertices are (the box is convex).
-    """
-    q = np.asarray(pose, np.float64)
-    f = np.asarray(footprint, np.float64)
-    c, s = np.cos(q[:, 2])[:, None], np.sin(q[:, 2])[:, None]
-    wx = c * f[..., 0] - s * f[..., 1] + q[:, 0:1]
-    wy = s * f[..., 0] + c * f[..., 1] + q[:, 1:2]
-    used = np.arange(f.shape[1])[None, :] < np.asarray(count)[:, None]
-    ok = (wx >= lo[0]) & (wx <= hi[0]) & (wy >= lo[1]) & (wy <= hi[1])
-    return np.all(ok | ~used, axis=1)

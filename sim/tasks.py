@@ -67,7 +67,10 @@ class PushTask:
         table_half_extent: the table is |x|, |y| <= this [m]; a data episode ends
             once the object's centre leaves it.
         pusher_speed: pusher speed along a push in the data [m/s]
-            (``pusher_speed * dt`` per step).
+            (``pusher_speed * dt`` per step). 0.21 m/s: 21 mm per 0.1 s step, so
+            that the object moves about as far per step as the paper's data
+            implies (identity baseline 10.7 mm RMSE in contact on 100 scenes,
+            paper Table 2: 10.8 mm; docs/datasets.md).
     """
 
     grid_lo: tuple = (-0.35, -0.35)
@@ -76,7 +79,7 @@ class PushTask:
     dt: float = PushSceneConfig.dt
     friction: float = PushSceneConfig.friction
     table_half_extent: float = 0.3
-    pusher_speed: float = 0.1
+    pusher_speed: float = 0.21
 
     def __post_init__(self):
         if len(self.grid_lo) != 2 or len(self.grid_hi) != 2 or len(self.grid_shape) != 2:

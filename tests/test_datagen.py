@@ -15,6 +15,7 @@ import pytest
 
 import warp_sdf as ws
 from warp_sdf.sim import datagen, storage
+from warp_sdf.sim.geometry import footprints_inside_box
 
 PUSH = datagen.PushDatagenConfig(name="test", splits={"train": 4}, scenes_per_shard=2, grid_shape=(40, 40),
                                  push_steps=5, max_pushes=2)
@@ -69,10 +70,19 @@ def test_push_values(push_ref):
         assert k[0] == 0 and np.all(np.diff(k) >= 0) and k.max() + 1 == scene["push_count"]
         firsts = np.flatnonzero(np.diff(np.concatenate([[-1], k])))
         assert not scene["contact"][firsts].any()
-        assert len(k) == scene["push_count"] * (PUSH.push_steps + PUSH.rest_steps + 1)
+        # every push has its start row, push_steps moving and rest_steps still rows; only the last
+        # may be cut short, where the object would have left X_h (the episode ends there)
+        per_push = np.bincount(k, minlength=int(scene["push_count"]))
+        full = PUSH.push_steps + PUSH.rest_steps + 1
+        assert np.all(per_push[:-1] == full) and 1 <= per_push[-1] <= full
+        assert (per_push[-1] < full) <= bool(scene["left_grid"])
+        # every stored row has the object wholly inside X_h
+        assert np.all(footprints_inside_box(scene["object_pose"], np.repeat(scene["footprint"][None], len(k), 0),
+                                            np.full(len(k), scene["footprint_count"]), PUSH.grid_lo, PUSH.grid_hi))
         # pusher moves pusher_speed * dt per moving step, in a straight line
-        seg = scene["pusher_xy"][firsts[0]: firsts[0] + PUSH.push_steps + 1]
+        seg = scene["pusher_xy"][firsts[0]: firsts[0] + min(PUSH.push_steps + 1, per_push[0])]
         np.testing.assert_allclose(np.linalg.norm(np.diff(seg, axis=0), axis=1), PUSH.pusher_speed * PUSH.dt, atol=1e-6)
+        assert PUSH.pusher_speed * PUSH.dt == pytest.approx(0.021)  # the paper-matched step (docs/datasets.md)
         final_off = np.any(np.abs(scene["object_pose"][-1, :2]) > PUSH.table_half_extent)
         assert bool(scene["left_table"]) == bool(final_off)
     # pushes aimed at the object do touch it and move it
@@ -91,6 +101,34 @@ def test_push_values(push_ref):
             else:
                 assert np.linalg.norm(d) < 1e-3
     assert moved and max(moved) > 0.01
+
+
+def test_push_ends_where_the_object_would_leave_the_grid():
+    cfg = dataclasses.replace(PUSH, splits={"train": 3}, scenes_per_shard=3, grid_lo=(-0.16, -0.16),
+                              grid_hi=(0.16, 0.16), grid_shape=(16, 16), max_pushes=6, start_half_extent=0.06)
+    data = datagen.generate_push_shard(cfg, 3, datagen.plan_shards(cfg)[0])
+    sc, st, off = data["scene"], data["step"], data["step_offsets"]
+    assert sc["left_grid"].sum() >= 2  # pushes of 0.1 m from |x|, |y| <= 0.06 reach the edge of a 0.32 m grid
+    for i in range(3):
+        rows = slice(off[i], off[i + 1])
+        n = off[i + 1] - off[i]
+        inside = footprints_inside_box(st["object_pose"][rows], np.repeat(sc["footprint"][i][None], n, 0),
+                                       np.full(n, sc["footprint_count"][i]), cfg.grid_lo, cfg.grid_hi)
+        assert inside.all()
+        k = st["push_index"][rows]
+        assert k.max() + 1 == sc["push_count"][i]
+        if sc["left_grid"][i]:
+            # the episode stopped in its last push, and its last stored pose is near the edge
+            assert sc["push_count"][i] <= cfg.max_pushes
+            q = st["object_pose"][rows][-1]
+            assert np.max(np.abs(q[:2])) + float(np.linalg.norm(sc["footprint"][i][: sc["footprint_count"][i]],
+                                                                  axis=1).max()) > 0.16 - 0.03
+    # without the rule the same episodes run on past the edge
+    loose = datagen.generate_push_shard(dataclasses.replace(cfg, stop_at_grid_edge=False), 3,
+                                        datagen.plan_shards(cfg)[0])
+    assert not loose["scene"]["left_grid"].any() and len(loose["step"]["contact"]) > len(st["contact"])
+    with pytest.raises(ValueError, match="start_half_extent"):
+        datagen.generate_push_shard(dataclasses.replace(cfg, start_half_extent=0.15), 3, datagen.plan_shards(cfg)[0])
 
 
 def test_push_first_push_matches_single_episode(push_ref):

@@ -215,7 +215,10 @@ def source_revision() -> dict[str, Any] | None:
         status = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
                                 capture_output=True, text=True, timeout=10, check=True).stdout
     except (OSError, subprocess.SubprocessError):
-        return None
+        # a copy without .git (an installed tree on another machine): the commit it was
+        # made from, when the caller says so
+        commit = os.environ.get("WARP_SDF_COMMIT")
+        return {"commit": commit, "dirty": None, "from": "WARP_SDF_COMMIT"} if commit else None
     return {"commit": commit, "dirty": bool(status.strip())}
 
 

@@ -24,7 +24,7 @@ case "$stage" in
   install)
     cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; }
     echo "$(cat SHA256)  $(cat NAME)" | sha256sum -c -
-    python3 -m pip install -q --no-index --no-deps --target /root/site "$(cat NAME)" /root/w/*.whl 2>&1 | tail -2
+    python3 -m pip install -q --no-index --no-deps --target /root/site /root/w/*.whl 2>&1 | tail -2
     mkdir -p /root/data /root/runs
     rm -rf /root/tree && mkdir -p /root/tree && tar -xf /root/w/tree.tar -C /root/tree
     cd /root/tree && python3 -m pip install -q --no-index --no-deps --no-build-isolation --target /root/site --upgrade . 2>&1 | tail -1

@@ -72,11 +72,17 @@ class Evaluation:
         cost: ``(b, m_c)`` cost residuals c; the objective is ``sum c^2``.
         eq: ``(b, m_eq)`` equality residuals h (feasible: 0); ``m_eq`` may be 0.
         ineq: ``(b, m_in)`` inequality values g (feasible: <= 0); ``m_in`` may be 0.
+        blocks: optional list of ``(b, m_k)`` tensors whose concatenation is the stacked
+            ``[cost, eq, ineq]`` (e.g. one per term, before they were concatenated). The
+            Jacobian's backward passes then start from the block of each group: a backward
+            pass from a slice of a concatenation would traverse every block's graph (with
+            zero gradients), not only its own.
     """
 
     cost: torch.Tensor
     eq: torch.Tensor
     ineq: torch.Tensor
+    blocks: Optional[list] = None
 
     def stacked(self) -> torch.Tensor:
         """``(b, m_c + m_eq + m_in)``: cost, eq, ineq side by side (the residual order of :class:`Structure`)."""
@@ -116,7 +122,12 @@ class SolverConfig:
         cost_rtol: outer convergence: relative change of the cost between outer iterations.
         stop_when_feasible: stop a problem as soon as it is feasible after an outer iteration.
         damping0: initial Levenberg-Marquardt damping (relative to the scaled J^T J).
+        damping_restart: each outer iteration starts with the damping clamped to
+            ``[damping0, damping_restart]``.
+        damping_iso: the damping term is ``d * (diag(J^T J) + damping_iso * mean(diag))``.
         damping_max: the inner loop of a problem stops when its damping exceeds this.
+        secant: keep the structured secant estimate S of the curvature Gauss-Newton misses
+            and use the model ``J^T J + S`` whenever it predicted the last step better.
         max_step: cap on each scaled coordinate of a step (|dx_i| <= max_step * x_scale_i).
         step_tol: inner stop when the largest scaled step coordinate is below this.
         inner_rtol, inner_atol: inner stop when an accepted step decreases M by less
@@ -134,7 +145,10 @@ class SolverConfig:
     cost_rtol: float = 1e-6
     stop_when_feasible: bool = False
     damping0: float = 1e-3
+    damping_restart: float = 1e3
+    damping_iso: float = 0.1
     damping_max: float = 1e10
+    secant: bool = True
     max_step: float = 1.0
     step_tol: float = 1e-9
     inner_rtol: float = 1e-10
@@ -244,12 +258,29 @@ def _values(ev: Evaluation, dtype):
     return ev.stacked().to(dtype)
 
 
-def _jacobian(vals: torch.Tensor, xa: torch.Tensor, groups, support: torch.Tensor) -> torch.Tensor:
-    """(b, M, D) Jacobian of vals (b, M) w.r.t. xa (b, D), one backward pass per group."""
+def _block_map(ev: Evaluation, groups, m: int):
+    """For each group, (block index, columns in that block) when ``ev.blocks`` holds it whole, else None."""
+    if not ev.blocks:
+        return [None] * len(groups)
+    widths = [int(t.shape[1]) for t in ev.blocks]
+    if sum(widths) != m:
+        raise ValueError(f"Evaluation.blocks have {sum(widths)} columns, the stacked values {m}")
+    starts = torch.tensor([0] + widths).cumsum(0)
+    out = []
+    for rows in groups:
+        k = int(torch.searchsorted(starts, rows.min().cpu(), right=True)) - 1
+        lo, hi = int(starts[k]), int(starts[k + 1])
+        out.append((k, rows - lo) if int(rows.max()) < hi else None)
+    return out
+
+
+def _jacobian(vals: torch.Tensor, blocks, xa: torch.Tensor, groups, where, support: torch.Tensor) -> torch.Tensor:
+    """(b, M, D) Jacobian of vals (b, M) w.r.t. xa (b, D), one backward pass per group (from
+    the group's own block when ``where`` gives it)."""
     b, m = vals.shape
     J = torch.zeros(b, m, xa.shape[1], dtype=vals.dtype, device=vals.device)
     for k, rows in enumerate(groups):
-        out = vals[:, rows].sum()
+        out = vals[:, rows].sum() if where[k] is None else blocks[where[k][0]][:, where[k][1]].sum()
         if not out.requires_grad:
             continue
         (grad,) = torch.autograd.grad(out, xa, retain_graph=k + 1 < len(groups), allow_unused=True)
@@ -262,7 +293,7 @@ def _jacobian(vals: torch.Tensor, xa: torch.Tensor, groups, support: torch.Tenso
 
 def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tensor,
           config: SolverConfig | None = None, *, x_scale: Optional[torch.Tensor] = None,
-          structure: Optional[Structure] = None,
+          structure: Optional[Structure] = None, expansion: Optional[torch.Tensor] = None,
           progress: Optional[Callable[[dict], None]] = None) -> SolveResult:
     """Solve B constrained problems in one batch.
 
@@ -273,7 +304,13 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
         config: :class:`SolverConfig`.
         x_scale: ``(D,)`` or ``(B, D)`` typical size of a step in each coordinate
             (default ones): the damping and ``max_step`` act on ``x / x_scale``.
-        structure: the Jacobian's sparsity (:class:`Structure`); dense when None.
+        structure: the Jacobian's sparsity (:class:`Structure`); dense when None. With an
+            ``expansion`` it describes the expanded coordinates.
+        expansion: optional ``(E, D)`` matrix P: ``fn`` is evaluated at ``P x`` (E expanded
+            coordinates) and the Jacobian taken there is mapped back with P. For variables
+            shared by several residuals (e.g. a pose held over steps): in the expanded
+            coordinates every residual keeps its own copy, so the Jacobian needs as few
+            backward passes as without the sharing.
         progress: called after every trial step with a dict: ``outer``, ``inner``,
             ``active`` (rows evaluated), ``best_violation``, ``best_cost``, ``evaluations``.
     Returns:
@@ -289,25 +326,45 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     scale = scale.expand(B, D).clone()
     all_idx = torch.arange(B, device=dev)
     x = x0.detach().clone()
+    if expansion is not None:
+        P = torch.as_tensor(expansion, dtype=dt, device=dev)
+        if P.dim() != 2 or P.shape[1] != D:
+            raise ValueError(f"expansion must be (E, D={D}), got {tuple(P.shape)}")
+        E = P.shape[0]
+
+        def leaf(xr):
+            return (xr @ P.T).requires_grad_(True)
+
+        def back(Je):
+            return Je @ P
+    else:
+        E = D
+
+        def leaf(xr):
+            return xr.clone().requires_grad_(True)
+
+        def back(Je):
+            return Je
 
     # first evaluation: sizes, and values + Jacobian at x0
-    xa = x.clone().requires_grad_(True)
+    xa = leaf(x)
     ev = fn(xa, all_idx)
     _check_eval(ev, B)
     mc, me, mi = ev.cost.shape[1], ev.eq.shape[1], ev.ineq.shape[1]
     M = mc + me + mi
     al = _AL(mc, me, mi)
     if structure is None:
-        structure = Structure.dense(M, D, dev)
-    if tuple(structure.support.shape) != (M, D) or tuple(structure.group.shape) != (M,):
-        raise ValueError(f"structure must have group (M,) and support (M, D) with M={M}, D={D}, got "
+        structure = Structure.dense(M, E, dev)
+    if tuple(structure.support.shape) != (M, E) or tuple(structure.group.shape) != (M,):
+        raise ValueError(f"structure must have group (M,) and support (M, E) with M={M}, E={E}, got "
                          f"{tuple(structure.group.shape)}, {tuple(structure.support.shape)}")
     support = structure.support.to(dev)
     gid = structure.group.to(dev)
     groups = [(gid == g).nonzero().squeeze(1) for g in torch.unique(gid).tolist()]
     vals = _values(ev, dt)
+    where = _block_map(ev, groups, M)
     backward_passes = 0
-    J = _jacobian(vals, xa, groups, support)
+    J = back(_jacobian(vals, ev.blocks, xa, groups, where, support))
     backward_passes += len(groups)
     V = vals.detach()  # raw values at the current x of every problem
 
@@ -325,6 +382,8 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     outer_done = torch.zeros(B, dtype=torch.long, device=dev)
     damping = torch.full((B,), float(cfg.damping0), dtype=dt, device=dev)
     nu = torch.full((B,), 2.0, dtype=dt, device=dev)
+    S = torch.zeros(B, D, D, dtype=dt, device=dev)  # secant estimate of sum_i R_i Hess(R_i), scaled coords
+    secant_on = torch.zeros(B, dtype=torch.bool, device=dev)
     prune = {int(k): int(keep) for k, keep in cfg.prune}
     evaluations = B
     history = []
@@ -334,7 +393,9 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
         if not bool(active.any()):
             break
         inner_active = active.clone()
-        damping[active] = damping[active].clamp(cfg.damping0, 1e3)  # carried over: it has learnt the curvature GN misses
+        # the damping is carried over between outer iterations (it has learnt the scale of the
+        # curvature the model misses), within bounds
+        damping[active] = damping[active].clamp(cfg.damping0, cfg.damping_restart)
         nu[active] = 2.0
         for i in range(cfg.inner_iterations):
             idx = inner_active.nonzero().squeeze(1)
@@ -345,36 +406,72 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                 merit = R.square().sum(1)
                 Jr = J[idx] * dR[:, :, None] * scale[idx][:, None, :]  # dR/dz
                 A = Jr.transpose(1, 2) @ Jr
-                grad = Jr.transpose(1, 2) @ R[:, :, None]  # (b, D, 1), half the gradient of M in z
+                grad = (Jr.transpose(1, 2) @ R[:, :, None]).squeeze(2)  # half the gradient of M in z
+                use_s = secant_on[idx]
+                H = A + S[idx] * use_s[:, None, None].to(dt)
                 diag = torch.diagonal(A, dim1=1, dim2=2)
-                # Marquardt's scaling (damping times diag(J^T J)) plus a small floor for
-                # coordinates that no residual sees at this point
-                reg = damping[idx][:, None] * (diag + diag.mean(1, keepdim=True) * 1e-6 + 1e-30)
-                dz, info = torch.linalg.solve_ex(A + torch.diag_embed(reg), grad)
-                dz = torch.where((info == 0)[:, None], -dz.squeeze(2), torch.zeros_like(dz.squeeze(2)))
+                # Marquardt's scaling (damping times diag(J^T J)) plus an isotropic part: a
+                # coordinate with a small diagonal and a large gradient would otherwise take a
+                # huge step along a direction the linear model cannot see the end of
+                reg = damping[idx][:, None] * (diag + cfg.damping_iso * diag.mean(1, keepdim=True) + 1e-30)
+                dz, info = torch.linalg.solve_ex(H + torch.diag_embed(reg), -grad[:, :, None])
+                dz = torch.where((info == 0)[:, None], dz.squeeze(2), torch.zeros_like(grad))
                 dz = torch.nan_to_num(dz, nan=0.0, posinf=0.0, neginf=0.0)
                 big = dz.abs().amax(1)
                 dz = dz * torch.clamp(cfg.max_step / big.clamp_min(1e-300), max=1.0)[:, None]
-                predicted = merit - (R + (Jr @ dz[:, :, None]).squeeze(2)).square().sum(1)
+                big = dz.abs().amax(1)
+                lin = (R + (Jr @ dz[:, :, None]).squeeze(2)).square().sum(1)
+                curv = (dz[:, None, :] @ S[idx] @ dz[:, :, None]).reshape(-1)
+                pred_gn = merit - lin
+                pred_aug = merit - lin - curv
+                predicted = torch.where(use_s, pred_aug, pred_gn)
                 step = dz * scale[idx]
-            xa = (x[idx] + step).requires_grad_(True)
+            x_trial = x[idx] + step
+            xa = leaf(x_trial)
             ev = fn(xa, idx)
             vals = _values(ev, dt)
             evaluations += int(idx.numel())
             iterations[idx] += 1
             with torch.no_grad():
-                R_new, _ = al.residual(vals.detach(), lam[idx], kap[idx], mu[idx])
+                R_new, dR_new = al.residual(vals.detach(), lam[idx], kap[idx], mu[idx])
                 merit_new = R_new.square().sum(1)
                 actual = merit - merit_new
-                ok = torch.isfinite(merit_new) & (actual > 0)
+                ok = torch.isfinite(merit_new) & (actual > 0) & (predicted > 0)
                 rho = actual / predicted.clamp_min(1e-300)
-            Jn = _jacobian(vals, xa, groups, support) if bool(ok.any()) else None
+            Jn = back(_jacobian(vals, ev.blocks, xa, groups, where, support)) if bool(ok.any()) else None
             if Jn is not None:
                 backward_passes += len(groups)
             with torch.no_grad():
                 acc = idx[ok]
                 if acc.numel():
-                    x[acc] = xa.detach()[ok]
+                    if cfg.secant:
+                        # structured secant update of S ~ sum_i R_i Hess(R_i) (Dennis, Gay & Welsch
+                        # 1981, NL2SOL), and the choice of model for the next step: the one that
+                        # predicted this step's actual decrease better
+                        Jr_new = Jn[ok] * dR_new[ok][:, :, None] * scale[acc][:, None, :]
+                        Jr_old = Jr[ok]
+                        r1 = R_new[ok][:, :, None]
+                        s_ = dz[ok]
+                        y = (Jr_new.transpose(1, 2) @ r1).squeeze(2) - grad[ok]
+                        ysharp = ((Jr_new - Jr_old).transpose(1, 2) @ r1).squeeze(2)
+                        Sa = S[acc]
+                        Ss = (Sa @ s_[:, :, None]).squeeze(2)
+                        sSs = (s_ * Ss).sum(1)
+                        tau = torch.where(sSs.abs() > 1e-300, ((s_ * ysharp).sum(1).abs() / sSs.abs().clamp_min(1e-300))
+                                          .clamp(max=1.0), torch.ones_like(sSs))
+                        Sa = Sa * tau[:, None, None]
+                        Ss = Ss * tau[:, None]
+                        ys = (y * s_).sum(1)
+                        good = ys > 1e-12 * y.norm(dim=1) * s_.norm(dim=1)
+                        w = ysharp - Ss
+                        ys_ = torch.where(good, ys, torch.ones_like(ys))[:, None, None]
+                        upd = (w[:, :, None] * y[:, None, :] + y[:, :, None] * w[:, None, :]) / ys_ \
+                            - (w * s_).sum(1)[:, None, None] * (y[:, :, None] * y[:, None, :]) / ys_ ** 2
+                        S[acc] = torch.where(good[:, None, None], Sa + upd, Sa)
+                        err_gn = (pred_gn[ok] - actual[ok]).abs()
+                        err_aug = (pred_aug[ok] - actual[ok]).abs()
+                        secant_on[acc] = err_aug < err_gn
+                    x[acc] = x_trial[ok]
                     V[acc] = vals.detach()[ok]
                     J[acc] = Jn[ok]
                     f = torch.clamp(1 - (2 * rho[ok] - 1) ** 3, min=1 / 3)
@@ -385,7 +482,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                     damping[rej] = damping[rej] * nu[rej]
                     nu[rej] = nu[rej] * 2
                 floor = cfg.inner_rtol * merit + cfg.inner_atol
-                small = (ok & (actual <= floor)) | (predicted <= floor)
+                small = (ok & (actual <= floor)) | ((pred_gn <= floor) & (pred_aug <= floor))
                 stop = small | (big <= cfg.step_tol) | (damping[idx] > cfg.damping_max)
                 inner_active[idx[stop]] = False
             if progress is not None:

@@ -1,0 +1,283 @@
+"""The pushing planner (problem (2) of the paper) against a stub dynamics model (tests only).
+
+The stub (:mod:`planning_stubs`) is an analytic quasi-static pushing model computed from
+the SDFs; it stands in for the learned model, which these tests do not need. Scenes are
+small (a 41 x 41 grid over 0.4 m, 1 cm spacing) so that a plan takes seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import warp_sdf as ws
+from warp_sdf.errors import UsageError
+from warp_sdf.planning import problem as P
+from warp_sdf.planning.push import PushConfig, build_push_problem, solve_push_node
+from warp_sdf.planning.scenes import (
+    PushScene,
+    fits_at_some_yaw,
+    load_push_scene,
+    push_scene_from_dict,
+    sample_push_scene,
+    sample_push_scenes,
+    save_push_scene,
+)
+from warp_sdf.planning.search import plan_push, search_phases
+from warp_sdf.planning.solver import _block_map, _jacobian
+
+from planning_stubs import PushAlongStub
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # small tensors: one thread is faster, and the machine is shared
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _config(**kw):
+    base = dict(grid_lo=(-0.2, -0.2), grid_hi=(0.2, 0.2), grid_shape=(41, 41), free_steps=3, push_steps=8)
+    base.update(kw)
+    return PushConfig(**base)
+
+
+def _scene(goal_x=0.1, theta=0.3, pusher=(-0.07, 0.03)):
+    from warp_sdf.sim import shapes
+
+    return PushScene(shape=shapes.box_shape(0.05, 0.04), pusher_radius=0.015, object_pose0=[-0.02, 0.0, theta],
+                     pusher_xy0=list(pusher), goal=shapes.goal_region(center=(goal_x, 0.0), half_extent=0.05),
+                     table_half_extent=0.2).validate()
+
+
+def _rollout(stub, grid, scene, pusher_xy):
+    """The stub executed open loop from the scene with the planned pusher path: the final object SDF."""
+    phi_obj = scene.shape.sdf(grid)
+    disc = ws.sdf_sphere(grid, radius=scene.pusher_radius)
+    path = np.concatenate([scene.pusher_xy0[None], pusher_xy], 0)
+    q = torch.zeros(len(path), 3)
+    q[:, :2] = torch.as_tensor(path, dtype=torch.float32)
+    pushers = ws.transform(disc, grid, q)
+    phi = ws.transform(phi_obj, grid, torch.tensor(scene.object_pose0, dtype=torch.float32)[None])
+    with torch.no_grad():
+        for t in range(1, len(path)):
+            phi = stub(phi, pushers[t - 1:t], pushers[t:t + 1])
+    return phi[0]
+
+
+# ---------------------------------------------------------------------------- scenes
+
+
+def test_scene_generator_is_seeded_and_valid():
+    a = sample_push_scenes(6, seed=11)
+    b = sample_push_scenes(6, seed=11)
+    assert [s.to_dict() for s in a] == [s.to_dict() for s in b]
+    assert sample_push_scene(11, 3).to_dict() == a[3].to_dict()  # any scene alone
+    assert sample_push_scene(12, 3).to_dict() != a[3].to_dict()
+    for s in a:
+        s.validate()
+        assert s.start_coverage() <= 0.05
+        assert fits_at_some_yaw(np.asarray(s.shape.footprint), s.goal.half_extent)
+        assert np.abs(s.goal.polygon).max() <= s.table_half_extent + 1e-12
+    kinds = {sample_push_scene(5, i, kind="l_shape").shape.kind for i in range(3)}
+    assert kinds == {"l_shape"}
+
+
+def test_scene_file_round_trip(tmp_path):
+    s = sample_push_scene(3, 0, kind="box")
+    path = tmp_path / "scene.json"
+    save_push_scene(s, path)
+    t = load_push_scene(path)
+    assert t.to_dict() == s.to_dict()
+    np.testing.assert_allclose(t.shape.footprint, s.shape.footprint)
+
+
+@pytest.mark.parametrize("case, message", [
+    ("malformed", "not valid JSON"),
+    ("off_table", "off the table"),
+    ("small_goal", "smaller than the object"),
+    ("pusher_inside", "pusher starts inside the object"),
+    ("missing", "missing 'pusher_radius'"),
+])
+def test_bad_scenes_raise_usage_errors_naming_the_file(tmp_path, case, message):
+    good = sample_push_scene(3, 1, kind="box").to_dict()
+    path = tmp_path / f"{case}.json"
+    if case == "malformed":
+        path.write_text('{"shape": {"kind": "box",')
+    else:
+        bad = json.loads(json.dumps(good))
+        if case == "off_table":
+            bad["object_pose0"] = [0.29, 0.0, 0.0]
+        elif case == "small_goal":
+            bad["goal"]["half_extent"] = 0.02
+        elif case == "pusher_inside":
+            bad["pusher_xy0"] = bad["object_pose0"][:2]
+        elif case == "missing":
+            del bad["pusher_radius"]
+        path.write_text(json.dumps(bad))
+    with pytest.raises(UsageError, match=message) as info:
+        load_push_scene(path)
+    assert str(path) in str(info.value)
+
+
+# ---------------------------------------------------------------------------- the problem
+
+
+def test_h_dynamics_is_the_mean_squared_difference():
+    g = torch.Generator().manual_seed(0)
+    a, b, c, d = (torch.randn(3, 9, 7, generator=g) for _ in range(4))
+
+    def model(phi1_prev, phi2_prev, phi2):
+        return 0.5 * phi1_prev + phi2 - phi2_prev
+
+    expect = ((0.5 * a + c - b - d) ** 2).mean(dim=(1, 2))
+    torch.testing.assert_close(P.h_dynamics(model, a, b, c, d), expect)
+    with pytest.raises(ValueError, match="shape"):
+        P.h_dynamics(lambda *x: x[0][:, :3], a, b, c, d)
+
+
+def test_structured_jacobian_of_the_push_problem_matches_autograd():
+    """Grouped backward passes (in expanded coordinates, object held in free phases) give the
+    same Jacobian as one backward pass per residual, and mapping it back gives d/dx."""
+    cfg = _config(push_steps=4)
+    scene = _scene()
+    stub = PushAlongStub(cfg.grid())
+    spec = build_push_problem(scene, stub, 2, cfg)
+    prob = spec.problem
+    assert prob.dim < prob.dim_expanded  # the held object steps are not variables
+    st = prob.structure()
+    groups = [(st.group == k).nonzero().squeeze(1) for k in torch.unique(st.group).tolist()]
+    assert len(groups) <= 20  # a constant number of passes, however long the trajectory
+    x = spec.x0[[2, 9]] + 1e-3 * torch.randn(2, prob.dim, dtype=torch.float64,
+                                              generator=torch.Generator().manual_seed(1))
+
+    def evaluated():
+        xe = prob.expand(x).clone().requires_grad_(True)
+        ev = prob.evaluate_expanded(xe)
+        return xe, ev, ev.stacked().double()
+
+    xe, ev, v = evaluated()
+    J = _jacobian(v, ev.blocks, xe, groups, _block_map(ev, groups, v.shape[1]), st.support)
+    xr = x.clone().requires_grad_(True)
+    vr = prob.evaluate(xr).stacked().double()
+    full = torch.stack([torch.autograd.grad(vr[:, r].sum(), xr, retain_graph=True, allow_unused=True)[0]
+                        if vr[:, r].requires_grad else torch.zeros_like(xr) for r in range(vr.shape[1])], 1)
+    torch.testing.assert_close(J @ prob.expansion(), full, atol=1e-6, rtol=1e-5)
+
+
+def test_held_object_keeps_its_pose_in_free_phases():
+    cfg = _config(push_steps=4)
+    spec = build_push_problem(_scene(), PushAlongStub(cfg.grid()), 2, cfg)
+    x = torch.randn(3, spec.problem.dim, dtype=torch.float64, generator=torch.Generator().manual_seed(2)) * 0.01
+    poses = spec.problem.poses(x)["object"]
+    phases = spec.phase_of_step
+    for t in range(1, len(phases)):
+        if spec.phases[phases[t]] == "free":
+            torch.testing.assert_close(poses[:, t], poses[:, t - 1], atol=0, rtol=0)
+        else:
+            assert not torch.equal(poses[:, t], poses[:, t - 1])
+    torch.testing.assert_close(poses[:, 0], torch.tensor(_scene().object_pose0, dtype=torch.float32).expand(3, 3))
+
+
+# ---------------------------------------------------------------------------- planning
+
+
+def test_plan_moves_the_object_into_the_goal_under_the_stub(tmp_path):
+    cfg = _config()
+    scene = _scene(goal_x=0.08)
+    stub = PushAlongStub(cfg.grid())
+    seen = []
+    plan = plan_push(scene, stub, cfg, progress=lambda info: seen.append(info["best_violation"]))
+    assert plan.verdict == "solved"
+    assert plan.phases == ("free", "push")
+    assert plan.violation <= 1.0
+    assert all(v <= 1.0 for v in plan.constraints.values())
+    assert len(plan.pusher_xy) == cfg.free_steps + cfg.push_steps and seen
+    # the predicted final pose puts the footprint (almost) inside the goal, exactly by polygon clipping
+    from warp_sdf.sim import check
+
+    assert check.goal_coverage(scene.shape.footprint, plan.predicted_final_pose, scene.goal.polygon) >= 0.97
+    # the stub executed open loop with the planned pusher path ends where the plan says: the
+    # object's area inside the goal, on the grid
+    grid = cfg.grid()
+    final = _rollout(stub, grid, scene, plan.pusher_xy)
+    inside = final < 0
+    goal_sdf = scene.goal.sdf(grid)
+    assert float((inside & (goal_sdf < 0)).sum()) / float(inside.sum()) >= 0.95
+    # the pusher starts where the scene has it and keeps to its step limits
+    path = np.concatenate([scene.pusher_xy0[None], plan.pusher_xy], 0)
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert steps[:cfg.free_steps].max() <= cfg.free_step_max + cfg.step_tol
+    assert steps[cfg.free_steps:].max() <= cfg.push_step_max + cfg.step_tol
+    # the plan file is what `warp-sdf check push` reads
+    f = tmp_path / "plan.json"
+    f.write_text(json.dumps(plan.to_plan_file(scene)))
+    loaded = check.load_plan(f)
+    np.testing.assert_allclose(np.asarray(loaded["pusher_xy"]), plan.pusher_xy)
+    assert loaded["planner"]["verdict"] == "solved"
+
+
+def test_batched_restarts_equal_solving_them_one_by_one():
+    cfg = _config(push_steps=6)
+    scene = _scene(goal_x=0.06)
+    stub = PushAlongStub(cfg.grid())
+    spec = build_push_problem(scene, stub, 1, cfg)
+    from warp_sdf.planning.solver import SolverConfig
+
+    sc = SolverConfig(outer_iterations=2, inner_iterations=6, violation_tol=1.0)
+    batch = spec.problem.solve(spec.x0, sc)
+    for b in range(spec.x0.shape[0]):
+        one = spec.problem.solve(spec.x0[b:b + 1], sc)
+        assert int(one.iterations[0]) == int(batch.iterations[b])
+        torch.testing.assert_close(one.x[0], batch.x[b], atol=2e-4, rtol=0)
+
+
+def test_unreachable_goal_is_infeasible_not_an_error():
+    """One push of 3 steps cannot carry the object 10 cm: the verdict is infeasible, with its violation."""
+    cfg = _config(push_steps=3, max_push_phases=1)
+    plan = plan_push(_scene(goal_x=0.12), PushAlongStub(cfg.grid()), cfg)
+    assert plan.verdict == "infeasible"
+    assert math.isfinite(plan.violation) and plan.violation > 1.0
+    assert plan.pusher_xy.shape == (cfg.free_steps + cfg.push_steps, 2) and np.all(np.isfinite(plan.pusher_xy))
+    assert plan.summary()["verdict"] == "infeasible"
+
+
+def test_search_expands_only_feasible_prefixes():
+    from types import SimpleNamespace as N
+
+    calls = []
+
+    def solve(feasible, prefix):
+        def f(pushes):
+            calls.append(pushes)
+            return N(feasible=feasible[pushes - 1], prefix_feasible=prefix[pushes - 1])
+        return f
+
+    assert len(search_phases(solve([True, True], [True, True]), 2)) == 1 and calls == [1]
+    calls.clear()
+    assert len(search_phases(solve([False, True], [True, True]), 2)) == 2 and calls == [1, 2]
+    calls.clear()
+    assert len(search_phases(solve([False, True], [False, True]), 2)) == 1 and calls == [1]
+    calls.clear()
+    assert len(search_phases(solve([False, False], [True, True]), 1)) == 1 and calls == [1]
+
+
+@pytest.mark.slow
+def test_two_push_phases_when_one_cannot_reach():
+    """Pushes of 6 steps (7.2 cm at most): one is too short for this goal, two reach it."""
+    cfg = _config(push_steps=6)
+    scene = _scene(goal_x=0.1)
+    stub = PushAlongStub(cfg.grid())
+    plan = plan_push(scene, stub, cfg)
+    assert [n["phases"] for n in plan.nodes] == [["free", "push"], ["free", "push", "free", "push"]]
+    assert not plan.nodes[0]["feasible"] and plan.nodes[0]["prefix_feasible"]
+    assert plan.verdict == "solved" and plan.phases == ("free", "push", "free", "push")
+    final = _rollout(stub, cfg.grid(), scene, plan.pusher_xy)
+    inside = final < 0
+    assert float((inside & (scene.goal.sdf(cfg.grid()) < 0)).sum()) / float(inside.sum()) >= 0.95

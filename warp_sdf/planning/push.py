@@ -1,0 +1,435 @@
+"""Planning pushes with the learned SDF dynamics (paper sec. 4 problem (2), sec. 7.2.3).
+
+Formulation (all poses are offsets from the observed scene, ``q_0 = 0``):
+
+* Phases: a phase sequence is a tuple of ``"free"`` and ``"push"`` phases; this planner
+  uses ``(free, push)`` (one push) and ``(free, push, free, push)`` (two pushes). The
+  leading free phase takes the pusher from where it was observed to the object, the
+  middle one around it to the second push's side. ``free_steps`` steps per free phase,
+  ``push_steps`` per push phase, control step ``dt`` = 0.1 s (the data's). Defaults:
+  6 + 20 steps for one push (N = 26), 52 for two.
+* Constraints: H_F (the learned model, :func:`~warp_sdf.planning.problem.h_dynamics`) at
+  every step; H_coll (object vs pusher) at every step, and between steps (both bodies
+  interpolated, ``swept_fractions``) in free phases where the pusher moves fast; H_PoC
+  (contact) at every step of a push phase; H_g (object inside the goal) at the last
+  step; the pusher's step length at most ``push_step_max`` per step in push phases (the
+  data pushes at 1 cm per step) and ``free_step_max`` in free phases.
+* Cost: the pusher's motion only, ``sum_t |p_t - p_{t-1}|^2 / motion_scale^2``.
+* Restarts: the paper's 4 fixed pusher starts around the object per push phase (the
+  same 4 in every scene: at ``start_distance`` from the object's centre towards +x, +y,
+  -x, -y, moving with the object's initial guess, which goes straight to the goal
+  centre). 4 problems for one push phase, 16 for two; each node of the phase search
+  solves all its problems as one batch (:mod:`warp_sdf.planning.search`).
+* Result: the problem with the least violation (feasible ones by cost).
+
+Tolerances (the solver's "violation <= 1"): H_F's RMS difference ``dynamics_tol`` [m];
+H_coll the overlap of the pusher pressed ``coll_depth`` into a flat side of the object
+(measured on the scene's own SDFs); H_PoC ``poc_tol`` (default 0.8 grid spacings: the
+hard minimum over nodes cannot resolve less); H_g ``goal_tol`` of the object's area.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+import torch
+
+import warp_sdf as ws
+from warp_sdf.errors import UsageError
+from warp_sdf.planning.problem import (
+    Body,
+    Dynamics,
+    TrajectoryProblem,
+    anchor_term,
+    collision_term,
+    contact_term,
+    dynamics_term,
+    goal_term,
+    motion_cost_term,
+    step_length_term,
+    swept_collision_term,
+)
+from warp_sdf.planning.scenes import PushScene
+from warp_sdf.planning.solver import SolverConfig, rank_problems
+
+__all__ = ["PushConfig", "PushProblemSpec", "NodeResult", "build_push_problem", "solve_push_node", "push_phases",
+           "START_DIRECTIONS"]
+
+#: The paper's 4 fixed pusher starts around the object: directions from its centre [rad].
+START_DIRECTIONS = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)
+
+
+@dataclass
+class PushConfig:
+    """Settings of the pushing planner (units m, s, rad).
+
+    Attributes:
+        grid_lo, grid_hi, grid_shape: the task grid X_h (the dataset's by default).
+        dt: control step [s] (the data's 0.1 s).
+        free_steps, push_steps: steps per free / push phase.
+        push_step_max, free_step_max: the pusher's largest step in push / free phases [m].
+        start_distance: distance of the 4 pusher starts from the object's centre [m].
+        sharpness: sigmoid slope of H_coll and H_g [1/m]; None: 4 / spacing.
+        dynamics_tol: tolerance of H_F as an RMS SDF difference [m].
+        coll_depth: H_coll <= its value with the pusher this deep in a flat side (the bound) [m].
+        coll_tol: tolerance on that inequality, as a fraction of the bound.
+        poc_tol: H_PoC tolerance [m]; None: 0.8 grid spacings.
+        goal_tol: H_g tolerance as a fraction of the object's area.
+        goal_margin: the goal region is shrunk by this much for planning [m].
+        step_tol: tolerance on the step-length inequality [m].
+        motion_scale: the pusher's motion cost is ``sum |dp|^2 / motion_scale^2``.
+        swept_fractions: where between steps the free-phase collision is also checked.
+        use_collision, use_contact: the ablation of paper sec. D switches these off.
+        hold_object_in_free: the object keeps its pose through free phases (it is at rest
+            while nothing pushes it); H_F still holds there, so it is the pusher that must
+            not disturb it. False: the object's free-phase poses are variables too.
+        max_push_phases: 1 or 2.
+        solver: the :class:`SolverConfig` of every node.
+        init_object: the object's initial guess: ``"straight"`` to the goal centre over the
+            push phases (still in free phases), or ``"static"`` (H_g has no gradient while the
+            object is wholly outside the goal, so "static" needs a goal that overlaps it).
+        init_pusher: ``"follow"`` (each push phase's pusher moves with the object's guess at
+            its start offset) or ``"static"`` (it waits at its start point).
+        place_solver: the homotopy's first stage (pusher only, object held on its guess,
+            analytic terms only); None skips it.
+        prefix_solver, prefix_keep: the prefix check of an unsolved node (see
+            :class:`NodeResult`); None skips it (then such a node is expanded only if a
+            restart of its goal problem was feasible without the goal).
+        dtype: dtype of the SDFs and ops (float32).
+    """
+
+    grid_lo: tuple = (-0.35, -0.35)
+    grid_hi: tuple = (0.35, 0.35)
+    grid_shape: tuple = (140, 140)
+    dt: float = 0.1
+    free_steps: int = 6
+    push_steps: int = 20
+    push_step_max: float = 0.012
+    free_step_max: float = 0.04
+    start_distance: float = 0.12
+    sharpness: Optional[float] = None
+    dynamics_tol: float = 1e-3
+    coll_depth: float = 1e-3
+    coll_tol: float = 0.25
+    poc_tol: Optional[float] = None
+    goal_tol: float = 0.02
+    goal_margin: float = 0.0
+    step_tol: float = 1e-3
+    motion_scale: float = 0.05
+    swept_fractions: tuple = (0.25, 0.5, 0.75)
+    use_collision: bool = True
+    use_contact: bool = True
+    max_push_phases: int = 2
+    init_object: str = "straight"
+    init_pusher: str = "follow"
+    place_solver: Optional[SolverConfig] = field(default_factory=lambda: SolverConfig(
+        outer_iterations=4, inner_iterations=15, violation_tol=1.0, stop_when_feasible=True, max_step=1.5))
+    prefix_solver: Optional[SolverConfig] = field(default_factory=lambda: SolverConfig(
+        outer_iterations=3, inner_iterations=10, violation_tol=1.0, stop_when_feasible=True, max_step=1.5))
+    prefix_keep: int = 2
+    hold_object_in_free: bool = True
+    solver: SolverConfig = field(default_factory=lambda: SolverConfig(
+        outer_iterations=8, inner_iterations=12, violation_tol=1.0, stop_when_feasible=True, cost_rtol=1e-3,
+        max_step=1.5, mu0=1.0, mu_growth=4.0, violation_shrink=0.5, prune=()))
+    dtype: torch.dtype = torch.float32
+
+    def grid(self) -> ws.Grid:
+        return ws.Grid(self.grid_lo, self.grid_hi, self.grid_shape)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["dtype"] = str(self.dtype).replace("torch.", "")
+        return d
+
+
+def push_phases(push_count: int) -> tuple:
+    """The phase sequence with ``push_count`` push phases: ``(free, push) * push_count``."""
+    return ("free", "push") * int(push_count)
+
+
+@dataclass
+class PushProblemSpec:
+    """A built pushing problem: the batched problem, its layout and the scene quantities.
+
+    Attributes:
+        problem: the :class:`TrajectoryProblem` (B = 4 ** pushes restarts).
+        phases: the phase sequence.
+        phase_of_step: ``(N + 1,)`` phase index of each step (step 0: -1).
+        starts: ``(B, pushes)`` start-direction index of each restart's push phases.
+        x0: ``(B, D)`` initial guesses.
+        tolerances: term name -> the largest physical value within tolerance (H_F RMS [m],
+            H_coll [m^2], H_PoC [m], H_g [m^2], step length [m]).
+        offsets: term name -> what to add to the term's raw value to get the physical one
+            (inequalities are written as value - bound).
+        object_area: footprint area [m^2].
+    """
+
+    problem: TrajectoryProblem
+    phases: tuple
+    phase_of_step: np.ndarray
+    starts: np.ndarray
+    x0: torch.Tensor
+    tolerances: dict
+    offsets: dict
+    object_area: float
+
+
+def _contact_scale(scene: PushScene, grid, obj_sdf, pusher_sdf, depth, sharpness, dtype, device):
+    """H_coll of the pusher pressed ``depth`` into the middle of the object's longest side (body frame)."""
+    foot = np.asarray(scene.shape.footprint, dtype=np.float64)
+    a, b = foot, np.roll(foot, -1, axis=0)
+    k = int(np.argmax(np.linalg.norm(b - a, axis=1)))
+    e = b[k] - a[k]
+    n = np.array([e[1], -e[0]]) / np.linalg.norm(e)  # outward for a counter-clockwise polygon
+    c = 0.5 * (a[k] + b[k]) + n * (scene.pusher_radius - depth)
+    q2 = torch.tensor([c[0], c[1], 0.0], dtype=dtype, device=device)
+    return float(ws.collision(obj_sdf, pusher_sdf, grid, sharpness=sharpness, q2=q2))
+
+
+def _polar_path(center, p_from, p_to, count, r_min):
+    """(count, 2) points from p_from to p_to going around ``center`` (angle and radius
+    interpolated, the shorter way round, radius at least r_min); the last point is p_to."""
+    a0 = math.atan2(p_from[1] - center[1], p_from[0] - center[0])
+    a1 = math.atan2(p_to[1] - center[1], p_to[0] - center[0])
+    da = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
+    r0 = float(np.linalg.norm(p_from - center))
+    r1 = float(np.linalg.norm(p_to - center))
+    s = np.arange(1, count + 1) / count
+    r = np.maximum(r0 + (r1 - r0) * s, r_min)
+    r[-1] = r1
+    ang = a0 + da * s
+    return center + np.stack([r * np.cos(ang), r * np.sin(ang)], axis=1)
+
+
+def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, config: PushConfig | None = None,
+                       device: str = "cpu", stage: str = "full") -> PushProblemSpec:
+    """The batched problem of the phase sequence with ``push_count`` push phases and its 4 ** push_count restarts.
+
+    ``stage="full"`` is problem (2). ``stage="place"`` is the cheap first stage of the
+    homotopy in :func:`solve_push_node`: no learned term, the object held on its initial
+    guess (``anchor``), so only the pusher moves, to satisfy contact, collision and
+    step lengths along the object's initial path (no network evaluations).
+    ``stage="prefix"`` is problem (2) without the goal: the node's continuous problem as a
+    prefix of longer phase sequences, whose feasibility decides whether it is expanded."""
+    if stage not in ("full", "place", "prefix"):
+        raise ValueError(f"stage must be 'full', 'place' or 'prefix', got {stage!r}")
+    cfg = config or PushConfig()
+    if push_count not in (1, 2):
+        raise UsageError(f"push_count must be 1 or 2, got {push_count}")
+    grid = cfg.grid()
+    dtype = cfg.dtype
+    phases = push_phases(push_count)
+    lengths = [cfg.free_steps if p == "free" else cfg.push_steps for p in phases]
+    N = int(sum(lengths))
+    phase_of_step = np.full(N + 1, -1)
+    bounds = np.cumsum([0] + lengths)
+    for k in range(len(phases)):
+        phase_of_step[bounds[k] + 1: bounds[k + 1] + 1] = k
+    steps_all = tuple(range(1, N + 1))
+    steps_push = tuple(t for t in steps_all if phases[phase_of_step[t]] == "push")
+    steps_free = tuple(t for t in steps_all if phases[phase_of_step[t]] == "free")
+
+    obj_sdf = scene.shape.sdf(grid).to(device=device, dtype=dtype)
+    pusher_sdf = ws.sdf_sphere(grid, radius=scene.pusher_radius).to(device=device, dtype=dtype)
+    goal_sdf = scene.goal.sdf(grid).to(device=device, dtype=dtype) + float(cfg.goal_margin)
+    a = cfg.sharpness if cfg.sharpness is not None else 4.0 / min(grid.spacing)
+    coll_bound = _contact_scale(scene, grid, obj_sdf, pusher_sdf, cfg.coll_depth, a, dtype, device)
+    poc_tol = cfg.poc_tol if cfg.poc_tol is not None else 0.8 * min(grid.spacing)
+    area = float(scene.shape.area)
+    goal_tol = cfg.goal_tol * area
+
+    # the object is at rest in free phases (nothing pushes it; quasi-static): it keeps its pose
+    obj = Body("object", obj_sdf, torch.tensor(scene.object_pose0, dtype=dtype), (True, True, True),
+               (0.01, 0.01, 0.05), hold=steps_free if cfg.hold_object_in_free else ())
+    pusher = Body("pusher", pusher_sdf, torch.tensor([*scene.pusher_xy0, 0.0], dtype=dtype), (True, True, False),
+                  (0.01, 0.01, 0.1))
+    terms = [dynamics_term(dynamics, "object", "pusher", steps_all, scale=cfg.dynamics_tol)] if stage != "place" else []
+    if cfg.use_collision:
+        # an inequality: below the bound (the pusher pressed coll_depth into a flat side) the
+        # overlap integral is not pushed further down, so it does not fight H_PoC's contact
+        terms.append(collision_term("object", "pusher", steps_all, scale=cfg.coll_tol * coll_bound, sharpness=a,
+                                    kind="ineq", bound=coll_bound, name="coll"))
+        if steps_free and cfg.swept_fractions:
+            terms.append(swept_collision_term("object", "pusher", steps_free, scale=cfg.coll_tol * coll_bound,
+                                              sharpness=a, fractions=cfg.swept_fractions, kind="ineq",
+                                              bound=coll_bound, name="coll_swept"))
+    if cfg.use_contact:
+        terms.append(contact_term("object", "pusher", steps_push, scale=poc_tol, name="poc"))
+    if stage == "full":
+        terms.append(goal_term("object", goal_sdf, (N,), scale=goal_tol, sharpness=a, name="goal"))
+    terms.append(step_length_term("pusher", steps_push, max_length=cfg.push_step_max, scale=cfg.step_tol,
+                                  name="step_push"))
+    if steps_free:
+        terms.append(step_length_term("pusher", steps_free, max_length=cfg.free_step_max, scale=cfg.step_tol,
+                                      name="step_free"))
+    terms.append(motion_cost_term("pusher", steps_all, scale=cfg.motion_scale, name="motion"))
+
+    starts = np.array(np.meshgrid(*[range(4)] * push_count, indexing="ij")).reshape(push_count, -1).T  # (B, K)
+    B = len(starts)
+
+    # initial guesses: the object straight to the goal centre over the push phases (split evenly),
+    # still in free phases; the pusher at the start point of each push phase, moving with the object
+    x0_obj = np.asarray(scene.object_pose0[:2], dtype=np.float64)
+    goal_c = np.asarray(scene.goal.center, dtype=np.float64)
+    push_idx = [k for k, p in enumerate(phases) if p == "push"]
+    obj_xy = np.zeros((N + 1, 2))
+    obj_xy[0] = x0_obj
+    done_pushes = 0
+    for t in range(1, N + 1):
+        k = phase_of_step[t]
+        if phases[k] == "push":
+            j = push_idx.index(k)
+            s = (t - bounds[k]) / lengths[k]
+            obj_xy[t] = x0_obj + (goal_c - x0_obj) * (j + s) / push_count
+        else:
+            obj_xy[t] = obj_xy[t - 1]
+    r_clear = float(scene.shape.radius) + scene.pusher_radius + 0.01
+    pusher_xy = np.zeros((B, N + 1, 2))
+    for b in range(B):
+        pusher_xy[b, 0] = scene.pusher_xy0
+        for k, p in enumerate(phases):
+            t0, t1 = bounds[k] + 1, bounds[k + 1]
+            if p == "push":
+                ang = START_DIRECTIONS[starts[b, push_idx.index(k)]]
+                off = cfg.start_distance * np.array([math.cos(ang), math.sin(ang)])
+                pusher_xy[b, t0:t1 + 1] = obj_xy[t0:t1 + 1] + off
+        for k, p in enumerate(phases):
+            t0, t1 = bounds[k] + 1, bounds[k + 1]
+            if p == "free":
+                nxt = pusher_xy[b, t1 + 1] if t1 + 1 <= N else pusher_xy[b, t0 - 1]
+                pusher_xy[b, t0:t1 + 1] = _polar_path(obj_xy[t0 - 1], pusher_xy[b, t0 - 1], nxt, t1 - t0 + 1, r_clear)
+    if cfg.init_pusher == "static":  # each push phase's pusher at its start point, still
+        for b in range(B):
+            for k, p in enumerate(phases):
+                t0, t1 = bounds[k] + 1, bounds[k + 1]
+                if p == "push":
+                    pusher_xy[b, t0:t1 + 1] = pusher_xy[b, t0]
+    off_obj = np.zeros((B, N, 3))
+    if cfg.init_object == "straight":
+        off_obj[:, :, :2] = (obj_xy[1:] - x0_obj)[None]
+    off_push = np.zeros((B, N, 3))
+    off_push[:, :, :2] = pusher_xy[:, 1:] - np.asarray(scene.pusher_xy0)[None, None]
+    if stage == "place":
+        target = torch.zeros(B, N + 1, 3, dtype=dtype, device=device)
+        target[:, :, :2] = torch.from_numpy(np.concatenate([np.zeros((B, 1, 2)), off_obj[:, :, :2]], 1)
+                                            + np.asarray(scene.object_pose0[:2])).to(dtype)
+        target[:, :, 2] = float(scene.object_pose0[2])
+        terms.append(anchor_term("object", target, steps_all, scale=cfg.step_tol, name="anchor"))
+    problem = TrajectoryProblem(grid, [obj, pusher], N, terms, B, dtype=dtype)
+    x0 = problem.pack({"object": torch.from_numpy(off_obj), "pusher": torch.from_numpy(off_push)})
+    coll_tol = (1 + cfg.coll_tol) * coll_bound
+    tolerances = {"dynamics": cfg.dynamics_tol, "coll": coll_tol, "coll_swept": coll_tol, "poc": poc_tol,
+                  "goal": goal_tol, "step_push": cfg.push_step_max + cfg.step_tol,
+                  "step_free": cfg.free_step_max + cfg.step_tol, "anchor": cfg.step_tol}
+    offsets = {"coll": coll_bound, "coll_swept": coll_bound, "step_push": cfg.push_step_max,
+               "step_free": cfg.free_step_max}
+    names = {t.name for t in terms}
+    return PushProblemSpec(problem, phases, phase_of_step, starts, x0,
+                           {k: v for k, v in tolerances.items() if k in names},
+                           {k: v for k, v in offsets.items() if k in names}, area)
+
+
+@dataclass
+class NodeResult:
+    """The solved problems of one node of the phase search (one phase sequence, all restarts).
+
+    Attributes:
+        phases: the phase sequence.
+        best: index of the best restart (least violation, then cost).
+        feasible: whether the best restart satisfies every constraint (the node solves the task).
+        prefix_feasible: some restart satisfies every constraint except the goal (the node may be
+            expanded); when no restart of the goal problem does, the ``prefix_keep`` closest ones
+            are re-solved without the goal (``prefix_solver``) to decide.
+        violation, cost: ``(B,)`` normalised max violation and cost per restart.
+        violation_no_goal: ``(B,)`` the max violation without the goal term.
+        term_max: per term, ``(B,)`` max of |value| / tolerance (ineq: max(value, 0) / tolerance).
+        pusher_xy: ``(B, N + 1, 2)`` world pusher centres (row 0: the observed start) [m].
+        object_pose: ``(B, N + 1, 3)`` planned (predicted) object poses [m, rad].
+        values: per term, ``(B, S, C)`` physical values at the solution (see ``tolerances``).
+        tolerances: per term, the largest physical value within tolerance.
+        seconds: wall time of the node's solve; iterations: ``(B,)`` solver steps.
+        timing: the problem's time split (learned / analytic term forward passes).
+        restarts: ``(B, pushes)`` start direction indices.
+    """
+
+    phases: tuple
+    best: int
+    feasible: bool
+    prefix_feasible: bool
+    violation: np.ndarray
+    cost: np.ndarray
+    violation_no_goal: np.ndarray
+    term_max: dict
+    pusher_xy: np.ndarray
+    object_pose: np.ndarray
+    values: dict
+    seconds: float
+    iterations: np.ndarray
+    timing: dict
+    restarts: np.ndarray
+    pruned: np.ndarray
+    tolerances: dict
+
+
+def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, config: PushConfig | None = None,
+                    device: str = "cpu", progress: Optional[Callable[[dict], None]] = None) -> NodeResult:
+    """Build and solve (one batch) the problems of the node with ``push_count`` push phases."""
+    cfg = config or PushConfig()
+    t0 = time.perf_counter()
+    spec = build_push_problem(scene, dynamics, push_count, cfg, device)
+    x0 = spec.x0
+    if cfg.place_solver is not None:
+        place = build_push_problem(scene, dynamics, push_count, cfg, device, stage="place")
+        x0 = place.problem.solve(place.x0, cfg.place_solver).x
+    res = spec.problem.solve(x0, cfg.solver, progress=progress)
+    with torch.no_grad():
+        x = res.x
+        values = {k: v.detach().double() for k, v in spec.problem.values(x).items()}
+        poses = spec.problem.poses(x)
+    term_max = {}
+    for term in spec.problem.terms:
+        if term.kind == "cost":
+            continue
+        v = values[term.name] / term.scale
+        v = v.abs() if term.kind == "eq" else v.clamp_min(0)
+        term_max[term.name] = v.flatten(1).amax(1).cpu().numpy()
+    violation = res.violation.cpu().numpy()
+    no_goal = np.max(np.stack([v for k, v in term_max.items() if k != "goal"]), axis=0)
+    cost = res.cost.cpu().numpy()
+    tol = cfg.solver.violation_tol
+    order = rank_problems(res.violation, res.cost, tol)
+    best = int(order[0])
+    feasible = bool(violation[best] <= tol)
+    prefix_feasible = bool((no_goal <= tol).any())
+    timing = dict(spec.problem.timing)
+    if not feasible and not prefix_feasible and cfg.prefix_solver is not None:
+        # Is the node's continuous problem feasible as a prefix, i.e. without the goal? The
+        # goal's pull may be what broke the other constraints: solve it without the goal for
+        # the restarts that came closest, from the resting guess (object still, pusher
+        # waiting at its start point), which only has to establish contact.
+        rest = dataclasses.replace(cfg, init_object="static", init_pusher="static")
+        pre = build_push_problem(scene, dynamics, push_count, rest, device, stage="prefix")
+        pick = torch.as_tensor(np.argsort(no_goal, kind="stable")[:cfg.prefix_keep])
+        xp = pre.x0[pick]
+        if cfg.place_solver is not None:
+            place = build_push_problem(scene, dynamics, push_count, rest, device, stage="place")
+            xp = place.problem.solve(xp, cfg.place_solver).x
+        pres = pre.problem.solve(xp, cfg.prefix_solver)
+        prefix_feasible = bool(pres.feasible.any())
+        no_goal[pick.numpy()] = np.minimum(no_goal[pick.numpy()], pres.violation.cpu().numpy())
+        for k, v in pre.problem.timing.items():
+            timing[k] = timing.get(k, 0) + v
+    return NodeResult(phases=spec.phases, best=best, feasible=feasible,
+                      prefix_feasible=prefix_feasible, violation=violation, cost=cost,
+                      violation_no_goal=no_goal, term_max=term_max,
+                      pusher_xy=poses["pusher"][..., :2].double().cpu().numpy(),
+                      object_pose=poses["object"].double().cpu().numpy(),
+                      values={k: v.cpu().numpy() + spec.offsets.get(k, 0.0) for k, v in values.items()},
+                      seconds=time.perf_counter() - t0,
+                      iterations=res.iterations.cpu().numpy(), timing=timing,
+                      restarts=spec.starts, pruned=res.pruned.cpu().numpy(), tolerances=dict(spec.tolerances))

@@ -1,0 +1,162 @@
+"""The search over phase sequences (the discrete part of problem (2)) and the pushing planner's entry point.
+
+Nodes are phase sequences ``s_{1:K}``; the root's children are the one-push sequence
+``(free, push)``; a node's child appends ``(free, push)``. Breadth first, level by level:
+every node of a level is solved as one batch of its restarts
+(:func:`~warp_sdf.planning.push.solve_push_node`); the search stops at the first level
+with a node that solves the task (every constraint within tolerance, the goal
+included), and otherwise expands only the nodes whose continuous problem is feasible
+without the goal (some restart satisfies H_F, H_coll, H_PoC and the step limits: the
+motion is realisable, only the goal is not reached yet). So the one-push problems
+are solved before any two-push problem is built, and a scene that one push solves
+never pays for the 16 two-push problems. The plan is the best restart (least
+violation, then cost) over all solved nodes; if none solves the task, the least
+violating restart over all nodes, with the verdict ``"infeasible"``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from warp_sdf.planning.problem import Dynamics
+from warp_sdf.planning.push import NodeResult, PushConfig, solve_push_node
+from warp_sdf.planning.scenes import PushScene
+
+__all__ = ["PushPlan", "plan_push", "search_phases"]
+
+
+@dataclass
+class PushPlan:
+    """A pushing plan and how it was found.
+
+    Attributes:
+        verdict: ``"solved"`` (every constraint within tolerance) or ``"infeasible"``.
+        phases: the phase sequence of the plan.
+        pusher_xy: ``(N, 2)`` pusher centre at the end of each control step [m] (the
+            simulator's ``pusher_xy``; its start is the scene's ``pusher_xy0``).
+        object_poses: ``(N + 1, 3)`` object poses the plan predicts [m, rad] (row 0 observed).
+        predicted_final_pose: ``(3,)`` the last of them.
+        violation: max normalised violation (1 = at tolerance) of the plan.
+        cost: the plan's motion cost.
+        constraints: per term, the max over steps of |value| / tolerance (ineq: of the excess).
+        constraint_values: per term, the max raw value over steps (its unit: m, m^2).
+        tolerances: per term, its tolerance (same unit).
+        restart: the plan's start direction per push phase (indices of ``START_DIRECTIONS``).
+        dt: control step [s].
+        seconds: planning wall time.
+        nodes: one summary per solved node.
+    """
+
+    verdict: str
+    phases: tuple
+    pusher_xy: np.ndarray
+    object_poses: np.ndarray
+    predicted_final_pose: np.ndarray
+    violation: float
+    cost: float
+    constraints: dict
+    constraint_values: dict
+    tolerances: dict
+    restart: list
+    dt: float
+    seconds: float
+    nodes: list = field(default_factory=list)
+
+    @property
+    def solved(self) -> bool:
+        return self.verdict == "solved"
+
+    def summary(self) -> dict:
+        """JSON-ready summary (no trajectories)."""
+        return {"verdict": self.verdict, "phases": list(self.phases), "violation": self.violation, "cost": self.cost,
+                "constraints": self.constraints, "constraint_values": self.constraint_values,
+                "tolerances": self.tolerances, "restart": self.restart,
+                "predicted_final_pose": self.predicted_final_pose.tolist(), "seconds": self.seconds,
+                "steps": int(len(self.pusher_xy)), "dt": self.dt, "nodes": self.nodes}
+
+    def to_plan_file(self, scene: PushScene) -> dict:
+        """The plan file (docs/datasets.md "Plan files") for ``warp-sdf check push`` /
+        :func:`warp_sdf.sim.check_push_plan`, with this plan's summary under ``"planner"``."""
+        return {"task": "push", "shape": dict(scene.shape_spec), "pusher_radius": scene.pusher_radius,
+                "object_pose0": scene.object_pose0.tolist(),
+                "goal": {"center": [float(v) for v in scene.goal.center],
+                         "half_extent": float(scene.goal.half_extent)},
+                "pusher_xy0": scene.pusher_xy0.tolist(), "pusher_xy": self.pusher_xy.tolist(), "dt": self.dt,
+                "planner": self.summary()}
+
+
+def _node_summary(node: NodeResult) -> dict:
+    return {"phases": list(node.phases), "restarts": int(len(node.violation)), "best": node.best,
+            "feasible": node.feasible, "prefix_feasible": node.prefix_feasible,
+            "violation": node.violation.tolist(), "violation_no_goal": node.violation_no_goal.tolist(),
+            "cost": node.cost.tolist(), "iterations": node.iterations.tolist(), "pruned": node.pruned.tolist(),
+            "seconds": node.seconds, "timing": node.timing}
+
+
+def search_phases(solve: Callable[[int], NodeResult], max_push_phases: int = 2) -> list:
+    """Breadth-first search over the push count 1..max_push_phases (see the module docstring).
+
+    Args:
+        solve: solves the node with that many push phases (all its restarts in one batch).
+        max_push_phases: depth limit.
+    Returns:
+        The solved nodes, in order.
+    """
+    nodes = []
+    for pushes in range(1, int(max_push_phases) + 1):
+        node = solve(pushes)
+        nodes.append(node)
+        if node.feasible or not node.prefix_feasible:
+            break
+    return nodes
+
+
+def _pick(nodes: list) -> tuple:
+    """(node, restart) of the plan: the best feasible restart by cost, else the least violating one."""
+    feas = [(n.cost[n.best], i) for i, n in enumerate(nodes) if n.feasible]
+    if feas:
+        i = min(feas)[1]
+        return nodes[i], nodes[i].best
+    i = int(np.argmin([n.violation[n.best] for n in nodes]))
+    return nodes[i], nodes[i].best
+
+
+def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = None, *, device: str = "cpu",
+              progress: Optional[Callable[[dict], None]] = None) -> PushPlan:
+    """Plan a push: phase search, batched restarts, the best plan.
+
+    Args:
+        scene: the validated scene.
+        dynamics: the learned model (:class:`~warp_sdf.planning.problem.Dynamics`).
+        config: :class:`~warp_sdf.planning.push.PushConfig`.
+        device: torch device of the problem.
+        progress: called after each solver step with the solver's dict plus ``"pushes"``.
+    Returns:
+        :class:`PushPlan` (verdict ``"infeasible"`` with its least violation when no
+        restart satisfies every constraint; it never raises for that).
+    """
+    cfg = config or PushConfig()
+    t0 = time.perf_counter()
+
+    def solve(pushes):
+        cb = None if progress is None else (lambda info: progress({**info, "pushes": pushes}))
+        return solve_push_node(scene, dynamics, pushes, cfg, device=device, progress=cb)
+
+    nodes = search_phases(solve, cfg.max_push_phases)
+    node, b = _pick(nodes)
+    tol = cfg.solver.violation_tol
+    constraints = {k: float(v[b]) for k, v in node.term_max.items()}
+    values = {k: float(np.abs(node.values[k][b]).max()) for k in node.term_max}
+    tolerances = {k: float(node.tolerances[k]) for k in node.term_max}
+    pusher = node.pusher_xy[b]
+    obj = node.object_pose[b]
+    viol = float(node.violation[b])
+    return PushPlan(verdict="solved" if viol <= tol else "infeasible", phases=node.phases, pusher_xy=pusher[1:].copy(),
+                    object_poses=obj.copy(), predicted_final_pose=obj[-1].copy(), violation=viol,
+                    cost=float(node.cost[b]), constraints=constraints, constraint_values=values,
+                    tolerances=tolerances, restart=node.restarts[b].tolist(), dt=float(cfg.dt),
+                    seconds=time.perf_counter() - t0, nodes=[_node_summary(n) for n in nodes])

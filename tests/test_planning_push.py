@@ -56,6 +56,27 @@ def _scene(goal_x=0.1, theta=0.3, pusher=(-0.07, 0.03)):
                      table_half_extent=0.2).validate()
 
 
+def _executed_coverage(stub, grid, scene, pusher_xy):
+    """Goal coverage after the stub executes the pusher path open loop, independently of the
+    planner: the stub resamples its own predictions step after step (it never rotates the
+    object), the object's displacement is that of the soft centroid of its inside, and the
+    coverage is exact (polygon clipping) at the start pose moved by it."""
+    from warp_sdf.sim import check
+
+    a = 4.0 / min(grid.spacing)
+    pts = grid.points()
+
+    def centroid(phi):
+        w = torch.sigmoid(-a * phi)
+        return (w[..., None] * pts).sum((0, 1)) / w.sum()
+
+    start = _rollout(stub, grid, scene, pusher_xy[:0])
+    end = _rollout(stub, grid, scene, pusher_xy)
+    pose = np.asarray(scene.object_pose0, dtype=np.float64).copy()
+    pose[:2] += (centroid(end) - centroid(start)).double().numpy()
+    return check.goal_coverage(scene.shape.footprint, pose, scene.goal.polygon)
+
+
 def _rollout(stub, grid, scene, pusher_xy):
     """The stub executed open loop from the scene with the planned pusher path: the final object SDF."""
     phi_obj = scene.shape.sdf(grid)
@@ -203,13 +224,11 @@ def test_plan_moves_the_object_into_the_goal_under_the_stub(tmp_path):
     from warp_sdf.sim import check
 
     assert check.goal_coverage(scene.shape.footprint, plan.predicted_final_pose, scene.goal.polygon) >= 0.97
-    # the stub executed open loop with the planned pusher path ends where the plan says: the
-    # object's area inside the goal, on the grid
-    grid = cfg.grid()
-    final = _rollout(stub, grid, scene, plan.pusher_xy)
-    inside = final < 0
-    goal_sdf = scene.goal.sdf(grid)
-    assert float((inside & (goal_sdf < 0)).sum()) / float(inside.sum()) >= 0.95
+    # the model's own open-loop execution (registered poses) agrees, and so does an independent
+    # execution of the stub
+    assert plan.rollout_coverage >= 0.95
+    np.testing.assert_allclose(plan.rollout_final_pose[:2], plan.predicted_final_pose[:2], atol=0.012)
+    assert _executed_coverage(stub, cfg.grid(), scene, plan.pusher_xy) >= 0.95
     # the pusher starts where the scene has it and keeps to its step limits
     path = np.concatenate([scene.pusher_xy0[None], plan.pusher_xy], 0)
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
@@ -278,6 +297,5 @@ def test_two_push_phases_when_one_cannot_reach():
     assert [n["phases"] for n in plan.nodes] == [["free", "push"], ["free", "push", "free", "push"]]
     assert not plan.nodes[0]["feasible"] and plan.nodes[0]["prefix_feasible"]
     assert plan.verdict == "solved" and plan.phases == ("free", "push", "free", "push")
-    final = _rollout(stub, cfg.grid(), scene, plan.pusher_xy)
-    inside = final < 0
-    assert float((inside & (scene.goal.sdf(cfg.grid()) < 0)).sum()) / float(inside.sum()) >= 0.95
+    assert plan.rollout_coverage >= 0.95
+    assert _executed_coverage(stub, cfg.grid(), scene, plan.pusher_xy) >= 0.95

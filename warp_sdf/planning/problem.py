@@ -53,6 +53,7 @@ __all__ = [
     "anchor_term",
     "motion_cost_term",
     "compose_se2",
+    "fit_se2",
     "compose_se3",
 ]
 
@@ -111,6 +112,45 @@ def sdf_on_grid(phi: torch.Tensor, grid: ws.Grid, target: ws.Grid) -> torch.Tens
         return phi
     pts = target.points(device=phi.device, dtype=phi.dtype).reshape(-1, grid.dim)
     return ws.sample(phi, grid, pts).reshape(target.shape)
+
+
+def fit_se2(phi_body: torch.Tensor, grid: ws.Grid, target: torch.Tensor, init: torch.Tensor,
+            iterations: int = 6) -> tuple:
+    """The SE(2) pose q that best explains an SDF: ``min_q mean_x (T(q)[phi_body](x) - target(x))^2``.
+
+    Gauss-Newton on the vector residual over the grid nodes, with the exact Jacobian of a
+    rigid transform of an SDF: ``d T(q)[phi] / d(x, y) = -grad phi'`` and
+    ``d / dtheta = -grad phi' . (p - r)^perp`` (``phi' = T(q)[phi]``, its spatial gradient
+    by central differences on the grid). For registering a model's prediction to the
+    object's shape (the rigid motion it predicts).
+
+    Args:
+        phi_body: body-frame SDF on ``grid`` [m].
+        grid: a 2D grid.
+        target: ``(b, H, W)`` SDFs to fit [m].
+        init: ``(b, 3)`` starting poses.
+        iterations: Gauss-Newton steps.
+    Returns:
+        ``(q (b, 3), rms (b,))``: the fitted poses and the RMS residual there [m]; no gradient.
+    """
+    with torch.no_grad():
+        q = init.detach().to(target.dtype).clone()
+        pts = grid.points(device=target.device, dtype=target.dtype)  # (H, W, 2)
+        hx, hy = grid.spacing
+        for _ in range(int(iterations) + 1):
+            phi = ws.transform(phi_body, grid, q)
+            e = phi - target
+            rms = e.square().flatten(1).mean(1).sqrt()
+            if _ == iterations:
+                break
+            gx, gy = torch.gradient(phi, spacing=(hx, hy), dim=(1, 2))
+            rel = pts[None] - q[:, None, None, :2]
+            J = torch.stack([-gx, -gy, -(gx * -rel[..., 1] + gy * rel[..., 0])], dim=-1).flatten(1, 2)  # (b, n, 3)
+            A = J.transpose(1, 2) @ J
+            g = J.transpose(1, 2) @ e.flatten(1)[:, :, None]
+            A = A + 1e-9 * torch.eye(3, dtype=A.dtype, device=A.device) * A.diagonal(dim1=1, dim2=2).mean(1)[:, None, None]
+            q = q - torch.linalg.solve(A, g).squeeze(2)
+    return q, rms
 
 
 # ============================================================================ poses
@@ -191,6 +231,10 @@ class Term:
             <= 1 means within it), ``1 / sqrt(weight)`` for a cost.
         components: values per step.
         learned: True for a term that runs a network (timed separately).
+        split: evaluate the term in ``window + 1`` separate calls, one per class of steps
+            ``t mod (window + 1)``, so that each of the Jacobian's backward passes (one per
+            class) traverses only its own call's graph: for a network, one backward pass
+            over the batch per iteration instead of ``window + 1``.
     """
 
     name: str
@@ -202,6 +246,7 @@ class Term:
     scale: float = 1.0
     components: int = 1
     learned: bool = False
+    split: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -209,8 +254,18 @@ class Term:
         self.steps = tuple(int(t) for t in self.steps)
         if not self.steps:
             raise ValueError(f"term {self.name!r} has no steps")
+        if len(set(self.steps)) != len(self.steps):
+            raise ValueError(f"term {self.name!r} lists a step twice")
         if not (self.scale > 0 and math.isfinite(self.scale)):
             raise ValueError(f"term {self.name!r}: scale must be positive, got {self.scale}")
+
+
+def _chunks(term: Term) -> list:
+    """The step lists the term is evaluated on, in the stacked order of its residuals."""
+    if not term.split:
+        return [list(term.steps)]
+    w = int(term.window) + 1
+    return [c for c in ([t for t in term.steps if t % w == r] for r in range(w)) if c]
 
 
 class TermContext:
@@ -397,33 +452,45 @@ class TrajectoryProblem:
 
     # ------------------------------------------------------------------ evaluation
     def _values_expanded(self, xe: torch.Tensor, index: Optional[torch.Tensor] = None) -> dict:
+        """``{term name: [(b, S_c, components) per chunk]}`` (see :func:`_chunks`)."""
         ctx = TermContext(self, self._poses_from_offsets(self._offsets_expanded(xe), xe.shape[0], index), index)
         out = {}
         for term in self.terms:
             t0 = time.perf_counter()
-            steps = torch.tensor(term.steps, device=self.device)
-            v = term.fn(ctx, steps)
-            if v.dim() == 2:
-                v = v[:, :, None]
-            if v.shape[1:] != (len(term.steps), term.components):
-                raise ValueError(f"term {term.name!r} returned shape {tuple(v.shape)}, expected "
-                                 f"(b, {len(term.steps)}, {term.components})")
-            out[term.name] = v
+            parts = []
+            for chunk in _chunks(term):
+                v = term.fn(ctx, torch.tensor(chunk, device=self.device))
+                if v.dim() == 2:
+                    v = v[:, :, None]
+                if v.shape[1:] != (len(chunk), term.components):
+                    raise ValueError(f"term {term.name!r} returned shape {tuple(v.shape)}, expected "
+                                     f"(b, {len(chunk)}, {term.components})")
+                parts.append(v)
+            out[term.name] = parts
             self.timing["learned_s" if term.learned else "analytic_s"] += time.perf_counter() - t0
         self.timing["evaluations"] += int(xe.shape[0])
         return out
 
     def values(self, x: torch.Tensor, index: Optional[torch.Tensor] = None) -> dict:
-        """``{term name: (b, S, components)}`` raw values at the solver's ``x (b, D)``."""
-        return self._values_expanded(self.expand(x), index)
+        """``{term name: (b, S, components)}`` raw values at the solver's ``x (b, D)``, steps in the term's order."""
+        out = {}
+        vals = self._values_expanded(self.expand(x), index)
+        for term in self.terms:
+            v = torch.cat(vals[term.name], dim=1)
+            order = [t for c in _chunks(term) for t in c]
+            if order != list(term.steps):
+                perm = torch.tensor([order.index(t) for t in term.steps], device=v.device)
+                v = v[:, perm]
+            out[term.name] = v
+        return out
 
     def evaluate_expanded(self, xe: torch.Tensor, index: Optional[torch.Tensor] = None) -> Evaluation:
         """The solver's view at expanded coordinates ``xe (b, E)``: normalised values (value /
-        scale) grouped as cost, eq, ineq, with one block per term."""
+        scale) grouped as cost, eq, ineq, with one block per term (per chunk of a split term)."""
         vals = self._values_expanded(xe, index)
         parts = {k: [] for k in KINDS}
         for term in self.terms:
-            parts[term.kind].append((vals[term.name] / term.scale).flatten(1))
+            parts[term.kind].extend((v / term.scale).flatten(1) for v in vals[term.name])
         b = xe.shape[0]
 
         def cat(lst):
@@ -438,7 +505,8 @@ class TrajectoryProblem:
 
     def structure(self) -> Structure:
         """Jacobian groups and supports, in expanded coordinates, of the stacked residuals (cost,
-        eq, ineq, in term order; per term step-major, then component).
+        eq, ineq, in term order; per term step-major (chunk by chunk for a split term), then
+        component).
 
         Residuals of one term and component are coloured greedily in step order so that no
         two of a colour share a variable (for a window of one step: the parity of t); each
@@ -461,7 +529,7 @@ class TrajectoryProblem:
                         used.append(set())
                     used[colour] |= sup
                     colours[(t, c)] = (colour, sup)
-            for t in term.steps:
+            for t in (t for chunk in _chunks(term) for t in chunk):
                 for c in range(term.components):
                     colour, sup = colours[(t, c)]
                     row = torch.zeros(self.dim_expanded, dtype=torch.bool)
@@ -587,4 +655,4 @@ def dynamics_term(dynamics: Dynamics, obj: str, pusher: str, steps, *, scale: fl
                        o[:, st].reshape(flat))
         return ((h + eps * eps).sqrt() - eps).reshape(b, S)
 
-    return Term(name, "eq", fn, tuple(steps), (obj, pusher), 1, scale, learned=True)
+    return Term(name, "eq", fn, tuple(steps), (obj, pusher), 1, scale, learned=True, split=True)

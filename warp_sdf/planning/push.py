@@ -47,6 +47,7 @@ from warp_sdf.planning.problem import (
     TrajectoryProblem,
     anchor_term,
     collision_term,
+    fit_se2,
     contact_term,
     dynamics_term,
     goal_term,
@@ -75,7 +76,11 @@ class PushConfig:
         push_step_max, free_step_max: the pusher's largest step in push / free phases [m].
         start_distance: distance of the 4 pusher starts from the object's centre [m].
         sharpness: sigmoid slope of H_coll and H_g [1/m]; None: 4 / spacing.
-        dynamics_tol: tolerance of H_F as an RMS SDF difference [m].
+        dynamics_tol: tolerance of H_F as an RMS SDF difference [m]. It bounds how far the
+            planned object may stray from the model's prediction at each step (about
+            1.4x this in position), which accumulates over a trajectory; it must still lie
+            above the model's own floor, the RMS of its predictions around their best rigid
+            fit (:func:`rollout_push` reports it).
         coll_depth: H_coll <= its value with the pusher this deep in a flat side (the bound) [m].
         coll_tol: tolerance on that inequality, as a fraction of the bound.
         poc_tol: H_PoC tolerance [m]; None: 0.8 grid spacings.
@@ -85,11 +90,25 @@ class PushConfig:
         motion_scale: the pusher's motion cost is ``sum |dp|^2 / motion_scale^2``.
         swept_fractions: where between steps the free-phase collision is also checked.
         use_collision, use_contact: the ablation of paper sec. D switches these off.
+        prune: per push count, the solver's pruning schedule for that node
+            (``((after_outer_iteration, keep), ...)``); the default keeps 4 of the 16
+            two-push problems after 2 outer iterations and 2 after 4.
+        refine_factor, refine_solver: the feasible restarts of a node are re-solved with H_F's
+            tolerance times ``refine_factor`` (kept where they stay feasible): within its
+            tolerance the planned object can drift towards the goal at every step, which
+            open-loop execution lacks. ``refine_factor=1`` skips it.
+        rollout_check, rollout_min_coverage: each feasible restart is executed open loop in the
+            model (:func:`rollout_push`); it counts as a solution only if that leaves at least
+            ``rollout_min_coverage`` of the footprint in the goal (exact polygon coverage).
         hold_object_in_free: the object keeps its pose through free phases (it is at rest
             while nothing pushes it); H_F still holds there, so it is the pusher that must
             not disturb it. False: the object's free-phase poses are variables too.
         max_push_phases: 1 or 2.
-        solver: the :class:`SolverConfig` of every node.
+        solver: the :class:`SolverConfig` of every node. By default a problem stops as soon
+            as it is feasible and a node as soon as one of its problems is
+            (``enough_feasible=1``): the first feasible plan is taken, to save network
+            evaluations; ``enough_feasible=0`` solves every restart to the end and picks
+            the cheapest feasible one, as the paper does.
         init_object: the object's initial guess: ``"straight"`` to the goal centre over the
             push phases (still in free phases), or ``"static"`` (H_g has no gradient while the
             object is wholly outside the goal, so "static" needs a goal that overlaps it).
@@ -113,7 +132,7 @@ class PushConfig:
     free_step_max: float = 0.04
     start_distance: float = 0.12
     sharpness: Optional[float] = None
-    dynamics_tol: float = 1e-3
+    dynamics_tol: float = 5e-4
     coll_depth: float = 1e-3
     coll_tol: float = 0.25
     poc_tol: Optional[float] = None
@@ -133,9 +152,15 @@ class PushConfig:
         outer_iterations=3, inner_iterations=10, violation_tol=1.0, stop_when_feasible=True, max_step=1.5))
     prefix_keep: int = 2
     hold_object_in_free: bool = True
+    prune: dict = field(default_factory=lambda: {1: (), 2: ((2, 4), (4, 2))})
+    refine_factor: float = 0.5
+    rollout_check: bool = True
+    rollout_min_coverage: float = 0.95
+    refine_solver: Optional[SolverConfig] = field(default_factory=lambda: SolverConfig(
+        outer_iterations=3, inner_iterations=8, violation_tol=1.0, stop_when_feasible=True, max_step=1.0))
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(
         outer_iterations=8, inner_iterations=12, violation_tol=1.0, stop_when_feasible=True, cost_rtol=1e-3,
-        max_step=1.5, mu0=1.0, mu_growth=4.0, violation_shrink=0.5, prune=()))
+        max_step=1.5, mu0=1.0, mu_growth=4.0, violation_shrink=0.5, prune=(), enough_feasible=1))
     dtype: torch.dtype = torch.float32
 
     def grid(self) -> ws.Grid:
@@ -352,6 +377,10 @@ class NodeResult:
         object_pose: ``(B, N + 1, 3)`` planned (predicted) object poses [m, rad].
         values: per term, ``(B, S, C)`` physical values at the solution (see ``tolerances``).
         tolerances: per term, the largest physical value within tolerance.
+        refined: ``(B,)`` the restarts that also satisfy the tightened H_F tolerance.
+        rollout_pose: ``(B, N + 1, 3)`` object poses of the model's open-loop execution of
+            each feasible restart (NaN for the others).
+        rollout_coverage: ``(B,)`` goal coverage at the end of that execution (NaN: not run).
         seconds: wall time of the node's solve; iterations: ``(B,)`` solver steps.
         timing: the problem's time split (learned / analytic term forward passes).
         restarts: ``(B, pushes)`` start direction indices.
@@ -374,6 +403,63 @@ class NodeResult:
     restarts: np.ndarray
     pruned: np.ndarray
     tolerances: dict
+    refined: np.ndarray = None
+    rollout_pose: np.ndarray = None
+    rollout_coverage: np.ndarray = None
+
+
+def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: torch.Tensor,
+                 iterations: int = 4) -> tuple:
+    """The model executed open loop along planned pusher paths, with a rigid pose fitted to
+    each of its predictions (:func:`~warp_sdf.planning.problem.fit_se2`).
+
+    Step by step: ``F[T(o_{t-1})phi_obj, T(p_{t-1})phi_pusher, T(p_t)phi_pusher]`` on the
+    model's grid, then ``o_t`` = the pose whose rendering fits that prediction best. So
+    the prediction never feeds the model (each step sees a clean rigid SDF, as in training),
+    and the object's poses are the model's, not the planner's: the planned object poses may
+    differ within H_F's tolerance at every step, which adds up over a trajectory.
+
+    Args:
+        problem: the node's problem (bodies ``object`` and ``pusher``).
+        dynamics: the model.
+        pusher_poses: ``(k, N + 1, 3)`` world pusher poses (row 0 the start).
+        iterations: Gauss-Newton steps of each fit.
+    Returns:
+        ``(object poses (k, N + 1, 3), fit RMS (k, N) [m])``.
+    """
+    mgrid = getattr(dynamics, "grid", None) or problem.grid
+    phi_o = problem.sdf_on("object", mgrid)
+    phi_p = problem.sdf_on("pusher", mgrid)
+    k, n1 = pusher_poses.shape[:2]
+    q = problem.body("object").pose0.to(phi_o.dtype).expand(k, 3).clone()
+    out = [q]
+    rms = []
+    with torch.no_grad():
+        pushers = ws.transform(phi_p, mgrid, pusher_poses.to(phi_p.dtype))
+        for t in range(1, n1):
+            pred = dynamics(ws.transform(phi_o, mgrid, q), pushers[:, t - 1], pushers[:, t])
+            q, r = fit_se2(phi_o, mgrid, pred, q, iterations)
+            out.append(q)
+            rms.append(r)
+    return torch.stack(out, 1), torch.stack(rms, 1)
+
+
+def _timing(runs) -> dict:
+    """Where a node's time went: per stage (place / main / prefix) the solver's split
+    (forward, backward, solver work) and the forward split between the learned term
+    (rendering + network) and the analytic ones; totals over the stages."""
+    out = {"stages": {}}
+    tot = {"forward_s": 0.0, "backward_s": 0.0, "solver_s": 0.0, "learned_forward_s": 0.0,
+           "analytic_forward_s": 0.0, "evaluations": 0, "backward_passes": 0, "seconds": 0.0}
+    for name, res, prob in runs:
+        st = dict(res.timing)
+        st.update(learned_forward_s=prob.timing["learned_s"], analytic_forward_s=prob.timing["analytic_s"],
+                  evaluations=int(res.evaluations), backward_passes=int(res.backward_passes), seconds=res.seconds)
+        out["stages"][name] = st
+        for k in tot:
+            tot[k] += st.get(k, 0)
+    out.update(tot)
+    return out
 
 
 def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, config: PushConfig | None = None,
@@ -381,32 +467,74 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     """Build and solve (one batch) the problems of the node with ``push_count`` push phases."""
     cfg = config or PushConfig()
     t0 = time.perf_counter()
+    timings = []
     spec = build_push_problem(scene, dynamics, push_count, cfg, device)
     x0 = spec.x0
     if cfg.place_solver is not None:
         place = build_push_problem(scene, dynamics, push_count, cfg, device, stage="place")
-        x0 = place.problem.solve(place.x0, cfg.place_solver).x
-    res = spec.problem.solve(x0, cfg.solver, progress=progress)
+        pl = place.problem.solve(place.x0, cfg.place_solver)
+        x0 = pl.x
+        timings.append(("place", pl, place.problem))
+    solver_cfg = cfg.solver
+    if cfg.prune.get(push_count):
+        solver_cfg = dataclasses.replace(solver_cfg, prune=tuple(cfg.prune[push_count]))
+    res = spec.problem.solve(x0, solver_cfg, progress=progress)
+    timings.append(("main", res, spec.problem))
+    x = res.x.clone()
+    tol = cfg.solver.violation_tol
+    refined = np.zeros(len(x), dtype=bool)
+    if cfg.refine_factor < 1.0 and cfg.refine_solver is not None and bool(res.feasible.any()):
+        # The feasible restarts again, with H_F's tolerance tightened: within its tolerance the
+        # object may drift towards the goal at every step where the model would not move it,
+        # which the open-loop execution then lacks. Kept where still feasible.
+        tight = dataclasses.replace(cfg, dynamics_tol=cfg.dynamics_tol * cfg.refine_factor)
+        ref = build_push_problem(scene, dynamics, push_count, tight, device)
+        rows = res.feasible.nonzero().squeeze(1)
+        rr = ref.problem.solve(x[rows], cfg.refine_solver)
+        timings.append(("refine", rr, ref.problem))
+        ok = rr.feasible
+        x[rows[ok]] = rr.x[ok]
+        refined[rows[ok].cpu().numpy()] = True
     with torch.no_grad():
-        x = res.x
         values = {k: v.detach().double() for k, v in spec.problem.values(x).items()}
         poses = spec.problem.poses(x)
     term_max = {}
+    cost_t = torch.zeros(len(x), dtype=torch.float64)
     for term in spec.problem.terms:
-        if term.kind == "cost":
-            continue
         v = values[term.name] / term.scale
+        if term.kind == "cost":
+            cost_t += v.square().flatten(1).sum(1).cpu()
+            continue
         v = v.abs() if term.kind == "eq" else v.clamp_min(0)
         term_max[term.name] = v.flatten(1).amax(1).cpu().numpy()
-    violation = res.violation.cpu().numpy()
+    violation = np.max(np.stack(list(term_max.values())), axis=0)
     no_goal = np.max(np.stack([v for k, v in term_max.items() if k != "goal"]), axis=0)
-    cost = res.cost.cpu().numpy()
-    tol = cfg.solver.violation_tol
-    order = rank_problems(res.violation, res.cost, tol)
+    cost = cost_t.numpy()
+    B = len(x)
+    rollout_pose = np.full((B, spec.problem.step_count + 1, 3), np.nan)
+    rollout_cov = np.full(B, np.nan)
+    if cfg.rollout_check:
+        # the feasible restarts executed open loop in the model: their coverage of the goal
+        from warp_sdf.sim import check
+
+        t1 = time.perf_counter()
+        rows = np.nonzero(violation <= tol)[0]
+        if len(rows):
+            qo, _ = rollout_push(spec.problem, dynamics, poses["pusher"][torch.as_tensor(rows)])
+            rollout_pose[rows] = qo.double().cpu().numpy()
+            for r in rows:
+                rollout_cov[r] = check.goal_coverage(scene.shape.footprint, rollout_pose[r, -1], scene.goal.polygon)
+        timing_rollout = time.perf_counter() - t1
+        # a restart that the model's own open-loop execution leaves outside the goal is not a
+        # solution (its planned object drifted within H_F's tolerance)
+        short = (violation <= tol) & ~(rollout_cov >= cfg.rollout_min_coverage)
+        violation = np.where(short, np.maximum(violation, tol * (1 + 1e-6)), violation)
+    else:
+        timing_rollout = 0.0
+    order = rank_problems(torch.from_numpy(violation), cost_t, tol)
     best = int(order[0])
     feasible = bool(violation[best] <= tol)
     prefix_feasible = bool((no_goal <= tol).any())
-    timing = dict(spec.problem.timing)
     if not feasible and not prefix_feasible and cfg.prefix_solver is not None:
         # Is the node's continuous problem feasible as a prefix, i.e. without the goal? The
         # goal's pull may be what broke the other constraints: solve it without the goal for
@@ -420,10 +548,11 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             place = build_push_problem(scene, dynamics, push_count, rest, device, stage="place")
             xp = place.problem.solve(xp, cfg.place_solver).x
         pres = pre.problem.solve(xp, cfg.prefix_solver)
+        timings.append(("prefix", pres, pre.problem))
         prefix_feasible = bool(pres.feasible.any())
         no_goal[pick.numpy()] = np.minimum(no_goal[pick.numpy()], pres.violation.cpu().numpy())
-        for k, v in pre.problem.timing.items():
-            timing[k] = timing.get(k, 0) + v
+    timing = _timing(timings)
+    timing["rollout_s"] = timing_rollout
     return NodeResult(phases=spec.phases, best=best, feasible=feasible,
                       prefix_feasible=prefix_feasible, violation=violation, cost=cost,
                       violation_no_goal=no_goal, term_max=term_max,
@@ -432,4 +561,5 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                       values={k: v.cpu().numpy() + spec.offsets.get(k, 0.0) for k, v in values.items()},
                       seconds=time.perf_counter() - t0,
                       iterations=res.iterations.cpu().numpy(), timing=timing,
-                      restarts=spec.starts, pruned=res.pruned.cpu().numpy(), tolerances=dict(spec.tolerances))
+                      restarts=spec.starts, pruned=res.pruned.cpu().numpy(), tolerances=dict(spec.tolerances),
+                      refined=refined, rollout_pose=rollout_pose, rollout_coverage=rollout_cov)

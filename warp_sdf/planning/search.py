@@ -40,6 +40,9 @@ class PushPlan:
             simulator's ``pusher_xy``; its start is the scene's ``pusher_xy0``).
         object_poses: ``(N + 1, 3)`` object poses the plan predicts [m, rad] (row 0 observed).
         predicted_final_pose: ``(3,)`` the last of them.
+        rollout_final_pose: ``(3,)`` the object's final pose when the model executes the
+            plan open loop (:func:`~warp_sdf.planning.push.rollout_push`; NaN if not run).
+        rollout_coverage: the goal coverage at that pose (NaN if not run).
         violation: max normalised violation (1 = at tolerance) of the plan.
         cost: the plan's motion cost.
         constraints: per term, the max over steps of |value| / tolerance (ineq: of the excess).
@@ -56,6 +59,8 @@ class PushPlan:
     pusher_xy: np.ndarray
     object_poses: np.ndarray
     predicted_final_pose: np.ndarray
+    rollout_final_pose: np.ndarray
+    rollout_coverage: float
     violation: float
     cost: float
     constraints: dict
@@ -75,7 +80,9 @@ class PushPlan:
         return {"verdict": self.verdict, "phases": list(self.phases), "violation": self.violation, "cost": self.cost,
                 "constraints": self.constraints, "constraint_values": self.constraint_values,
                 "tolerances": self.tolerances, "restart": self.restart,
-                "predicted_final_pose": self.predicted_final_pose.tolist(), "seconds": self.seconds,
+                "predicted_final_pose": self.predicted_final_pose.tolist(),
+                "rollout_final_pose": self.rollout_final_pose.tolist(), "rollout_coverage": self.rollout_coverage,
+                "seconds": self.seconds,
                 "steps": int(len(self.pusher_xy)), "dt": self.dt, "nodes": self.nodes}
 
     def to_plan_file(self, scene: PushScene) -> dict:
@@ -94,6 +101,8 @@ def _node_summary(node: NodeResult) -> dict:
             "feasible": node.feasible, "prefix_feasible": node.prefix_feasible,
             "violation": node.violation.tolist(), "violation_no_goal": node.violation_no_goal.tolist(),
             "cost": node.cost.tolist(), "iterations": node.iterations.tolist(), "pruned": node.pruned.tolist(),
+            "refined": node.refined.tolist(), "rollout_coverage": [None if np.isnan(v) else float(v)
+                                                                   for v in node.rollout_coverage],
             "seconds": node.seconds, "timing": node.timing}
 
 
@@ -156,7 +165,9 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
     obj = node.object_pose[b]
     viol = float(node.violation[b])
     return PushPlan(verdict="solved" if viol <= tol else "infeasible", phases=node.phases, pusher_xy=pusher[1:].copy(),
-                    object_poses=obj.copy(), predicted_final_pose=obj[-1].copy(), violation=viol,
+                    object_poses=obj.copy(), predicted_final_pose=obj[-1].copy(),
+                    rollout_final_pose=node.rollout_pose[b, -1].copy(), rollout_coverage=float(node.rollout_coverage[b]),
+                    violation=viol,
                     cost=float(node.cost[b]), constraints=constraints, constraint_values=values,
                     tolerances=tolerances, restart=node.restarts[b].tolist(), dt=float(cfg.dt),
                     seconds=time.perf_counter() - t0, nodes=[_node_summary(n) for n in nodes])

@@ -19,11 +19,17 @@ Outer iteration k: minimise M_b approximately (inner loop), then ``lam <- lam + 
 ``kap <- max(0, kap + mu g)``, and ``mu <- mu_growth * mu`` (capped at ``mu_max``) for
 the problems whose violation did not fall below ``violation_shrink`` times the previous.
 
-Inner loop: Levenberg-Marquardt, i.e. damped Gauss-Newton on the residual vector ``R`` of ``M = |R|^2``, in coordinates scaled by
-``x_scale`` (metres and radians move at their own scale) and with a trust-region cap
-``max_step`` on each scaled coordinate. Per problem the step solves
-``(J^T J + d I) dz = -J^T R``; it is accepted when M decreases, and the damping d
-adapts to the ratio of actual to predicted decrease (Nielsen's rule). Why Gauss-Newton:
+Inner loop: Levenberg-Marquardt, i.e. damped Gauss-Newton on the residual vector ``R`` of
+``M = |R|^2``, in coordinates scaled by ``x_scale`` (metres and radians move at their own
+scale) and with a trust-region cap ``max_step`` on the largest scaled coordinate of a
+step. Per problem the step solves ``(J^T J + S + d D) dz = -J^T R`` with
+``D = diag(J^T J) + damping_iso * mean(diag(J^T J))`` (Marquardt's scaling with an
+isotropic floor, so that a coordinate the linear model barely sees cannot take a huge
+step); it is accepted when M decreases, and d adapts to the ratio of actual to predicted
+decrease (Nielsen's rule). ``S`` is NL2SOL's structured secant estimate of the curvature
+Gauss-Newton leaves out (``sum_i R_i Hess R_i``, large here: an RMS error, a shifted
+multiplier term) (Dennis, Gay & Welsch 1981), used whenever it predicted the previous
+step's decrease better than plain Gauss-Newton (``secant``). Why Gauss-Newton:
 the merit is a sum of squares, so J^T J is a good curvature model and the inner loop
 needs few iterations, which is what a planner whose cost is a network evaluation needs.
 (Adam was tried first: it moves every coordinate by about its step size per iteration,
@@ -46,12 +52,14 @@ Stopping rule, per problem:
   ``inner_rtol * M + inner_atol``, or the step
   ``max |dz|`` fell below ``step_tol``, or the damping exceeded ``damping_max``;
 * outer loop: *converged* when the maximum violation ``max(|h|, max(g, 0))`` is at most
-  ``violation_tol`` and (``stop_when_feasible``, or the cost changed by less than
-  ``cost_rtol`` relative since the previous outer iteration); otherwise it runs
-  ``outer_iterations`` outer iterations. Converged problems stop changing.
+  ``violation_tol`` and the cost changed by less than ``cost_rtol`` relative since the
+  previous outer iteration, or (``stop_when_feasible``) as soon as an accepted step makes
+  the problem feasible; otherwise it runs ``outer_iterations`` outer iterations.
+  Converged problems stop changing.
 * pruning (optional): after outer iteration ``k`` of ``prune = ((k, keep), ...)`` only
   the ``keep`` best problems of the batch (feasible first, by cost; then by violation,
-  :func:`rank_problems`) stay active; the others are frozen and flagged ``pruned``.
+  :func:`rank_problems`) stay active; the others are frozen and flagged ``pruned``; with
+  ``enough_feasible = n`` all stop once n have converged feasible.
 """
 
 from __future__ import annotations
@@ -120,7 +128,7 @@ class SolverConfig:
             outer iteration's, else the penalty grows.
         violation_tol: a problem is feasible when its maximum violation is at most this.
         cost_rtol: outer convergence: relative change of the cost between outer iterations.
-        stop_when_feasible: stop a problem as soon as it is feasible after an outer iteration.
+        stop_when_feasible: stop a problem as soon as an accepted step makes it feasible.
         damping0: initial Levenberg-Marquardt damping (relative to the scaled J^T J).
         damping_restart: each outer iteration starts with the damping clamped to
             ``[damping0, damping_restart]``.
@@ -133,6 +141,8 @@ class SolverConfig:
         inner_rtol, inner_atol: inner stop when an accepted step decreases M by less
             than ``inner_rtol * M + inner_atol``.
         prune: ``((after_outer_iteration, keep), ...)``.
+        enough_feasible: when this many problems have converged (feasible), the others
+            stop too and are flagged ``pruned`` (0: never).
     """
 
     outer_iterations: int = 10
@@ -154,6 +164,7 @@ class SolverConfig:
     inner_rtol: float = 1e-10
     inner_atol: float = 0.0
     prune: tuple = ()
+    enough_feasible: int = 0
 
     def __post_init__(self):
         if self.outer_iterations < 1 or self.inner_iterations < 1:
@@ -184,6 +195,9 @@ class SolveResult:
         evaluations: problem rows evaluated with a graph, summed over iterations.
         backward_passes: backward passes run (Jacobian groups times accepted iterations).
         history: one dict per outer iteration.
+        timing: seconds in the problem's forward evaluations (``forward_s``), in the
+            Jacobian's backward passes (``backward_s``) and in the solver's own work
+            (``solver_s``: linear algebra, bookkeeping).
     """
 
     x: torch.Tensor
@@ -203,6 +217,7 @@ class SolveResult:
     evaluations: int = 0
     backward_passes: int = 0
     history: list = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
 
 
 def max_violation(eq: torch.Tensor, ineq: torch.Tensor) -> torch.Tensor:
@@ -346,9 +361,12 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
         def back(Je):
             return Je
 
+    t_fwd = t_bwd = 0.0
     # first evaluation: sizes, and values + Jacobian at x0
     xa = leaf(x)
+    t1 = time.perf_counter()
     ev = fn(xa, all_idx)
+    t_fwd += time.perf_counter() - t1
     _check_eval(ev, B)
     mc, me, mi = ev.cost.shape[1], ev.eq.shape[1], ev.ineq.shape[1]
     M = mc + me + mi
@@ -364,7 +382,9 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     vals = _values(ev, dt)
     where = _block_map(ev, groups, M)
     backward_passes = 0
+    t1 = time.perf_counter()
     J = back(_jacobian(vals, ev.blocks, xa, groups, where, support))
+    t_bwd += time.perf_counter() - t1
     backward_passes += len(groups)
     V = vals.detach()  # raw values at the current x of every problem
 
@@ -428,7 +448,9 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                 step = dz * scale[idx]
             x_trial = x[idx] + step
             xa = leaf(x_trial)
+            t1 = time.perf_counter()
             ev = fn(xa, idx)
+            t_fwd += time.perf_counter() - t1
             vals = _values(ev, dt)
             evaluations += int(idx.numel())
             iterations[idx] += 1
@@ -438,7 +460,9 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                 actual = merit - merit_new
                 ok = torch.isfinite(merit_new) & (actual > 0) & (predicted > 0)
                 rho = actual / predicted.clamp_min(1e-300)
+            t1 = time.perf_counter()
             Jn = back(_jacobian(vals, ev.blocks, xa, groups, where, support)) if bool(ok.any()) else None
+            t_bwd += time.perf_counter() - t1
             if Jn is not None:
                 backward_passes += len(groups)
             with torch.no_grad():
@@ -485,6 +509,18 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                 small = (ok & (actual <= floor)) | ((pred_gn <= floor) & (pred_aug <= floor))
                 stop = small | (big <= cfg.step_tol) | (damping[idx] > cfg.damping_max)
                 inner_active[idx[stop]] = False
+                if cfg.stop_when_feasible and acc.numel():
+                    # feasible now: done, without waiting for the end of the outer iteration
+                    _, h_a, g_a = al.split(V[acc])
+                    now = acc[max_violation(h_a, g_a) <= cfg.violation_tol]
+                    converged[now] = True
+                    done[now] = True
+                    inner_active[now] = False
+                    if cfg.enough_feasible and int(converged.sum()) >= cfg.enough_feasible:
+                        rest = ~done
+                        pruned[rest] = True
+                        done[rest] = True
+                        inner_active[rest] = False
             if progress is not None:
                 with torch.no_grad():
                     c_a, h_a, g_a = al.split(V[idx])
@@ -493,7 +529,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                 progress({"outer": k, "inner": i, "active": int(idx.numel()), "best_violation": float(v_a[best]),
                           "best_cost": float(cost_a[best]), "evaluations": evaluations})
 
-        idx = active.nonzero().squeeze(1)
+        idx = (active & ~done).nonzero().squeeze(1)
         with torch.no_grad():
             c, h, g = al.split(V[idx])
             v = max_violation(h, g)
@@ -511,6 +547,10 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             done[idx[stop]] = True
             prev_viol[idx], prev_cost[idx], viol[idx] = v, cost, v
             outer_done[idx] += 1
+            if cfg.enough_feasible and int(converged.sum()) >= cfg.enough_feasible:
+                rest = ~done
+                pruned[rest] = True
+                done[rest] = True
             if (k + 1) in prune:
                 live = (~pruned & ~converged).nonzero().squeeze(1)
                 allc = al.split(V)[0].square().sum(1)
@@ -523,8 +563,9 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
 
     c, h, g = al.split(V)
     viol = max_violation(h, g)
+    total = time.perf_counter() - t_start
     return SolveResult(x=x, cost=c.square().sum(1), violation=viol, eq=h.clone(), ineq=g.clone(),
                        iterations=iterations, outer=outer_done, feasible=viol <= cfg.violation_tol,
                        converged=converged, pruned=pruned, lam=lam, kap=kap, mu=mu,
-                       seconds=time.perf_counter() - t_start, evaluations=evaluations,
-                       backward_passes=backward_passes, history=history)
+                       seconds=total, evaluations=evaluations, backward_passes=backward_passes, history=history,
+                       timing={"forward_s": t_fwd, "backward_s": t_bwd, "solver_s": total - t_fwd - t_bwd})

@@ -242,6 +242,27 @@ def test_plan_moves_the_object_into_the_goal_under_the_stub(tmp_path):
     assert loaded["planner"]["verdict"] == "solved"
 
 
+def test_dynamics_on_its_own_coarser_grid():
+    """A model that declares a coarser grid gets its inputs rendered there (the planner's
+    lever on the network's cost), and the plan still works."""
+    cfg = _config()
+    coarse = ws.Grid(cfg.grid_lo, cfg.grid_hi, (31, 31))
+    stub = PushAlongStub(coarse)
+    shapes = []
+    inner = stub.__call__
+
+    class Recording:
+        grid = coarse
+
+        def __call__(self, a, b, c):
+            shapes.append(tuple(a.shape[1:]))
+            return inner(a, b, c)
+
+    plan = plan_push(_scene(goal_x=0.08), Recording(), cfg)
+    assert set(shapes) == {(31, 31)}
+    assert plan.verdict == "solved" and plan.rollout_coverage >= 0.95
+
+
 def test_batched_restarts_equal_solving_them_one_by_one():
     cfg = _config(push_steps=6)
     scene = _scene(goal_x=0.06)

@@ -59,7 +59,7 @@ from warp_sdf.planning.scenes import PushScene
 from warp_sdf.planning.solver import SolverConfig, rank_problems
 
 __all__ = ["PushConfig", "PushProblemSpec", "NodeResult", "build_push_problem", "solve_push_node", "push_phases",
-           "START_DIRECTIONS"]
+           "rollout_push", "START_DIRECTIONS"]
 
 #: The paper's 4 fixed pusher starts around the object: directions from its centre [rad].
 START_DIRECTIONS = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)

@@ -111,10 +111,12 @@ def bench_hang(n: int, seed: int = 0) -> dict:
     build = time.perf_counter() - tb
     # (a batch whose mugs are all decided early, e.g. one world, can finish within the
     # noise of the build estimate: the difference is clamped at zero)
-    return {"worlds": n, "scene_s": n * cfg.settle_time, "build_s": build, "step_s": max(0.0, (t1 - t0) - build),
-            "total_s": t1 - t0, "success_fraction": float(res.success.mean()),
+    # scene-seconds: the simulated time each drop needed until its outcome was decided (at rest, on
+    # the ground, or the time limit), not the limit itself
+    return {"worlds": n, "scene_s": float(np.sum(res.time)), "build_s": build,
+            "step_s": max(0.0, (t1 - t0) - build), "total_s": t1 - t0, "success_fraction": float(res.success.mean()),
             "collision_free_fraction": float(res.start_collision_free.mean()), "sim_dt": cfg.sim_dt,
-            "settle_time": cfg.settle_time}
+            "settle_time": cfg.settle_time, "mean_decision_s": float(np.mean(res.time))}
 
 
 def _worker(task, n, seed, steps, barrier, queue):
@@ -184,12 +186,16 @@ def run(args) -> int:
     from warp_sdf.sim.tasks import HangTask, PushTask
 
     push_cfg, hang_cfg = PushTask().scene_config(), HangTask().scene_config()
+    if "hang" in tasks:
+        print("hang rows: uniform random drops, each simulated until its outcome is decided (at rest, on the "
+              "ground, or the time limit)", flush=True)
     estimates = {}
-    for task, count, per in (("push", PAPER_PUSH_SCENES, args.push_episode_s),
-                             ("hang", PAPER_HANG_DROPS, hang_cfg.settle_time)):
+    for task, count in (("push", PAPER_PUSH_SCENES), ("hang", PAPER_HANG_DROPS)):
         cand = [r for r in rows if r["task"] == task]
         if cand:
             best = max(cand, key=lambda r: r["scene_s_per_wall_s"])
+            # push: an assumed episode length; hang: the mean simulated time a drop needed in the best row
+            per = args.push_episode_s if task == "push" else best["scene_s"] / (best["worlds"] * best["processes"])
             estimates[task] = {"scenes": count, "scene_s_each": per, "best_row": best,
                                "estimated_wall_s": count * per / best["scene_s_per_wall_s"]}
     print()

@@ -129,18 +129,20 @@ class HangCheckResult:
     """Outcome of drop tests from planned mug poses (paper Table 1 metrics).
 
     Attributes:
-        success: (P,) bool, held by the hook at the end and the start was collision-free.
+        success: (P,) bool, came to rest on the hook and the start was collision-free.
         collision_free: (P,) bool, the start pose did not penetrate hook or ground.
-        final_pose: (P, 7) mug poses after settling.
+        final_pose: (P, 7) mug poses where each outcome was decided (NaN for a start in collision).
+        by_handle: (P,) bool, a success with the hook through the handle loop.
     """
 
     success: np.ndarray
     collision_free: np.ndarray
     final_pose: np.ndarray
+    by_handle: np.ndarray
 
     def to_json(self) -> dict:
-        return {"success": self.success.tolist(), "collision_free": self.collision_free.tolist(),
-                "final_pose": self.final_pose.tolist()}
+        return {"success": self.success.tolist(), "by_handle": self.by_handle.tolist(),
+                "collision_free": self.collision_free.tolist(), "final_pose": self.final_pose.tolist()}
 
 
 def _get(scene, key, default=None):
@@ -237,7 +239,8 @@ def check_hang_plan(mug, hook, pose, *, task: HangTask | None = None, rec=None,
     res = sim.hang_tests([mug] * len(q), [hook] * len(q), q, config=task.scene_config())
     out = HangCheckResult(success=np.asarray(res.success, bool),
                           collision_free=np.asarray(res.start_collision_free, bool),
-                          final_pose=np.asarray(res.final_pose, np.float64))
+                          final_pose=np.asarray(res.final_pose, np.float64),
+                          by_handle=np.asarray(res.by_handle, bool))
     if rec is not None:
         from warp_sdf import viz
 
@@ -391,7 +394,8 @@ def run(args) -> int:
         pose = plan.get("mug_poses", plan.get("mug_pose"))
         res = check_hang_plan(plan["mug"], plan["hook"], pose, task=task, rec=rec)
         out = res.to_json()
-        print(f"hang success {res.success.tolist()}, start collision-free {res.collision_free.tolist()}")
+        print(f"hang success {res.success.tolist()} (by the handle {res.by_handle.tolist()}), "
+              f"start collision-free {res.collision_free.tolist()}")
     if rec is not None:
         rec.flush()
         print(f"recording: {args.rerun}")

@@ -462,12 +462,10 @@ def _uniform_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def _run_hangs(mugs, hooks, poses, task: HangTask):
-    """One batched Newton call of drop tests: success, start collision-free (N,) bool, final poses (N, 7)."""
+    """One batched Newton call of drop tests (:class:`warp_sdf.sim.HangResult`)."""
     from warp_sdf import sim
 
-    res = sim.hang_tests(mugs, hooks, poses, config=task.scene_config())
-    return (np.asarray(res.success, bool), np.asarray(res.start_collision_free, bool),
-            np.asarray(res.final_pose, np.float64))
+    return sim.hang_tests(mugs, hooks, poses, config=task.scene_config())
 
 
 def hang_pair_rng(seed: int, task: ShardTask, scene: int, redraw: int) -> np.random.Generator:
@@ -525,6 +523,8 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
     success = np.zeros((n, p), bool)
     free = np.zeros((n, p), bool)
     final = np.zeros((n, p, 7))
+    by_handle = np.zeros((n, p), bool)
+    decided_at = np.zeros((n, p))
     drops = np.zeros(n, np.int64)  # drops of the current pair, in whole chunks
     redraws = np.zeros(n, np.int32)
     active = list(range(n))
@@ -539,9 +539,10 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
             q = np.concatenate([rngs[i].uniform(lo, hi, size=(c * p, 3)), _uniform_quaternions(rngs[i], c * p)], axis=1)
             batch.append(q)
             counts.append(c)
-        s_all, f_all, final_all = _run_hangs([mugs[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
-                                             [hooks[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
-                                             np.concatenate(batch), config)
+        res = _run_hangs([mugs[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
+                         [hooks[i] for j, i in enumerate(active) for _ in range(counts[j] * p)],
+                         np.concatenate(batch), config)
+        s_all = res.success
         still, at = [], 0
         for j, i in enumerate(active):
             c = counts[j]
@@ -549,7 +550,9 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
             hit = np.flatnonzero(s.any(axis=1))
             k = int(hit[0]) if len(hit) else c - 1  # the chunk to keep: the first success, else the last
             sl = slice(at + k * p, at + (k + 1) * p)
-            poses[i], success[i], free[i], final[i] = batch[j][k * p:(k + 1) * p], s_all[sl], f_all[sl], final_all[sl]
+            poses[i], success[i], free[i], final[i] = (batch[j][k * p:(k + 1) * p], res.success[sl],
+                                                       res.start_collision_free[sl], res.final_pose[sl])
+            by_handle[i], decided_at[i] = res.by_handle[sl], res.time[sl]
             at += c * p
             drops[i] += (k + 1) * p  # up to the first successful chunk, else all c
             if len(hit):
@@ -569,6 +572,8 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
         "mug_pose": poses.astype(np.float32),
         "final_pose": final.astype(np.float32),
         "success": success,
+        "by_handle": by_handle,
+        "decided_at": decided_at.astype(np.float32),
         "collision_free": free,
         "drops": drops,
         # every replaced pair used exactly max_drops (a multiple of the chunk size)
@@ -602,13 +607,16 @@ def _config_for(kind: str, name: str):
     raise ValueError(f"kind must be 'push' or 'hang', got {kind!r}")
 
 
-def _shard_stats(kind: str, data: dict) -> dict:
+def _shard_stats(kind: str, data: dict, config) -> dict:
     sc = data["scene"]
     if kind == "push":
         st = data["step"]
         return {"steps": int(len(st["contact"])), "contact_steps": int(st["contact"].sum()),
                 "left_table": int(sc["left_table"].sum()), "left_grid": int(sc["left_grid"].sum())}
+    # collision-free drops not at rest and not on the ground by the time limit (judged where they were then)
+    at_limit = sc["collision_free"] & (sc["decided_at"] >= float(config.settle_time) - 1e-6)
     return {"poses": int(sc["success"].size), "successes": int(sc["success"].sum()),
+            "by_handle": int(sc["by_handle"].sum()), "at_time_limit": int(at_limit.sum()),
             "collision_free": int(sc["collision_free"].sum()), "found_success": int(sc["found_success"].sum()),
             "drops": int(sc["drops"].sum()), "total_drops": int(sc["total_drops"].sum()),
             "redraws": int(sc["redraws"].sum())}
@@ -629,7 +637,7 @@ def _shard_job(kind: str, config_dict: dict, seed: int, task: ShardTask, root: s
                                 data.get("step"), data.get("step_offsets"), compress)
     entry["seconds"] = round(seconds, 3)
     entry["pid"] = os.getpid()
-    entry.update(_shard_stats(kind, data))
+    entry.update(_shard_stats(kind, data, config))
     return entry
 
 
@@ -763,10 +771,26 @@ def _summary(kind: str, manifest: dict) -> dict:
     out = {"scenes": sum(s["scene_count"] for s in shards), "bytes": sum(s["bytes"] for s in shards),
            "shard_seconds": round(sum(s.get("seconds", 0.0) for s in shards), 2)}
     keys = ("steps", "contact_steps", "left_table", "left_grid") if kind == "push" else (
-        "poses", "successes", "collision_free", "found_success", "drops", "total_drops", "redraws")
+        "poses", "successes", "by_handle", "at_time_limit", "collision_free", "found_success", "drops", "total_drops",
+        "redraws")
     for k in keys:
         out[k] = sum(s.get(k, 0) for s in shards)
     return out
+
+
+def summary_line(kind: str, summary: dict) -> str:
+    """One line of a finished dataset's ``manifest["summary"]`` for the terminal."""
+    g = summary.get
+    if kind == "push":
+        steps = g("steps", 0)
+        return (f"  {g('scenes', 0)} scenes, {steps} steps, {g('contact_steps', 0)} in contact "
+                f"({100.0 * g('contact_steps', 0) / max(steps, 1):.1f} %), {g('left_grid', 0)} episodes ended at the "
+                f"grid edge, {g('left_table', 0)} off the table")
+    poses = g("poses", 0)
+    return (f"  {g('scenes', 0)} scenes, {poses} labelled poses: {g('successes', 0)} successes "
+            f"({100.0 * g('successes', 0) / max(poses, 1):.1f} %), {g('by_handle', 0)} of them by the handle; "
+            f"{g('at_time_limit', 0)} still moving at the time limit; {g('total_drops', 0)} drops, "
+            f"{g('redraws', 0)} pairs redrawn")
 
 
 # ---------------------------------------------------------------------------- recordings
@@ -881,6 +905,8 @@ def run(args) -> int:
     ds_state = "complete" if res["complete"] else f"{res['pending']} shards pending (rerun to resume)"
     print(f"datagen {kind} ({args.config}, seed {args.seed}): {res['done']} shards in {res['seconds']:.1f} s; "
           f"{ds_state}; {res['root']}")
+    if res["complete"]:
+        print(summary_line(kind, storage.open_dataset(res["root"], verify="none").manifest.get("summary", {})))
     if args.rerun:
         record_dataset(args.out, args.rerun, scene_count=args.rerun_scenes)
         print(f"recording: {args.rerun}")

@@ -47,11 +47,13 @@ __all__ = [
     "hang_test",
     "hang_tests",
     "collision_model",
+    "handle_threaded",
     "lowest_z",
     "planar_pose",
 ]
 
 _DEVICE = "cpu"
+_PARK_HEIGHT = 5000.0  # [m] above its world: where a drop-test mug whose outcome is decided waits (falling)
 
 
 # ============================================================================ configs
@@ -130,27 +132,58 @@ class PushSceneConfig:
 class HangSceneConfig:
     """Physics and success criterion of the mug drop tests.
 
+    A mug is simulated from its release until its outcome is decided: it reached
+    the ground (not held); or it came to rest: its mean pose over the last
+    ``rest_time`` lies within ``rest_speed * rest_time`` (and turned less than
+    ``rest_angular_speed * rest_time``) of its mean pose over the ``rest_time``
+    before, i.e. its mean speeds over two windows are below the thresholds
+    (poses sampled every ``check_interval``); or the time limit ``settle_time``
+    passed. Mean poses, not the instantaneous speed: a mug hanging by its handle
+    swings about the bar for many seconds (XPBD has no damping), and swinging in
+    place is at rest in this sense, while a mug that slides off drifts. A mug at
+    rest above the ground next to the hook is held, and so is one still on the
+    hook at the time limit: in XPBD some mugs creep along the bar at 1-2 mm/s
+    for tens of seconds (static friction is not enforced exactly), towards the
+    post, where they stay; the ones that slide off do so within the limit. With ``rest_speed = 0``
+    there is no rest test: every mug is simulated for ``settle_time`` and judged
+    by its state at the end (held when slower than ``max_final_speed``), the rule
+    of datasets made before this option (with ``settle_time`` 1 s).
+
     Attributes:
-        settle_time: simulated time after release [s]; a mug that misses the hook
-            reaches the ground from any start in the pose box well within it.
+        settle_time: time limit after release [s].
+        rest_speed: drift speed of the mug's mean position below which it is at rest [m/s].
+        rest_angular_speed: drift speed of its mean orientation below which it is at rest [rad/s].
+        rest_time: the length of each of the two windows compared [s].
+        check_interval: time between rest and ground checks [s].
+        screen_time: drop tests whose outcome is still open at this time are simulated
+            again from their start, in a batch of their own, up to ``settle_time``
+            (the few mugs on the hook then cost far less than the whole batch run
+            that long); a world's simulation does not depend on the other worlds of
+            its batch, so the outcome is the same. 0 (or >= ``settle_time``) runs
+            one batch to the end.
         sim_dt: simulation substep [s].
         iterations: XPBD constraint iterations per substep.
         friction: Coulomb coefficient of all contacts.
         density: mug density [kg/m^3] (ceramic-like mass does not change kinematics).
-        ground_clearance: held when the mug's lowest point is above this height at
-            the end [m].
+        ground_clearance: held only when the mug's lowest point is above this height [m].
         collision_tol: the start pose is in collision when any mug primitive
             penetrates the hook or the ground deeper than this [m].
         rigid_gap: contact detection distance beyond touching [m].
         voxel_pitch: voxel size for decomposing a non-convex trimesh input [m].
-        max_final_speed: a mug faster than this at the end is not held (a swinging mug
-            is far slower; a solver blow-up is not) [m/s].
-        skip_decided: stop simulating a mug once its outcome is decided: a start in
-            collision (fails by definition; final pose and lowest z NaN) or a mug that
-            reached the ground (it cannot end on the hook; final pose where it landed).
+        max_final_speed: without a rest test, a mug faster than this at the end is
+            not held (a solver blow-up is not held) [m/s].
+        skip_decided: stop simulating a mug once its outcome is decided (parked far
+            above its world, where it touches nothing): a start in collision (fails by
+            definition; final pose and lowest z NaN), a mug that reached the ground
+            (final pose where it landed) or one at rest (final pose where it rested).
     """
 
-    settle_time: float = 1.0
+    settle_time: float = 10.0
+    rest_speed: float = 0.001
+    rest_angular_speed: float = 0.02
+    rest_time: float = 1.0
+    check_interval: float = 0.05
+    screen_time: float = 1.0
     sim_dt: float = 1.0 / 300.0
     max_final_speed: float = 2.0
     skip_decided: bool = True
@@ -163,7 +196,7 @@ class HangSceneConfig:
     voxel_pitch: float = 0.002
 
     def __post_init__(self):
-        for name in ("settle_time", "sim_dt", "density", "rigid_gap", "voxel_pitch"):
+        for name in ("settle_time", "sim_dt", "density", "rigid_gap", "voxel_pitch", "check_interval"):
             positive(name, getattr(self, name))
         if int(self.iterations) < 1:
             raise ValueError(f"iterations must be a positive integer, got {self.iterations}")
@@ -171,11 +204,34 @@ class HangSceneConfig:
             raise ValueError(f"friction must be >= 0, got {self.friction}")
         if self.collision_tol < 0 or self.ground_clearance < 0:
             raise ValueError("collision_tol and ground_clearance must be >= 0 [m]")
+        if min(self.rest_speed, self.rest_angular_speed, self.rest_time, self.screen_time) < 0:
+            raise ValueError(f"rest_speed, rest_angular_speed, rest_time and screen_time must be >= 0, got "
+                             f"{self.rest_speed}, {self.rest_angular_speed}, {self.rest_time}, {self.screen_time}")
+        if self.rest_speed > 0 and (self.rest_angular_speed <= 0 or self.rest_time < self.check_interval):
+            raise ValueError("a rest test needs rest_angular_speed > 0 and rest_time >= check_interval")
+        if 0.5 * 9.81 * self.settle_time ** 2 > 0.9 * _PARK_HEIGHT:
+            raise ValueError(f"settle_time={self.settle_time} s is too long: a parked mug would fall back into "
+                             f"its world (parked {_PARK_HEIGHT} m above it)")
 
     @property
     def step_count(self) -> int:
-        """Substeps simulated per drop test."""
+        """Substeps simulated at most per drop test."""
         return int(math.ceil(self.settle_time / self.sim_dt - 1e-9))
+
+    @property
+    def check_every(self) -> int:
+        """Substeps between rest and ground checks."""
+        return max(1, int(round(self.check_interval / self.sim_dt)))
+
+    @property
+    def rest_test(self) -> bool:
+        """Whether mugs are judged at rest (else by their state after ``settle_time``)."""
+        return self.rest_speed > 0
+
+    @property
+    def rest_checks(self) -> int:
+        """Pose samples per rest window."""
+        return max(1, int(round(self.rest_time / (self.check_every * self.sim_dt))))
 
 
 # ============================================================================ small math
@@ -783,7 +839,6 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
 # ============================================================================ hanging
 
 
-_PARK_HEIGHT = 1000.0  # [m] above its world: where a mug whose outcome is decided waits
 
 # Contact slots per world for the drop tests. Newton's automatic estimate (600 per world
 # for a mug of 25 primitives next to a hook) sizes XPBD's contact solve, which runs one
@@ -831,10 +886,12 @@ class _Collider:
 
 
 def _simulate_drops(model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls, capacity: int):
-    """Release every mug at its pose and step until settled; see :func:`hang_tests`.
+    """Release every mug at its pose and step until each is decided; see :func:`hang_tests`.
 
-    Returns (final poses, final speeds, start collision-free, grounded, decided,
-    parked poses), all indexed by input scene.
+    Returns a dict, all indexed by input scene: ``final`` poses, ``speed`` at the
+    end, ``start_free``, ``grounded``, ``settled`` (came to rest), ``decided``,
+    ``parked`` poses (where each decided mug was parked) and ``time`` [s] of each
+    decision (the time limit for an undecided mug).
     """
     import newton
 
@@ -860,15 +917,25 @@ def _simulate_drops(model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls
         bad = deep & cross
         start_free[np.where(w0[bad] >= 0, w0[bad], w1[bad])] = False
     # Mugs whose outcome is decided (a start in collision; a mug that reached the
-    # ground, which can no longer end on the hook) are parked far above their world,
-    # where they touch nothing and cost next to nothing, instead of being simulated on.
+    # ground, which can no longer end on the hook; a mug at rest) are parked far
+    # above their world, where they touch nothing and cost next to nothing, instead
+    # of being simulated on.
     grounded = np.zeros(n, dtype=bool)
+    settled = np.zeros(n, dtype=bool)
     decided = ~start_free if cfg.skip_decided else np.zeros(n, dtype=bool)
     parked_pose = np.full((n, 7), np.nan)
+    time = np.full(n, float(cfg.step_count * cfg.sim_dt))
+    time[~start_free] = 0.0
+    # the mug poses at the last 2 * rest_checks checks (a ring), for the rest test
+    k_win = cfg.rest_checks
+    history = np.zeros((2 * k_win, n, 7))
+    seen = 0
 
     def park(which):
         bq = s0.body_q.numpy()
         parked_pose[which] = bq[mug_body[which]]
+        if not cfg.skip_decided:
+            return
         bq[mug_body[which], 2] += _PARK_HEIGHT
         s0.body_q.assign(bq)
         bqd = s0.body_qd.numpy()
@@ -877,7 +944,7 @@ def _simulate_drops(model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls
 
     if decided.any():
         park(decided)
-    check_every = max(1, int(round(0.05 / cfg.sim_dt)))
+    check_every = cfg.check_every
     h = cfg.sim_dt
     for k in range(cfg.step_count):
         if decided.all():
@@ -886,36 +953,90 @@ def _simulate_drops(model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls
         s0.clear_forces()
         solver.step(s0, s1, control, contacts, h)
         s0, s1 = s1, s0
-        if cfg.skip_decided and (k + 1) % check_every == 0:
-            now = s0.body_q.numpy()[mug_body].astype(np.float64)
-            low = np.full(n, np.inf)
-            for idxs in groups.values():
-                low[idxs] = lowest_z(mug_hulls[idxs[0]], now[idxs])
-            new = (low < cfg.ground_clearance) & ~decided
-            if new.any():
-                grounded |= new
+        if (k + 1) % check_every:
+            continue
+        open_ = ~(decided | grounded | settled)
+        if not open_.any():
+            continue
+        t_now = (k + 1) * h
+        now = s0.body_q.numpy()[mug_body].astype(np.float64)
+        low = np.full(n, np.inf)
+        for idxs in groups.values():
+            low[idxs] = lowest_z(mug_hulls[idxs[0]], now[idxs])
+        new_ground = (low < cfg.ground_clearance) & open_
+        new_rest = np.zeros(n, dtype=bool)
+        if cfg.rest_test:
+            history[seen % (2 * k_win)] = now
+            seen += 1
+            if seen >= 2 * k_win:  # both windows are after the release
+                ring = np.roll(history, -(seen % (2 * k_win)), axis=0)  # oldest first
+                drift, turn = _window_drift(ring[:k_win], ring[k_win:])
+                span = k_win * check_every * h
+                still = (drift < cfg.rest_speed * span) & (turn < cfg.rest_angular_speed * span)
+                new_rest = still & open_ & ~new_ground
+        new = new_ground | new_rest
+        if new.any():
+            grounded |= new_ground
+            settled |= new_rest
+            time[new] = t_now
+            if cfg.skip_decided:
                 decided |= new
-                park(new)
+            park(new)
     final = s0.body_q.numpy()[mug_body].astype(np.float64)
     final_speed = np.linalg.norm(s0.body_qd.numpy()[mug_body][:, :3].astype(np.float64), axis=1)
-    return final, final_speed, start_free, grounded, decided, parked_pose
+    return {"final": final, "speed": final_speed, "start_free": start_free, "grounded": grounded,
+            "settled": settled, "decided": decided, "parked": parked_pose, "time": time}
+
+
+def _window_drift(first: np.ndarray, second: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How far the mean pose moved from one window of samples to the next.
+
+    Args:
+        first, second: (K, N, 7) poses [x, y, z, qx, qy, qz, qw] sampled over two
+            consecutive windows.
+    Returns:
+        (N,) distance between the mean positions [m] and (N,) angle between the
+        mean orientations [rad] (quaternions sign-aligned to the last sample and
+        averaged: the mean of a swing about a fixed pose is that pose).
+    """
+    ref = second[-1, :, 3:]
+
+    def mean_quat(q):
+        sign = np.where(np.einsum("kni,ni->kn", q, ref) < 0, -1.0, 1.0)
+        m = (q * sign[..., None]).mean(axis=0)
+        return m / np.linalg.norm(m, axis=-1, keepdims=True)
+
+    drift = np.linalg.norm(second[..., :3].mean(axis=0) - first[..., :3].mean(axis=0), axis=-1)
+    dot = np.abs(np.einsum("ni,ni->n", mean_quat(first[..., 3:]), mean_quat(second[..., 3:])))
+    return drift, 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
 
 
 class HangResult(NamedTuple):
     """Outcome of a batch of drop tests.
 
     Attributes:
-        success: (N,) bool, held by the hook at the end AND the start was collision-free.
+        success: (N,) bool, held by the hook at rest (or, without a rest test, at the
+            end) AND the start was collision-free: the label (paper sec. 7.1).
         start_collision_free: (N,) bool, no mug primitive penetrated hook or ground at release.
-        final_pose: (N, 7) mug pose at the end [x, y, z, qx, qy, qz, qw]; with
-            ``skip_decided``, where a mug reached the ground, NaN for a start in collision.
-        lowest_z: (N,) height of the mug's lowest point at the end [m] (NaN likewise).
+        final_pose: (N, 7) mug pose when its outcome was decided [x, y, z, qx, qy, qz, qw]:
+            where it came to rest, where it reached the ground, at the time limit;
+            NaN for a start in collision.
+        lowest_z: (N,) height of the mug's lowest point at the final pose [m] (NaN likewise).
+        by_handle: (N,) bool, a success whose handle loop the hook passes through at
+            the final pose (:func:`handle_threaded`); the other successes rest on the
+            hook some other way (the bar inside the cup, wedged by the wall).
+        settled: (N,) bool, came to rest above the ground before the time limit.
+        time: (N,) simulated time at which the outcome was decided [s] (0 for a
+            start in collision, the time limit for a mug still moving then).
     """
 
     success: np.ndarray
     start_collision_free: np.ndarray
     final_pose: np.ndarray
     lowest_z: np.ndarray
+    by_handle: np.ndarray
+    settled: np.ndarray
+    time: np.ndarray
 
 
 def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None) -> HangResult:
@@ -930,14 +1051,12 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
         config: :class:`HangSceneConfig`.
 
     Returns:
-        :class:`HangResult`. A mug is held when, after ``config.settle_time``, its
-        lowest point is above ``config.ground_clearance`` (the hook is the only other
-        support; a mug still swinging on the bar counts as held), it is within its own
-        size of the hook's bounding box and slower than ``config.max_final_speed``.
+        :class:`HangResult`. A mug is held when it came to rest (see
+        :class:`HangSceneConfig`) before ``config.settle_time`` with its lowest point
+        above ``config.ground_clearance`` (the hook is the only other support) and
+        within its own size of the hook's bounding box. ``by_handle`` is computed for
+        :class:`~warp_sdf.sim.shapes.MugShape` / ``HookShape`` inputs (False for meshes).
     """
-    import newton
-    import warp as wp
-
     cfg = _merge_config(config, HangSceneConfig)
     poses = np.asarray(mug_poses, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != 7:
@@ -952,6 +1071,25 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
     n = poses.shape[0]
     mug_list = _as_shape_list(mugs, n, "mugs")
     hook_list = _as_shape_list(hooks, n, "hooks")
+    if cfg.rest_test and 0 < cfg.screen_time < cfg.settle_time:
+        out = _hang_batch(mug_list, hook_list, poses, replace(cfg, settle_time=cfg.screen_time))
+        redo = np.flatnonzero(out["open"])
+        if len(redo):  # still moving at screen_time: from the start again, on their own, to the time limit
+            again = _hang_batch([mug_list[i] for i in redo], [hook_list[i] for i in redo], poses[redo], cfg)
+            for k, v in again.items():
+                out[k][redo] = v
+    else:
+        out = _hang_batch(mug_list, hook_list, poses, cfg)
+    return HangResult(success=out["success"], start_collision_free=out["start_free"], final_pose=out["final"],
+                      lowest_z=out["lowest"], by_handle=out["by_handle"], settled=out["settled"], time=out["time"])
+
+
+def _hang_batch(mug_list, hook_list, poses, cfg: HangSceneConfig) -> dict:
+    """One batch of drop tests (:func:`hang_tests` without the screening): a dict of (N,) arrays."""
+    import newton
+    import warp as wp
+
+    n = len(poses)
     identity = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
 
     with wp.ScopedDevice(_DEVICE):
@@ -990,14 +1128,19 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
         body_scene = np.asarray(order)
         is_mug_shape[shape_body >= 0] = body_scene[shape_body[shape_body >= 0]]
         mug_hulls = hull_of
-        final, final_speed, start_free, grounded, decided, parked_pose = _simulate_drops(
-            model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls,
-            max(_HANG_CONTACTS_MIN, n * _HANG_CONTACTS_PER_WORLD))
+        out = _simulate_drops(model, cfg, poses, mug_body, is_mug_shape, groups, mug_hulls,
+                              max(_HANG_CONTACTS_MIN, n * _HANG_CONTACTS_PER_WORLD))
+    final, final_speed, start_free, grounded = out["final"], out["speed"], out["start_free"], out["grounded"]
+    settled = out["settled"]
     if cfg.skip_decided:
         # parked mugs: the pose at which their outcome was decided (NaN for starts in collision)
-        final[decided] = parked_pose[decided]
-        final[~start_free] = np.nan
+        decided = out["decided"]
+        final[decided] = out["parked"][decided]
         final_speed[decided] = 0.0
+    elif cfg.rest_test:
+        final[settled] = out["parked"][settled]  # where it came to rest
+        final_speed[settled] = 0.0
+    final[~start_free] = np.nan
     finite = np.all(np.isfinite(final), axis=1)
     # Held: above the ground, and really on the hook: near it and not flying (a solver
     # blow-up can fling a mug upwards, which must not count as hanging). Per group of
@@ -1011,9 +1154,80 @@ def hang_tests(mugs, hooks, mug_poses, *, config: HangSceneConfig | None = None)
         p = final[idxs, :3]
         gap = np.linalg.norm(np.maximum(np.maximum(hlo - p, p - hhi), 0.0), axis=1)
         near[idxs] = gap <= np.linalg.norm(mhi - mlo)
-    held = finite & (lowest > cfg.ground_clearance) & near & (final_speed < cfg.max_final_speed) & ~grounded
-    return HangResult(success=held & start_free, start_collision_free=start_free, final_pose=final,
-                      lowest_z=lowest)
+    # at rest; or, at the time limit (without a rest test: the end), still on the hook and not flying
+    still = settled | (final_speed < cfg.max_final_speed)
+    held = finite & (lowest > cfg.ground_clearance) & near & still & ~grounded
+    success = held & start_free
+    by_handle = np.zeros(n, dtype=bool)
+    for idxs in groups.values():
+        idxs = np.asarray(idxs)
+        sel = idxs[success[idxs]]
+        if len(sel):
+            by_handle[sel] = handle_threaded(mug_list[sel[0]], hook_list[sel[0]], final[sel])
+    return {"success": success, "start_free": start_free, "final": final, "lowest": lowest, "by_handle": by_handle,
+            "settled": settled & start_free, "time": out["time"], "open": start_free & ~grounded & ~settled}
+
+
+def handle_threaded(mug, hook, mug_poses) -> np.ndarray:
+    """Whether the hook passes through the mug's handle loop, at each of ``mug_poses``.
+
+    The loop is the handle's centre-line arc closed by the straight chord between its
+    two ends, which lie in the middle of the body wall: a planar polygon in the
+    mug's xz-plane (y = 0). The hook passes through it when a segment of the hook's
+    centre line (post and bar polyline) crosses that plane inside the polygon. A
+    hook cannot reach the polygon's interior elsewhere than through the hole
+    without penetrating the handle's tube or the wall, so for non-penetrating
+    poses this is the hole being threaded.
+
+    Args:
+        mug: :class:`~warp_sdf.sim.shapes.MugShape`.
+        hook: :class:`~warp_sdf.sim.shapes.HookShape` (world frame).
+        mug_poses: (N, 7) world poses of the mug's frame [x, y, z, qx, qy, qz, qw].
+    Returns:
+        (N,) bool (False for a NaN pose, and for inputs that are not shape objects).
+    """
+    from warp_sdf.sim.shapes import HookShape, MugShape
+
+    q = np.atleast_2d(np.asarray(mug_poses, dtype=np.float64))
+    out = np.zeros(len(q), dtype=bool)
+    if not (isinstance(mug, MugShape) and isinstance(hook, HookShape)) or len(q) == 0:
+        return out
+    ok = np.all(np.isfinite(q), axis=1) & (np.linalg.norm(q[:, 3:], axis=1) > 1e-12)
+    if not ok.any():
+        return out
+    loop = mug.handle_points(64)[:, [0, 2]]  # (K, 2) in (x, z); the chord back to the start closes it
+    centre_line = [np.array([[0.0, 0.0, 0.0], [0.0, 0.0, hook.post_height]]), hook.bar_polyline()]
+    qq = q[ok]
+    R = _quat_matrix(qq[:, 3:] / np.linalg.norm(qq[:, 3:], axis=1, keepdims=True))  # (M, 3, 3) body -> world
+    hit = np.zeros(len(qq), dtype=bool)
+    for line in centre_line:
+        body = np.einsum("mji,mkj->mki", R, line[None] - qq[:, None, :3])  # (M, K, 3): R^T (p - r)
+        a, b = body[:, :-1], body[:, 1:]
+        ya, yb = a[..., 1], b[..., 1]
+        crosses = (ya > 0) != (yb > 0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = ya / (ya - yb)
+            p = a + t[..., None] * (b - a)
+        inside = _points_in_polygon(p[..., 0], p[..., 2], loop)
+        hit |= np.any(crosses & inside, axis=1)
+    out[np.flatnonzero(ok)] = hit
+    return out
+
+
+def _points_in_polygon(x: np.ndarray, y: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Even-odd rule: whether points (x, y) (any shape) lie inside the closed polygon (K, 2)."""
+    inside = np.zeros(np.shape(x), dtype=bool)
+    k = len(poly)
+    for i in range(k):
+        x0, y0 = poly[i]
+        x1, y1 = poly[(i + 1) % k]
+        if y0 == y1:
+            continue
+        cond = (y0 > y) != (y1 > y)
+        with np.errstate(invalid="ignore"):
+            xint = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+            inside ^= cond & (x < xint)
+    return inside
 
 
 def hang_test(mug, hook, mug_pose, *, config: HangSceneConfig | None = None) -> bool:

@@ -126,7 +126,10 @@ class HangTask:
         grid_shape: 3D node counts of X_h (paper: 48^3).
         pose_margin: the pose region is the bar's bounding box grown by this [m]
             (:meth:`warp_sdf.sim.HookShape.pose_region`).
-        settle_time, sim_dt, friction: drop-test physics
+        settle_time: time limit of a drop test [s]; rest_speed [m/s],
+            rest_angular_speed [rad/s], rest_time [s]: a mug is at rest once both
+            speeds stayed below these for ``rest_time``, and held when at rest on
+            the hook; sim_dt, friction: the drop-test physics
             (:class:`warp_sdf.sim.scenes.HangSceneConfig`).
     """
 
@@ -134,6 +137,9 @@ class HangTask:
     grid_shape: tuple = (48, 48, 48)
     pose_margin: float = 0.06
     settle_time: float = HangSceneConfig.settle_time
+    rest_speed: float = HangSceneConfig.rest_speed
+    rest_angular_speed: float = HangSceneConfig.rest_angular_speed
+    rest_time: float = HangSceneConfig.rest_time
     sim_dt: float = HangSceneConfig.sim_dt
     friction: float = HangSceneConfig.friction
 
@@ -159,7 +165,9 @@ class HangTask:
 
     def scene_config(self, **overrides) -> HangSceneConfig:
         """The drop-test physics of this task."""
-        return HangSceneConfig(**{"settle_time": float(self.settle_time), "sim_dt": float(self.sim_dt),
+        return HangSceneConfig(**{"settle_time": float(self.settle_time), "rest_speed": float(self.rest_speed),
+                                  "rest_angular_speed": float(self.rest_angular_speed),
+                                  "rest_time": float(self.rest_time), "sim_dt": float(self.sim_dt),
                                   "friction": float(self.friction), **overrides})
 
     def task(self) -> "HangTask":

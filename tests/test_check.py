@@ -216,6 +216,7 @@ def test_check_hang_plan_labels():
     res = check_hang_plan(mug, hook, np.stack([threaded, inside_post, beside]))
     np.testing.assert_array_equal(res.collision_free, [True, False, True])
     np.testing.assert_array_equal(res.success, [True, False, False])
+    np.testing.assert_array_equal(res.by_handle, [True, False, False])  # threaded, and still at rest
     assert res.final_pose[0, 2] > 0.15 and res.final_pose[2, 2] < 0.1  # held high vs on the floor
 
 
@@ -301,4 +302,4 @@ def test_the_example_plans_in_the_datasets_doc_succeed(tmp_path):
         if plan["task"] == "push":
             assert out["coverage"] > 0.99 and out["contact_steps"] > 5
         else:
-            assert out["collision_free"] == [True] and out["success"] == [True]
+            assert out["collision_free"] == [True] and out["success"] == [True] and out["by_handle"] == [True]

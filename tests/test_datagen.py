@@ -226,10 +226,14 @@ def test_hang_values(tmp_path):
         else:
             # the stored chunk is the first one with a success: its last success is in it
             assert scene["success"].any()
-        # relabelling the stored poses in Newton reproduces the stored labels
-        res = sim.hang_tests([mug] * len(q), [hook] * len(q), q)
+        # relabelling the stored poses in Newton (the task's drop physics) reproduces the stored labels
+        res = sim.hang_tests([mug] * len(q), [hook] * len(q), q, config=HANG.scene_config())
         np.testing.assert_array_equal(res.start_collision_free, scene["collision_free"])
         np.testing.assert_array_equal(res.success, scene["success"])
+        np.testing.assert_array_equal(res.by_handle, scene["by_handle"])
+        assert not np.any(scene["by_handle"] & ~scene["success"])
+        np.testing.assert_allclose(scene["decided_at"], res.time, atol=1e-6)
+        assert np.all((scene["decided_at"] >= 0) & (scene["decided_at"] <= HANG.settle_time + 1e-6))
         # SDFs: hook in world coordinates on X, mug in its own frame on X shifted to its centre
         grid = ws.Grid(scene["grid_lo"].astype(np.float64), scene["grid_hi"].astype(np.float64), HANG.grid_shape)
         c = 0.5 * (np.asarray(grid.lo) + np.asarray(grid.hi))

@@ -5,6 +5,7 @@ determinism, and batched worlds equal to single worlds."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -197,6 +198,11 @@ def test_hang_held_beside_falls_overlap_fails():
     res = sim.hang_tests(MUG, HOOK, np.stack([on_bar, beside, overlap]))
     np.testing.assert_array_equal(res.success, [True, False, False])
     np.testing.assert_array_equal(res.start_collision_free, [True, True, False])
+    np.testing.assert_array_equal(res.by_handle, [True, False, False])
+    np.testing.assert_array_equal(res.settled, [True, False, False])
+    # decided: at rest on the bar after the rest window, on the ground within a second, at once
+    cfg = SC.HangSceneConfig()
+    assert cfg.rest_time <= res.time[0] < cfg.settle_time and 0 < res.time[1] < 1.0 and res.time[2] == 0.0
     # held: it dropped onto the bar (handle top on the bar), well above the ground
     assert res.lowest_z[0] > 0.15
     # still threaded: in the final mug frame the bar point lies inside the handle's arc
@@ -210,6 +216,80 @@ def test_hang_held_beside_falls_overlap_fails():
     assert abs(res.lowest_z[1]) < 1e-3
     assert sim.hang_test(MUG, HOOK, on_bar) is True
     assert sim.hang_test(MUG, HOOK, overlap) is False
+
+
+# Drops of a 30-scene probe of the paper hang config (seed 11, 10 scenes per shard, made with the
+# 1 s rule of the datasets before the rest test): (shard, scene in shard, pose), and the labels that
+# simulating 20 s without a rest test confirms. The first three are the 1 s rule's errors: held at
+# 1 s, they slide off later (at about 2.5, 6 and 7 s).
+PROBE = [
+    (0, 2, [0.10101290792226791, 0.0054734498262405396, 0.5032528042793274, -0.9187451004981995,
+            -0.1873607635498047, -0.3389832675457001, -0.07677051424980164], False),
+    (1, 3, [0.1569385677576065, -0.03235712647438049, 0.4744206666946411, 0.10171166807413101,
+            -0.9649151563644409, -0.22922657430171967, -0.07777298241853714], False),
+    (2, 1, [0.19051790237426758, 0.005974635481834412, 0.32024338841438293, 0.43390384316444397,
+            -0.8510557413101196, -0.026301022619009018, 0.2945161759853363], False),
+    (0, 5, [0.14748577773571014, 0.026817811653017998, 0.43377894163131714, 0.45456597208976746,
+            0.8871282339096069, 0.06074896082282066, 0.051796190440654755], True),
+    (0, 8, [0.12180269509553909, 0.03220643103122711, 0.3187887668609619, -0.24175918102264404,
+            0.8059505224227905, -0.5178042054176331, 0.15451565384864807], True),
+    (2, 8, [0.09407415241003036, -0.0054215132258832455, 0.36532390117645264, 0.34850817918777466,
+            0.6363015174865723, -0.4220004379749298, -0.5436709523200989], True),
+    (0, 0, [0.10951801389455795, 0.0034189478028565645, 0.33401980996131897, -0.492185115814209,
+            -0.6067108511924744, 0.16871780157089233, 0.600990891456604], True),
+    (0, 1, [0.09043058753013611, 0.015776023268699646, 0.3946503698825836, 0.17767634987831116,
+            -0.8792145252227783, -0.1407500058412552, 0.4190494120121002], True),
+    (0, 2, [0.06899328529834747, -0.028331980109214783, 0.31777694821357727, 0.790730357170105,
+            -0.590749979019165, -0.11370592564344406, 0.11327344924211502], False),
+    (1, 3, [0.09417006373405457, -0.044315919280052185, 0.4530109167098999, 0.4827539026737213,
+            -0.6242203116416931, -0.6081633567810059, -0.08622642606496811], False),
+]
+
+
+@pytest.mark.slow
+def test_hang_label_waits_for_rest_and_a_longer_settle_changes_no_label():
+    from warp_sdf.sim import datagen
+
+    pairs, ml, hl = {}, [], []
+    for shard, scene, _, _ in PROBE:
+        if (shard, scene) not in pairs:
+            rng = datagen.hang_pair_rng(11, datagen.ShardTask(shard, "train", 10 * shard, 10), scene, 0)
+            pairs[shard, scene] = (S.sample_mug(rng), S.sample_hook(rng))
+        ml.append(pairs[shard, scene][0])
+        hl.append(pairs[shard, scene][1])
+    poses = np.array([p for _, _, p, _ in PROBE])
+    want = np.array([w for *_, w in PROBE])
+    res = sim.hang_tests(ml, hl, poses)
+    np.testing.assert_array_equal(res.success, want)
+    np.testing.assert_array_equal(res.by_handle, [False] * 4 + [True] + [False] * 5)  # 1 of 5 by the handle
+    # a longer settle (twice the time limit and the rest window) changes no label
+    cfg = SC.HangSceneConfig()
+    longer = sim.hang_tests(ml, hl, poses, config=replace(cfg, settle_time=2 * cfg.settle_time,
+                                                          rest_time=2 * cfg.rest_time))
+    np.testing.assert_array_equal(longer.success, res.success)
+    np.testing.assert_array_equal(longer.by_handle, res.by_handle)
+    # the rule of the datasets before (judged after 1 s) calls the three sliding mugs held
+    before = sim.hang_tests(ml, hl, poses, config=SC.HangSceneConfig(rest_speed=0, settle_time=1.0))
+    np.testing.assert_array_equal(before.success, [True] * 8 + [False] * 2)
+
+
+def test_handle_threaded_is_the_hook_through_the_handle_loop():
+    bar = np.array([0.1, 0.0, 0.30])
+    on_bar = _threaded_pose(MUG, bar)
+    np.testing.assert_array_equal(SC.handle_threaded(MUG, HOOK, on_bar[None]), [True])
+    # moved off the bar in any direction (beyond the hole), or turned so the loop's plane holds the bar
+    moves = [np.r_[0.0, 0.0, 0.04], np.r_[0.0, 0.0, -0.04], np.r_[0.0, 0.08, 0.0], np.r_[0.3, 0.0, 0.0]]
+    off = [on_bar + np.r_[m, 0, 0, 0, 0] for m in moves]
+    turned = np.r_[on_bar[:3], 0.0, 0.0, 0.0, 1.0]
+    # sliding along the bar keeps it threaded (the bar runs along the hole's axis)
+    along = on_bar + np.r_[0.02, 0.0, 0.0, 0, 0, 0, 0]
+    got = SC.handle_threaded(MUG, HOOK, np.stack([*off, turned, along, np.full(7, np.nan)]))
+    np.testing.assert_array_equal(got, [False] * 5 + [True, False])
+    # the hook's post counts too: a mug threaded on the post
+    h = _hole(MUG)  # turned +90 degrees about x: the loop lies flat, the hole (hx, 0, hz) goes to (hx, -hz, 0)
+    post = np.r_[-h[0], h[2], 0.2, np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5)]
+    assert SC.handle_threaded(MUG, HOOK, post[None])[0]
+    assert not SC.handle_threaded(MUG.mesh(), HOOK, on_bar[None])[0]  # meshes: no handle to test
 
 
 def test_ring_trimesh_hangs_on_bar_and_falls_beside():
@@ -238,6 +318,7 @@ def _along_bar(hook, fraction):
     return pl[k] + t * (pl[k + 1] - pl[k])
 
 
+@pytest.mark.slow
 def test_hang_is_deterministic_and_batched_equals_single():
     rng = np.random.default_rng(3)
     mugs = [S.sample_mug(rng) for _ in range(2)]
@@ -326,13 +407,15 @@ def test_lowest_z_matches_dense_surface_samples():
     assert np.isnan(SC.lowest_z(prims, np.zeros((1, 7))))[0]
 
 
+@pytest.mark.slow
 def test_hang_contact_buffer_grows_instead_of_dropping_contacts(monkeypatch):
     # one contact slot per world: every collide overflows at first, the buffer grows,
     # and the drops end exactly as with the default buffer
     bar = np.array([0.1, 0.0, 0.30])
     poses = np.stack([_threaded_pose(MUG, bar), _threaded_pose(MUG, bar) + np.r_[0.0, 0.12, 0.0, 0, 0, 0, 0],
                       np.r_[bar - _rot(Q_ACROSS, np.array([MUG.body_radius - 0.0025, 0.0, 0.0])), Q_ACROSS]])
-    ref = sim.hang_tests(MUG, HOOK, poses)
+    one_batch = SC.HangSceneConfig(screen_time=0)  # one collider for the whole run
+    ref = sim.hang_tests(MUG, HOOK, poses, config=one_batch)
     grown = []
     real = SC._Collider._build
 
@@ -343,7 +426,7 @@ def test_hang_contact_buffer_grows_instead_of_dropping_contacts(monkeypatch):
     monkeypatch.setattr(SC, "_HANG_CONTACTS_PER_WORLD", 1)
     monkeypatch.setattr(SC, "_HANG_CONTACTS_MIN", 0)
     monkeypatch.setattr(SC._Collider, "_build", build)
-    small = sim.hang_tests(MUG, HOOK, poses)
+    small = sim.hang_tests(MUG, HOOK, poses, config=one_batch)
     assert grown[0] == 3 and len(grown) > 1 and grown == sorted(grown)
     np.testing.assert_array_equal(small.success, ref.success)
     np.testing.assert_array_equal(small.start_collision_free, ref.start_collision_free)

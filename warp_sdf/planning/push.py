@@ -7,7 +7,8 @@ Formulation (all poses are offsets from the observed scene, ``q_0 = 0``):
   leading free phase takes the pusher from where it was observed to the object, the
   middle one around it to the second push's side. ``free_steps`` steps per free phase,
   ``push_steps`` per push phase, control step ``dt`` = 0.1 s (the data's). Defaults:
-  6 + 20 steps for one push (N = 26), 52 for two.
+  6 + 20 steps for one push (N = 26, 2.6 s), 52 for two. In free phases the object keeps
+  its pose (it is at rest while nothing pushes it; ``hold_object_in_free``).
 * Constraints: H_F (the learned model, :func:`~warp_sdf.planning.problem.h_dynamics`) at
   every step; H_coll (object vs pusher) at every step, and between steps (both bodies
   interpolated, ``swept_fractions``) in free phases where the pusher moves fast; H_PoC
@@ -18,14 +19,21 @@ Formulation (all poses are offsets from the observed scene, ``q_0 = 0``):
 * Restarts: the paper's 4 fixed pusher starts around the object per push phase (the
   same 4 in every scene: at ``start_distance`` from the object's centre towards +x, +y,
   -x, -y, moving with the object's initial guess, which goes straight to the goal
-  centre). 4 problems for one push phase, 16 for two; each node of the phase search
-  solves all its problems as one batch (:mod:`warp_sdf.planning.search`).
-* Result: the problem with the least violation (feasible ones by cost).
+  centre over the push phases). 4 problems for one push phase, 16 for two; each node of
+  the phase search solves all its problems as one batch (:mod:`warp_sdf.planning.search`).
+* Per node (:func:`solve_push_node`): a homotopy's cheap first stage places the pusher
+  along the object's initial path with the analytic terms only (no network); then
+  problem (2); the feasible restarts are refined with a tighter H_F tolerance, and
+  executed open loop in the model (:func:`rollout_push`): a restart is a solution only
+  if that execution ends in the goal. The result is the problem with the least
+  violation (feasible ones by cost).
 
 Tolerances (the solver's "violation <= 1"): H_F's RMS difference ``dynamics_tol`` [m];
-H_coll the overlap of the pusher pressed ``coll_depth`` into a flat side of the object
-(measured on the scene's own SDFs); H_PoC ``poc_tol`` (default 0.8 grid spacings: the
-hard minimum over nodes cannot resolve less); H_g ``goal_tol`` of the object's area.
+H_coll an inequality, at most its value with the pusher pressed ``coll_depth`` into a
+flat side of the object (measured on the scene's own SDFs) plus ``coll_tol`` of that, so
+that it does not fight H_PoC's contact; H_PoC ``poc_tol`` (default 0.8 grid spacings:
+the hard minimum over nodes cannot resolve less); H_g ``goal_tol`` of the object's area;
+step lengths ``step_tol`` over their limits.
 """
 
 from __future__ import annotations
@@ -92,7 +100,7 @@ class PushConfig:
         use_collision, use_contact: the ablation of paper sec. D switches these off.
         prune: per push count, the solver's pruning schedule for that node
             (``((after_outer_iteration, keep), ...)``); the default keeps 4 of the 16
-            two-push problems after 2 outer iterations and 2 after 4.
+            two-push problems after the first outer iteration and 2 after the third.
         refine_factor, refine_solver: the feasible restarts of a node are re-solved with H_F's
             tolerance times ``refine_factor`` (kept where they stay feasible): within its
             tolerance the planned object can drift towards the goal at every step, which
@@ -152,7 +160,7 @@ class PushConfig:
         outer_iterations=3, inner_iterations=10, violation_tol=1.0, stop_when_feasible=True, max_step=1.5))
     prefix_keep: int = 2
     hold_object_in_free: bool = True
-    prune: dict = field(default_factory=lambda: {1: (), 2: ((2, 4), (4, 2))})
+    prune: dict = field(default_factory=lambda: {1: (), 2: ((1, 4), (3, 2))})
     refine_factor: float = 0.5
     rollout_check: bool = True
     rollout_min_coverage: float = 0.95

@@ -43,7 +43,9 @@ def _one_thread():
 
 
 def _config(**kw):
-    base = dict(grid_lo=(-0.2, -0.2), grid_hi=(0.2, 0.2), grid_shape=(41, 41), free_steps=3, push_steps=8)
+    # pinned (not the defaults, which follow the data): pushes of at most 12 mm per step
+    base = dict(grid_lo=(-0.2, -0.2), grid_hi=(0.2, 0.2), grid_shape=(41, 41), free_steps=3, push_steps=8,
+                push_step_max=0.012, free_step_max=0.04, dynamics_tol=5e-4)
     base.update(kw)
     return PushConfig(**base)
 

@@ -7,14 +7,16 @@ Formulation (all poses are offsets from the observed scene, ``q_0 = 0``):
   leading free phase takes the pusher from where it was observed to the object, the
   middle one around it to the second push's side. ``free_steps`` steps per free phase,
   ``push_steps`` per push phase, control step ``dt`` = 0.1 s (the data's). Defaults:
-  6 + 20 steps for one push (N = 26, 2.6 s), 52 for two. In free phases the object keeps
+  6 + 10 steps for one push (N = 16, 1.6 s), 32 for two: a push of the data has 10
+  moving steps. In free phases the object keeps
   its pose (it is at rest while nothing pushes it; ``hold_object_in_free``).
 * Constraints: H_F (the learned model, :func:`~warp_sdf.planning.problem.h_dynamics`) at
   every step; H_coll (object vs pusher) at every step, and between steps (both bodies
   interpolated, ``swept_fractions``) in free phases where the pusher moves fast; H_PoC
   (contact) at every step of a push phase; H_g (object inside the goal) at the last
   step; the pusher's step length at most ``push_step_max`` per step in push phases (the
-  data pushes at 1 cm per step) and ``free_step_max`` in free phases.
+  data pushes at 21 mm per step: 0.21 m/s at dt = 0.1 s) and ``free_step_max`` in free
+  phases.
 * Cost: the pusher's motion only, ``sum_t |p_t - p_{t-1}|^2 / motion_scale^2``.
 * Restarts: the paper's 4 fixed pusher starts around the object per push phase (the
   same 4 in every scene: at ``start_distance`` from the object's centre towards +x, +y,
@@ -135,8 +137,8 @@ class PushConfig:
     grid_shape: tuple = (140, 140)
     dt: float = 0.1
     free_steps: int = 6
-    push_steps: int = 20
-    push_step_max: float = 0.012
+    push_steps: int = 10
+    push_step_max: float = 0.024
     free_step_max: float = 0.04
     start_distance: float = 0.12
     sharpness: Optional[float] = None

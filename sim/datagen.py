@@ -175,9 +175,21 @@ def hang_config(name: str) -> HangDatagenConfig:
     raise ValueError(f"config must be 'small' or 'paper', got {name!r}")
 
 
+#: Job fields that a stored config without the key had (see ``sim.tasks.LEGACY_DEFAULTS``):
+#: push data before ``stop_at_grid_edge`` ran on past the grid.
+_LEGACY_JOB_DEFAULTS = {"push": {"stop_at_grid_edge": False}, "hang": {}}
+
+
 def _config_from_dict(kind: str, d: dict):
+    """The job config of a stored ``config`` dict; keys it lacks take the values of the rules then."""
+    from warp_sdf.sim.tasks import LEGACY_DEFAULTS
+
     cls = PushDatagenConfig if kind == "push" else HangDatagenConfig
     names = {f.name for f in dataclasses.fields(cls)}
+    legacy = {**LEGACY_DEFAULTS[kind], **_LEGACY_JOB_DEFAULTS[kind]}
+    if kind == "hang" and "rest_speed" in d:
+        legacy.pop("settle_time", None)
+    d = {**{k: v for k, v in legacy.items() if k not in d}, **d}
     kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items() if k in names}
     return cls(**kw)
 
@@ -400,7 +412,6 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
         "pusher_radius": radii.astype(np.float32),
         "heading": heading.astype(np.float32),
         "left_table": left_table,
-        "left_grid": left_grid,
         "push_count": push_k.astype(np.int32),
         "transfer_steps": transfer_steps.astype(np.int32),
         "transfer_contacts": transfer_contacts.astype(np.int32),
@@ -409,6 +420,8 @@ def generate_push_shard(config: PushDatagenConfig, seed: int, task: ShardTask,
         "sdf_object": np.stack([_sdf_numpy(s, grid, config.sdf_dtype) for s in shapes]),
         "sdf_pusher": np.stack([_pusher_sdf(grid, r, config.sdf_dtype) for r in radii]),
     }
+    if config.stop_at_grid_edge:  # (without the rule the format is that of the datasets before it)
+        scene["left_grid"] = left_grid
     for k, v in _stack_params([_params_of(s, "shape") for s in shapes]).items():
         scene[k] = v
     return {"scene": scene, "step": step, "step_offsets": offsets}
@@ -572,8 +585,6 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
         "mug_pose": poses.astype(np.float32),
         "final_pose": final.astype(np.float32),
         "success": success,
-        "by_handle": by_handle,
-        "decided_at": decided_at.astype(np.float32),
         "collision_free": free,
         "drops": drops,
         # every replaced pair used exactly max_drops (a multiple of the chunk size)
@@ -588,6 +599,9 @@ def generate_hang_shard(config: HangDatagenConfig, seed: int, task: ShardTask,
                              for i, m in enumerate(mugs)]),
         "sdf_hook": np.stack([_sdf_numpy(h, grids[i], config.sdf_dtype) for i, h in enumerate(hooks)]),
     }
+    if config.rest_speed > 0:  # (without the rest test the format is that of the datasets before it)
+        scene["by_handle"] = by_handle
+        scene["decided_at"] = decided_at.astype(np.float32)
     scene.update(_stack_params([_params_of(m, "mug") for m in mugs]))
     scene.update(_stack_params([_params_of(h, "hook") for h in hooks]))
     return {"scene": scene}
@@ -612,11 +626,12 @@ def _shard_stats(kind: str, data: dict, config) -> dict:
     if kind == "push":
         st = data["step"]
         return {"steps": int(len(st["contact"])), "contact_steps": int(st["contact"].sum()),
-                "left_table": int(sc["left_table"].sum()), "left_grid": int(sc["left_grid"].sum())}
+                "left_table": int(sc["left_table"].sum()), "left_grid": int(sc.get("left_grid", np.zeros(0)).sum())}
     # collision-free drops not at rest and not on the ground by the time limit (judged where they were then)
-    at_limit = sc["collision_free"] & (sc["decided_at"] >= float(config.settle_time) - 1e-6)
+    decided_at = sc.get("decided_at", np.zeros_like(sc["success"], np.float32))
+    at_limit = sc["collision_free"] & (decided_at >= float(config.settle_time) - 1e-6) & (config.rest_speed > 0)
     return {"poses": int(sc["success"].size), "successes": int(sc["success"].sum()),
-            "by_handle": int(sc["by_handle"].sum()), "at_time_limit": int(at_limit.sum()),
+            "by_handle": int(sc.get("by_handle", np.zeros(0, bool)).sum()), "at_time_limit": int(at_limit.sum()),
             "collision_free": int(sc["collision_free"].sum()), "found_success": int(sc["found_success"].sum()),
             "drops": int(sc["drops"].sum()), "total_drops": int(sc["total_drops"].sum()),
             "redraws": int(sc["redraws"].sum())}
@@ -643,6 +658,31 @@ def _shard_job(kind: str, config_dict: dict, seed: int, task: ShardTask, root: s
 
 def _job_star(args):
     return _shard_job(*args)
+
+
+def _worker_init() -> None:
+    """A pool worker: Ctrl-C is the parent's to handle (it stops the pool; the worker would
+    print its own traceback from inside Warp), and Warp starts without its banner."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from warp_sdf._quiet import init_warp
+
+    init_warp()
+
+
+def _warm_kernels(kind: str, config, seed: int) -> None:
+    """Run the shard generator on one scene, discarding it, so that every Warp module the
+    workers load (the kernel core's and Newton's) is compiled into the shared kernel cache
+    by this process alone. A hang scene gets one chunk of drops and no redraws."""
+    import dataclasses
+
+    small = dataclasses.replace(config, scenes_per_shard=1)
+    if kind == "hang":
+        small = dataclasses.replace(small, max_drops=config.poses_per_scene, max_redraws=0,
+                                    round_drops=config.poses_per_scene)
+    split = next(iter(config.splits)) if getattr(config, "splits", None) else "train"
+    globals()[_GENERATORS[kind]](small, seed, ShardTask(index=0, split=split, first_scene=0, scene_count=1))
 
 
 class _TestInterrupt(RuntimeError):
@@ -723,8 +763,11 @@ def generate(kind: str, config, seed: int, out, workers: int = 1, use_ray: bool 
         else:
             import multiprocessing as mp
 
+            # compile every kernel the workers need once, here, before they start: else each
+            # spawned worker compiles the same modules at the same time
+            _warm_kernels(kind, config, seed)
             ctx = mp.get_context("spawn")
-            with ctx.Pool(processes=min(workers, len(jobs))) as pool:
+            with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init) as pool:
                 for entry in pool.imap_unordered(_job_star, jobs):
                     _record(entry)
     finally:

@@ -441,8 +441,10 @@ def run(args) -> int:
             rel = "<=" if t["what"].endswith("at most") else ">="
             print(f"  {t['what']}: {t['value']:.3g} (target {rel} {t['threshold']:g}) {'met' if t['met'] else 'NOT met'}")
     out = {"config": asdict(cfg), "machine": machine, "results": rows, "targets": targets}
-    with open(args.json, "w") as f:
-        json.dump(out, f, indent=2)
+    from warp_sdf.sim.storage import json_safe
+
+    with open(args.json, "w") as f:  # strict JSON: a missing figure (NaN) is written as null
+        json.dump(json_safe(out), f, indent=2, allow_nan=False)
     print(f"wrote {args.json}")
     if args.markdown:
         with open(args.markdown, "w") as f:

@@ -1,4 +1,4 @@
-"""Simulation in the loop: Newton scenes (CPU device), dataset generation, plan checking.
+"""Simulation in the loop: Newton scenes (CPU device), task settings, dataset generation and reading, plan checking.
 
 Imported lazily: ``import warp_sdf`` does not import newton; ``from warp_sdf import sim``
 does not either until a scene is built.
@@ -29,6 +29,12 @@ _EXPORTS = {
     "sample_hook": "shapes",
     "goal_region": "shapes",
     "GoalRegion": "shapes",
+    "handle_threaded": "scenes",
+    # tasks.py
+    "PushTask": "tasks",
+    "HangTask": "tasks",
+    "mug_grid_pose": "tasks",
+    "mug_centred_pose": "tasks",
     # check.py
     "check_push_plan": "check",
     "check_hang_plan": "check",

@@ -41,6 +41,7 @@ __all__ = [
     "PushTask",
     "HangTask",
     "task_from_config",
+    "LEGACY_DEFAULTS",
     "mug_grid_pose",
     "mug_centred_pose",
     "mug_body_grid",
@@ -180,13 +181,24 @@ class HangTask:
         return cls(**_tuple_fields(cls, d))
 
 
+#: Values that a stored config without the key had: the rules before the key existed. A
+#: hang config without ``rest_speed`` was labelled 1 s after release without a rest test.
+LEGACY_DEFAULTS = {"push": {}, "hang": {"settle_time": 1.0, "rest_speed": 0.0}}
+
+
 def task_from_config(kind: str, config: Mapping[str, Any]):
-    """The :class:`PushTask` / :class:`HangTask` of a dataset's stored ``config``."""
-    if kind == "push":
-        return PushTask.from_mapping(config)
-    if kind == "hang":
-        return HangTask.from_mapping(config)
-    raise ValueError(f"kind must be 'push' or 'hang', got {kind!r}")
+    """The :class:`PushTask` / :class:`HangTask` of a dataset's stored ``config``.
+
+    Keys the config lacks take :data:`LEGACY_DEFAULTS` where the rule changed since
+    (so an older dataset reads back the physics it was made with), else the defaults.
+    """
+    if kind not in ("push", "hang"):
+        raise ValueError(f"kind must be 'push' or 'hang', got {kind!r}")
+    cls = PushTask if kind == "push" else HangTask
+    legacy = {k: v for k, v in LEGACY_DEFAULTS[kind].items() if k not in config}
+    if kind == "hang" and "rest_speed" in config:
+        legacy.pop("settle_time", None)
+    return cls.from_mapping({**config, **legacy})
 
 
 # ---------------------------------------------------------------------------- hang frame rule

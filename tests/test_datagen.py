@@ -126,7 +126,7 @@ def test_push_ends_where_the_object_would_leave_the_grid():
     # without the rule the same episodes run on past the edge
     loose = datagen.generate_push_shard(dataclasses.replace(cfg, stop_at_grid_edge=False), 3,
                                         datagen.plan_shards(cfg)[0])
-    assert not loose["scene"]["left_grid"].any() and len(loose["step"]["contact"]) > len(st["contact"])
+    assert "left_grid" not in loose["scene"] and len(loose["step"]["contact"]) > len(st["contact"])
     with pytest.raises(ValueError, match="start_half_extent"):
         datagen.generate_push_shard(dataclasses.replace(cfg, start_half_extent=0.15), 3, datagen.plan_shards(cfg)[0])
 

@@ -142,3 +142,22 @@ def test_task_objects_are_shared_by_datagen_datasets_and_checks(tmp_path):
         tasks.PushTask(grid_shape=(4, 4, 4))
     with pytest.raises(ValueError, match="dt"):
         tasks.PushTask(dt=0.0)
+
+
+def test_configs_stored_before_a_rule_read_back_with_the_rule_then():
+    import dataclasses
+
+    from warp_sdf.sim import datagen, storage
+
+    old_hang = {k: v for k, v in storage.json_safe(datagen.hang_config("paper")).items()
+                if k not in ("settle_time", "rest_speed", "rest_angular_speed", "rest_time")}
+    task = tasks.task_from_config("hang", old_hang)
+    assert task.rest_speed == 0.0 and task.settle_time == 1.0  # the 1 s rule, no rest test
+    assert not task.scene_config().rest_test
+    assert datagen._config_from_dict("hang", old_hang).task() == task
+    new_hang = storage.json_safe(datagen.hang_config("paper"))
+    assert tasks.task_from_config("hang", new_hang) == tasks.HangTask()
+    assert datagen._config_from_dict("hang", new_hang) == datagen.hang_config("paper")
+    old_push = {k: v for k, v in storage.json_safe(datagen.push_config("paper")).items() if k != "stop_at_grid_edge"}
+    assert datagen._config_from_dict("push", old_push) == dataclasses.replace(datagen.push_config("paper"),
+                                                                               stop_at_grid_edge=False)

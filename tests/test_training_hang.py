@@ -261,15 +261,13 @@ def test_tiny_training_run(hang_data, tmp_path):
     assert m["split"]["train_samples"] == 24 and m["split"]["val_samples_used"] == 12
     assert m["split"]["train_positives"] == int(y.sum()) and "optimizer" in last
     model, spec = load_hang_model(ckpt.load_checkpoint(run / "model.pt"))
-    # it learned its training set (chance: 0.5 +- 0.16 with 4 positives in 24)
+    # it learned its training set (chance: 0.5 +- 0.18 with 3 positives in 24)
     res_train = evaluate_hang([str(run / "model.pt")], str(hang_data), split="train", progress=False)
     assert res_train["models"][0]["metrics"]["roc_auc"] > 0.9
     with pytest.raises(UsageError, match="pass --resume"):
         train(HangTask(), cfg, _opts(run))
     with pytest.raises(UsageError, match="another config.*pos_weight"):
         train(HangTask(), dataclasses.replace(cfg, pos_weight=3.0), _opts(run, resume=True))
-    with pytest.raises(UsageError, match="does not store the by_handle label"):
-        train(HangTask(), dataclasses.replace(cfg, label="by_handle"), _opts(tmp_path / "bh"))
 
 
 class _Killed(Exception):
@@ -315,17 +313,15 @@ def test_baselines_train_and_evaluate(hang_data, tmp_path, kind):
     assert out["models"][0]["model"] == kind and out["samples"]["evaluated"] == 12
 
 
-def _with_by_handle(src, dst):
-    """A copy of a real hang dataset with a stand-in ``by_handle`` column (true at pose indices 0 and 1),
-    to follow the label through the job."""
+def _without(src, dst, key):
+    """A copy of a real hang dataset without the array ``scene.<key>`` (as written before it existed)."""
     from warp_sdf.sim.storage import DatasetWriter, open_dataset
 
     ds = open_dataset(src)
     w = DatasetWriter(dst, "hang", ds.config, ds.seed, planned_shards=len(ds.shards))
     for k, info in enumerate(ds.shards):
         a = ds.load_shard(info)
-        scene = {key[6:]: np.array(v) for key, v in a.items() if key.startswith("scene.")}
-        scene["by_handle"] = np.broadcast_to(np.arange(scene["success"].shape[1]) < 2, scene["success"].shape).copy()
+        scene = {name[6:]: np.array(v) for name, v in a.items() if name.startswith("scene.") and name != f"scene.{key}"}
         w.record(w.write_shard_file(k, info.split, info.first_scene, scene))
     w.finish()
     return dst
@@ -334,24 +330,29 @@ def _with_by_handle(src, dst):
 def test_by_handle_label(hang_data, tmp_path):
     from warp_sdf.sim.storage import open_dataset
 
-    data = _with_by_handle(hang_data, tmp_path / "bh")
-    cfg = _config(data, label="by_handle", max_steps=2, val_every=2, checkpoint_every=2)
+    ds = open_dataset(hang_data)
+    y = ds.array("scene.by_handle", "train").reshape(-1)
+    assert 0 < y.sum() < len(y)  # the datagen stores it (4 small-preset scenes hold a handle hang)
+    assert not (y & ~ds.array("scene.success", "train").reshape(-1)).any()  # a subset of the successes
+    cfg = _config(hang_data, label="by_handle", max_steps=2, val_every=2, checkpoint_every=2)
     task = HangTask()
     task.setup(cfg, "cpu", 0, 1)
-    ds = open_dataset(data)
-    y = ds.array("scene.by_handle", "train").reshape(-1)
-    assert task.pos_weight == pytest.approx(2.0)  # 4 of 6 poses negative
-    assert task.pos_weight == pytest.approx((~y).sum() / y.sum())
-    raw = task.read([(0, np.arange(4))])
+    assert task.pos_weight == pytest.approx((~y).sum() / y.sum()) and task.train_positives == int(y.sum())
+    raw = task.read([(0, np.arange(len(y)))])
     _, label = task.prepare(raw, torch.Generator().manual_seed(0))
-    assert torch.equal(label.bool(), torch.from_numpy(raw["by_handle"]))
+    assert torch.equal(label.bool(), torch.from_numpy(raw["by_handle"])) and int(label.sum()) == int(y.sum())
     train(HangTask(), cfg, _opts(tmp_path / "run", rerun=False))
-    res = evaluate_hang([str(tmp_path / "run" / "model.pt")], str(data), split="eval", progress=False)
+    res = evaluate_hang([str(tmp_path / "run" / "model.pt")], str(hang_data), split="eval", progress=False)
     row = res["models"][0]
     assert row["label"] == "by_handle" and set(row["against"]) == {"success", "by_handle"}
     assert row["metrics"] == row["against"]["by_handle"]
-    ye = ds.array("scene.by_handle", "eval").reshape(-1)
-    assert res["samples"]["positives"]["by_handle"] == int(ye.sum())
+    assert res["samples"]["positives"]["by_handle"] == int(ds.array("scene.by_handle", "eval").sum())
+    # a dataset written before by_handle existed: a clear refusal
+    old = _without(hang_data, tmp_path / "old", "by_handle")
+    with pytest.raises(UsageError, match="does not store the by_handle label"):
+        train(HangTask(), dataclasses.replace(cfg, data=str(old)), _opts(tmp_path / "bh"))
+    assert evaluate_hang([str(tmp_path / "run" / "model.pt")], str(old), split="eval",
+                         progress=False)["models"][0]["metrics"] is None  # reported against success only
 
 
 # ---------------------------------------------------------------------------- evaluation

@@ -365,17 +365,22 @@ def test_shipped_flow_checkpoint_predicts_pushing():
     box = ws.sdf_box(grid, half_extents=(0.04, 0.025))
     disc = ws.sdf_sphere(grid, radius=0.02)
     q1p = torch.tensor([[0.01, 0.003, 0.1]])
-    shifts = torch.tensor([0.0, 0.004, 0.008, 0.012])
+    # the pusher moves one data step (the push task's pusher speed x dt, 21 mm: the model has
+    # seen no other push speed), and H_F is read at object shifts of 0, 1/2, 4/5 and 1 step
+    from warp_sdf.sim.tasks import PushTask
+
+    data_step = PushTask().pusher_speed * PushTask().dt
+    shifts = data_step * torch.tensor([0.0, 0.5, 0.8, 1.0])
 
     def h_of_shift(q2p):  # H_F as a function of how far the object moves along +x in one step
-        q2 = q2p + torch.tensor([[0.01, 0.0]])  # the pusher moves 10 mm along +x
+        q2 = q2p + torch.tensor([[data_step, 0.0]])
         with torch.no_grad():
             return torch.stack([h_f_poses(model, box, disc, q1p, q1p + torch.tensor([[d, 0.0, 0.0]]), q2p, q2, grid)[0]
                                 for d in shifts])
 
     touching = h_of_shift(torch.tensor([[0.01 - 0.04 - 0.02 - 0.001, 0.003]]))  # 1 mm behind the box's -x face
     far = h_of_shift(torch.tensor([[-0.25, 0.2]]))
-    # pushed: the object is predicted to move with the pusher (a shift of 8-12 mm fits 10x better than none)
+    # pushed: the object is predicted to move with the pusher (a shift of most of a step fits 10x better than none)
     assert touching[2:].min() < 0.1 * touching[0]
     # not touched: it is predicted to stay
     assert far[0] < 0.1 * far[2:].min()

@@ -22,10 +22,8 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import pickle
 import random
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
@@ -35,6 +33,7 @@ import numpy as np
 import torch
 
 from warp_sdf.errors import UsageError
+from warp_sdf.sim.storage import atomic_write_bytes
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -63,25 +62,6 @@ class Checkpoint(dict):
     @property
     def meta(self) -> dict:
         return self["meta"]
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(str(path), os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def rng_state() -> tuple[dict, dict]:
@@ -152,21 +132,7 @@ def save_checkpoint(path, meta: dict, model_state: dict, optimizer_state: dict |
         payload["rng"] = rng[1]
     buf = io.BytesIO()
     torch.save(payload, buf)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getbuffer())
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would make a shipped file unreadable to others
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(path.parent)
+    atomic_write_bytes(path, buf.getvalue())  # temp file, fsync, os.replace; mode 0666 less the umask
     return path
 
 

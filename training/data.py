@@ -38,7 +38,17 @@ __all__ = [
     "epoch_order",
     "batch_positions",
     "Prefetcher",
+    "manifest_sha256",
 ]
+
+
+def manifest_sha256(ds) -> str:
+    """sha256 of a dataset's manifest.json (what exactly a model was trained or evaluated on)."""
+    from pathlib import Path
+
+    from warp_sdf.sim.storage import MANIFEST, sha256_file
+
+    return sha256_file(Path(ds.root) / MANIFEST)
 
 
 def grid_of(config: dict) -> ws.Grid:

@@ -22,10 +22,10 @@ import torch
 
 from warp_sdf.errors import UsageError
 from warp_sdf.training import checkpoint as ckpt
-from warp_sdf.training.data import epoch_order, grid_of, render_push_batch, split_scenes
+from warp_sdf.training.data import epoch_order, grid_of, manifest_sha256, render_push_batch, split_scenes
 from warp_sdf.training.functionals import dynamics_loss
 from warp_sdf.training.models import MODEL_KINDS, build_dynamics_model, parameter_count
-from warp_sdf.training.train import TrainConfig, add_config_arguments, all_reduce_sum, resolve_config
+from warp_sdf.training.train import TrainConfig, add_config_arguments, all_reduce_sum, job_config
 
 __all__ = [
     "DynamicsTrainConfig",
@@ -79,13 +79,6 @@ def open_push_dataset(root):
         raise UsageError(f"{root} is a {ds.kind!r} dataset; the dynamics job needs a push dataset "
                          "(warp-sdf datagen push)")
     return ds
-
-
-def manifest_sha256(ds) -> str:
-    """sha256 of the dataset's manifest.json (what exactly the model was trained on)."""
-    from warp_sdf.sim.storage import MANIFEST, sha256_file
-
-    return sha256_file(Path(ds.root) / MANIFEST)
 
 
 def _grid_meta(grid) -> dict:
@@ -268,15 +261,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args, resume_from: Path | None = None) -> DynamicsTrainConfig:
     """Resolve the config: defaults, the checkpoint's (on ``--resume``), the flags given."""
-    stored = None
-    if resume_from is not None and Path(resume_from).exists():
-        stored = ckpt.load_checkpoint(resume_from, job="dynamics").meta["config"]
-    if args.data is None and stored is None:
-        raise UsageError("--data DIR is required (a push dataset from warp-sdf datagen push)")
-    config = resolve_config(DynamicsTrainConfig, args, stored, job="dynamics")
-    config.data = str(Path(config.data).resolve())
-    config.channels = tuple(config.channels)
-    return config
+    return job_config(DynamicsTrainConfig, args, resume_from, "dynamics", "a push dataset from warp-sdf datagen push")
 
 
 #: the job's config class (the job-module protocol of warp_sdf.training.train.JOBS)

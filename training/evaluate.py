@@ -20,7 +20,6 @@ numbers are null).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import sys
@@ -30,6 +29,7 @@ import numpy as np
 import torch
 
 from warp_sdf.errors import UsageError
+from warp_sdf.sim.storage import sha256_file
 from warp_sdf.training import checkpoint as ckpt
 from warp_sdf.training.data import grid_of, render_push_batch
 
@@ -37,14 +37,6 @@ __all__ = ["SHIPPED_CHECKPOINT", "EVALUATORS", "evaluate_dynamics", "add_argumen
 
 #: the F_flow checkpoint installed with the package (``warp-sdf eval dynamics`` without ``--checkpoint``)
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "dynamics_flow.pt"
-
-
-def _file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _stats(rmse_mm: np.ndarray, mse_sum: float) -> dict:
@@ -173,7 +165,7 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
         ic, mc = identity["contact"]["rmse_mean_mm"], row["contact"]["rmse_mean_mm"]
         train_ds = ck.meta.get("dataset", {})
         models.append({
-            "checkpoint": str(path), "checkpoint_sha256": _file_sha256(path), "model": spec["kind"],
+            "checkpoint": str(path), "checkpoint_sha256": sha256_file(path), "model": spec["kind"],
             "step": ck.meta.get("step"), "parameters": spec.get("parameters"),
             "trained_on": {"dataset_id": train_ds.get("id"), "seed": train_ds.get("seed"),
                            "manifest_sha256": train_ds.get("manifest_sha256")},

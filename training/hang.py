@@ -58,10 +58,10 @@ from torch.nn import functional as F
 import warp_sdf as ws
 from warp_sdf.errors import UsageError
 from warp_sdf.training import checkpoint as ckpt
-from warp_sdf.training.data import epoch_order
+from warp_sdf.training.data import epoch_order, manifest_sha256
 from warp_sdf.training.hang_eval import average_precision, roc_auc, threshold_metrics
 from warp_sdf.training.hang_models import HANG_MODEL_KINDS, HANG_REPRESENTATION, build_hang_model
-from warp_sdf.training.train import TrainConfig, add_config_arguments, all_reduce_sum, resolve_config
+from warp_sdf.training.train import TrainConfig, add_config_arguments, all_reduce_sum, job_config
 
 __all__ = [
     "HangTrainConfig",
@@ -140,13 +140,6 @@ def open_hang_dataset(root):
     if ds.kind != "hang":
         raise UsageError(f"{root} is a {ds.kind!r} dataset; the hang job needs a hang dataset (warp-sdf datagen hang)")
     return ds
-
-
-def manifest_sha256(ds) -> str:
-    """sha256 of the dataset's manifest.json."""
-    from warp_sdf.sim.storage import MANIFEST, sha256_file
-
-    return sha256_file(Path(ds.root) / MANIFEST)
 
 
 def grid_meta_of(ds) -> dict:
@@ -637,15 +630,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args, resume_from: Path | None = None) -> HangTrainConfig:
     """Resolve the config: defaults, the checkpoint's (on ``--resume``), the flags given."""
-    stored = None
-    if resume_from is not None and Path(resume_from).exists():
-        stored = ckpt.load_checkpoint(resume_from, job="hang").meta["config"]
-    if getattr(args, "data", None) is None and stored is None:
-        raise UsageError("--data DIR is required (a hang dataset from warp-sdf datagen hang)")
-    config = resolve_config(HangTrainConfig, args, stored, job="hang")
-    config.data = str(Path(config.data).resolve())
-    config.channels = tuple(config.channels)
-    return config
+    return job_config(HangTrainConfig, args, resume_from, "hang", "a hang dataset from warp-sdf datagen hang")
 
 
 #: the job's config class (the job-module protocol of warp_sdf.training.train.JOBS)

@@ -23,7 +23,6 @@ positive, AUCs with one class) are null in the JSON, never NaN.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import sys
@@ -32,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_sdf.errors import UsageError
+from warp_sdf.sim.storage import sha256_file
 
 __all__ = [
     "SHIPPED_CHECKPOINT",
@@ -168,14 +168,6 @@ def classifier_metrics(logits, labels, threshold: float, others=OTHER_THRESHOLDS
 # ---------------------------------------------------------------------------- evaluation
 
 
-def _file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _grid_desc(g: dict) -> str:
     return f"half_extent={g.get('half_extent')} shape={list(g.get('shape') or [])}"
 
@@ -281,7 +273,7 @@ def evaluate_hang(checkpoints: list[str], data: str, split: str = "eval", device
         trained = spec.get("label", "success")
         train_ds = ck.meta.get("dataset", {})
         row = {
-            "checkpoint": str(path), "checkpoint_sha256": _file_sha256(path), "model": spec["kind"],
+            "checkpoint": str(path), "checkpoint_sha256": sha256_file(path), "model": spec["kind"],
             "label": trained, "step": ck.meta.get("step"), "parameters": spec.get("parameters"),
             "threshold": t, "threshold_source": "--threshold" if threshold is not None else "checkpoint",
             "trained_on": {"dataset_id": train_ds.get("id"), "seed": train_ds.get("seed"),

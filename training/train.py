@@ -557,6 +557,21 @@ def resolve_config(cls: type, args, stored: dict | None = None, **fixed) -> Trai
     return cls(**values)
 
 
+def job_config(cls: type, args, resume_from: Path | None, job: str, data_hint: str) -> TrainConfig:
+    """A job's ``config_from_args``: :func:`resolve_config` over the checkpoint's stored config
+    (on ``--resume``) and the flags; ``--data`` is required unless resuming (``data_hint`` says
+    what it must be), and is stored as an absolute path."""
+    stored = None
+    if resume_from is not None and Path(resume_from).exists():
+        stored = ckpt.load_checkpoint(resume_from, job=job).meta["config"]
+    if getattr(args, "data", None) is None and stored is None:
+        raise UsageError(f"--data DIR is required ({data_hint})")
+    config = resolve_config(cls, args, stored, job=job)
+    config.data = str(Path(config.data).resolve())
+    config.channels = tuple(config.channels)
+    return config
+
+
 #: job name -> module providing TRAIN_CONFIG (its TrainConfig subclass), add_train_arguments(parser),
 #: config_from_args(args, resume_from), make_task() and summary(result, config) -> str.
 #: The hang job adds its entry here.

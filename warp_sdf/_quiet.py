@@ -19,14 +19,19 @@ import functools
 import os
 import sys
 
-__all__ = ["verbose", "init_warp"]
+__all__ = ["env_flag", "verbose", "init_warp"]
 
 VERBOSE_ENV = "WARP_SDF_VERBOSE"
 
 
+def env_flag(name: str) -> bool:
+    """An on/off environment variable: set to anything but "", 0, false or no means on."""
+    return os.environ.get(name, "").strip().lower() not in ("", "0", "false", "no")
+
+
 def verbose() -> bool:
     """Whether Warp's banner and module-load lines should be shown."""
-    return os.environ.get(VERBOSE_ENV, "").strip().lower() not in ("", "0", "false", "no")
+    return env_flag(VERBOSE_ENV)
 
 
 @functools.lru_cache(maxsize=1)

@@ -79,10 +79,6 @@ def _build_parser(routes) -> argparse.ArgumentParser:
     return parser
 
 
-def _env_flag(name: str) -> bool:
-    return os.environ.get(name, "").strip().lower() not in ("", "0", "false", "no")
-
-
 def _describe_os_error(exc: OSError) -> str:
     """One line naming the path and what to do, for the OS errors ordinary mistakes raise."""
     path = exc.filename if exc.filename is not None else "?"
@@ -123,9 +119,11 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(parser, route[1])
     args = parser.parse_args(argv[2:])
     args.command, args.subcommand = route
-    debug = args.debug or _env_flag(DEBUG_ENV)
+    from warp_sdf._quiet import VERBOSE_ENV, env_flag
+
+    debug = args.debug or env_flag(DEBUG_ENV)
     if args.verbose:
-        os.environ["WARP_SDF_VERBOSE"] = "1"  # inherited by worker processes
+        os.environ[VERBOSE_ENV] = "1"  # inherited by worker processes
     if debug:
         return int(module.run(args) or 0)
     from warp_sdf.errors import UsageError, WarpSdfError

@@ -13,6 +13,13 @@
 #   bash scripts/gpu_train.sh datagen SEED DIR [N]    # push dataset, paper config (N scenes: --scenes)
 #   bash scripts/gpu_train.sh train MODEL STEPS SECS  # warp-sdf train dynamics on /root/data/push-s0, CUDA
 #   bash scripts/gpu_train.sh eval MODEL              # warp-sdf eval dynamics on /root/data/push-eval
+# Long stages run as their own process sessions (setsid), so they outlive the call that
+# started them while the machine stays warm; `poll SECS` waits for them and shows their logs:
+#   bash scripts/gpu_train.sh start                   # install, eval set (seed 1, 300 scenes), smoke-train
+#                                                     # every model on it, bench, then paper datagen in the background
+#   bash scripts/gpu_train.sh launch STEPS SECS MODEL...  # background training of each MODEL on push-s0
+#   bash scripts/gpu_train.sh poll SECS               # wait until no background job is left (or SECS)
+#   bash scripts/gpu_train.sh collect MODEL...        # one eval of all models; checkpoints + JSON to $OUT
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -21,6 +28,47 @@ export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
 export WARP_SDF_COMMIT=${WARP_SDF_COMMIT:-$(cat /root/w/COMMIT 2>/dev/null || echo unknown)}
 ws() { python3 -m warp_sdf.cli "$@"; }
 case "$stage" in
+  start)
+    bash "$R/scripts/gpu_train.sh" install
+    ws datagen push --config paper --seed 1 --scenes 300 --out /root/data/push-eval --workers 15 --no-progress
+    mkdir -p /root/logs
+    setsid nohup python3 -m warp_sdf.cli datagen push --config paper --seed 0 --out /root/data/push-s0 \
+      --workers 14 --no-progress > /root/logs/datagen.log 2>&1 < /dev/null &
+    for m in flow direct occupancy pointcloud; do
+      ws train dynamics --data /root/data/push-eval --out /root/runs/smoke-$m --model $m --device cuda \
+        --max-steps 4 --batch-size 8 --val-every 2 --val-max-samples 16 --no-progress --no-rerun 2>&1 | tail -2
+    done
+    ws bench train --data /root/data/push-eval --json "$OUT/bench_train_cuda.json" --model flow --device cuda \
+      --batch-size 64 --steps 20 --warmup 5 2>&1 | tail -12
+    ;;
+  launch)
+    steps=$2; secs=$3; shift 3
+    mkdir -p /root/logs
+    for m in "$@"; do
+      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $m \
+        --device cuda --max-steps "$steps" --time-limit "$secs" --no-progress --threads 2 ${TRAIN_FLAGS:-} \
+        > /root/logs/train-$m.log 2>&1 < /dev/null &
+    done
+    sleep 60; tail -n 3 /root/logs/train-*.log; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
+    ;;
+  poll)
+    secs=$2; t0=$(date +%s)
+    while pgrep -f "warp_sdf.cli (datagen|train)" > /dev/null && [ $(( $(date +%s) - t0 )) -lt "$secs" ]; do sleep 10; done
+    for f in /root/logs/*.log; do echo "== $f"; tail -n 4 "$f"; done
+    pgrep -fa "warp_sdf.cli (datagen|train)" | cut -c1-150 || echo "no background job left"
+    nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
+    ;;
+  collect)
+    shift; cks=(); mkdir -p "$OUT/runs"
+    for m in "$@"; do
+      ck=/root/runs/$m/model.pt; [ -f "$ck" ] || ck=/root/runs/$m/best.pt
+      cp "$ck" "/root/runs/$m.pt"; cks+=(--checkpoint "/root/runs/$m.pt")
+    done
+    ws eval dynamics "${cks[@]}" --data /root/data/push-eval --device cuda --json "$OUT/eval_paper.json" --no-progress 2>&1 | tail -20
+    tar -cf "$OUT/runs/checkpoints.tar" -C /root/runs $(for m in "$@"; do echo $m.pt $m/curves.csv $m/config.json; done) 2>&1 | tail -2
+    cp /root/logs/*.log "$OUT/runs/" 2>/dev/null; ls -la "$OUT" "$OUT/runs"
+    ;;
+
   install)
     cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; }
     echo "$(cat SHA256)  $(cat NAME)" | sha256sum -c -

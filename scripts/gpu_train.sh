@@ -18,6 +18,7 @@
 #   bash scripts/gpu_train.sh start                   # install, eval set (seed 1, 300 scenes), smoke-train
 #                                                     # every model on it, bench, then paper datagen in the background
 #   bash scripts/gpu_train.sh launch STEPS SECS MODEL...  # background training of each MODEL on push-s0
+#                                                     # (flow, direct, occupancy, pointcloud; plan = 70x70 F_flow)
 #   bash scripts/gpu_train.sh poll SECS               # wait until no background job is left (or SECS)
 #   bash scripts/gpu_train.sh collect MODEL...        # one eval of all models; checkpoints + JSON to $OUT
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
@@ -45,7 +46,9 @@ case "$stage" in
     steps=$2; secs=$3; shift 3
     mkdir -p /root/logs
     for m in "$@"; do
-      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $m \
+      # "plan": the planning-time F_flow (70 x 70 model grid, narrow U-Net)
+      if [ "$m" = plan ]; then kind="flow --grid-shape 70,70 --channels 12,24,32,48"; else kind=$m; fi
+      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $kind \
         --device cuda --max-steps "$steps" --time-limit "$secs" --no-progress --threads 2 ${TRAIN_FLAGS:-} \
         > /root/logs/train-$m.log 2>&1 < /dev/null &
     done

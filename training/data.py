@@ -136,7 +136,8 @@ def _pose_points(points_body: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
 
 def render_push_batch(batch: dict[str, np.ndarray], grid: ws.Grid, device: torch.device | str,
                       representations: Iterable[str] = ("sdf",), point_count: int = 128,
-                      generator: torch.Generator | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+                      generator: torch.Generator | None = None,
+                      model_grid: ws.Grid | None = None) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
     """Render a batch of push samples on ``device``.
 
     Args:
@@ -149,6 +150,8 @@ def render_push_batch(batch: dict[str, np.ndarray], grid: ws.Grid, device: torch
         point_count: M, points per object and time for ``"points"``.
         generator: a CPU generator for the points' random phases (training); None for
             the fixed phase 0.5 (evaluation, repeatable).
+        model_grid: render the SDFs on this grid instead (the body-frame SDFs resampled to
+            it first, :func:`warp_sdf.resample`); None: on ``grid``.
     Returns:
         ``(inputs, target, contact)``: ``inputs`` holds ``object_sdf`` ``(B, l, H, W)``,
         ``pusher_sdf`` ``(B, l+1, H, W)``, and as asked ``object_occupancy``,
@@ -161,6 +164,9 @@ def render_push_batch(batch: dict[str, np.ndarray], grid: ws.Grid, device: torch
     f32 = dict(device=dev, dtype=torch.float32)
     sdf_obj = torch.as_tensor(batch["sdf_object"]).to(**f32, non_blocking=True)
     sdf_pus = torch.as_tensor(batch["sdf_pusher"]).to(**f32, non_blocking=True)
+    if model_grid is not None and model_grid != grid:
+        sdf_obj, sdf_pus = ws.resample(sdf_obj, grid, model_grid), ws.resample(sdf_pus, grid, model_grid)
+        grid = model_grid
     q_obj = torch.as_tensor(batch["object_pose"]).to(**f32)  # (B, T, 3), T = l + 1
     pxy = torch.as_tensor(batch["pusher_xy"]).to(**f32)
     q_pus = torch.cat([pxy, torch.zeros_like(pxy[..., :1])], dim=-1)

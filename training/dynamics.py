@@ -55,6 +55,10 @@ class DynamicsTrainConfig(TrainConfig):
         channels: U-Net widths per level (flow, direct, occupancy) or decoder widths
             (pointcloud); empty for the model's default.
         point_feature: PointNet global feature width.
+        grid_shape: nodes per axis of the grid the model reads and writes, over the dataset's
+            X_h; empty: the dataset's grid. A coarser grid makes a cheaper planning-time model:
+            the body-frame SDFs are resampled to it (:func:`warp_sdf.resample`) and posed there,
+            as the planner does.
     """
 
     job: str = "dynamics"
@@ -63,6 +67,20 @@ class DynamicsTrainConfig(TrainConfig):
     point_count: int = 128
     channels: tuple = ()
     point_feature: int = 256
+    grid_shape: tuple = ()
+
+
+def model_grid(config: DynamicsTrainConfig, data_grid):
+    """The grid the model works on: ``config.grid_shape`` nodes over the dataset's X_h."""
+    import warp_sdf as ws
+
+    if not config.grid_shape:
+        return data_grid
+    shape = tuple(int(v) for v in config.grid_shape)
+    if len(shape) != len(data_grid.shape) or min(shape) < 8:
+        raise UsageError(f"--grid-shape must give {len(data_grid.shape)} node counts of at least 8, got "
+                         f"{','.join(map(str, shape))}")
+    return ws.Grid(data_grid.lo, data_grid.hi, shape)
 
 
 def open_push_dataset(root):
@@ -126,7 +144,8 @@ class DynamicsTask:
             raise UsageError(f"--model must be one of {', '.join(MODEL_KINDS)}, got {config.model!r}")
         self.config, self.device, self.rank, self.world = config, torch.device(device), rank, world
         self.ds = open_push_dataset(config.data)
-        self.grid = grid_of(self.ds.config)
+        self.data_grid = grid_of(self.ds.config)
+        self.grid = model_grid(config, self.data_grid)
         pairs = self.ds.push_pairs(history=config.history)
         if len(pairs) == 0:
             raise UsageError(f"{config.data}: no training pairs (all {pairs.candidates} candidates skipped: {pairs.skipped})")
@@ -158,7 +177,8 @@ class DynamicsTask:
             return self.train_pairs.read(idx)
 
     def prepare(self, raw, generator):
-        return render_push_batch(raw, self.grid, self.device, self.reps, self.config.point_count, generator)
+        return render_push_batch(raw, self.data_grid, self.device, self.reps, self.config.point_count, generator,
+                                 model_grid=self.grid)
 
     def loss(self, model, batch):
         inputs, target, _ = batch
@@ -175,7 +195,8 @@ class DynamicsTask:
         for i in range(0, len(mine), bs):
             with self._lock:
                 raw = self.val_pairs.read(mine[i:i + bs])
-            inputs, target, contact = render_push_batch(raw, self.grid, self.device, self.reps, self.config.point_count)
+            inputs, target, contact = render_push_batch(raw, self.data_grid, self.device, self.reps,
+                                                        self.config.point_count, model_grid=self.grid)
             mse = (model(inputs) - target).square().flatten(1).mean(1).double()
             mse_id = (inputs["object_sdf"][:, -1] - target).square().flatten(1).mean(1).double()
             c = contact.bool()
@@ -196,7 +217,7 @@ class DynamicsTask:
             "model_spec": dict(model_spec(self.config, self.grid), parameters=parameter_count(self.build_model())),
             "dataset": {"id": ds.manifest["id"], "root": str(Path(ds.root).resolve()), "kind": ds.kind, "seed": ds.seed,
                         "manifest_sha256": self.manifest_sha, "config_name": ds.config.get("name"),
-                        "grid": _grid_meta(self.grid), "scenes": len(ds), "pairs": len(self.pairs),
+                        "grid": _grid_meta(self.data_grid), "scenes": len(ds), "pairs": len(self.pairs),
                         "candidates": int(self.pairs.candidates), "skipped": dict(self.pairs.skipped),
                         "source": ds.manifest.get("source")},
             "split": {"seed": self.config.split_seed, "val_fraction": self.config.val_fraction,
@@ -250,6 +271,8 @@ _HELP = {
     "history": "past object observations l",
     "point_count": "points per object and time (pointcloud)",
     "channels": "network widths, comma-separated (empty: default)",
+    "grid_shape": "model grid nodes per axis over X_h, comma-separated (empty: the dataset's; e.g. 70,70 for a "
+                  "cheaper planning-time model)",
     "point_feature": "PointNet feature width",
 }
 

@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import warp_sdf as ws
+
 from warp_sdf.errors import UsageError
 from warp_sdf.sim.storage import sha256_file
 from warp_sdf.training import checkpoint as ckpt
@@ -64,7 +66,8 @@ def _check_match(ck, ds, data_root) -> dict:
     if ds.kind != "push":
         raise UsageError(f"{data_root} is a {ds.kind!r} dataset, but {ck.path} is a dynamics ({spec.get('kind')}) "
                          "checkpoint that needs a push dataset")
-    want = spec.get("grid")
+    # the grid of the data it was trained on (a coarser model grid is resampled to it)
+    want = (ck.meta.get("dataset") or {}).get("grid") or spec.get("grid")
     have = _grid_meta(grid_of(ds.config))
     same = want is not None and want["shape"] == have["shape"] and all(
         math.isclose(a, b, abs_tol=1e-9) for k in ("lo", "hi") for a, b in zip(want[k], have[k]))
@@ -142,7 +145,14 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
             contact_all.append(contact.bool().cpu())
             preds = {}
             for path, _ck, model, spec in loaded:
-                pred = model(inputs)
+                g = spec["grid"]
+                mgrid = ws.Grid(tuple(g["lo"]), tuple(g["hi"]), tuple(g["shape"]))
+                if mgrid.shape != grid.shape:
+                    # a coarser model: its own inputs, its prediction resampled to X_h (the same target)
+                    own, _, _ = render_push_batch(raw, grid, dev, reps, point_count, model_grid=mgrid)
+                    pred = ws.resample(model(own), mgrid, grid)
+                else:
+                    pred = model(inputs)
                 preds[path] = pred
                 e = (pred - target).square().flatten(1).mean(1).double()
                 mse[path].append(e.cpu())

@@ -13,7 +13,7 @@ kernel launch, newton and rerun only by ``warp_sdf.sim`` / ``warp_sdf.viz``.
 """
 
 from warp_sdf.grid import Grid
-from warp_sdf.ops import collision, contact, goal, sample, transform
+from warp_sdf.ops import collision, contact, goal, resample, sample, transform
 from warp_sdf.sdf import (
     sdf_box,
     sdf_capsule,
@@ -32,6 +32,7 @@ __all__ = [
     "collision",
     "contact",
     "goal",
+    "resample",
     "sample",
     "sdf_box",
     "sdf_capsule",

@@ -17,7 +17,7 @@ from warp_sdf._inputs import (
 )
 from warp_sdf.grid import Grid
 
-__all__ = ["sample"]
+__all__ = ["sample", "resample"]
 
 
 class _Sample(torch.autograd.Function):
@@ -111,3 +111,25 @@ def sample(phi: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
     dims, geo = internal_layout(grid)
     out = _Sample.apply(rows.contiguous(), idx, pts.contiguous(), dims, _warp.geo_array(geo, phi))
     return out.reshape(*batch, M)
+
+
+def resample(phi: torch.Tensor, grid: Grid, target: Grid) -> torch.Tensor:
+    """The SDFs ``phi`` (on ``grid``) at the nodes of ``target``: :func:`sample` at its nodes.
+
+    The one way a body-frame SDF moves to another grid (a model's coarser grid, say), used
+    alike by training and planning so that both see the same field. ``phi`` itself when the
+    grids are equal.
+
+    Args:
+        phi: ``(*B, *grid.shape)`` [m].
+        grid, target: grids of the same dimension.
+    Returns:
+        ``(*B, *target.shape)`` [m].
+    """
+    if target == grid:
+        return phi
+    if target.dim != grid.dim:
+        raise ValueError(f"cannot resample a {grid.dim}D SDF onto a {target.dim}D grid")
+    pts = target.points(device=phi.device, dtype=phi.dtype).reshape(-1, grid.dim)
+    batch = phi.shape[: phi.dim() - grid.dim]
+    return sample(phi, grid, pts).reshape(*batch, *target.shape)

@@ -23,7 +23,7 @@ quaternion and its normalisation) to ``dF/dq``.
 from __future__ import annotations
 
 from warp_sdf._functionals import CULL_EPS, collision, contact, goal
-from warp_sdf._sample import sample
+from warp_sdf._sample import resample, sample
 from warp_sdf._transform import transform
 
-__all__ = ["transform", "collision", "goal", "contact", "sample", "CULL_EPS"]
+__all__ = ["transform", "collision", "goal", "contact", "sample", "resample", "CULL_EPS"]

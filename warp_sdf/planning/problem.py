@@ -106,12 +106,8 @@ def h_dynamics(dynamics: Dynamics, phi1_prev: torch.Tensor, phi2_prev: torch.Ten
 
 
 def sdf_on_grid(phi: torch.Tensor, grid: ws.Grid, target: ws.Grid) -> torch.Tensor:
-    """The SDF ``phi`` (on ``grid``) sampled at the nodes of ``target`` (interpolated, with the
-    out-of-grid extension of the grid convention); ``phi`` itself when the grids are equal."""
-    if target == grid:
-        return phi
-    pts = target.points(device=phi.device, dtype=phi.dtype).reshape(-1, grid.dim)
-    return ws.sample(phi, grid, pts).reshape(target.shape)
+    """The SDF ``phi`` (on ``grid``) at the nodes of ``target`` (:func:`warp_sdf.resample`, as in training)."""
+    return ws.resample(phi, grid, target)
 
 
 def fit_se2(phi_body: torch.Tensor, grid: ws.Grid, target: torch.Tensor, init: torch.Tensor,

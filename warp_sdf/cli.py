@@ -29,14 +29,18 @@ import sys
 
 __all__ = ["main", "ROUTES"]
 
-# (command, subcommand) -> (module implementing add_arguments / run, help, resumable)
+# (command, subcommand) -> (module implementing add_arguments / run, help, resumable); a command
+# without subcommands (demo) has the subcommand ""
 ROUTES: dict[tuple[str, str], tuple[str, str, bool]] = {
+    ("demo", ""): ("warp_sdf.demo", "The main job: plan a push with the shipped model, execute it in Newton, "
+                   "record it.", False),
     ("datagen", "push"): ("warp_sdf.sim.datagen", "Generate the pushing dataset in Newton.", True),
     ("datagen", "hang"): ("warp_sdf.sim.datagen", "Generate the mug-hanging dataset in Newton.", True),
     ("train", "dynamics"): ("warp_sdf.training.train", "Train the SDF-space pushing dynamics (F_flow, F, baselines).", True),
     ("train", "hang"): ("warp_sdf.training.train", "Train the mug-hanging success model H_hang and its baselines.", True),
     ("eval", "dynamics"): ("warp_sdf.training.evaluate", "One-step prediction error of a dynamics checkpoint (Table 2).", False),
     ("eval", "hang"): ("warp_sdf.training.evaluate", "Classifier metrics of a hang checkpoint.", False),
+    ("plan", "push"): ("warp_sdf.planning.commands", "Plan a push with the learned dynamics and execute it in Newton.", False),
     ("check", "push"): ("warp_sdf.sim.check", "Execute a pusher trajectory open-loop and report goal coverage.", False),
     ("check", "hang"): ("warp_sdf.sim.check", "Drop a mug from a pose and report hang success.", False),
     ("bench", "kernels"): ("warp_sdf.bench_kernels", "Benchmark the Warp kernels against the plain-torch reference.", False),
@@ -72,6 +76,9 @@ def _build_parser(routes) -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     groups: dict[str, argparse._SubParsersAction] = {}
     for (cmd, sub), (_module, help_text, _resumable) in routes.items():
+        if not sub:
+            commands.add_parser(cmd, help=help_text, description=help_text, add_help=False)
+            continue
         if cmd not in groups:
             p = commands.add_parser(cmd, help=f"{cmd} subcommands")
             groups[cmd] = p.add_subparsers(dest="subcommand", required=True)
@@ -104,12 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     routes = _available_routes()
     route = tuple(argv[:2])
+    if argv and (argv[0], "") in routes:
+        route = (argv[0], "")
     if len(route) < 2 or route not in routes:
         # no (or an unknown) subcommand: let the top-level parser print help or the error
         _build_parser(routes).parse_args(argv)
         return _EXIT_USAGE
     module_name, help_text, resumable = routes[route]
-    prog = f"warp-sdf {route[0]} {route[1]}"
+    prog = " ".join(["warp-sdf", *[r for r in route if r]])
     parser = argparse.ArgumentParser(prog=prog, description=help_text)
     parser.add_argument("--debug", action="store_true",
                         help=f"show the full traceback of an error (or set {DEBUG_ENV}=1)")
@@ -117,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="show Warp's start-up banner and module-load lines (or set WARP_SDF_VERBOSE=1)")
     module = importlib.import_module(module_name)
     module.add_arguments(parser, route[1])
-    args = parser.parse_args(argv[2:])
+    args = parser.parse_args(argv[1 if not route[1] else 2:])
     args.command, args.subcommand = route
     from warp_sdf._quiet import VERBOSE_ENV, env_flag
 

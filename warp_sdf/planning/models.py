@@ -36,6 +36,12 @@ class LearnedPushDynamics:
         kind: ``"flow"`` or ``"direct"``.
         meta: the checkpoint's metadata (provenance).
         samples: network evaluations so far (samples, not calls).
+        tolerance: the H_F tolerance the planner should use with this model [m] (its
+            ``dynamics_tol``): half the model's validation RMSE in contact, within
+            [0.5, 3] mm. A model's prediction is not exactly a rigid SDF (measured for the
+            shipped F_flow: 0.4 mm RMS around the best rigid fit at rest, 1-3 mm in
+            contact), so a tolerance below that floor leaves no feasible plan; the
+            open-loop rollout check then decides whether the plan reaches the goal.
     """
 
     def __init__(self, model: torch.nn.Module, grid: ws.Grid, kind: str, meta: dict | None = None,
@@ -48,6 +54,8 @@ class LearnedPushDynamics:
         self.meta = dict(meta or {})
         self.path = path
         self.samples = 0
+        val = (self.meta.get("val") or {}).get("val_rmse_contact_mm")
+        self.tolerance = min(max(0.5 * float(val), 0.5), 3.0) * 1e-3 if val else 2e-3
 
     def __call__(self, phi1_prev: torch.Tensor, phi2_prev: torch.Tensor, phi2: torch.Tensor) -> torch.Tensor:
         if phi1_prev.shape[-2:] != tuple(self.grid.shape):

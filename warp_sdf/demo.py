@@ -1,0 +1,88 @@
+"""``warp-sdf demo``: the main job, right after install.
+
+On a built-in scene (an L-shaped object whose goal needs two push phases), with the
+shipped dynamics checkpoint: plan on the CPU (the phase search, 20 restarts, the learned
+H_F), execute the plan open loop in Newton, print the coverage, and write into ``--out``:
+
+* ``demo.rrd``: rerun recording (scene, the optimiser's iterations, planned and simulated motion);
+* ``demo.png``: the result (goal, start, planned and simulated final footprints, pusher path);
+* ``demo.json``: the plan (a plan file for ``warp-sdf check push``), its check and the scene;
+* ``scene.json``: the scene, to re-plan with ``warp-sdf plan push --scene``.
+
+``--quick`` is the short form the test suite runs: one push phase at most and a few
+solver iterations (the same code path; its plan need not reach the goal).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["DEMO_SCENE", "demo_scene", "add_arguments", "run"]
+
+#: The built-in scene (JSON of :func:`warp_sdf.planning.scenes.push_scene_from_dict`): an
+#: L-shaped block whose goal lies behind it, so a single straight push cannot place it.
+DEMO_SCENE = {
+    "format": "warp-sdf/push-scene",
+    "format_version": 1,
+    "shape": {"kind": "l_shape", "params": {"size_x": 0.12, "size_y": 0.1, "arm_x": 0.045, "arm_y": 0.04},
+              "height": 0.05},
+    "pusher_radius": 0.018,
+    "object_pose0": [-0.02, 0.03, 0.6],
+    "pusher_xy0": [-0.16, 0.15],
+    "goal": {"center": [0.1, -0.12], "half_extent": 0.09},
+    "table_half_extent": 0.3,
+}
+
+
+def demo_scene():
+    from warp_sdf.planning.scenes import push_scene_from_dict
+
+    return push_scene_from_dict(DEMO_SCENE, where="the demo scene")
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str | None = None) -> None:
+    parser.add_argument("--out", default="warp-sdf-demo", metavar="DIR", help="where the outputs go")
+    parser.add_argument("--model", default=None, help="dynamics model (default: the shipped planning model)")
+    parser.add_argument("--quick", action="store_true", help="the short form (one push phase, few iterations)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def run(args) -> int:
+    import torch
+
+    from warp_sdf.planning.commands import ProgressPrinter, load_model, print_outcome
+    from warp_sdf.planning.pipeline import config_for, plan_and_check, plot_outcome, record_outcome
+    from warp_sdf.sim.storage import json_safe
+
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    scene = demo_scene()
+    dyn = load_model(args.model, "cpu")
+    cfg = config_for(dyn)
+    if args.quick:
+        cfg = dataclasses.replace(cfg, max_push_phases=1, solver=dataclasses.replace(
+            cfg.solver, outer_iterations=2, inner_iterations=4), place_solver=dataclasses.replace(
+            cfg.place_solver, outer_iterations=2, inner_iterations=5), prefix_solver=None)
+    print(f"warp-sdf demo: an L-shaped block to push into the goal region; model: {dyn.describe()}"
+          f"{' (quick form)' if args.quick else ''}", file=sys.stderr)
+    (out / "scene.json").write_text(json.dumps(scene.to_dict(), indent=1))
+    outcome = plan_and_check(scene, dyn, cfg, progress=ProgressPrinter(), model=dyn.describe())
+    print_outcome(outcome)
+    (out / "demo.json").write_text(json.dumps(json_safe(outcome.to_json()), indent=1, allow_nan=False))
+    from warp_sdf import viz
+
+    rec = viz.new_recording(out / "demo.rrd", application_id="warp_sdf_demo")
+    record_outcome(rec, outcome)
+    del rec
+    plot_outcome(outcome, out / "demo.png")
+    print(f"wrote {out}/demo.rrd (rerun {out}/demo.rrd), demo.png, demo.json, scene.json "
+          f"in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return 0

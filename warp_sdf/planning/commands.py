@@ -1,0 +1,167 @@
+"""``warp-sdf plan push``: plan a push with the learned dynamics, execute it in Newton, report.
+
+    warp-sdf plan push (--scene SCENE.json | --seed S [--index I] [--shape box|l_shape])
+        [--model flow|direct|plan|CKPT] [--json OUT] [--rerun FILE.rrd] [--png FILE.png]
+
+Prints the optimiser's progress (one line per outer iteration), then the plan's
+constraint values against their tolerances, the predicted and the simulated final pose
+and the goal coverage. A scene the planner cannot solve gets the verdict "infeasible"
+with its least violation (and is still executed, so its coverage is measured); a bad
+scene is refused with one line naming the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from warp_sdf.errors import UsageError
+
+__all__ = ["add_arguments", "run", "default_model", "load_model", "ProgressPrinter", "print_outcome",
+           "scene_from_args"]
+
+
+def default_model() -> str:
+    """The shipped model the planner uses by default: the planning-time F_flow if it ships, else F_flow."""
+    from warp_sdf.planning.models import SHIPPED_DYNAMICS, shipped_dynamics_path
+
+    return "plan" if "plan" in SHIPPED_DYNAMICS and shipped_dynamics_path("plan").exists() else "flow"
+
+
+def load_model(name: str | None, device: str = "cpu"):
+    import torch
+
+    from warp_sdf.planning.models import load_push_dynamics
+
+    dyn = load_push_dynamics(name or default_model(), device=device)
+    if str(device) == "cpu":
+        torch.set_num_threads(max(1, torch.get_num_threads()))
+    return dyn
+
+
+class ProgressPrinter:
+    """One line per outer iteration of each node (and the first step), to ``stream``."""
+
+    def __init__(self, stream=sys.stderr, enabled: bool = True):
+        self.stream, self.enabled = stream, enabled
+        self.t0 = time.perf_counter()
+        self._last = None
+
+    def __call__(self, info: dict) -> None:
+        if not self.enabled:
+            return
+        key = (info.get("pushes"), info.get("outer"))
+        if key == self._last:
+            return
+        self._last = key
+        print(f"  [{time.perf_counter() - self.t0:6.1f} s] {info.get('pushes')} push phase(s), outer iteration "
+              f"{info.get('outer', 0) + 1}: {info.get('active')} restart(s) active, best violation "
+              f"{info.get('best_violation', math.nan):.3g}, cost {info.get('best_cost', math.nan):.3g}",
+              file=self.stream, flush=True)
+
+
+def _fmt_pose(p) -> str:
+    p = np.asarray(p, dtype=float)
+    if not np.all(np.isfinite(p)):
+        return "n/a"
+    return f"x {p[0]:+.4f} m, y {p[1]:+.4f} m, theta {math.degrees(p[2]):+.1f} deg"
+
+
+def print_outcome(outcome, stream=sys.stdout) -> None:
+    """The plan's constraint table, predicted and simulated final pose and coverage."""
+    plan = outcome.plan
+    print(f"verdict: {plan.verdict} ({len(plan.phases) // 2} push phase(s), {len(plan.pusher_xy)} steps of "
+          f"{plan.dt} s, restart {plan.restart}, {outcome.plan_seconds:.1f} s to plan)", file=stream)
+    print(f"  {'constraint':<12}{'value':>12}{'tolerance':>12}{'violation':>11}", file=stream)
+    for k in plan.constraints:
+        print(f"  {k:<12}{plan.constraint_values[k]:>12.4g}{plan.tolerances[k]:>12.4g}{plan.constraints[k]:>11.3f}",
+              file=stream)
+    print(f"  max violation {plan.violation:.3f} (feasible <= 1), motion cost {plan.cost:.4g}", file=stream)
+    print(f"predicted final pose: {_fmt_pose(plan.predicted_final_pose)}", file=stream)
+    if np.all(np.isfinite(plan.rollout_final_pose)):
+        print(f"model rollout:        {_fmt_pose(plan.rollout_final_pose)} (coverage "
+              f"{100 * plan.rollout_coverage:.1f} %)", file=stream)
+    if outcome.check is not None:
+        print(f"simulated final pose: {_fmt_pose(outcome.check.final_pose)} (Newton, open loop)", file=stream)
+        print(f"coverage: {100 * outcome.coverage:.2f} % of the footprint in the goal", file=stream)
+
+
+def scene_from_args(args):
+    from warp_sdf.planning.scenes import load_push_scene, sample_push_scene
+
+    if args.scene is not None:
+        if args.seed is not None:
+            raise UsageError("give --scene or --seed, not both")
+        return load_push_scene(args.scene)
+    if args.seed is None:
+        raise UsageError("give a scene: --scene SCENE.json or --seed S (a generated evaluation scene)")
+    return sample_push_scene(int(args.seed), int(args.index), kind=args.shape)
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    src = parser.add_argument_group("scene")
+    src.add_argument("--scene", default=None, metavar="SCENE.json", help="a push scene file (docs/datasets.md)")
+    src.add_argument("--seed", type=int, default=None, help="a generated evaluation scene: its seed")
+    src.add_argument("--index", type=int, default=0, help="... and its index in that seed's stream")
+    src.add_argument("--shape", default=None, choices=["box", "l_shape"], help="... and its object kind")
+    parser.add_argument("--model", default=None,
+                        help="flow, direct or plan (shipped checkpoints), or a checkpoint path "
+                             "(default: the shipped planning-time model if any, else flow)")
+    parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
+    parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
+    parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")
+    parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--no-check", action="store_true", help="plan only, do not execute in Newton")
+    parser.add_argument("--json", default=None, metavar="OUT", help="write the plan, its check and the scene here")
+    parser.add_argument("--rerun", default=None, metavar="FILE.rrd",
+                        help="record the scene, the optimiser, the planned and the simulated motion")
+    parser.add_argument("--png", default=None, metavar="FILE.png", help="draw the result")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def config_from_args(args, dynamics):
+    from warp_sdf.planning.pipeline import config_for
+
+    return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
+                      use_contact=not args.no_contact)
+
+
+def run(args) -> int:
+    import torch
+
+    from warp_sdf.planning.pipeline import plan_and_check, plot_outcome, record_outcome
+
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+    scene = scene_from_args(args)
+    dyn = load_model(args.model, args.device)
+    where = args.scene or f"seed {args.seed}, index {args.index}"
+    print(f"plan push: {scene.shape_spec.get('kind')} object, pusher radius {scene.pusher_radius:.3f} m, goal at "
+          f"{np.round(scene.goal.center, 3).tolist()} ({where}); model: {dyn.describe()}", file=sys.stderr)
+    outcome = plan_and_check(scene, dyn, config_from_args(args, dyn), check=not args.no_check, device=args.device,
+                             progress=ProgressPrinter(enabled=not args.quiet), model=dyn.describe())
+    print_outcome(outcome)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        from warp_sdf.sim.storage import json_safe
+
+        Path(args.json).write_text(json.dumps(json_safe(outcome.to_json()), indent=1, allow_nan=False))
+        print(f"wrote {args.json}", file=sys.stderr)
+    if args.rerun:
+        from warp_sdf import viz
+
+        rec = viz.new_recording(args.rerun, application_id="warp_sdf_plan_push")
+        record_outcome(rec, outcome)
+        print(f"wrote {args.rerun}", file=sys.stderr)
+    if args.png:
+        Path(args.png).parent.mkdir(parents=True, exist_ok=True)
+        plot_outcome(outcome, args.png)
+        print(f"wrote {args.png}", file=sys.stderr)
+    return 0

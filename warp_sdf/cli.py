@@ -41,6 +41,8 @@ ROUTES: dict[tuple[str, str], tuple[str, str, bool]] = {
     ("eval", "dynamics"): ("warp_sdf.training.evaluate", "One-step prediction error of a dynamics checkpoint (Table 2).", False),
     ("eval", "hang"): ("warp_sdf.training.evaluate", "Classifier metrics of a hang checkpoint.", False),
     ("plan", "push"): ("warp_sdf.planning.commands", "Plan a push with the learned dynamics and execute it in Newton.", False),
+    ("eval", "push-plan"): ("warp_sdf.planning.evaluate", "Plan and execute generated push scenes (paper Fig. 3).",
+                            True),
     ("check", "push"): ("warp_sdf.sim.check", "Execute a pusher trajectory open-loop and report goal coverage.", False),
     ("check", "hang"): ("warp_sdf.sim.check", "Drop a mug from a pose and report hang success.", False),
     ("bench", "kernels"): ("warp_sdf.bench_kernels", "Benchmark the Warp kernels against the plain-torch reference.", False),

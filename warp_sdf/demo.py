@@ -27,7 +27,7 @@ __all__ = ["DEMO_SCENE", "demo_scene", "add_arguments", "run"]
 #: The built-in scene (JSON of :func:`warp_sdf.planning.scenes.push_scene_from_dict`): an
 #: L-shaped block whose goal lies behind it, so a single straight push cannot place it.
 DEMO_SCENE = {
-    "format": "warp-sdf/push-scene",
+    "format": "warp-sdf-push-scene",
     "format_version": 1,
     "shape": {"kind": "l_shape", "params": {"size_x": 0.12, "size_y": 0.1, "arm_x": 0.045, "arm_y": 0.04},
               "height": 0.05},

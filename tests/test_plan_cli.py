@@ -1,0 +1,104 @@
+"""`warp-sdf plan push` and `warp-sdf demo` as a user runs them: bad scenes refused in one
+line, the trained-checkpoint adapter, the demo's short form end to end (shipped model,
+Newton check, recording, PNG)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import warp_sdf as ws
+from warp_sdf import cli
+from warp_sdf.demo import DEMO_SCENE, demo_scene
+
+
+def _scene_file(tmp_path, **changes):
+    raw = json.loads(json.dumps(DEMO_SCENE))
+    raw.update(changes)
+    p = tmp_path / "scene.json"
+    p.write_text(json.dumps(raw))
+    return p
+
+
+@pytest.mark.parametrize(
+    "changes, text",
+    [
+        ({"pusher_xy0": DEMO_SCENE["object_pose0"][:2]}, "the pusher starts inside the object"),
+        ({"goal": {"center": [0.1, -0.1], "half_extent": 0.02}}, "smaller than the object"),
+        ({"object_pose0": [0.29, 0.0, 0.0]}, "off the table"),
+    ],
+)
+def test_bad_scenes_are_refused_in_one_line(tmp_path, capsys, changes, text):
+    assert cli.main(["plan", "push", "--scene", str(_scene_file(tmp_path, **changes))]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and text in err[0], err
+
+
+def test_malformed_scene_json_is_refused(tmp_path, capsys):
+    p = tmp_path / "scene.json"
+    p.write_text('{"shape": ')
+    assert cli.main(["plan", "push", "--scene", str(p)]) == 2
+    assert "JSON" in capsys.readouterr().err
+
+
+def test_scene_and_seed_together_are_refused(tmp_path, capsys):
+    assert cli.main(["plan", "push", "--scene", str(_scene_file(tmp_path)), "--seed", "1"]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_a_baseline_checkpoint_is_refused_for_planning(tmp_path):
+    from warp_sdf.errors import UsageError
+    from warp_sdf.planning.models import load_push_dynamics
+    from warp_sdf.training import checkpoint as ckpt
+    from warp_sdf.training.models import build_dynamics_model
+
+    m = build_dynamics_model("occupancy", (-0.35, -0.35), (0.35, 0.35), (16, 16), history=1, channels=(4, 8))
+    spec = {"kind": "occupancy", "history": 1, "channels": [4, 8], "point_count": 128, "point_feature": 256,
+            "representation": "occupancy", "grid": {"lo": [-0.35, -0.35], "hi": [0.35, 0.35], "shape": [16, 16]}}
+    path = tmp_path / "occ.pt"
+    ckpt.save_checkpoint(path, {"job": "dynamics", "model_spec": spec}, m.state_dict())
+    with pytest.raises(UsageError, match="occupancy"):
+        load_push_dynamics(str(path))
+
+
+def test_shipped_model_as_planner_dynamics():
+    """The adapter feeds the trained network the planner's (B, H, W) SDFs: an object far from the
+    pusher stays where it is (within the model's error), and gradients reach the inputs."""
+    from warp_sdf.planning.commands import load_model
+
+    dyn = load_model(None)
+    g = dyn.grid
+    obj = ws.transform(ws.sdf_box(g, (0.04, 0.03)), g, torch.tensor([[0.05, 0.0, 0.3]]))
+    pus = ws.transform(ws.sdf_sphere(g, radius=0.015), g, torch.tensor([[-0.2, 0.2, 0.0], [-0.19, 0.2, 0.0]]))
+    phi1 = obj.clone().requires_grad_(True)
+    pred = dyn(phi1, pus[:1], pus[1:])
+    assert pred.shape == obj.shape
+    rms = (pred - obj).square().mean().sqrt().item()
+    assert rms < 3e-3, rms  # no contact: the object stays (the models' no-contact error is a few mm at most)
+    pred.sum().backward()
+    assert phi1.grad is not None and torch.isfinite(phi1.grad).all()
+    assert 0.5e-3 <= dyn.tolerance <= 3e-3
+
+
+@pytest.mark.slow
+def test_demo_quick_form_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--quick", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "coverage:" in text and "verdict:" in text
+    for name in ("demo.rrd", "demo.png", "demo.json", "scene.json"):
+        assert (out / name).stat().st_size > 0, name
+    res = json.loads((out / "demo.json").read_text())
+    assert 0.0 <= res["coverage"] <= 1.0
+    assert res["plan"]["task"] == "push" and len(res["plan"]["pusher_xy"]) == 16
+    # the plan file re-executes identically in the plan checker
+    from warp_sdf.sim import check
+
+    again = check.check_push_plan(demo_scene().check_dict(), np.asarray(res["plan"]["pusher_xy"]),
+                                  pusher_xy0=np.asarray(res["plan"]["pusher_xy0"]), dt=res["plan"]["dt"])
+    assert again.coverage == pytest.approx(res["coverage"], abs=1e-6)
+    from warp_sdf import viz
+
+    entities = viz.read_recording(out / "demo.rrd")
+    assert any(k.startswith("simulated/") for k in entities) and any(k.startswith("optimiser/") for k in entities)

@@ -1,0 +1,342 @@
+"""``warp-sdf eval push-plan``: the paper's pushing evaluation (Fig. 3), measured here.
+
+    warp-sdf eval push-plan --scenes N --seed S [--shape box|l_shape] [--model flow|direct|plan|CKPT]
+        --json OUT [--report DIR] [--workers N | --ray] [--no-collision] [--no-contact]
+
+Scenes ``0 .. N-1`` of the generator stream ``S``
+(:func:`~warp_sdf.planning.scenes.sample_push_scene`) are planned and executed in Newton,
+one result per scene: goal coverage of the footprint at the simulated final pose, the
+verdict, the plan's constraint violation, planning time, push phases. Each result is
+appended to ``OUT.scenes.jsonl`` as it finishes; rerunning the same command skips the
+scenes already there (a different model or setting in the same file is refused), so an
+interrupted evaluation resumes where it stopped. ``OUT`` gets the summary (median,
+mean, quartiles of coverage, share solved, times); ``--report DIR`` a markdown report
+with a box plot of coverage per shape like the paper's Fig. 3 (``--compare`` adds other
+finished evaluations' JSON to the same plot).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from warp_sdf.errors import UsageError
+
+__all__ = ["add_arguments", "run", "evaluate_push_plans", "summarise", "write_report"]
+
+#: the paper's Fig. 3 medians (coverage), for the report
+PAPER_MEDIANS = {("flow", "box"): 0.997, ("flow", "l_shape"): 0.984, ("direct", "box"): 0.966,
+                 ("direct", "l_shape"): 0.915}
+
+
+def _settings(args) -> dict:
+    return {"seed": int(args.seed), "shape": args.shape, "model": args.model or "default",
+            "use_collision": not args.no_collision, "use_contact": not args.no_contact,
+            "max_pushes": int(args.max_pushes)}
+
+
+def _key(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------- one scene (also in workers)
+
+_WORKER = {}
+
+
+def _worker_init(model: str | None, threads: int) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import torch
+
+    from warp_sdf._quiet import init_warp
+
+    init_warp()
+    torch.set_num_threads(max(1, int(threads)))
+    _WORKER.clear()
+    _WORKER["model_name"] = model
+
+
+def _model():
+    if "model" not in _WORKER:
+        from warp_sdf.planning.commands import load_model
+
+        _WORKER["model"] = load_model(_WORKER.get("model_name"))
+    return _WORKER["model"]
+
+
+def _solve_scene(job: tuple) -> dict:
+    """One scene: plan, execute, the JSON row (never raises for an unsolvable scene)."""
+    settings, index = job
+    from warp_sdf.planning.pipeline import config_for, plan_and_check
+    from warp_sdf.planning.scenes import sample_push_scene
+
+    scene = sample_push_scene(settings["seed"], index, kind=settings["shape"])
+    dyn = _model()
+    cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
+                     max_push_phases=settings["max_pushes"])
+    t0 = time.perf_counter()
+    try:
+        out = plan_and_check(scene, dyn, cfg, model=dyn.describe())
+    except Exception as e:  # a failure of one scene is a result, not the end of the evaluation
+        return {"index": int(index), "kind": scene.shape.kind, "error": f"{type(e).__name__}: {e}",
+                "coverage": 0.0, "seconds": time.perf_counter() - t0}
+    p = out.plan
+    return {"index": int(index), "kind": scene.shape.kind, "coverage": out.coverage, "verdict": p.verdict,
+            "solved": p.solved, "violation": p.violation, "cost": p.cost, "push_phases": len(p.phases) // 2,
+            "constraints": p.constraints, "rollout_coverage": p.rollout_coverage,
+            "predicted_final_pose": p.predicted_final_pose.tolist(),
+            "simulated_final_pose": out.check.final_pose.tolist(), "plan_seconds": out.plan_seconds,
+            "check_seconds": out.check_seconds, "seconds": time.perf_counter() - t0,
+            "pusher_xy": p.pusher_xy.tolist()}
+
+
+def _model_describe(model: str | None) -> str:
+    from warp_sdf.planning.commands import load_model
+
+    return load_model(model).describe()
+
+
+# --------------------------------------------------------------------------- the evaluation
+
+
+def _read_done(path: Path, key: str) -> dict:
+    done = {}
+    if not path.exists():
+        return done
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by an interruption: that scene runs again
+        if row.get("key") != key:
+            raise UsageError(f"{path}: line {n} is from an evaluation with other settings ({row.get('settings')}); "
+                             "use another --json or delete the file")
+        done[int(row["index"])] = row
+    return done
+
+
+def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers: int = 1, use_ray: bool = False,
+                        progress: bool = True) -> list:
+    """Plan and execute scenes ``0 .. scenes-1``; rows appended to ``OUT.scenes.jsonl`` as they finish."""
+    key = _key(settings)
+    rows_path = Path(str(out_json) + ".scenes.jsonl")
+    rows_path.parent.mkdir(parents=True, exist_ok=True)
+    done = _read_done(rows_path, key)
+    todo = [i for i in range(int(scenes)) if i not in done]
+    if done:
+        print(f"eval push-plan: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="eval push-plan", unit="scene", dynamic_ncols=True)
+
+    def record(row):
+        row = dict(row, key=key, settings=settings)
+        from warp_sdf.sim.storage import json_safe
+
+        with open(rows_path, "a") as f:
+            f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        done[row["index"]] = row
+        if bar is not None:
+            bar.update(1)
+            cov = [r["coverage"] for r in done.values()]
+            bar.set_postfix(median=f"{100 * float(np.median(cov)):.1f}%", last=f"{100 * row['coverage']:.1f}%")
+
+    jobs = [(settings, i) for i in todo]
+    threads = 1 if (workers > 1 or use_ray) else max(1, os.cpu_count() or 1)
+    try:
+        if not jobs:
+            pass
+        elif use_ray:
+            import ray
+
+            if not ray.is_initialized():
+                ray.init(include_dashboard=False, log_to_driver=False,
+                         **({} if os.environ.get("RAY_ADDRESS") else {"num_cpus": max(1, workers)}))
+
+            @ray.remote(num_cpus=1)
+            def remote(job):
+                if not _WORKER:
+                    _worker_init(settings["model"] if settings["model"] != "default" else None, 1)
+                return _solve_scene(job)
+
+            inflight, queue = [], list(jobs)
+            while queue or inflight:
+                while queue and len(inflight) < max(1, workers):
+                    inflight.append(remote.remote(queue.pop(0)))
+                ready, inflight = ray.wait(inflight, num_returns=1)
+                for ref in ready:
+                    record(ray.get(ref))
+        elif workers == 1:
+            _worker_init(settings["model"] if settings["model"] != "default" else None, threads)
+            import signal
+
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            for job in jobs:
+                record(_solve_scene(job))
+        else:
+            import multiprocessing as mp
+
+            model = settings["model"] if settings["model"] != "default" else None
+            _model_describe(model)  # load once here: a bad checkpoint fails before the workers start
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init,
+                          initargs=(model, 1)) as pool:
+                for row in pool.imap_unordered(_solve_scene, jobs):
+                    record(row)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [done[i] for i in sorted(done) if i < int(scenes)]
+
+
+def summarise(rows: list, settings: dict, model: str) -> dict:
+    cov = np.array([r["coverage"] for r in rows], dtype=np.float64)
+    out = {"settings": settings, "model": model, "scenes": len(rows)}
+    if len(rows) == 0:
+        return out
+    by_kind = {}
+    for kind in sorted({r["kind"] for r in rows}):
+        c = np.array([r["coverage"] for r in rows if r["kind"] == kind])
+        by_kind[kind] = {"scenes": int(len(c)), "median": float(np.median(c)), "mean": float(c.mean()),
+                         "q25": float(np.quantile(c, 0.25)), "q75": float(np.quantile(c, 0.75)),
+                         "min": float(c.min()), "share_ge_95": float((c >= 0.95).mean())}
+    t = np.array([r.get("plan_seconds", r["seconds"]) for r in rows])
+    out.update({"coverage_median": float(np.median(cov)), "coverage_mean": float(cov.mean()),
+                "coverage_q25": float(np.quantile(cov, 0.25)), "coverage_q75": float(np.quantile(cov, 0.75)),
+                "share_ge_95": float((cov >= 0.95).mean()),
+                "solved_share": float(np.mean([bool(r.get("solved")) for r in rows])),
+                "two_push_share": float(np.mean([r.get("push_phases") == 2 for r in rows])),
+                "errors": int(sum("error" in r for r in rows)),
+                "plan_seconds_median": float(np.median(t)), "plan_seconds_mean": float(t.mean()),
+                "by_kind": by_kind})
+    return out
+
+
+def write_report(summaries: list, rows_of: list, report: Path) -> Path:
+    """Markdown report and a Fig. 3-style box plot of coverage per (evaluation, shape)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    report.mkdir(parents=True, exist_ok=True)
+    data, labels = [], []
+    for s, rows in zip(summaries, rows_of):
+        name = _label(s)
+        for kind in sorted({r["kind"] for r in rows}):
+            data.append([100 * r["coverage"] for r in rows if r["kind"] == kind])
+            labels.append(f"{name}\n{kind} (n={len(data[-1])})")
+    fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(data)), 4.5), dpi=110)
+    if data:
+        ax.boxplot(data, showfliers=True)
+        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=8)
+    ax.set_ylabel("goal coverage [%] (Newton, open loop)")
+    ax.set_ylim(-2, 102)
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_title("Pushing: coverage of the goal region (cf. paper Fig. 3)")
+    fig.tight_layout()
+    png = report / "coverage_boxplot.png"
+    fig.savefig(png)
+    plt.close(fig)
+    lines = ["# Pushing evaluation (warp-sdf eval push-plan)", "",
+             "Coverage: fraction of the object's footprint inside the goal at the final pose of the plan "
+             "executed open loop in Newton.", "", "![coverage](coverage_boxplot.png)", "",
+             "| evaluation | shape | scenes | median | mean | q25 | q75 | >= 95 % | paper median |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        for kind, k in (s.get("by_kind") or {}).items():
+            paper = PAPER_MEDIANS.get((_kind_of_model(s), kind))
+            lines.append(f"| {_label(s)} | {kind} | {k['scenes']} | {100 * k['median']:.1f} % | {100 * k['mean']:.1f} % "
+                         f"| {100 * k['q25']:.1f} % | {100 * k['q75']:.1f} % | {100 * k['share_ge_95']:.0f} % | "
+                         f"{'' if paper is None else f'{100 * paper:.1f} %'} |")
+    lines += ["", "| evaluation | solved (planner) | two pushes | plan time median [s] | mean [s] |",
+              "|---|---|---|---|---|"]
+    for s in summaries:
+        if s.get("scenes"):
+            lines.append(f"| {_label(s)} | {100 * s['solved_share']:.0f} % | {100 * s['two_push_share']:.0f} % | "
+                         f"{s['plan_seconds_median']:.1f} | {s['plan_seconds_mean']:.1f} |")
+    lines += ["", "Settings: " + "; ".join(f"{_label(s)}: {json.dumps(s['settings'])}, model {s['model']}"
+                                            for s in summaries), ""]
+    md = report / "report.md"
+    md.write_text("\n".join(lines))
+    return md
+
+
+def _kind_of_model(s: dict) -> str:
+    m = s.get("model", "")
+    return "direct" if m.startswith("direct") else "flow"
+
+
+def _label(s: dict) -> str:
+    st = s["settings"]
+    abl = "" if st["use_collision"] and st["use_contact"] else " (no " + "/".join(
+        n for n, on in (("H_coll", st["use_collision"]), ("H_PoC", st["use_contact"])) if not on) + ")"
+    return f"{st['model']}{abl}"
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    parser.add_argument("--scenes", type=int, required=True, help="evaluation scenes 0..N-1 of the stream")
+    parser.add_argument("--seed", type=int, required=True, help="the scene stream's seed")
+    parser.add_argument("--shape", default=None, choices=["box", "l_shape", "t_shape", "pentagon", "star"],
+                        help="object kind (default: box or L-shape, equally likely); t_shape, pentagon and "
+                             "star are out of distribution")
+    parser.add_argument("--model", default=None, help="flow, direct, plan or a checkpoint path (default: the "
+                                                     "shipped planning model)")
+    parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2])
+    parser.add_argument("--no-collision", action="store_true", help="ablation (paper sec. D): without H_coll")
+    parser.add_argument("--no-contact", action="store_true", help="ablation (paper sec. D): without H_PoC")
+    parser.add_argument("--json", required=True, metavar="OUT", help="summary; per-scene rows in OUT.scenes.jsonl")
+    parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
+    parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
+                        help="other finished evaluations to put in the same report")
+    parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")
+    parser.add_argument("--ray", action="store_true", help="run scenes as Ray tasks")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args) -> int:
+    if args.scenes < 1:
+        raise UsageError("--scenes must be at least 1")
+    if args.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    settings = _settings(args)
+    model = _model_describe(args.model)
+    out = Path(args.json)
+    rows = evaluate_push_plans(settings, args.scenes, out, workers=args.workers, use_ray=args.ray,
+                               progress=not args.no_progress)
+    summary = summarise(rows, settings, model)
+    from warp_sdf.sim.storage import json_safe
+
+    out.write_text(json.dumps(json_safe(summary), indent=1, allow_nan=False))
+    print(f"eval push-plan: {summary['scenes']} scenes, median coverage {100 * summary['coverage_median']:.1f} %, "
+          f"mean {100 * summary['coverage_mean']:.1f} %, >= 95 %: {100 * summary['share_ge_95']:.0f} %, "
+          f"planner solved {100 * summary['solved_share']:.0f} %, median plan time "
+          f"{summary['plan_seconds_median']:.1f} s")
+    for kind, k in summary["by_kind"].items():
+        print(f"  {kind}: {k['scenes']} scenes, median {100 * k['median']:.1f} %, mean {100 * k['mean']:.1f} %")
+    print(f"wrote {out} (per scene: {out}.scenes.jsonl)", file=sys.stderr)
+    if args.report:
+        summaries, rows_of = [summary], [rows]
+        for other in args.compare:
+            s = json.loads(Path(other).read_text())
+            summaries.append(s)
+            rows_of.append(_read_done(Path(other + ".scenes.jsonl"), _key(s["settings"])).values())
+        md = write_report(summaries, [list(r) for r in rows_of], Path(args.report))
+        print(f"wrote {md}", file=sys.stderr)
+    return 0

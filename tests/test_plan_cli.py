@@ -102,3 +102,26 @@ def test_demo_quick_form_end_to_end(tmp_path, capsys):
 
     entities = viz.read_recording(out / "demo.rrd")
     assert any(k.startswith("simulated/") for k in entities) and any(k.startswith("optimiser/") for k in entities)
+
+
+@pytest.mark.slow
+def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
+    """One real scene (shipped model, one push phase at most), then the same command again: nothing
+    is re-planned; other settings on the same file are refused."""
+    out = tmp_path / "ev.json"
+    base = ["eval", "push-plan", "--scenes", "1", "--seed", "3", "--shape", "box", "--max-pushes", "1",
+            "--json", str(out), "--no-progress"]
+    assert cli.main(base + ["--report", str(tmp_path / "rep")]) == 0
+    rows = (tmp_path / "ev.json.scenes.jsonl").read_text().splitlines()
+    assert len(rows) == 1
+    row = json.loads(rows[0])
+    assert 0.0 <= row["coverage"] <= 1.0 and row["verdict"] in ("solved", "infeasible")
+    summary = json.loads(out.read_text())
+    assert summary["scenes"] == 1 and summary["by_kind"]["box"]["scenes"] == 1
+    assert (tmp_path / "rep" / "report.md").exists() and (tmp_path / "rep" / "coverage_boxplot.png").exists()
+    capsys.readouterr()
+    assert cli.main(base) == 0  # resumes: the scene is already there
+    assert len((tmp_path / "ev.json.scenes.jsonl").read_text().splitlines()) == 1
+    assert "1 scene(s) already in" in capsys.readouterr().err
+    assert cli.main(base[:-1] + ["--no-collision", "--no-progress"]) == 2
+    assert "other settings" in capsys.readouterr().err

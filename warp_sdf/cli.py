@@ -47,6 +47,8 @@ ROUTES: dict[tuple[str, str], tuple[str, str, bool]] = {
     ("check", "hang"): ("warp_sdf.sim.check", "Drop a mug from a pose and report hang success.", False),
     ("bench", "kernels"): ("warp_sdf.bench_kernels", "Benchmark the Warp kernels against the plain-torch reference.", False),
     ("bench", "sim"): ("warp_sdf.sim.bench", "Benchmark simulated scene-seconds per wall-second in Newton.", False),
+    ("bench", "plan"): ("warp_sdf.planning.bench", "Benchmark the push planner: wall time per scene and its split.",
+                        False),
     ("bench", "train"): ("warp_sdf.training.bench", "Benchmark training throughput and where its time goes.", False),
 }
 

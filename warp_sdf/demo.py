@@ -25,16 +25,17 @@ from pathlib import Path
 __all__ = ["DEMO_SCENE", "demo_scene", "add_arguments", "run"]
 
 #: The built-in scene (JSON of :func:`warp_sdf.planning.scenes.push_scene_from_dict`): an
-#: L-shaped block whose goal lies behind it, so a single straight push cannot place it.
+#: L-shaped block 19 cm from its goal, which has to turn it as well (scene 4 of the
+#: evaluation stream 2021, L-shapes, rounded to 0.1 mm).
 DEMO_SCENE = {
     "format": "warp-sdf-push-scene",
     "format_version": 1,
-    "shape": {"kind": "l_shape", "params": {"size_x": 0.12, "size_y": 0.1, "arm_x": 0.045, "arm_y": 0.04},
-              "height": 0.05},
-    "pusher_radius": 0.018,
-    "object_pose0": [-0.02, 0.03, 0.6],
-    "pusher_xy0": [-0.16, 0.15],
-    "goal": {"center": [0.1, -0.12], "half_extent": 0.09},
+    "shape": {"kind": "l_shape", "params": {"size_x": 0.1194, "size_y": 0.1112, "arm_x": 0.0536, "arm_y": 0.0642},
+              "height": 0.0637},
+    "pusher_radius": 0.0194,
+    "object_pose0": [-0.1124, 0.0652, -1.6538],
+    "pusher_xy0": [0.0473, 0.0269],
+    "goal": {"center": [0.07, 0.1027], "half_extent": 0.075},
     "table_half_extent": 0.3,
 }
 

@@ -24,7 +24,7 @@ from warp_sdf.errors import UsageError
 __all__ = ["LearnedPushDynamics", "load_push_dynamics", "shipped_dynamics_path", "SHIPPED_DYNAMICS"]
 
 #: shipped checkpoint name -> file in warp_sdf/training/checkpoints
-SHIPPED_DYNAMICS = {"flow": "dynamics_flow.pt", "direct": "dynamics_direct.pt"}
+SHIPPED_DYNAMICS = {"flow": "dynamics_flow.pt", "direct": "dynamics_direct.pt", "plan": "dynamics_plan.pt"}
 
 
 class LearnedPushDynamics:

@@ -84,7 +84,14 @@ class PushConfig:
         dt: control step [s] (the data's 0.1 s).
         free_steps, push_steps: steps per free / push phase.
         push_step_max, free_step_max: the pusher's largest step in push / free phases [m].
-        start_distance: distance of the 4 pusher starts from the object's centre [m].
+        start_distance: distance of the 4 pusher starts from the object's centre [m] (with
+            ``init_contact`` off).
+        init_contact: each push phase's pusher guess touches the object's side facing its
+            start direction (the support distance of the footprint along it plus the pusher
+            radius, less ``coll_depth``), moving with the object's guess: a push from behind
+            when the direction is opposite to the motion. Off: ``start_distance`` away, which
+            leaves the homotopy's first stage to find contact anywhere on the outline (often a
+            side the pusher then slides along).
         sharpness: sigmoid slope of H_coll and H_g [1/m]; None: 4 / spacing.
         dynamics_tol: tolerance of H_F as an RMS SDF difference [m]. It bounds how far the
             planned object may stray from the model's prediction at each step (about
@@ -126,6 +133,13 @@ class PushConfig:
             its start offset) or ``"static"`` (it waits at its start point).
         place_solver: the homotopy's first stage (pusher only, object held on its guess,
             analytic terms only); None skips it.
+        init_rollout: after that stage, the object's guess is replaced by the model's own
+            open-loop execution of the placed pusher path (:func:`rollout_push`), so that problem
+            (2) starts where H_F holds (up to the model's floor) and the solver has to move the
+            pusher, not to reconcile an object path the model would not produce. For a learned
+            model whose predictions are not exact this is what makes H_F's tolerance reachable.
+            Only for the restarts whose execution ends at least ``init_rollout_min_coverage`` in
+            the goal (H_g has no gradient while the object is wholly outside it).
         prefix_solver, prefix_keep: the prefix check of an unsolved node (see
             :class:`NodeResult`); None skips it (then such a node is expanded only if a
             restart of its goal problem was feasible without the goal).
@@ -141,6 +155,7 @@ class PushConfig:
     push_step_max: float = 0.024
     free_step_max: float = 0.04
     start_distance: float = 0.12
+    init_contact: bool = True
     sharpness: Optional[float] = None
     dynamics_tol: float = 5e-4
     coll_depth: float = 1e-3
@@ -162,6 +177,8 @@ class PushConfig:
         outer_iterations=3, inner_iterations=10, violation_tol=1.0, stop_when_feasible=True, max_step=1.5))
     prefix_keep: int = 2
     hold_object_in_free: bool = True
+    init_rollout: bool = False
+    init_rollout_min_coverage: float = 0.1
     prune: dict = field(default_factory=lambda: {1: (), 2: ((1, 4), (3, 2))})
     refine_factor: float = 0.5
     rollout_check: bool = True
@@ -324,6 +341,7 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
         else:
             obj_xy[t] = obj_xy[t - 1]
     r_clear = float(scene.shape.radius) + scene.pusher_radius + 0.01
+    foot_world = scene.footprint_world - np.asarray(scene.object_pose0[:2])  # body axes at the observed yaw
     pusher_xy = np.zeros((B, N + 1, 2))
     for b in range(B):
         pusher_xy[b, 0] = scene.pusher_xy0
@@ -331,8 +349,12 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
             t0, t1 = bounds[k] + 1, bounds[k + 1]
             if p == "push":
                 ang = START_DIRECTIONS[starts[b, push_idx.index(k)]]
-                off = cfg.start_distance * np.array([math.cos(ang), math.sin(ang)])
-                pusher_xy[b, t0:t1 + 1] = obj_xy[t0:t1 + 1] + off
+                u = np.array([math.cos(ang), math.sin(ang)])
+                dist = cfg.start_distance
+                if cfg.init_contact:
+                    # touching the object's side that faces this direction, pressed coll_depth in
+                    dist = float((foot_world @ u).max()) + scene.pusher_radius - cfg.coll_depth
+                pusher_xy[b, t0:t1 + 1] = obj_xy[t0:t1 + 1] + dist * u
         for k, p in enumerate(phases):
             t0, t1 = bounds[k] + 1, bounds[k + 1]
             if p == "free":
@@ -454,6 +476,26 @@ def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: t
     return torch.stack(out, 1), torch.stack(rms, 1)
 
 
+def _rollout_guess(problem: TrajectoryProblem, dynamics: Dynamics, x: torch.Tensor, scene: PushScene,
+                   min_coverage: float) -> torch.Tensor:
+    """``x`` with the object's offsets replaced by the model's open-loop execution of its pusher
+    path, for the restarts whose execution ends at least ``min_coverage`` in the goal (elsewhere H_g
+    would have no gradient: the object's guess keeps its straight path to the goal there)."""
+    from warp_sdf.sim import check
+
+    with torch.no_grad():
+        off = problem.offsets(x)
+        poses = problem.poses(x)
+        qo, _ = rollout_push(problem, dynamics, poses["pusher"])
+        end = qo[:, -1].double().cpu().numpy()
+        keep = torch.tensor([check.goal_coverage(scene.shape.footprint, e, scene.goal.polygon) >= min_coverage
+                             for e in end], device=qo.device)
+        pose0 = problem.body("object").pose0.to(qo.dtype)
+        new = (qo[:, 1:] - pose0).to(off["object"].dtype)
+        off["object"] = torch.where(keep[:, None, None], new, off["object"])
+        return problem.pack(off)
+
+
 def _timing(runs) -> dict:
     """Where a node's time went: per stage (place / main / prefix) the solver's split
     (forward, backward, solver work) and the forward split between the learned term
@@ -485,6 +527,8 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         pl = place.problem.solve(place.x0, cfg.place_solver)
         x0 = pl.x
         timings.append(("place", pl, place.problem))
+    if cfg.init_rollout:
+        x0 = _rollout_guess(spec.problem, dynamics, x0, scene, cfg.init_rollout_min_coverage)
     solver_cfg = cfg.solver
     if cfg.prune.get(push_count):
         solver_cfg = dataclasses.replace(solver_cfg, prune=tuple(cfg.prune[push_count]))

@@ -1,0 +1,108 @@
+"""``warp-sdf bench plan``: wall time to plan one push scene (all its problems) and where it goes.
+
+    warp-sdf bench plan --json OUT [--device cpu[,cuda]] [--scenes N] [--seed S] [--model M]
+
+Plans scenes ``0 .. N-1`` of the evaluation stream ``S`` (box and L-shape alternately)
+with the default planning model, per device, and splits each scene's time into the
+network (H_F's forward passes, rendering on the model's grid included), the analytic
+kernels (collision, contact, goal, step terms), the backward passes (the Jacobians; the
+network's backward dominates them), the open-loop rollout check and the solver's own
+work (linear algebra, bookkeeping). Planning only (no Newton execution): the benchmark
+is the planner. A table and JSON; the numbers go to docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["add_arguments", "run", "bench_plan"]
+
+
+def _split(plan) -> dict:
+    keys = ("learned_forward_s", "analytic_forward_s", "backward_s", "solver_s", "rollout_s", "seconds", "evaluations")
+    out = {k: 0.0 for k in keys}
+    for node in plan.nodes:
+        t = node["timing"]
+        for k in keys:
+            out[k] += float(t.get(k, 0.0))
+    return out
+
+
+def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
+               progress: bool = True) -> dict:
+    import torch
+
+    from warp_sdf.planning.commands import load_model
+    from warp_sdf.planning.pipeline import config_for
+    from warp_sdf.planning.scenes import sample_push_scene
+    from warp_sdf.planning.search import plan_push
+
+    dyn = load_model(model, device)
+    cfg = config_for(dyn)
+    rows = []
+    for i in range(int(scenes)):
+        kind = "box" if i % 2 == 0 else "l_shape"
+        scene = sample_push_scene(seed, i, kind=kind)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        samples0 = getattr(dyn, "samples", 0)
+        t0 = time.perf_counter()
+        plan = plan_push(scene, dyn, cfg, device=device)
+        wall = time.perf_counter() - t0
+        sp = _split(plan)
+        other = max(0.0, wall - sp["learned_forward_s"] - sp["analytic_forward_s"] - sp["backward_s"] - sp["rollout_s"])
+        rows.append({"scene": i, "kind": kind, "wall_s": wall, "network_forward_s": sp["learned_forward_s"],
+                     "kernels_forward_s": sp["analytic_forward_s"], "backward_s": sp["backward_s"],
+                     "rollout_s": sp["rollout_s"], "solver_other_s": other,
+                     "network_samples": getattr(dyn, "samples", 0) - samples0,
+                     "problems": int(sum(n["restarts"] for n in plan.nodes)), "push_phases": len(plan.phases) // 2,
+                     "verdict": plan.verdict})
+        if progress:
+            print(f"  {device} scene {i} ({kind}): {wall:.1f} s, {plan.verdict}", file=sys.stderr, flush=True)
+    return {"device": device, "model": dyn.describe(), "rows": rows,
+            "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    parser.add_argument("--json", required=True, metavar="OUT")
+    parser.add_argument("--device", default="cpu", help="comma-separated devices, or 'all' (cpu, and cuda if present)")
+    parser.add_argument("--scenes", type=int, default=2, help="scenes per device (box, L-shape, ...)")
+    parser.add_argument("--seed", type=int, default=11, help="the evaluation stream of the scenes")
+    parser.add_argument("--model", default=None)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def run(args) -> int:
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+    devices = args.device.split(",") if args.device != "all" else (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    results = [bench_plan(d.strip(), args.scenes, args.seed, args.model) for d in devices]
+    from warp_sdf.sim.storage import json_safe, source_revision
+
+    out = {"benchmark": "plan push", "commit": source_revision(), "date": time.strftime("%Y-%m-%d"),
+           "machine": {"platform": platform.platform(), "cpus": __import__("os").cpu_count(),
+                       "torch_threads": torch.get_num_threads(),
+                       "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
+           "results": results}
+    print(f"{'device':<7}{'scene':<14}{'wall s':>8}{'network':>9}{'kernels':>9}{'backward':>9}{'rollout':>9}"
+          f"{'solver':>8}{'samples':>9}  verdict")
+    for r in results:
+        for row in r["rows"]:
+            print(f"{r['device']:<7}{str(row['scene']) + ' ' + row['kind']:<14}{row['wall_s']:>8.1f}"
+                  f"{row['network_forward_s']:>9.1f}{row['kernels_forward_s']:>9.1f}{row['backward_s']:>9.1f}"
+                  f"{row['rollout_s']:>9.1f}{row['solver_other_s']:>8.1f}{row['network_samples']:>9}  {row['verdict']}")
+    print("(seconds per scene: network = H_F forward incl. rendering; kernels = analytic terms; backward = the "
+          "Jacobians' backward passes; solver = the rest)")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(json_safe(out), indent=1, allow_nan=False))
+    print(f"wrote {args.json}", file=sys.stderr)
+    return 0

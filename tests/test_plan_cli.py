@@ -100,8 +100,10 @@ def test_demo_quick_form_end_to_end(tmp_path, capsys):
     assert again.coverage == pytest.approx(res["coverage"], abs=1e-6)
     from warp_sdf import viz
 
-    entities = viz.read_recording(out / "demo.rrd")
-    assert any(k.startswith("simulated/") for k in entities) and any(k.startswith("optimiser/") for k in entities)
+    entities = {k.lstrip("/") for k in viz.read_recording(out / "demo.rrd")}
+    for name in ("optimiser/best_violation", "optimiser/pusher_path", "plan/world/object", "simulated/world/object",
+                 "simulated/plots/coverage"):
+        assert name in entities, (name, sorted(entities))
 
 
 @pytest.mark.slow

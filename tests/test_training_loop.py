@@ -172,7 +172,9 @@ def test_eval_refuses_mismatched_inputs(push_data, tmp_path, capsys):
     train(DynamicsTask(), _config(push_data, max_steps=2, val_every=2, checkpoint_every=2), _opts(run, rerun=False))
     ck = ckpt.load_checkpoint(run / "model.pt")
     meta = dict(ck.meta)
-    meta["model_spec"] = dict(meta["model_spec"], grid={"lo": [-0.35, -0.35], "hi": [0.35, 0.35], "shape": [140, 140]})
+    paper = {"lo": [-0.35, -0.35], "hi": [0.35, 0.35], "shape": [140, 140]}
+    meta["model_spec"] = dict(meta["model_spec"], grid=paper)
+    meta["dataset"] = dict(meta["dataset"], grid=paper)  # trained on a dataset with another X_h
     other = tmp_path / "paper_grid.pt"
     ckpt.save_checkpoint(other, meta, ck["model"])
     with pytest.raises(UsageError, match=r"grid mismatch: checkpoint .*paper_grid\.pt.*shape=\[140, 140\].*"

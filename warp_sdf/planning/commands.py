@@ -48,8 +48,8 @@ def load_model(name: str | None, device: str = "cpu"):
 class ProgressPrinter:
     """One line per outer iteration of each node (and the first step), to ``stream``."""
 
-    def __init__(self, stream=sys.stderr, enabled: bool = True):
-        self.stream, self.enabled = stream, enabled
+    def __init__(self, stream=None, enabled: bool = True):
+        self.stream, self.enabled = stream, enabled  # None: sys.stderr at each print
         self.t0 = time.perf_counter()
         self._last = None
 
@@ -63,7 +63,7 @@ class ProgressPrinter:
         print(f"  [{time.perf_counter() - self.t0:6.1f} s] {info.get('pushes')} push phase(s), outer iteration "
               f"{info.get('outer', 0) + 1}: {info.get('active')} restart(s) active, best violation "
               f"{info.get('best_violation', math.nan):.3g}, cost {info.get('best_cost', math.nan):.3g}",
-              file=self.stream, flush=True)
+              file=self.stream or sys.stderr, flush=True)
 
 
 def _fmt_pose(p) -> str:
@@ -73,8 +73,10 @@ def _fmt_pose(p) -> str:
     return f"x {p[0]:+.4f} m, y {p[1]:+.4f} m, theta {math.degrees(p[2]):+.1f} deg"
 
 
-def print_outcome(outcome, stream=sys.stdout) -> None:
-    """The plan's constraint table, predicted and simulated final pose and coverage."""
+def print_outcome(outcome, stream=None) -> None:
+    """The plan's constraint table, predicted and simulated final pose and coverage (to ``stream``,
+    default sys.stdout)."""
+    stream = stream or sys.stdout
     plan = outcome.plan
     print(f"verdict: {plan.verdict} ({len(plan.phases) // 2} push phase(s), {len(plan.pusher_xy)} steps of "
           f"{plan.dt} s, restart {plan.restart}, {outcome.plan_seconds:.1f} s to plan)", file=stream)

@@ -532,7 +532,16 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     solver_cfg = cfg.solver
     if cfg.prune.get(push_count):
         solver_cfg = dataclasses.replace(solver_cfg, prune=tuple(cfg.prune[push_count]))
-    res = spec.problem.solve(x0, solver_cfg, progress=progress)
+    main_progress = None
+    if progress is not None:
+        def main_progress(info):
+            # the best active problem's pusher path, for the progress display and recordings
+            if "x_best" in info:
+                with torch.no_grad():
+                    path = spec.problem.poses(info["x_best"][None].to(x0.dtype))["pusher"][0, :, :2]
+                info = {**info, "pusher_xy": path.double().cpu().numpy()}
+            progress(info)
+    res = spec.problem.solve(x0, solver_cfg, progress=main_progress)
     timings.append(("main", res, spec.problem))
     x = res.x.clone()
     tol = cfg.solver.violation_tol

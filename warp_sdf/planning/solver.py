@@ -527,7 +527,8 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                     v_a, cost_a = max_violation(h_a, g_a), c_a.square().sum(1)
                     best = rank_problems(v_a, cost_a, cfg.violation_tol)[0]
                 progress({"outer": k, "inner": i, "active": int(idx.numel()), "best_violation": float(v_a[best]),
-                          "best_cost": float(cost_a[best]), "evaluations": evaluations})
+                          "best_cost": float(cost_a[best]), "evaluations": evaluations,
+                          "x_best": x[idx[best]].detach().clone(), "problem": int(idx[best])})
 
         idx = (active & ~done).nonzero().squeeze(1)
         with torch.no_grad():

@@ -238,18 +238,18 @@ def write_report(summaries: list, rows_of: list, report: Path) -> Path:
     report.mkdir(parents=True, exist_ok=True)
     data, labels = [], []
     for s, rows in zip(summaries, rows_of):
-        name = _label(s)
+        name = _label(s, short=True)
         for kind in sorted({r["kind"] for r in rows}):
             data.append([100 * r["coverage"] for r in rows if r["kind"] == kind])
             labels.append(f"{name}\n{kind} (n={len(data[-1])})")
-    fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(data)), 4.5), dpi=110)
+    fig, ax = plt.subplots(figsize=(max(5, 2.4 * len(data)), 4.5), dpi=110)
     if data:
         ax.boxplot(data, showfliers=True)
         ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=8)
     ax.set_ylabel("goal coverage [%] (Newton, open loop)")
     ax.set_ylim(-2, 102)
     ax.grid(axis="y", alpha=0.3)
-    ax.set_title("Pushing: coverage of the goal region (cf. paper Fig. 3)")
+    ax.set_title("Goal coverage after execution (cf. paper Fig. 3)", fontsize=10)
     fig.tight_layout()
     png = report / "coverage_boxplot.png"
     fig.savefig(png)
@@ -283,11 +283,14 @@ def _kind_of_model(s: dict) -> str:
     return "direct" if m.startswith("direct") else "flow"
 
 
-def _label(s: dict) -> str:
+def _label(s: dict, short: bool = False) -> str:
     st = s["settings"]
     abl = "" if st["use_collision"] and st["use_contact"] else " (no " + "/".join(
         n for n, on in (("H_coll", st["use_collision"]), ("H_PoC", st["use_contact"])) if not on) + ")"
-    return f"{st['model']}{abl}"
+    if short:
+        return f"{st['model']}{abl}"
+    shape = f", {st['shape']} scenes" if st.get("shape") else ""
+    return f"{st['model']}{abl} (seed {st['seed']}{shape})"
 
 
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:

@@ -1,6 +1,6 @@
 """``warp-sdf demo``: the main job, right after install.
 
-On a built-in scene (an L-shaped object whose goal needs two push phases), with the
+On a built-in scene (an L-shaped object that the planner pushes in two phases), with the
 shipped dynamics checkpoint: plan on the CPU (the phase search, 20 restarts, the learned
 H_F), execute the plan open loop in Newton, print the coverage, and write into ``--out``:
 
@@ -25,17 +25,19 @@ from pathlib import Path
 __all__ = ["DEMO_SCENE", "demo_scene", "add_arguments", "run"]
 
 #: The built-in scene (JSON of :func:`warp_sdf.planning.scenes.push_scene_from_dict`): an
-#: L-shaped block 19 cm from its goal, which has to turn it as well (scene 4 of the
-#: evaluation stream 2021, L-shapes, rounded to 0.1 mm).
+#: L-shaped block 18 cm from its goal, turned 137 degrees from the pose the goal suits it in:
+#: scene 3 of the evaluation stream seed 50 (L-shapes), which the planner solves with two push
+#: phases today (docs/results.md, Fig. 3: 100 % coverage in Newton).
 DEMO_SCENE = {
     "format": "warp-sdf-push-scene",
     "format_version": 1,
-    "shape": {"kind": "l_shape", "params": {"size_x": 0.1194, "size_y": 0.1112, "arm_x": 0.0536, "arm_y": 0.0642},
-              "height": 0.0637},
-    "pusher_radius": 0.0194,
-    "object_pose0": [-0.1124, 0.0652, -1.6538],
-    "pusher_xy0": [0.0473, 0.0269],
-    "goal": {"center": [0.07, 0.1027], "half_extent": 0.075},
+    "shape": {"kind": "l_shape", "params": {"size_x": 0.07497039491981693, "size_y": 0.10412411281891101,
+                                            "arm_x": 0.03350006008584827, "arm_y": 0.0604713682590772},
+              "height": 0.05446510061127169},
+    "pusher_radius": 0.020632204174002314,
+    "object_pose0": [-0.06622074588170616, -0.008275361949952292, 2.3991965186169413],
+    "pusher_xy0": [-0.18856796226544223, 0.04784584742503043],
+    "goal": {"center": [0.11550537768451337, -0.007910262099976782], "half_extent": 0.075},
     "table_half_extent": 0.3,
 }
 

@@ -85,6 +85,8 @@ def print_outcome(outcome, stream=None) -> None:
         print(f"  {k:<12}{plan.constraint_values[k]:>12.4g}{plan.tolerances[k]:>12.4g}{plan.constraints[k]:>11.3f}",
               file=stream)
     print(f"  max violation {plan.violation:.3f} (feasible <= 1), motion cost {plan.cost:.4g}", file=stream)
+    if not plan.solved:
+        print("  (no restart met every tolerance; the least violating plan is reported and executed)", file=stream)
     print(f"predicted final pose: {_fmt_pose(plan.predicted_final_pose)}", file=stream)
     if np.all(np.isfinite(plan.rollout_final_pose)):
         print(f"model rollout:        {_fmt_pose(plan.rollout_final_pose)} (coverage "

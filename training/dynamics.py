@@ -11,7 +11,6 @@ numbers on the same samples beside it.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import threading
 from dataclasses import dataclass
@@ -101,6 +100,13 @@ def open_push_dataset(root):
 
 def _grid_meta(grid) -> dict:
     return {"lo": list(grid.lo), "hi": list(grid.hi), "shape": list(grid.shape)}
+
+
+def grid_from_meta(meta: dict):
+    """The :class:`warp_sdf.Grid` of a checkpoint's grid entry (the inverse of ``_grid_meta``)."""
+    import warp_sdf as ws
+
+    return ws.Grid(tuple(meta["lo"]), tuple(meta["hi"]), tuple(meta["shape"]))
 
 
 def model_spec(config: DynamicsTrainConfig, grid) -> dict:

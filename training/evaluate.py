@@ -95,7 +95,8 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
     Returns:
         the JSON-able result.
     """
-    from warp_sdf.training.dynamics import REPRESENTATION, load_dynamics_model, manifest_sha256, open_push_dataset
+    from warp_sdf.training.dynamics import (REPRESENTATION, grid_from_meta, load_dynamics_model, manifest_sha256,
+                                            open_push_dataset)
     from warp_sdf.training.train import resolve_device, run_provenance
 
     dev = resolve_device(device)
@@ -122,6 +123,7 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
     reps = tuple(sorted({REPRESENTATION[spec["kind"]] for _, _, _, spec in loaded}))
     point_count = max([spec.get("point_count", 128) for _, _, _, spec in loaded] + [1])
     rmse = {p: [] for p, *_ in loaded}
+    model_grids = {p: grid_from_meta(spec["grid"]) for p, _ck, _m, spec in loaded}
     mse = {p: [] for p, *_ in loaded}
     rmse_id, mse_id, contact_all = [], [], []
     rec, shown = None, 0
@@ -145,8 +147,7 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
             contact_all.append(contact.bool().cpu())
             preds = {}
             for path, _ck, model, spec in loaded:
-                g = spec["grid"]
-                mgrid = ws.Grid(tuple(g["lo"]), tuple(g["hi"]), tuple(g["shape"]))
+                mgrid = model_grids[path]
                 if mgrid.shape != grid.shape:
                     # a coarser model: its own inputs, its prediction resampled to X_h (the same target)
                     own, _, _ = render_push_batch(raw, grid, dev, reps, point_count, model_grid=mgrid)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -89,7 +90,7 @@ def run(args) -> int:
     from warp_sdf.sim.storage import json_safe, source_revision
 
     out = {"benchmark": "plan push", "commit": source_revision(), "date": time.strftime("%Y-%m-%d"),
-           "machine": {"platform": platform.platform(), "cpus": __import__("os").cpu_count(),
+           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                        "torch_threads": torch.get_num_threads(),
                        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
            "results": results}

@@ -35,14 +35,9 @@ def default_model() -> str:
 
 
 def load_model(name: str | None, device: str = "cpu"):
-    import torch
-
     from warp_sdf.planning.models import load_push_dynamics
 
-    dyn = load_push_dynamics(name or default_model(), device=device)
-    if str(device) == "cpu":
-        torch.set_num_threads(max(1, torch.get_num_threads()))
-    return dyn
+    return load_push_dynamics(name or default_model(), device=device)
 
 
 class ProgressPrinter:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -158,6 +157,7 @@ def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers:
             bar.set_postfix(median=f"{100 * float(np.median(cov)):.1f}%", last=f"{100 * row['coverage']:.1f}%")
 
     jobs = [(settings, i) for i in todo]
+    model = settings["model"] if settings["model"] != "default" else None  # None: the shipped default
     threads = 1 if (workers > 1 or use_ray) else max(1, os.cpu_count() or 1)
     try:
         if not jobs:
@@ -172,7 +172,7 @@ def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers:
             @ray.remote(num_cpus=1)
             def remote(job):
                 if not _WORKER:
-                    _worker_init(settings["model"] if settings["model"] != "default" else None, 1)
+                    _worker_init(model, 1)
                 return _solve_scene(job)
 
             inflight, queue = [], list(jobs)
@@ -183,7 +183,7 @@ def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers:
                 for ref in ready:
                     record(ray.get(ref))
         elif workers == 1:
-            _worker_init(settings["model"] if settings["model"] != "default" else None, threads)
+            _worker_init(model, threads)
             import signal
 
             signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -192,8 +192,6 @@ def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers:
         else:
             import multiprocessing as mp
 
-            model = settings["model"] if settings["model"] != "default" else None
-            _model_describe(model)  # load once here: a bad checkpoint fails before the workers start
             ctx = mp.get_context("spawn")
             with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init,
                           initargs=(model, 1)) as pool:
@@ -319,7 +317,7 @@ def run(args) -> int:
     if args.workers < 1:
         raise UsageError("--workers must be at least 1")
     settings = _settings(args)
-    model = _model_describe(args.model)
+    model = _model_describe(args.model)  # also fails on a bad checkpoint before any worker starts
     out = Path(args.json)
     rows = evaluate_push_plans(settings, args.scenes, out, workers=args.workers, use_ray=args.ray,
                                progress=not args.no_progress)

@@ -86,7 +86,7 @@ def shipped_dynamics_path(name: str) -> Path:
 def load_push_dynamics(model: str = "flow", device: str | torch.device = "cpu") -> LearnedPushDynamics:
     """The planner's dynamics from a checkpoint path or a shipped model name (see the module docstring)."""
     from warp_sdf.training import checkpoint as ckpt
-    from warp_sdf.training.dynamics import load_dynamics_model
+    from warp_sdf.training.dynamics import grid_from_meta, load_dynamics_model
 
     path = Path(model) if (model.endswith(".pt") or Path(model).exists()) else shipped_dynamics_path(model)
     if not path.exists():
@@ -108,6 +108,4 @@ def load_push_dynamics(model: str = "flow", device: str | torch.device = "cpu") 
                          "occupancy and point-cloud inputs give no gradient in the poses")
     if int(spec.get("history", 1)) != 1:
         raise UsageError(f"{path}: history {spec['history']}; the planner supports history 1")
-    g = spec["grid"]
-    return LearnedPushDynamics(net, ws.Grid(tuple(g["lo"]), tuple(g["hi"]), tuple(g["shape"])), spec["kind"],
-                               meta=ck.meta, path=str(path))
+    return LearnedPushDynamics(net, grid_from_meta(spec["grid"]), spec["kind"], meta=ck.meta, path=str(path))

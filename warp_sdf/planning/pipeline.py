@@ -160,18 +160,11 @@ def record_outcome(rec, outcome: PushOutcome, grid=None) -> None:
     if outcome.check is not None:
         c = outcome.check
         poses = np.asarray(c.poses)
-        pus = np.vstack([scene.pusher_xy0, plan.pusher_xy])[-len(poses):]
-        viz.record_push_episode(rec, "simulated", {"object_pose": poses, "pusher_xy": pus,
+        viz.record_push_episode(rec, "simulated", {"object_pose": poses, "pusher_xy": pusher_plan[-len(poses):],
                                                    "contact": np.asarray(c.contact)}, grid=grid,
                                 object_mesh=scene.shape.mesh(), pusher_radius=scene.pusher_radius,
                                 goal_polygon=scene.goal.polygon,
                                 extra_scalars={"coverage": np.asarray(c.coverage_per_step)})
-
-
-def _footprint_at(scene: PushScene, pose) -> np.ndarray:
-    foot = np.asarray(scene.shape.footprint, dtype=np.float64)
-    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
-    return foot @ np.array([[c, s], [-s, c]]) + np.asarray(pose[:2], dtype=np.float64)
 
 
 def plot_outcome(outcome: PushOutcome, path) -> None:
@@ -191,11 +184,11 @@ def plot_outcome(outcome: PushOutcome, path) -> None:
         p = np.vstack([poly, poly[:1]])
         ax.plot(p[:, 0], p[:, 1], **kw)
 
-    outline(_footprint_at(scene, scene.object_pose0), color="0.4", lw=1.5, label="object, start")
-    outline(_footprint_at(scene, plan.predicted_final_pose), color="tab:blue", ls="--", lw=1.5,
+    outline(scene.footprint_at(scene.object_pose0), color="0.4", lw=1.5, label="object, start")
+    outline(scene.footprint_at(plan.predicted_final_pose), color="tab:blue", ls="--", lw=1.5,
             label="planned (model)")
     if outcome.check is not None:
-        outline(_footprint_at(scene, outcome.check.final_pose), color="tab:red", lw=2, label="simulated (Newton)")
+        outline(scene.footprint_at(outcome.check.final_pose), color="tab:red", lw=2, label="simulated (Newton)")
     path_xy = np.vstack([scene.pusher_xy0, plan.pusher_xy])
     ax.plot(path_xy[:, 0], path_xy[:, 1], ".-", color="goldenrod", lw=1, ms=3, label="pusher path")
     ax.add_patch(plt.Circle(scene.pusher_xy0, scene.pusher_radius, color="goldenrod", alpha=0.5))

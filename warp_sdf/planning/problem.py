@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Optional, Protocol, Sequence, runtime_checkable
 
 import torch
@@ -39,7 +39,6 @@ from warp_sdf.planning.solver import Evaluation, SolveResult, SolverConfig, Stru
 __all__ = [
     "Dynamics",
     "h_dynamics",
-    "sdf_on_grid",
     "Body",
     "Term",
     "TermContext",
@@ -103,11 +102,6 @@ def h_dynamics(dynamics: Dynamics, phi1_prev: torch.Tensor, phi2_prev: torch.Ten
         raise ValueError(f"the dynamics model returned shape {tuple(pred.shape)} for inputs of shape "
                          f"{tuple(phi1.shape)}")
     return (pred - phi1).square().flatten(1).mean(dim=1)
-
-
-def sdf_on_grid(phi: torch.Tensor, grid: ws.Grid, target: ws.Grid) -> torch.Tensor:
-    """The SDF ``phi`` (on ``grid``) at the nodes of ``target`` (:func:`warp_sdf.resample`, as in training)."""
-    return ws.resample(phi, grid, target)
 
 
 def fit_se2(phi_body: torch.Tensor, grid: ws.Grid, target: torch.Tensor, init: torch.Tensor,
@@ -369,7 +363,7 @@ class TrajectoryProblem:
         """Body-frame SDF of ``name`` sampled on ``grid`` (cached)."""
         key = (name, grid)
         if key not in self._sdf_cache:
-            self._sdf_cache[key] = sdf_on_grid(self.body(name).sdf, self.grid, grid).detach()
+            self._sdf_cache[key] = ws.resample(self.body(name).sdf, self.grid, grid).detach()
         return self._sdf_cache[key]
 
     def expansion(self) -> torch.Tensor:

@@ -44,7 +44,7 @@ import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -331,7 +331,6 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
     push_idx = [k for k, p in enumerate(phases) if p == "push"]
     obj_xy = np.zeros((N + 1, 2))
     obj_xy[0] = x0_obj
-    done_pushes = 0
     for t in range(1, N + 1):
         k = phase_of_step[t]
         if phases[k] == "push":
@@ -341,7 +340,7 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
         else:
             obj_xy[t] = obj_xy[t - 1]
     r_clear = float(scene.shape.radius) + scene.pusher_radius + 0.01
-    foot_world = scene.footprint_world - np.asarray(scene.object_pose0[:2])  # body axes at the observed yaw
+    foot_world = scene.footprint_at([0.0, 0.0, scene.object_pose0[2]])  # body axes at the observed yaw
     pusher_xy = np.zeros((B, N + 1, 2))
     for b in range(B):
         pusher_xy[b, 0] = scene.pusher_xy0
@@ -481,15 +480,12 @@ def _rollout_guess(problem: TrajectoryProblem, dynamics: Dynamics, x: torch.Tens
     """``x`` with the object's offsets replaced by the model's open-loop execution of its pusher
     path, for the restarts whose execution ends at least ``min_coverage`` in the goal (elsewhere H_g
     would have no gradient: the object's guess keeps its straight path to the goal there)."""
-    from warp_sdf.sim import check
-
     with torch.no_grad():
         off = problem.offsets(x)
         poses = problem.poses(x)
         qo, _ = rollout_push(problem, dynamics, poses["pusher"])
         end = qo[:, -1].double().cpu().numpy()
-        keep = torch.tensor([check.goal_coverage(scene.shape.footprint, e, scene.goal.polygon) >= min_coverage
-                             for e in end], device=qo.device)
+        keep = torch.tensor([scene.coverage(e) >= min_coverage for e in end], device=qo.device)
         pose0 = problem.body("object").pose0.to(qo.dtype)
         new = (qo[:, 1:] - pose0).to(off["object"].dtype)
         off["object"] = torch.where(keep[:, None, None], new, off["object"])
@@ -532,16 +528,15 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     solver_cfg = cfg.solver
     if cfg.prune.get(push_count):
         solver_cfg = dataclasses.replace(solver_cfg, prune=tuple(cfg.prune[push_count]))
-    main_progress = None
-    if progress is not None:
-        def main_progress(info):
-            # the best active problem's pusher path, for the progress display and recordings
-            if "x_best" in info:
-                with torch.no_grad():
-                    path = spec.problem.poses(info["x_best"][None].to(x0.dtype))["pusher"][0, :, :2]
-                info = {**info, "pusher_xy": path.double().cpu().numpy()}
-            progress(info)
-    res = spec.problem.solve(x0, solver_cfg, progress=main_progress)
+    def with_path(info):
+        # the best active problem's pusher path, for the progress display and recordings
+        if "x_best" in info:
+            with torch.no_grad():
+                path = spec.problem.poses(info["x_best"][None].to(x0.dtype))["pusher"][0, :, :2]
+            info = {**info, "pusher_xy": path.double().cpu().numpy()}
+        progress(info)
+
+    res = spec.problem.solve(x0, solver_cfg, progress=None if progress is None else with_path)
     timings.append(("main", res, spec.problem))
     x = res.x.clone()
     tol = cfg.solver.violation_tol
@@ -578,15 +573,13 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     rollout_cov = np.full(B, np.nan)
     if cfg.rollout_check:
         # the feasible restarts executed open loop in the model: their coverage of the goal
-        from warp_sdf.sim import check
-
         t1 = time.perf_counter()
         rows = np.nonzero(violation <= tol)[0]
         if len(rows):
             qo, _ = rollout_push(spec.problem, dynamics, poses["pusher"][torch.as_tensor(rows)])
             rollout_pose[rows] = qo.double().cpu().numpy()
             for r in rows:
-                rollout_cov[r] = check.goal_coverage(scene.shape.footprint, rollout_pose[r, -1], scene.goal.polygon)
+                rollout_cov[r] = scene.coverage(rollout_pose[r, -1])
         timing_rollout = time.perf_counter() - t1
         # a restart that the model's own open-loop execution leaves outside the goal is not a
         # solution (its planned object drifted within H_F's tolerance)

@@ -122,16 +122,26 @@ class PushScene:
         if self.shape_spec is None:
             self.shape_spec = _spec_of(self.shape)
 
+    def footprint_at(self, pose) -> np.ndarray:
+        """(n, 2) the object's footprint at the world pose ``[x, y, theta]`` [m]."""
+        pose = np.asarray(pose, dtype=np.float64)
+        return _rotate(np.asarray(self.shape.footprint), float(pose[2])) + pose[:2]
+
     @property
     def footprint_world(self) -> np.ndarray:
         """(n, 2) the object's footprint at its observed pose [m]."""
-        return _rotate(np.asarray(self.shape.footprint), float(self.object_pose0[2])) + self.object_pose0[:2]
+        return self.footprint_at(self.object_pose0)
 
-    def start_coverage(self) -> float:
-        """Fraction of the object inside the goal at the start (exact, polygon clipping)."""
+    def coverage(self, pose) -> float:
+        """Fraction of the object inside the goal at the world pose ``[x, y, theta]`` (exact,
+        polygon clipping: :func:`warp_sdf.sim.check.goal_coverage`)."""
         from warp_sdf.sim import check
 
-        return check.goal_coverage(self.shape.footprint, self.object_pose0, self.goal.polygon)
+        return check.goal_coverage(self.shape.footprint, np.asarray(pose, dtype=np.float64), self.goal.polygon)
+
+    def start_coverage(self) -> float:
+        """Fraction of the object inside the goal at the start."""
+        return self.coverage(self.object_pose0)
 
     def validate(self, where: str = "scene") -> "PushScene":
         """Raise :class:`UsageError` (prefixed by ``where``) for a scene the planner cannot use."""

@@ -60,3 +60,28 @@ class PushAlongStub:
         # outside the grid the SDF continues as phi(clamp(p)) + |p - clamp(p)| (the grid convention)
         outside = (src - torch.minimum(torch.maximum(src, lo), hi)).norm(dim=-1)
         return out + outside
+
+
+class HangTargetStub(torch.nn.Module):
+    """A stand-in for the hang success model: success where the mug's soft centroid is near ``target``.
+
+    ``logit = gain * (1 - |c - target|^2 / radius^2)``, ``c`` the centroid of
+    ``sigmoid(-phi_mug / 5 mm)`` over the (centred) grid nodes: differentiable in the mug's
+    pose through the rendered SDF, like the CNN, and blind to the hook (the planner's
+    H_coll keeps the mug off it).
+    """
+
+    representation = "sdf"
+
+    def __init__(self, grid, target, radius: float = 0.02, gain: float = 4.0):
+        super().__init__()
+        self.register_buffer("points", grid.points())
+        self.register_buffer("target", torch.as_tensor(target, dtype=torch.float32))
+        self.radius, self.gain = radius, gain
+
+    def forward(self, inputs):
+        phi = inputs["mug_sdf"]
+        w = torch.sigmoid(-phi / 0.005)
+        c = (w[..., None] * self.points).sum((1, 2, 3)) / w.sum((1, 2, 3))[:, None]
+        d2 = ((c - self.target) ** 2).sum(-1)
+        return self.gain * (1.0 - d2 / self.radius ** 2)

@@ -43,6 +43,9 @@ ROUTES: dict[tuple[str, str], tuple[str, str, bool]] = {
     ("plan", "push"): ("warp_sdf.planning.commands", "Plan a push with the learned dynamics and execute it in Newton.", False),
     ("eval", "push-plan"): ("warp_sdf.planning.evaluate", "Plan and execute generated push scenes (paper Fig. 3).",
                             True),
+    ("plan", "hang"): ("warp_sdf.planning.hang_commands", "Plan a mug pose with the learned H_hang and drop-test it "
+                       "in Newton.", False),
+    ("eval", "hang-plan"): ("warp_sdf.planning.hang_commands", "Plan and drop-test hang scenes (paper Table 1).", True),
     ("check", "push"): ("warp_sdf.sim.check", "Execute a pusher trajectory open-loop and report goal coverage.", False),
     ("check", "hang"): ("warp_sdf.sim.check", "Drop a mug from a pose and report hang success.", False),
     ("bench", "kernels"): ("warp_sdf.bench_kernels", "Benchmark the Warp kernels against the plain-torch reference.", False),

@@ -18,9 +18,7 @@ finished evaluations' JSON to the same plot).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -28,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_sdf.errors import UsageError
+from warp_sdf.planning._runner import read_done, run_scenes, settings_key
 
 __all__ = ["add_arguments", "run", "evaluate_push_plans", "summarise", "write_report"]
 
@@ -40,10 +39,6 @@ def _settings(args) -> dict:
     return {"seed": int(args.seed), "shape": args.shape, "model": args.model or "default",
             "use_collision": not args.no_collision, "use_contact": not args.no_contact,
             "max_pushes": int(args.max_pushes)}
-
-
-def _key(settings: dict) -> str:
-    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
 # --------------------------------------------------------------------------- one scene (also in workers)
@@ -108,98 +103,18 @@ def _model_describe(model: str | None) -> str:
 # --------------------------------------------------------------------------- the evaluation
 
 
-def _read_done(path: Path, key: str) -> dict:
-    done = {}
-    if not path.exists():
-        return done
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut by an interruption: that scene runs again
-        if row.get("key") != key:
-            raise UsageError(f"{path}: line {n} is from an evaluation with other settings ({row.get('settings')}); "
-                             "use another --json or delete the file")
-        done[int(row["index"])] = row
-    return done
-
-
 def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers: int = 1, use_ray: bool = False,
                         progress: bool = True) -> list:
     """Plan and execute scenes ``0 .. scenes-1``; rows appended to ``OUT.scenes.jsonl`` as they finish."""
-    key = _key(settings)
-    rows_path = Path(str(out_json) + ".scenes.jsonl")
-    rows_path.parent.mkdir(parents=True, exist_ok=True)
-    done = _read_done(rows_path, key)
-    todo = [i for i in range(int(scenes)) if i not in done]
-    if done:
-        print(f"eval push-plan: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)
-    bar = None
-    if progress and todo:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(todo), desc="eval push-plan", unit="scene", dynamic_ncols=True)
-
-    def record(row):
-        row = dict(row, key=key, settings=settings)
-        from warp_sdf.sim.storage import json_safe
-
-        with open(rows_path, "a") as f:
-            f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        done[row["index"]] = row
-        if bar is not None:
-            bar.update(1)
-            cov = [r["coverage"] for r in done.values()]
-            bar.set_postfix(median=f"{100 * float(np.median(cov)):.1f}%", last=f"{100 * row['coverage']:.1f}%")
-
-    jobs = [(settings, i) for i in todo]
     model = settings["model"] if settings["model"] != "default" else None  # None: the shipped default
-    threads = 1 if (workers > 1 or use_ray) else max(1, os.cpu_count() or 1)
-    try:
-        if not jobs:
-            pass
-        elif use_ray:
-            import ray
 
-            if not ray.is_initialized():
-                ray.init(include_dashboard=False, log_to_driver=False,
-                         **({} if os.environ.get("RAY_ADDRESS") else {"num_cpus": max(1, workers)}))
+    def postfix(done, row):
+        cov = [r["coverage"] for r in done.values()]
+        return {"median": f"{100 * float(np.median(cov)):.1f}%", "last": f"{100 * row['coverage']:.1f}%"}
 
-            @ray.remote(num_cpus=1)
-            def remote(job):
-                if not _WORKER:
-                    _worker_init(model, 1)
-                return _solve_scene(job)
-
-            inflight, queue = [], list(jobs)
-            while queue or inflight:
-                while queue and len(inflight) < max(1, workers):
-                    inflight.append(remote.remote(queue.pop(0)))
-                ready, inflight = ray.wait(inflight, num_returns=1)
-                for ref in ready:
-                    record(ray.get(ref))
-        elif workers == 1:
-            _worker_init(model, threads)
-            import signal
-
-            signal.signal(signal.SIGINT, signal.default_int_handler)
-            for job in jobs:
-                record(_solve_scene(job))
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init,
-                          initargs=(model, 1)) as pool:
-                for row in pool.imap_unordered(_solve_scene, jobs):
-                    record(row)
-    finally:
-        if bar is not None:
-            bar.close()
+    done = run_scenes(settings, range(int(scenes)), Path(str(out_json) + ".scenes.jsonl"), _solve_scene,
+                      _worker_init, (model,), workers=workers, use_ray=use_ray, progress=progress,
+                      desc="eval push-plan", postfix=postfix)
     return [done[i] for i in sorted(done) if i < int(scenes)]
 
 
@@ -337,7 +252,7 @@ def run(args) -> int:
         for other in args.compare:
             s = json.loads(Path(other).read_text())
             summaries.append(s)
-            rows_of.append(_read_done(Path(other + ".scenes.jsonl"), _key(s["settings"])).values())
+            rows_of.append(read_done(Path(other + ".scenes.jsonl"), settings_key(s["settings"])).values())
         md = write_report(summaries, [list(r) for r in rows_of], Path(args.report))
         print(f"wrote {md}", file=sys.stderr)
     return 0

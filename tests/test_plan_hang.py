@@ -1,0 +1,218 @@
+"""The hang planner: SE(3) optimisation against H_hang and H_coll, sampling, scenes from meshes, the CLI.
+
+The optimiser runs against an analytic stand-in for H_hang (tests/planning_stubs.py) whose
+optimum is known; the command line runs a tiny real checkpoint trained here on a tiny real
+dataset (`warp-sdf datagen hang`, small preset), with the Newton drop test.
+"""
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from warp_sdf.errors import UsageError
+from warp_sdf.planning import hang as ph
+from warp_sdf.sim.tasks import HangTask
+
+sys.path.insert(0, str(Path(__file__).parent))
+from planning_stubs import HangTargetStub  # noqa: E402
+
+SMALL = HangTask(grid_shape=(24, 24, 24))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from warp_sdf import sim
+
+    rng = np.random.default_rng(5)
+    return ph.make_hang_scene(sim.sample_mug(rng), sim.sample_hook(rng), task=SMALL)
+
+
+def _stub(scene, offset=(0.0, 0.07, 0.0)):
+    """Success where the mug's centroid is ``offset`` from X's centre (beside the bar: collision-free)."""
+    target = np.asarray(offset)  # centred coordinates: X's centre is the grid's centre
+    return ph.HangModel(HangTargetStub(scene.centred_grid, target),
+                        {"kind": "stub", "representation": "sdf", "h_threshold": float(np.log(2))}), target
+
+
+def test_pose_parametrisation_is_a_rotation_about_the_start():
+    q0 = torch.tensor([[0.0, 0.0, np.sin(0.3), np.cos(0.3)]], dtype=torch.float64)
+    x = torch.tensor([[0.1, 0.2, 0.3, 0.0, 0.0, 0.4]], dtype=torch.float64)
+    q = ph.pose_from_x(x, q0)
+    assert torch.allclose(q[0, :3], x[0, :3])
+    # about z: the angles add (0.6 + 0.4 = 1.0 rad)
+    assert torch.allclose(q[0, 3:], torch.tensor([0.0, 0.0, np.sin(0.5), np.cos(0.5)], dtype=torch.float64))
+    assert torch.allclose(ph.pose_from_x(torch.zeros(1, 6, dtype=torch.float64), q0)[0, 3:], q0[0])
+    # smooth at w = 0 (no NaN gradient)
+    w = torch.zeros(1, 6, dtype=torch.float64, requires_grad=True)
+    ph.pose_from_x(w, q0).sum().backward()
+    assert torch.isfinite(w.grad).all()
+
+
+def test_optimiser_finds_the_stub_optimum_off_the_hook(scene):
+    model, target = _stub(scene)
+    plan = ph.plan_hang(scene, model, ph.HangPlanConfig(restarts=6, seed=1))
+    assert plan.found and plan.verdict == "found" and plan.restart_found.sum() >= 2
+    assert plan.h_hang <= model.h_threshold and plan.h_coll <= plan.coll_tol
+    assert np.all(plan.pose[:3] >= scene.region[0] - 1e-6) and np.all(plan.pose[:3] <= scene.region[1] + 1e-6)
+    assert abs(np.linalg.norm(plan.pose[3:]) - 1) < 1e-9
+    # the stub's success zone: the mug centroid within 2 cm of the target (the body origin is near it)
+    c = scene.region.mean(0)
+    assert np.linalg.norm(plan.pose[:3] - (c + target)) < 0.03
+    # every restart's values are reported, the chosen one is the most confident found one
+    found = np.flatnonzero(plan.restart_found)
+    assert plan.restart == found[np.argmin(plan.restart_h_hang[found])]
+    assert plan.evaluations > 0 and len(plan.poses) == 6
+
+
+def test_an_unreachable_target_is_infeasible_not_an_error(scene):
+    model, _ = _stub(scene, offset=(0.0, 0.5, 0.0))  # outside X: never within 2 cm
+    plan = ph.plan_hang(scene, model, ph.HangPlanConfig(restarts=2, outer_iterations=2, inner_iterations=3))
+    assert not plan.found and plan.verdict == "infeasible" and plan.h_hang > model.h_threshold
+
+
+def test_sampling_respects_its_budget_and_threshold(scene):
+    model, _ = _stub(scene)
+    s = ph.sample_hang(scene, model, budget=60, batch=20, kappa=10.0)  # loose kappa: accepted at once
+    assert s.found and s.evaluations == 20 and s.h_hang <= 10.0 and s.h_coll <= s.coll_tol
+    s2 = ph.sample_hang(scene, model, budget=45, batch=20, kappa=1e-9)  # never accepted
+    assert not s2.found and s2.evaluations == 45
+
+
+def test_point_cloud_models_do_not_optimise(scene):
+    model, _ = _stub(scene)
+    model.representation = "pointcloud"
+    with pytest.raises(UsageError, match="sampling"):
+        ph.plan_hang(scene, model)
+
+
+def test_mesh_scene_matches_the_procedural_hook(tmp_path):
+    from warp_sdf import sim
+
+    rng = np.random.default_rng(2)
+    mug, hook = sim.sample_mug(rng), sim.sample_hook(rng)
+    mug.mesh().export(tmp_path / "mug.stl")
+    hook.mesh().export(tmp_path / "hook.obj")
+    m = ph.load_mesh(tmp_path / "mug.stl", "mug")
+    h = ph.load_mesh(tmp_path / "hook.obj", "hook")
+    region = ph.mesh_pose_region(h)
+    want = hook.pose_region()
+    assert np.abs(region - want)[:, 1:].max() < 0.01  # the bar's box (marching-cube mesh: ~radius of error)
+    sc = ph.make_hang_scene(m, h, task=SMALL)
+    ref = ph.make_hang_scene(mug, hook, task=SMALL, region=region)
+    assert torch.allclose(sc.sdf_hook, ref.sdf_hook, atol=1e-4) and torch.allclose(sc.sdf_mug, ref.sdf_mug, atol=1e-4)
+
+
+def test_bad_meshes_and_regions_are_refused(tmp_path):
+    from warp_sdf import sim
+
+    with pytest.raises(UsageError, match="no such file"):
+        ph.load_mesh(tmp_path / "none.obj", "mug")
+    (tmp_path / "junk.obj").write_text("this is not a mesh\n")
+    with pytest.raises(UsageError, match="junk.obj"):
+        ph.load_mesh(tmp_path / "junk.obj", "mug")
+    (tmp_path / "empty.obj").write_text("")
+    with pytest.raises(UsageError, match="empty.obj"):
+        ph.load_mesh(tmp_path / "empty.obj", "mug")
+    rng = np.random.default_rng(3)
+    mug, hook = sim.sample_mug(rng), sim.sample_hook(rng)
+    big = mug.mesh().copy()
+    big.apply_scale(100.0)  # a mesh in centimetres
+    with pytest.raises(UsageError, match="far larger"):
+        ph.make_hang_scene(big, hook, task=SMALL)
+    with pytest.raises(UsageError, match="pose region"):
+        ph.make_hang_scene(mug, hook, task=SMALL, region=[[0, 0, 0], [0, 1, 1]])
+    with pytest.raises(UsageError, match="bar towards"):
+        ph.mesh_pose_region(mug.mesh().apply_translation([-0.5, 0, 0]))
+
+
+# ---------------------------------------------------------------------------- the command line (real model)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A tiny hang dataset with an eval split and a checkpoint trained 30 steps on it."""
+    from warp_sdf.sim import datagen
+    from warp_sdf.training.hang import HangTask as TrainTask
+    from warp_sdf.training.hang import HangTrainConfig
+    from warp_sdf.training.train import RunOptions, train
+
+    root = tmp_path_factory.mktemp("hangplan")
+    cfg = dataclasses.replace(datagen.hang_config("small"), splits={"train": 4, "test": 2, "eval": 2})
+    datagen.generate("hang", cfg, 0, root / "data", workers=1, progress=False)
+    tc = HangTrainConfig(data=str(root / "data"), max_steps=30, batch_size=8, lr=5e-3, warmup_steps=2, val_every=30,
+                         checkpoint_every=30, log_every=5, val_max_samples=32, channels=(4, 8), hidden=8)
+    train(TrainTask(), tc, RunOptions(out=str(root / "run"), device="cpu", progress=False, threads=1))
+    return root / "data", root / "run" / "model.pt"
+
+
+def _cli(argv):
+    from warp_sdf.cli import main
+
+    return main(argv)
+
+
+def test_plan_hang_command_plans_checks_and_writes(tiny_run, tmp_path, capsys):
+    data, ck = tiny_run
+    out = tmp_path / "p.json"
+    rc = _cli(["plan", "hang", "--data", str(data), "--split", "eval", "--index", "1", "--model", str(ck),
+               "--restarts", "3", "--json", str(out), "--rerun", str(tmp_path / "p.rrd"), "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "verdict:" in text and "drop test (Newton)" in text and "solved:" in text
+    js = json.loads(out.read_text())
+    assert js["plan"]["restarts"] == 3 and len(js["plan"]["pose"]) == 7 and js["plan_file"]["task"] == "hang"
+    assert isinstance(js["solved"], bool) and js["solved"] == (js["plan"]["found"] and js["stable"])
+    from warp_sdf import viz
+
+    ents = {k.lstrip("/") for k in viz.read_recording(tmp_path / "p.rrd")}
+    for name in ("plan/restarts_initial/world/mug", "plan/restarts_final/world/mug", "plan/plots/h_hang",
+                 "simulated/world/mug_final", "simulated/plots/success"):
+        assert name in ents, (name, sorted(ents))
+    # the plan file it wrote re-checks with `warp-sdf check hang`
+    (tmp_path / "plan.json").write_text(json.dumps(js["plan_file"]))
+    assert _cli(["check", "hang", "--plan", str(tmp_path / "plan.json")]) == 0
+
+
+def test_plan_hang_refusals(tiny_run, tmp_path, capsys):
+    data, ck = tiny_run
+    assert _cli(["plan", "hang", "--model", str(ck)]) == 2
+    assert "give one scene" in capsys.readouterr().err
+    assert _cli(["plan", "hang", "--seed", "1", "--data", str(data), "--model", str(ck)]) == 2
+    assert "give one scene" in capsys.readouterr().err
+    # a generated scene is on the paper's 48^3 grid: the tiny model (20^3) is refused, naming both
+    assert _cli(["plan", "hang", "--seed", "1", "--model", str(ck), "--no-check"]) == 2
+    err = capsys.readouterr().err
+    assert "(20, 20, 20)" in err and "(48, 48, 48)" in err
+    assert _cli(["plan", "hang", "--mug-mesh", str(tmp_path / "no.obj"), "--hook-mesh", str(tmp_path / "no.obj"),
+                 "--model", str(ck)]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert _cli(["plan", "hang", "--data", str(data), "--split", "eval", "--index", "9", "--model", str(ck)]) == 2
+    assert "has 2 scenes" in capsys.readouterr().err
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert _cli(["plan", "hang", "--data", str(data), "--model", str(tmp_path / "bad.pt")]) == 2
+    assert "bad.pt" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_eval_hang_plan_rows_summary_and_resume(tiny_run, tmp_path, capsys):
+    data, ck = tiny_run
+    out = tmp_path / "e.json"
+    args = ["eval", "hang-plan", "--data", str(data), "--split", "eval", "--model", str(ck), "--restarts", "2",
+            "--json", str(out), "--no-progress", "--report", str(tmp_path / "rep")]
+    assert _cli(args + ["--scenes", "1"]) == 0
+    rows = (Path(str(out) + ".scenes.jsonl")).read_text().splitlines()
+    assert len(rows) == 1
+    assert _cli(args) == 0  # resumes: scene 0 kept, scene 1 added
+    rows = [json.loads(r) for r in Path(str(out) + ".scenes.jsonl").read_text().splitlines()]
+    assert [r["index"] for r in rows] == [0, 1] and "already in" in capsys.readouterr().err
+    s = json.loads(out.read_text())
+    assert s["scenes"] == 2 and 0 <= s["solved_share"] <= 1 and s["settings"]["restarts"] == 2
+    assert "| row |" in (tmp_path / "rep" / "report.md").read_text()
+    # other settings on the same file are refused
+    assert _cli(args[:-2] + ["--method", "sampling"]) == 2
+    assert "other settings" in capsys.readouterr().err

@@ -1,0 +1,126 @@
+"""Running evaluation scenes: in-process, in spawned workers or as Ray tasks, each result
+appended (fsync) to a JSONL file as it finishes, so that an interrupted evaluation resumes.
+
+Shared by ``warp-sdf eval push-plan`` and ``eval hang-plan``. A row carries the
+evaluation's settings and their key; a file holding rows of other settings is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Callable
+
+from warp_sdf.errors import UsageError
+
+__all__ = ["settings_key", "read_done", "run_scenes"]
+
+
+def settings_key(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def read_done(path: Path, key: str) -> dict:
+    """``index -> row`` of the finished scenes in ``path`` (a cut last line is skipped: it runs again)."""
+    done = {}
+    if not path.exists():
+        return done
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by an interruption: that scene runs again
+        if row.get("key") != key:
+            raise UsageError(f"{path}: line {n} is from an evaluation with other settings ({row.get('settings')}); "
+                             "use another --json or delete the file")
+        done[int(row["index"])] = row
+    return done
+
+
+def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict],
+               worker_init: Callable, initargs: tuple, *, workers: int = 1, use_ray: bool = False,
+               progress: bool = True, desc: str = "eval", postfix: Callable[[dict, dict], dict] | None = None) -> dict:
+    """Solve every scene index not yet in ``rows_path``; returns ``index -> row`` of all finished ones.
+
+    Args:
+        solve: ``solve((settings, index)) -> row`` (a dict with ``index``); a picklable
+            module-level function for workers.
+        worker_init: ``worker_init(*initargs, threads)`` prepares a process (model, threads).
+        postfix: ``postfix(done, row) -> dict`` for the progress bar.
+    """
+    import sys
+
+    key = settings_key(settings)
+    rows_path.parent.mkdir(parents=True, exist_ok=True)
+    done = read_done(rows_path, key)
+    todo = [int(i) for i in indices if int(i) not in done]
+    if done:
+        print(f"{desc}: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc=desc, unit="scene", dynamic_ncols=True)
+
+    def record(row):
+        from warp_sdf.sim.storage import json_safe
+
+        row = dict(row, key=key, settings=settings)
+        with open(rows_path, "a") as f:
+            f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        done[int(row["index"])] = row
+        if bar is not None:
+            bar.update(1)
+            if postfix is not None:
+                bar.set_postfix(**postfix(done, row))
+
+    jobs = [(settings, i) for i in todo]
+    try:
+        if not jobs:
+            pass
+        elif use_ray:
+            import ray
+
+            if not ray.is_initialized():
+                ray.init(include_dashboard=False, log_to_driver=False,
+                         **({} if os.environ.get("RAY_ADDRESS") else {"num_cpus": max(1, workers)}))
+
+            @ray.remote(num_cpus=1)
+            def remote(job, _state={}):
+                if not _state:
+                    worker_init(*initargs, 1)
+                    _state["ready"] = True
+                return solve(job)
+
+            inflight, queue = [], list(jobs)
+            while queue or inflight:
+                while queue and len(inflight) < max(1, workers):
+                    inflight.append(remote.remote(queue.pop(0)))
+                ready, inflight = ray.wait(inflight, num_returns=1)
+                for ref in ready:
+                    record(ray.get(ref))
+        elif workers == 1:
+            import signal
+
+            worker_init(*initargs, max(1, os.cpu_count() or 1))
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            for job in jobs:
+                record(solve(job))
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(processes=min(workers, len(jobs)), initializer=worker_init,
+                          initargs=(*initargs, 1)) as pool:
+                for row in pool.imap_unordered(solve, jobs):
+                    record(row)
+    finally:
+        if bar is not None:
+            bar.close()
+    return done

@@ -1,0 +1,674 @@
+"""Planning mug hanging with the learned success model (paper sec. 5.2, 7.1).
+
+Given a mug and a hook, find a mug pose ``q in SE(3)`` with
+
+    H_hang(T(q)[phi_mug], phi_hook) <= h_threshold   and   H_coll(T(q)[phi_mug], phi_hook) <= coll_tol
+
+inside the pose region X, then verify it by dropping the mug in Newton
+(:func:`warp_sdf.sim.check.check_hang_plan`: collision-free start, at rest on the hook).
+
+**Problem.** One problem per restart (up to 20 random initial poses in X, positions
+uniform in X, orientations uniform on SO(3): the paper's restarts), all solved as one
+batch by the pushing planner's solver (:func:`warp_sdf.planning.solver.solve`, the
+augmented Lagrangian with its Levenberg-Marquardt inner loop). The decision variable of
+restart b is ``x = (r, w)``: the position ``r`` [m] and a rotation vector ``w`` [rad]
+applied to the restart's initial orientation, ``R = R0_b exp(w)`` (no singularity near
+the start). Residuals, all inequalities ``g <= 0`` scaled to be O(1):
+
+* ``(H_hang - target) / h_threshold`` with ``target = margin * h_threshold`` (aim
+  below the model's threshold, so the found pose is not on the decision boundary);
+* ``H_coll / coll_tol - 1`` (``ws.collision`` of the posed mug and hook SDFs, eq. 7);
+* ``(lo - r) / s``, ``(r - hi) / s``: the position stays inside X.
+
+The mug is rendered once per evaluation with ``ws.transform`` (the frame rule of
+:mod:`warp_sdf.sim.tasks`) and feeds both H_hang (the 3D CNN) and H_coll, so one
+forward pass and two backward passes (one through the network) per iteration give
+``d / dq`` of every restart. There is no cost term: any pose that satisfies the
+constraints is a solution.
+
+**Stopping rule.** A restart stops as soon as an accepted step makes it feasible
+(``stop_when_feasible``): it is *found* when H_hang <= h_threshold and
+H_coll <= coll_tol at that pose; the others run ``outer_iterations`` outer
+iterations of at most ``inner_iterations`` trial steps. The solve stops when
+``enough_found`` restarts are found (0: run all). The plan is the found pose with the
+least H_hang (the most confident), else the least violating pose (verdict
+"infeasible", still executed so the drop test tells what it does).
+
+**Sampling** (the paper's baseline and the other Table 1 rows): :func:`sample_hang`
+draws uniform poses in X in batches and stops at the first with H_hang <= kappa and
+H_coll <= coll_tol, within a budget of model evaluations.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+import warp_sdf as ws
+from warp_sdf.errors import UsageError
+
+__all__ = [
+    "HangScene",
+    "HangModel",
+    "HangPlanConfig",
+    "HangPlan",
+    "make_hang_scene",
+    "sample_hang_scene",
+    "hang_scene_from_dataset",
+    "load_mesh",
+    "load_hang_scene",
+    "mesh_pose_region",
+    "load_hang_model_for_planning",
+    "plan_hang",
+    "sample_hang",
+    "random_poses",
+    "pose_from_x",
+]
+
+#: default H_coll tolerance [m^3]: 0.2 cm^3 of sigmoid-smoothed overlap (``ws.collision`` at its
+#: default sharpness 4 / spacing on the paper's 48^3 grid). Measured on 200 stored drops of the
+#: paper-config data: 92 % of the collision-free starts are below it, 5 % of the colliding ones.
+COLL_TOL = 0.2e-6
+
+
+# ---------------------------------------------------------------------------- scenes
+
+
+@dataclass
+class HangScene:
+    """One hanging problem: a mug, a hook, the pose region X and the scene grid X_h.
+
+    Attributes:
+        mug: :class:`warp_sdf.sim.MugShape` or a trimesh mesh in the mug's own frame [m].
+        hook: :class:`warp_sdf.sim.HookShape` or a trimesh mesh in world coordinates
+            (post axis through the origin, ground z = 0, bar towards +x) [m].
+        region: ``(2, 3)`` box X in which mug positions are sought [m].
+        grid: the scene grid X_h (48^3 cube on X's centre for the paper's task).
+        sdf_mug: the mug's body-frame SDF on :func:`~warp_sdf.sim.tasks.mug_body_grid`.
+        sdf_hook: the hook's SDF on ``grid``.
+        task: the :class:`~warp_sdf.sim.tasks.HangTask` (grid size, drop-test physics).
+        source: where the scene came from (seed/index, files, dataset split/index).
+    """
+
+    mug: Any
+    hook: Any
+    region: np.ndarray
+    grid: ws.Grid
+    sdf_mug: torch.Tensor
+    sdf_hook: torch.Tensor
+    task: Any
+    source: dict = field(default_factory=dict)
+
+    @property
+    def centred_grid(self) -> ws.Grid:
+        from warp_sdf.sim.tasks import mug_body_grid
+
+        return mug_body_grid(self.grid.lo, self.grid.hi, self.grid.shape)
+
+    def mesh_of(self, which: str):
+        obj = self.mug if which == "mug" else self.hook
+        return obj.mesh() if hasattr(obj, "mesh") else obj
+
+    def to_json(self) -> dict:
+        def spec(obj):
+            return obj.to_dict() if hasattr(obj, "to_dict") else {"mesh": self.source.get(f"{id(obj)}")}
+
+        return {"source": self.source, "region": np.asarray(self.region).tolist(),
+                "grid": {"lo": list(self.grid.lo), "hi": list(self.grid.hi), "shape": list(self.grid.shape)},
+                "mug": self.source.get("mug_spec") or spec(self.mug),
+                "hook": self.source.get("hook_spec") or spec(self.hook)}
+
+
+def mesh_pose_region(hook_mesh, margin: float = 0.06, post_clearance: float = 0.02) -> np.ndarray:
+    """The pose region X of a hook mesh, placed as for the procedural hooks.
+
+    A procedural hook's X is its bar's bounding box grown by ``margin``, cut at the
+    post's surface (:meth:`warp_sdf.sim.HookShape.pose_region`). For a mesh in the hooks'
+    frame (post axis = z axis through the origin, bar towards +x) the bar is the part of
+    the surface with ``x > post_clearance``; X is the box of those vertices grown by
+    ``margin``, with ``x >= post_clearance``.
+    """
+    v = np.asarray(hook_mesh.vertices, dtype=np.float64)
+    bar = v[v[:, 0] > post_clearance]
+    if len(bar) == 0:
+        raise UsageError(f"the hook mesh has no part at x > {post_clearance} m: a hook mesh must have its post on "
+                         "the z axis and its bar towards +x (README, 'Hanging a mesh'); give --region otherwise")
+    lo, hi = bar.min(0) - margin, bar.max(0) + margin
+    lo[0] = max(lo[0], post_clearance)
+    return np.stack([lo, hi])
+
+
+def load_mesh(path, what: str):
+    """A trimesh mesh from OBJ / STL / PLY / ..., in metres; clear errors for what is not a usable mesh."""
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{what} mesh {p}: no such file")
+    try:
+        m = trimesh.load(str(p), force="mesh", process=True)
+    except Exception as e:  # trimesh raises many kinds for a foreign file
+        raise UsageError(f"{what} mesh {p}: not a mesh trimesh can read ({type(e).__name__}: {e})") from None
+    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0 or len(m.vertices) < 4:
+        raise UsageError(f"{what} mesh {p}: empty (no faces)")
+    if not np.all(np.isfinite(m.vertices)):
+        raise UsageError(f"{what} mesh {p}: vertices are not finite")
+    return m
+
+
+def _extent(obj) -> np.ndarray:
+    if hasattr(obj, "bounds") and not callable(obj.bounds):
+        b = np.asarray(obj.bounds)
+    else:
+        b = np.asarray(obj.mesh().bounds)
+    return b[1] - b[0]
+
+
+def make_hang_scene(mug, hook, *, task=None, region=None, source: dict | None = None,
+                    device: str | None = None) -> HangScene:
+    """A :class:`HangScene` from shapes or meshes (SDFs computed here with ``ws.sdf_mesh``).
+
+    Args:
+        mug: MugShape or trimesh (mug frame). hook: HookShape or trimesh (world frame).
+        task: :class:`~warp_sdf.sim.tasks.HangTask` (default: the paper's).
+        region: ``(2, 3)`` X [m]; default: the hook's (``HookShape.pose_region`` or
+            :func:`mesh_pose_region`).
+    Raises:
+        UsageError: a mug larger than the grid, a region outside the grid or empty.
+    """
+    from warp_sdf.sim.tasks import HangTask, mug_body_grid
+
+    task = task or HangTask()
+    if region is None:
+        region = task.pose_region(hook) if hasattr(hook, "pose_region") else \
+            mesh_pose_region(hook, margin=float(task.pose_margin))
+    region = np.asarray(region, dtype=np.float64)
+    if region.shape != (2, 3) or not np.all(np.isfinite(region)) or np.any(region[1] <= region[0]):
+        raise UsageError(f"the pose region must be [[x0, y0, z0], [x1, y1, z1]] with x1 > x0 etc., got {region.tolist()}")
+    h = float(task.grid_half_extent)
+    c = region.mean(axis=0)
+    if np.any(region[1] - region[0] > 2 * h):
+        raise UsageError(f"the pose region {np.round(region, 3).tolist()} is larger than the {2 * h:.2f} m grid X_h")
+    grid = ws.Grid(tuple(c - h), tuple(c + h), tuple(task.grid_shape))
+    ext = _extent(mug)
+    if float(np.max(ext)) > h:  # the mug must fit in the grid with room to move around the hook
+        raise UsageError(f"the mug is {np.round(ext, 3).tolist()} m across, far larger than the pose region's grid "
+                         f"({2 * h:.2f} m cube); give a mesh in metres")
+    body = mug_body_grid(grid.lo, grid.hi, grid.shape)
+    sdf_mug = (mug.sdf(body, device=device) if hasattr(mug, "sdf") else ws.sdf_mesh(body, mug, device=device))
+    sdf_hook = (hook.sdf(grid, device=device) if hasattr(hook, "sdf") else ws.sdf_mesh(grid, hook, device=device))
+    if not bool((sdf_hook < 0).any()):
+        raise UsageError("no part of the hook lies inside the grid X_h around its pose region")
+    return HangScene(mug=mug, hook=hook, region=region, grid=grid, sdf_mug=sdf_mug.float(), sdf_hook=sdf_hook.float(),
+                     task=task, source=dict(source or {}))
+
+
+def sample_hang_scene(seed: int, index: int = 0, *, task=None) -> HangScene:
+    """Scene ``index`` of the generated stream ``seed``: a procedural mug and hook.
+
+    The stream is its own (``SeedSequence(seed, spawn_key=(0x4A6, index))``), disjoint
+    from the datagen's shard streams, so evaluation scenes from a seed never used for
+    training are new pairs.
+    """
+    from warp_sdf import sim
+
+    if int(index) < 0:
+        raise UsageError(f"--index must be >= 0, got {index}")
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x4A6, int(index))))
+    mug, hook = sim.sample_mug(rng), sim.sample_hook(rng)
+    return make_hang_scene(mug, hook, task=task, source={"seed": int(seed), "index": int(index),
+                                                         "mug_spec": mug.to_dict(), "hook_spec": hook.to_dict()})
+
+
+def hang_scene_from_dataset(ds, split: str, row: int) -> HangScene:
+    """Scene ``row`` of a hang dataset's ``split``, with its stored SDFs and grid."""
+    from warp_sdf.sim.shapes import HookShape, MugShape
+
+    if split not in ds.splits:
+        raise UsageError(f"{ds.root}: no split {split!r} (it has {ds.splits})")
+    info = next((s for s in ds.shards if s.split == split and s.first_scene <= int(row) < s.first_scene + s.scene_count),
+                None)
+    if info is None:
+        raise UsageError(f"{ds.root}: split {split!r} has {ds.scene_count(split)} scenes, asked for scene {row}")
+    keys = [k for k in ds.shard_keys(info) if k.startswith(("scene.mug.", "scene.hook.", "scene.grid_", "scene.sdf_"))]
+    arrays = ds.arrays(info, keys)
+    i = int(row) - info.first_scene
+
+    def col(k):
+        return arrays[k][i]
+
+    mug = MugShape(**{k[10:]: float(col(k)) for k in keys if k.startswith("scene.mug.")})
+    hook = HookShape(**{k[11:]: (str(col(k)) if k == "scene.hook.family" else float(col(k)))
+                        for k in keys if k.startswith("scene.hook.")})
+    task = ds.task
+    lo, hi = np.asarray(col("scene.grid_lo"), np.float64), np.asarray(col("scene.grid_hi"), np.float64)
+    grid = ws.Grid(tuple(lo), tuple(hi), tuple(task.grid_shape))
+    return HangScene(mug=mug, hook=hook, region=task.pose_region(hook), grid=grid,
+                     sdf_mug=torch.as_tensor(np.asarray(col("scene.sdf_mug"), np.float32)),
+                     sdf_hook=torch.as_tensor(np.asarray(col("scene.sdf_hook"), np.float32)), task=task,
+                     source={"data": str(ds.root), "split": split, "index": int(row), "mug_spec": mug.to_dict(),
+                             "hook_spec": hook.to_dict()})
+
+
+def load_hang_scene(path, task=None) -> HangScene:
+    """A scene file: ``{"mug": {MugShape params} | {"seed": S} | {"mesh": FILE},
+    "hook": {HookShape params} | {"seed": S} | {"mesh": FILE}, "region": [[..], [..]] (optional)}``.
+
+    Mesh paths are relative to the scene file.
+    """
+    import json
+
+    from warp_sdf import sim
+
+    p = Path(path)
+    try:
+        spec = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise UsageError(f"{p}: no such scene file") from None
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{p}: not valid JSON ({e})") from None
+    if not isinstance(spec, dict) or "mug" not in spec or "hook" not in spec:
+        raise UsageError(f"{p}: a hang scene needs 'mug' and 'hook' objects")
+
+    def part(name, cls, sampler):
+        s = spec[name]
+        if not isinstance(s, dict):
+            raise UsageError(f"{p}: '{name}' must be an object")
+        if "mesh" in s:
+            return load_mesh(p.parent / s["mesh"], name)
+        try:
+            return sampler(int(s["seed"])) if "seed" in s else cls(**s)
+        except (TypeError, ValueError) as e:
+            raise UsageError(f"{p}: bad '{name}': {e}") from None
+
+    mug = part("mug", sim.MugShape, sim.sample_mug)
+    hook = part("hook", sim.HookShape, sim.sample_hook)
+    return make_hang_scene(mug, hook, task=task, region=spec.get("region"),
+                           source={"scene": str(p), "mug_spec": spec["mug"], "hook_spec": spec["hook"]})
+
+
+# ---------------------------------------------------------------------------- the model
+
+
+class HangModel:
+    """A hang checkpoint (``warp-sdf train hang``) as the planner's success model.
+
+    Attributes:
+        model: the torch module (eval mode, frozen). spec: its ``model_spec``.
+        representation: ``sdf``, ``occupancy`` or ``pointcloud``.
+        h_threshold: H_hang at which success is predicted (``-log threshold``).
+        evaluations: samples evaluated so far.
+    """
+
+    def __init__(self, model: torch.nn.Module, spec: dict, meta: dict | None = None, path: str | None = None):
+        self.model = model.eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.spec, self.meta, self.path = dict(spec), dict(meta or {}), path
+        self.representation = spec.get("representation", "sdf")
+        self.h_threshold = float(spec.get("h_threshold", math.log(2.0)))
+        self.evaluations = 0
+        self._points: dict = {}
+
+    def describe(self) -> str:
+        params = sum(p.numel() for p in self.model.parameters())
+        return (f"{self.spec.get('kind')} hang model {Path(self.path).name if self.path else ''} ({params:,} "
+                f"parameters, label {self.spec.get('label', 'success')}, threshold p >= "
+                f"{math.exp(-self.h_threshold):.2f})").replace("  ", " ")
+
+    def check_grid(self, scene: HangScene) -> None:
+        g = self.spec.get("grid") or {}
+        shape = tuple(g.get("shape") or ())
+        h = float(g.get("half_extent", 0.0))
+        side = float(scene.grid.hi[0] - scene.grid.lo[0])
+        if shape and (shape != tuple(scene.grid.shape) or abs(2 * h - side) > 1e-5):
+            raise UsageError(f"the hang model was trained on a {shape} grid of half side {h} m; the scene's grid is "
+                             f"{tuple(scene.grid.shape)} of half side {side / 2:.4f} m")
+
+    def energy(self, scene: HangScene, q: torch.Tensor, mug_sdf: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B,)`` H_hang at mug poses ``q`` (differentiable for the SDF model)."""
+        from warp_sdf.training import hang as th
+
+        self.evaluations += int(q.shape[0])
+        if self.representation == "pointcloud":
+            mug_pts, hook_pts = self.points(scene)
+            return th.h_hang_points(self.model, q, mug_pts.to(q.dtype), hook_pts.to(q.dtype), scene.grid)
+        B = q.shape[0]
+        if mug_sdf is None:
+            mug_sdf = th.render_mug(scene.sdf_mug.to(q.dtype).expand(B, *scene.grid.shape), q, scene.grid.lo,
+                                    scene.grid.hi, scene.grid.shape)
+        dtype = next(iter(self.model.parameters()), torch.zeros((), dtype=torch.float32)).dtype
+        logit = self.model({"mug_sdf": mug_sdf.to(dtype), "hook_sdf": scene.sdf_hook.to(dtype).expand(B, *scene.grid.shape)})
+        return th.energy(logit).to(q.dtype)
+
+    def points(self, scene: HangScene):
+        """Surface points of the scene's mug (body) and hook (inside X_h) for a point-cloud model."""
+        key = id(scene)
+        if key not in self._points:
+            import trimesh
+
+            k = int(self.spec.get("point_count", 256))
+            rng = np.random.default_rng(0x90C)
+            pm, _ = trimesh.sample.sample_surface(scene.mesh_of("mug"), k, seed=rng)
+            lo, hi = np.asarray(scene.grid.lo), np.asarray(scene.grid.hi)
+            kept = np.zeros((0, 3))
+            for _ in range(8):
+                ph, _ = trimesh.sample.sample_surface(scene.mesh_of("hook"), 4 * k, seed=rng)
+                kept = np.concatenate([kept, ph[np.all((ph >= lo) & (ph <= hi), axis=1)]])
+                if len(kept) >= k:
+                    break
+            if len(kept) < k:
+                kept = kept[rng.integers(0, len(kept), k)]
+            self._points[key] = (torch.as_tensor(pm, dtype=torch.float32), torch.as_tensor(kept[:k], dtype=torch.float32))
+        return self._points[key]
+
+
+def load_hang_model_for_planning(name_or_path: str | None = None, device: str = "cpu") -> HangModel:
+    """A hang checkpoint by path, or the shipped one (``training/checkpoints/hang_sdf.pt``) for None / "sdf"."""
+    from warp_sdf.training import checkpoint as ckpt
+    from warp_sdf.training import hang as th
+
+    if name_or_path in (None, "sdf", "default"):
+        import warp_sdf.training as _t
+
+        path = Path(_t.__file__).resolve().parent / "checkpoints" / "hang_sdf.pt"
+        if not path.exists():
+            raise UsageError(f"no shipped hang checkpoint at {path}; train one (`warp-sdf train hang`) and pass "
+                             "--model RUN/model.pt")
+    else:
+        path = Path(name_or_path)
+        if path.is_dir():
+            path = path / "model.pt" if (path / "model.pt").exists() else path / "best.pt"
+    try:
+        ck = ckpt.load_checkpoint(path, job="hang")
+    except ckpt.CheckpointError as e:
+        raise UsageError(str(e)) from None
+    try:
+        model, spec = th.load_hang_model(ck, device=device)
+    except ckpt.CheckpointError as e:
+        raise UsageError(str(e)) from None
+    return HangModel(model, spec, meta=ck.meta, path=str(path))
+
+
+# ---------------------------------------------------------------------------- poses
+
+
+def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of xyzw quaternions (..., 4)."""
+    ax, ay, az, aw = a.unbind(-1)
+    bx, by, bz, bw = b.unbind(-1)
+    return torch.stack([aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw,
+                        aw * bw - ax * bx - ay * by - az * bz], dim=-1)
+
+
+def _expmap(w: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors (..., 3) -> unit xyzw quaternions, smooth at 0."""
+    th2 = (w * w).sum(-1, keepdim=True)
+    th = torch.sqrt(th2 + 1e-24)
+    half = 0.5 * th
+    small = th2 < 1e-8
+    k = torch.where(small, 0.5 - th2 / 48.0, torch.sin(half) / th)
+    return torch.cat([k * w, torch.cos(half)], dim=-1)
+
+
+def pose_from_x(x: torch.Tensor, q0: torch.Tensor) -> torch.Tensor:
+    """``(B, 7)`` poses from ``x = (r, w)`` ``(B, 6)`` and initial unit quaternions ``q0`` ``(B, 4)``."""
+    return torch.cat([x[:, :3], _quat_mul(q0, _expmap(x[:, 3:]))], dim=1)
+
+
+def random_poses(rng: np.random.Generator, n: int, region: np.ndarray, grid: ws.Grid) -> np.ndarray:
+    """``(n, 7)`` poses: positions uniform in X (within the grid), orientations uniform on SO(3)."""
+    from warp_sdf.sim.datagen import _uniform_quaternions
+
+    lo = np.maximum(region[0], grid.lo)
+    hi = np.minimum(region[1], grid.hi)
+    return np.concatenate([rng.uniform(lo, hi, size=(n, 3)), _uniform_quaternions(rng, n)], axis=1)
+
+
+# ---------------------------------------------------------------------------- the planner
+
+
+@dataclass
+class HangPlanConfig:
+    """Settings of :func:`plan_hang` (the method is in the module docstring).
+
+    Attributes:
+        restarts: initial poses (problems solved as one batch).
+        outer_iterations, inner_iterations: the solver's caps per restart.
+        margin: the H_hang target is ``margin * h_threshold`` (< 1: aim past the threshold).
+        coll_tol: H_coll tolerance [m^3].
+        sharpness: the collision sigmoid's slope [1/m] (None: ``4 / spacing``).
+        enough_found: stop the whole solve once this many restarts are found (0: never).
+        seed: the initial poses' random stream.
+        max_step: the solver's trust region per step: 1 cm and ``rot_scale`` rad per unit.
+        rot_scale: the rotation coordinates' scale [rad].
+    """
+
+    restarts: int = 20
+    outer_iterations: int = 6
+    inner_iterations: int = 6
+    margin: float = 0.5
+    coll_tol: float = COLL_TOL
+    sharpness: float | None = None
+    enough_found: int = 0
+    seed: int = 0
+    max_step: float = 1.0
+    pos_scale: float = 0.01
+    rot_scale: float = 0.2
+
+    def __post_init__(self):
+        if self.restarts < 1:
+            raise ValueError(f"restarts must be >= 1, got {self.restarts}")
+        if not 0 < self.margin <= 1:
+            raise ValueError(f"margin must be in (0, 1], got {self.margin}")
+        if not self.coll_tol > 0:
+            raise ValueError(f"coll_tol must be > 0, got {self.coll_tol}")
+
+
+@dataclass
+class HangPlan:
+    """Result of :func:`plan_hang` / :func:`sample_hang`.
+
+    Attributes:
+        pose: ``(7,)`` the chosen mug pose [x, y, z, qx, qy, qz, qw].
+        found: whether the chosen pose meets both thresholds (the planner's verdict).
+        h_hang, h_coll: its values [nats], [m^3]; thresholds h_threshold, coll_tol.
+        restart: index of the chosen restart (or sample).
+        poses, initial_poses: ``(R, 7)`` every restart's final and initial pose.
+        restart_h_hang, restart_h_coll, restart_found: ``(R,)`` per restart.
+        evaluations: model evaluations (samples); seconds: planning wall time.
+        method: ``optimisation``, ``sampling``.
+        history: per outer iteration (best H_hang, found count).
+    """
+
+    pose: np.ndarray
+    found: bool
+    h_hang: float
+    h_coll: float
+    h_threshold: float
+    coll_tol: float
+    restart: int
+    poses: np.ndarray
+    initial_poses: np.ndarray
+    restart_h_hang: np.ndarray
+    restart_h_coll: np.ndarray
+    restart_found: np.ndarray
+    evaluations: int
+    seconds: float
+    method: str
+    history: list = field(default_factory=list)
+
+    @property
+    def verdict(self) -> str:
+        return "found" if self.found else "infeasible"
+
+    def to_json(self) -> dict:
+        return {"verdict": self.verdict, "method": self.method, "pose": self.pose.tolist(), "found": bool(self.found),
+                "h_hang": float(self.h_hang), "h_coll": float(self.h_coll), "h_threshold": self.h_threshold,
+                "coll_tol": self.coll_tol, "restart": int(self.restart),
+                "restarts_found": int(np.sum(self.restart_found)), "restarts": int(len(self.poses)),
+                "evaluations": int(self.evaluations), "seconds": float(self.seconds),
+                "poses": self.poses.tolist(), "initial_poses": self.initial_poses.tolist(),
+                "restart_h_hang": self.restart_h_hang.tolist(), "restart_h_coll": self.restart_h_coll.tolist(),
+                "history": self.history}
+
+
+def _coll(scene: HangScene, mug: torch.Tensor, sharpness) -> torch.Tensor:
+    hook = scene.sdf_hook.to(mug.dtype).expand_as(mug)
+    return ws.collision(mug, hook, scene.centred_grid, sharpness=sharpness)
+
+
+def _render(scene: HangScene, q: torch.Tensor) -> torch.Tensor:
+    from warp_sdf.training.hang import render_mug
+
+    return render_mug(scene.sdf_mug.to(q.dtype).expand(q.shape[0], *scene.grid.shape), q, scene.grid.lo,
+                      scene.grid.hi, scene.grid.shape)
+
+
+def evaluate_poses(scene: HangScene, model: HangModel, q: torch.Tensor, sharpness=None,
+                   batch: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """``(H_hang, H_coll)`` ``(N,)`` at mug poses ``q`` ``(N, 7)``, no gradient, in batches."""
+    hs, cs = [], []
+    with torch.no_grad():
+        for k in range(0, q.shape[0], batch):
+            qb = q[k:k + batch]
+            mug = _render(scene, qb)
+            hs.append(model.energy(scene, qb, None if model.representation == "pointcloud" else mug))
+            cs.append(_coll(scene, mug, sharpness))
+    return torch.cat(hs).double().numpy(), torch.cat(cs).double().numpy()
+
+
+def _in_region(scene: HangScene, poses: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    r = poses[:, :3]
+    return np.all((r >= scene.region[0] - tol) & (r <= scene.region[1] + tol), axis=1)
+
+
+def _choose(h, c, inside, h_thr, coll_tol) -> tuple[int, np.ndarray]:
+    found = (h <= h_thr) & (c <= coll_tol) & inside
+    viol = np.maximum(np.maximum(h / h_thr - 1, c / coll_tol - 1), 0) + (~inside)
+    if found.any():
+        idx = np.flatnonzero(found)
+        return int(idx[np.argmin(h[idx])]), found
+    return int(np.argmin(viol + 1e-6 * h)), found
+
+
+def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None = None, *,
+              initial_poses: np.ndarray | None = None,
+              progress: Callable[[dict], None] | None = None) -> HangPlan:
+    """Optimise the mug pose from ``config.restarts`` random starts as one batch (module docstring).
+
+    Args:
+        scene: the :class:`HangScene`. model: an SDF (or occupancy) :class:`HangModel`.
+        initial_poses: ``(R, 7)`` starts instead of random ones.
+        progress: called with the solver's progress dicts (plus ``found``).
+    """
+    from warp_sdf.planning.solver import Evaluation, SolverConfig, solve
+
+    cfg = config or HangPlanConfig()
+    if model.representation == "pointcloud":
+        raise UsageError("a point-cloud hang model takes no pose gradient through an SDF: plan with the SDF model, "
+                         "or use sampling (--method sampling)")
+    model.check_grid(scene)
+    t0 = time.perf_counter()
+    ev0 = model.evaluations
+    rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(0x4A6,)))
+    q_init = random_poses(rng, cfg.restarts, scene.region, scene.grid) if initial_poses is None else \
+        np.asarray(initial_poses, np.float64).reshape(-1, 7)
+    q0 = torch.as_tensor(q_init[:, 3:] / np.linalg.norm(q_init[:, 3:], axis=1, keepdims=True))
+    lo = torch.as_tensor(scene.region[0])
+    hi = torch.as_tensor(scene.region[1])
+    h_thr = model.h_threshold
+    target = cfg.margin * h_thr
+    tol = cfg.coll_tol
+
+    def fn(x: torch.Tensor, index: torch.Tensor) -> Evaluation:
+        q = pose_from_x(x, q0[index].to(x.dtype))
+        mug = _render(scene, q.float()).to(x.dtype)
+        h = model.energy(scene, q, mug)
+        c = _coll(scene, mug.float(), cfg.sharpness).to(x.dtype)
+        g_h = ((h - target) / h_thr)[:, None]
+        g_c = (c / tol - 1.0)[:, None]
+        r = x[:, :3]
+        g_b = torch.cat([(lo.to(x.dtype) - r), (r - hi.to(x.dtype))], dim=1) / cfg.pos_scale
+        empty = x.new_zeros(x.shape[0], 0)
+        return Evaluation(cost=empty, eq=empty, ineq=torch.cat([g_h, g_c, g_b], dim=1),
+                          blocks=[g_h, g_c, g_b])
+
+    x0 = torch.cat([torch.as_tensor(q_init[:, :3]), torch.zeros(len(q_init), 3, dtype=torch.float64)], dim=1)
+    scale = torch.tensor([cfg.pos_scale] * 3 + [cfg.rot_scale] * 3, dtype=torch.float64)
+    from warp_sdf.planning.solver import Structure
+
+    # groups: H_hang (one backward pass through the CNN), H_coll, the six bounds (cheap, one each)
+    m = 8
+    structure = Structure(group=torch.tensor([0, 1, 2, 3, 4, 5, 6, 7]), support=torch.ones(m, 6, dtype=torch.bool))
+    history: list = []
+
+    def on_progress(info: dict) -> None:
+        if progress is not None:
+            progress(info)
+
+    scfg = SolverConfig(outer_iterations=cfg.outer_iterations, inner_iterations=cfg.inner_iterations,
+                        violation_tol=1e-9, stop_when_feasible=True, max_step=cfg.max_step,
+                        enough_feasible=int(cfg.enough_found), mu0=10.0)
+    res = solve(fn, x0, scfg, x_scale=scale, structure=structure, progress=on_progress)
+    for hrow in res.history:
+        history.append({k: (float(v) if isinstance(v, (int, float)) else v) for k, v in hrow.items()
+                        if isinstance(v, (int, float, str))})
+    with torch.no_grad():
+        q_final = pose_from_x(res.x, q0.to(res.x.dtype)).double()
+        q_final[:, 3:] = q_final[:, 3:] / q_final[:, 3:].norm(dim=1, keepdim=True)
+    poses = q_final.numpy()
+    h, c = evaluate_poses(scene, model, q_final, cfg.sharpness)
+    best, found = _choose(h, c, _in_region(scene, poses), h_thr, tol)
+    return HangPlan(pose=poses[best], found=bool(found[best]), h_hang=float(h[best]), h_coll=float(c[best]),
+                    h_threshold=h_thr, coll_tol=tol, restart=best, poses=poses, initial_poses=q_init,
+                    restart_h_hang=h, restart_h_coll=c, restart_found=found,
+                    evaluations=model.evaluations - ev0, seconds=time.perf_counter() - t0,
+                    method="optimisation", history=history)
+
+
+def sample_hang(scene: HangScene, model: HangModel, *, budget: int, kappa: float | None = None,
+                coll_tol: float = COLL_TOL, batch: int = 20, seed: int = 0, sharpness=None) -> HangPlan:
+    """Sampling only: uniform poses in X, in batches, until one has H_hang <= kappa and H_coll <= coll_tol.
+
+    Args:
+        budget: model evaluations (samples) at most.
+        kappa: the acceptance threshold on H_hang (default: the model's h_threshold).
+    Returns:
+        the first accepted sample, else the one closest to acceptance (verdict "infeasible").
+    """
+    model.check_grid(scene)
+    t0 = time.perf_counter()
+    ev0 = model.evaluations
+    kappa = model.h_threshold if kappa is None else float(kappa)
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x5A3,)))
+    all_q, all_h, all_c = [], [], []
+    used = 0
+    while used < budget:
+        n = min(batch, budget - used)
+        q = random_poses(rng, n, scene.region, scene.grid)
+        h, c = evaluate_poses(scene, model, torch.as_tensor(q), sharpness, batch=batch)
+        all_q.append(q), all_h.append(h), all_c.append(c)
+        used += n
+        if np.any((h <= kappa) & (c <= coll_tol)):
+            break
+    q, h, c = np.concatenate(all_q), np.concatenate(all_h), np.concatenate(all_c)
+    ok = (h <= kappa) & (c <= coll_tol)
+    if ok.any():
+        best = int(np.flatnonzero(ok)[0])
+    else:
+        best = int(np.argmin(np.maximum(h / kappa - 1, 0) + np.maximum(c / coll_tol - 1, 0)))
+    return HangPlan(pose=q[best], found=bool(ok[best]), h_hang=float(h[best]), h_coll=float(c[best]),
+                    h_threshold=kappa, coll_tol=coll_tol, restart=best, poses=q[best:best + 1],
+                    initial_poses=q[best:best + 1], restart_h_hang=h[best:best + 1], restart_h_coll=c[best:best + 1],
+                    restart_found=ok[best:best + 1], evaluations=model.evaluations - ev0,
+                    seconds=time.perf_counter() - t0, method="sampling",
+                    history=[{"samples": int(len(q)), "accepted": int(ok.sum())}])

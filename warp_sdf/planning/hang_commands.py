@@ -1,0 +1,422 @@
+"""``warp-sdf plan hang`` and ``warp-sdf eval hang-plan``: mug hanging with the learned H_hang.
+
+    warp-sdf plan hang (--seed S [--index I] | --mug-mesh FILE --hook-mesh FILE [--region ...]
+                        | --scene SCENE.json | --data DIR [--split eval] --index I)
+        [--model CKPT] [--method optimisation|sampling] [--restarts 20] [--json OUT] [--rerun FILE.rrd]
+
+    warp-sdf eval hang-plan (--data DIR [--split eval] | --scenes N --seed S) --json OUT [--report DIR]
+        [--method optimisation|sampling] [--restarts R] [--model CKPT] [--kappa K] [--workers N | --ray]
+
+``plan hang`` optimises the mug pose (:func:`warp_sdf.planning.hang.plan_hang`, progress
+per outer iteration), drops the mug in Newton from the chosen pose and prints found /
+collision-free / stable / by the handle and the pose. ``eval hang-plan`` does that for
+every scene of a dataset split or of a generated stream, one JSON row per scene appended
+as it finishes (resumable), and summarises the paper's Table 1 metric: the share of
+scenes solved (found, collision-free, stable), and the share solved by the handle.
+
+Method ``sampling`` is the paper's sampling baseline: uniform poses until H_hang <= kappa
+and H_coll <= tol, with a budget of model evaluations (``--budget``; default the
+optimiser's measured mean on the same model, 20 restarts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from warp_sdf.errors import UsageError
+
+__all__ = ["add_arguments", "run", "plan_and_check_hang", "HangOutcome"]
+
+METHODS = ("optimisation", "sampling")
+#: the paper's Table 1 (share of eval scenes solved)
+PAPER_TABLE1 = {("sdf", "optimisation", 20): 0.873, ("sdf", "optimisation", 1): 0.473, ("sdf", "sampling", 0): 0.689,
+                ("occupancy", "sampling", 0): 0.340, ("pointcloud", "sampling", 0): 0.520}
+DEFAULT_BUDGET = 400
+
+
+class HangOutcome:
+    """A plan and its drop test."""
+
+    def __init__(self, scene, plan, check, check_seconds: float):
+        self.scene, self.plan, self.check, self.check_seconds = scene, plan, check, check_seconds
+
+    @property
+    def collision_free(self) -> bool:
+        return bool(self.check.collision_free[0]) if self.check is not None else False
+
+    @property
+    def stable(self) -> bool:
+        return bool(self.check.success[0]) if self.check is not None else False
+
+    @property
+    def by_handle(self) -> bool:
+        return bool(self.check.by_handle[0]) if self.check is not None else False
+
+    @property
+    def solved(self) -> bool:
+        """Table 1's criterion: found by the planner, collision-free start, at rest on the hook."""
+        return bool(self.plan.found and self.stable)
+
+    def to_json(self) -> dict:
+        out = {"plan": self.plan.to_json(), "scene": self.scene.to_json(), "solved": self.solved,
+               "collision_free": self.collision_free, "stable": self.stable, "by_handle": self.by_handle,
+               "check_seconds": self.check_seconds}
+        if self.check is not None:
+            out["final_pose"] = self.check.final_pose[0].tolist()
+        # a plan file `warp-sdf check hang --plan` reads
+        out["plan_file"] = {"task": "hang", "mug": self.scene.source.get("mug_spec"),
+                            "hook": self.scene.source.get("hook_spec"), "mug_pose": self.plan.pose.tolist()}
+        return out
+
+
+def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, budget: int | None = None,
+                        kappa: float | None = None, check: bool = True, seed: int = 0, progress=None,
+                        config=None) -> HangOutcome:
+    """Plan a mug pose on ``scene`` with ``model`` and drop-test it in Newton."""
+    from warp_sdf.planning import hang as ph
+    from warp_sdf.sim.check import check_hang_plan
+
+    if method == "optimisation":
+        cfg = config or ph.HangPlanConfig(restarts=int(restarts), seed=int(seed))
+        plan = ph.plan_hang(scene, model, cfg, progress=progress)
+    elif method == "sampling":
+        plan = ph.sample_hang(scene, model, budget=int(budget or DEFAULT_BUDGET), kappa=kappa, seed=int(seed))
+    else:
+        raise UsageError(f"--method must be one of {METHODS}, got {method!r}")
+    res, secs = None, 0.0
+    if check:
+        t0 = time.perf_counter()
+        res = check_hang_plan(scene.mug, scene.hook, plan.pose, task=scene.task)
+        secs = time.perf_counter() - t0
+    return HangOutcome(scene, plan, res, secs)
+
+
+class HangProgress:
+    """One line per outer iteration of the solver, to stderr."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled, self.t0, self._last = enabled, time.perf_counter(), None
+
+    def __call__(self, info: dict) -> None:
+        if not self.enabled or info.get("outer") == self._last:
+            return
+        self._last = info.get("outer")
+        print(f"  [{time.perf_counter() - self.t0:6.1f} s] outer iteration {info.get('outer', 0) + 1}: "
+              f"{info.get('active')} restart(s) active, best violation {info.get('best_violation', math.nan):.3g}",
+              file=sys.stderr, flush=True)
+
+
+def _fmt_pose(q) -> str:
+    q = np.asarray(q, dtype=float)
+    return f"position [{q[0]:+.4f}, {q[1]:+.4f}, {q[2]:+.4f}] m, quaternion [{q[3]:+.3f}, {q[4]:+.3f}, {q[5]:+.3f}, {q[6]:+.3f}]"
+
+
+def print_hang_outcome(out: HangOutcome, stream=None) -> None:
+    stream = stream or sys.stdout
+    p = out.plan
+    print(f"verdict: {p.verdict} ({p.method}; restart {p.restart} of {len(p.poses)}, "
+          f"{int(np.sum(p.restart_found))} found; {p.evaluations} model evaluations, {p.seconds:.1f} s)", file=stream)
+    print(f"  H_hang {p.h_hang:.4g} (threshold {p.h_threshold:.4g}, p(success) {math.exp(-p.h_hang):.3f}), "
+          f"H_coll {p.h_coll * 1e6:.4g} cm^3 (tolerance {p.coll_tol * 1e6:.4g})", file=stream)
+    print(f"  pose: {_fmt_pose(p.pose)}", file=stream)
+    if out.check is not None:
+        yn = {True: "yes", False: "no"}
+        print(f"drop test (Newton): collision-free start {yn[out.collision_free]}, stable on the hook "
+              f"{yn[out.stable]}, by the handle {yn[out.by_handle]} -> solved: {yn[out.solved]}", file=stream)
+
+
+def _region(text: str | None):
+    if text is None:
+        return None
+    try:
+        v = [float(t) for t in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6:
+        raise UsageError(f"--region must be x0,y0,z0,x1,y1,z1 [m], got {text!r}")
+    return np.array([v[:3], v[3:]])
+
+
+def scene_from_args(args):
+    from warp_sdf.planning import hang as ph
+
+    given = [n for n, v in (("--seed", args.seed), ("--mug-mesh/--hook-mesh", args.mug_mesh or args.hook_mesh),
+                            ("--scene", args.scene), ("--data", args.data)) if v is not None]
+    if len(given) != 1:
+        raise UsageError("give one scene: --seed S, --mug-mesh F --hook-mesh F, --scene SCENE.json or --data DIR"
+                         + (f" (got {', '.join(given)})" if given else ""))
+    if args.seed is not None:
+        return ph.sample_hang_scene(int(args.seed), int(args.index))
+    if args.scene is not None:
+        return ph.load_hang_scene(args.scene)
+    if args.data is not None:
+        from warp_sdf.training.hang import open_hang_dataset
+
+        return ph.hang_scene_from_dataset(open_hang_dataset(args.data), args.split, int(args.index))
+    if not (args.mug_mesh and args.hook_mesh):
+        raise UsageError("--mug-mesh and --hook-mesh go together")
+    mug = ph.load_mesh(args.mug_mesh, "mug")
+    hook = ph.load_mesh(args.hook_mesh, "hook")
+    return ph.make_hang_scene(mug, hook, region=_region(args.region),
+                              source={"mug_spec": {"mesh": str(Path(args.mug_mesh).resolve())},
+                                      "hook_spec": {"mesh": str(Path(args.hook_mesh).resolve())}})
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=None, help="a hang checkpoint (default: the shipped H_hang)")
+    parser.add_argument("--method", default="optimisation", choices=METHODS)
+    parser.add_argument("--restarts", type=int, default=20, help="optimisation: initial poses (one batch)")
+    parser.add_argument("--budget", type=int, default=None,
+                        help=f"sampling: model evaluations at most (default {DEFAULT_BUDGET})")
+    parser.add_argument("--kappa", type=float, default=None,
+                        help="sampling: accept H_hang <= kappa (default: the model's threshold)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
+    if subcommand == "hang-plan":
+        src = parser.add_argument_group("scenes")
+        src.add_argument("--data", default=None, metavar="DIR", help="a hang dataset: plan its --split scenes")
+        src.add_argument("--split", default="eval")
+        src.add_argument("--scenes", type=int, default=None, help="generated scenes 0..N-1 of --seed (or the "
+                                                                  "first N of the split)")
+        src.add_argument("--seed", type=int, default=None)
+        _common(parser)
+        parser.add_argument("--json", required=True, metavar="OUT", help="summary; rows in OUT.scenes.jsonl")
+        parser.add_argument("--report", default=None, metavar="DIR", help="markdown report")
+        parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json")
+        parser.add_argument("--workers", type=int, default=1)
+        parser.add_argument("--ray", action="store_true")
+        parser.add_argument("--no-progress", action="store_true")
+        return
+    src = parser.add_argument_group("scene")
+    src.add_argument("--seed", type=int, default=None, help="a generated scene: its seed")
+    src.add_argument("--index", type=int, default=0, help="... its index (or the scene of --data's split)")
+    src.add_argument("--mug-mesh", default=None, metavar="FILE", help="a mug mesh (OBJ, STL, PLY; metres, mug frame)")
+    src.add_argument("--hook-mesh", default=None, metavar="FILE",
+                     help="a hook mesh in the hooks' frame (post on the z axis, ground z = 0, bar towards +x)")
+    src.add_argument("--region", default=None, metavar="x0,y0,z0,x1,y1,z1", help="the pose region X [m]")
+    src.add_argument("--scene", default=None, metavar="SCENE.json")
+    src.add_argument("--data", default=None, metavar="DIR", help="a hang dataset (with --split, --index)")
+    src.add_argument("--split", default="eval")
+    _common(parser)
+    parser.add_argument("--no-check", action="store_true", help="plan only, no drop test")
+    parser.add_argument("--json", default=None, metavar="OUT")
+    parser.add_argument("--rerun", default=None, metavar="FILE.rrd")
+    parser.add_argument("--quiet", action="store_true")
+
+
+def record_hang_outcome(rec, out: HangOutcome) -> None:
+    """The scene, every restart's initial and final pose, the chosen pose and the drop."""
+    from warp_sdf import viz
+
+    mug, hook = out.scene.mesh_of("mug"), out.scene.mesh_of("hook")
+    p = out.plan
+    viz.record_hang_scene(rec, "plan/restarts_initial", mug, hook, p.initial_poses)
+    viz.record_hang_scene(rec, "plan/restarts_final", mug, hook, p.poses)
+    for k, (h, c) in enumerate(zip(p.restart_h_hang, p.restart_h_coll)):
+        viz.log_scalar(rec, "plan/plots/h_hang", float(h), step=k)
+        viz.log_scalar(rec, "plan/plots/h_coll_cm3", float(c) * 1e6, step=k)
+    for k, row in enumerate(p.history):
+        if "best_violation" in row:
+            viz.log_scalar(rec, "optimiser/best_violation", float(row["best_violation"]), step=k)
+    if out.check is not None:
+        viz.record_hang_scene(rec, "simulated", mug, hook, p.pose[None], success=out.check.success,
+                              collision_free=out.check.collision_free, final_poses=out.check.final_pose)
+
+
+def _run_plan(args) -> int:
+    from warp_sdf.planning.hang import load_hang_model_for_planning
+
+    scene = scene_from_args(args)
+    model = load_hang_model_for_planning(args.model)
+    print(f"plan hang: region {np.round(scene.region, 3).tolist()}, model: {model.describe()}", file=sys.stderr)
+    out = plan_and_check_hang(scene, model, method=args.method, restarts=args.restarts, budget=args.budget,
+                              kappa=args.kappa, check=not args.no_check, progress=HangProgress(not args.quiet))
+    print_hang_outcome(out)
+    if args.json:
+        from warp_sdf.sim.storage import json_safe
+
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(json_safe(out.to_json()), indent=1, allow_nan=False))
+        print(f"wrote {args.json}", file=sys.stderr)
+    if args.rerun:
+        from warp_sdf import viz
+
+        rec = viz.new_recording(args.rerun, application_id="warp_sdf_plan_hang")
+        record_hang_outcome(rec, out)
+        print(f"wrote {args.rerun}", file=sys.stderr)
+    return 0
+
+
+# --------------------------------------------------------------------------- the evaluation
+
+_WORKER: dict = {}
+
+
+def _worker_init(model: str | None, threads: int) -> None:
+    import signal
+
+    import torch
+
+    from warp_sdf._quiet import init_warp
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    init_warp()
+    torch.set_num_threads(max(1, int(threads)))
+    _WORKER.clear()
+    _WORKER["model_name"] = model
+
+
+def _solve_scene(job: tuple) -> dict:
+    settings, index = job
+    from warp_sdf.planning import hang as ph
+
+    if "model" not in _WORKER:
+        _WORKER["model"] = ph.load_hang_model_for_planning(_WORKER.get("model_name"))
+    model = _WORKER["model"]
+    t0 = time.perf_counter()
+    try:
+        if settings.get("data"):
+            from warp_sdf.training.hang import open_hang_dataset
+
+            if "ds" not in _WORKER:
+                _WORKER["ds"] = open_hang_dataset(settings["data"])
+            scene = ph.hang_scene_from_dataset(_WORKER["ds"], settings["split"], index)
+        else:
+            scene = ph.sample_hang_scene(settings["seed"], index)
+        out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"],
+                                  budget=settings["budget"], kappa=settings["kappa"], seed=index)
+    except Exception as e:  # one scene's failure is a result, not the end of the evaluation
+        return {"index": int(index), "error": f"{type(e).__name__}: {e}", "solved": False, "found": False,
+                "seconds": time.perf_counter() - t0}
+    p = out.plan
+    return {"index": int(index), "found": bool(p.found), "collision_free": out.collision_free, "stable": out.stable,
+            "by_handle": out.by_handle, "solved": out.solved, "solved_by_handle": bool(out.solved and out.by_handle),
+            "h_hang": p.h_hang, "h_coll": p.h_coll, "restarts_found": int(np.sum(p.restart_found)),
+            "evaluations": int(p.evaluations), "plan_seconds": p.seconds, "check_seconds": out.check_seconds,
+            "seconds": time.perf_counter() - t0, "pose": p.pose.tolist()}
+
+
+def _settings(args, model) -> dict:
+    return {"data": str(Path(args.data).resolve()) if args.data else None, "split": args.split if args.data else None,
+            "seed": args.seed, "method": args.method, "restarts": int(args.restarts) if args.method == "optimisation" else 0,
+            "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
+            "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label")}
+
+
+def summarise_hang(rows: list, settings: dict, model: str) -> dict:
+    out = {"settings": settings, "model": model, "scenes": len(rows)}
+    if not rows:
+        return out
+
+    def share(k):
+        return float(np.mean([bool(r.get(k)) for r in rows]))
+
+    t = np.array([r.get("plan_seconds", r["seconds"]) for r in rows])
+    out.update({k + "_share": share(k) for k in ("solved", "solved_by_handle", "found", "collision_free", "stable")})
+    out.update({"errors": int(sum("error" in r for r in rows)), "plan_seconds_median": float(np.median(t)),
+                "plan_seconds_mean": float(t.mean()),
+                "evaluations_mean": float(np.mean([r.get("evaluations", 0) for r in rows]))})
+    return out
+
+
+def _label(s: dict) -> str:
+    st = s["settings"]
+    m = st["method"] + (f" ({st['restarts']} restart{'s' if st['restarts'] != 1 else ''})"
+                        if st["method"] == "optimisation" else f" (kappa {st['kappa'] or 'threshold'})")
+    where = f"{Path(st['data']).name}/{st['split']}" if st.get("data") else f"seed {st['seed']}"
+    return f"{st.get('model_kind')} {m}, {where}"
+
+
+def write_hang_report(summaries: list, report: Path) -> Path:
+    report.mkdir(parents=True, exist_ok=True)
+    lines = ["# Hanging evaluation (warp-sdf eval hang-plan)", "",
+             "Solved: the planner found a pose (H_hang and H_coll under their thresholds) and the mug dropped "
+             "from it in Newton starts collision-free and comes to rest on the hook (paper Table 1). By the handle: "
+             "solved with the hook through the handle loop.", "",
+             "| row | scenes | solved | by the handle | found | collision-free | stable | evaluations | "
+             "plan time median [s] | paper |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        st = s["settings"]
+        key = (st.get("model_kind"), st["method"], st["restarts"] if st["method"] == "optimisation" else 0)
+        paper = PAPER_TABLE1.get(key)
+        lines.append(f"| {_label(s)} | {s['scenes']} | {100 * s['solved_share']:.1f} % | "
+                     f"{100 * s['solved_by_handle_share']:.1f} % | {100 * s['found_share']:.1f} % | "
+                     f"{100 * s['collision_free_share']:.1f} % | {100 * s['stable_share']:.1f} % | "
+                     f"{s['evaluations_mean']:.0f} | {s['plan_seconds_median']:.1f} | "
+                     f"{'' if paper is None else f'{100 * paper:.1f} %'} |")
+    lines += ["", "Settings: " + "; ".join(f"{_label(s)}: {json.dumps(s['settings'])}, model {s['model']}"
+                                            for s in summaries), ""]
+    md = report / "report.md"
+    md.write_text("\n".join(lines))
+    return md
+
+
+def _run_eval(args) -> int:
+    from warp_sdf.planning._runner import run_scenes
+    from warp_sdf.planning.hang import load_hang_model_for_planning
+
+    if (args.data is None) == (args.seed is None):
+        raise UsageError("give --data DIR [--split eval] or --scenes N --seed S")
+    if args.seed is not None and args.scenes is None:
+        raise UsageError("--seed needs --scenes N")
+    if args.scenes is not None and args.scenes < 1:
+        raise UsageError("--scenes must be at least 1")
+    if args.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    model = load_hang_model_for_planning(args.model)  # fails on a bad checkpoint before any worker starts
+    if args.method == "optimisation" and model.representation == "pointcloud":
+        raise UsageError("a point-cloud model plans by sampling only: --method sampling")
+    n = args.scenes
+    if args.data:
+        from warp_sdf.training.hang import open_hang_dataset
+
+        ds = open_hang_dataset(args.data)
+        if args.split not in ds.splits:
+            raise UsageError(f"{args.data}: no split {args.split!r} (it has {ds.splits})")
+        total = ds.scene_count(args.split)
+        n = total if n is None else min(n, total)
+    settings = _settings(args, model)
+    out = Path(args.json)
+
+    def postfix(done, row):
+        return {"solved": f"{100 * np.mean([bool(r.get('solved')) for r in done.values()]):.0f}%"}
+
+    done = run_scenes(settings, range(int(n)), Path(str(out) + ".scenes.jsonl"), _solve_scene, _worker_init,
+                      (args.model,), workers=args.workers, use_ray=args.ray, progress=not args.no_progress,
+                      desc="eval hang-plan", postfix=postfix)
+    rows = [done[i] for i in sorted(done) if i < int(n)]
+    summary = summarise_hang(rows, settings, model.describe())
+    from warp_sdf.sim.storage import json_safe
+
+    out.write_text(json.dumps(json_safe(summary), indent=1, allow_nan=False))
+    print(f"eval hang-plan: {summary['scenes']} scenes, solved {100 * summary['solved_share']:.1f} % "
+          f"(by the handle {100 * summary['solved_by_handle_share']:.1f} %), found {100 * summary['found_share']:.1f} %, "
+          f"collision-free {100 * summary['collision_free_share']:.1f} %, stable {100 * summary['stable_share']:.1f} %, "
+          f"median plan time {summary['plan_seconds_median']:.1f} s")
+    print(f"wrote {out} (per scene: {out}.scenes.jsonl)", file=sys.stderr)
+    if args.report:
+        summaries = [summary] + [json.loads(Path(o).read_text()) for o in args.compare]
+        md = write_hang_report(summaries, Path(args.report))
+        print(f"wrote {md}", file=sys.stderr)
+    return 0
+
+
+def run(args) -> int:
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(int(args.threads))
+    if args.restarts < 1:
+        raise UsageError("--restarts must be at least 1")
+    if args.budget is not None and args.budget < 1:
+        raise UsageError("--budget must be at least 1")
+    return _run_eval(args) if args.subcommand == "hang-plan" else _run_plan(args)

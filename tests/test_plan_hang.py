@@ -216,3 +216,27 @@ def test_eval_hang_plan_rows_summary_and_resume(tiny_run, tmp_path, capsys):
     # other settings on the same file are refused
     assert _cli(args[:-2] + ["--method", "sampling"]) == 2
     assert "other settings" in capsys.readouterr().err
+
+
+def test_shipped_hang_checkpoint_ranks_a_hanging_pose_above_a_falling_one():
+    """The shipped H_hang on a stored success of the unseen-seed eval set (hang_eval_s1, scene 2, pose 0)."""
+    from warp_sdf import sim
+    from warp_sdf.training import checkpoint as ckpt
+
+    m = ph.load_hang_model_for_planning(None)
+    meta = ckpt.load_checkpoint(m.path, job="hang").meta
+    for key in ("config", "dataset", "split", "source", "command", "machine", "model_spec"):
+        assert key in meta, key
+    assert Path(m.path).stat().st_size < 4_000_000 and m.spec["grid"]["shape"] == [48, 48, 48]
+    mug = sim.MugShape(0.04326126850660123, 0.10335966074967526, 0.004805825367073998, 0.027464868841730664,
+                       0.0043048387646507855, 1.690112642985815, -0.004695923490137048)
+    hook = sim.HookShape("straight", 0.2918707897756917, 0.010565088570697646, 0.23221358393845873,
+                         0.09637668876907313, 0.0032448465907140424, 0.31822969233620824)
+    scene = ph.make_hang_scene(mug, hook)
+    hangs = [0.08428552746772766, -0.009742672555148602, 0.2903122901916504, -0.6385756134986877, 0.7569652199745178,
+             0.11034783720970154, -0.0839536115527153]
+    beside = list(hangs)
+    beside[1] += 0.1  # 10 cm to the side of the bar, in free air: it falls
+    h, c = ph.evaluate_poses(scene, m, torch.tensor([hangs, beside], dtype=torch.float64))
+    p = np.exp(-h)
+    assert p[0] > 0.8 and p[1] < 0.3 and p[0] > p[1], p

@@ -1,6 +1,6 @@
-"""``warp-sdf bench plan``: wall time to plan one push scene (all its problems) and where it goes.
+"""``warp-sdf bench plan``: wall time to plan one push (or hang) scene (all its problems) and where it goes.
 
-    warp-sdf bench plan --json OUT [--device cpu[,cuda]] [--scenes N] [--seed S] [--model M]
+    warp-sdf bench plan --json OUT [--task push|hang] [--device cpu[,cuda]] [--scenes N] [--seed S] [--model M]
 
 Plans scenes ``0 .. N-1`` of the evaluation stream ``S`` (box and L-shape alternately)
 with the default planning model, per device, and splits each scene's time into the
@@ -71,6 +71,34 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
             "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
 
 
+def bench_plan_hang(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
+                    restarts: int = 20, progress: bool = True) -> dict:
+    """Wall time to plan one hang scene (``restarts`` problems in one batch), split like the push bench."""
+    import torch
+
+    from warp_sdf.planning import hang as ph
+
+    m = ph.load_hang_model_for_planning(model, device)
+    rows = []
+    for i in range(int(scenes)):
+        scene = ph.sample_hang_scene(seed, i)
+        t0 = time.perf_counter()
+        plan = ph.plan_hang(scene, m, ph.HangPlanConfig(restarts=int(restarts)))
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        wall = time.perf_counter() - t0
+        t = plan.timing
+        rows.append({"scene": i, "kind": "hang", "wall_s": wall, "network_forward_s": float(t.get("forward_s", 0.0)),
+                     "kernels_forward_s": 0.0, "backward_s": float(t.get("backward_s", 0.0)), "rollout_s": 0.0,
+                     "solver_other_s": max(0.0, wall - t.get("forward_s", 0.0) - t.get("backward_s", 0.0)),
+                     "network_samples": int(plan.evaluations), "problems": int(restarts),
+                     "verdict": f"{plan.verdict} ({int(plan.restart_found.sum())}/{restarts})"})
+        if progress:
+            print(f"  {device} hang scene {i}: {wall:.1f} s, {rows[-1]['verdict']}", file=sys.stderr, flush=True)
+    return {"device": device, "task": "hang", "model": m.describe(), "rows": rows,
+            "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
+
+
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--json", required=True, metavar="OUT")
     parser.add_argument("--device", default="cpu", help="comma-separated devices, or 'all' (cpu, and cuda if present)")
@@ -78,6 +106,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--seed", type=int, default=11, help="the evaluation stream of the scenes")
     parser.add_argument("--model", default=None)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--task", default="push", choices=["push", "hang"],
+                        help="push: one push scene (all its problems); hang: one hang scene (20 restarts); for hang "
+                             "'network' is the whole forward evaluation (rendering, H_hang, H_coll)")
 
 
 def run(args) -> int:
@@ -86,10 +117,11 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(int(args.threads))
     devices = args.device.split(",") if args.device != "all" else (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-    results = [bench_plan(d.strip(), args.scenes, args.seed, args.model) for d in devices]
+    fn = bench_plan if args.task == "push" else bench_plan_hang
+    results = [fn(d.strip(), args.scenes, args.seed, args.model) for d in devices]
     from warp_sdf.sim.storage import json_safe, source_revision
 
-    out = {"benchmark": "plan push", "commit": source_revision(), "date": time.strftime("%Y-%m-%d"),
+    out = {"benchmark": f"plan {args.task}", "commit": source_revision(), "date": time.strftime("%Y-%m-%d"),
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                        "torch_threads": torch.get_num_threads(),
                        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},

@@ -7,17 +7,18 @@ Given a mug and a hook, find a mug pose ``q in SE(3)`` with
 inside the pose region X, then verify it by dropping the mug in Newton
 (:func:`warp_sdf.sim.check.check_hang_plan`: collision-free start, at rest on the hook).
 
-**Problem.** One problem per restart (up to 20 random initial poses in X, positions
-uniform in X, orientations uniform on SO(3): the paper's restarts), all solved as one
-batch by the pushing planner's solver (:func:`warp_sdf.planning.solver.solve`, the
+**Problem.** One problem per restart (up to 20 initial poses in X: the paper's restarts),
+all solved as one batch by the pushing planner's solver (:func:`warp_sdf.planning.solver.solve`, the
 augmented Lagrangian with its Levenberg-Marquardt inner loop). The decision variable of
 restart b is ``x = (r, w)``: the position ``r`` [m] and a rotation vector ``w`` [rad]
 applied to the restart's initial orientation, ``R = R0_b exp(w)`` (no singularity near
 the start). Residuals, all inequalities ``g <= 0`` scaled to be O(1):
 
 * ``(H_hang - target) / h_threshold`` with ``target = margin * h_threshold`` (aim
-  below the model's threshold, so the found pose is not on the decision boundary);
-* ``H_coll / coll_tol - 1`` (``ws.collision`` of the posed mug and hook SDFs, eq. 7);
+  well below the model's threshold: p >= 0.90 by default, where the model is more
+  precise, so the found pose is not on its decision boundary);
+* ``H_coll / coll_tol - coll_margin`` (``ws.collision`` of the posed mug and hook SDFs,
+  eq. 7);
 * ``(lo - r) / s``, ``(r - hi) / s``: the position stays inside X.
 
 The mug is rendered once per evaluation with ``ws.transform`` (the frame rule of
@@ -25,6 +26,11 @@ The mug is rendered once per evaluation with ``ws.transform`` (the frame rule of
 forward pass and two backward passes (one through the network) per iteration give
 ``d / dq`` of every restart. There is no cost term: any pose that satisfies the
 constraints is a solution.
+
+**Initial poses** (the sampling in "optimisation + sampling"): ``presample`` uniform poses
+(positions uniform in X, orientations uniform on SO(3)) are scored with forward passes
+only and the ``restarts`` best start the optimiser; ``presample = 0`` starts from
+``restarts`` uniform poses (the paper's "optimisation only" row is one such start).
 
 **Stopping rule.** A restart stops as soon as an accepted step makes it feasible
 (``stop_when_feasible``): it is *found* when H_hang <= h_threshold and
@@ -442,8 +448,16 @@ class HangPlanConfig:
 
     Attributes:
         restarts: initial poses (problems solved as one batch).
+        presample: uniform poses scored first (forward passes only, no gradient); the
+            ``restarts`` best of them (least H_hang + H_coll violation) start the optimiser
+            (0: the restarts are uniform poses themselves). This is the "sampling" of the
+            paper's "optimisation + sampling" row; its evaluations count in the budget.
         outer_iterations, inner_iterations: the solver's caps per restart.
-        margin: the H_hang target is ``margin * h_threshold`` (< 1: aim past the threshold).
+        margin: the H_hang target is ``margin * h_threshold`` (< 1: aim past the threshold;
+            0.15 of -log 0.5 is p >= 0.90: the model's precision grows with its confidence).
+        coll_margin: likewise the H_coll target is ``coll_margin * coll_tol`` (1: the
+            tolerance itself; measured, 0.5 pushed the mug away from the hook and none of 30
+            optimised poses hung, against 5 of 30 at 1.0: a mug hangs from close to the bar).
         coll_tol: H_coll tolerance [m^3].
         sharpness: the collision sigmoid's slope [1/m] (None: ``4 / spacing``).
         enough_found: stop the whole solve once this many restarts are found (0: never).
@@ -453,9 +467,11 @@ class HangPlanConfig:
     """
 
     restarts: int = 20
+    presample: int = 200
     outer_iterations: int = 6
     inner_iterations: int = 6
-    margin: float = 0.5
+    margin: float = 0.15
+    coll_margin: float = 1.0
     coll_tol: float = COLL_TOL
     sharpness: float | None = None
     enough_found: int = 0
@@ -505,6 +521,7 @@ class HangPlan:
     seconds: float
     method: str
     history: list = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
 
     @property
     def verdict(self) -> str:
@@ -518,7 +535,7 @@ class HangPlan:
                 "evaluations": int(self.evaluations), "seconds": float(self.seconds),
                 "poses": self.poses.tolist(), "initial_poses": self.initial_poses.tolist(),
                 "restart_h_hang": self.restart_h_hang.tolist(), "restart_h_coll": self.restart_h_coll.tolist(),
-                "history": self.history}
+                "history": self.history, "timing": self.timing}
 
 
 def _coll(scene: HangScene, mug: torch.Tensor, sharpness) -> torch.Tensor:
@@ -580,8 +597,16 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     t0 = time.perf_counter()
     ev0 = model.evaluations
     rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(0x4A6,)))
-    q_init = random_poses(rng, cfg.restarts, scene.region, scene.grid) if initial_poses is None else \
-        np.asarray(initial_poses, np.float64).reshape(-1, 7)
+    if initial_poses is not None:
+        q_init = np.asarray(initial_poses, np.float64).reshape(-1, 7)
+    elif cfg.presample > cfg.restarts:
+        cand = random_poses(rng, int(cfg.presample), scene.region, scene.grid)
+        hc, cc = evaluate_poses(scene, model, torch.as_tensor(cand), cfg.sharpness)
+        score = np.maximum(hc - cfg.margin * model.h_threshold, 0) / model.h_threshold + \
+            np.maximum(cc / cfg.coll_tol - cfg.coll_margin, 0)
+        q_init = cand[np.argsort(score + 1e-3 * hc, kind="stable")[:cfg.restarts]]
+    else:
+        q_init = random_poses(rng, cfg.restarts, scene.region, scene.grid)
     q0 = torch.as_tensor(q_init[:, 3:] / np.linalg.norm(q_init[:, 3:], axis=1, keepdims=True))
     lo = torch.as_tensor(scene.region[0])
     hi = torch.as_tensor(scene.region[1])
@@ -595,7 +620,7 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
         h = model.energy(scene, q, mug)
         c = _coll(scene, mug.float(), cfg.sharpness).to(x.dtype)
         g_h = ((h - target) / h_thr)[:, None]
-        g_c = (c / tol - 1.0)[:, None]
+        g_c = (c / tol - cfg.coll_margin)[:, None]
         r = x[:, :3]
         g_b = torch.cat([(lo.to(x.dtype) - r), (r - hi.to(x.dtype))], dim=1) / cfg.pos_scale
         empty = x.new_zeros(x.shape[0], 0)
@@ -632,7 +657,8 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
                     h_threshold=h_thr, coll_tol=tol, restart=best, poses=poses, initial_poses=q_init,
                     restart_h_hang=h, restart_h_coll=c, restart_found=found,
                     evaluations=model.evaluations - ev0, seconds=time.perf_counter() - t0,
-                    method="optimisation", history=history)
+                    method="optimisation", history=history,
+                    timing={k: float(v) for k, v in (res.timing or {}).items()})
 
 
 def sample_hang(scene: HangScene, model: HangModel, *, budget: int, kappa: float | None = None,

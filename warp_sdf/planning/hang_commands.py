@@ -76,7 +76,8 @@ class HangOutcome:
         return out
 
 
-def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, budget: int | None = None,
+def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, presample: int = 200,
+                        budget: int | None = None,
                         kappa: float | None = None, check: bool = True, seed: int = 0, progress=None,
                         config=None) -> HangOutcome:
     """Plan a mug pose on ``scene`` with ``model`` and drop-test it in Newton."""
@@ -84,7 +85,7 @@ def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts:
     from warp_sdf.sim.check import check_hang_plan
 
     if method == "optimisation":
-        cfg = config or ph.HangPlanConfig(restarts=int(restarts), seed=int(seed))
+        cfg = config or ph.HangPlanConfig(restarts=int(restarts), presample=int(presample), seed=int(seed))
         plan = ph.plan_hang(scene, model, cfg, progress=progress)
     elif method == "sampling":
         plan = ph.sample_hang(scene, model, budget=int(budget or DEFAULT_BUDGET), kappa=kappa, seed=int(seed))
@@ -173,6 +174,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="a hang checkpoint (default: the shipped H_hang)")
     parser.add_argument("--method", default="optimisation", choices=METHODS)
     parser.add_argument("--restarts", type=int, default=20, help="optimisation: initial poses (one batch)")
+    parser.add_argument("--presample", type=int, default=200,
+                        help="optimisation: uniform poses scored first, the --restarts best start the optimiser "
+                             "(0: the restarts are uniform poses)")
     parser.add_argument("--budget", type=int, default=None,
                         help=f"sampling: model evaluations at most (default {DEFAULT_BUDGET})")
     parser.add_argument("--kappa", type=float, default=None,
@@ -238,7 +242,8 @@ def _run_plan(args) -> int:
     scene = scene_from_args(args)
     model = load_hang_model_for_planning(args.model)
     print(f"plan hang: region {np.round(scene.region, 3).tolist()}, model: {model.describe()}", file=sys.stderr)
-    out = plan_and_check_hang(scene, model, method=args.method, restarts=args.restarts, budget=args.budget,
+    out = plan_and_check_hang(scene, model, method=args.method, restarts=args.restarts, presample=args.presample,
+                              budget=args.budget,
                               kappa=args.kappa, check=not args.no_check, progress=HangProgress(not args.quiet))
     print_hang_outcome(out)
     if args.json:
@@ -293,6 +298,7 @@ def _solve_scene(job: tuple) -> dict:
         else:
             scene = ph.sample_hang_scene(settings["seed"], index)
         out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"],
+                                  presample=settings.get("presample", 0),
                                   budget=settings["budget"], kappa=settings["kappa"], seed=index)
     except Exception as e:  # one scene's failure is a result, not the end of the evaluation
         return {"index": int(index), "error": f"{type(e).__name__}: {e}", "solved": False, "found": False,
@@ -308,6 +314,7 @@ def _solve_scene(job: tuple) -> dict:
 def _settings(args, model) -> dict:
     return {"data": str(Path(args.data).resolve()) if args.data else None, "split": args.split if args.data else None,
             "seed": args.seed, "method": args.method, "restarts": int(args.restarts) if args.method == "optimisation" else 0,
+            "presample": int(args.presample) if args.method == "optimisation" else 0,
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
             "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label")}
 
@@ -330,7 +337,8 @@ def summarise_hang(rows: list, settings: dict, model: str) -> dict:
 
 def _label(s: dict) -> str:
     st = s["settings"]
-    m = st["method"] + (f" ({st['restarts']} restart{'s' if st['restarts'] != 1 else ''})"
+    m = st["method"] + (f" ({st['restarts']} restart{'s' if st['restarts'] != 1 else ''}, "
+                        f"{st.get('presample', 0)} presampled)"
                         if st["method"] == "optimisation" else f" (kappa {st['kappa'] or 'threshold'})")
     where = f"{Path(st['data']).name}/{st['split']}" if st.get("data") else f"seed {st['seed']}"
     return f"{st.get('model_kind')} {m}, {where}"

@@ -767,7 +767,9 @@ def generate(kind: str, config, seed: int, out, workers: int = 1, use_ray: bool 
             # spawned worker compiles the same modules at the same time
             _warm_kernels(kind, config, seed)
             ctx = mp.get_context("spawn")
-            with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init) as pool:
+            from warp_sdf._signals import sigterm_as_interrupt
+
+            with sigterm_as_interrupt(), ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init) as pool:
                 for entry in pool.imap_unordered(_job_star, jobs):
                     _record(entry)
     finally:

@@ -354,3 +354,34 @@ def test_scenes_flag_overrides_the_preset_counts(tmp_path):
         with pytest.raises(UsageError, match=msg):
             datagen.parse_scenes("hang", bad, paper)
     assert cli.main(["datagen", "hang", "--config", "small", "--scenes", "val=3", "--out", str(tmp_path / "h")]) == 2
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_workers_and_keeps_finished_shards(tmp_path):
+    """SIGTERM to a multi-worker datagen: exit 130 as for Ctrl-C, no orphaned worker, resumable."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "push"
+    cmd = [sys.executable, "-m", "warp_sdf.cli", "datagen", "push", "--config", "small", "--scenes", "60",
+           "--seed", "0", "--out", str(out), "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while proc.poll() is None and time.time() - t0 < 240 and not list(out.glob("shards/shard-*.npz")):
+        time.sleep(0.2)
+    assert proc.poll() is None, "the job ended before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err.decode()[-2000:]
+    left = ""
+    for _ in range(50):  # the pool's workers and multiprocessing's resource tracker exit within seconds
+        time.sleep(0.2)
+        left = subprocess.run(["ps", "-o", "pid=,args=", "-g", str(proc.pid)], capture_output=True, text=True).stdout
+        if not left.strip():
+            break
+    assert not left.strip(), left  # nothing of its process group is left
+    ds = storage.open_dataset(out, allow_partial=True)
+    assert 0 < len(ds.shards) < 30

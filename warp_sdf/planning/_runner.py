@@ -116,8 +116,10 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
             import multiprocessing as mp
 
             ctx = mp.get_context("spawn")
-            with ctx.Pool(processes=min(workers, len(jobs)), initializer=worker_init,
-                          initargs=(*initargs, 1)) as pool:
+            from warp_sdf._signals import sigterm_as_interrupt
+
+            with sigterm_as_interrupt(), ctx.Pool(processes=min(workers, len(jobs)), initializer=worker_init,
+                                                  initargs=(*initargs, 1)) as pool:
                 for row in pool.imap_unordered(solve, jobs):
                     record(row)
     finally:

@@ -32,7 +32,7 @@ def scene():
     return ph.make_hang_scene(sim.sample_mug(rng), sim.sample_hook(rng), task=SMALL)
 
 
-def _stub(scene, offset=(0.0, 0.07, 0.0)):
+def _stub(scene, offset=(0.0, 0.055, 0.0)):
     """Success where the mug's centroid is ``offset`` from X's centre (beside the bar: collision-free)."""
     target = np.asarray(offset)  # centred coordinates: X's centre is the grid's centre
     return ph.HangModel(HangTargetStub(scene.centred_grid, target),
@@ -55,7 +55,7 @@ def test_pose_parametrisation_is_a_rotation_about_the_start():
 
 def test_optimiser_finds_the_stub_optimum_off_the_hook(scene):
     model, target = _stub(scene)
-    plan = ph.plan_hang(scene, model, ph.HangPlanConfig(restarts=6, seed=1))
+    plan = ph.plan_hang(scene, model, ph.HangPlanConfig(restarts=6, seed=1, margin=0.15))
     assert plan.found and plan.verdict == "found" and plan.restart_found.sum() >= 2
     assert plan.h_hang <= model.h_threshold and plan.h_coll <= plan.coll_tol
     assert np.all(plan.pose[:3] >= scene.region[0] - 1e-6) and np.all(plan.pose[:3] <= scene.region[1] + 1e-6)

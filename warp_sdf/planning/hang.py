@@ -15,8 +15,8 @@ applied to the restart's initial orientation, ``R = R0_b exp(w)`` (no singularit
 the start). Residuals, all inequalities ``g <= 0`` scaled to be O(1):
 
 * ``(H_hang - target) / h_threshold`` with ``target = margin * h_threshold`` (aim
-  well below the model's threshold: p >= 0.90 by default, where the model is more
-  precise, so the found pose is not on its decision boundary);
+  well below the model's threshold: p >= 0.98 by default, so that the found pose is
+  deep in the predicted success region, not on its boundary);
 * ``H_coll / coll_tol - coll_margin`` (``ws.collision`` of the posed mug and hook SDFs,
   eq. 7);
 * ``(lo - r) / s``, ``(r - hi) / s``: the position stays inside X.
@@ -77,10 +77,15 @@ __all__ = [
     "pose_from_x",
 ]
 
-#: default H_coll tolerance [m^3]: 0.2 cm^3 of sigmoid-smoothed overlap (``ws.collision`` at its
-#: default sharpness 4 / spacing on the paper's 48^3 grid). Measured on 200 stored drops of the
-#: paper-config data: 92 % of the collision-free starts are below it, 5 % of the colliding ones.
-COLL_TOL = 0.2e-6
+#: H_coll's sigmoid slope, in units of 1 / grid spacing (``ws.collision``'s own default is 4):
+#: twice as sharp separates collision-free from colliding starts far better on the paper's
+#: 48^3 grid (measured on 400 stored drops of the paper-config data, see COLL_TOL).
+COLL_SHARPNESS = 8.0
+#: default H_coll tolerance [m^3]: 0.01 cm^3 of sigmoid-smoothed overlap at COLL_SHARPNESS.
+#: Measured on 400 stored drops (20 scenes of hang_s0_375): 95 % of the starts the drop test
+#: found collision-free are below it and none of the colliding ones (at slope 4 / spacing and
+#: 0.2 cm^3, 5 of 11 planned poses started in collision in Newton).
+COLL_TOL = 0.01e-6
 
 
 # ---------------------------------------------------------------------------- scenes
@@ -454,12 +459,14 @@ class HangPlanConfig:
             paper's "optimisation + sampling" row; its evaluations count in the budget.
         outer_iterations, inner_iterations: the solver's caps per restart.
         margin: the H_hang target is ``margin * h_threshold`` (< 1: aim past the threshold;
-            0.15 of -log 0.5 is p >= 0.90: the model's precision grows with its confidence).
+            0.03 of -log 0.5 is p >= 0.98). Measured with the shipped model on 10 unseen-seed
+            scenes: at p >= 0.90 (margin 0.15) the optimised poses stopped on that boundary and
+            1 of 10 chosen poses hung; at margin 0.03 (and presample 400) 9 of 10 did.
         coll_margin: likewise the H_coll target is ``coll_margin * coll_tol`` (1: the
             tolerance itself; measured, 0.5 pushed the mug away from the hook and none of 30
             optimised poses hung, against 5 of 30 at 1.0: a mug hangs from close to the bar).
         coll_tol: H_coll tolerance [m^3].
-        sharpness: the collision sigmoid's slope [1/m] (None: ``4 / spacing``).
+        sharpness: the collision sigmoid's slope [1/m] (None: ``COLL_SHARPNESS / spacing``).
         enough_found: stop the whole solve once this many restarts are found (0: never).
         seed: the initial poses' random stream.
         max_step: the solver's trust region per step: 1 cm and ``rot_scale`` rad per unit.
@@ -467,10 +474,10 @@ class HangPlanConfig:
     """
 
     restarts: int = 20
-    presample: int = 200
+    presample: int = 400
     outer_iterations: int = 6
     inner_iterations: int = 6
-    margin: float = 0.15
+    margin: float = 0.03
     coll_margin: float = 1.0
     coll_tol: float = COLL_TOL
     sharpness: float | None = None
@@ -540,7 +547,8 @@ class HangPlan:
 
 def _coll(scene: HangScene, mug: torch.Tensor, sharpness) -> torch.Tensor:
     hook = scene.sdf_hook.to(mug.dtype).expand_as(mug)
-    return ws.collision(mug, hook, scene.centred_grid, sharpness=sharpness)
+    a = COLL_SHARPNESS / min(scene.grid.spacing) if sharpness is None else float(sharpness)
+    return ws.collision(mug, hook, scene.centred_grid, sharpness=a)
 
 
 def _render(scene: HangScene, q: torch.Tensor) -> torch.Tensor:

@@ -76,7 +76,7 @@ class HangOutcome:
         return out
 
 
-def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, presample: int = 200,
+def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, presample: int = 400,
                         budget: int | None = None,
                         kappa: float | None = None, check: bool = True, seed: int = 0, progress=None,
                         config=None) -> HangOutcome:
@@ -174,7 +174,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="a hang checkpoint (default: the shipped H_hang)")
     parser.add_argument("--method", default="optimisation", choices=METHODS)
     parser.add_argument("--restarts", type=int, default=20, help="optimisation: initial poses (one batch)")
-    parser.add_argument("--presample", type=int, default=200,
+    parser.add_argument("--presample", type=int, default=400,
                         help="optimisation: uniform poses scored first, the --restarts best start the optimiser "
                              "(0: the restarts are uniform poses)")
     parser.add_argument("--budget", type=int, default=None,

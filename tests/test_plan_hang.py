@@ -240,3 +240,19 @@ def test_shipped_hang_checkpoint_ranks_a_hanging_pose_above_a_falling_one():
     h, c = ph.evaluate_poses(scene, m, torch.tensor([hangs, beside], dtype=torch.float64))
     p = np.exp(-h)
     assert p[0] > 0.8 and p[1] < 0.3 and p[0] > p[1], p
+
+
+@pytest.mark.slow
+def test_a_foreign_mug_mesh_is_planned_and_dropped(tmp_path, capsys):
+    """A mug mesh from outside the procedural family (examples/foreign_mug.py) on a hook mesh, the shipped model."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "examples"))
+    import foreign_mug
+
+    foreign_mug.main(str(tmp_path))
+    out = tmp_path / "plan.json"
+    assert _cli(["plan", "hang", "--mug-mesh", str(tmp_path / "mug.obj"), "--hook-mesh", str(tmp_path / "hook.stl"),
+                 "--restarts", "6", "--presample", "100", "--json", str(out), "--quiet"]) == 0
+    js = json.loads(out.read_text())
+    assert js["plan"]["found"] and js["collision_free"], js["plan"]  # H_coll keeps a foreign mesh off the hook
+    assert js["scene"]["mug"] == {"mesh": str((tmp_path / "mug.obj").resolve())}
+    assert "drop test (Newton)" in capsys.readouterr().out

@@ -127,13 +127,18 @@ class HangScene:
         return obj.mesh() if hasattr(obj, "mesh") else obj
 
     def to_json(self) -> dict:
-        def spec(obj):
-            return obj.to_dict() if hasattr(obj, "to_dict") else {"mesh": self.source.get(f"{id(obj)}")}
+        """Where the scene came from, X, X_h, and the mug / hook specs (shape parameters or mesh files)."""
 
-        return {"source": self.source, "region": np.asarray(self.region).tolist(),
+        def spec(name, obj):
+            given = self.source.get(f"{name}_spec")
+            if given is not None:
+                return given
+            return obj.to_dict() if hasattr(obj, "to_dict") else {"mesh": None}
+
+        return {"source": {k: v for k, v in self.source.items() if not k.endswith("_spec")},
+                "region": np.asarray(self.region).tolist(),
                 "grid": {"lo": list(self.grid.lo), "hi": list(self.grid.hi), "shape": list(self.grid.shape)},
-                "mug": self.source.get("mug_spec") or spec(self.mug),
-                "hook": self.source.get("hook_spec") or spec(self.hook)}
+                "mug": spec("mug", self.mug), "hook": spec("hook", self.hook)}
 
 
 def mesh_pose_region(hook_mesh, margin: float = 0.06, post_clearance: float = 0.02) -> np.ndarray:

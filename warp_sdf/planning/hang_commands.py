@@ -192,6 +192,8 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
         src.add_argument("--scenes", type=int, default=None, help="generated scenes 0..N-1 of --seed (or the "
                                                                   "first N of the split)")
         src.add_argument("--seed", type=int, default=None)
+        src.add_argument("--mug-mesh", default=None, metavar="FILE",
+                         help="with --scenes/--seed: this mesh as the mug of every scene (the stream's hooks)")
         _common(parser)
         parser.add_argument("--json", required=True, metavar="OUT", help="summary; rows in OUT.scenes.jsonl")
         parser.add_argument("--report", default=None, metavar="DIR", help="markdown report")
@@ -297,6 +299,9 @@ def _solve_scene(job: tuple) -> dict:
             scene = ph.hang_scene_from_dataset(_WORKER["ds"], settings["split"], index)
         else:
             scene = ph.sample_hang_scene(settings["seed"], index)
+            if settings.get("mug_mesh"):  # the stream's hook, the mesh as the mug
+                scene = ph.make_hang_scene(ph.load_mesh(settings["mug_mesh"], "mug"), scene.hook,
+                                           source={**scene.source, "mug_spec": {"mesh": settings["mug_mesh"]}})
         out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"],
                                   presample=settings.get("presample", 0),
                                   budget=settings["budget"], kappa=settings["kappa"], seed=index)
@@ -316,7 +321,8 @@ def _settings(args, model) -> dict:
             "seed": args.seed, "method": args.method, "restarts": int(args.restarts) if args.method == "optimisation" else 0,
             "presample": int(args.presample) if args.method == "optimisation" else 0,
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
-            "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label")}
+            "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label"),
+            **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {})}
 
 
 def summarise_hang(rows: list, settings: dict, model: str) -> dict:
@@ -341,6 +347,8 @@ def _label(s: dict) -> str:
                         f"{st.get('presample', 0)} presampled)"
                         if st["method"] == "optimisation" else f" (kappa {st['kappa'] or 'threshold'})")
     where = f"{Path(st['data']).name}/{st['split']}" if st.get("data") else f"seed {st['seed']}"
+    if st.get("mug_mesh"):
+        where += f", mug {Path(st['mug_mesh']).name}"
     return f"{st.get('model_kind')} {m}, {where}"
 
 
@@ -376,6 +384,12 @@ def _run_eval(args) -> int:
         raise UsageError("give --data DIR [--split eval] or --scenes N --seed S")
     if args.seed is not None and args.scenes is None:
         raise UsageError("--seed needs --scenes N")
+    if args.mug_mesh is not None:
+        if args.data is not None:
+            raise UsageError("--mug-mesh goes with --scenes N --seed S (generated hooks), not --data")
+        from warp_sdf.planning.hang import load_mesh
+
+        load_mesh(args.mug_mesh, "mug")  # a bad file is refused before any scene runs
     if args.scenes is not None and args.scenes < 1:
         raise UsageError("--scenes must be at least 1")
     if args.workers < 1:

@@ -83,6 +83,18 @@ def test_sampling_respects_its_budget_and_threshold(scene):
     assert not s2.found and s2.evaluations == 45
 
 
+def test_point_cloud_models_sample(scene):
+    """A point-cloud checkpoint's spec ("points") is recognised and scores float64 poses (sampling's)."""
+    from warp_sdf.training.hang_models import build_hang_model
+
+    net = build_hang_model("pointcloud", 0.16, point_feature=16, hidden=8)
+    model = ph.HangModel(net, {"kind": "pointcloud", "representation": "points", "point_count": 32,
+                               "h_threshold": float(np.log(2))})
+    assert model.representation == "pointcloud"
+    s = ph.sample_hang(scene, model, budget=8, batch=4, kappa=1e-9)
+    assert s.evaluations == 8 and np.isfinite(s.h_hang) and np.isfinite(s.restart_h_hang).all()
+
+
 def test_point_cloud_models_do_not_optimise(scene):
     model, _ = _stub(scene)
     model.representation = "pointcloud"

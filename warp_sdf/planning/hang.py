@@ -327,7 +327,9 @@ class HangModel:
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.spec, self.meta, self.path = dict(spec), dict(meta or {}), path
-        self.representation = spec.get("representation", "sdf")
+        # the checkpoint's spec names the input: "sdf" (the SDF and occupancy CNNs take SDFs) or "points"
+        self.representation = "pointcloud" if spec.get("representation") == "points" or \
+            spec.get("kind") == "pointcloud" else "sdf"
         self.h_threshold = float(spec.get("h_threshold", math.log(2.0)))
         self.evaluations = 0
         self._points: dict = {}
@@ -352,14 +354,15 @@ class HangModel:
         from warp_sdf.training import hang as th
 
         self.evaluations += int(q.shape[0])
+        dtype = next(iter(self.model.parameters()), torch.zeros((), dtype=torch.float32)).dtype
         if self.representation == "pointcloud":
             mug_pts, hook_pts = self.points(scene)
-            return th.h_hang_points(self.model, q, mug_pts.to(q.dtype), hook_pts.to(q.dtype), scene.grid)
+            return th.h_hang_points(self.model, q.to(dtype), mug_pts.to(dtype), hook_pts.to(dtype),
+                                    scene.grid).to(q.dtype)
         B = q.shape[0]
         if mug_sdf is None:
             mug_sdf = th.render_mug(scene.sdf_mug.to(q.dtype).expand(B, *scene.grid.shape), q, scene.grid.lo,
                                     scene.grid.hi, scene.grid.shape)
-        dtype = next(iter(self.model.parameters()), torch.zeros((), dtype=torch.float32)).dtype
         logit = self.model({"mug_sdf": mug_sdf.to(dtype), "hook_sdf": scene.sdf_hook.to(dtype).expand(B, *scene.grid.shape)})
         return th.energy(logit).to(q.dtype)
 

@@ -133,8 +133,13 @@ def run(args) -> int:
             print(f"{r['device']:<7}{str(row['scene']) + ' ' + row['kind']:<14}{row['wall_s']:>8.1f}"
                   f"{row['network_forward_s']:>9.1f}{row['kernels_forward_s']:>9.1f}{row['backward_s']:>9.1f}"
                   f"{row['rollout_s']:>9.1f}{row['solver_other_s']:>8.1f}{row['network_samples']:>9}  {row['verdict']}")
-    print("(seconds per scene: network = H_F forward incl. rendering; kernels = analytic terms; backward = the "
-          "Jacobians' backward passes; solver = the rest)")
+    if args.task == "push":
+        print("(seconds per scene: network = H_F forward incl. rendering; kernels = analytic terms; backward = the "
+              "Jacobians' backward passes; solver = the rest)")
+    else:
+        print("(seconds per scene: network = the solver's forward evaluations (rendering, H_hang, H_coll); backward = "
+              "the Jacobians' backward passes; solver = the rest: scoring the presampled and final poses, linear "
+              "algebra)")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(json_safe(out), indent=1, allow_nan=False))
     print(f"wrote {args.json}", file=sys.stderr)

@@ -271,3 +271,14 @@ def test_a_foreign_mug_mesh_is_planned_and_dropped(tmp_path, capsys):
     assert js["by_handle"] is False  # not computed for a mesh mug (sim.handle_threaded needs a MugShape)
     assert js["scene"]["mug"] == {"mesh": str((tmp_path / "mug.obj").resolve())}
     assert "drop test (Newton)" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_bench_plan_covers_hanging(tmp_path, capsys):
+    out = tmp_path / "b.json"
+    assert _cli(["bench", "plan", "--task", "hang", "--scenes", "1", "--json", str(out)]) == 0
+    js = json.loads(out.read_text())
+    row = js["results"][0]["rows"][0]
+    assert js["benchmark"] == "plan hang" and row["problems"] == 20 and row["wall_s"] > 0
+    assert row["network_forward_s"] + row["backward_s"] <= row["wall_s"] and row["network_samples"] > 400
+    assert "presampled" in capsys.readouterr().out

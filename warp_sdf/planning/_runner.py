@@ -15,7 +15,26 @@ from typing import Callable
 
 from warp_sdf.errors import UsageError
 
-__all__ = ["settings_key", "read_done", "run_scenes"]
+__all__ = ["settings_key", "read_done", "run_scenes", "WORKER", "init_worker"]
+
+#: per-process state of an evaluation's worker: ``model_name`` (set by :func:`init_worker`),
+#: and whatever the scene function caches there (its loaded model, an open dataset)
+WORKER: dict = {}
+
+
+def init_worker(model: str | None, threads: int) -> None:
+    """Prepare a process for scenes: Ctrl-C left to the parent, Warp quiet, torch threads, the model's name."""
+    import signal
+
+    import torch
+
+    from warp_sdf._quiet import init_warp
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    init_warp()
+    torch.set_num_threads(max(1, int(threads)))
+    WORKER.clear()
+    WORKER["model_name"] = model
 
 
 def settings_key(settings: dict) -> str:
@@ -41,15 +60,15 @@ def read_done(path: Path, key: str) -> dict:
     return done
 
 
-def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict],
-               worker_init: Callable, initargs: tuple, *, workers: int = 1, use_ray: bool = False,
+def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict], model: str | None, *,
+               workers: int = 1, use_ray: bool = False,
                progress: bool = True, desc: str = "eval", postfix: Callable[[dict, dict], dict] | None = None) -> dict:
     """Solve every scene index not yet in ``rows_path``; returns ``index -> row`` of all finished ones.
 
     Args:
         solve: ``solve((settings, index)) -> row`` (a dict with ``index``); a picklable
-            module-level function for workers.
-        worker_init: ``worker_init(*initargs, threads)`` prepares a process (model, threads).
+            module-level function for workers; it finds ``WORKER["model_name"]``.
+        model: the model name or checkpoint each process loads (None: the shipped default).
         postfix: ``postfix(done, row) -> dict`` for the progress bar.
     """
     import sys
@@ -94,7 +113,7 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
             @ray.remote(num_cpus=1)
             def remote(job, _state={}):
                 if not _state:
-                    worker_init(*initargs, 1)
+                    init_worker(model, 1)
                     _state["ready"] = True
                 return solve(job)
 
@@ -108,7 +127,7 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
         elif workers == 1:
             import signal
 
-            worker_init(*initargs, max(1, os.cpu_count() or 1))
+            init_worker(model, max(1, os.cpu_count() or 1))
             signal.signal(signal.SIGINT, signal.default_int_handler)
             for job in jobs:
                 record(solve(job))
@@ -118,8 +137,8 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
             ctx = mp.get_context("spawn")
             from warp_sdf._signals import sigterm_as_interrupt
 
-            with sigterm_as_interrupt(), ctx.Pool(processes=min(workers, len(jobs)), initializer=worker_init,
-                                                  initargs=(*initargs, 1)) as pool:
+            with sigterm_as_interrupt(), ctx.Pool(processes=min(workers, len(jobs)), initializer=init_worker,
+                                                  initargs=(model, 1)) as pool:
                 for row in pool.imap_unordered(solve, jobs):
                     record(row)
     finally:

@@ -24,7 +24,7 @@ import numpy as np
 from warp_sdf.errors import UsageError
 
 __all__ = ["add_arguments", "run", "default_model", "load_model", "ProgressPrinter", "print_outcome",
-           "scene_from_args"]
+           "scene_from_args", "write_outputs"]
 
 
 def default_model() -> str:
@@ -132,6 +132,22 @@ def config_from_args(args, dynamics):
                       use_contact=not args.no_contact)
 
 
+def write_outputs(args, outcome, record, application_id: str) -> None:
+    """``--json``: the outcome's JSON (strict, NaN as null); ``--rerun``: ``record(rec, outcome)`` into a new .rrd."""
+    if args.json:
+        from warp_sdf.sim.storage import json_safe
+
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(json_safe(outcome.to_json()), indent=1, allow_nan=False))
+        print(f"wrote {args.json}", file=sys.stderr)
+    if args.rerun:
+        from warp_sdf import viz
+
+        rec = viz.new_recording(args.rerun, application_id=application_id)
+        record(rec, outcome)
+        print(f"wrote {args.rerun}", file=sys.stderr)
+
+
 def run(args) -> int:
     import torch
 
@@ -147,18 +163,7 @@ def run(args) -> int:
     outcome = plan_and_check(scene, dyn, config_from_args(args, dyn), check=not args.no_check, device=args.device,
                              progress=ProgressPrinter(enabled=not args.quiet), model=dyn.describe())
     print_outcome(outcome)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        from warp_sdf.sim.storage import json_safe
-
-        Path(args.json).write_text(json.dumps(json_safe(outcome.to_json()), indent=1, allow_nan=False))
-        print(f"wrote {args.json}", file=sys.stderr)
-    if args.rerun:
-        from warp_sdf import viz
-
-        rec = viz.new_recording(args.rerun, application_id="warp_sdf_plan_push")
-        record_outcome(rec, outcome)
-        print(f"wrote {args.rerun}", file=sys.stderr)
+    write_outputs(args, outcome, record_outcome, "warp_sdf_plan_push")
     if args.png:
         Path(args.png).parent.mkdir(parents=True, exist_ok=True)
         plot_outcome(outcome, args.png)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_sdf.errors import UsageError
-from warp_sdf.planning._runner import read_done, run_scenes, settings_key
+from warp_sdf.planning._runner import WORKER, read_done, run_scenes, settings_key
 
 __all__ = ["add_arguments", "run", "evaluate_push_plans", "summarise", "write_report"]
 
@@ -43,29 +43,12 @@ def _settings(args) -> dict:
 
 # --------------------------------------------------------------------------- one scene (also in workers)
 
-_WORKER = {}
-
-
-def _worker_init(model: str | None, threads: int) -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    import torch
-
-    from warp_sdf._quiet import init_warp
-
-    init_warp()
-    torch.set_num_threads(max(1, int(threads)))
-    _WORKER.clear()
-    _WORKER["model_name"] = model
-
-
 def _model():
-    if "model" not in _WORKER:
+    if "model" not in WORKER:
         from warp_sdf.planning.commands import load_model
 
-        _WORKER["model"] = load_model(_WORKER.get("model_name"))
-    return _WORKER["model"]
+        WORKER["model"] = load_model(WORKER.get("model_name"))
+    return WORKER["model"]
 
 
 def _solve_scene(job: tuple) -> dict:
@@ -113,7 +96,7 @@ def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers:
         return {"median": f"{100 * float(np.median(cov)):.1f}%", "last": f"{100 * row['coverage']:.1f}%"}
 
     done = run_scenes(settings, range(int(scenes)), Path(str(out_json) + ".scenes.jsonl"), _solve_scene,
-                      _worker_init, (model,), workers=workers, use_ray=use_ray, progress=progress,
+                      model, workers=workers, use_ray=use_ray, progress=progress,
                       desc="eval push-plan", postfix=postfix)
     return [done[i] for i in sorted(done) if i < int(scenes)]
 

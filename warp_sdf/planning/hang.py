@@ -418,29 +418,11 @@ def load_hang_model_for_planning(name_or_path: str | None = None, device: str = 
 # ---------------------------------------------------------------------------- poses
 
 
-def _quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of xyzw quaternions (..., 4)."""
-    ax, ay, az, aw = a.unbind(-1)
-    bx, by, bz, bw = b.unbind(-1)
-    return torch.stack([aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx,
-                        aw * bz + ax * by - ay * bx + az * bw,
-                        aw * bw - ax * bx - ay * by - az * bz], dim=-1)
-
-
-def _expmap(w: torch.Tensor) -> torch.Tensor:
-    """Rotation vectors (..., 3) -> unit xyzw quaternions, smooth at 0."""
-    th2 = (w * w).sum(-1, keepdim=True)
-    th = torch.sqrt(th2 + 1e-24)
-    half = 0.5 * th
-    small = th2 < 1e-8
-    k = torch.where(small, 0.5 - th2 / 48.0, torch.sin(half) / th)
-    return torch.cat([k * w, torch.cos(half)], dim=-1)
-
-
 def pose_from_x(x: torch.Tensor, q0: torch.Tensor) -> torch.Tensor:
     """``(B, 7)`` poses from ``x = (r, w)`` ``(B, 6)`` and initial unit quaternions ``q0`` ``(B, 4)``."""
-    return torch.cat([x[:, :3], _quat_mul(q0, _expmap(x[:, 3:]))], dim=1)
+    from warp_sdf.planning.problem import _quat_exp, _quat_mul
+
+    return torch.cat([x[:, :3], _quat_mul(q0, _quat_exp(x[:, 3:]))], dim=1)
 
 
 def random_poses(rng: np.random.Generator, n: int, region: np.ndarray, grid: ws.Grid) -> np.ndarray:
@@ -603,7 +585,7 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
         initial_poses: ``(R, 7)`` starts instead of random ones.
         progress: called with the solver's progress dicts (plus ``found``).
     """
-    from warp_sdf.planning.solver import Evaluation, SolverConfig, solve
+    from warp_sdf.planning.solver import Evaluation, SolverConfig, Structure, solve
 
     cfg = config or HangPlanConfig()
     if model.representation == "pointcloud":
@@ -632,9 +614,9 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
 
     def fn(x: torch.Tensor, index: torch.Tensor) -> Evaluation:
         q = pose_from_x(x, q0[index].to(x.dtype))
-        mug = _render(scene, q.float()).to(x.dtype)
+        mug = _render(scene, q.float())
         h = model.energy(scene, q, mug)
-        c = _coll(scene, mug.float(), cfg.sharpness).to(x.dtype)
+        c = _coll(scene, mug, cfg.sharpness).to(x.dtype)
         g_h = ((h - target) / h_thr)[:, None]
         g_c = (c / tol - cfg.coll_margin)[:, None]
         r = x[:, :3]
@@ -645,24 +627,16 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
 
     x0 = torch.cat([torch.as_tensor(q_init[:, :3]), torch.zeros(len(q_init), 3, dtype=torch.float64)], dim=1)
     scale = torch.tensor([cfg.pos_scale] * 3 + [cfg.rot_scale] * 3, dtype=torch.float64)
-    from warp_sdf.planning.solver import Structure
-
     # groups: H_hang (one backward pass through the CNN), H_coll, the six bounds (cheap, one each)
     m = 8
-    structure = Structure(group=torch.tensor([0, 1, 2, 3, 4, 5, 6, 7]), support=torch.ones(m, 6, dtype=torch.bool))
-    history: list = []
-
-    def on_progress(info: dict) -> None:
-        if progress is not None:
-            progress(info)
+    structure = Structure(group=torch.arange(m), support=torch.ones(m, 6, dtype=torch.bool))
 
     scfg = SolverConfig(outer_iterations=cfg.outer_iterations, inner_iterations=cfg.inner_iterations,
                         violation_tol=1e-9, stop_when_feasible=True, max_step=cfg.max_step,
                         enough_feasible=int(cfg.enough_found), mu0=10.0)
-    res = solve(fn, x0, scfg, x_scale=scale, structure=structure, progress=on_progress)
-    for hrow in res.history:
-        history.append({k: (float(v) if isinstance(v, (int, float)) else v) for k, v in hrow.items()
-                        if isinstance(v, (int, float, str))})
+    res = solve(fn, x0, scfg, x_scale=scale, structure=structure, progress=progress)
+    history = [{k: (float(v) if isinstance(v, (int, float)) else v) for k, v in row.items()
+                if isinstance(v, (int, float, str))} for row in res.history]
     with torch.no_grad():
         q_final = pose_from_x(res.x, q0.to(res.x.dtype)).double()
         q_final[:, 3:] = q_final[:, 3:] / q_final[:, 3:].norm(dim=1, keepdim=True)

@@ -248,55 +248,30 @@ def _run_plan(args) -> int:
                               budget=args.budget,
                               kappa=args.kappa, check=not args.no_check, progress=HangProgress(not args.quiet))
     print_hang_outcome(out)
-    if args.json:
-        from warp_sdf.sim.storage import json_safe
+    from warp_sdf.planning.commands import write_outputs
 
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(json_safe(out.to_json()), indent=1, allow_nan=False))
-        print(f"wrote {args.json}", file=sys.stderr)
-    if args.rerun:
-        from warp_sdf import viz
-
-        rec = viz.new_recording(args.rerun, application_id="warp_sdf_plan_hang")
-        record_hang_outcome(rec, out)
-        print(f"wrote {args.rerun}", file=sys.stderr)
+    write_outputs(args, out, record_hang_outcome, "warp_sdf_plan_hang")
     return 0
 
 
 # --------------------------------------------------------------------------- the evaluation
 
-_WORKER: dict = {}
-
-
-def _worker_init(model: str | None, threads: int) -> None:
-    import signal
-
-    import torch
-
-    from warp_sdf._quiet import init_warp
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    init_warp()
-    torch.set_num_threads(max(1, int(threads)))
-    _WORKER.clear()
-    _WORKER["model_name"] = model
-
-
 def _solve_scene(job: tuple) -> dict:
     settings, index = job
     from warp_sdf.planning import hang as ph
+    from warp_sdf.planning._runner import WORKER
 
-    if "model" not in _WORKER:
-        _WORKER["model"] = ph.load_hang_model_for_planning(_WORKER.get("model_name"))
-    model = _WORKER["model"]
+    if "model" not in WORKER:
+        WORKER["model"] = ph.load_hang_model_for_planning(WORKER.get("model_name"))
+    model = WORKER["model"]
     t0 = time.perf_counter()
     try:
         if settings.get("data"):
             from warp_sdf.training.hang import open_hang_dataset
 
-            if "ds" not in _WORKER:
-                _WORKER["ds"] = open_hang_dataset(settings["data"])
-            scene = ph.hang_scene_from_dataset(_WORKER["ds"], settings["split"], index)
+            if "ds" not in WORKER:
+                WORKER["ds"] = open_hang_dataset(settings["data"])
+            scene = ph.hang_scene_from_dataset(WORKER["ds"], settings["split"], index)
         else:
             scene = ph.sample_hang_scene(settings["seed"], index)
             if settings.get("mug_mesh"):  # the stream's hook, the mesh as the mug
@@ -412,8 +387,8 @@ def _run_eval(args) -> int:
     def postfix(done, row):
         return {"solved": f"{100 * np.mean([bool(r.get('solved')) for r in done.values()]):.0f}%"}
 
-    done = run_scenes(settings, range(int(n)), Path(str(out) + ".scenes.jsonl"), _solve_scene, _worker_init,
-                      (args.model,), workers=args.workers, use_ray=args.ray, progress=not args.no_progress,
+    done = run_scenes(settings, range(int(n)), Path(str(out) + ".scenes.jsonl"), _solve_scene, args.model,
+                      workers=args.workers, use_ray=args.ray, progress=not args.no_progress,
                       desc="eval hang-plan", postfix=postfix)
     rows = [done[i] for i in sorted(done) if i < int(n)]
     summary = summarise_hang(rows, settings, model.describe())

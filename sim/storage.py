@@ -342,12 +342,17 @@ def write_shard(root, dataset_id: str, kind: str, index: int, split: str, first_
                 compress: bool = True) -> dict:
     """Encode and atomically write shard ``index`` of dataset ``dataset_id`` under ``root/shards``.
 
+    The file is written under a staged name (``.tmp-shard-NNNNN.npz``, never listed, removed when a
+    run resumes); :meth:`DatasetWriter.record` moves it into place and lists it in one step that a
+    signal cannot split, so an interrupted run never leaves a finished but unlisted shard.
+
     Args:
         scene: name -> array with leading dimension = scene count.
         step: name -> array with ``step_offsets[-1]`` rows (ragged per-step data), optional.
         step_offsets: ``(scene_count + 1,)`` int64 row offsets of each scene's steps.
     Returns:
-        The manifest entry: name, index, split, first_scene, scene_count, sha256, bytes.
+        The manifest entry: name, index, split, first_scene, scene_count, sha256, bytes, and
+        ``staged`` (the staged file's name, dropped from the manifest by ``record``).
     """
     if not scene:
         raise ValueError("scene must hold at least one array")
@@ -355,10 +360,12 @@ def write_shard(root, dataset_id: str, kind: str, index: int, split: str, first_
     meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "dataset_id": dataset_id, "kind": kind,
             "index": int(index), "split": str(split), "first_scene": int(first_scene), "scene_count": int(n)}
     data = _encode_shard(meta, scene, step, step_offsets, compress)
-    path = Path(root) / SHARD_DIR / shard_name(index)
-    atomic_write_bytes(path, data)
-    return {"name": path.name, "index": int(index), "split": str(split), "first_scene": int(first_scene),
-            "scene_count": int(n), "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+    name = shard_name(index)
+    staged = Path(root) / SHARD_DIR / (_TMP_PREFIX + name)
+    atomic_write_bytes(staged, data)
+    return {"name": name, "index": int(index), "split": str(split), "first_scene": int(first_scene),
+            "scene_count": int(n), "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+            "staged": staged.name}
 
 
 class DatasetWriter:
@@ -467,12 +474,24 @@ class DatasetWriter:
                            self.compress)
 
     def record(self, entry: Mapping[str, Any]) -> None:
-        """List a finished shard in the manifest (atomically rewritten)."""
-        path = self.root / SHARD_DIR / entry["name"]
-        if not path.exists():
-            raise ShardError(entry["name"], "cannot be recorded: file does not exist")
-        self.manifest["shards"][entry["name"]] = {k: v for k, v in entry.items() if k != "name"}
-        self._write_manifest()
+        """Move a finished shard's staged file into place and list it in the manifest.
+
+        Ctrl-C and SIGTERM wait until both are done (they are raised right after), so the
+        shard directory never holds a finished shard that the manifest does not list.
+        """
+        from warp_sdf._signals import interrupts_deferred
+
+        sdir = self.root / SHARD_DIR
+        path = sdir / entry["name"]
+        staged = sdir / entry["staged"] if entry.get("staged") else path
+        if not staged.exists():
+            raise ShardError(entry["name"], f"cannot be recorded: {staged.name} does not exist")
+        with interrupts_deferred():
+            if staged != path:
+                os.replace(staged, path)
+                _fsync_dir(sdir)
+            self.manifest["shards"][entry["name"]] = {k: v for k, v in entry.items() if k not in ("name", "staged")}
+            self._write_manifest()
 
     def add_run(self, info: Mapping[str, Any]) -> None:
         """Append one run's facts (workers, start time, source) to ``manifest["runs"]``."""

@@ -426,3 +426,34 @@ def test_json_outputs_are_strict(tmp_path):
     (tmp_path / "f").write_text("")
     with pytest.raises(UsageError, match="cannot write"):
         storage.write_json(tmp_path / "f" / "out.json", obj)
+
+
+def test_written_shard_is_staged_until_recorded_and_a_signal_waits_for_the_commit(tmp_path):
+    """A finished but unrecorded shard (the worker wrote it, the parent was stopped before listing it)
+    is invisible to readers and removed on resume; SIGTERM during ``record`` is raised after the commit."""
+    import signal
+
+    from warp_sdf._signals import sigterm_as_interrupt
+
+    root = tmp_path / "ds"
+    w = storage.DatasetWriter(root, "unit", _Cfg(), 1, planned_shards=2)
+    rng = np.random.default_rng(2)
+    scene, step, off = _random_shard(rng, 3)
+    entry = w.write_shard_file(0, "train", 0, scene, step, off)
+    assert not (root / "shards" / "shard-00000.npz").exists()
+    assert len(storage.open_dataset(root, allow_partial=True)) == 0  # the staged file is not a shard
+    storage.DatasetWriter(root, "unit", _Cfg(), 1, planned_shards=2)  # a resumed run drops it
+    assert not any((root / "shards").iterdir())
+
+    entry = w.write_shard_file(0, "train", 0, scene, step, off)
+    real = w._write_manifest
+
+    def signalled_write():  # SIGTERM arrives between the move and the manifest write
+        os.kill(os.getpid(), signal.SIGTERM)
+        real()
+
+    w._write_manifest = signalled_write
+    with pytest.raises(KeyboardInterrupt), sigterm_as_interrupt():
+        w.record(entry)
+    ds = storage.open_dataset(root, allow_partial=True, verify="eager")
+    assert len(ds) == 3 and [s.name for s in ds.shards] == ["shard-00000.npz"]

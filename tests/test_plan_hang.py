@@ -208,6 +208,24 @@ def test_plan_hang_refusals(tiny_run, tmp_path, capsys):
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     assert _cli(["plan", "hang", "--data", str(data), "--model", str(tmp_path / "bad.pt")]) == 2
     assert "bad.pt" in capsys.readouterr().err
+    assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--device", "tpu"]) == 2
+    assert "cpu or cuda" in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--device", "cuda"]) == 2
+        assert "no CUDA device" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_the_optimiser_on_cuda_matches_the_cpu(scene):
+    """Rendering, H_hang and H_coll on the GPU, the solver's variables on the CPU: the same plan."""
+    model, _ = _stub(scene)
+    cuda_model, _ = _stub(scene)
+    cuda_model.model.to("cuda")
+    cuda_model.device = torch.device("cuda")
+    cfg = ph.HangPlanConfig(restarts=6, presample=0, seed=3)
+    a, b = ph.plan_hang(scene, model, cfg), ph.plan_hang(scene, cuda_model, cfg)
+    assert a.found == b.found
+    np.testing.assert_allclose(b.pose[:3], a.pose[:3], atol=2e-3)
 
 
 @pytest.mark.slow

@@ -115,6 +115,17 @@ class HangScene:
     sdf_hook: torch.Tensor
     task: Any
     source: dict = field(default_factory=dict)
+    _on_device: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def fields_on(self, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(sdf_mug, sdf_hook)`` on ``device`` (copied once per device, then cached)."""
+        device = torch.device(device)
+        if device == self.sdf_mug.device:
+            return self.sdf_mug, self.sdf_hook
+        key = str(device)
+        if key not in self._on_device:
+            self._on_device[key] = (self.sdf_mug.to(device), self.sdf_hook.to(device))
+        return self._on_device[key]
 
     @property
     def centred_grid(self) -> ws.Grid:
@@ -331,6 +342,7 @@ class HangModel:
         self.representation = "pointcloud" if spec.get("representation") == "points" or \
             spec.get("kind") == "pointcloud" else "sdf"
         self.h_threshold = float(spec.get("h_threshold", math.log(2.0)))
+        self.device = next(iter(self.model.parameters()), torch.zeros(())).device
         self.evaluations = 0
         self._points: dict = {}
 
@@ -350,21 +362,26 @@ class HangModel:
                              f"{tuple(scene.grid.shape)} of half side {side / 2:.4f} m")
 
     def energy(self, scene: HangScene, q: torch.Tensor, mug_sdf: torch.Tensor | None = None) -> torch.Tensor:
-        """``(B,)`` H_hang at mug poses ``q`` (differentiable for the SDF model)."""
+        """``(B,)`` H_hang at mug poses ``q`` (differentiable for the SDF model), on ``q``'s device.
+
+        The network runs on the model's device (``q`` and a given ``mug_sdf`` are moved there).
+        """
         from warp_sdf.training import hang as th
 
         self.evaluations += int(q.shape[0])
         dtype = next(iter(self.model.parameters()), torch.zeros((), dtype=torch.float32)).dtype
+        qd = q.to(self.device)
         if self.representation == "pointcloud":
             mug_pts, hook_pts = self.points(scene)
-            return th.h_hang_points(self.model, q.to(dtype), mug_pts.to(dtype), hook_pts.to(dtype),
-                                    scene.grid).to(q.dtype)
+            h = th.h_hang_points(self.model, qd.to(dtype), mug_pts.to(self.device, dtype),
+                                 hook_pts.to(self.device, dtype), scene.grid)
+            return h.to(q.device, q.dtype)
         B = q.shape[0]
         if mug_sdf is None:
-            mug_sdf = th.render_mug(scene.sdf_mug.to(q.dtype).expand(B, *scene.grid.shape), q, scene.grid.lo,
-                                    scene.grid.hi, scene.grid.shape)
-        logit = self.model({"mug_sdf": mug_sdf.to(dtype), "hook_sdf": scene.sdf_hook.to(dtype).expand(B, *scene.grid.shape)})
-        return th.energy(logit).to(q.dtype)
+            mug_sdf = _render(scene, qd)
+        _, hook = scene.fields_on(self.device)
+        logit = self.model({"mug_sdf": mug_sdf.to(self.device, dtype), "hook_sdf": hook.to(dtype).expand(B, *scene.grid.shape)})
+        return th.energy(logit).to(q.device, q.dtype)
 
     def points(self, scene: HangScene):
         """Surface points of the scene's mug (body) and hook (inside X_h) for a point-cloud model."""
@@ -536,7 +553,7 @@ class HangPlan:
 
 
 def _coll(scene: HangScene, mug: torch.Tensor, sharpness) -> torch.Tensor:
-    hook = scene.sdf_hook.to(mug.dtype).expand_as(mug)
+    hook = scene.fields_on(mug.device)[1].to(mug.dtype).expand_as(mug)
     a = COLL_SHARPNESS / min(scene.grid.spacing) if sharpness is None else float(sharpness)
     return ws.collision(mug, hook, scene.centred_grid, sharpness=a)
 
@@ -544,20 +561,21 @@ def _coll(scene: HangScene, mug: torch.Tensor, sharpness) -> torch.Tensor:
 def _render(scene: HangScene, q: torch.Tensor) -> torch.Tensor:
     from warp_sdf.training.hang import render_mug
 
-    return render_mug(scene.sdf_mug.to(q.dtype).expand(q.shape[0], *scene.grid.shape), q, scene.grid.lo,
+    sdf_mug = scene.fields_on(q.device)[0]
+    return render_mug(sdf_mug.to(q.dtype).expand(q.shape[0], *scene.grid.shape), q, scene.grid.lo,
                       scene.grid.hi, scene.grid.shape)
 
 
 def evaluate_poses(scene: HangScene, model: HangModel, q: torch.Tensor, sharpness=None,
                    batch: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """``(H_hang, H_coll)`` ``(N,)`` at mug poses ``q`` ``(N, 7)``, no gradient, in batches."""
+    """``(H_hang, H_coll)`` ``(N,)`` at mug poses ``q`` ``(N, 7)``, no gradient, in batches on the model's device."""
     hs, cs = [], []
     with torch.no_grad():
         for k in range(0, q.shape[0], batch):
-            qb = q[k:k + batch]
-            mug = _render(scene, qb)
-            hs.append(model.energy(scene, qb, None if model.representation == "pointcloud" else mug))
-            cs.append(_coll(scene, mug, sharpness))
+            qb = q[k:k + batch].to(model.device)
+            mug = _render(scene, qb.float())
+            hs.append(model.energy(scene, qb, None if model.representation == "pointcloud" else mug).cpu())
+            cs.append(_coll(scene, mug, sharpness).cpu())
     return torch.cat(hs).double().numpy(), torch.cat(cs).double().numpy()
 
 
@@ -613,10 +631,12 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     tol = cfg.coll_tol
 
     def fn(x: torch.Tensor, index: torch.Tensor) -> Evaluation:
+        # the solver's variables stay on the CPU in float64; rendering and the networks run on the model's device
         q = pose_from_x(x, q0[index].to(x.dtype))
-        mug = _render(scene, q.float())
-        h = model.energy(scene, q, mug)
-        c = _coll(scene, mug, cfg.sharpness).to(x.dtype)
+        qd = q.to(model.device)
+        mug = _render(scene, qd.float())
+        h = model.energy(scene, qd, mug).to(x.device)
+        c = _coll(scene, mug, cfg.sharpness).to(x.device, x.dtype)
         g_h = ((h - target) / h_thr)[:, None]
         g_c = (c / tol - cfg.coll_margin)[:, None]
         r = x[:, :3]

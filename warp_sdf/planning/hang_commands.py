@@ -170,6 +170,16 @@ def scene_from_args(args):
                                       "hook_spec": {"mesh": str(Path(args.hook_mesh).resolve())}})
 
 
+def _device(name: str) -> str:
+    import torch
+
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {name}: torch sees no CUDA device here (use --device cpu)")
+    if not (name == "cpu" or name.startswith("cuda")):
+        raise UsageError(f"--device must be cpu or cuda[:N], got {name!r}")
+    return name
+
+
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default=None, help="a hang checkpoint (default: the shipped H_hang)")
     parser.add_argument("--method", default="optimisation", choices=METHODS)
@@ -182,6 +192,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kappa", type=float, default=None,
                         help="sampling: accept H_hang <= kappa (default: the model's threshold)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu",
+                        help="where rendering and the networks run (cpu, cuda); the drop test runs on the CPU")
 
 
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
@@ -242,7 +254,7 @@ def _run_plan(args) -> int:
     from warp_sdf.planning.hang import load_hang_model_for_planning
 
     scene = scene_from_args(args)
-    model = load_hang_model_for_planning(args.model)
+    model = load_hang_model_for_planning(args.model, _device(args.device))
     print(f"plan hang: region {np.round(scene.region, 3).tolist()}, model: {model.describe()}", file=sys.stderr)
     out = plan_and_check_hang(scene, model, method=args.method, restarts=args.restarts, presample=args.presample,
                               budget=args.budget,
@@ -262,7 +274,7 @@ def _solve_scene(job: tuple) -> dict:
     from warp_sdf.planning._runner import WORKER
 
     if "model" not in WORKER:
-        WORKER["model"] = ph.load_hang_model_for_planning(WORKER.get("model_name"))
+        WORKER["model"] = ph.load_hang_model_for_planning(WORKER.get("model_name"), settings.get("device", "cpu"))
     model = WORKER["model"]
     t0 = time.perf_counter()
     try:
@@ -297,7 +309,8 @@ def _settings(args, model) -> dict:
             "presample": int(args.presample) if args.method == "optimisation" else 0,
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
             "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label"),
-            **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {})}
+            **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {}),
+            **({"device": args.device} if args.device != "cpu" else {})}
 
 
 def summarise_hang(rows: list, settings: dict, model: str) -> dict:
@@ -369,7 +382,8 @@ def _run_eval(args) -> int:
         raise UsageError("--scenes must be at least 1")
     if args.workers < 1:
         raise UsageError("--workers must be at least 1")
-    model = load_hang_model_for_planning(args.model)  # fails on a bad checkpoint before any worker starts
+    # fails on a bad checkpoint or a missing device before any worker starts
+    model = load_hang_model_for_planning(args.model, _device(args.device))
     if args.method == "optimisation" and model.representation == "pointcloud":
         raise UsageError("a point-cloud model plans by sampling only: --method sampling")
     n = args.scenes

@@ -21,6 +21,7 @@
 #                                                     # (flow, direct, occupancy, pointcloud; plan = 70x70 F_flow)
 #   bash scripts/gpu_train.sh poll SECS               # wait until no background job is left (or SECS)
 #   bash scripts/gpu_train.sh collect MODEL...        # one eval of all models; checkpoints + JSON to $OUT
+#   bash scripts/gpu_train.sh timings                 # bench plan (hang: cuda and cpu; push: cuda), bench train hang
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -72,6 +73,18 @@ case "$stage" in
     cp /root/logs/*.log "$OUT/runs/" 2>/dev/null; ls -la "$OUT" "$OUT/runs"
     ;;
 
+  timings)
+    # planning and training timings on the card, CPU rows of the same machine beside them (16 threads)
+    mkdir -p /root/logs
+    ws datagen hang --config paper --seed 5 --scenes train=8 --out /root/data/hang-tiny --workers 1 --no-progress \
+      > /root/logs/datagen-tiny.log 2>&1 &
+    ws plan hang --seed 3 --index 1 --device cuda --json "$OUT/plan_hang_cuda.json" 2>&1 | tail -8
+    ws bench plan --task hang --device cuda,cpu --scenes ${HANG_SCENES:-3} --threads 16 --json "$OUT/bench_plan_hang.json" 2>&1 | tail -12
+    ws bench plan --task push --device cuda --scenes 2 --json "$OUT/bench_plan_push_cuda.json" 2>&1 | tail -8
+    wait
+    ws bench train --job hang --data /root/data/hang-tiny --model sdf --device cuda,cpu --threads 16 --batch-size 32 \
+      --steps 10 --warmup 3 --json "$OUT/bench_train_hang.json" 2>&1 | tail -8
+    ;;
   install)
     cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; }
     echo "$(cat SHA256)  $(cat NAME)" | sha256sum -c -

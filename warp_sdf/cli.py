@@ -50,7 +50,7 @@ ROUTES: dict[tuple[str, str], tuple[str, str, bool]] = {
     ("check", "hang"): ("warp_sdf.sim.check", "Drop a mug from a pose and report hang success.", False),
     ("bench", "kernels"): ("warp_sdf.bench_kernels", "Benchmark the Warp kernels against the plain-torch reference.", False),
     ("bench", "sim"): ("warp_sdf.sim.bench", "Benchmark simulated scene-seconds per wall-second in Newton.", False),
-    ("bench", "plan"): ("warp_sdf.planning.bench", "Benchmark the push planner: wall time per scene and its split.",
+    ("bench", "plan"): ("warp_sdf.planning.bench", "Benchmark the planners (--task push|hang): wall time per scene and its split.",
                         False),
     ("bench", "train"): ("warp_sdf.training.bench", "Benchmark training throughput and where its time goes.", False),
 }
@@ -78,8 +78,11 @@ def _available_routes() -> dict[tuple[str, str], tuple[str, str, bool]]:
 
 
 def _build_parser(routes) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="warp-sdf", description=__doc__.splitlines()[0],
-                                     epilog="Global flags (after the subcommand): --debug, --verbose.")
+    parser = argparse.ArgumentParser(
+        prog="warp-sdf", description="Manipulation planning with learned functionals of signed-distance fields: "
+        "generate data in Newton, train the models, plan pushes and mug hanging, check plans, benchmark.",
+        epilog="Start with `warp-sdf demo`. `warp-sdf COMMAND SUBCOMMAND --help` for each job. "
+               "Global flags (after the subcommand): --debug, --verbose.")
     commands = parser.add_subparsers(dest="command", required=True)
     groups: dict[str, argparse._SubParsersAction] = {}
     for (cmd, sub), (_module, help_text, _resumable) in routes.items():
@@ -87,7 +90,8 @@ def _build_parser(routes) -> argparse.ArgumentParser:
             commands.add_parser(cmd, help=help_text, description=help_text, add_help=False)
             continue
         if cmd not in groups:
-            p = commands.add_parser(cmd, help=f"{cmd} subcommands")
+            subs = " | ".join(s for (c, s) in routes if c == cmd)
+            p = commands.add_parser(cmd, help=f"{cmd} {subs}")
             groups[cmd] = p.add_subparsers(dest="subcommand", required=True)
         groups[cmd].add_parser(sub, help=help_text, description=help_text, add_help=False)
     return parser

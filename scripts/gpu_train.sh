@@ -74,16 +74,22 @@ case "$stage" in
     ;;
 
   timings)
-    # planning and training timings on the card, CPU rows of the same machine beside them (16 threads)
+    # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);
+    # PARTS (default "hang push train") picks what runs, in that order
     mkdir -p /root/logs
-    ws datagen hang --config paper --seed 5 --scenes train=8 --out /root/data/hang-tiny --workers 1 --no-progress \
-      > /root/logs/datagen-tiny.log 2>&1 &
-    ws plan hang --seed 3 --index 1 --device cuda --json "$OUT/plan_hang_cuda.json" 2>&1 | tail -8
-    ws bench plan --task hang --device cuda,cpu --scenes ${HANG_SCENES:-3} --threads 16 --json "$OUT/bench_plan_hang.json" 2>&1 | tail -12
-    ws bench plan --task push --device cuda --scenes 2 --json "$OUT/bench_plan_push_cuda.json" 2>&1 | tail -8
-    wait
-    ws bench train --job hang --data /root/data/hang-tiny --model sdf --device cuda,cpu --threads 16 --batch-size 32 \
-      --steps 10 --warmup 3 --json "$OUT/bench_train_hang.json" 2>&1 | tail -8
+    parts=${PARTS:-hang push train}
+    case " $parts " in *" train "*)
+      ws datagen hang --config paper --seed 5 --scenes train=8 --out /root/data/hang-tiny --workers 1 --no-progress \
+        > /root/logs/datagen-tiny.log 2>&1 & ;; esac
+    case " $parts " in *" hang "*)
+      ws bench plan --task hang --device ${HANG_DEVICES:-cuda,cpu} --scenes ${HANG_SCENES:-3} --threads 16 \
+        --json "$OUT/bench_plan_hang.json" 2>&1 | tail -12 ;; esac
+    case " $parts " in *" push "*)
+      ws bench plan --task push --device cuda --scenes 2 --json "$OUT/bench_plan_push_cuda.json" 2>&1 | tail -8 ;; esac
+    case " $parts " in *" train "*)
+      wait
+      ws bench train --job hang --data /root/data/hang-tiny --model sdf --device cuda,cpu --threads 16 --batch-size 32 \
+        --steps 10 --warmup 3 --json "$OUT/bench_train_hang.json" 2>&1 | tail -8 ;; esac
     ;;
   install)
     cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; }

@@ -19,8 +19,9 @@ dataset id, shard index, split) so a shard copied in from another dataset is
 recognised even when its file name matches.
 
 Writes are atomic: a shard is written to a hidden temporary file in the same
-directory, flushed and fsync'ed, then moved into place with :func:`os.replace`;
-the manifest is rewritten the same way after every finished shard. A shard
+directory, flushed and fsync'ed, then moved to a staged name with :func:`os.replace`;
+the parent moves it into place and rewrites the manifest the same way, as one step
+that a signal cannot split (:meth:`DatasetWriter.record`). A shard
 counts as done only once the manifest lists it with its checksum, so a run
 killed at any point resumes by redoing the shards that are not listed, and a
 reader never mistakes a half-written file for data.

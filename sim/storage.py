@@ -483,14 +483,12 @@ class DatasetWriter:
         from warp_sdf._signals import interrupts_deferred
 
         sdir = self.root / SHARD_DIR
-        path = sdir / entry["name"]
-        staged = sdir / entry["staged"] if entry.get("staged") else path
+        staged = sdir / entry["staged"]
         if not staged.exists():
             raise ShardError(entry["name"], f"cannot be recorded: {staged.name} does not exist")
         with interrupts_deferred():
-            if staged != path:
-                os.replace(staged, path)
-                _fsync_dir(sdir)
+            os.replace(staged, sdir / entry["name"])
+            _fsync_dir(sdir)
             self.manifest["shards"][entry["name"]] = {k: v for k, v in entry.items() if k not in ("name", "staged")}
             self._write_manifest()
 

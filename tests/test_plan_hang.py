@@ -209,7 +209,7 @@ def test_plan_hang_refusals(tiny_run, tmp_path, capsys):
     assert _cli(["plan", "hang", "--data", str(data), "--model", str(tmp_path / "bad.pt")]) == 2
     assert "bad.pt" in capsys.readouterr().err
     assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--device", "tpu"]) == 2
-    assert "cpu or cuda" in capsys.readouterr().err
+    assert "cpu, cuda or cuda:N" in capsys.readouterr().err
     if not torch.cuda.is_available():
         assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--device", "cuda"]) == 2
         assert "no CUDA device" in capsys.readouterr().err

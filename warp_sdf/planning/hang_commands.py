@@ -170,14 +170,11 @@ def scene_from_args(args):
                                       "hook_spec": {"mesh": str(Path(args.hook_mesh).resolve())}})
 
 
-def _device(name: str) -> str:
-    import torch
+def _device(name: str):
+    """The torch device of ``--device`` (the training jobs' rule: a missing GPU or an unknown name is refused)."""
+    from warp_sdf.training.train import resolve_device
 
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {name}: torch sees no CUDA device here (use --device cpu)")
-    if not (name == "cpu" or name.startswith("cuda")):
-        raise UsageError(f"--device must be cpu or cuda[:N], got {name!r}")
-    return name
+    return resolve_device(name)
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -193,7 +190,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
                         help="sampling: accept H_hang <= kappa (default: the model's threshold)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--device", default="cpu",
-                        help="where rendering and the networks run (cpu, cuda); the drop test runs on the CPU")
+                        help="where rendering and the networks run (cpu, cuda, cuda:N, auto); the drop test runs "
+                             "on the CPU")
 
 
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
@@ -310,7 +308,7 @@ def _settings(args, model) -> dict:
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
             "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label"),
             **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {}),
-            **({"device": args.device} if args.device != "cpu" else {})}
+            **({"device": str(model.device)} if model.device.type != "cpu" else {})}
 
 
 def summarise_hang(rows: list, settings: dict, model: str) -> dict:

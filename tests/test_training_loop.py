@@ -271,3 +271,16 @@ def test_sigkill_then_resume_matches_uninterrupted(push_data, tmp_path):
     assert [r["step"] for r in a] == [r["step"] for r in b] == [str(s) for s in range(1, 13)]
     for ra, rb in zip(a, b):
         assert (ra["train_loss"], ra["val_rmse_mm"]) == (rb["train_loss"], rb["val_rmse_mm"]), ra["step"]
+
+
+def test_resume_accepts_a_field_added_since_at_its_default(tmp_path):
+    """A run made before a config field existed resumes under that field's default, and only there."""
+    from warp_sdf.training.hang import HangTrainConfig
+    from warp_sdf.training.train import _check_same_config
+
+    cfg = HangTrainConfig(data="d", model="pointcloud")
+    stored = dataclasses.asdict(cfg)
+    del stored["truncation"]  # the field did not exist when the run was made
+    _check_same_config(tmp_path / "last.pt", stored, cfg)
+    with pytest.raises(UsageError, match="another config.*truncation: 0.0 -> 0.02"):
+        _check_same_config(tmp_path / "last.pt", stored, dataclasses.replace(cfg, model="sdf", truncation=0.02))

@@ -105,6 +105,8 @@ class HangTrainConfig(TrainConfig):
         hidden: head width (0: the model's default).
         point_count: points per object for the point-cloud model.
         point_feature: PointNet pooled feature width.
+        truncation: the sdf model's input is ``tanh(sdf / truncation)`` [m] (0: the
+            plain SDF divided by 0.05 m).
         pos_weight: weight of the positives in the BCE loss; 0: negatives / positives
             of the training labels.
         threshold: success is predicted where p >= threshold (validation, evaluation,
@@ -119,6 +121,7 @@ class HangTrainConfig(TrainConfig):
     hidden: int = 0
     point_count: int = 256
     point_feature: int = 256
+    truncation: float = 0.0
     pos_weight: float = 0.0
     threshold: float = 0.5
     flip_y: bool = True
@@ -417,14 +420,16 @@ def model_spec(config: HangTrainConfig, grid_meta: dict, pos_weight: float | Non
     """What :func:`load_hang_model` and the planner need: kind, sizes, grid, label, threshold."""
     return {"kind": config.model, "representation": HANG_REPRESENTATION[config.model],
             "channels": list(config.channels), "hidden": int(config.hidden), "point_count": int(config.point_count),
-            "point_feature": int(config.point_feature), "grid": dict(grid_meta), "label": config.label,
+            "point_feature": int(config.point_feature), "truncation": float(config.truncation),
+            "grid": dict(grid_meta), "label": config.label,
             "threshold": float(config.threshold), "h_threshold": -math.log(float(config.threshold)),
             "pos_weight": pos_weight, "energy": "H_hang = softplus(-logit) = -log p(success)"}
 
 
 def build_from_spec(spec: dict) -> torch.nn.Module:
     return build_hang_model(spec["kind"], spec["grid"]["half_extent"], channels=tuple(spec.get("channels") or ()),
-                            hidden=spec.get("hidden") or None, point_feature=int(spec.get("point_feature", 256)))
+                            hidden=spec.get("hidden") or None, point_feature=int(spec.get("point_feature", 256)),
+                            truncation=float(spec.get("truncation", 0.0)))
 
 
 def load_hang_model(ck: ckpt.Checkpoint, device="cpu") -> tuple[torch.nn.Module, dict]:
@@ -461,6 +466,10 @@ class HangTask:
             raise UsageError(f"--threshold must be a probability in (0, 1), got {config.threshold}")
         if float(config.pos_weight) < 0:
             raise UsageError(f"--pos-weight must be >= 0 (0: negatives / positives), got {config.pos_weight}")
+        if not config.truncation >= 0:
+            raise UsageError(f"--truncation must be >= 0 [m] (0: off), got {config.truncation}")
+        if config.truncation and config.model != "sdf":
+            raise UsageError(f"--truncation applies to --model sdf only, not {config.model!r}")
         self.config, self.device, self.rank, self.world = config, torch.device(device), rank, world
         self.ds = ds = open_hang_dataset(config.data)
         for split in ("train", "test"):
@@ -616,6 +625,7 @@ _HELP = {
     "hidden": "head width (0: default)",
     "point_count": "points per object (pointcloud)",
     "point_feature": "PointNet feature width",
+    "truncation": "sdf model input tanh(sdf / this) [m] (0: plain SDF / 0.05 m)",
     "pos_weight": "BCE weight of the positives (0: negatives/positives of the training labels)",
     "threshold": "predict success where p >= this (validation, eval, the planner's -log threshold)",
     "flip_y": "mirror training samples in y with probability 1/2 (true/false)",

@@ -72,13 +72,21 @@ class HangCNN(nn.Module):
         hidden: width of the MLP head.
         pool: cells per axis after the adaptive pool.
         sdf_scale: SDFs are divided by this [m] (conditioning only).
+        truncation: 0 for the plain scaled SDF; else a smooth truncated SDF,
+            ``tanh(sdf / truncation)`` (dimensionless, in (-1, 1)): the far field
+            saturates while the gradient stays nonzero everywhere (``representation="sdf"`` only).
     """
 
     def __init__(self, representation: str = "sdf", channels: tuple[int, ...] = (16, 32, 64, 64), hidden: int = 64,
-                 pool: int = 3, sdf_scale: float = 0.05):
+                 pool: int = 3, sdf_scale: float = 0.05, truncation: float = 0.0):
         super().__init__()
         if representation not in ("sdf", "occupancy"):
             raise ValueError(f"representation must be 'sdf' or 'occupancy', got {representation!r}")
+        if not truncation >= 0.0:
+            raise ValueError(f"truncation must be >= 0 [m], got {truncation!r}")
+        if truncation and representation != "sdf":
+            raise ValueError("truncation applies to the sdf representation only")
+        self.truncation = float(truncation)
         channels = tuple(int(c) for c in channels)
         if not channels:
             raise ValueError("channels needs at least one level")
@@ -99,6 +107,8 @@ class HangCNN(nn.Module):
         x = torch.stack(torch.broadcast_tensors(mug_sdf, hook_sdf), dim=1)
         if self.representation == "occupancy":
             return (x.detach() < 0).to(x.dtype)
+        if self.truncation:
+            return torch.tanh(x / self.truncation)
         return x / self.sdf_scale
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -136,7 +146,7 @@ class HangPointNet(nn.Module):
 
 
 def build_hang_model(kind: str, half_extent: float, channels: tuple[int, ...] | None = None, hidden: int | None = None,
-                     point_feature: int = 256) -> nn.Module:
+                     point_feature: int = 256, truncation: float = 0.0) -> nn.Module:
     """The model of ``--model kind``.
 
     Args:
@@ -145,12 +155,15 @@ def build_hang_model(kind: str, half_extent: float, channels: tuple[int, ...] | 
         channels: CNN widths per level (sdf, occupancy); None for the default.
         hidden: head width; None for the model's default.
         point_feature: PointNet pooled feature width.
+        truncation: the sdf model's smooth truncation [m] (0: off; see :class:`HangCNN`).
     """
     kw = {} if hidden is None else {"hidden": int(hidden)}
+    if truncation and kind != "sdf":
+        raise ValueError(f"truncation applies to the sdf model only, not {kind!r}")
     if kind in ("sdf", "occupancy"):
         if channels:
             kw["channels"] = tuple(channels)
-        return HangCNN(kind, **kw)
+        return HangCNN(kind, truncation=float(truncation), **kw)
     if kind == "pointcloud":
         return HangPointNet(half_extent, feature=point_feature, **kw)
     raise ValueError(f"model must be one of {HANG_MODEL_KINDS}, got {kind!r}")

@@ -496,8 +496,12 @@ _RESUME_FREE = {"max_steps", "data"}
 
 def _check_same_config(path: Path, stored: dict, config: TrainConfig) -> None:
     now = dataclasses.asdict(config)
-    diff = [f"{k}: {stored.get(k)!r} -> {now[k]!r}" for k in now
-            if k not in _RESUME_FREE and json.loads(json.dumps(stored.get(k))) != json.loads(json.dumps(now[k]))]
+    # a field added after the run was made is absent from its stored config: the run had
+    # the behaviour of that field's default, so only a value other than the default differs
+    defaults = {f.name: f.default for f in dataclasses.fields(config) if f.default is not dataclasses.MISSING}
+    was = {k: stored[k] if k in stored else defaults.get(k) for k in now}
+    diff = [f"{k}: {was[k]!r} -> {now[k]!r}" for k in now
+            if k not in _RESUME_FREE and json.loads(json.dumps(was[k])) != json.loads(json.dumps(now[k]))]
     if diff:
         raise UsageError(f"--resume: the run in {path.parent} was made with another config ({'; '.join(diff)}); "
                          "resume with the same flags (only --max-steps may change) or choose another --out")

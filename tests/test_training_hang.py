@@ -140,14 +140,15 @@ def test_render_follows_the_frame_rule_and_mirror(hang_data):
     assert float((flipped["mug_sdf"] - inp["mug_sdf"]).abs().max()) > 1e-2  # the flip did something
 
 
-def test_h_hang_value_and_pose_gradient(hang_data):
+@pytest.mark.parametrize("truncation", [0.0, 0.02])
+def test_h_hang_value_and_pose_gradient(hang_data, truncation):
     from warp_sdf.sim.storage import open_dataset
 
     hs = open_dataset(hang_data).hang_samples("train")
     b = hs.read(np.arange(6))  # the six poses of scene 0
     grid = ws.Grid(b["grid_lo"][0], b["grid_hi"][0], b["sdf_mug"].shape[1:])
     torch.manual_seed(0)
-    model = HangCNN("sdf", channels=(4, 8), hidden=8).double().eval()
+    model = HangCNN("sdf", channels=(4, 8), hidden=8, truncation=truncation).double().eval()
     sdf_mug = torch.from_numpy(b["sdf_mug"][0]).double()
     sdf_hook = torch.from_numpy(b["sdf_hook"][0]).double()
     q0 = torch.from_numpy(b["mug_pose"][:4]).double()

@@ -94,6 +94,19 @@ def test_every_route_has_its_module():
     assert missing == []
 
 
+def test_a_route_whose_package_is_not_installed_says_how_to_fix_it(monkeypatch, capsys):
+    """A stale editable install (made before a package existed) shows every command in --help, and
+    the missing one answers with a line naming the package and the reinstall, not argparse's
+    'invalid choice'."""
+    monkeypatch.setitem(cli.ROUTES, ("fake", "job"), ("warp_sdf.no_such_package.jobs", "a fake job", False))
+    assert cli.main(["fake", "job"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "warp_sdf.no_such_package" in err[0] and "pip install -e ." in err[0]
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    assert "fake" in capsys.readouterr().out
+
+
 def test_missing_plan_file_in_a_real_process(tmp_path):
     """A real process: a missing plan gives one line naming it, status 2, and no Warp
     start-up noise (banner, CUDA driver warning) on stderr."""

@@ -68,13 +68,10 @@ def _importable(module: str) -> bool:
         return False
 
 
-def _available_routes() -> dict[tuple[str, str], tuple[str, str, bool]]:
-    """The routes whose module is installed (a subcommand arrives with its module)."""
-    found = {}
-    for route, entry in ROUTES.items():
-        if _importable(entry[0]):
-            found[route] = entry
-    return found
+def _missing_module_message(module: str) -> str:
+    package = module.rsplit(".", 1)[0] if module.count(".") > 1 else module
+    return (f"this installation lacks {package} (an editable install made before that package existed?); "
+            f"reinstall from the checkout with `python3 -m pip install -e .`")
 
 
 def _build_parser(routes) -> argparse.ArgumentParser:
@@ -120,7 +117,7 @@ def _fail(prog: str, message: str, status: int) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    routes = _available_routes()
+    routes = ROUTES
     route = tuple(argv[:2])
     if argv and (argv[0], "") in routes:
         route = (argv[0], "")
@@ -130,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         return _EXIT_USAGE
     module_name, help_text, resumable = routes[route]
     prog = " ".join(["warp-sdf", *[r for r in route if r]])
+    if not _importable(module_name):
+        return _fail(prog, _missing_module_message(module_name), _EXIT_FAILED)
     parser = argparse.ArgumentParser(prog=prog, description=help_text)
     parser.add_argument("--debug", action="store_true",
                         help=f"show the full traceback of an error (or set {DEBUG_ENV}=1)")

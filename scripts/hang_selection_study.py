@@ -46,10 +46,61 @@ def study_scene(seed: int, index: int, model, samples: int, pos_sigma: float, ro
     t0 = time.perf_counter()
     check = check_hang_plan(scene.mug, scene.hook, plan.poses, task=scene.task)
     t_check = time.perf_counter() - t0
-    return {"index": index, "found": plan.restart_found.tolist(), "h_hang": plan.restart_h_hang.tolist(),
+    return {"index": index, "poses": plan.poses.tolist(), "found": plan.restart_found.tolist(),
+            "h_coll": plan.restart_h_coll.tolist(), "h_hang": plan.restart_h_hang.tolist(),
             "robust": robust.tolist(), "success": check.success.tolist(), "by_handle": check.by_handle.tolist(),
             "collision_free": check.collision_free.tolist(), "chosen": int(plan.restart),
             "plan_seconds": t_plan, "robust_seconds": t_robust, "check_seconds": t_check}
+
+
+def mirror_success(scene, model, q: np.ndarray) -> np.ndarray:
+    """``(N,)`` the model's p(success) at each pose and at its mirror image in y, averaged: the
+    procedural hooks and mugs are symmetric about their own xz-planes and the grid about y = 0,
+    so the mirrored configuration hangs exactly when the original does (checked on the hook SDF)."""
+    import torch
+
+    from warp_sdf.planning.hang import _render
+
+    _, hook = scene.fields_on(model.device)
+    if not torch.allclose(hook, hook.flip(1), atol=0.1 * min(scene.grid.spacing)):
+        raise ValueError("the hook is not symmetric about y = 0 on its grid")
+    out = []
+    with torch.no_grad():
+        for k in range(0, len(q), 32):
+            qb = torch.as_tensor(q[k:k + 32]).to(model.device)
+            mug = _render(scene, qb.float())
+            p1 = torch.exp(-model.energy(scene, qb, mug))
+            p2 = torch.exp(-model.energy(scene, qb, mug.flip(2)))
+            out.append(0.5 * (p1 + p2).cpu())
+    return torch.cat(out).double().numpy()
+
+
+#: extra scores of ``--rescore`` (name -> function of (scene, model, poses, index))
+def _rescorers(judges=()):
+    from warp_sdf.planning import hang as ph
+
+    def judge(other):
+        def fn(scene, model, q, i):
+            h, c = ph.evaluate_poses(scene, other, __import__("torch").as_tensor(q))
+            return np.exp(-h)
+        return fn
+
+    def robust(pos, rot, samples=16):
+        return lambda scene, model, q, i: ph.robust_success(scene, model, q, samples=samples, pos_sigma=pos,
+                                                            rot_sigma=rot, seed=i)
+
+    return {"mirror": lambda scene, model, q, i: mirror_success(scene, model, q),
+            "robust_2mm": robust(0.002, 0.04), "robust_8mm": robust(0.008, 0.15),
+            **{f"judge_{name}": judge(m) for name, m in judges}}
+
+
+def choose(row: dict, key: str, sign: float = 1.0) -> int:
+    """The found restart of greatest ``sign * row[key]`` (-1 if none is found)."""
+    found = np.asarray(row["found"], bool)
+    if not found.any():
+        return -1
+    idx = np.flatnonzero(found)
+    return int(idx[np.argmax(sign * np.asarray(row[key], float)[idx])])
 
 
 def outcomes(row: dict) -> dict:
@@ -62,16 +113,22 @@ def outcomes(row: dict) -> dict:
     idx = np.flatnonzero(found)
     i_h = idx[np.argmin(np.asarray(row["h_hang"])[idx])]
     i_r = idx[np.argmax(np.asarray(row["robust"])[idx])]
-    return {"min_h": (float(ok[i_h]), float(handle[i_h])), "robust": (float(ok[i_r]), float(handle[i_r])),
-            "any_found": (float(ok[idx].mean()), float(handle[idx].mean())),
-            "oracle": (float(ok.any()), float(handle.any()))}
+    out = {"min_h": (float(ok[i_h]), float(handle[i_h])), "robust": (float(ok[i_r]), float(handle[i_r])),
+           "any_found": (float(ok[idx].mean()), float(handle[idx].mean())),
+           "oracle": (float(ok.any()), float(handle.any()))}
+    for key in row.get("extra", []):
+        i = choose(row, key)
+        out[key] = (float(ok[i]), float(handle[i]))
+    return out
 
 
 def summarise(rows: list, settings: dict) -> dict:
     per = [outcomes(r) for r in rows]
     out = {"settings": settings, "scenes": len(rows),
            "found_share": float(np.mean([any(r["found"]) for r in rows])) if rows else 0.0}
-    for rule in RULES:
+    rules = list(RULES) + [k for k in (rows[0].get("extra", []) if rows else []) if all(k in p for p in per)]
+    out["rules"] = rules
+    for rule in rules:
         out[rule] = {"solved_share": float(np.mean([p[rule][0] for p in per])) if per else 0.0,
                      "solved_by_handle_share": float(np.mean([p[rule][1] for p in per])) if per else 0.0}
     # how well each score ranks the found restarts' drop outcomes, pooled over scenes
@@ -79,7 +136,8 @@ def summarise(rows: list, settings: dict) -> dict:
 
     f = np.concatenate([np.asarray(r["found"], bool) for r in rows]) if rows else np.zeros(0, bool)
     y = np.concatenate([np.asarray(r["success"], bool) for r in rows]) if rows else np.zeros(0, bool)
-    for name, key, sign in (("h_hang", "h_hang", -1.0), ("robust", "robust", 1.0)):
+    for name, key, sign in [("h_hang", "h_hang", -1.0), ("robust", "robust", 1.0)] + \
+            [(k, k, 1.0) for k in rules[len(RULES):]]:
         s = np.concatenate([np.asarray(r[key], float) for r in rows]) if rows else np.zeros(0)
         ok = f & np.isfinite(s)
         good = 0 < y[ok].sum() < ok.sum()
@@ -100,6 +158,11 @@ def main(argv=None) -> int:
     ap.add_argument("--rot-sigma", type=float, default=0.08, help="[rad]")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", required=True, help="summary JSON (rows in OUT.jsonl)")
+    ap.add_argument("--judge", action="append", default=[],
+                    help="with --rescore: another hang checkpoint whose p(success) is a further score (repeatable)")
+    ap.add_argument("--rescore", action="store_true",
+                    help="add the extra scores (mirror, robust at 2 and 8 mm) to the finished rows of OUT.jsonl "
+                         "(forward passes only, written to OUT.rescored.jsonl) and summarise them")
     args = ap.parse_args(argv)
 
     import torch
@@ -110,7 +173,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     init_warp()
     model = load_hang_model_for_planning(args.model)
-    settings = {"seed": args.seed, "scenes": args.scenes, "first": args.first, "model": args.model or "shipped",
+    # what makes a row (the scene range is not part of it: a longer run resumes a shorter one)
+    settings = {"seed": args.seed, "model": args.model or "shipped",
                 "samples": args.samples, "pos_sigma": args.pos_sigma, "rot_sigma": args.rot_sigma}
     out = Path(args.out)
     rows_path = Path(str(out) + ".jsonl")
@@ -119,9 +183,37 @@ def main(argv=None) -> int:
         for line in rows_path.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
-                if r.get("settings") == settings:
+                if {k: v for k, v in r.get("settings", {}).items() if k not in ("scenes", "first")} == settings:
                     rows[r["index"]] = r
-    todo = [i for i in range(args.first, args.first + args.scenes) if i not in rows]
+    if args.rescore:
+        from warp_sdf.planning import hang as ph
+
+        path = Path(str(out) + ".rescored.jsonl")
+        judges = [(Path(j).parent.name if Path(j).name == "model.pt" else Path(j).stem,
+                   ph.load_hang_model_for_planning(j)) for j in args.judge]
+        fns = _rescorers(judges)
+        done = {json.loads(x)["index"]: json.loads(x) for x in path.read_text().splitlines() if x.strip()} \
+            if path.exists() else {}
+        done = {i: r for i, r in done.items() if r.get("extra") == list(fns)}
+        with path.open("a") as fh:
+            for i in sorted(rows):
+                if i in done:
+                    continue
+                r = dict(rows[i])
+                scene = ph.sample_hang_scene(args.seed, i)
+                q = np.asarray(r["poses"])
+                for name, fn in fns.items():
+                    r[name] = fn(scene, model, q, i).tolist()
+                r["extra"] = list(fns)
+                fh.write(json.dumps(r) + "\n")
+                fh.flush()
+                done[i] = r
+                print(f"rescored scene {i}", file=sys.stderr, flush=True)
+        rows = done
+        out = Path(str(out) + ".rescored.json")
+        todo = []
+    else:
+        todo = [i for i in range(args.first, args.first + args.scenes) if i not in rows]
     print(f"{len(rows)} scenes done before, {len(todo)} to go", file=sys.stderr)
     with rows_path.open("a") as fh:
         for n, i in enumerate(todo):
@@ -140,9 +232,10 @@ def main(argv=None) -> int:
     print(f"\n{summary['scenes']} scenes (seed {args.seed}), {summary['found_restarts']} found restarts of which "
           f"{summary['found_restarts_hanging']} hang")
     print(f"{'rule':<10} {'solved':>8} {'by handle':>10}")
-    for rule in RULES:
+    for rule in summary["rules"]:
         print(f"{rule:<10} {100 * summary[rule]['solved_share']:>7.1f}% {100 * summary[rule]['solved_by_handle_share']:>9.1f}%")
-    print(f"ROC-AUC over found restarts: H_hang {summary['auc_found_h_hang']}, robust {summary['auc_found_robust']}")
+    print("ROC-AUC over found restarts: " + ", ".join(f"{k} {summary['auc_found_' + k]}" for k in
+                                                       ["h_hang", "robust"] + summary["rules"][len(RULES):]))
     print(f"wrote {out}", file=sys.stderr)
     return 0
 

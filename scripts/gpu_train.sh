@@ -22,6 +22,8 @@
 #   bash scripts/gpu_train.sh poll SECS               # wait until no background job is left (or SECS)
 #   bash scripts/gpu_train.sh collect MODEL...        # one eval of all models; checkpoints + JSON to $OUT
 #   bash scripts/gpu_train.sh timings                 # bench plan (hang: cuda and cpu; push: cuda), bench train hang
+#   bash scripts/gpu_train.sh quick N SECS MODEL...   # one call: push data (N scenes) + eval set, MODELs trained
+#                                                     # side by side for SECS (70 x 70 grid), one evaluation
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -73,6 +75,34 @@ case "$stage" in
     cp /root/logs/*.log "$OUT/runs/" 2>/dev/null; ls -la "$OUT" "$OUT/runs"
     ;;
 
+  quick)
+    # everything of the push models in one call (after install): a paper-config training set of
+    # N scenes (seed 0) and the 300-scene evaluation set (seed 1), each MODEL trained side by side
+    # for SECS on the planning model's 70 x 70 grid and widths, one evaluation of all, checkpoints
+    # and JSON to $OUT.  Usage: quick N SECS MODEL...   (flow, direct, occupancy, pointcloud)
+    n=$2; secs=$3; shift 3
+    mkdir -p /root/logs /root/runs "$OUT/runs"
+    ws datagen push --config paper --seed 1 --scenes 300 --out /root/data/push-eval --workers 15 --no-progress \
+      > /root/logs/datagen-eval.log 2>&1
+    ws datagen push --config paper --seed 0 --scenes "$n" --out /root/data/push-s0 --workers 15 --no-progress \
+      > /root/logs/datagen.log 2>&1
+    tail -n 2 /root/logs/datagen.log
+    for m in "$@"; do
+      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $m \
+        --grid-shape 70,70 --channels 12,24,32,48 --device cuda --max-steps 1000000 --time-limit "$secs" \
+        --no-progress --threads 2 > /root/logs/train-$m.log 2>&1 < /dev/null &
+    done
+    sleep 45; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
+    wait
+    cks=()
+    for m in "$@"; do tail -n 2 /root/logs/train-$m.log; ck=/root/runs/$m/model.pt; [ -f "$ck" ] || ck=/root/runs/$m/last.pt
+      cp "$ck" "/root/runs/$m.pt"; cks+=(--checkpoint "/root/runs/$m.pt"); done
+    cp /root/logs/*.log /root/runs/
+    tar -cf "$OUT/runs/checkpoints.tar" -C /root/runs $(for m in "$@"; do echo $m.pt $m/curves.csv $m/config.json; done) \
+      $(cd /root/runs && ls *.log)
+    ws eval dynamics "${cks[@]}" --data /root/data/push-eval --device cuda --json "$OUT/eval_quick.json" \
+      --no-progress 2>&1 | tail -12
+    ;;
   timings)
     # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);
     # PARTS (default "hang push train") picks what runs, in that order

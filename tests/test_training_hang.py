@@ -447,10 +447,19 @@ def test_eval_refusals_and_command_line(hang_data, tmp_path, capsys):
 def test_bench_train_covers_the_hang_job(hang_data):
     from warp_sdf.training.bench import bench_train
 
-    res = bench_train(str(hang_data), ["cpu"], model="sdf", batch_size=4, steps=2, warmup=1, job="hang", channels=(4, 8))
+    from warp_sdf.training.bench import _overrides
+
+    over = _overrides("hang", ["truncation=0.02", "flip_y=false"])
+    assert over == {"truncation": 0.02, "flip_y": False}
+    for bad in (["nope=1"], ["truncation=abc"], ["model=sdf"]):
+        with pytest.raises(UsageError):
+            _overrides("hang", bad)
+    res = bench_train(str(hang_data), ["cpu"], model="sdf", batch_size=4, steps=2, warmup=1, job="hang", channels=(4, 8),
+                      overrides=over)
     json.dumps(res, allow_nan=False)
     (r,) = res["results"]
     assert res["grid"] == {"half_extent": 0.16, "shape": [20, 20, 20]} and r["render_ms"] > 0 and 0 < r["render_share"] < 1
+    assert res["overrides"] == over and res["model_spec"]["truncation"] == 0.02
 
 
 @pytest.mark.slow

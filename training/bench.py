@@ -39,7 +39,7 @@ def _sync(dev: torch.device) -> None:
 
 
 def bench_train(data: str, devices: list[str], model: str = "flow", batch_size: int = 16, steps: int = 10,
-                warmup: int = 2, job: str = "dynamics", channels: tuple = ()) -> dict:
+                warmup: int = 2, job: str = "dynamics", channels: tuple = (), overrides: dict | None = None) -> dict:
     """Time the training step's phases on each device (see the module docstring).
 
     Args:
@@ -51,6 +51,7 @@ def bench_train(data: str, devices: list[str], model: str = "flow", batch_size: 
         warmup: untimed steps first (kernel compilation, allocator).
         job: ``"dynamics"`` (the hang job registers in :data:`warp_sdf.training.train.JOBS`).
         channels: network widths (empty: the default).
+        overrides: further fields of the job's config (e.g. ``grid_shape``, ``truncation``).
     Returns:
         JSON-able result.
     """
@@ -61,7 +62,7 @@ def bench_train(data: str, devices: list[str], model: str = "flow", batch_size: 
     for name in devices:
         dev = resolve_device(name)
         config = mod.TRAIN_CONFIG(data=str(Path(data).resolve()), model=model, batch_size=batch_size, channels=tuple(channels),
-                         val_fraction=0.0)
+                                  val_fraction=0.0, **(overrides or {}))
         task = mod.make_task()
         torch.manual_seed(0)
         task.setup(config, dev, 0, 1)
@@ -126,6 +127,7 @@ def bench_train(data: str, devices: list[str], model: str = "flow", batch_size: 
         })
     spec = task.meta().get("model_spec", {})
     return {"task": f"bench train {job}", "data": str(Path(data).resolve()), "model": model,
+            "overrides": dict(overrides or {}), "model_spec": spec,
             "parameters": spec.get("parameters"), "grid": spec.get("grid"), "batch_size": batch_size,
             "steps": steps, "warmup": warmup, "results": results, **run_provenance()}
 
@@ -143,6 +145,45 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps first")
     parser.add_argument("--channels", default="", help="network widths, comma-separated (empty: default)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="another field of the job's training config, as `warp-sdf train JOB` takes it "
+                             "(e.g. grid_shape=70,70 or truncation=0.02); repeatable")
+
+
+def _overrides(job: str, items: list[str]) -> dict:
+    """``--set FIELD=VALUE`` items as typed config fields of the job (tuples comma-separated)."""
+    import dataclasses
+
+    from warp_sdf.training.train import _job_module
+
+    cls = _job_module(job).TRAIN_CONFIG
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in fields:
+            raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+        if key in ("data", "model", "batch_size", "channels"):
+            raise UsageError(f"--set {key}: use --{key.replace('_', '-')}")
+        default = fields[key].default
+        try:
+            if isinstance(default, bool):
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                out[key] = value.lower() in ("true", "1")
+            elif isinstance(default, tuple):
+                out[key] = tuple(int(v) if v.strip().lstrip("-").isdigit() else float(v)
+                                 for v in value.split(",") if v.strip())
+            elif isinstance(default, int):
+                out[key] = int(value)
+            elif isinstance(default, float) or default is None:
+                out[key] = float(value)
+            else:
+                out[key] = value
+        except ValueError:
+            raise UsageError(f"--set {item!r}: {value!r} is not a value of {key} (default {default!r})") from None
+    return out
 
 
 def run(args) -> int:
@@ -155,7 +196,7 @@ def run(args) -> int:
         raise UsageError("--steps and --batch-size must be >= 1")
     channels = tuple(int(c) for c in args.channels.split(",") if c.strip())
     res = bench_train(args.data, devices, model=args.model, batch_size=args.batch_size, steps=args.steps,
-                      warmup=args.warmup, job=args.job, channels=channels)
+                      warmup=args.warmup, job=args.job, channels=channels, overrides=_overrides(args.job, args.set))
     from warp_sdf.sim.storage import atomic_write_bytes
 
     out = Path(args.json)

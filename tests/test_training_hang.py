@@ -402,7 +402,7 @@ def test_eval_refusals_and_command_line(hang_data, tmp_path, capsys):
     assert "validation (test split) roc_auc" in capsys.readouterr().out
     out = tmp_path / "e.json"
     rc = cli.main(["eval", "hang", "--checkpoint", str(run / "model.pt"), "--data", str(hang_data), "--json", str(out),
-                   "--device", "cpu", "--no-progress", "--threshold", "0.7"])
+                   "--device", "cpu", "--no-progress", "--threshold", "0.7", "--threads", "1"])
     assert rc == 0
     text = out.read_text()
     assert "NaN" not in text

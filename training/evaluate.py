@@ -308,8 +308,20 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     if subcommand not in EVALUATORS:
         raise UsageError(f"warp-sdf eval {subcommand}: not provided here (have: {', '.join(sorted(EVALUATORS))})")
     EVALUATORS[subcommand][0](parser)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads (default: torch's, all cores; 1 beside other jobs)")
 
 
 def run(args) -> int:
     """Entry point of ``warp-sdf eval <subcommand>``; returns the exit code."""
-    return EVALUATORS[args.subcommand][1](args)
+    threads = getattr(args, "threads", None)
+    if threads is None:
+        return EVALUATORS[args.subcommand][1](args)
+    if threads < 1:
+        raise UsageError(f"--threads must be >= 1, got {threads}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        return EVALUATORS[args.subcommand][1](args)
+    finally:
+        torch.set_num_threads(before)

@@ -183,7 +183,10 @@ def main(argv=None) -> int:
         for line in rows_path.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
-                if {k: v for k, v in r.get("settings", {}).items() if k not in ("scenes", "first")} == settings:
+                # --rescore reads rows planned with another --model (the scoring model is --model)
+                skip = ("scenes", "first", "model") if args.rescore else ("scenes", "first")
+                if {k: v for k, v in r.get("settings", {}).items() if k not in skip} == \
+                        {k: v for k, v in settings.items() if k not in skip}:
                     rows[r["index"]] = r
     if args.rescore:
         from warp_sdf.planning import hang as ph

@@ -69,6 +69,29 @@ def test_optimiser_finds_the_stub_optimum_off_the_hook(scene):
     assert plan.evaluations > 0 and len(plan.poses) == 6
 
 
+def test_a_judge_chooses_among_the_found_restarts(scene):
+    """With a judge, the plan is the found restart the judge rates best, whatever the optimised model
+    prefers; the solve itself is the judge-free one."""
+    model, target = _stub(scene)
+    cfg = ph.HangPlanConfig(restarts=6, seed=1, margin=0.15)
+    plain = ph.plan_hang(scene, model, cfg)
+    found = np.flatnonzero(plain.restart_found)
+    assert len(found) >= 2
+    # a judge whose success zone is the found restart the model likes least
+    worst = found[np.argmax(plain.restart_h_hang[found])]
+    c = scene.region.mean(0)
+    judge, _ = _stub(scene, offset=tuple(plain.poses[worst, :3] - c))
+    judged = ph.plan_hang(scene, model, cfg, judge=judge)
+    np.testing.assert_allclose(judged.poses, plain.poses)  # the same solve
+    jh = ph.evaluate_poses(scene, judge, torch.as_tensor(plain.poses[found]))[0]
+    assert judged.restart == found[np.argmin(jh)] and judged.restart != plain.restart
+    assert judged.found and len(judged.judge_h_hang) == len(found) and "judge_h_hang" in judged.to_json()
+    # nothing found: the judge has nothing to choose from and the verdict is the model's
+    far, _ = _stub(scene, offset=(0.0, 0.5, 0.0))
+    none = ph.plan_hang(scene, far, ph.HangPlanConfig(restarts=2, outer_iterations=2, inner_iterations=3), judge=judge)
+    assert not none.found and none.judge_h_hang is None
+
+
 def test_an_unreachable_target_is_infeasible_not_an_error(scene):
     model, _ = _stub(scene, offset=(0.0, 0.5, 0.0))  # outside X: never within 2 cm
     plan = ph.plan_hang(scene, model, ph.HangPlanConfig(restarts=2, outer_iterations=2, inner_iterations=3))
@@ -210,6 +233,10 @@ def test_plan_hang_refusals(tiny_run, tmp_path, capsys):
     assert "bad.pt" in capsys.readouterr().err
     assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--device", "tpu"]) == 2
     assert "cpu, cuda or cuda:N" in capsys.readouterr().err
+    assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--judge", str(ck), "--method", "sampling"]) == 2
+    assert "--judge" in capsys.readouterr().err
+    assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--judge", str(tmp_path / "bad.pt")]) == 2
+    assert "bad.pt" in capsys.readouterr().err
     if not torch.cuda.is_available():
         assert _cli(["plan", "hang", "--data", str(data), "--model", str(ck), "--device", "cuda"]) == 2
         assert "no CUDA device" in capsys.readouterr().err
@@ -233,7 +260,7 @@ def test_eval_hang_plan_rows_summary_and_resume(tiny_run, tmp_path, capsys):
     data, ck = tiny_run
     out = tmp_path / "e.json"
     args = ["eval", "hang-plan", "--data", str(data), "--split", "eval", "--model", str(ck), "--restarts", "2",
-            "--json", str(out), "--no-progress", "--report", str(tmp_path / "rep")]
+            "--judge", str(ck), "--json", str(out), "--no-progress", "--report", str(tmp_path / "rep")]
     assert _cli(args + ["--scenes", "1"]) == 0
     rows = (Path(str(out) + ".scenes.jsonl")).read_text().splitlines()
     assert len(rows) == 1
@@ -242,10 +269,13 @@ def test_eval_hang_plan_rows_summary_and_resume(tiny_run, tmp_path, capsys):
     assert [r["index"] for r in rows] == [0, 1] and "already in" in capsys.readouterr().err
     s = json.loads(out.read_text())
     assert s["scenes"] == 2 and 0 <= s["solved_share"] <= 1 and s["settings"]["restarts"] == 2
+    assert s["settings"]["judge"] == str(ck)
     assert "| row |" in (tmp_path / "rep" / "report.md").read_text()
     # other settings on the same file are refused
-    assert _cli(args[:-2] + ["--method", "sampling"]) == 2
+    assert _cli(args[:-2] + ["--presample", "10"]) == 2
     assert "other settings" in capsys.readouterr().err
+    assert _cli(args[:-2] + ["--method", "sampling"]) == 2  # a judge chooses among optimised restarts only
+    assert "--judge" in capsys.readouterr().err
 
 
 def test_shipped_hang_checkpoint_ranks_a_hanging_pose_above_a_falling_one():

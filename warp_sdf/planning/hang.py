@@ -38,7 +38,8 @@ H_coll <= coll_tol at that pose; the others run ``outer_iterations`` outer
 iterations of at most ``inner_iterations`` trial steps. The solve stops when
 ``enough_found`` restarts are found (0: run all). The plan is the found pose with the
 least H_hang (the most confident), else the least violating pose (verdict
-"infeasible", still executed so the drop test tells what it does).
+"infeasible", still executed so the drop test tells what it does). With a *judge* (a second
+success model, ``judge=``), the found pose the judge rates most likely to hang instead.
 
 **Sampling** (the paper's baseline and the other Table 1 rows): :func:`sample_hang`
 draws uniform poses in X in batches and stops at the first with H_hang <= kappa and
@@ -519,6 +520,7 @@ class HangPlan:
         evaluations: model evaluations (samples); seconds: planning wall time.
         method: ``optimisation``, ``sampling``.
         history: per outer iteration (best H_hang, found count).
+        judge_h_hang: the judge's H_hang of each found restart (in restart order), if a judge chose.
     """
 
     pose: np.ndarray
@@ -538,6 +540,7 @@ class HangPlan:
     method: str
     history: list = field(default_factory=list)
     timing: dict = field(default_factory=dict)
+    judge_h_hang: np.ndarray | None = None
 
     @property
     def verdict(self) -> str:
@@ -551,7 +554,8 @@ class HangPlan:
                 "evaluations": int(self.evaluations), "seconds": float(self.seconds),
                 "poses": self.poses.tolist(), "initial_poses": self.initial_poses.tolist(),
                 "restart_h_hang": self.restart_h_hang.tolist(), "restart_h_coll": self.restart_h_coll.tolist(),
-                "history": self.history, "timing": self.timing}
+                "history": self.history, "timing": self.timing,
+                **({} if self.judge_h_hang is None else {"judge_h_hang": self.judge_h_hang.tolist()})}
 
 
 def _coll(scene: HangScene, mug: torch.Tensor, sharpness) -> torch.Tensor:
@@ -624,13 +628,16 @@ def _choose(h, c, inside, h_thr, coll_tol) -> tuple[int, np.ndarray]:
 
 def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None = None, *,
               initial_poses: np.ndarray | None = None,
-              progress: Callable[[dict], None] | None = None) -> HangPlan:
+              progress: Callable[[dict], None] | None = None, judge: HangModel | None = None) -> HangPlan:
     """Optimise the mug pose from ``config.restarts`` random starts as one batch (module docstring).
 
     Args:
         scene: the :class:`HangScene`. model: an SDF (or occupancy) :class:`HangModel`.
         initial_poses: ``(R, 7)`` starts instead of random ones.
         progress: called with the solver's progress dicts (plus ``found``).
+        judge: a second success model that chooses among the found restarts (the one it rates
+            most likely to hang; forward passes only) instead of ``model``'s least H_hang. The
+            optimised model's landscape is what the solver needs; the judge only ranks its minima.
     """
     from warp_sdf.planning.solver import Evaluation, SolverConfig, Structure, solve
 
@@ -692,12 +699,21 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     poses = q_final.numpy()
     h, c = evaluate_poses(scene, model, q_final, cfg.sharpness)
     best, found = _choose(h, c, _in_region(scene, poses), h_thr, tol)
+    timing = {k: float(v) for k, v in (res.timing or {}).items()}
+    judge_h = None
+    if judge is not None and found.any():
+        judge.check_grid(scene)
+        t_j = time.perf_counter()
+        idx = np.flatnonzero(found)
+        judge_h, _ = evaluate_poses(scene, judge, q_final[torch.as_tensor(idx)], cfg.sharpness)
+        best = int(idx[np.lexsort((h[idx], judge_h))[0]])  # least judge H, then least model H
+        timing["judge_s"] = time.perf_counter() - t_j
     return HangPlan(pose=poses[best], found=bool(found[best]), h_hang=float(h[best]), h_coll=float(c[best]),
                     h_threshold=h_thr, coll_tol=tol, restart=best, poses=poses, initial_poses=q_init,
                     restart_h_hang=h, restart_h_coll=c, restart_found=found,
                     evaluations=model.evaluations - ev0, seconds=time.perf_counter() - t0,
-                    method="optimisation", history=history,
-                    timing={k: float(v) for k, v in (res.timing or {}).items()})
+                    method="optimisation", history=history, timing=timing,
+                    judge_h_hang=None if judge_h is None else np.asarray(judge_h))
 
 
 def sample_hang(scene: HangScene, model: HangModel, *, budget: int, kappa: float | None = None,

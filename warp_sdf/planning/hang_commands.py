@@ -79,14 +79,14 @@ class HangOutcome:
 def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, presample: int = 400,
                         budget: int | None = None,
                         kappa: float | None = None, check: bool = True, seed: int = 0, progress=None,
-                        config=None) -> HangOutcome:
+                        config=None, judge=None) -> HangOutcome:
     """Plan a mug pose on ``scene`` with ``model`` and drop-test it in Newton."""
     from warp_sdf.planning import hang as ph
     from warp_sdf.sim.check import check_hang_plan
 
     if method == "optimisation":
         cfg = config or ph.HangPlanConfig(restarts=int(restarts), presample=int(presample), seed=int(seed))
-        plan = ph.plan_hang(scene, model, cfg, progress=progress)
+        plan = ph.plan_hang(scene, model, cfg, progress=progress, judge=judge)
     elif method == "sampling":
         plan = ph.sample_hang(scene, model, budget=int(budget or DEFAULT_BUDGET), kappa=kappa, seed=int(seed))
     else:
@@ -188,6 +188,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
                         help=f"sampling: model evaluations at most (default {DEFAULT_BUDGET})")
     parser.add_argument("--kappa", type=float, default=None,
                         help="sampling: accept H_hang <= kappa (default: the model's threshold)")
+    parser.add_argument("--judge", default=None, metavar="CKPT",
+                        help="optimisation: a second hang checkpoint that chooses among the found restarts "
+                             "(default: none, the --model's least H_hang); 'sdf' is the shipped one")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--device", default="cpu",
                         help="where rendering and the networks run (cpu, cuda, cuda:N, auto); the drop test runs "
@@ -248,14 +251,31 @@ def record_hang_outcome(rec, out: HangOutcome) -> None:
                               collision_free=out.check.collision_free, final_poses=out.check.final_pose)
 
 
+def _judge(args, model):
+    """The ``--judge`` model (None without the flag); refused with sampling, which chooses by threshold."""
+    from warp_sdf.planning.hang import load_hang_model_for_planning
+
+    if not getattr(args, "judge", None):
+        return None
+    if args.method != "optimisation":
+        raise UsageError("--judge chooses among the optimiser's found restarts: it goes with --method optimisation")
+    judge = load_hang_model_for_planning(args.judge, str(model.device))
+    if judge.representation == "pointcloud":
+        raise UsageError("--judge: a point-cloud model cannot judge (it takes no rendered SDFs); give an sdf or "
+                         "occupancy checkpoint")
+    return judge
+
+
 def _run_plan(args) -> int:
     from warp_sdf.planning.hang import load_hang_model_for_planning
 
     scene = scene_from_args(args)
     model = load_hang_model_for_planning(args.model, _device(args.device))
-    print(f"plan hang: region {np.round(scene.region, 3).tolist()}, model: {model.describe()}", file=sys.stderr)
+    judge = _judge(args, model)
+    print(f"plan hang: region {np.round(scene.region, 3).tolist()}, model: {model.describe()}"
+          + (f", judge: {judge.describe()}" if judge else ""), file=sys.stderr)
     out = plan_and_check_hang(scene, model, method=args.method, restarts=args.restarts, presample=args.presample,
-                              budget=args.budget,
+                              budget=args.budget, judge=judge,
                               kappa=args.kappa, check=not args.no_check, progress=HangProgress(not args.quiet))
     print_hang_outcome(out)
     from warp_sdf.planning.commands import write_outputs
@@ -274,6 +294,9 @@ def _solve_scene(job: tuple) -> dict:
     if "model" not in WORKER:
         WORKER["model"] = ph.load_hang_model_for_planning(WORKER.get("model_name"), settings.get("device", "cpu"))
     model = WORKER["model"]
+    if settings.get("judge") and "judge" not in WORKER:
+        WORKER["judge"] = ph.load_hang_model_for_planning(settings["judge"], settings.get("device", "cpu"))
+    judge = WORKER.get("judge")
     t0 = time.perf_counter()
     try:
         if settings.get("data"):
@@ -287,7 +310,7 @@ def _solve_scene(job: tuple) -> dict:
             if settings.get("mug_mesh"):  # the stream's hook, the mesh as the mug
                 scene = ph.make_hang_scene(ph.load_mesh(settings["mug_mesh"], "mug"), scene.hook,
                                            source={**scene.source, "mug_spec": {"mesh": settings["mug_mesh"]}})
-        out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"],
+        out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"], judge=judge,
                                   presample=settings.get("presample", 0),
                                   budget=settings["budget"], kappa=settings["kappa"], seed=index)
     except Exception as e:  # one scene's failure is a result, not the end of the evaluation
@@ -307,6 +330,7 @@ def _settings(args, model) -> dict:
             "presample": int(args.presample) if args.method == "optimisation" else 0,
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
             "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label"),
+            **({"judge": args.judge} if getattr(args, "judge", None) else {}),
             **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {}),
             **({"device": str(model.device)} if model.device.type != "cpu" else {})}
 
@@ -382,6 +406,7 @@ def _run_eval(args) -> int:
         raise UsageError("--workers must be at least 1")
     # fails on a bad checkpoint or a missing device before any worker starts
     model = load_hang_model_for_planning(args.model, _device(args.device))
+    _judge(args, model)  # a bad --judge is refused before any worker starts
     if args.method == "optimisation" and model.representation == "pointcloud":
         raise UsageError("a point-cloud model plans by sampling only: --method sampling")
     n = args.scenes

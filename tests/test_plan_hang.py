@@ -278,12 +278,14 @@ def test_eval_hang_plan_rows_summary_and_resume(tiny_run, tmp_path, capsys):
     assert "--judge" in capsys.readouterr().err
 
 
-def test_shipped_hang_checkpoint_ranks_a_hanging_pose_above_a_falling_one():
-    """The shipped H_hang on a stored success of the unseen-seed eval set (hang_eval_s1, scene 2, pose 0)."""
+@pytest.mark.parametrize("name, file", [(None, "hang_plan.pt"), ("sdf", "hang_sdf.pt")])
+def test_shipped_hang_checkpoint_ranks_a_hanging_pose_above_a_falling_one(name, file):
+    """Each shipped H_hang on a stored success of the unseen-seed eval set (hang_eval_s1, scene 2, pose 0)."""
     from warp_sdf import sim
     from warp_sdf.training import checkpoint as ckpt
 
-    m = ph.load_hang_model_for_planning(None)
+    m = ph.load_hang_model_for_planning(name)
+    assert Path(m.path).name == file
     meta = ckpt.load_checkpoint(m.path, job="hang").meta
     for key in ("config", "dataset", "split", "source", "command", "machine", "model_spec"):
         assert key in meta, key

@@ -408,15 +408,21 @@ class HangModel:
         return self._points[key]
 
 
+#: the shipped hang checkpoints by name: ``plan`` (the planner's default: the plain-SDF-input model,
+#: which plans better than the truncated-input one although it ranks the dataset's poses worse,
+#: docs/results.md Table 1) and ``sdf`` (the best classifier, `warp-sdf eval hang`'s default)
+SHIPPED_HANG = {"plan": "hang_plan.pt", "default": "hang_plan.pt", "sdf": "hang_sdf.pt"}
+
+
 def load_hang_model_for_planning(name_or_path: str | None = None, device: str = "cpu") -> HangModel:
-    """A hang checkpoint by path, or the shipped one (``training/checkpoints/hang_sdf.pt``) for None / "sdf"."""
+    """A hang checkpoint by path, or a shipped one by name (:data:`SHIPPED_HANG`; None: ``plan``)."""
     from warp_sdf.training import checkpoint as ckpt
     from warp_sdf.training import hang as th
 
-    if name_or_path in (None, "sdf", "default"):
+    if name_or_path is None or name_or_path in SHIPPED_HANG:
         import warp_sdf.training as _t
 
-        path = Path(_t.__file__).resolve().parent / "checkpoints" / "hang_sdf.pt"
+        path = Path(_t.__file__).resolve().parent / "checkpoints" / SHIPPED_HANG[name_or_path or "plan"]
         if not path.exists():
             raise UsageError(f"no shipped hang checkpoint at {path}; train one (`warp-sdf train hang`) and pass "
                              "--model RUN/model.pt")

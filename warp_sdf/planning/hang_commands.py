@@ -178,7 +178,8 @@ def _device(name: str):
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default=None, help="a hang checkpoint (default: the shipped H_hang)")
+    parser.add_argument("--model", default=None, help="a hang checkpoint, or a shipped one by name: plan (the "
+                        "default, hang_plan.pt) or sdf (hang_sdf.pt, the best classifier)")
     parser.add_argument("--method", default="optimisation", choices=METHODS)
     parser.add_argument("--restarts", type=int, default=20, help="optimisation: initial poses (one batch)")
     parser.add_argument("--presample", type=int, default=400,

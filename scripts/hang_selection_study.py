@@ -31,6 +31,39 @@ import numpy as np
 RULES = ("min_h", "robust", "any_found", "oracle")
 
 
+def perturbed_poses(q: np.ndarray, samples: int, pos_sigma: float, rot_sigma: float, seed: int = 0) -> np.ndarray:
+    """``(N, samples, 7)`` poses around each of ``q`` ``(N, 7)``: Gaussian offsets of the position
+    (``pos_sigma`` [m] per axis) and of the orientation (a rotation vector of ``rot_sigma`` [rad] per
+    axis, applied in the world frame)."""
+    import torch
+
+    from warp_sdf.planning.problem import _quat_exp, _quat_mul
+
+    q = np.asarray(q, np.float64).reshape(-1, 7)
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x20B,)))
+    dr = rng.normal(0.0, pos_sigma, size=(len(q), samples, 3))
+    dw = rng.normal(0.0, rot_sigma, size=(len(q), samples, 3))
+    rot = _quat_mul(_quat_exp(torch.as_tensor(dw)), torch.as_tensor(q[:, None, 3:]).expand(-1, samples, 4)).numpy()
+    return np.concatenate([q[:, None, :3] + dr, rot / np.linalg.norm(rot, axis=-1, keepdims=True)], axis=-1)
+
+
+def robust_success(scene, model, q: np.ndarray, *, samples: int = 16, pos_sigma: float = 0.004,
+                   rot_sigma: float = 0.08, seed: int = 0, sharpness=None, coll_tol: float | None = None) -> np.ndarray:
+    """``(N,)`` the model's success probability averaged over small pose perturbations of each of
+    ``q`` ``(N, 7)`` (:func:`perturbed_poses`), counting a perturbed pose that collides
+    (H_coll > ``coll_tol``) as a failure: how far the predicted success extends around a pose,
+    not only its value at the pose. ``samples * N`` forward passes."""
+    import torch
+
+    from warp_sdf.planning.hang import COLL_TOL, evaluate_poses
+
+    coll_tol = COLL_TOL if coll_tol is None else coll_tol
+    qs = perturbed_poses(q, samples, pos_sigma, rot_sigma, seed).reshape(-1, 7)
+    h, c = evaluate_poses(scene, model, torch.as_tensor(qs), sharpness)
+    p = np.exp(-h) * (c <= coll_tol)
+    return p.reshape(-1, samples).mean(axis=1)
+
+
 def study_scene(seed: int, index: int, model, samples: int, pos_sigma: float, rot_sigma: float) -> dict:
     from warp_sdf.planning import hang as ph
     from warp_sdf.sim.check import check_hang_plan
@@ -40,7 +73,7 @@ def study_scene(seed: int, index: int, model, samples: int, pos_sigma: float, ro
     plan = ph.plan_hang(scene, model, ph.HangPlanConfig(seed=index))
     t_plan = time.perf_counter() - t0
     t0 = time.perf_counter()
-    robust = ph.robust_success(scene, model, plan.poses, samples=samples, pos_sigma=pos_sigma,
+    robust = robust_success(scene, model, plan.poses, samples=samples, pos_sigma=pos_sigma,
                                rot_sigma=rot_sigma, seed=index)
     t_robust = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -79,15 +112,17 @@ def mirror_success(scene, model, q: np.ndarray) -> np.ndarray:
 def _rescorers(judges=()):
     from warp_sdf.planning import hang as ph
 
+    import torch
+
     def judge(other):
         def fn(scene, model, q, i):
-            h, c = ph.evaluate_poses(scene, other, __import__("torch").as_tensor(q))
+            h, _ = ph.evaluate_poses(scene, other, torch.as_tensor(q))
             return np.exp(-h)
         return fn
 
     def robust(pos, rot, samples=16):
-        return lambda scene, model, q, i: ph.robust_success(scene, model, q, samples=samples, pos_sigma=pos,
-                                                            rot_sigma=rot, seed=i)
+        return lambda scene, model, q, i: robust_success(scene, model, q, samples=samples, pos_sigma=pos,
+                                                         rot_sigma=rot, seed=i)
 
     return {"mirror": lambda scene, model, q, i: mirror_success(scene, model, q),
             "robust_2mm": robust(0.002, 0.04), "robust_8mm": robust(0.008, 0.15),

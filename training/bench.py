@@ -154,7 +154,7 @@ def _overrides(job: str, items: list[str]) -> dict:
     """``--set FIELD=VALUE`` items as typed config fields of the job (tuples comma-separated)."""
     import dataclasses
 
-    from warp_sdf.training.train import _job_module
+    from warp_sdf.training.train import _field_parser, _job_module
 
     cls = _job_module(job).TRAIN_CONFIG
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -168,19 +168,10 @@ def _overrides(job: str, items: list[str]) -> dict:
             raise UsageError(f"--set {key}: use --{key.replace('_', '-')}")
         default = fields[key].default
         try:
-            if isinstance(default, bool):
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(value)
-                out[key] = value.lower() in ("true", "1")
-            elif isinstance(default, tuple):
-                out[key] = tuple(int(v) if v.strip().lstrip("-").isdigit() else float(v)
-                                 for v in value.split(",") if v.strip())
-            elif isinstance(default, int):
-                out[key] = int(value)
-            elif isinstance(default, float) or default is None:
-                out[key] = float(value)
-            else:
-                out[key] = value
+            # the flag parser of `warp-sdf train` (add_config_arguments); a boolean must also read as one
+            if isinstance(default, bool) and value.lower() not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+                raise ValueError(value)
+            out[key] = _field_parser(fields[key], default)(value)
         except ValueError:
             raise UsageError(f"--set {item!r}: {value!r} is not a value of {key} (default {default!r})") from None
     return out

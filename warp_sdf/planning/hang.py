@@ -76,8 +76,6 @@ __all__ = [
     "sample_hang",
     "random_poses",
     "pose_from_x",
-    "perturbed_poses",
-    "robust_success",
 ]
 
 #: H_coll's sigmoid slope, in units of 1 / grid spacing (``ws.collision``'s own default is 4):
@@ -589,33 +587,6 @@ def evaluate_poses(scene: HangScene, model: HangModel, q: torch.Tensor, sharpnes
             hs.append(model.energy(scene, qb, None if model.representation == "pointcloud" else mug).cpu())
             cs.append(_coll(scene, mug, sharpness).cpu())
     return torch.cat(hs).double().numpy(), torch.cat(cs).double().numpy()
-
-
-def perturbed_poses(q: np.ndarray, samples: int, pos_sigma: float, rot_sigma: float, seed: int = 0) -> np.ndarray:
-    """``(N, samples, 7)`` poses around each of ``q`` ``(N, 7)``: Gaussian offsets of the position
-    (``pos_sigma`` [m] per axis) and of the orientation (a rotation vector of ``rot_sigma`` [rad] per
-    axis, applied in the world frame)."""
-    from warp_sdf.planning.problem import _quat_exp, _quat_mul
-
-    q = np.asarray(q, np.float64).reshape(-1, 7)
-    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x20B,)))
-    dr = rng.normal(0.0, pos_sigma, size=(len(q), samples, 3))
-    dw = rng.normal(0.0, rot_sigma, size=(len(q), samples, 3))
-    rot = _quat_mul(_quat_exp(torch.as_tensor(dw)), torch.as_tensor(q[:, None, 3:]).expand(-1, samples, 4)).numpy()
-    return np.concatenate([q[:, None, :3] + dr, rot / np.linalg.norm(rot, axis=-1, keepdims=True)], axis=-1)
-
-
-def robust_success(scene: HangScene, model: HangModel, q: np.ndarray, *, samples: int = 16,
-                   pos_sigma: float = 0.004, rot_sigma: float = 0.08, seed: int = 0, sharpness=None,
-                   coll_tol: float = COLL_TOL) -> np.ndarray:
-    """``(N,)`` the model's success probability averaged over small pose perturbations of each of
-    ``q`` ``(N, 7)`` (:func:`perturbed_poses`), counting a perturbed pose that collides
-    (H_coll > ``coll_tol``) as a failure: how far the predicted success extends around a pose,
-    not only its value at the pose. ``samples * N`` forward passes."""
-    qs = perturbed_poses(q, samples, pos_sigma, rot_sigma, seed).reshape(-1, 7)
-    h, c = evaluate_poses(scene, model, torch.as_tensor(qs), sharpness)
-    p = np.exp(-h) * (c <= coll_tol)
-    return p.reshape(-1, samples).mean(axis=1)
 
 
 def _in_region(scene: HangScene, poses: np.ndarray, tol: float = 1e-6) -> np.ndarray:

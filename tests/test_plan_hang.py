@@ -332,3 +332,67 @@ def test_bench_plan_covers_hanging(tmp_path, capsys):
     assert js["benchmark"] == "plan hang" and row["problems"] == 20 and row["wall_s"] > 0
     assert row["network_forward_s"] + row["backward_s"] <= row["wall_s"] and row["network_samples"] > 400
     assert "presampled" in capsys.readouterr().out
+
+
+def test_mined_restarts_train_a_finetuned_model(tiny_run, tmp_path, capsys):
+    """eval hang-plan --check-restarts drop-tests every restart; train hang --mined adds those labelled
+    poses on the same scenes' SDFs, --init starts from a checkpoint; both recorded in the checkpoint."""
+    from warp_sdf.training import checkpoint as ckpt
+    from warp_sdf.training.hang import MixedHangSamples, open_hang_dataset, read_mined
+
+    data, ck = tiny_run
+
+    def evaluate(name, split="train", extra=("--check-restarts",)):
+        return _cli(["eval", "hang-plan", "--data", str(data), "--split", split, "--model", str(ck), "--restarts", "3",
+                     "--presample", "12", "--json", str(tmp_path / name), "--no-progress", "--scenes", "2", *extra])
+
+    def train(name, *extra):
+        return _cli(["train", "hang", "--data", str(data), "--out", str(tmp_path / name), "--max-steps", "4",
+                     "--batch-size", "8", "--val-every", "4", "--checkpoint-every", "4", "--val-max-samples", "16",
+                     "--no-progress", "--no-rerun", *extra])
+
+    assert evaluate("m.json") == 0
+    assert "found restarts hang" in capsys.readouterr().out
+    rows_path = tmp_path / "m.json.scenes.jsonl"
+    rows = [json.loads(r) for r in rows_path.read_text().splitlines()]
+    assert len(rows) == 2
+    for r in rows:
+        e = r["restarts"]
+        assert len(e["poses"]) == 3 and all(len(e[k]) == 3 for k in ("success", "collision_free", "by_handle", "found"))
+        # the chosen pose's verdict is its restart's drop test
+        chosen = int(np.argmin([np.linalg.norm(np.subtract(p, r["pose"])) for p in e["poses"]]))
+        assert e["success"][chosen] == r["stable"] and e["collision_free"][chosen] == r["collision_free"]
+    s = json.loads((tmp_path / "m.json").read_text())
+    assert s["restarts_checked"] == 6 and 0 <= s["oracle_share"] <= 1 and 0 <= s["found_restart_success_share"] <= 1
+
+    ds = open_hang_dataset(data)
+    mined = read_mined([rows_path], ds)
+    assert len(mined["row"]) == 6 and sorted(set(mined["row"].tolist())) == [0, 1]
+    mix = MixedHangSamples(ds.hang_samples("train"), mined, repeat=2)
+    n = len(ds.hang_samples("train"))
+    assert len(mix) == n + 12 and sorted(mix.shard_block_permutation(np.random.default_rng(0))) == list(range(n + 12))
+    b = mix.read([n + 4, 0, n + 10])  # mined pose 4 (scene row 1), a base sample, mined pose 4 again
+    scene1 = ph.hang_scene_from_dataset(ds, "train", 1)
+    np.testing.assert_array_equal(b["sdf_mug"][0], scene1.sdf_mug.numpy())
+    np.testing.assert_array_equal(b["sdf_hook"][2], scene1.sdf_hook.numpy())
+    np.testing.assert_allclose(b["mug_pose"][0], rows[1]["restarts"]["poses"][1], rtol=1e-6)
+    assert b["success"][0] == rows[1]["restarts"]["success"][1] and b["pose_index"][0] == -1
+    np.testing.assert_array_equal(b["mug_pose"][1], ds.hang_samples("train").read([0])["mug_pose"][0])
+
+    spec = ["--channels", "4,8", "--hidden", "8"]
+    assert train("ft", *spec, "--mined", str(rows_path), "--mined-repeat", "2", "--init", str(ck)) == 0
+    meta = ckpt.load_checkpoint(tmp_path / "ft" / "model.pt", job="hang").meta
+    assert meta["mined"]["poses"] == 6 and meta["mined"]["repeat"] == 2
+    assert meta["mined"]["files"][0]["sha256"] and meta["init"]["path"] == str(Path(ck).resolve())
+    assert meta["split"]["train_samples"] == n + 12
+    # refused: an --init of another model; rows of another split; rows without the drop tests
+    assert train("x", "--channels", "4,4", "--hidden", "8", "--init", str(ck)) == 2
+    assert "--init" in capsys.readouterr().err
+    assert evaluate("e.json", split="eval") == 0
+    assert train("y", *spec, "--mined", str(tmp_path / "e.json.scenes.jsonl")) == 2
+    assert "train split" in capsys.readouterr().err
+    assert evaluate("p.json", extra=()) == 0
+    assert train("z", *spec, "--mined", str(tmp_path / "p.json.scenes.jsonl")) == 2
+    assert "--check-restarts" in capsys.readouterr().err
+    assert evaluate("s.json", extra=("--check-restarts", "--method", "sampling")) == 2
+    assert "--check-restarts" in capsys.readouterr().err

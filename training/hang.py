@@ -38,6 +38,16 @@ for a batch of mug poses from the body-frame mug SDF and the hook SDF, rendering
 through ``ws.transform`` so that ``d H / d q`` reaches every pose (the planner's
 restarts in one call).
 
+**Mined poses** (``--mined ROWS.jsonl[,...]``): labelled poses where the planner stopped.
+``warp-sdf eval hang-plan --data DIR --split train --check-restarts --json M.json`` plans
+each training scene and drop-tests every restart's final pose; its rows (``M.json.scenes.jsonl``)
+are extra training samples on the same scenes' SDFs, each repeated ``--mined-repeat``
+times in an epoch and mixed into the shard order at random positions. The datagen's poses
+are uniform in X; the optimiser's are where the model is most confident, and about two in
+three of them fall: the model's false positives, which no uniform sample shows it. Only
+the ``train`` split may be mined (the ``test`` split validates, ``eval`` is Table 1's).
+``--init CKPT`` starts from a checkpoint's weights (same model spec), to fine-tune on them.
+
 **Baselines** on the same samples: ``occupancy`` (the same CNN on the SDFs' signs)
 and ``pointcloud`` (a PointNet on surface points of the mug and hook meshes,
 rebuilt from the stored shape parameters, :class:`ScenePoints`).
@@ -68,6 +78,8 @@ __all__ = [
     "HangTask",
     "LABELS",
     "ScenePoints",
+    "read_mined",
+    "MixedHangSamples",
     "open_hang_dataset",
     "manifest_sha256",
     "grid_meta_of",
@@ -112,6 +124,10 @@ class HangTrainConfig(TrainConfig):
         threshold: success is predicted where p >= threshold (validation, evaluation,
             and ``h_threshold = -log threshold`` for the planner).
         flip_y: mirror each training sample in y with probability 1/2.
+        mined: comma-separated ``eval hang-plan --check-restarts`` row files on this
+            dataset's ``train`` split whose drop-tested poses are added to the training set.
+        mined_repeat: each mined pose appears this many times per epoch.
+        init: a hang checkpoint whose weights start the run (its model spec must match).
     """
 
     job: str = "hang"
@@ -125,6 +141,9 @@ class HangTrainConfig(TrainConfig):
     pos_weight: float = 0.0
     threshold: float = 0.5
     flip_y: bool = True
+    mined: str = ""
+    mined_repeat: int = 1
+    init: str = ""
 
 
 # ---------------------------------------------------------------------------- data
@@ -150,6 +169,129 @@ def grid_meta_of(ds) -> dict:
     grids themselves are centred on each hook's pose region)."""
     task = ds.task
     return {"half_extent": float(task.grid_half_extent), "shape": [int(v) for v in task.grid_shape]}
+
+
+def read_mined(paths, ds) -> dict:
+    """The drop-tested restart poses of ``eval hang-plan --check-restarts`` row files.
+
+    Args:
+        paths: row files (``OUT.json.scenes.jsonl``), each from ``--data`` = ``ds`` and
+            ``--split train``.
+        ds: the hang dataset they were planned on.
+    Returns:
+        ``{"row" (N,) int64 scene row of the train split, "mug_pose" (N, 7) f32, "success",
+        "collision_free", "by_handle" (N,) bool, "files": [{"path", "sha256", "scenes", "poses"}]}``.
+    Raises:
+        UsageError: a missing or unreadable file, rows of another dataset or split, rows
+            without the per-restart drop tests.
+    """
+    import json
+
+    from warp_sdf.sim.storage import sha256_file
+
+    rows, poses, labels, files = [], [], {k: [] for k in ("success", "collision_free", "by_handle")}, []
+    for path in [Path(p) for p in paths]:
+        if not path.is_file():
+            raise UsageError(f"--mined: {path} not found (the rows of warp-sdf eval hang-plan --check-restarts, "
+                             "OUT.json.scenes.jsonl)")
+        n_scenes = n_poses = 0
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by an interruption (the evaluation reruns that scene)
+            every = row.get("restarts")
+            if not every:
+                if "error" in row:
+                    continue
+                raise UsageError(f"--mined: {path} line {n} has no per-restart drop tests (run eval hang-plan "
+                                 "with --check-restarts)")
+            st = row.get("settings") or {}
+            if st.get("dataset") != ds.manifest["id"] or st.get("split") != "train":
+                raise UsageError(f"--mined: {path} line {n} is from split {st.get('split')!r} of dataset "
+                                 f"{st.get('dataset') or st.get('data')}; mine the train split of {ds.root} "
+                                 f"(dataset {ds.manifest['id']}): eval hang-plan --data {ds.root} --split train "
+                                 "--check-restarts")
+            q = np.asarray(every["poses"], np.float32).reshape(-1, 7)
+            rows.append(np.full(len(q), int(row["index"]), np.int64))
+            poses.append(q)
+            for k in labels:
+                labels[k].append(np.asarray(every[k], bool))
+            n_scenes, n_poses = n_scenes + 1, n_poses + len(q)
+        files.append({"path": str(path.resolve()), "sha256": sha256_file(path), "scenes": n_scenes, "poses": n_poses})
+    if not rows:
+        raise UsageError(f"--mined: no drop-tested poses in {', '.join(str(p) for p in paths)}")
+    out = {"row": np.concatenate(rows), "mug_pose": np.concatenate(poses), "files": files}
+    out.update({k: np.concatenate(v) for k, v in labels.items()})
+    return out
+
+
+class MixedHangSamples:
+    """The training split's samples followed by mined poses on its scenes (``--mined``).
+
+    Index ``i < len(base)`` is the base sample ``i``; above it, mined pose
+    ``(i - len(base)) % len(mined)`` (each repeated ``repeat`` times). ``read`` returns
+    what :meth:`HangSamples.read` returns (``pose_index`` -1 for a mined pose). The
+    mined scenes' SDFs are read once and kept in memory.
+    """
+
+    def __init__(self, base, mined: dict, repeat: int = 1):
+        self.base, self.repeat = base, int(repeat)
+        self.n_base, self.n_mined = len(base), len(mined["row"])
+        # the first sample of each scene row of the split (HangSamples orders samples by scene)
+        first = np.sort(np.unique(base.scene_of, return_index=True)[1])
+        rows = mined["row"]
+        if rows.min() < 0 or rows.max() >= len(first):
+            raise UsageError(f"--mined: scene row {int(rows.max())} is outside the train split's {len(first)} scenes")
+        uniq, inv = np.unique(rows, return_inverse=True)
+        scenes = base.read(first[uniq])
+        self._scene = {k: scenes[k] for k in ("scene", "sdf_mug", "sdf_hook", "grid_lo", "grid_hi")}
+        self._inv = inv
+        self._mined = {k: mined[k] for k in ("mug_pose", "success", "collision_free", "by_handle")}
+        self.has_by_handle = bool(base.has_by_handle)
+        self.scene_of = np.concatenate([base.scene_of, np.tile(self._scene["scene"][inv], self.repeat)])
+
+    def __len__(self) -> int:
+        return self.n_base + self.repeat * self.n_mined
+
+    def labels(self, label: str) -> np.ndarray:
+        """The mined poses' ``label`` over the mixed index's mined part ``(repeat * n_mined,)``."""
+        return np.tile(self._mined[label], self.repeat)
+
+    def shard_block_permutation(self, rng) -> np.ndarray:
+        """The base order (shard blocks) with the mined indices inserted at uniform positions."""
+        order = self.base.shard_block_permutation(rng)
+        extra = self.n_base + rng.permutation(self.repeat * self.n_mined)
+        at = np.sort(rng.integers(0, len(order) + 1, size=len(extra)))
+        return np.insert(order, at, extra)
+
+    def read(self, indices) -> dict:
+        idx = np.asarray(indices, np.int64).reshape(-1)
+        is_base = idx < self.n_base
+        parts = []
+        if is_base.any():
+            parts.append((np.flatnonzero(is_base), self.base.read(idx[is_base])))
+        if (~is_base).any():
+            m = (idx[~is_base] - self.n_base) % self.n_mined
+            s = self._inv[m]
+            d = {"scene": self._scene["scene"][s], "pose_index": np.full(len(m), -1, np.int64),
+                 **{k: self._scene[k][s] for k in ("sdf_mug", "sdf_hook", "grid_lo", "grid_hi")},
+                 **{k: v[m] for k, v in self._mined.items()}}
+            if not self.has_by_handle:
+                d.pop("by_handle")
+            parts.append((np.flatnonzero(~is_base), d))
+        if len(parts) == 1:
+            return parts[0][1]
+        out = {}
+        for k in parts[0][1]:
+            v0 = parts[0][1][k]
+            a = np.zeros((len(idx), *v0.shape[1:]), v0.dtype)
+            for pos, d in parts:
+                a[pos] = d[k]
+            out[k] = a
+        return out
 
 
 def _body_grid(half_extent: float, shape) -> ws.Grid:
@@ -448,6 +590,13 @@ def load_hang_model(ck: ckpt.Checkpoint, device="cpu") -> tuple[torch.nn.Module,
 # ---------------------------------------------------------------------------- the task
 
 
+def json_norm(v):
+    """Lists and tuples alike (a spec read back from JSON against one built here)."""
+    import json
+
+    return json.loads(json.dumps(v, default=list))
+
+
 class HangTask:
     """The hang job for :func:`warp_sdf.training.train.train` (see the module docstring)."""
 
@@ -483,6 +632,15 @@ class HangTask:
                              "written before it was added); train with --label success or regenerate the data")
         self.grid_meta = grid_meta_of(ds)
         y = ds.array(f"scene.{config.label}", "train").reshape(-1).astype(bool)
+        self.mined_files = []
+        if config.mined:
+            if config.mined_repeat < 1:
+                raise UsageError(f"--mined-repeat must be >= 1, got {config.mined_repeat}")
+            mined = read_mined([p for p in str(config.mined).split(",") if p], ds)
+            self.train_hs = MixedHangSamples(self.train_hs, mined, config.mined_repeat)
+            y = np.concatenate([y, self.train_hs.labels(config.label)])
+            self.mined_files = mined["files"]
+        self.init_meta = self._init_meta() if config.init else None
         if len(y) != len(self.train_hs):
             raise UsageError(f"{config.data}: {len(y)} labels for {len(self.train_hs)} training samples")
         self.train_positives = int(y.sum())
@@ -516,7 +674,29 @@ class HangTask:
         return len(self.train_hs)
 
     def build_model(self) -> torch.nn.Module:
-        return build_from_spec(model_spec(self.config, self.grid_meta))
+        model = build_from_spec(model_spec(self.config, self.grid_meta))
+        if self.config.init:
+            model.load_state_dict(self._init_ck["model"])
+        return model
+
+    _SPEC_KEYS = ("kind", "channels", "hidden", "point_count", "point_feature", "truncation", "grid")
+
+    def _init_meta(self) -> dict:
+        """Load ``--init``, refuse a checkpoint of another model spec; its provenance for the meta."""
+        from warp_sdf.sim.storage import sha256_file
+
+        path = Path(self.config.init)
+        self._init_ck = ckpt.load_checkpoint(path, job="hang")
+        theirs = self._init_ck.meta.get("model_spec") or {}
+        mine = model_spec(self.config, self.grid_meta)
+        diff = [f"{k} {theirs.get(k)!r} vs {mine[k]!r}" for k in self._SPEC_KEYS
+                if json_norm(theirs.get(k)) != json_norm(mine[k])]
+        if diff:
+            raise UsageError(f"--init {path}: its model differs from this run's ({'; '.join(diff)}); give the same "
+                             "--model / --channels / --hidden / --truncation")
+        m = self._init_ck.meta
+        return {"path": str(path.resolve()), "sha256": sha256_file(path), "step": m.get("step"),
+                "dataset": (m.get("dataset") or {}).get("id"), "source": m.get("source")}
 
     def _order(self, epoch: int) -> np.ndarray:
         if epoch not in self._orders:
@@ -587,6 +767,9 @@ class HangTask:
                       "val_positives": int(self.val_labels.sum()), "val_subset_seed": self.config.split_seed},
             "imbalance": {"method": "BCE pos_weight (uniform batches)", "pos_weight": self.pos_weight,
                           "train_positive_rate": self.train_positives / len(self.train_hs)},
+            **({"mined": {"files": self.mined_files, "repeat": int(self.config.mined_repeat),
+                          "poses": int(self.train_hs.n_mined)}} if self.mined_files else {}),
+            **({"init": self.init_meta} if self.init_meta else {}),
         }
 
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -629,6 +812,10 @@ _HELP = {
     "pos_weight": "BCE weight of the positives (0: negatives/positives of the training labels)",
     "threshold": "predict success where p >= this (validation, eval, the planner's -log threshold)",
     "flip_y": "mirror training samples in y with probability 1/2 (true/false)",
+    "mined": "eval hang-plan --check-restarts row files (comma-separated) on this dataset's train split: their "
+             "drop-tested poses join the training set",
+    "mined_repeat": "each mined pose appears this many times per epoch",
+    "init": "start from this hang checkpoint's weights (same model spec; fine-tuning)",
 }
 
 

@@ -42,10 +42,22 @@ DEFAULT_BUDGET = 400
 
 
 class HangOutcome:
-    """A plan and its drop test."""
+    """A plan and its drop test; with ``restart_checks``, the drop test of every restart's final pose."""
 
-    def __init__(self, scene, plan, check, check_seconds: float):
+    def __init__(self, scene, plan, check, check_seconds: float, restart_checks=None):
         self.scene, self.plan, self.check, self.check_seconds = scene, plan, check, check_seconds
+        self.restart_checks = restart_checks
+
+    def restarts_json(self) -> dict | None:
+        """Every restart's final pose, model values and drop test (None without ``check_restarts``):
+        labelled poses where the optimiser stopped, what ``warp-sdf train hang --mined`` reads."""
+        if self.restart_checks is None:
+            return None
+        p, c = self.plan, self.restart_checks
+        return {"poses": np.asarray(p.poses).tolist(), "h_hang": np.asarray(p.restart_h_hang).tolist(),
+                "h_coll": np.asarray(p.restart_h_coll).tolist(), "found": np.asarray(p.restart_found).tolist(),
+                "success": c.success.tolist(), "collision_free": c.collision_free.tolist(),
+                "by_handle": c.by_handle.tolist()}
 
     @property
     def collision_free(self) -> bool:
@@ -79,8 +91,11 @@ class HangOutcome:
 def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, presample: int = 400,
                         budget: int | None = None,
                         kappa: float | None = None, check: bool = True, seed: int = 0, progress=None,
-                        config=None, judge=None) -> HangOutcome:
-    """Plan a mug pose on ``scene`` with ``model`` and drop-test it in Newton."""
+                        config=None, judge=None, check_restarts: bool = False) -> HangOutcome:
+    """Plan a mug pose on ``scene`` with ``model`` and drop-test it in Newton.
+
+    ``check_restarts``: drop-test every restart's final pose (one batched test, replicated
+    worlds), the chosen pose's verdict taken from it (``HangOutcome.restart_checks``)."""
     from warp_sdf.planning import hang as ph
     from warp_sdf.sim.check import check_hang_plan
 
@@ -91,12 +106,20 @@ def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts:
         plan = ph.sample_hang(scene, model, budget=int(budget or DEFAULT_BUDGET), kappa=kappa, seed=int(seed))
     else:
         raise UsageError(f"--method must be one of {METHODS}, got {method!r}")
-    res, secs = None, 0.0
+    res, secs, every = None, 0.0, None
+    if check_restarts and method != "optimisation":
+        raise UsageError("--check-restarts drop-tests the optimiser's restarts: it goes with --method optimisation")
     if check:
         t0 = time.perf_counter()
-        res = check_hang_plan(scene.mug, scene.hook, plan.pose, task=scene.task)
+        if check_restarts:
+            every = check_hang_plan(scene.mug, scene.hook, plan.poses, task=scene.task)
+            k = slice(plan.restart, plan.restart + 1)
+            res = type(every)(success=every.success[k], collision_free=every.collision_free[k],
+                              final_pose=every.final_pose[k], by_handle=every.by_handle[k])
+        else:
+            res = check_hang_plan(scene.mug, scene.hook, plan.pose, task=scene.task)
         secs = time.perf_counter() - t0
-    return HangOutcome(scene, plan, res, secs)
+    return HangOutcome(scene, plan, res, secs, every)
 
 
 class HangProgress:
@@ -212,6 +235,10 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
         parser.add_argument("--json", required=True, metavar="OUT", help="summary; rows in OUT.scenes.jsonl")
         parser.add_argument("--report", default=None, metavar="DIR", help="markdown report")
         parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json")
+        parser.add_argument("--check-restarts", action="store_true",
+                            help="optimisation: drop-test every restart's final pose, not only the chosen one; rows "
+                                 "carry them (labelled poses for warp-sdf train hang --mined) and the summary the "
+                                 "share of found restarts that hang and of scenes where some found restart hangs")
         parser.add_argument("--workers", type=int, default=1)
         parser.add_argument("--ray", action="store_true")
         parser.add_argument("--no-progress", action="store_true")
@@ -312,7 +339,7 @@ def _solve_scene(job: tuple) -> dict:
                 scene = ph.make_hang_scene(ph.load_mesh(settings["mug_mesh"], "mug"), scene.hook,
                                            source={**scene.source, "mug_spec": {"mesh": settings["mug_mesh"]}})
         out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"], judge=judge,
-                                  presample=settings.get("presample", 0),
+                                  presample=settings.get("presample", 0), check_restarts=bool(settings.get("check_restarts")),
                                   budget=settings["budget"], kappa=settings["kappa"], seed=index)
     except Exception as e:  # one scene's failure is a result, not the end of the evaluation
         return {"index": int(index), "error": f"{type(e).__name__}: {e}", "solved": False, "found": False,
@@ -322,7 +349,8 @@ def _solve_scene(job: tuple) -> dict:
             "by_handle": out.by_handle, "solved": out.solved, "solved_by_handle": bool(out.solved and out.by_handle),
             "h_hang": p.h_hang, "h_coll": p.h_coll, "restarts_found": int(np.sum(p.restart_found)),
             "evaluations": int(p.evaluations), "plan_seconds": p.seconds, "check_seconds": out.check_seconds,
-            "seconds": time.perf_counter() - t0, "pose": p.pose.tolist()}
+            "seconds": time.perf_counter() - t0, "pose": p.pose.tolist(),
+            **({"restarts": out.restarts_json()} if out.restart_checks is not None else {})}
 
 
 def _settings(args, model) -> dict:
@@ -332,6 +360,7 @@ def _settings(args, model) -> dict:
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
             "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label"),
             **({"judge": args.judge} if getattr(args, "judge", None) else {}),
+            **({"check_restarts": True} if getattr(args, "check_restarts", False) else {}),
             **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {}),
             **({"device": str(model.device)} if model.device.type != "cpu" else {})}
 
@@ -349,6 +378,13 @@ def summarise_hang(rows: list, settings: dict, model: str) -> dict:
     out.update({"errors": int(sum("error" in r for r in rows)), "plan_seconds_median": float(np.median(t)),
                 "plan_seconds_mean": float(t.mean()),
                 "evaluations_mean": float(np.mean([r.get("evaluations", 0) for r in rows]))})
+    every = [r["restarts"] for r in rows if r.get("restarts")]
+    if every:  # --check-restarts: how good the found restarts are, and the ceiling of any choice among them
+        hung = [np.asarray(e["found"], bool) & np.asarray(e["success"], bool) for e in every]
+        found = sum(int(np.sum(e["found"])) for e in every)
+        out.update({"restarts_checked": int(sum(len(e["found"]) for e in every)), "restarts_found": found,
+                    "found_restart_success_share": float(sum(int(h.sum()) for h in hung) / max(found, 1)),
+                    "oracle_share": float(np.mean([bool(h.any()) for h in hung]))})
     return out
 
 
@@ -408,6 +444,8 @@ def _run_eval(args) -> int:
     # fails on a bad checkpoint or a missing device before any worker starts
     model = load_hang_model_for_planning(args.model, _device(args.device))
     _judge(args, model)  # a bad --judge is refused before any worker starts
+    if args.check_restarts and args.method != "optimisation":
+        raise UsageError("--check-restarts drop-tests the optimiser's restarts: it goes with --method optimisation")
     if args.method == "optimisation" and model.representation == "pointcloud":
         raise UsageError("a point-cloud model plans by sampling only: --method sampling")
     n = args.scenes
@@ -420,6 +458,8 @@ def _run_eval(args) -> int:
         total = ds.scene_count(args.split)
         n = total if n is None else min(n, total)
     settings = _settings(args, model)
+    if args.check_restarts and args.data:  # mined rows name their dataset (warp-sdf train hang --mined checks it)
+        settings["dataset"] = ds.manifest["id"]
     out = Path(args.json)
 
     def postfix(done, row):
@@ -437,6 +477,10 @@ def _run_eval(args) -> int:
           f"(by the handle {100 * summary['solved_by_handle_share']:.1f} %), found {100 * summary['found_share']:.1f} %, "
           f"collision-free {100 * summary['collision_free_share']:.1f} %, stable {100 * summary['stable_share']:.1f} %, "
           f"median plan time {summary['plan_seconds_median']:.1f} s")
+    if "oracle_share" in summary:
+        print(f"  every restart drop-tested: {100 * summary['found_restart_success_share']:.1f} % of the "
+              f"{summary['restarts_found']} found restarts hang; some found restart hangs in "
+              f"{100 * summary['oracle_share']:.1f} % of the scenes")
     print(f"wrote {out} (per scene: {out}.scenes.jsonl)", file=sys.stderr)
     if args.report:
         summaries = [summary] + [json.loads(Path(o).read_text()) for o in args.compare]

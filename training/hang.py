@@ -590,7 +590,7 @@ def load_hang_model(ck: ckpt.Checkpoint, device="cpu") -> tuple[torch.nn.Module,
 # ---------------------------------------------------------------------------- the task
 
 
-def json_norm(v):
+def _json_norm(v):
     """Lists and tuples alike (a spec read back from JSON against one built here)."""
     import json
 
@@ -690,7 +690,7 @@ class HangTask:
         theirs = self._init_ck.meta.get("model_spec") or {}
         mine = model_spec(self.config, self.grid_meta)
         diff = [f"{k} {theirs.get(k)!r} vs {mine[k]!r}" for k in self._SPEC_KEYS
-                if json_norm(theirs.get(k)) != json_norm(mine[k])]
+                if _json_norm(theirs.get(k)) != _json_norm(mine[k])]
         if diff:
             raise UsageError(f"--init {path}: its model differs from this run's ({'; '.join(diff)}); give the same "
                              "--model / --channels / --hidden / --truncation")

@@ -680,6 +680,7 @@ class HangTask:
         return model
 
     _SPEC_KEYS = ("kind", "channels", "hidden", "point_count", "point_feature", "truncation", "grid")
+    _SPEC_DEFAULTS = {"channels": [], "hidden": 0, "point_count": 256, "point_feature": 256, "truncation": 0.0}
 
     def _init_meta(self) -> dict:
         """Load ``--init``, refuse a checkpoint of another model spec; its provenance for the meta."""
@@ -689,6 +690,8 @@ class HangTask:
         self._init_ck = ckpt.load_checkpoint(path, job="hang")
         theirs = self._init_ck.meta.get("model_spec") or {}
         mine = model_spec(self.config, self.grid_meta)
+        # a checkpoint older than a spec field was built with that field's default (build_from_spec)
+        theirs = {**self._SPEC_DEFAULTS, **theirs}
         diff = [f"{k} {theirs.get(k)!r} vs {mine[k]!r}" for k in self._SPEC_KEYS
                 if _json_norm(theirs.get(k)) != _json_norm(mine[k])]
         if diff:

@@ -6,6 +6,7 @@
 
     warp-sdf eval hang-plan (--data DIR [--split eval] | --scenes N --seed S) --json OUT [--report DIR]
         [--method optimisation|sampling] [--restarts R] [--model CKPT] [--kappa K] [--workers N | --ray]
+        [--check-restarts]
 
 ``plan hang`` optimises the mug pose (:func:`warp_sdf.planning.hang.plan_hang`, progress
 per outer iteration), drops the mug in Newton from the chosen pose and prints found /
@@ -13,6 +14,11 @@ collision-free / stable / by the handle and the pose. ``eval hang-plan`` does th
 every scene of a dataset split or of a generated stream, one JSON row per scene appended
 as it finishes (resumable), and summarises the paper's Table 1 metric: the share of
 scenes solved (found, collision-free, stable), and the share solved by the handle.
+
+``--check-restarts`` drops the mug from every restart's final pose (one batched Newton test),
+not only from the chosen one: the rows then carry labelled poses where the optimiser stops
+(``warp-sdf train hang --mined`` trains on them) and the summary says how many found restarts
+hang and in how many scenes one does (the ceiling of any choice among them).
 
 Method ``sampling`` is the paper's sampling baseline: uniform poses until H_hang <= kappa
 and H_coll <= tol, with a budget of model evaluations (``--budget``; default the

@@ -406,9 +406,10 @@ class HangModel:
         return self._points[key]
 
 
-#: the shipped hang checkpoints by name: ``plan`` (the planner's default: the plain-SDF-input model,
-#: which plans better than the truncated-input one although it ranks the dataset's poses worse,
-#: docs/results.md Table 1) and ``sdf`` (the best classifier, `warp-sdf eval hang`'s default)
+#: the shipped hang checkpoints by name: ``plan`` (the planner's default: the plain-SDF-input model
+#: fine-tuned on the planner's own drop-tested poses, ``train hang --mined``; it plans better than the
+#: truncated-input one although it ranks the dataset's poses worse, docs/results.md Table 1) and
+#: ``sdf`` (the best classifier, `warp-sdf eval hang`'s default)
 SHIPPED_HANG = {"plan": "hang_plan.pt", "default": "hang_plan.pt", "sdf": "hang_sdf.pt"}
 
 

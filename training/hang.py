@@ -43,8 +43,9 @@ restarts in one call).
 each training scene and drop-tests every restart's final pose; its rows (``M.json.scenes.jsonl``)
 are extra training samples on the same scenes' SDFs, each repeated ``--mined-repeat``
 times in an epoch and mixed into the shard order at random positions. The datagen's poses
-are uniform in X; the optimiser's are where the model is most confident, and about two in
-three of them fall: the model's false positives, which no uniform sample shows it. Only
+are uniform in X; the optimiser's are where the model is most confident, and (measured on 150
+training scenes) 72 % of the found ones fall: the model's false positives, which no uniform
+sample shows it. Only
 the ``train`` split may be mined (the ``test`` split validates, ``eval`` is Table 1's).
 ``--init CKPT`` starts from a checkpoint's weights (same model spec), to fine-tune on them.
 
@@ -185,8 +186,7 @@ def read_mined(paths, ds) -> dict:
         UsageError: a missing or unreadable file, rows of another dataset or split, rows
             without the per-restart drop tests.
     """
-    import json
-
+    from warp_sdf.planning._runner import read_rows
     from warp_sdf.sim.storage import sha256_file
 
     rows, poses, labels, files = [], [], {k: [] for k in ("success", "collision_free", "by_handle")}, []
@@ -195,13 +195,7 @@ def read_mined(paths, ds) -> dict:
             raise UsageError(f"--mined: {path} not found (the rows of warp-sdf eval hang-plan --check-restarts, "
                              "OUT.json.scenes.jsonl)")
         n_scenes = n_poses = 0
-        for n, line in enumerate(path.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by an interruption (the evaluation reruns that scene)
+        for n, row in read_rows(path):
             every = row.get("restarts")
             if not every:
                 if "error" in row:
@@ -568,10 +562,15 @@ def model_spec(config: HangTrainConfig, grid_meta: dict, pos_weight: float | Non
             "pos_weight": pos_weight, "energy": "H_hang = softplus(-logit) = -log p(success)"}
 
 
+#: what a spec field means where a checkpoint older than the field lacks it
+SPEC_DEFAULTS = {"channels": [], "hidden": 0, "point_count": 256, "point_feature": 256, "truncation": 0.0}
+
+
 def build_from_spec(spec: dict) -> torch.nn.Module:
-    return build_hang_model(spec["kind"], spec["grid"]["half_extent"], channels=tuple(spec.get("channels") or ()),
-                            hidden=spec.get("hidden") or None, point_feature=int(spec.get("point_feature", 256)),
-                            truncation=float(spec.get("truncation", 0.0)))
+    spec = {**SPEC_DEFAULTS, **spec}
+    return build_hang_model(spec["kind"], spec["grid"]["half_extent"], channels=tuple(spec["channels"] or ()),
+                            hidden=spec["hidden"] or None, point_feature=int(spec["point_feature"]),
+                            truncation=float(spec["truncation"]))
 
 
 def load_hang_model(ck: ckpt.Checkpoint, device="cpu") -> tuple[torch.nn.Module, dict]:
@@ -680,7 +679,6 @@ class HangTask:
         return model
 
     _SPEC_KEYS = ("kind", "channels", "hidden", "point_count", "point_feature", "truncation", "grid")
-    _SPEC_DEFAULTS = {"channels": [], "hidden": 0, "point_count": 256, "point_feature": 256, "truncation": 0.0}
 
     def _init_meta(self) -> dict:
         """Load ``--init``, refuse a checkpoint of another model spec; its provenance for the meta."""
@@ -691,7 +689,7 @@ class HangTask:
         theirs = self._init_ck.meta.get("model_spec") or {}
         mine = model_spec(self.config, self.grid_meta)
         # a checkpoint older than a spec field was built with that field's default (build_from_spec)
-        theirs = {**self._SPEC_DEFAULTS, **theirs}
+        theirs = {**SPEC_DEFAULTS, **theirs}
         diff = [f"{k} {theirs.get(k)!r} vs {mine[k]!r}" for k in self._SPEC_KEYS
                 if _json_norm(theirs.get(k)) != _json_norm(mine[k])]
         if diff:

@@ -15,7 +15,7 @@ from typing import Callable
 
 from warp_sdf.errors import UsageError
 
-__all__ = ["settings_key", "read_done", "run_scenes", "WORKER", "init_worker"]
+__all__ = ["settings_key", "read_rows", "read_done", "run_scenes", "WORKER", "init_worker"]
 
 #: per-process state of an evaluation's worker: ``model_name`` (set by :func:`init_worker`),
 #: and whatever the scene function caches there (its loaded model, an open dataset)
@@ -41,18 +41,24 @@ def settings_key(settings: dict) -> str:
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def read_rows(path: Path):
+    """``(line number, row)`` of each row of a scenes JSONL file; blank lines and a line cut by an
+    interruption (not valid JSON: that scene runs again) are skipped."""
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            yield n, json.loads(line)
+        except json.JSONDecodeError:
+            continue
+
+
 def read_done(path: Path, key: str) -> dict:
     """``index -> row`` of the finished scenes in ``path`` (a cut last line is skipped: it runs again)."""
     done = {}
     if not path.exists():
         return done
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut by an interruption: that scene runs again
+    for n, row in read_rows(path):
         if row.get("key") != key:
             raise UsageError(f"{path}: line {n} is from an evaluation with other settings ({row.get('settings')}); "
                              "use another --json or delete the file")

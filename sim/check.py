@@ -140,6 +140,12 @@ class HangCheckResult:
     final_pose: np.ndarray
     by_handle: np.ndarray
 
+    def take(self, index) -> "HangCheckResult":
+        """The outcomes of the poses ``index`` (an int keeps a length-1 result; a slice or index array as numpy)."""
+        k = slice(index, index + 1) if isinstance(index, (int, np.integer)) else index
+        return HangCheckResult(success=self.success[k], collision_free=self.collision_free[k],
+                               final_pose=self.final_pose[k], by_handle=self.by_handle[k])
+
     def to_json(self) -> dict:
         return {"success": self.success.tolist(), "by_handle": self.by_handle.tolist(),
                 "collision_free": self.collision_free.tolist(), "final_pose": self.final_pose.tolist()}

@@ -218,6 +218,9 @@ def test_check_hang_plan_labels():
     np.testing.assert_array_equal(res.success, [True, False, False])
     np.testing.assert_array_equal(res.by_handle, [True, False, False])  # threaded, and still at rest
     assert res.final_pose[0, 2] > 0.15 and res.final_pose[2, 2] < 0.1  # held high vs on the floor
+    one = res.take(1)  # the planner keeps its chosen restart's outcome this way
+    assert one.success.shape == (1,) and not one.collision_free[0] and np.isnan(one.final_pose[0]).all()
+    np.testing.assert_array_equal(res.take(np.array([2, 0])).success, [False, True])
 
 
 def test_check_cli_push_and_hang(tmp_path):

@@ -119,9 +119,7 @@ def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts:
         t0 = time.perf_counter()
         if check_restarts:
             every = check_hang_plan(scene.mug, scene.hook, plan.poses, task=scene.task)
-            k = slice(plan.restart, plan.restart + 1)
-            res = type(every)(success=every.success[k], collision_free=every.collision_free[k],
-                              final_pose=every.final_pose[k], by_handle=every.by_handle[k])
+            res = every.take(plan.restart)
         else:
             res = check_hang_plan(scene.mug, scene.hook, plan.pose, task=scene.task)
         secs = time.perf_counter() - t0

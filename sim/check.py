@@ -111,6 +111,12 @@ class PushCheckResult:
         poses: (T, 3) object poses after each control step.
         contact: (T,) bool, pusher and object touched during the step.
         coverage_per_step: (T,) coverage after each step.
+        pusher_clearance: with obstacles, the least distance [m] between the pusher's surface
+            and an obstacle along its path (negative: it went into one; the kinematic pusher is
+            not stopped by them), else None.
+        object_in_obstacle: with obstacles, the largest share of the object's footprint inside
+            an obstacle after any step (the simulator's contacts keep it near 0 unless the pusher
+            squeezes the object against one), else None.
     """
 
     coverage: float
@@ -118,10 +124,53 @@ class PushCheckResult:
     poses: np.ndarray
     contact: np.ndarray
     coverage_per_step: np.ndarray
+    pusher_clearance: float | None = None
+    object_in_obstacle: float | None = None
+
+    @property
+    def obstacle_hit(self) -> bool:
+        """The pusher went more than 1 mm into an obstacle (False without obstacles)."""
+        return self.pusher_clearance is not None and self.pusher_clearance < -1e-3
 
     def to_json(self) -> dict:
-        return {"coverage": self.coverage, "final_pose": self.final_pose.tolist(),
-                "contact_steps": int(self.contact.sum()), "steps": int(len(self.poses))}
+        out = {"coverage": self.coverage, "final_pose": self.final_pose.tolist(),
+               "contact_steps": int(self.contact.sum()), "steps": int(len(self.poses))}
+        if self.pusher_clearance is not None:
+            out.update(pusher_clearance=self.pusher_clearance, object_in_obstacle=self.object_in_obstacle,
+                       obstacle_hit=self.obstacle_hit)
+        return out
+
+
+def _box_distance(obstacle, xy: np.ndarray) -> np.ndarray:
+    """Signed distance [m] of the points ``xy`` (n, 2) to an obstacle box's outline (negative inside)."""
+    c = np.asarray(obstacle.center, dtype=np.float64)
+    h = np.asarray(obstacle.half_extents, dtype=np.float64)
+    yaw = float(getattr(obstacle, "yaw", 0.0))
+    d = np.asarray(xy, dtype=np.float64) - c
+    cs, sn = math.cos(yaw), math.sin(yaw)
+    local = np.abs(np.column_stack([cs * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + cs * d[:, 1]])) - h
+    outside = np.linalg.norm(np.maximum(local, 0.0), axis=1)
+    return outside + np.minimum(local.max(axis=1), 0.0)
+
+
+def _box_polygon(obstacle) -> np.ndarray:
+    hx, hy = np.asarray(obstacle.half_extents, dtype=np.float64)
+    local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    return transform_polygon(local, [*np.asarray(obstacle.center, dtype=np.float64), float(getattr(obstacle, "yaw", 0.0))])
+
+
+def obstacle_clearances(obstacles, foot, poses, pusher_path, radius: float, samples: int = 4):
+    """``(pusher_clearance, object_in_obstacle)`` of a push among ``obstacles`` (see
+    :class:`PushCheckResult`): the pusher's path is checked at ``samples`` points per segment."""
+    path = np.asarray(pusher_path, dtype=np.float64)
+    f = np.linspace(0.0, 1.0, samples + 1)[:-1]
+    pts = np.concatenate([(path[:-1, None] + f[None, :, None] * (path[1:, None] - path[:-1, None])).reshape(-1, 2),
+                          path[-1:]])
+    clear = min(float(_box_distance(o, pts).min()) for o in obstacles) - float(radius)
+    area = abs(polygon_area(foot))
+    inside = max(polygon_intersection_area(transform_polygon(foot, p), _box_polygon(o)) / area
+                 for o in obstacles for p in np.asarray(poses))
+    return clear, float(inside)
 
 
 @dataclass
@@ -165,7 +214,8 @@ def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: fl
     Args:
         scene: mapping (or object) with ``shape`` (a :class:`warp_sdf.sim.PushShape`),
             ``pusher_radius`` [m], ``object_pose0`` (3,) [m, rad] and, unless
-            ``goal`` is given, ``goal`` (a GoalRegion or an (m, 2) world polygon).
+            ``goal`` is given, ``goal`` (a GoalRegion or an (m, 2) world polygon); optional
+            ``obstacles`` (static boxes, see :class:`warp_sdf.sim.scenes.PushBatch`).
         pusher_xy_plan: (T, 2) pusher centres at the end of each control step [m].
         goal: overrides ``scene["goal"]``.
         pusher_xy0: (2,) pusher start [m]; the plan's first waypoint when None.
@@ -199,12 +249,19 @@ def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: fl
         raise ValueError("a goal is needed: pass goal= or put 'goal' in the scene")
     goal_poly = goal_polygon_of(goal)
     foot = footprint_of(shape)
+    obstacles = list(_get(scene, "obstacles", None) or [])
     poses, contact = sim.push_episode(shape, float(radius), plan, object_pose0=pose0, dt=dt, friction=friction,
-                                      pusher_xy0=pusher_xy0, config=task.scene_config(), return_contact=True)
+                                      pusher_xy0=pusher_xy0, config=task.scene_config(), return_contact=True,
+                                      obstacles=obstacles or None)
     poses = np.asarray(poses, dtype=np.float64)
     per_step = np.array([goal_coverage(foot, p, goal_poly) for p in poses])
+    clear = inside = None
+    if obstacles:
+        full = plan if pusher_xy0 is None else np.vstack([np.asarray(pusher_xy0, dtype=np.float64).reshape(1, 2), plan])
+        clear, inside = obstacle_clearances(obstacles, foot, np.vstack([pose0[None], poses]), full, float(radius))
     result = PushCheckResult(coverage=float(per_step[-1]), final_pose=poses[-1].copy(), poses=poses,
-                             contact=np.asarray(contact, bool), coverage_per_step=per_step)
+                             contact=np.asarray(contact, bool), coverage_per_step=per_step,
+                             pusher_clearance=clear, object_in_obstacle=inside)
     if rec is not None:
         from warp_sdf import viz
 

@@ -544,12 +544,17 @@ class PushBatch:
             origin [m, rad].
         pusher_xy0: (N, 2) pusher start centres [m].
         config: :class:`PushSceneConfig`.
+        obstacles: per world, a list of static boxes on the table, each ``(center_xy, half_xy,
+            yaw, height)`` [m, rad] (anything with those attributes, e.g.
+            :class:`warp_sdf.planning.scenes.Obstacle`); None: none. The object collides with
+            them; the kinematic pusher goes through them (its path is the plan's).
 
     Use :meth:`step` with the next waypoint of every pusher; it returns the object
     poses at the end of that control step and whether pusher and object touched.
     """
 
-    def __init__(self, shapes, pusher_radii, object_poses0, pusher_xy0, config: PushSceneConfig | None = None):
+    def __init__(self, shapes, pusher_radii, object_poses0, pusher_xy0, config: PushSceneConfig | None = None,
+                 obstacles=None):
         import newton
         import warp as wp
 
@@ -571,19 +576,22 @@ class PushBatch:
         shape_list = _as_shape_list(shapes, n)
         self.world_count = n
         self.radii = radii
+        boxes = [_obstacle_boxes(o) for o in (obstacles if obstacles is not None else [()] * n)]
+        if len(boxes) != n:
+            raise ValueError(f"obstacles must have one list per world ({n}), got {len(boxes)}")
 
         with wp.ScopedDevice(_DEVICE):
             # Worlds with the same shape and pusher radius share one template builder,
             # replicated in one batched merge; the poses live in the state, not the model.
             groups: dict = {}
             for i, shp in enumerate(shape_list):
-                groups.setdefault((id(shp), float(radii[i])), []).append(i)
+                groups.setdefault((id(shp), float(radii[i]), boxes[i]), []).append(i)
             builder = newton.ModelBuilder()
             builder.rigid_gap = cfg.rigid_gap
             scfg = _shape_cfg(builder, cfg.friction, cfg.density, cfg.rigid_gap)
             order = []
             self._z0 = np.zeros(n)
-            for (_, radius), idxs in groups.items():
+            for (_, radius, world_boxes), idxs in groups.items():
                 prims = collision_model(shape_list[idxs[0]], cfg.voxel_pitch)
                 self._z0[idxs] = -float(lowest_z(prims, [0, 0, 0, 0, 0, 0, 1.0])[0])
                 sub = newton.ModelBuilder()
@@ -599,6 +607,10 @@ class PushBatch:
                 _add_primitives(sub, b, prims, scfg)
                 p = sub.add_body(is_kinematic=True, label="pusher")
                 sub.add_shape_sphere(p, radius=radius, cfg=scfg)
+                for cx, cy, hx, hy, yaw, height in world_boxes:  # static, on the table
+                    xf = wp.transform(wp.vec3(cx, cy, 0.5 * height), wp.quat(0.0, 0.0, math.sin(0.5 * yaw),
+                                                                             math.cos(0.5 * yaw)))
+                    sub.add_shape_box(-1, xform=xf, hx=hx, hy=hy, hz=0.5 * height, cfg=scfg, label="obstacle")
                 builder.replicate(sub, len(idxs))
                 order.extend(idxs)
             builder.add_ground_plane(cfg=scfg)
@@ -772,9 +784,22 @@ def _merge_config(config, cls, **overrides):
     return replace(config, **overrides) if overrides else config
 
 
+def _obstacle_boxes(obstacles) -> tuple:
+    """A world's obstacles as a hashable tuple of ``(cx, cy, hx, hy, yaw, height)``."""
+    out = []
+    for o in obstacles or ():
+        c = np.asarray(getattr(o, "center"), dtype=np.float64).reshape(2)
+        h = np.asarray(getattr(o, "half_extents"), dtype=np.float64).reshape(2)
+        yaw, height = float(getattr(o, "yaw", 0.0)), float(getattr(o, "height", 0.05))
+        if not (np.all(h > 0) and height > 0 and np.all(np.isfinite(c)) and math.isfinite(yaw)):
+            raise ValueError(f"an obstacle needs a finite center, positive half_extents and height, got {o!r}")
+        out.append((float(c[0]), float(c[1]), float(h[0]), float(h[1]), yaw, height))
+    return tuple(out)
+
+
 def push_episodes(shapes, pusher_radii, pusher_xy, object_poses0, *, pusher_xy0=None,
                   config: PushSceneConfig | None = None, dt: float | None = None,
-                  friction: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  friction: float | None = None, obstacles=None) -> tuple[np.ndarray, np.ndarray]:
     """Batched :func:`push_episode`: N scenes as separate worlds of one model, advanced together.
 
     Args:
@@ -786,6 +811,7 @@ def push_episodes(shapes, pusher_radii, pusher_xy, object_poses0, *, pusher_xy0=
         pusher_xy0: (N, 2) pusher start centres [m]; ``pusher_xy[:, 0]`` when None
             (then the first step holds the pusher still).
         config: :class:`PushSceneConfig`; ``dt`` and ``friction`` override its fields.
+        obstacles: per scene, its static boxes (see :class:`PushBatch`); None: none.
 
     Returns:
         (poses, contact): (N, T, 3) object poses [x, y, theta] at the end of each
@@ -796,13 +822,13 @@ def push_episodes(shapes, pusher_radii, pusher_xy, object_poses0, *, pusher_xy0=
     if path.ndim != 3 or path.shape[2] != 2 or path.shape[1] < 1:
         raise ValueError(f"pusher_xy must have shape (N, T, 2) with T >= 1, got {path.shape}")
     p0 = path[:, 0] if pusher_xy0 is None else np.asarray(pusher_xy0, dtype=np.float64)
-    batch = PushBatch(shapes, pusher_radii, object_poses0, p0, cfg)
+    batch = PushBatch(shapes, pusher_radii, object_poses0, p0, cfg, obstacles=obstacles)
     return batch.run(path)
 
 
 def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0, 0.0), dt: float | None = None,
                  friction: float | None = None, *, pusher_xy0=None, config: PushSceneConfig | None = None,
-                 return_contact: bool = False):
+                 return_contact: bool = False, obstacles=None):
     """Push one object on the table with a kinematic spherical pusher.
 
     Args:
@@ -818,6 +844,7 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
         config: :class:`PushSceneConfig` for the physics (substeps, ...); ``dt`` and
             ``friction``, when given here, override its fields.
         return_contact: also return the (T,) contact flags.
+        obstacles: static boxes on the table (see :class:`PushBatch`).
 
     Returns:
         (T, 3) planar poses [x, y, theta] of the shape's origin at the end of each step
@@ -832,7 +859,7 @@ def push_episode(shape, pusher_radius: float, pusher_xy, object_pose0=(0.0, 0.0,
     p0 = None if pusher_xy0 is None else np.asarray(pusher_xy0, dtype=np.float64).reshape(1, 2)
     config = _merge_config(config, PushSceneConfig, dt=dt, friction=friction)
     poses, touch = push_episodes([shape], [float(pusher_radius)], path[None], pose0[None],
-                                 pusher_xy0=p0, config=config)
+                                 pusher_xy0=p0, config=config, obstacles=None if obstacles is None else [obstacles])
     return (poses[0], touch[0]) if return_contact else poses[0]
 
 

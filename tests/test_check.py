@@ -306,3 +306,27 @@ def test_the_example_plans_in_the_datasets_doc_succeed(tmp_path):
             assert out["coverage"] > 0.99 and out["contact_steps"] > 5
         else:
             assert out["collision_free"] == [True] and out["success"] == [True] and out["by_handle"] == [True]
+
+
+def test_an_obstacle_stops_the_object_in_newton_and_the_check_measures_clearance():
+    from warp_sdf.planning.scenes import Obstacle
+    from warp_sdf.sim import check_push_plan, push_episode, shapes
+
+    box = shapes.box_shape(0.06, 0.06, 0.05)
+    p0 = np.array([-0.06, 0.0])
+    ob = Obstacle([0.135, 0.0], [0.02, 0.05])  # its face at x = 0.115
+    for stop, blocked in ((0.03, False), (0.05, True)):
+        path = np.stack([np.linspace(-0.06, stop, 11)[1:], np.zeros(10)], 1)
+        free = push_episode(box, 0.02, path, (0, 0, 0), pusher_xy0=p0)
+        with_ob = push_episode(box, 0.02, path, (0, 0, 0), pusher_xy0=p0, obstacles=[ob])
+        if blocked:  # the free push ends with the box 1.5 cm into the obstacle's place
+            assert free[-1, 0] > 0.099 and with_ob[-1, 0] < free[-1, 0] - 0.005
+        else:  # a push that ends short of it is not changed at all
+            np.testing.assert_allclose(with_ob, free, atol=1e-9)
+    scene = {"shape": box, "pusher_radius": 0.02, "object_pose0": np.zeros(3),
+             "goal": shapes.goal_region(center=(0.1, 0.0)), "obstacles": [ob]}
+    res = check_push_plan(scene, path, pusher_xy0=p0)
+    assert res.pusher_clearance == pytest.approx(0.115 - 0.05 - 0.02) and not res.obstacle_hit
+    into = check_push_plan(scene, np.stack([np.linspace(-0.06, 0.12, 11)[1:], np.zeros(10)], 1), pusher_xy0=p0)
+    assert into.pusher_clearance == pytest.approx(0.115 - 0.12 - 0.02) and into.obstacle_hit
+    assert check_push_plan(dict(scene, obstacles=[]), path, pusher_xy0=p0).to_json().get("obstacle_hit") is None

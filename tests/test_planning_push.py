@@ -322,3 +322,70 @@ def test_two_push_phases_when_one_cannot_reach():
     assert plan.verdict == "solved" and plan.phases == ("free", "push", "free", "push")
     assert plan.rollout_coverage >= 0.95
     assert _executed_coverage(stub, cfg.grid(), scene, plan.pusher_xy) >= 0.95
+
+
+# ---------------------------------------------------------------------------- obstacles (paper 7.2.5)
+
+
+def test_obstacle_scenes_round_trip_and_bad_obstacles_are_refused(tmp_path):
+    from warp_sdf.planning.evaluate import eval_scene
+    from warp_sdf.planning.scenes import Obstacle, place_obstacle
+
+    s = eval_scene({"seed": 3, "shape": "box", "obstacle": True}, 0)
+    assert len(s.obstacles) == 1 and eval_scene({"seed": 3, "shape": "box"}, 0).obstacles == ()
+    assert s.to_dict() == eval_scene({"seed": 3, "shape": "box", "obstacle": True}, 0).to_dict()  # seeded
+    ob = s.obstacles[0]
+    assert ob.distance(s.pusher_xy0) > s.pusher_radius  # placed clear of the pusher, object and goal
+    path = tmp_path / "scene.json"
+    save_push_scene(s, path)
+    t = load_push_scene(path)
+    assert t.to_dict() == s.to_dict()
+    np.testing.assert_allclose(t.obstacles[0].polygon(), ob.polygon())
+    # the box's outline: corners at distance 0, its centre inside by the smaller half side
+    assert abs(ob.distance(ob.polygon()[0])) < 1e-12
+    assert ob.distance(ob.center) == pytest.approx(-ob.half_extents.min())
+    good = s.to_dict()
+    for change, message in [
+        ({"center": good["object_pose0"][:2], "half_extents": [0.01, 0.01]}, "overlaps the object"),
+        ({"center": good["goal"]["center"], "half_extents": [0.01, 0.01]}, "overlaps the goal"),
+        ({"center": good["pusher_xy0"], "half_extents": [0.005, 0.005]}, "overlaps the pusher"),
+        ({"center": [0.29, 0.29], "half_extents": [0.03, 0.03]}, "off the table"),
+        ({"center": [0.2, 0.2], "half_extents": [0.0, 0.03]}, "half_extents must be positive"),
+        ({"center": [0.2, 0.2]}, "missing 'half_extents'"),
+    ]:
+        bad = dict(good, obstacles=[change])
+        with pytest.raises(UsageError, match=message):
+            push_scene_from_dict(bad)
+    with pytest.raises(UsageError, match="'obstacles' must be a list"):
+        push_scene_from_dict(dict(good, obstacles={"center": [0, 0]}))
+    with pytest.raises(ValueError, match="half_extents"):
+        Obstacle([0, 0], [-1, 1])
+    assert place_obstacle(s, 3).obstacles[1:] != ()  # a second one beside the first
+
+
+def test_plan_keeps_the_pusher_out_of_an_obstacle_in_its_way():
+    """The stub's plan pushes from the left; a box put where that pusher path runs is avoided by the
+    replanned path (within H_coll's tolerance: about 1 mm), the plan still solves the scene, and
+    Newton's execution reports the same clearance."""
+    import dataclasses
+
+    from warp_sdf.planning.pipeline import plan_and_check
+    from warp_sdf.planning.scenes import Obstacle
+    from warp_sdf.sim.check import obstacle_clearances
+
+    cfg = _config()
+    scene = _scene(goal_x=0.08)
+    stub = PushAlongStub(cfg.grid())
+    ob = Obstacle([-0.085, -0.005], [0.012, 0.012])
+    free = plan_push(scene, stub, cfg)
+    before, _ = obstacle_clearances([ob], scene.shape.footprint, free.object_poses,
+                                    np.vstack([scene.pusher_xy0, free.pusher_xy]), scene.pusher_radius)
+    assert before < -5e-3  # without knowing of it, the pusher goes 5+ mm into the box
+    out = plan_and_check(dataclasses.replace(scene, obstacles=(ob,)).validate(), stub, cfg)
+    plan = out.plan
+    assert plan.verdict == "solved" and {"obst_object", "obst_pusher", "obst_pusher_swept"} <= set(plan.constraints)
+    after, inside = obstacle_clearances([ob], scene.shape.footprint, plan.object_poses,
+                                        np.vstack([scene.pusher_xy0, plan.pusher_xy]), scene.pusher_radius)
+    assert after > -1.5e-3 and inside == 0.0
+    assert out.check.pusher_clearance == pytest.approx(after, abs=1e-9)
+    assert out.check.to_json()["obstacle_hit"] == out.check.obstacle_hit

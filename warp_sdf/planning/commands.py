@@ -89,6 +89,11 @@ def print_outcome(outcome, stream=None) -> None:
     if outcome.check is not None:
         print(f"simulated final pose: {_fmt_pose(outcome.check.final_pose)} (Newton, open loop)", file=stream)
         print(f"coverage: {100 * outcome.coverage:.2f} % of the footprint in the goal", file=stream)
+        c = outcome.check
+        if c.pusher_clearance is not None:
+            print(f"obstacles: the pusher's least clearance {1000 * c.pusher_clearance:.1f} mm"
+                  f"{' (it went into one)' if c.obstacle_hit else ''}, at most {100 * c.object_in_obstacle:.1f} % "
+                  f"of the object inside one", file=stream)
 
 
 def scene_from_args(args):
@@ -158,8 +163,9 @@ def run(args) -> int:
     scene = scene_from_args(args)
     dyn = load_model(args.model, args.device)
     where = args.scene or f"seed {args.seed}, index {args.index}"
+    obst = f", {len(scene.obstacles)} obstacle(s)" if scene.obstacles else ""
     print(f"plan push: {scene.shape_spec.get('kind')} object, pusher radius {scene.pusher_radius:.3f} m, goal at "
-          f"{np.round(scene.goal.center, 3).tolist()} ({where}); model: {dyn.describe()}", file=sys.stderr)
+          f"{np.round(scene.goal.center, 3).tolist()}{obst} ({where}); model: {dyn.describe()}", file=sys.stderr)
     outcome = plan_and_check(scene, dyn, config_from_args(args, dyn), check=not args.no_check, device=args.device,
                              progress=ProgressPrinter(enabled=not args.quiet), model=dyn.describe())
     print_outcome(outcome)

@@ -1,7 +1,7 @@
 """``warp-sdf eval push-plan``: the paper's pushing evaluation (Fig. 3), measured here.
 
     warp-sdf eval push-plan --scenes N --seed S [--shape box|l_shape] [--model flow|direct|plan|CKPT]
-        --json OUT [--report DIR] [--workers N | --ray] [--no-collision] [--no-contact]
+        --json OUT [--report DIR] [--workers N | --ray] [--no-collision] [--no-contact] [--obstacle]
 
 Scenes ``0 .. N-1`` of the generator stream ``S``
 (:func:`~warp_sdf.planning.scenes.sample_push_scene`) are planned and executed in Newton,
@@ -12,7 +12,9 @@ scenes already there (a different model or setting in the same file is refused),
 interrupted evaluation resumes where it stopped. ``OUT`` gets the summary (median,
 mean, quartiles of coverage, share solved, times); ``--report DIR`` a markdown report
 with a box plot of coverage per shape like the paper's Fig. 3 (``--compare`` adds other
-finished evaluations' JSON to the same plot).
+finished evaluations' JSON to the same plot). ``--obstacle`` puts a box obstacle beside each
+scene's way to the goal (:func:`~warp_sdf.planning.scenes.place_obstacle`; paper 7.2.5, no new
+model); rows then also say how close the pusher came to it and whether it went in.
 """
 
 from __future__ import annotations
@@ -36,9 +38,20 @@ PAPER_MEDIANS = {("flow", "box"): 0.997, ("flow", "l_shape"): 0.984, ("direct", 
 
 
 def _settings(args) -> dict:
-    return {"seed": int(args.seed), "shape": args.shape, "model": args.model or "default",
-            "use_collision": not args.no_collision, "use_contact": not args.no_contact,
-            "max_pushes": int(args.max_pushes)}
+    out = {"seed": int(args.seed), "shape": args.shape, "model": args.model or "default",
+           "use_collision": not args.no_collision, "use_contact": not args.no_contact,
+           "max_pushes": int(args.max_pushes)}
+    if getattr(args, "obstacle", False):
+        out["obstacle"] = True  # only when set: runs without it keep their settings (and resume)
+    return out
+
+
+def eval_scene(settings: dict, index: int):
+    """Scene ``index`` of an evaluation's stream (with its obstacle, if the settings ask for one)."""
+    from warp_sdf.planning.scenes import place_obstacle, sample_push_scene
+
+    scene = sample_push_scene(settings["seed"], index, kind=settings["shape"])
+    return place_obstacle(scene, settings["seed"]) if settings.get("obstacle") else scene
 
 
 # --------------------------------------------------------------------------- one scene (also in workers)
@@ -55,9 +68,8 @@ def _solve_scene(job: tuple) -> dict:
     """One scene: plan, execute, the JSON row (never raises for an unsolvable scene)."""
     settings, index = job
     from warp_sdf.planning.pipeline import config_for, plan_and_check
-    from warp_sdf.planning.scenes import sample_push_scene
 
-    scene = sample_push_scene(settings["seed"], index, kind=settings["shape"])
+    scene = eval_scene(settings, index)
     dyn = _model()
     cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
                      max_push_phases=settings["max_pushes"])
@@ -68,13 +80,17 @@ def _solve_scene(job: tuple) -> dict:
         return {"index": int(index), "kind": scene.shape.kind, "error": f"{type(e).__name__}: {e}",
                 "coverage": 0.0, "seconds": time.perf_counter() - t0}
     p = out.plan
-    return {"index": int(index), "kind": scene.shape.kind, "coverage": out.coverage, "verdict": p.verdict,
-            "solved": p.solved, "violation": p.violation, "cost": p.cost, "push_phases": len(p.phases) // 2,
-            "constraints": p.constraints, "rollout_coverage": p.rollout_coverage,
-            "predicted_final_pose": p.predicted_final_pose.tolist(),
-            "simulated_final_pose": out.check.final_pose.tolist(), "plan_seconds": out.plan_seconds,
-            "check_seconds": out.check_seconds, "seconds": time.perf_counter() - t0,
-            "pusher_xy": p.pusher_xy.tolist()}
+    row = {"index": int(index), "kind": scene.shape.kind, "coverage": out.coverage, "verdict": p.verdict,
+           "solved": p.solved, "violation": p.violation, "cost": p.cost, "push_phases": len(p.phases) // 2,
+           "constraints": p.constraints, "rollout_coverage": p.rollout_coverage,
+           "predicted_final_pose": p.predicted_final_pose.tolist(),
+           "simulated_final_pose": out.check.final_pose.tolist(), "plan_seconds": out.plan_seconds,
+           "check_seconds": out.check_seconds, "seconds": time.perf_counter() - t0,
+           "pusher_xy": p.pusher_xy.tolist()}
+    if scene.obstacles:
+        row.update(obstacles=[o.to_dict() for o in scene.obstacles], pusher_clearance=out.check.pusher_clearance,
+                   object_in_obstacle=out.check.object_in_obstacle, obstacle_hit=out.check.obstacle_hit)
+    return row
 
 
 def _model_describe(model: str | None) -> str:
@@ -121,6 +137,10 @@ def summarise(rows: list, settings: dict, model: str) -> dict:
                 "errors": int(sum("error" in r for r in rows)),
                 "plan_seconds_median": float(np.median(t)), "plan_seconds_mean": float(t.mean()),
                 "by_kind": by_kind})
+    hit = [r["obstacle_hit"] for r in rows if "obstacle_hit" in r]
+    if hit:
+        out.update(obstacle_hit_share=float(np.mean(hit)),
+                   pusher_clearance_min=float(min(r["pusher_clearance"] for r in rows if "pusher_clearance" in r)))
     return out
 
 
@@ -183,6 +203,8 @@ def _label(s: dict, short: bool = False) -> str:
     st = s["settings"]
     abl = "" if st["use_collision"] and st["use_contact"] else " (no " + "/".join(
         n for n, on in (("H_coll", st["use_collision"]), ("H_PoC", st["use_contact"])) if not on) + ")"
+    if st.get("obstacle"):
+        abl += ", with an obstacle"
     if short:
         return f"{st['model']}{abl}"
     shape = f", {st['shape']} scenes" if st.get("shape") else ""
@@ -200,6 +222,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2])
     parser.add_argument("--no-collision", action="store_true", help="ablation (paper sec. D): without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation (paper sec. D): without H_PoC")
+    parser.add_argument("--obstacle", action="store_true",
+                        help="generalisation (paper 7.2.5): a box obstacle beside each scene's way to the goal "
+                             "(scenes.place_obstacle); the planner keeps object and pusher out of it")
     parser.add_argument("--json", required=True, metavar="OUT", help="summary; per-scene rows in OUT.scenes.jsonl")
     parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
     parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
@@ -229,6 +254,9 @@ def run(args) -> int:
           f"{summary['plan_seconds_median']:.1f} s")
     for kind, k in summary["by_kind"].items():
         print(f"  {kind}: {k['scenes']} scenes, median {100 * k['median']:.1f} %, mean {100 * k['mean']:.1f} %")
+    if "obstacle_hit_share" in summary:
+        print(f"  obstacle: the pusher went > 1 mm into it in {100 * summary['obstacle_hit_share']:.0f} % of the "
+              f"scenes (least clearance {1000 * summary['pusher_clearance_min']:.1f} mm)")
     print(f"wrote {out} (per scene: {out}.scenes.jsonl)", file=sys.stderr)
     if args.report:
         summaries, rows_of = [summary], [rows]

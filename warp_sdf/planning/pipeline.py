@@ -152,6 +152,10 @@ def record_outcome(rec, outcome: PushOutcome, grid=None) -> None:
             rec.log("optimiser/pusher_path", rr.LineStrips3D(
                 [np.c_[row["pusher_xy"], np.full(len(row["pusher_xy"]), scene.pusher_radius)]],
                 colors=[(240, 200, 40)]))
+    if scene.obstacles:
+        rec.log("scene/obstacles", rr.LineStrips3D(
+            [np.c_[np.vstack([o.polygon(), o.polygon()[:1]]), np.full(5, o.height)] for o in scene.obstacles],
+            colors=[(120, 120, 120)]), static=True)
     pusher_plan = np.vstack([scene.pusher_xy0, plan.pusher_xy])
     viz.record_push_episode(rec, "plan", {"object_pose": plan.object_poses, "pusher_xy": pusher_plan,
                                           "sdf_object": sdf_o, "sdf_pusher": sdf_p}, grid=grid,
@@ -179,6 +183,9 @@ def plot_outcome(outcome: PushOutcome, path) -> None:
     fig, ax = plt.subplots(figsize=(6, 6), dpi=110)
     g = np.asarray(scene.goal.polygon)
     ax.fill(g[:, 0], g[:, 1], color=(0.75, 0.92, 0.75), label="goal")
+    for k, ob in enumerate(scene.obstacles):
+        o = ob.polygon()
+        ax.fill(o[:, 0], o[:, 1], color="0.55", label="obstacle" if k == 0 else None)
 
     def outline(poly, **kw):
         p = np.vstack([poly, poly[:1]])

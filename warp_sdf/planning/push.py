@@ -258,6 +258,15 @@ def _polar_path(center, p_from, p_to, count, r_min):
     return center + np.stack([r * np.cos(ang), r * np.sin(ang)], axis=1)
 
 
+def obstacle_sdf(obstacles, grid: ws.Grid) -> torch.Tensor:
+    """The union of box obstacles as a world-frame 2D SDF on ``grid`` [m] (exact box distances)."""
+    from warp_sdf.sim.check import _box_distance
+
+    pts = grid.points(dtype=torch.float64).reshape(-1, 2).numpy()
+    d = np.min([_box_distance(o, pts) for o in obstacles], axis=0)
+    return torch.from_numpy(d.reshape(tuple(grid.shape)))
+
+
 def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, config: PushConfig | None = None,
                        device: str = "cpu", stage: str = "full") -> PushProblemSpec:
     """The batched problem of the phase sequence with ``push_count`` push phases and its 4 ** push_count restarts.
@@ -320,6 +329,18 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
         terms.append(step_length_term("pusher", steps_free, max_length=cfg.free_step_max, scale=cfg.step_tol,
                                       name="step_free"))
     terms.append(motion_cost_term("pusher", steps_all, scale=cfg.motion_scale, name="motion"))
+    bodies = [obj, pusher]
+    if scene.obstacles:
+        # one static body, the union of the boxes; object and pusher stay out of it at every
+        # step, the pusher also between steps (its free-phase steps are up to 4 cm)
+        bodies.append(Body("obstacles", obstacle_sdf(scene.obstacles, grid).to(device=device, dtype=dtype),
+                           torch.zeros(3, dtype=dtype), (False, False, False)))
+        for who in ("object", "pusher"):
+            terms.append(collision_term(who, "obstacles", steps_all, scale=coll_bound, sharpness=a, kind="ineq",
+                                        name=f"obst_{who}"))
+        terms.append(swept_collision_term("pusher", "obstacles", steps_all, scale=coll_bound, sharpness=a,
+                                          fractions=cfg.swept_fractions or (0.5,), kind="ineq",
+                                          name="obst_pusher_swept"))
 
     starts = np.array(np.meshgrid(*[range(4)] * push_count, indexing="ij")).reshape(push_count, -1).T  # (B, K)
     B = len(starts)
@@ -376,12 +397,13 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
                                             + np.asarray(scene.object_pose0[:2])).to(dtype)
         target[:, :, 2] = float(scene.object_pose0[2])
         terms.append(anchor_term("object", target, steps_all, scale=cfg.step_tol, name="anchor"))
-    problem = TrajectoryProblem(grid, [obj, pusher], N, terms, B, dtype=dtype)
+    problem = TrajectoryProblem(grid, bodies, N, terms, B, dtype=dtype)
     x0 = problem.pack({"object": torch.from_numpy(off_obj), "pusher": torch.from_numpy(off_push)})
     coll_tol = (1 + cfg.coll_tol) * coll_bound
     tolerances = {"dynamics": cfg.dynamics_tol, "coll": coll_tol, "coll_swept": coll_tol, "poc": poc_tol,
                   "goal": goal_tol, "step_push": cfg.push_step_max + cfg.step_tol,
-                  "step_free": cfg.free_step_max + cfg.step_tol, "anchor": cfg.step_tol}
+                  "step_free": cfg.free_step_max + cfg.step_tol, "anchor": cfg.step_tol,
+                  "obst_object": coll_bound, "obst_pusher": coll_bound, "obst_pusher_swept": coll_bound}
     offsets = {"coll": coll_bound, "coll_swept": coll_bound, "step_push": cfg.push_step_max,
                "step_free": cfg.free_step_max}
     names = {t.name for t in terms}

@@ -21,11 +21,17 @@ Scene files (JSON, units m and rad)::
      "pusher_xy0": [x, y],
      "goal": {"center": [x, y], "half_extent": 0.075},
      "table_half_extent": 0.3,                             # optional
+     "obstacles": [{"center": [x, y], "half_extents": [hx, hy], "yaw": 0.0, "height": 0.05}],  # optional
      "seed": 0, "index": 3}                                # optional provenance
+
+Obstacles (paper 7.2.5) are static boxes on the table: the planner keeps object and pusher out
+of them (H_coll), the simulator's object collides with them, and the check reports how close
+the (kinematic) pusher came to each (:func:`warp_sdf.sim.check.check_push_plan`).
 
 :func:`load_push_scene` validates a file and raises :class:`warp_sdf.errors.UsageError`
 naming it for malformed JSON, missing or ill-typed fields, an object or goal off the
-table, a goal too small for the object at any yaw, or a pusher starting inside the object.
+table, a goal too small for the object at any yaw, a pusher starting inside the object, or an
+obstacle off the table or overlapping the object, the pusher's start or the goal region.
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ from warp_sdf.errors import UsageError
 
 __all__ = [
     "PushScene",
+    "Obstacle",
+    "place_obstacle",
     "SCENE_FORMAT",
     "TABLE_HALF_EXTENT",
     "sample_push_scene",
@@ -91,6 +99,64 @@ def fits_at_some_yaw(footprint: np.ndarray, half_extent: float, steps: int = 180
 
 
 @dataclass
+class Obstacle:
+    """A static box on the table (world frame).
+
+    Attributes:
+        center: ``(2,)`` [m]. half_extents: ``(2,)`` half sides along its own x, y [m].
+        yaw: its rotation about z [rad]. height: [m] (the simulator's box; the planner's SDF is 2D).
+    """
+
+    center: np.ndarray
+    half_extents: np.ndarray
+    yaw: float = 0.0
+    height: float = 0.05
+
+    def __post_init__(self):
+        self.center = np.asarray(self.center, dtype=np.float64).reshape(2)
+        self.half_extents = np.asarray(self.half_extents, dtype=np.float64).reshape(2)
+        self.yaw, self.height = float(self.yaw), float(self.height)
+        if not (np.all(np.isfinite(self.center)) and math.isfinite(self.yaw)):
+            raise ValueError(f"an obstacle's center and yaw must be finite, got {self.center}, {self.yaw}")
+        if not (np.all(self.half_extents > 0) and np.all(np.isfinite(self.half_extents))):
+            raise ValueError(f"an obstacle's half_extents must be positive [m], got {self.half_extents.tolist()}")
+        if not (self.height > 0 and math.isfinite(self.height)):
+            raise ValueError(f"an obstacle's height must be positive [m], got {self.height}")
+
+    @property
+    def pose(self) -> np.ndarray:
+        """``(3,)`` [x, y, yaw]."""
+        return np.array([self.center[0], self.center[1], self.yaw])
+
+    def polygon(self, inflate: float = 0.0) -> np.ndarray:
+        """(4, 2) counter-clockwise corners in the world [m], the half sides grown by ``inflate``."""
+        hx, hy = self.half_extents + float(inflate)
+        local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+        return _rotate(local, self.yaw) + self.center
+
+    def shape(self):
+        """The box as a :class:`warp_sdf.sim.PushShape` in its own frame (its SDF, its mesh)."""
+        from warp_sdf.sim import shapes
+
+        return shapes.box_shape(2 * float(self.half_extents[0]), 2 * float(self.half_extents[1]), self.height)
+
+    def distance(self, xy) -> float:
+        """Signed distance [m] from the point ``xy`` to the box's outline (negative inside)."""
+        return _polygon_signed_distance(self.polygon(), np.asarray(xy, dtype=np.float64))
+
+    def to_dict(self) -> dict:
+        return {"center": self.center.tolist(), "half_extents": self.half_extents.tolist(), "yaw": self.yaw,
+                "height": self.height}
+
+
+def _overlap(footprint_world: np.ndarray, obstacle: "Obstacle", inflate: float = 0.0) -> float:
+    """Area fraction of the world footprint inside the obstacle grown by ``inflate`` (a convex box)."""
+    from warp_sdf.sim import check
+
+    return float(check.goal_coverage(footprint_world, np.zeros(3), obstacle.polygon(inflate)))
+
+
+@dataclass
 class PushScene:
     """One pushing problem.
 
@@ -103,6 +169,7 @@ class PushScene:
         table_half_extent: the table is |x|, |y| <= this [m].
         shape_spec: how the shape is written to JSON (see the module docstring).
         seed, index: provenance of a generated scene (None otherwise).
+        obstacles: static :class:`Obstacle` boxes on the table (none by default).
     """
 
     shape: Any
@@ -114,6 +181,7 @@ class PushScene:
     shape_spec: Optional[dict] = None
     seed: Optional[int] = None
     index: Optional[int] = None
+    obstacles: tuple = ()
 
     def __post_init__(self):
         self.object_pose0 = np.asarray(self.object_pose0, dtype=np.float64).reshape(3)
@@ -121,6 +189,7 @@ class PushScene:
         self.pusher_radius = float(self.pusher_radius)
         if self.shape_spec is None:
             self.shape_spec = _spec_of(self.shape)
+        self.obstacles = tuple(self.obstacles)
 
     def footprint_at(self, pose) -> np.ndarray:
         """(n, 2) the object's footprint at the world pose ``[x, y, theta]`` [m]."""
@@ -166,6 +235,16 @@ class PushScene:
         if d < self.pusher_radius:
             raise UsageError(f"{where}: the pusher starts inside the object (its centre is {d:.4f} m from the "
                              f"object's outline, radius {self.pusher_radius:.4f} m)")
+        for k, ob in enumerate(self.obstacles):
+            name = f"{where}: obstacle {k}"
+            if np.abs(ob.polygon()).max() > t:
+                raise UsageError(f"{name} reaches off the table (|x|, |y| <= {t} m)")
+            if _overlap(fw, ob) > 0:
+                raise UsageError(f"{name} overlaps the object at its start")
+            if ob.distance(self.pusher_xy0) < self.pusher_radius:
+                raise UsageError(f"{name} overlaps the pusher at its start")
+            if _overlap(gp, ob) > 0:
+                raise UsageError(f"{name} overlaps the goal region (the goal must be free to reach)")
         return self
 
     def to_dict(self) -> dict:
@@ -179,12 +258,14 @@ class PushScene:
             out["seed"] = int(self.seed)
         if self.index is not None:
             out["index"] = int(self.index)
+        if self.obstacles:
+            out["obstacles"] = [ob.to_dict() for ob in self.obstacles]
         return out
 
     def check_dict(self) -> dict:
         """The mapping :func:`warp_sdf.sim.check_push_plan` takes as its scene."""
         return {"shape": self.shape, "pusher_radius": self.pusher_radius, "object_pose0": self.object_pose0,
-                "goal": self.goal.polygon}
+                "goal": self.goal.polygon, "obstacles": list(self.obstacles)}
 
 
 def _spec_of(shape) -> dict:
@@ -265,10 +346,30 @@ def push_scene_from_dict(raw: Mapping, where: str = "scene") -> PushScene:
         table = float(raw.get("table_half_extent", TABLE_HALF_EXTENT))
     except (TypeError, ValueError):
         raise UsageError(f"{where}: 'table_half_extent' must be a number [m]") from None
+    obstacles = _obstacles_from(raw.get("obstacles", []), where)
     scene = PushScene(shape=shape, pusher_radius=radius, object_pose0=pose0, pusher_xy0=p0, goal=goal,
                       table_half_extent=table, shape_spec=dict(raw["shape"]), seed=raw.get("seed"),
-                      index=raw.get("index"))
+                      index=raw.get("index"), obstacles=obstacles)
     return scene.validate(where)
+
+
+def _obstacles_from(raw, where) -> tuple:
+    if not isinstance(raw, (list, tuple)):
+        raise UsageError(f"{where}: 'obstacles' must be a list of {{'center', 'half_extents', 'yaw', 'height'}}, "
+                         f"got {type(raw).__name__}")
+    out = []
+    for k, o in enumerate(raw):
+        name = f"{where} obstacle {k}"
+        if not isinstance(o, Mapping):
+            raise UsageError(f"{name}: an obstacle is an object {{'center': [x, y], 'half_extents': [hx, hy]}}, "
+                             f"got {o!r}")
+        center = _vector(o, "center", 2, name)
+        half = _vector(o, "half_extents", 2, name)
+        try:
+            out.append(Obstacle(center, half, yaw=float(o.get("yaw", 0.0)), height=float(o.get("height", 0.05))))
+        except (TypeError, ValueError) as e:
+            raise UsageError(f"{name}: {e}") from None
+    return tuple(out)
 
 
 def load_push_scene(path) -> PushScene:
@@ -367,3 +468,35 @@ def sample_push_scene(seed: int, index: int = 0, *, kind: Optional[str] = None, 
 def sample_push_scenes(count: int, seed: int, *, kind: Optional[str] = None, **kwargs) -> list:
     """Scenes ``0 .. count-1`` of the stream ``seed`` (see :func:`sample_push_scene`)."""
     return [sample_push_scene(seed, i, kind=kind, **kwargs) for i in range(int(count))]
+
+
+def place_obstacle(scene: PushScene, seed: int, *, half_range=(0.015, 0.04), near=(0.04, 0.10),
+                   clearance: float = 0.01, attempts: int = 2000) -> PushScene:
+    """``scene`` with one box obstacle beside the straight way from the object to the goal
+    (deterministic in ``seed`` and the scene's index): half sides uniform in ``half_range``, any
+    yaw, its centre at a uniform fraction of the segment from the object's start centre to the
+    goal centre, offset sideways by ``near`` [m] (either side), at least ``clearance`` from the
+    object, the pusher's start and the goal, on the table. So the obstacle is in the way of a
+    careless push but never blocks the goal (paper 7.2.5: generalisation to an obstacle on the
+    table, no new model)."""
+    import dataclasses
+
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0x0B5, int(scene.index or 0))))
+    a = np.asarray(scene.object_pose0[:2], dtype=np.float64)
+    b = np.asarray(scene.goal.center, dtype=np.float64)
+    d = b - a
+    n = np.array([-d[1], d[0]]) / max(float(np.linalg.norm(d)), 1e-9)
+    for _ in range(attempts):
+        half = rng.uniform(*half_range, size=2)
+        c = a + rng.uniform(0.2, 0.8) * d + rng.choice([-1.0, 1.0]) * rng.uniform(*near) * n
+        ob = Obstacle(c, half, yaw=float(rng.uniform(-math.pi, math.pi)))
+        if np.abs(ob.polygon()).max() > scene.table_half_extent:
+            continue
+        if _overlap(scene.footprint_world, ob, clearance) > 0 or _overlap(np.asarray(scene.goal.polygon), ob,
+                                                                          clearance) > 0:
+            continue
+        if ob.distance(scene.pusher_xy0) < scene.pusher_radius + clearance:
+            continue
+        return dataclasses.replace(scene, obstacles=scene.obstacles + (ob,)).validate(
+            f"scene {scene.seed}/{scene.index} with an obstacle")
+    raise RuntimeError(f"no place for an obstacle in scene {scene.seed}/{scene.index}")

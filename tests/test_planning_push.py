@@ -363,7 +363,7 @@ def test_obstacle_scenes_round_trip_and_bad_obstacles_are_refused(tmp_path):
     assert place_obstacle(s, 3).obstacles[1:] != ()  # a second one beside the first
 
 
-def test_plan_keeps_the_pusher_out_of_an_obstacle_in_its_way():
+def test_plan_keeps_the_pusher_out_of_an_obstacle_in_its_way(tmp_path):
     """The stub's plan pushes from the left; a box put where that pusher path runs is avoided by the
     replanned path (within H_coll's tolerance: about 1 mm), the plan still solves the scene, and
     Newton's execution reports the same clearance."""
@@ -389,3 +389,13 @@ def test_plan_keeps_the_pusher_out_of_an_obstacle_in_its_way():
     assert after > -1.5e-3 and inside == 0.0
     assert out.check.pusher_clearance == pytest.approx(after, abs=1e-9)
     assert out.check.to_json()["obstacle_hit"] == out.check.obstacle_hit
+    # the recording and the picture show it
+    from warp_sdf import viz
+    from warp_sdf.planning.pipeline import plot_outcome, record_outcome
+
+    rec = viz.new_recording(tmp_path / "o.rrd")
+    record_outcome(rec, out, grid=cfg.grid())
+    del rec
+    assert "scene/obstacles" in {k.lstrip("/") for k in viz.read_recording(tmp_path / "o.rrd")}
+    plot_outcome(out, tmp_path / "o.png")
+    assert (tmp_path / "o.png").stat().st_size > 0

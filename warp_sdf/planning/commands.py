@@ -75,9 +75,10 @@ def print_outcome(outcome, stream=None) -> None:
     plan = outcome.plan
     print(f"verdict: {plan.verdict} ({len(plan.phases) // 2} push phase(s), {len(plan.pusher_xy)} steps of "
           f"{plan.dt} s, restart {plan.restart}, {outcome.plan_seconds:.1f} s to plan)", file=stream)
-    print(f"  {'constraint':<12}{'value':>12}{'tolerance':>12}{'violation':>11}", file=stream)
+    w = max([12] + [len(k) + 2 for k in plan.constraints])
+    print(f"  {'constraint':<{w}}{'value':>12}{'tolerance':>12}{'violation':>11}", file=stream)
     for k in plan.constraints:
-        print(f"  {k:<12}{plan.constraint_values[k]:>12.4g}{plan.tolerances[k]:>12.4g}{plan.constraints[k]:>11.3f}",
+        print(f"  {k:<{w}}{plan.constraint_values[k]:>12.4g}{plan.tolerances[k]:>12.4g}{plan.constraints[k]:>11.3f}",
               file=stream)
     print(f"  max violation {plan.violation:.3f} (feasible <= 1), motion cost {plan.cost:.4g}", file=stream)
     if not plan.solved:

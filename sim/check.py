@@ -28,7 +28,13 @@ import numpy as np
 
 from warp_sdf.errors import UsageError
 from warp_sdf.sim.geometry import as_polygon as _as_polygon
-from warp_sdf.sim.geometry import polygon_area, polygon_intersection_area, transform_polygon
+from warp_sdf.sim.geometry import (
+    box_polygon,
+    box_signed_distance,
+    polygon_area,
+    polygon_intersection_area,
+    transform_polygon,
+)
 from warp_sdf.sim.storage import write_json
 from warp_sdf.sim.tasks import HangTask, PushTask
 
@@ -141,22 +147,9 @@ class PushCheckResult:
         return out
 
 
-def _box_distance(obstacle, xy: np.ndarray) -> np.ndarray:
-    """Signed distance [m] of the points ``xy`` (n, 2) to an obstacle box's outline (negative inside)."""
-    c = np.asarray(obstacle.center, dtype=np.float64)
-    h = np.asarray(obstacle.half_extents, dtype=np.float64)
-    yaw = float(getattr(obstacle, "yaw", 0.0))
-    d = np.asarray(xy, dtype=np.float64) - c
-    cs, sn = math.cos(yaw), math.sin(yaw)
-    local = np.abs(np.column_stack([cs * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + cs * d[:, 1]])) - h
-    outside = np.linalg.norm(np.maximum(local, 0.0), axis=1)
-    return outside + np.minimum(local.max(axis=1), 0.0)
-
-
-def _box_polygon(obstacle) -> np.ndarray:
-    hx, hy = np.asarray(obstacle.half_extents, dtype=np.float64)
-    local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
-    return transform_polygon(local, [*np.asarray(obstacle.center, dtype=np.float64), float(getattr(obstacle, "yaw", 0.0))])
+def _box_of(obstacle) -> tuple:
+    """``(center, half_extents, yaw)`` of an obstacle (anything with those attributes)."""
+    return obstacle.center, obstacle.half_extents, float(getattr(obstacle, "yaw", 0.0))
 
 
 def obstacle_clearances(obstacles, foot, poses, pusher_path, radius: float, samples: int = 4):
@@ -166,9 +159,9 @@ def obstacle_clearances(obstacles, foot, poses, pusher_path, radius: float, samp
     f = np.linspace(0.0, 1.0, samples + 1)[:-1]
     pts = np.concatenate([(path[:-1, None] + f[None, :, None] * (path[1:, None] - path[:-1, None])).reshape(-1, 2),
                           path[-1:]])
-    clear = min(float(_box_distance(o, pts).min()) for o in obstacles) - float(radius)
+    clear = min(float(box_signed_distance(*_box_of(o), pts).min()) for o in obstacles) - float(radius)
     area = abs(polygon_area(foot))
-    inside = max(polygon_intersection_area(transform_polygon(foot, p), _box_polygon(o)) / area
+    inside = max(polygon_intersection_area(transform_polygon(foot, p), box_polygon(*_box_of(o))) / area
                  for o in obstacles for p in np.asarray(poses))
     return clear, float(inside)
 

@@ -23,6 +23,8 @@ __all__ = [
     "clip_convex_polygon",
     "polygon_intersection_area",
     "transform_polygon",
+    "box_polygon",
+    "box_signed_distance",
     "footprints_inside_box",
 ]
 
@@ -206,6 +208,23 @@ def transform_polygon(poly_body, pose) -> np.ndarray:
         raise ValueError(f"pose must be an SE(2) [x, y, theta], got shape {q.shape}")
     c, s = math.cos(q[2]), math.sin(q[2])
     return p @ np.array([[c, s], [-s, c]]) + q[:2]
+
+
+def box_polygon(center, half_extents, yaw: float = 0.0) -> np.ndarray:
+    """(4, 2) counter-clockwise corners of the box with half sides ``half_extents`` along its own
+    axes, turned by ``yaw`` and centred at ``center`` [m, rad]."""
+    hx, hy = np.asarray(half_extents, dtype=np.float64).reshape(2)
+    local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    return transform_polygon(local, [*np.asarray(center, dtype=np.float64).reshape(2), float(yaw)])
+
+
+def box_signed_distance(center, half_extents, yaw: float, xy) -> np.ndarray:
+    """Exact signed distance [m] of the points ``xy`` (n, 2) to that box's outline (negative inside)."""
+    d = np.asarray(xy, dtype=np.float64).reshape(-1, 2) - np.asarray(center, dtype=np.float64).reshape(2)
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = np.abs(np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])) \
+        - np.asarray(half_extents, dtype=np.float64).reshape(2)
+    return np.linalg.norm(np.maximum(local, 0.0), axis=1) + np.minimum(local.max(axis=1), 0.0)
 
 
 def footprints_inside_box(pose, footprint, count, lo, hi) -> np.ndarray:

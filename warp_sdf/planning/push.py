@@ -260,10 +260,10 @@ def _polar_path(center, p_from, p_to, count, r_min):
 
 def obstacle_sdf(obstacles, grid: ws.Grid) -> torch.Tensor:
     """The union of box obstacles as a world-frame 2D SDF on ``grid`` [m] (exact box distances)."""
-    from warp_sdf.sim.check import _box_distance
+    from warp_sdf.sim.geometry import box_signed_distance
 
     pts = grid.points(dtype=torch.float64).reshape(-1, 2).numpy()
-    d = np.min([_box_distance(o, pts) for o in obstacles], axis=0)
+    d = np.min([box_signed_distance(o.center, o.half_extents, o.yaw, pts) for o in obstacles], axis=0)
     return torch.from_numpy(d.reshape(tuple(grid.shape)))
 
 

@@ -130,9 +130,9 @@ class Obstacle:
 
     def polygon(self, inflate: float = 0.0) -> np.ndarray:
         """(4, 2) counter-clockwise corners in the world [m], the half sides grown by ``inflate``."""
-        hx, hy = self.half_extents + float(inflate)
-        local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
-        return _rotate(local, self.yaw) + self.center
+        from warp_sdf.sim.geometry import box_polygon
+
+        return box_polygon(self.center, self.half_extents + float(inflate), self.yaw)
 
     def shape(self):
         """The box as a :class:`warp_sdf.sim.PushShape` in its own frame (its SDF, its mesh)."""
@@ -142,7 +142,9 @@ class Obstacle:
 
     def distance(self, xy) -> float:
         """Signed distance [m] from the point ``xy`` to the box's outline (negative inside)."""
-        return _polygon_signed_distance(self.polygon(), np.asarray(xy, dtype=np.float64))
+        from warp_sdf.sim.geometry import box_signed_distance
+
+        return float(box_signed_distance(self.center, self.half_extents, self.yaw, xy)[0])
 
     def to_dict(self) -> dict:
         return {"center": self.center.tolist(), "half_extents": self.half_extents.tolist(), "yaw": self.yaw,

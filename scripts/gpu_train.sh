@@ -24,6 +24,9 @@
 #   bash scripts/gpu_train.sh timings                 # bench plan (hang: cuda and cpu; push: cuda), bench train hang
 #   bash scripts/gpu_train.sh quick N SECS MODEL...   # one call: push data (N scenes) + eval set, MODELs trained
 #                                                     # side by side for SECS (70 x 70 grid), one evaluation
+#   bash scripts/gpu_train.sh fig3 NAME N SECS [FLAGS...]  # eval push-plan on cuda, box and L-shape scenes 0..N-1
+#                                                     # (seed 50, WORKERS processes), FLAGS passed on (e.g. --model
+#                                                     # direct); stops after SECS, resumes from /root/fig3 next call
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -102,6 +105,16 @@ case "$stage" in
       $(cd /root/runs && ls *.log)
     ws eval dynamics "${cks[@]}" --data /root/data/push-eval --device cuda --json "$OUT/eval_quick.json" \
       --no-progress 2>&1 | tail -12
+    ;;
+  fig3)
+    name=$2; n=$3; secs=$4; shift 4
+    mkdir -p /root/fig3 "$OUT/fig3"; t0=$(date +%s)
+    for shape in box l_shape; do
+      left=$(( secs - ($(date +%s) - t0) )); [ "$left" -gt 20 ] || break
+      timeout "$left" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+        --workers "${WORKERS:-12}" --json /root/fig3/${name}_$shape.json --no-progress "$@" 2>&1 | tail -4 || true
+    done
+    cp /root/fig3/${name}_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
     ;;
   timings)
     # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);

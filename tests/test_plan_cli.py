@@ -127,3 +127,22 @@ def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
     assert "1 scene(s) already in" in capsys.readouterr().err
     assert cli.main(base[:-1] + ["--no-collision", "--no-progress"]) == 2
     assert "other settings" in capsys.readouterr().err
+
+
+def test_eval_push_plan_device(tmp_path, capsys):
+    """`--device cuda` without a GPU is refused in one line before any scene runs; a CUDA run's settings
+    name the device (its rows never resume a CPU run's), a CPU run's settings stay as they were."""
+    import argparse
+
+    from warp_sdf.planning.evaluate import _settings
+
+    if not torch.cuda.is_available():
+        assert cli.main(["eval", "push-plan", "--scenes", "1", "--seed", "3", "--json", str(tmp_path / "e.json"),
+                         "--device", "cuda", "--no-progress"]) == 2
+        assert "no CUDA device" in capsys.readouterr().err
+        assert not (tmp_path / "e.json.scenes.jsonl").exists()
+    args = argparse.Namespace(seed=3, shape="box", model=None, no_collision=False, no_contact=False, max_pushes=2,
+                              device="cpu")
+    assert "device" not in _settings(args)
+    args.device = "cuda:0"
+    assert _settings(args)["device"] == "cuda:0"

@@ -43,6 +43,9 @@ def _settings(args) -> dict:
            "max_pushes": int(args.max_pushes)}
     if getattr(args, "obstacle", False):
         out["obstacle"] = True  # only when set: runs without it keep their settings (and resume)
+    device = getattr(args, "device", "cpu") or "cpu"
+    if device != "cpu":
+        out["device"] = device  # as for the hang evaluation: CPU runs keep their settings (and resume)
     return out
 
 
@@ -60,7 +63,7 @@ def _model():
     if "model" not in WORKER:
         from warp_sdf.planning.commands import load_model
 
-        WORKER["model"] = load_model(WORKER.get("model_name"))
+        WORKER["model"] = load_model(WORKER.get("model_name"), WORKER.get("device", "cpu"))
     return WORKER["model"]
 
 
@@ -70,12 +73,13 @@ def _solve_scene(job: tuple) -> dict:
     from warp_sdf.planning.pipeline import config_for, plan_and_check
 
     scene = eval_scene(settings, index)
+    WORKER["device"] = settings.get("device", "cpu")
     dyn = _model()
     cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
                      max_push_phases=settings["max_pushes"])
     t0 = time.perf_counter()
     try:
-        out = plan_and_check(scene, dyn, cfg, model=dyn.describe())
+        out = plan_and_check(scene, dyn, cfg, model=dyn.describe(), device=settings.get("device", "cpu"))
     except Exception as e:  # a failure of one scene is a result, not the end of the evaluation
         return {"index": int(index), "kind": scene.shape.kind, "error": f"{type(e).__name__}: {e}",
                 "coverage": 0.0, "seconds": time.perf_counter() - t0}
@@ -229,6 +233,8 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
     parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
                         help="other finished evaluations to put in the same report")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")
     parser.add_argument("--ray", action="store_true", help="run scenes as Ray tasks")
     parser.add_argument("--no-progress", action="store_true")
@@ -239,6 +245,9 @@ def run(args) -> int:
         raise UsageError("--scenes must be at least 1")
     if args.workers < 1:
         raise UsageError("--workers must be at least 1")
+    from warp_sdf.training.train import resolve_device
+
+    args.device = str(resolve_device(args.device))  # a missing GPU or an unknown name is refused here
     settings = _settings(args)
     model = _model_describe(args.model)  # also fails on a bad checkpoint before any worker starts
     out = Path(args.json)

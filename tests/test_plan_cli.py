@@ -62,6 +62,35 @@ def test_a_baseline_checkpoint_is_refused_for_planning(tmp_path):
         load_push_dynamics(str(path))
 
 
+def test_a_rigid_checkpoint_plans(tmp_path):
+    """F_rigid is an SDF model: the planner loads it, and H_F's gradient reaches the object's and the
+    pusher's SDFs through the pose head and the transform."""
+    from warp_sdf.planning.models import load_push_dynamics
+    from warp_sdf.training import checkpoint as ckpt
+    from warp_sdf.training.models import build_dynamics_model
+
+    grid = {"lo": [-0.35, -0.35], "hi": [0.35, 0.35], "shape": [24, 24]}
+    m = build_dynamics_model("rigid", grid["lo"], grid["hi"], grid["shape"], history=1, channels=(4, 8))
+    torch.manual_seed(0)
+    with torch.no_grad():  # a trained-like head (the untrained one is the identity, constant in the inputs)
+        m.head[-1].weight.normal_(0.0, 0.1)
+        m.head[-1].bias.copy_(torch.tensor([0.5, 0.0, 0.3]))
+    spec = {"kind": "rigid", "history": 1, "channels": [4, 8], "point_count": 128, "point_feature": 256,
+            "representation": "sdf", "grid": grid}
+    path = tmp_path / "rigid.pt"
+    ckpt.save_checkpoint(path, {"job": "dynamics", "model_spec": spec}, m.state_dict())
+    dyn = load_push_dynamics(str(path))
+    g = dyn.grid
+    obj = ws.transform(ws.sdf_box(g, (0.05, 0.04)), g, torch.tensor([[0.0, 0.0, 0.2]])).requires_grad_(True)
+    pus = ws.transform(ws.sdf_sphere(g, radius=0.02), g, torch.tensor([[-0.08, 0.0, 0.0], [-0.06, 0.0, 0.0]]))
+    p0, p1 = pus[:1].clone().requires_grad_(True), pus[1:].clone().requires_grad_(True)
+    pred = dyn(obj, p0, p1)
+    assert pred.shape == obj.shape and (pred - obj).abs().max() > 1e-3
+    pred.square().sum().backward()
+    for t in (obj, p0, p1):
+        assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
+
+
 def test_shipped_model_as_planner_dynamics():
     """The adapter feeds the trained network the planner's (B, H, W) SDFs: an object far from the
     pusher stays where it is (within the model's error), and gradients reach the inputs."""

@@ -26,6 +26,7 @@ from warp_sdf.training.models import (
     DynamicsUNet,
     IdentityDynamics,
     PointNetDynamics,
+    RigidDynamics,
     build_dynamics_model,
     parameter_count,
 )
@@ -56,6 +57,33 @@ def test_unet_any_grid_size_and_history(shape):
     assert y.shape == (3, *shape)
     # per-sample independence (group norm, no batch statistics): one sample alone gives the same output
     torch.testing.assert_close(m({k: v[1:2] for k, v in x.items()}), y[1:2], rtol=1e-5, atol=1e-6)
+
+
+def test_rigid_model_moves_the_object_rigidly():
+    """F_rigid starts at the identity; with a planted step (u, delta) its output is the object moved by
+    it: a box posed at q0 comes out as the box posed at (q0.xy + u, q0.theta + delta), rendered
+    independently from the body-frame SDF; the step's gradient reaches the head."""
+    grid = ws.Grid((-0.35, -0.35), (0.35, 0.35), (70, 70))
+    m = RigidDynamics(grid.lo, grid.hi, grid.shape, channels=(8, 16))
+    body = ws.sdf_box(grid, half_extents=(0.05, 0.03))
+    q0 = torch.tensor([[0.06, -0.04, 0.4], [-0.1, 0.12, -1.0]])
+    phi = ws.transform(body, grid, q0)
+    pusher = ws.transform(ws.sdf_sphere(grid, radius=0.02), grid, torch.tensor([[0.15, -0.04, 0.0], [-0.1, 0.2, 0.0]]))
+    x = {"object_sdf": phi[:, None], "pusher_sdf": torch.stack([pusher, pusher], 1)}
+    torch.testing.assert_close(m(x), phi, rtol=0, atol=0)
+    u, delta = torch.tensor([0.012, -0.007]), 0.15
+    with torch.no_grad():
+        m.head[-1].bias.copy_(torch.tensor([u[0] / m.step_scale, u[1] / m.step_scale, delta / m.rotation_scale]))
+    got = m(x)
+    want = ws.transform(body, grid, q0 + torch.tensor([u[0], u[1], delta]))
+    near = want.abs() < 0.05  # away from the grid's edges, where both renderings clamp
+    rms = lambda a, b: float((a - b).detach()[near].square().mean().sqrt())  # noqa: E731
+    assert rms(got, want) < 6e-4  # two bilinear resamplings of a 1 cm grid (corners: up to 3 mm)
+    no_turn = ws.transform(body, grid, q0 + torch.tensor([u[0], u[1], 0.0]))
+    assert rms(got, no_turn) > 5 * rms(got, want)  # the rotation is there, about the centroid
+    torch.testing.assert_close(m.centroid(phi), q0[:, :2], rtol=0, atol=1e-3)
+    (got - want).square().mean().backward()
+    assert m.head[-1].bias.grad.abs().min() > 0
 
 
 def test_occupancy_model_refuses_flow_form():

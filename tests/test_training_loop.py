@@ -7,6 +7,7 @@ independent computation, and DistributedDataParallel with two gloo processes.
 import csv
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import sys
@@ -118,7 +119,7 @@ def test_resume_after_kill_is_exact(push_data, tmp_path):
         assert torch.equal(wa[k], wb[k]), k
 
 
-@pytest.mark.parametrize("kind", ["direct", "occupancy", "pointcloud"])
+@pytest.mark.parametrize("kind", ["direct", "occupancy", "pointcloud", "rigid"])
 def test_baselines_train(push_data, tmp_path, kind):
     cfg = _config(push_data, model=kind, max_steps=3, val_every=3, checkpoint_every=3,
                   channels=(8, 8, 8) if kind == "pointcloud" else (8, 16), point_count=16)
@@ -165,6 +166,14 @@ def test_eval_against_direct_computation(push_data, tmp_path):
         np.testing.assert_allclose(row[group]["rmse_std_mm"], rm[mask].std(), rtol=1e-3, atol=1e-5)
     assert row["ratio_to_identity_contact"] == pytest.approx(rm[con].mean() / ri[con].mean(), rel=1e-4)
     assert not row["same_seed_as_training"]
+    # the pose rows: the identity's errors are the true steps themselves (its gains 0)
+    steps = np.array([pairs[i]["object_pose"][1] - pairs[i]["object_pose"][0] for i in range(len(pairs))])[con]
+    ip = ident["pose"]
+    assert ip["count"] == con.sum() and ip["translation_gain"] == 0 and ip["rotation_gain"] == 0
+    np.testing.assert_allclose(ip["translation_error_mean_mm"], 1e3 * np.linalg.norm(steps[:, :2], axis=1).mean(),
+                               rtol=1e-5)
+    np.testing.assert_allclose(ip["rotation_error_mean_rad"], np.abs(steps[:, 2]).mean(), rtol=1e-4, atol=1e-7)
+    assert row["pose"]["count"] == con.sum() and math.isfinite(row["pose"]["rotation_gain"])
 
 
 def test_eval_refuses_mismatched_inputs(push_data, tmp_path, capsys):

@@ -6,6 +6,13 @@ Loss: eq. (5) on X_h as the mean squared SDF error over the grid nodes, in mm^2
 held-out scenes, pooled over nodes and samples (``sqrt(mean_samples mean_x err^2)``),
 for all samples, contact steps and no-contact steps, with the identity model's
 numbers on the same samples beside it.
+
+``--boundary-weight W`` (default 0: eq. (5) as the paper writes it) weights each node's
+squared error by ``1 + W exp(-|phi1_t| / boundary_width)``: near the object's surface,
+where a rotation changes the SDF, rather than in the far field, where the SDF is nearly
+radial and only the translation shows (``eval dynamics`` reports the rotation gain
+this is for). ``--init CKPT`` starts from a dynamics checkpoint's weights (same model
+spec), to fine-tune.
 """
 
 from __future__ import annotations
@@ -41,7 +48,8 @@ __all__ = [
 ]
 
 #: input representation each model kind is rendered in
-REPRESENTATION = {"flow": "sdf", "direct": "sdf", "occupancy": "occupancy", "pointcloud": "points", "identity": "sdf"}
+REPRESENTATION = {"flow": "sdf", "direct": "sdf", "occupancy": "occupancy", "pointcloud": "points", "identity": "sdf",
+                  "rigid": "sdf"}
 
 
 @dataclass
@@ -58,6 +66,9 @@ class DynamicsTrainConfig(TrainConfig):
             X_h; empty: the dataset's grid. A coarser grid makes a cheaper planning-time model:
             the body-frame SDFs are resampled to it (:func:`warp_sdf.resample`) and posed there,
             as the planner does.
+        boundary_weight, boundary_width: the loss's weight near the surface (module docstring);
+            0: eq. (5) unweighted.
+        init: a dynamics checkpoint whose weights start the run (its model spec must match).
     """
 
     job: str = "dynamics"
@@ -67,6 +78,9 @@ class DynamicsTrainConfig(TrainConfig):
     channels: tuple = ()
     point_feature: int = 256
     grid_shape: tuple = ()
+    boundary_weight: float = 0.0
+    boundary_width: float = 0.01
+    init: str = ""
 
 
 def model_grid(config: DynamicsTrainConfig, data_grid):
@@ -170,12 +184,39 @@ class DynamicsTask:
         self._order = _EpochOrders(self.train_pairs, config.seed)
         self._identity = None
         self.manifest_sha = manifest_sha256(self.ds)
+        if config.boundary_weight < 0 or not config.boundary_width > 0:
+            raise UsageError(f"--boundary-weight must be >= 0 and --boundary-width > 0, got {config.boundary_weight} "
+                             f"and {config.boundary_width}")
+        self.init_meta = self._init_meta() if config.init else None
+
+    _SPEC_KEYS = ("kind", "history", "channels", "point_count", "point_feature", "grid")
+
+    def _init_meta(self) -> dict:
+        """Load ``--init``, refuse a checkpoint of another model spec; its provenance for the meta."""
+        from warp_sdf.sim.storage import sha256_file
+
+        path = Path(self.config.init)
+        self._init_ck = ckpt.load_checkpoint(path, job="dynamics")
+        theirs = self._init_ck.meta.get("model_spec") or {}
+        mine = model_spec(self.config, self.grid)
+        norm = lambda v: [norm(x) for x in v] if isinstance(v, (list, tuple)) else (  # noqa: E731
+            {k: norm(x) for k, x in v.items()} if isinstance(v, dict) else v)
+        diff = [f"{k} {theirs.get(k)!r} vs {mine[k]!r}" for k in self._SPEC_KEYS if norm(theirs.get(k)) != norm(mine[k])]
+        if diff:
+            raise UsageError(f"--init {path}: its model differs from this run's ({'; '.join(diff)}); give the same "
+                             "--model / --channels / --grid-shape / --history")
+        m = self._init_ck.meta
+        return {"path": str(path.resolve()), "sha256": sha256_file(path), "step": m.get("step"),
+                "dataset": (m.get("dataset") or {}).get("id"), "source": m.get("source")}
 
     def train_size(self) -> int:
         return len(self.train_pairs)
 
     def build_model(self) -> torch.nn.Module:
-        return build_from_spec(model_spec(self.config, self.grid))
+        model = build_from_spec(model_spec(self.config, self.grid))
+        if self.config.init:
+            model.load_state_dict(self._init_ck["model"])
+        return model
 
     def read(self, positions):
         idx = np.concatenate([self._order(e)[p] for e, p in positions])
@@ -188,7 +229,13 @@ class DynamicsTask:
 
     def loss(self, model, batch):
         inputs, target, _ = batch
-        loss = dynamics_loss(model(inputs), target)
+        pred = model(inputs)
+        if self.config.boundary_weight > 0:
+            w = 1.0 + self.config.boundary_weight * torch.exp(-target.abs() / self.config.boundary_width)
+            e2 = (pred - target).square() * 1e6
+            loss = (w * e2).mean() / w.mean()
+            return loss, {"rmse_mm": e2.detach().mean().sqrt()}
+        loss = dynamics_loss(pred, target)
         return loss, {"rmse_mm": loss.detach().sqrt()}
 
     def validate(self, model) -> dict[str, float]:
@@ -229,6 +276,7 @@ class DynamicsTask:
             "split": {"seed": self.config.split_seed, "val_fraction": self.config.val_fraction,
                       "train_scenes": len(self.train_scenes), "val_scenes": len(self.val_scenes),
                       "train_pairs": len(self.train_pairs), "val_pairs_used": len(self.val_pairs)},
+            **({"init": self.init_meta} if self.init_meta else {}),
         }
 
     def tensors(self) -> dict[str, torch.Tensor]:
@@ -280,6 +328,10 @@ _HELP = {
     "grid_shape": "model grid nodes per axis over X_h, comma-separated (empty: the dataset's; e.g. 70,70 for a "
                   "cheaper planning-time model)",
     "point_feature": "PointNet feature width",
+    "boundary_weight": "extra loss weight near the object's surface, 1 + W exp(-|phi_t| / width) (0: eq. 5 as in "
+                       "the paper)",
+    "boundary_width": "that weight's decay length [m]",
+    "init": "start from this dynamics checkpoint's weights (same model spec; fine-tuning)",
 }
 
 

@@ -11,6 +11,15 @@ reported as mean +- std over samples (the paper's numbers), median, and pooled
 (the pusher touched the object during step t) and no-contact steps separately, for
 each checkpoint and for the identity model ``phi1_t = phi1_{t-1}`` on the same samples.
 
+Beside the SDF error, the rigid motion each prediction implies (``pose``): the SE(2) pose
+whose rendering of the object fits the prediction best (Gauss-Newton from the pose at
+t-1, :func:`warp_sdf.planning.problem.fit_se2`), compared with the true pose at t:
+translation and rotation errors, and the *gains* ``sum(pred . true) / sum(true . true)``
+of the predicted step against the true one (1: the model moves the object as far as the
+simulator does, 0: the identity), for translation and rotation, on contact steps. A
+planner that executes many steps open loop needs the gains near 1; the SDF error alone
+hides a model that translates well but hardly turns the object.
+
 Without ``--checkpoint`` the shipped F_flow checkpoint is used
 (:data:`SHIPPED_CHECKPOINT`). A dataset whose kind or grid does not match a
 checkpoint is refused with a message naming both. The JSON holds no NaN (missing
@@ -53,6 +62,36 @@ def _row(rmse: np.ndarray, mse: np.ndarray, contact: np.ndarray) -> dict:
     return {"contact": _stats(rmse[contact], float(mse[contact].sum())),
             "no_contact": _stats(rmse[~contact], float(mse[~contact].sum())),
             "all": _stats(rmse, float(mse.sum()))}
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+def _pose_step(pred: torch.Tensor, sdf_body: torch.Tensor, grid: ws.Grid, q_prev: torch.Tensor,
+               iterations: int = 6) -> torch.Tensor:
+    """``(B, 3)`` step ``(dx, dy, dtheta)`` from ``q_prev`` to the pose that best explains ``pred``."""
+    from warp_sdf.planning.problem import fit_se2
+
+    q, _ = fit_se2(sdf_body, grid, pred.to(sdf_body.dtype), q_prev.to(sdf_body.dtype), iterations)
+    d = q - q_prev.to(q.dtype)
+    return torch.cat([d[:, :2], _wrap(d[:, 2:])], 1)
+
+
+def _pose_row(step_pred: np.ndarray, step_true: np.ndarray, contact: np.ndarray) -> dict:
+    """Pose errors and gains of predicted steps against true ones, on contact steps."""
+    p, t = step_pred[contact], step_true[contact]
+    if not len(p):
+        return {"count": 0}
+    et = np.linalg.norm(p[:, :2] - t[:, :2], axis=1) * 1e3
+    er = np.abs(np.arctan2(np.sin(p[:, 2] - t[:, 2]), np.cos(p[:, 2] - t[:, 2])))
+    tt, tr = float((t[:, :2] ** 2).sum()), float((t[:, 2] ** 2).sum())
+    return {"count": int(len(p)), "translation_error_mean_mm": float(et.mean()),
+            "translation_error_median_mm": float(np.median(et)),
+            "rotation_error_mean_rad": float(er.mean()), "rotation_error_median_rad": float(np.median(er)),
+            "translation_gain": float((p[:, :2] * t[:, :2]).sum() / tt) if tt > 0 else None,
+            "rotation_gain": float((p[:, 2] * t[:, 2]).sum() / tr) if tr > 0 else None,
+            "true_rotation_mean_abs_rad": float(np.abs(t[:, 2]).mean())}
 
 
 def _grid_desc(g: dict) -> str:
@@ -126,6 +165,8 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
     model_grids = {p: grid_from_meta(spec["grid"]) for p, _ck, _m, spec in loaded}
     mse = {p: [] for p, *_ in loaded}
     rmse_id, mse_id, contact_all = [], [], []
+    steps_pred = {p: [] for p, *_ in loaded}
+    steps_true = []
     rec, shown = None, 0
     if rerun:
         from warp_sdf import viz
@@ -145,6 +186,11 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
             mse_id.append(e_id.cpu())
             rmse_id.append(e_id.sqrt().cpu() * 1e3)
             contact_all.append(contact.bool().cpu())
+            q_all = torch.as_tensor(raw["object_pose"], dtype=torch.float64, device=dev)
+            q_prev = q_all[:, -2]
+            d_true = q_all[:, -1] - q_prev
+            steps_true.append(torch.cat([d_true[:, :2], _wrap(d_true[:, 2:])], 1).cpu())
+            sdf_body = torch.as_tensor(raw["sdf_object"], dtype=torch.float64, device=dev)
             preds = {}
             for path, _ck, model, spec in loaded:
                 mgrid = model_grids[path]
@@ -155,6 +201,7 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
                 else:
                     pred = model(inputs)
                 preds[path] = pred
+                steps_pred[path].append(_pose_step(pred, sdf_body, grid, q_prev).cpu())
                 e = (pred - target).square().flatten(1).mean(1).double()
                 mse[path].append(e.cpu())
                 rmse[path].append(e.sqrt().cpu() * 1e3)
@@ -169,6 +216,8 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
     c = torch.cat(contact_all).numpy()
     id_rmse, id_mse = torch.cat(rmse_id).numpy(), torch.cat(mse_id).numpy()
     identity = _row(id_rmse, id_mse, c)
+    st = torch.cat(steps_true).numpy()
+    identity["pose"] = _pose_row(np.zeros_like(st), st, c)
     models = []
     for path, ck, model, spec in loaded:
         r, m = torch.cat(rmse[path]).numpy(), torch.cat(mse[path]).numpy()
@@ -185,6 +234,7 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
             "source": ck.meta.get("source"),
             **row,
             "ratio_to_identity_contact": (mc / ic) if (mc is not None and ic) else None,
+            "pose": _pose_row(torch.cat(steps_pred[path]).numpy(), st, c),
         })
     result = {
         "task": "eval dynamics",
@@ -254,6 +304,17 @@ def print_table(result: dict, file=sys.stdout) -> None:
               f"{_fmt(m['no_contact']):>15}  {ratio}", file=file)
     print(f"{'identity phi_t = phi_t-1':<28} {_fmt(result['identity']['contact']):>15} "
           f"{_fmt(result['identity']['no_contact']):>15}", file=file)
+    print("the rigid step each prediction implies, contact steps (fit to the prediction vs the true pose at t):",
+          file=file)
+    print(f"{'model':<28} {'transl. err [mm]':>16} {'rot. err [rad]':>15} {'transl. gain':>13} {'rot. gain':>10}",
+          file=file)
+    named = [(m["model"] + " (" + Path(m["checkpoint"]).name + ")", m.get("pose")) for m in result["models"]]
+    for name, p in named + [("identity", result["identity"].get("pose"))]:
+        if not p or not p.get("count"):
+            continue
+        g = lambda v: f"{v:.2f}" if v is not None else "-"
+        print(f"{name:<28} {p['translation_error_mean_mm']:16.2f} {p['rotation_error_mean_rad']:15.4f} "
+              f"{g(p['translation_gain']):>13} {g(p['rotation_gain']):>10}", file=file)
 
 
 def add_dynamics_arguments(parser: argparse.ArgumentParser) -> None:

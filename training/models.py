@@ -13,7 +13,15 @@ RMSE of the same quantity:
   a flow to ``phi1_{t-1}`` would hand the SDF to a model that must not see it;
 * :class:`PointNetDynamics`: a PointNet encoder over surface points of both objects
   (fixed count per object and time) and a convolutional decoder to the SDF on X_h;
-* :class:`IdentityDynamics`: ``phi1_t = phi1_{t-1}`` (the last row of Table 2).
+* :class:`IdentityDynamics`: ``phi1_t = phi1_{t-1}`` (the last row of Table 2);
+* :class:`RigidDynamics` (F_rigid, not in the paper): the same inputs as F_flow, a
+  convolutional encoder that predicts the object's rigid step (translation of its
+  centroid, rotation about it), and ``phi1_{t-1}`` moved by that step with the transform
+  kernel. Its prediction is a rigid SDF by construction. Why: the paper's models learn
+  the translation of a push but hardly its rotation (measured here: a rotation gain of
+  0.1, where 1 is the simulator's; ``warp-sdf eval dynamics`` reports it), because a
+  rotation changes an SDF only near the surface and the grid-wide loss of eq. (5) barely
+  sees it; with three outputs the same loss has nothing else to spend itself on.
 
 Inputs are dicts of tensors (see :func:`warp_sdf.training.data.render_push_batch`):
 ``object_sdf`` ``(B, l, H, W)`` (times t-l..t-1), ``pusher_sdf`` ``(B, l+1, H, W)``
@@ -41,12 +49,13 @@ __all__ = [
     "DynamicsUNet",
     "PointNetDynamics",
     "IdentityDynamics",
+    "RigidDynamics",
     "build_dynamics_model",
     "parameter_count",
 ]
 
 #: ``--model`` choices of ``warp-sdf train dynamics`` (identity is eval-only: nothing to train).
-MODEL_KINDS = ("flow", "direct", "occupancy", "pointcloud")
+MODEL_KINDS = ("flow", "direct", "occupancy", "pointcloud", "rigid")
 
 
 def parameter_count(model: nn.Module) -> int:
@@ -229,6 +238,79 @@ class IdentityDynamics(nn.Module):
         return inputs["object_sdf"][:, -1]
 
 
+class RigidDynamics(nn.Module):
+    """F_rigid: the object at t as ``phi1_{t-1}`` moved by a predicted rigid step (see the module docstring).
+
+    The encoder (``len(channels)`` convolution blocks, a 2x max pooling between them) reads
+    the same stacked SDFs as F_flow; its last map is pooled over space (mean and max: the
+    motion does not depend on where in X_h the push happens) and a small MLP gives
+    ``(u_x, u_y, delta)``: the centroid's translation (units of ``step_scale`` m) and the
+    rotation about it (units of ``rotation_scale`` rad). The centroid ``c`` is that of the
+    soft inside ``sigmoid(-phi1_{t-1} / (spacing / 2))``. The output is
+    ``T(q)[phi1_{t-1}]`` with ``q = (c + u - R(delta) c, delta)`` (``warp_sdf.transform``,
+    bilinear on the grid, clamped outside it), differentiable in the inputs and the weights.
+    The MLP's last layer starts at zero: the untrained model is the identity.
+
+    Args:
+        grid_lo, grid_hi, grid_shape: the grid the model works on.
+        history: l (the step is predicted from all of them; the last one is moved).
+        channels: encoder widths per level.
+        hidden: MLP width.
+        sdf_scale: input SDFs are divided by this [m].
+        step_scale, rotation_scale: units of the outputs.
+    """
+
+    def __init__(self, grid_lo, grid_hi, grid_shape, history: int = 1, channels: tuple[int, ...] = (16, 32, 48, 64),
+                 hidden: int = 128, sdf_scale: float = 0.1, step_scale: float = 0.02, rotation_scale: float = 0.1):
+        super().__init__()
+        import warp_sdf as ws
+
+        if history < 1:
+            raise ValueError(f"history must be >= 1, got {history}")
+        if len(channels) < 2:
+            raise ValueError(f"channels needs at least two levels, got {channels}")
+        self.history = int(history)
+        self.grid = ws.Grid(tuple(float(v) for v in grid_lo), tuple(float(v) for v in grid_hi),
+                            tuple(int(v) for v in grid_shape))
+        self.sdf_scale, self.step_scale, self.rotation_scale = float(sdf_scale), float(step_scale), float(rotation_scale)
+        blocks, c = [], 2 * self.history + 1
+        for ch in channels:
+            blocks.append(_ConvBlock(c, int(ch)))
+            c = int(ch)
+        self.blocks = nn.ModuleList(blocks)
+        self.head = nn.Sequential(nn.Linear(2 * c, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
+                                  nn.Linear(hidden, 3))
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+
+    def step(self, inputs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(u (B, 2) [m], delta (B,) [rad])``: the predicted step of the centroid."""
+        x = torch.cat([inputs["object_sdf"], inputs["pusher_sdf"]], dim=1) / self.sdf_scale
+        for i, block in enumerate(self.blocks):
+            x = block(x)
+            if i < len(self.blocks) - 1:
+                x = F.max_pool2d(x, 2, ceil_mode=True)
+        z = self.head(torch.cat([x.mean(dim=(2, 3)), x.amax(dim=(2, 3))], dim=1))
+        return z[:, :2] * self.step_scale, z[:, 2] * self.rotation_scale
+
+    def centroid(self, phi: torch.Tensor) -> torch.Tensor:
+        """``(B, 2)``: centroid of the soft inside of ``phi`` ``(B, H, W)`` [m]."""
+        pts = self.grid.points(device=phi.device, dtype=phi.dtype)  # (H, W, 2)
+        w = torch.sigmoid(-phi / (0.5 * min(self.grid.spacing)))
+        return (w[..., None] * pts).sum(dim=(1, 2)) / w.sum(dim=(1, 2)).clamp_min(1e-12)[:, None]
+
+    def forward(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
+        import warp_sdf as ws
+
+        phi = inputs["object_sdf"][:, -1]
+        u, delta = self.step(inputs)
+        c = self.centroid(phi)
+        cos, sin = torch.cos(delta), torch.sin(delta)
+        rc = torch.stack([cos * c[:, 0] - sin * c[:, 1], sin * c[:, 0] + cos * c[:, 1]], dim=1)
+        q = torch.cat([c + u.to(c.dtype) - rc, delta[:, None].to(c.dtype)], dim=1)
+        return ws.transform(phi.contiguous(), self.grid, q)
+
+
 def build_dynamics_model(kind: str, grid_lo, grid_hi, grid_shape, history: int = 1,
                          channels: tuple[int, ...] | None = None, point_feature: int = 256) -> nn.Module:
     """The model of ``--model kind`` for a grid.
@@ -251,6 +333,8 @@ def build_dynamics_model(kind: str, grid_lo, grid_hi, grid_shape, history: int =
     if kind == "pointcloud":
         kw = {} if channels is None else {"decoder_channels": tuple(channels)}
         return PointNetDynamics(tuple(grid_shape), tuple(grid_lo), tuple(grid_hi), history, feature=point_feature, **kw)
+    if kind == "rigid":
+        return RigidDynamics(grid_lo, grid_hi, grid_shape, history, **kw)
     if kind == "identity":
         return IdentityDynamics(history)
     raise ValueError(f"model must be one of {MODEL_KINDS + ('identity',)}, got {kind!r}")

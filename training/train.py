@@ -526,7 +526,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, help: dict[
         flag = "--" + f.name.replace("_", "-")
         d = getattr(defaults, f.name)
         kind = _field_parser(f, d)
-        shown = ("none: required unless --resume" if d == "" else "the model's" if d == () else
+        shown = ("none: required unless --resume" if d == "" and f.name == "data" else "none" if d == "" else
+                 "the model's" if d == () else
                  ",".join(map(str, d)) if isinstance(d, tuple) else d)
         g.add_argument(flag, dest=f.name, type=kind, default=None, choices=choices.get(f.name),
                        metavar="DIR" if f.name == "data" else None, help=f"{help.get(f.name, '')} (default {shown})")

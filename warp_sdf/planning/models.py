@@ -103,8 +103,8 @@ def load_push_dynamics(model: str = "flow", device: str | torch.device = "cpu") 
         net, spec = load_dynamics_model(ck, device)
     except ckpt.CheckpointError as e:
         raise UsageError(str(e)) from None
-    if spec["kind"] not in ("flow", "direct"):
-        raise UsageError(f"{path}: a {spec['kind']!r} model; the planner needs an SDF model (flow or direct): "
+    if spec["kind"] not in ("flow", "direct", "rigid"):
+        raise UsageError(f"{path}: a {spec['kind']!r} model; the planner needs an SDF model (flow, direct or rigid): "
                          "occupancy and point-cloud inputs give no gradient in the poses")
     if int(spec.get("history", 1)) != 1:
         raise UsageError(f"{path}: history {spec['history']}; the planner supports history 1")

@@ -1,6 +1,6 @@
 """The dynamics job: F_flow / F and the baselines on push datasets, plugged into the training loop.
 
-``warp-sdf train dynamics --data DIR --out RUN [--model flow|direct|occupancy|pointcloud]``.
+``warp-sdf train dynamics --data DIR --out RUN [--model flow|direct|occupancy|pointcloud|rigid]``.
 Loss: eq. (5) on X_h as the mean squared SDF error over the grid nodes, in mm^2
 (:func:`warp_sdf.training.functionals.dynamics_loss`). Validation: RMSE [mm] on the
 held-out scenes, pooled over nodes and samples (``sqrt(mean_samples mean_x err^2)``),
@@ -59,7 +59,7 @@ class DynamicsTrainConfig(TrainConfig):
     Attributes:
         history: l, past object observations the model sees (paper: 1).
         point_count: points per object and time for the point-cloud model.
-        channels: U-Net widths per level (flow, direct, occupancy) or decoder widths
+        channels: U-Net widths per level (flow, direct, occupancy; rigid: its encoder) or decoder widths
             (pointcloud); empty for the model's default.
         point_feature: PointNet global feature width.
         grid_shape: nodes per axis of the grid the model reads and writes, over the dataset's

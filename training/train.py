@@ -79,7 +79,7 @@ class TrainConfig:
 
     Attributes:
         job: ``"dynamics"`` or ``"hang"``.
-        model: the job's model kind (dynamics: flow, direct, occupancy, pointcloud).
+        model: the job's model kind (dynamics: flow, direct, occupancy, pointcloud, rigid).
         data: dataset directory.
         seed: seeds the model's initialisation and the sample order.
         max_steps: optimiser steps; the learning-rate schedule spans them.

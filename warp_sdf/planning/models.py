@@ -1,15 +1,15 @@
 """Trained checkpoints as the planner's models.
 
 :class:`LearnedPushDynamics` wraps a dynamics checkpoint of ``warp-sdf train dynamics``
-(F_flow or F, the SDF models) as a :class:`~warp_sdf.planning.problem.Dynamics`: it takes
+(F_flow, F or F_rigid, the SDF models) as a :class:`~warp_sdf.planning.problem.Dynamics`: it takes
 the three posed SDFs ``(B, H, W)`` on the checkpoint's grid (its ``grid`` attribute, so the
 planner renders on that grid) and returns the predicted object SDF. The baselines on
 occupancy grids and point clouds are refused: their inputs are not differentiable in the
 poses, which is the paper's point (sec. 7.2.4).
 
 :func:`load_push_dynamics` finds the checkpoint: a path, or a shipped name
-(``"flow"`` / ``"direct"``: ``training/checkpoints/dynamics_{name}.pt``; ``"plan"``: the
-planning-time model, if shipped).
+(``"flow"`` / ``"direct"`` / ``"rigid"``: ``training/checkpoints/dynamics_{name}.pt``; ``"plan"``: the
+planning-time F_flow, if shipped).
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from warp_sdf.errors import UsageError
 __all__ = ["LearnedPushDynamics", "load_push_dynamics", "shipped_dynamics_path", "SHIPPED_DYNAMICS"]
 
 #: shipped checkpoint name -> file in warp_sdf/training/checkpoints
-SHIPPED_DYNAMICS = {"flow": "dynamics_flow.pt", "direct": "dynamics_direct.pt", "plan": "dynamics_plan.pt"}
+SHIPPED_DYNAMICS = {"flow": "dynamics_flow.pt", "direct": "dynamics_direct.pt", "plan": "dynamics_plan.pt",
+                    "rigid": "dynamics_rigid.pt"}
 
 
 class LearnedPushDynamics:

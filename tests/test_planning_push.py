@@ -290,6 +290,40 @@ def test_unreachable_goal_is_infeasible_not_an_error():
     assert plan.summary()["verdict"] == "infeasible"
 
 
+def test_rollout_selection_picks_the_best_execution_of_an_infeasible_search():
+    """With no feasible restart, select="rollout" takes the restart whose open-loop execution in the model
+    covers the goal best (among those whose other constraints are near tolerance), select="violation" the
+    least violating one; a feasible restart wins either way."""
+    from types import SimpleNamespace as N
+
+    from warp_sdf.planning.search import _pick
+
+    def node(viol, cov, other, feasible=False):
+        v = np.array(viol)
+        return N(feasible=feasible, best=int(np.argmin(v)), violation=v, cost=np.zeros(len(v)),
+                 rollout_coverage=np.array(cov), violation_other=np.array(other))
+
+    a = node([1.2, 1.5, 1.1], [0.2, 0.9, np.nan], [0.5, 0.5, 0.5])
+    b = node([1.3, 2.0], [0.95, 0.99], [0.8, 9.0])  # restart 1: best coverage, but its pusher breaks a constraint
+    assert _pick([a, b], "violation") == (a, 2)
+    assert _pick([a, b], "rollout", slack=2.0) == (b, 0)
+    assert _pick([a, b], "rollout", slack=10.0) == (b, 1)
+    c = node([0.9], [0.0], [0.1], feasible=True)
+    assert _pick([a, b, c], "rollout") == (c, 0)
+    with pytest.raises(ValueError, match="select"):
+        _config(select="best")
+
+
+def test_rollout_selection_on_an_unreachable_goal():
+    """The same infeasible scene as above, planned with select="rollout": still an infeasible verdict, and the
+    plan is the restart whose model execution covers the goal best (every restart was executed)."""
+    cfg = _config(push_steps=3, max_push_phases=1, select="rollout")
+    plan = plan_push(_scene(goal_x=0.12), PushAlongStub(cfg.grid()), cfg)
+    assert plan.verdict == "infeasible" and math.isfinite(plan.rollout_coverage)
+    covs = [c for n in plan.nodes for c in n["rollout_coverage"]]
+    assert all(c is not None for c in covs) and plan.rollout_coverage == pytest.approx(max(covs))
+
+
 def test_search_expands_only_feasible_prefixes():
     from types import SimpleNamespace as N
 

@@ -121,6 +121,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")
+    parser.add_argument("--select", default="violation", choices=["violation", "rollout"],
+                        help="when no restart is feasible: the least violating plan (the paper's rule) or the one "
+                             "the model's own open-loop execution puts furthest into the goal")
     parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-check", action="store_true", help="plan only, do not execute in Newton")
@@ -135,7 +138,7 @@ def config_from_args(args, dynamics):
     from warp_sdf.planning.pipeline import config_for
 
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
-                      use_contact=not args.no_contact)
+                      use_contact=not args.no_contact, select=getattr(args, "select", "violation"))
 
 
 def write_outputs(args, outcome, record, application_id: str) -> None:

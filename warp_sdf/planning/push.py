@@ -143,6 +143,16 @@ class PushConfig:
         prefix_solver, prefix_keep: the prefix check of an unsolved node (see
             :class:`NodeResult`); None skips it (then such a node is expanded only if a
             restart of its goal problem was feasible without the goal).
+        select: which plan is returned when no restart of any node is feasible: ``"violation"``
+            (the paper's rule: the least violating restart) or ``"rollout"`` (every restart is
+            executed open loop in the model, :func:`rollout_push`, and the one whose execution
+            covers the goal best is taken, among those whose constraints other than H_F and
+            H_g are within ``select_slack`` of their tolerances; ties by violation). Within
+            H_F's tolerance the planned object can drift from where the model would move it at
+            every step (measured: 4-9 cm over a plan), so the least violating plan need not be
+            the one the model itself expects to work; with a model whose open-loop execution
+            tracks the simulator, the rollout is the better judge.
+        select_slack: that bound on the other constraints, in units of their tolerances.
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -188,7 +198,13 @@ class PushConfig:
     solver: SolverConfig = field(default_factory=lambda: SolverConfig(
         outer_iterations=8, inner_iterations=12, violation_tol=1.0, stop_when_feasible=True, cost_rtol=1e-3,
         max_step=1.5, mu0=1.0, mu_growth=4.0, violation_shrink=0.5, prune=(), enough_feasible=1))
+    select: str = "violation"
+    select_slack: float = 2.0
     dtype: torch.dtype = torch.float32
+
+    def __post_init__(self):
+        if self.select not in ("violation", "rollout"):
+            raise ValueError(f"select must be 'violation' or 'rollout', got {self.select!r}")
 
     def grid(self) -> ws.Grid:
         return ws.Grid(self.grid_lo, self.grid_hi, self.grid_shape)
@@ -434,6 +450,7 @@ class NodeResult:
         rollout_pose: ``(B, N + 1, 3)`` object poses of the model's open-loop execution of
             each feasible restart (NaN for the others).
         rollout_coverage: ``(B,)`` goal coverage at the end of that execution (NaN: not run).
+        violation_other: ``(B,)`` the max violation of the terms other than H_F and H_g.
         seconds: wall time of the node's solve; iterations: ``(B,)`` solver steps.
         timing: the problem's time split (learned / analytic term forward passes).
         restarts: ``(B, pushes)`` start direction indices.
@@ -459,6 +476,7 @@ class NodeResult:
     refined: np.ndarray = None
     rollout_pose: np.ndarray = None
     rollout_coverage: np.ndarray = None
+    violation_other: np.ndarray = None
 
 
 def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: torch.Tensor,
@@ -596,7 +614,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     if cfg.rollout_check:
         # the feasible restarts executed open loop in the model: their coverage of the goal
         t1 = time.perf_counter()
-        rows = np.nonzero(violation <= tol)[0]
+        rows = np.nonzero(violation <= tol)[0] if cfg.select != "rollout" else np.arange(len(violation))
         if len(rows):
             qo, _ = rollout_push(spec.problem, dynamics, poses["pusher"][torch.as_tensor(rows)])
             rollout_pose[rows] = qo.double().cpu().numpy()
@@ -606,9 +624,11 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         # a restart that the model's own open-loop execution leaves outside the goal is not a
         # solution (its planned object drifted within H_F's tolerance)
         short = (violation <= tol) & ~(rollout_cov >= cfg.rollout_min_coverage)
+        other = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
         violation = np.where(short, np.maximum(violation, tol * (1 + 1e-6)), violation)
     else:
         timing_rollout = 0.0
+        other = np.zeros(len(violation))
     order = rank_problems(torch.from_numpy(violation), cost_t, tol)
     best = int(order[0])
     feasible = bool(violation[best] <= tol)
@@ -640,4 +660,5 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                       seconds=time.perf_counter() - t0,
                       iterations=res.iterations.cpu().numpy(), timing=timing,
                       restarts=spec.starts, pruned=res.pruned.cpu().numpy(), tolerances=dict(spec.tolerances),
-                      refined=refined, rollout_pose=rollout_pose, rollout_coverage=rollout_cov)
+                      refined=refined, rollout_pose=rollout_pose, rollout_coverage=rollout_cov,
+                      violation_other=other)

@@ -124,12 +124,22 @@ def search_phases(solve: Callable[[int], NodeResult], max_push_phases: int = 2) 
     return nodes
 
 
-def _pick(nodes: list) -> tuple:
-    """(node, restart) of the plan: the best feasible restart by cost, else the least violating one."""
+def _pick(nodes: list, select: str = "violation", slack: float = 2.0) -> tuple:
+    """(node, restart) of the plan: the best feasible restart by cost, else (``select="violation"``)
+    the least violating one, or (``"rollout"``) the one whose open-loop execution in the model covers
+    the goal best among those whose other constraints are within ``slack`` (ties by violation)."""
     feas = [(n.cost[n.best], i) for i, n in enumerate(nodes) if n.feasible]
     if feas:
         i = min(feas)[1]
         return nodes[i], nodes[i].best
+    if select == "rollout":
+        cands = [(-float(n.rollout_coverage[b]), float(n.violation[b]), i, b) for i, n in enumerate(nodes)
+                 for b in range(len(n.violation))
+                 if np.isfinite(n.rollout_coverage[b]) and n.violation_other is not None
+                 and n.violation_other[b] <= slack]
+        if cands:
+            _, _, i, b = min(cands)
+            return nodes[i], int(b)
     i = int(np.argmin([n.violation[n.best] for n in nodes]))
     return nodes[i], nodes[i].best
 
@@ -156,7 +166,7 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
         return solve_push_node(scene, dynamics, pushes, cfg, device=device, progress=cb)
 
     nodes = search_phases(solve, cfg.max_push_phases)
-    node, b = _pick(nodes)
+    node, b = _pick(nodes, cfg.select, cfg.select_slack)
     tol = cfg.solver.violation_tol
     constraints = {k: float(v[b]) for k, v in node.term_max.items()}
     values = {k: float(np.abs(node.values[k][b]).max()) for k in node.term_max}

@@ -324,6 +324,34 @@ def test_rollout_selection_on_an_unreachable_goal():
     assert all(c is not None for c in covs) and plan.rollout_coverage == pytest.approx(max(covs))
 
 
+def test_shooting_improves_what_the_model_executes():
+    """shoot_push from a push that stops short of the goal: after it, the stub's own open-loop execution of
+    the path (computed independently, _executed_coverage) covers more of the goal, within the step limits."""
+    from warp_sdf.planning.push import shoot_push
+
+    cfg = _config(max_push_phases=1)
+    scene = _scene(goal_x=0.08)
+    stub = PushAlongStub(cfg.grid())
+    spec = build_push_problem(scene, stub, 1, cfg)
+    N = spec.problem.step_count
+    # behind the object (its centre at x = -0.02), moving +x at 4 mm per step through the push phase
+    path = np.zeros((1, N + 1, 3))
+    path[0, 0, :2] = scene.pusher_xy0
+    start = np.array([-0.02 - 0.025 - 0.015 + 0.001, 0.0])
+    for t in range(1, N + 1):
+        k = max(0, t - cfg.free_steps)
+        path[0, t, :2] = start + [0.004 * k, 0.0] if t >= cfg.free_steps else (
+            scene.pusher_xy0 + (start - scene.pusher_xy0) * t / cfg.free_steps)
+    before = _executed_coverage(stub, cfg.grid(), scene, path[0, 1:, :2])
+    out = shoot_push(spec.problem, stub, scene, torch.as_tensor(path, dtype=torch.float32), spec.phase_of_step,
+                     spec.phases, cfg, iterations=25, lr=2e-3).numpy()
+    after = _executed_coverage(stub, cfg.grid(), scene, out[0, 1:, :2])
+    assert after > before + 0.1, (before, after)
+    np.testing.assert_allclose(out[0, 0], path[0, 0])  # the observed start stays
+    steps = np.linalg.norm(np.diff(out[0, cfg.free_steps:, :2], axis=0), axis=1)
+    assert steps.max() <= cfg.push_step_max + 2 * cfg.step_tol
+
+
 def test_search_expands_only_feasible_prefixes():
     from types import SimpleNamespace as N
 

@@ -124,6 +124,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--select", default="violation", choices=["violation", "rollout"],
                         help="when no restart is feasible: the least violating plan (the paper's rule) or the one "
                              "the model's own open-loop execution puts furthest into the goal")
+    parser.add_argument("--shoot", type=int, default=0, metavar="N",
+                        help="with --select rollout: N Adam steps of single shooting through the model on the "
+                             "restarts it expects to do best (planning.push.shoot_push); 0: off")
     parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-check", action="store_true", help="plan only, do not execute in Newton")
@@ -138,7 +141,17 @@ def config_from_args(args, dynamics):
     from warp_sdf.planning.pipeline import config_for
 
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
-                      use_contact=not args.no_contact, select=getattr(args, "select", "violation"))
+                      use_contact=not args.no_contact, select=getattr(args, "select", "violation"),
+                      shoot_iterations=_shoot(args))
+
+
+def _shoot(args) -> int:
+    n = int(getattr(args, "shoot", 0) or 0)
+    if n < 0:
+        raise UsageError("--shoot must be >= 0")
+    if n and getattr(args, "select", "violation") != "rollout":
+        raise UsageError("--shoot improves the restarts the model's execution ranks: it goes with --select rollout")
+    return n
 
 
 def write_outputs(args, outcome, record, application_id: str) -> None:

@@ -45,6 +45,10 @@ def _settings(args) -> dict:
         out["obstacle"] = True  # only when set: runs without it keep their settings (and resume)
     if getattr(args, "select", "violation") != "violation":
         out["select"] = args.select  # likewise only when not the paper's rule
+    from warp_sdf.planning.commands import _shoot
+
+    if _shoot(args):
+        out["shoot"] = _shoot(args)
     device = getattr(args, "device", "cpu") or "cpu"
     if device != "cpu":
         out["device"] = device  # as for the hang evaluation: CPU runs keep their settings (and resume)
@@ -78,7 +82,8 @@ def _solve_scene(job: tuple) -> dict:
     WORKER["device"] = settings.get("device", "cpu")
     dyn = _model()
     cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
-                     max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"))
+                     max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
+                     shoot_iterations=int(settings.get("shoot", 0)))
     t0 = time.perf_counter()
     try:
         out = plan_and_check(scene, dyn, cfg, model=dyn.describe(), device=settings.get("device", "cpu"))
@@ -238,6 +243,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--select", default="violation", choices=["violation", "rollout"],
                         help="when no restart is feasible: the least violating plan (the paper's rule) or the one "
                              "the model's own open-loop execution puts furthest into the goal")
+    parser.add_argument("--shoot", type=int, default=0, metavar="N",
+                        help="with --select rollout: N Adam steps of single shooting through the model on the "
+                             "restarts it expects to do best (planning.push.shoot_push); 0: off")
     parser.add_argument("--device", default="cpu",
                         help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")

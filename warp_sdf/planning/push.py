@@ -153,6 +153,10 @@ class PushConfig:
             the one the model itself expects to work; with a model whose open-loop execution
             tracks the simulator, the rollout is the better judge.
         select_slack: that bound on the other constraints, in units of their tolerances.
+        shoot_iterations, shoot_keep: with ``select="rollout"`` and iterations > 0, the
+            ``shoot_keep`` restarts of a node whose model execution covers the goal best are
+            improved by :func:`shoot_push` (single shooting through the model) and kept where
+            their execution then covers more of the goal; 0: off.
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -200,6 +204,8 @@ class PushConfig:
         max_step=1.5, mu0=1.0, mu_growth=4.0, violation_shrink=0.5, prune=(), enough_feasible=1))
     select: str = "violation"
     select_slack: float = 2.0
+    shoot_iterations: int = 0
+    shoot_keep: int = 4
     dtype: torch.dtype = torch.float32
 
     def __post_init__(self):
@@ -451,6 +457,9 @@ class NodeResult:
             each feasible restart (NaN for the others).
         rollout_coverage: ``(B,)`` goal coverage at the end of that execution (NaN: not run).
         violation_other: ``(B,)`` the max violation of the terms other than H_F and H_g.
+        shot: ``(B,)`` restarts whose pusher path :func:`shoot_push` replaced (their object poses are
+            then the model's execution; violation, cost and values stay those of problem (2)'s
+            solution that seeded them).
         seconds: wall time of the node's solve; iterations: ``(B,)`` solver steps.
         timing: the problem's time split (learned / analytic term forward passes).
         restarts: ``(B, pushes)`` start direction indices.
@@ -477,6 +486,7 @@ class NodeResult:
     rollout_pose: np.ndarray = None
     rollout_coverage: np.ndarray = None
     violation_other: np.ndarray = None
+    shot: np.ndarray = None
 
 
 def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: torch.Tensor,
@@ -513,6 +523,73 @@ def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: t
             out.append(q)
             rms.append(r)
     return torch.stack(out, 1), torch.stack(rms, 1)
+
+
+def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene, pusher_poses: torch.Tensor,
+               phase_of_step: np.ndarray, phases: tuple, config: "PushConfig", iterations: int = 30,
+               lr: float = 2e-3) -> torch.Tensor:
+    """Single shooting in SDF space: the pusher paths improved through the model's own open-loop execution.
+
+    ``phi_t = F[phi_{t-1}, T(p_{t-1})phi_pusher, T(p_t)phi_pusher]`` from the observed object, every
+    step differentiable (the model and the transform kernel), and Adam on the pusher's positions
+    ``p_1..p_N`` (``p_0`` is the observed start) against: H_g of the last predicted SDF (the part of
+    the object outside the goal, over its area), H_coll of each predicted object and the pusher above
+    its bound (:func:`build_push_problem`'s), and the step-length limits of push and free phases.
+    Unlike problem (2), no object pose is a variable, so no tolerance lets the planned object drift
+    from the model's prediction: what is optimised is what the model predicts the path does.
+
+    Args:
+        problem: the node's problem (its bodies' SDFs and grid).
+        dynamics: the model (any SDF model; its predictions feed it back).
+        scene: the scene (goal, object area).
+        pusher_poses: ``(k, N + 1, 3)`` world pusher poses to start from (row 0: the start).
+        phase_of_step, phases: the node's layout (step limits per phase).
+        config: the planner's config (limits, sharpness).
+        iterations, lr: Adam steps and step size [m].
+    Returns:
+        ``(k, N + 1, 3)`` improved pusher poses (no gradient).
+    """
+    mgrid = getattr(dynamics, "grid", None) or problem.grid
+    dtype = torch.float32
+    phi_o = problem.sdf_on("object", mgrid).to(dtype)
+    phi_p = problem.sdf_on("pusher", mgrid).to(dtype)
+    goal_sdf = scene.goal.sdf(mgrid).to(device=phi_o.device, dtype=dtype) + float(config.goal_margin)
+    a = config.sharpness if config.sharpness is not None else 4.0 / min(mgrid.spacing)
+    k, n1 = pusher_poses.shape[:2]
+    q0 = problem.body("object").pose0.to(device=phi_o.device, dtype=dtype)
+    start = ws.transform(phi_o, mgrid, q0[None].expand(k, 3).contiguous())
+    area = float(scene.shape.area)
+    # H_coll's bound: the pusher pressed coll_depth into a flat side, on this grid
+    bound = float(_contact_scale(scene, mgrid, phi_o, phi_p, config.coll_depth, a, dtype, phi_o.device))
+    limits = torch.tensor([config.free_step_max if phases[phase_of_step[t]] == "free" else config.push_step_max
+                           for t in range(1, n1)], dtype=dtype, device=phi_o.device)
+    p0 = pusher_poses[:, :1, :2].to(dtype).detach()
+    off = (pusher_poses[:, 1:, :2].to(dtype) - p0).detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([off], lr=lr)
+    best, best_loss = off.detach().clone(), torch.full((k,), float("inf"), device=off.device)
+    for it in range(int(iterations) + 1):
+        path = torch.cat([p0, p0 + off], 1)
+        q = torch.cat([path, torch.zeros_like(path[..., :1])], -1)
+        pushers = ws.transform(phi_p, mgrid, q.contiguous())
+        phi, coll = start, 0.0
+        for t in range(1, n1):
+            phi = dynamics(phi, pushers[:, t - 1], pushers[:, t])
+            coll = coll + torch.relu(ws.collision(phi, pushers[:, t], mgrid, sharpness=a) - bound) / bound
+        goal = ws.goal(phi, goal_sdf, mgrid, sharpness=a) / area
+        steps = (path[:, 1:] - path[:, :-1]).norm(dim=-1)
+        over = torch.relu(steps - limits) / config.step_tol
+        loss = goal / config.goal_tol + coll + over.square().sum(1)
+        with torch.no_grad():
+            better = loss < best_loss
+            best[better], best_loss[better] = off.detach()[better], loss.detach()[better]
+        if it == iterations:
+            break
+        opt.zero_grad()
+        loss.sum().backward()
+        opt.step()
+    out = pusher_poses.detach().clone()
+    out[:, 1:, :2] = (p0 + best).to(out.dtype)
+    return out
 
 
 def _rollout_guess(problem: TrajectoryProblem, dynamics: Dynamics, x: torch.Tensor, scene: PushScene,
@@ -611,6 +688,8 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     B = len(x)
     rollout_pose = np.full((B, spec.problem.step_count + 1, 3), np.nan)
     rollout_cov = np.full(B, np.nan)
+    shot = np.zeros(B, dtype=bool)
+    pusher_out = poses["pusher"]
     if cfg.rollout_check:
         # the feasible restarts executed open loop in the model: their coverage of the goal
         t1 = time.perf_counter()
@@ -620,11 +699,29 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             rollout_pose[rows] = qo.double().cpu().numpy()
             for r in rows:
                 rollout_cov[r] = scene.coverage(rollout_pose[r, -1])
+        other = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
+        pusher_out = poses["pusher"]
+        if cfg.select == "rollout" and cfg.shoot_iterations > 0:
+            # the restarts the model expects to do best, improved by shooting through the model
+            ok = np.nonzero(other <= cfg.select_slack)[0]
+            rows = ok[np.argsort(-np.nan_to_num(rollout_cov[ok], nan=-1.0), kind="stable")][:cfg.shoot_keep]
+            if len(rows):
+                idx = torch.as_tensor(rows)
+                shot_p = shoot_push(spec.problem, dynamics, scene, pusher_out[idx], spec.phase_of_step, spec.phases,
+                                    cfg, iterations=cfg.shoot_iterations)
+                qo, _ = rollout_push(spec.problem, dynamics, shot_p)
+                qo = qo.double().cpu().numpy()
+                pusher_out = pusher_out.clone()
+                for j, r in enumerate(rows):
+                    c = scene.coverage(qo[j, -1])
+                    if c > rollout_cov[r]:
+                        rollout_cov[r], rollout_pose[r] = c, qo[j]
+                        pusher_out[r] = shot_p[j].to(pusher_out.dtype)
+                        shot[r] = True
         timing_rollout = time.perf_counter() - t1
         # a restart that the model's own open-loop execution leaves outside the goal is not a
         # solution (its planned object drifted within H_F's tolerance)
         short = (violation <= tol) & ~(rollout_cov >= cfg.rollout_min_coverage)
-        other = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
         violation = np.where(short, np.maximum(violation, tol * (1 + 1e-6)), violation)
     else:
         timing_rollout = 0.0
@@ -654,11 +751,11 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     return NodeResult(phases=spec.phases, best=best, feasible=feasible,
                       prefix_feasible=prefix_feasible, violation=violation, cost=cost,
                       violation_no_goal=no_goal, term_max=term_max,
-                      pusher_xy=poses["pusher"][..., :2].double().cpu().numpy(),
-                      object_pose=poses["object"].double().cpu().numpy(),
+                      pusher_xy=pusher_out[..., :2].double().cpu().numpy(),
+                      object_pose=np.where(shot[:, None, None], rollout_pose, poses["object"].double().cpu().numpy()),
                       values={k: v.cpu().numpy() + spec.offsets.get(k, 0.0) for k, v in values.items()},
                       seconds=time.perf_counter() - t0,
                       iterations=res.iterations.cpu().numpy(), timing=timing,
                       restarts=spec.starts, pruned=res.pruned.cpu().numpy(), tolerances=dict(spec.tolerances),
                       refined=refined, rollout_pose=rollout_pose, rollout_coverage=rollout_cov,
-                      violation_other=other)
+                      violation_other=other, shot=shot)

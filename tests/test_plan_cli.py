@@ -175,3 +175,14 @@ def test_eval_push_plan_device(tmp_path, capsys):
     assert "device" not in _settings(args)
     args.device = "cuda:0"
     assert _settings(args)["device"] == "cuda:0"
+
+
+def test_shoot_needs_rollout_selection(tmp_path, capsys):
+    """--shoot improves the restarts the model's rollout ranks: without --select rollout it is refused in one
+    line (plan and eval), before any planning."""
+    assert cli.main(["plan", "push", "--seed", "1", "--shoot", "5", "--quiet"]) == 2
+    assert "--select rollout" in capsys.readouterr().err
+    assert cli.main(["eval", "push-plan", "--scenes", "1", "--seed", "3", "--json", str(tmp_path / "e.json"),
+                     "--shoot", "5", "--no-progress"]) == 2
+    assert "--select rollout" in capsys.readouterr().err
+    assert not (tmp_path / "e.json.scenes.jsonl").exists()

@@ -352,6 +352,34 @@ def test_shooting_improves_what_the_model_executes():
     assert steps.max() <= cfg.push_step_max + 2 * cfg.step_tol
 
 
+def test_a_shot_plan_reports_its_own_constraints():
+    """solve_push_node with shooting: a shot restart's pusher path is the plan, its object path the model's
+    execution of it, and its violation is problem (2)'s terms at that plan (recomputed independently here)."""
+    cfg = _config(push_steps=4, max_push_phases=1, select="rollout", shoot_iterations=60, shoot_keep=4,
+                  select_slack=100.0)
+    scene = _scene(goal_x=0.08)  # one restart's execution ends half in the goal; shooting takes it further
+    stub = PushAlongStub(cfg.grid())
+    node = solve_push_node(scene, stub, 1, cfg)
+    assert node.shot is not None and node.shot.any()
+    spec = build_push_problem(scene, stub, 1, cfg)
+    b = int(np.nonzero(node.shot)[0][0])
+    p0o, p0p = np.asarray(scene.object_pose0), np.array([*scene.pusher_xy0, 0.0])
+    pus = np.concatenate([node.pusher_xy[b:b + 1], np.zeros((1, node.pusher_xy.shape[1], 1))], -1)
+    x = spec.problem.pack({"object": torch.as_tensor(node.object_pose[b:b + 1, 1:] - p0o).expand(
+        spec.problem.batch, -1, -1), "pusher": torch.as_tensor(pus[:, 1:] - p0p).expand(spec.problem.batch, -1, -1)})
+    with torch.no_grad():
+        vals = spec.problem.values(x.to(spec.x0.dtype))
+    worst = 0.0
+    for term in spec.problem.terms:
+        if term.kind == "cost":
+            continue
+        v = vals[term.name][0].double() / term.scale
+        v = v.abs() if term.kind == "eq" else v.clamp_min(0)
+        worst = max(worst, float(v.max()))
+    assert node.violation[b] == pytest.approx(worst, rel=1e-4, abs=1e-6)
+    np.testing.assert_allclose(node.object_pose[b, -1], node.rollout_pose[b, -1], atol=1e-5)
+
+
 def test_search_expands_only_feasible_prefixes():
     from types import SimpleNamespace as N
 

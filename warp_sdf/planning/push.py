@@ -457,9 +457,9 @@ class NodeResult:
             each feasible restart (NaN for the others).
         rollout_coverage: ``(B,)`` goal coverage at the end of that execution (NaN: not run).
         violation_other: ``(B,)`` the max violation of the terms other than H_F and H_g.
-        shot: ``(B,)`` restarts whose pusher path :func:`shoot_push` replaced (their object poses are
-            then the model's execution; violation, cost and values stay those of problem (2)'s
-            solution that seeded them).
+        shot: ``(B,)`` restarts whose pusher path :func:`shoot_push` replaced; their object poses
+            are then the model's execution of it, and violation, cost and values are problem (2)'s
+            terms evaluated at that plan.
         seconds: wall time of the node's solve; iterations: ``(B,)`` solver steps.
         timing: the problem's time split (learned / analytic term forward passes).
         restarts: ``(B, pushes)`` start direction indices.
@@ -670,21 +670,24 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         ok = rr.feasible
         x[rows[ok]] = rr.x[ok]
         refined[rows[ok].cpu().numpy()] = True
-    with torch.no_grad():
-        values = {k: v.detach().double() for k, v in spec.problem.values(x).items()}
-        poses = spec.problem.poses(x)
-    term_max = {}
-    cost_t = torch.zeros(len(x), dtype=torch.float64)
-    for term in spec.problem.terms:
-        v = values[term.name] / term.scale
-        if term.kind == "cost":
-            cost_t += v.square().flatten(1).sum(1).cpu()
-            continue
-        v = v.abs() if term.kind == "eq" else v.clamp_min(0)
-        term_max[term.name] = v.flatten(1).amax(1).cpu().numpy()
-    violation = np.max(np.stack(list(term_max.values())), axis=0)
-    no_goal = np.max(np.stack([v for k, v in term_max.items() if k != "goal"]), axis=0)
-    cost = cost_t.numpy()
+    def evaluate(x):
+        with torch.no_grad():
+            values = {k: v.detach().double() for k, v in spec.problem.values(x).items()}
+            poses = spec.problem.poses(x)
+        term_max = {}
+        cost_t = torch.zeros(len(x), dtype=torch.float64)
+        for term in spec.problem.terms:
+            v = values[term.name] / term.scale
+            if term.kind == "cost":
+                cost_t += v.square().flatten(1).sum(1).cpu()
+                continue
+            v = v.abs() if term.kind == "eq" else v.clamp_min(0)
+            term_max[term.name] = v.flatten(1).amax(1).cpu().numpy()
+        violation = np.max(np.stack(list(term_max.values())), axis=0)
+        no_goal = np.max(np.stack([v for k, v in term_max.items() if k != "goal"]), axis=0)
+        return values, poses, term_max, violation, no_goal, cost_t
+
+    values, poses, term_max, violation, no_goal, cost_t = evaluate(x)
     B = len(x)
     rollout_pose = np.full((B, spec.problem.step_count + 1, 3), np.nan)
     rollout_cov = np.full(B, np.nan)
@@ -718,6 +721,18 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                         rollout_cov[r], rollout_pose[r] = c, qo[j]
                         pusher_out[r] = shot_p[j].to(pusher_out.dtype)
                         shot[r] = True
+            if shot.any():
+                # a shot restart's plan is its new pusher path with the model's execution as the object's
+                # path: problem (2)'s terms evaluated there, so its constraints and verdict are its own
+                obj_w = poses["object"].detach().clone()
+                obj_w[torch.as_tensor(np.nonzero(shot)[0])] = torch.as_tensor(
+                    rollout_pose[shot], dtype=obj_w.dtype, device=obj_w.device)
+                p0o, p0p = spec.problem.body("object").pose0, spec.problem.body("pusher").pose0
+                x = spec.problem.pack({"object": (obj_w[:, 1:] - p0o.to(obj_w)).double(),
+                                       "pusher": (pusher_out[:, 1:] - p0p.to(pusher_out)).double()}).to(x.dtype)
+                values, poses, term_max, violation, no_goal, cost_t = evaluate(x)
+                other = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
+                pusher_out = poses["pusher"]
         timing_rollout = time.perf_counter() - t1
         # a restart that the model's own open-loop execution leaves outside the goal is not a
         # solution (its planned object drifted within H_F's tolerance)
@@ -726,6 +741,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     else:
         timing_rollout = 0.0
         other = np.zeros(len(violation))
+    cost = cost_t.numpy()
     order = rank_problems(torch.from_numpy(violation), cost_t, tol)
     best = int(order[0])
     feasible = bool(violation[best] <= tol)
@@ -752,7 +768,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                       prefix_feasible=prefix_feasible, violation=violation, cost=cost,
                       violation_no_goal=no_goal, term_max=term_max,
                       pusher_xy=pusher_out[..., :2].double().cpu().numpy(),
-                      object_pose=np.where(shot[:, None, None], rollout_pose, poses["object"].double().cpu().numpy()),
+                      object_pose=poses["object"].double().cpu().numpy(),
                       values={k: v.cpu().numpy() + spec.offsets.get(k, 0.0) for k, v in values.items()},
                       seconds=time.perf_counter() - t0,
                       iterations=res.iterations.cpu().numpy(), timing=timing,

@@ -216,10 +216,15 @@ def _label(s: dict, short: bool = False) -> str:
         n for n, on in (("H_coll", st["use_collision"]), ("H_PoC", st["use_contact"])) if not on) + ")"
     if st.get("obstacle"):
         abl += ", with an obstacle"
+    if st.get("select", "violation") != "violation":
+        abl += f", {st['select']} choice"
+    if st.get("shoot"):
+        abl += f", shoot {st['shoot']}"
+    model = Path(st["model"]).stem if str(st["model"]).endswith(".pt") else st["model"]
     if short:
-        return f"{st['model']}{abl}"
+        return f"{model}{abl}"
     shape = f", {st['shape']} scenes" if st.get("shape") else ""
-    return f"{st['model']}{abl} (seed {st['seed']}{shape})"
+    return f"{model}{abl} (seed {st['seed']}{shape})"
 
 
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:

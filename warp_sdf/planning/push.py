@@ -456,7 +456,8 @@ class NodeResult:
         rollout_pose: ``(B, N + 1, 3)`` object poses of the model's open-loop execution of
             each feasible restart (NaN for the others).
         rollout_coverage: ``(B,)`` goal coverage at the end of that execution (NaN: not run).
-        violation_other: ``(B,)`` the max violation of the terms other than H_F and H_g.
+        violation_other: ``(B,)`` the max violation of the terms other than H_F and H_g (for a shot
+            restart: of the solution that seeded it), the filter of ``select="rollout"``.
         shot: ``(B,)`` restarts whose pusher path :func:`shoot_push` replaced; their object poses
             are then the model's execution of it, and violation, cost and values are problem (2)'s
             terms evaluated at that plan.
@@ -731,7 +732,11 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                 x = spec.problem.pack({"object": (obj_w[:, 1:] - p0o.to(obj_w)).double(),
                                        "pusher": (pusher_out[:, 1:] - p0p.to(pusher_out)).double()}).to(x.dtype)
                 values, poses, term_max, violation, no_goal, cost_t = evaluate(x)
-                other = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
+                # the choice among restarts still filters a shot one by its seed's collision, contact and step
+                # terms (the shooting objective keeps collision and step limits itself; contact along a
+                # model execution is not required of it)
+                other_new = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
+                other = np.where(shot, other, other_new)
                 pusher_out = poses["pusher"]
         timing_rollout = time.perf_counter() - t1
         # a restart that the model's own open-loop execution leaves outside the goal is not a

@@ -121,12 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")
-    parser.add_argument("--select", default="violation", choices=["violation", "rollout"],
-                        help="when no restart is feasible: the least violating plan (the paper's rule) or the one "
-                             "the model's own open-loop execution puts furthest into the goal")
-    parser.add_argument("--shoot", type=int, default=0, metavar="N",
-                        help="with --select rollout: N Adam steps of single shooting through the model on the "
-                             "restarts it expects to do best (planning.push.shoot_push); 0: off")
+    add_plan_choice_arguments(parser)
     parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-check", action="store_true", help="plan only, do not execute in Newton")
@@ -137,15 +132,26 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
+def add_plan_choice_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--select`` and ``--shoot`` (``plan push`` and ``eval push-plan``); read back by :func:`shoot_from_args`."""
+    parser.add_argument("--select", default="violation", choices=["violation", "rollout"],
+                        help="when no restart is feasible: the least violating plan (the paper's rule) or the one "
+                             "the model's own open-loop execution puts furthest into the goal")
+    parser.add_argument("--shoot", type=int, default=0, metavar="N",
+                        help="with --select rollout: N Adam steps of single shooting through the model on the "
+                             "restarts it expects to do best (planning.push.shoot_push); 0: off")
+
+
 def config_from_args(args, dynamics):
     from warp_sdf.planning.pipeline import config_for
 
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
                       use_contact=not args.no_contact, select=getattr(args, "select", "violation"),
-                      shoot_iterations=_shoot(args))
+                      shoot_iterations=shoot_from_args(args))
 
 
-def _shoot(args) -> int:
+def shoot_from_args(args) -> int:
+    """``--shoot`` checked: at least 0, and only with ``--select rollout``."""
     n = int(getattr(args, "shoot", 0) or 0)
     if n < 0:
         raise UsageError("--shoot must be >= 0")

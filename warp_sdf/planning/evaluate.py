@@ -45,10 +45,11 @@ def _settings(args) -> dict:
         out["obstacle"] = True  # only when set: runs without it keep their settings (and resume)
     if getattr(args, "select", "violation") != "violation":
         out["select"] = args.select  # likewise only when not the paper's rule
-    from warp_sdf.planning.commands import _shoot
+    from warp_sdf.planning.commands import shoot_from_args
 
-    if _shoot(args):
-        out["shoot"] = _shoot(args)
+    shoot = shoot_from_args(args)
+    if shoot:
+        out["shoot"] = shoot
     device = getattr(args, "device", "cpu") or "cpu"
     if device != "cpu":
         out["device"] = device  # as for the hang evaluation: CPU runs keep their settings (and resume)
@@ -245,12 +246,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
     parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
                         help="other finished evaluations to put in the same report")
-    parser.add_argument("--select", default="violation", choices=["violation", "rollout"],
-                        help="when no restart is feasible: the least violating plan (the paper's rule) or the one "
-                             "the model's own open-loop execution puts furthest into the goal")
-    parser.add_argument("--shoot", type=int, default=0, metavar="N",
-                        help="with --select rollout: N Adam steps of single shooting through the model on the "
-                             "restarts it expects to do best (planning.push.shoot_push); 0: off")
+    from warp_sdf.planning.commands import add_plan_choice_arguments
+
+    add_plan_choice_arguments(parser)
     parser.add_argument("--device", default="cpu",
                         help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")

@@ -686,9 +686,11 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             term_max[term.name] = v.flatten(1).amax(1).cpu().numpy()
         violation = np.max(np.stack(list(term_max.values())), axis=0)
         no_goal = np.max(np.stack([v for k, v in term_max.items() if k != "goal"]), axis=0)
-        return values, poses, term_max, violation, no_goal, cost_t
+        # the terms other than H_F and H_g: the filter of select="rollout"
+        other = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
+        return values, poses, term_max, violation, no_goal, other, cost_t
 
-    values, poses, term_max, violation, no_goal, cost_t = evaluate(x)
+    values, poses, term_max, violation, no_goal, other, cost_t = evaluate(x)
     B = len(x)
     rollout_pose = np.full((B, spec.problem.step_count + 1, 3), np.nan)
     rollout_cov = np.full(B, np.nan)
@@ -703,8 +705,6 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             rollout_pose[rows] = qo.double().cpu().numpy()
             for r in rows:
                 rollout_cov[r] = scene.coverage(rollout_pose[r, -1])
-        other = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
-        pusher_out = poses["pusher"]
         if cfg.select == "rollout" and cfg.shoot_iterations > 0:
             # the restarts the model expects to do best, improved by shooting through the model
             ok = np.nonzero(other <= cfg.select_slack)[0]
@@ -731,12 +731,12 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                 p0o, p0p = spec.problem.body("object").pose0, spec.problem.body("pusher").pose0
                 x = spec.problem.pack({"object": (obj_w[:, 1:] - p0o.to(obj_w)).double(),
                                        "pusher": (pusher_out[:, 1:] - p0p.to(pusher_out)).double()}).to(x.dtype)
-                values, poses, term_max, violation, no_goal, cost_t = evaluate(x)
+                seeded = other
+                values, poses, term_max, violation, no_goal, other, cost_t = evaluate(x)
                 # the choice among restarts still filters a shot one by its seed's collision, contact and step
                 # terms (the shooting objective keeps collision and step limits itself; contact along a
                 # model execution is not required of it)
-                other_new = np.max(np.stack([v for k, v in term_max.items() if k not in ("goal", "dynamics")]), axis=0)
-                other = np.where(shot, other, other_new)
+                other = np.where(shot, seeded, other)
                 pusher_out = poses["pusher"]
         timing_rollout = time.perf_counter() - t1
         # a restart that the model's own open-loop execution leaves outside the goal is not a
@@ -745,7 +745,6 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         violation = np.where(short, np.maximum(violation, tol * (1 + 1e-6)), violation)
     else:
         timing_rollout = 0.0
-        other = np.zeros(len(violation))
     cost = cost_t.numpy()
     order = rank_problems(torch.from_numpy(violation), cost_t, tol)
     best = int(order[0])

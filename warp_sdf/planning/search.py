@@ -104,7 +104,7 @@ def _node_summary(node: NodeResult) -> dict:
             "refined": node.refined.tolist(), "rollout_coverage": [None if np.isnan(v) else float(v)
                                                                    for v in node.rollout_coverage],
             "seconds": node.seconds, "timing": node.timing,
-            **({"shot": node.shot.tolist()} if getattr(node, "shot", None) is not None and node.shot.any() else {})}
+            **({"shot": node.shot.tolist()} if node.shot is not None and node.shot.any() else {})}
 
 
 def search_phases(solve: Callable[[int], NodeResult], max_push_phases: int = 2) -> list:

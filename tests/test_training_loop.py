@@ -128,6 +128,25 @@ def test_baselines_train(push_data, tmp_path, kind):
     assert load_dynamics_model(ckpt.load_checkpoint(tmp_path / kind / "model.pt"))[1]["kind"] == kind
 
 
+def test_init_starts_from_a_checkpoint_and_refuses_another_model(push_data, tmp_path):
+    """--init: the model starts with the checkpoint's weights and the run records where they came from; a
+    checkpoint of another model spec is refused in one line naming the field."""
+    src = tmp_path / "src"
+    train(DynamicsTask(), _config(push_data, max_steps=2, val_every=2, checkpoint_every=2), _opts(src, rerun=False))
+    task = DynamicsTask()
+    task.setup(_config(push_data, init=str(src / "model.pt")), "cpu", 0, 1)
+    want = ckpt.load_checkpoint(src / "model.pt")["model"]
+    got = task.build_model().state_dict()
+    for k in want:
+        assert torch.equal(got[k], want[k]), k
+    from warp_sdf.sim.storage import sha256_file
+
+    assert task.meta()["init"]["sha256"] == sha256_file(src / "model.pt")
+    assert task.meta()["init"]["step"] == 2
+    with pytest.raises(UsageError, match="its model differs.*channels"):
+        DynamicsTask().setup(_config(push_data, init=str(src / "model.pt"), channels=(8, 8)), "cpu", 0, 1)
+
+
 def test_eval_against_direct_computation(push_data, tmp_path):
     run = tmp_path / "run"
     train(DynamicsTask(), _config(push_data, max_steps=4, val_every=4, checkpoint_every=4), _opts(run, rerun=False))

@@ -42,6 +42,7 @@ __all__ = [
     "Checkpoint",
     "save_checkpoint",
     "load_checkpoint",
+    "load_init",
     "rng_state",
     "set_rng_state",
 ]
@@ -217,3 +218,30 @@ def _unpickle_reason(e: BaseException) -> str:
 def _first_line(e: BaseException) -> str:
     s = str(e).strip().splitlines()
     return s[0].split(". ")[0] if s else type(e).__name__
+
+
+def load_init(path, job: str, spec: dict, keys, flags: str, defaults: dict | None = None) -> tuple[Checkpoint, dict]:
+    """A training job's ``--init``: the checkpoint, refused unless its model spec matches ``spec`` on ``keys``.
+
+    Args:
+        path: the checkpoint file.
+        job: its job (``load_checkpoint``'s check).
+        spec: this run's model spec.
+        keys: the spec fields that must agree (lists and tuples alike).
+        flags: the flags that set them, for the message.
+        defaults: values of fields a checkpoint older than them was built with.
+    Returns:
+        ``(checkpoint, provenance)``: its path, sha256, step, dataset id and source, for the run's metadata.
+    """
+    from warp_sdf.sim.storage import sha256_file
+
+    path = Path(path)
+    ck = load_checkpoint(path, job=job)
+    theirs = {**(defaults or {}), **(ck.meta.get("model_spec") or {})}
+    norm = lambda v: json.loads(json.dumps(v, default=list))  # noqa: E731
+    diff = [f"{k} {theirs.get(k)!r} vs {spec[k]!r}" for k in keys if norm(theirs.get(k)) != norm(spec[k])]
+    if diff:
+        raise UsageError(f"--init {path}: its model differs from this run's ({'; '.join(diff)}); give the same {flags}")
+    m = ck.meta
+    return ck, {"path": str(path.resolve()), "sha256": sha256_file(path), "step": m.get("step"),
+                "dataset": (m.get("dataset") or {}).get("id"), "source": m.get("source")}

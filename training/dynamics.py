@@ -193,21 +193,9 @@ class DynamicsTask:
 
     def _init_meta(self) -> dict:
         """Load ``--init``, refuse a checkpoint of another model spec; its provenance for the meta."""
-        from warp_sdf.sim.storage import sha256_file
-
-        path = Path(self.config.init)
-        self._init_ck = ckpt.load_checkpoint(path, job="dynamics")
-        theirs = self._init_ck.meta.get("model_spec") or {}
-        mine = model_spec(self.config, self.grid)
-        norm = lambda v: [norm(x) for x in v] if isinstance(v, (list, tuple)) else (  # noqa: E731
-            {k: norm(x) for k, x in v.items()} if isinstance(v, dict) else v)
-        diff = [f"{k} {theirs.get(k)!r} vs {mine[k]!r}" for k in self._SPEC_KEYS if norm(theirs.get(k)) != norm(mine[k])]
-        if diff:
-            raise UsageError(f"--init {path}: its model differs from this run's ({'; '.join(diff)}); give the same "
-                             "--model / --channels / --grid-shape / --history")
-        m = self._init_ck.meta
-        return {"path": str(path.resolve()), "sha256": sha256_file(path), "step": m.get("step"),
-                "dataset": (m.get("dataset") or {}).get("id"), "source": m.get("source")}
+        self._init_ck, meta = ckpt.load_init(self.config.init, "dynamics", model_spec(self.config, self.grid),
+                                             self._SPEC_KEYS, "--model / --channels / --grid-shape / --history")
+        return meta
 
     def train_size(self) -> int:
         return len(self.train_pairs)

@@ -589,13 +589,6 @@ def load_hang_model(ck: ckpt.Checkpoint, device="cpu") -> tuple[torch.nn.Module,
 # ---------------------------------------------------------------------------- the task
 
 
-def _json_norm(v):
-    """Lists and tuples alike (a spec read back from JSON against one built here)."""
-    import json
-
-    return json.loads(json.dumps(v, default=list))
-
-
 class HangTask:
     """The hang job for :func:`warp_sdf.training.train.train` (see the module docstring)."""
 
@@ -682,22 +675,11 @@ class HangTask:
 
     def _init_meta(self) -> dict:
         """Load ``--init``, refuse a checkpoint of another model spec; its provenance for the meta."""
-        from warp_sdf.sim.storage import sha256_file
-
-        path = Path(self.config.init)
-        self._init_ck = ckpt.load_checkpoint(path, job="hang")
-        theirs = self._init_ck.meta.get("model_spec") or {}
-        mine = model_spec(self.config, self.grid_meta)
         # a checkpoint older than a spec field was built with that field's default (build_from_spec)
-        theirs = {**SPEC_DEFAULTS, **theirs}
-        diff = [f"{k} {theirs.get(k)!r} vs {mine[k]!r}" for k in self._SPEC_KEYS
-                if _json_norm(theirs.get(k)) != _json_norm(mine[k])]
-        if diff:
-            raise UsageError(f"--init {path}: its model differs from this run's ({'; '.join(diff)}); give the same "
-                             "--model / --channels / --hidden / --truncation")
-        m = self._init_ck.meta
-        return {"path": str(path.resolve()), "sha256": sha256_file(path), "step": m.get("step"),
-                "dataset": (m.get("dataset") or {}).get("id"), "source": m.get("source")}
+        self._init_ck, meta = ckpt.load_init(self.config.init, "hang", model_spec(self.config, self.grid_meta),
+                                             self._SPEC_KEYS, "--model / --channels / --hidden / --truncation",
+                                             defaults=SPEC_DEFAULTS)
+        return meta
 
     def _order(self, epoch: int) -> np.ndarray:
         if epoch not in self._orders:

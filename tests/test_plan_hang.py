@@ -334,6 +334,15 @@ def test_bench_plan_covers_hanging(tmp_path, capsys):
     assert "presampled" in capsys.readouterr().out
 
 
+def test_bench_plan_refuses_push_choices_for_hanging(tmp_path, capsys):
+    """--select / --shoot choose among push plans: bench plan --task hang refuses them before planning."""
+    out = tmp_path / "b.json"
+    assert _cli(["bench", "plan", "--task", "hang", "--select", "rollout", "--json", str(out)]) == 2
+    assert "--task push" in capsys.readouterr().err and not out.exists()
+    assert _cli(["bench", "plan", "--task", "push", "--shoot", "5", "--json", str(out)]) == 2
+    assert "--select rollout" in capsys.readouterr().err and not out.exists()
+
+
 def test_mined_restarts_train_a_finetuned_model(tiny_run, tmp_path, capsys):
     """eval hang-plan --check-restarts drop-tests every restart; train hang --mined adds those labelled
     poses on the same scenes' SDFs, --init starts from a checkpoint; both recorded in the checkpoint."""

@@ -23,11 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
+from warp_sdf.errors import UsageError
+
 __all__ = ["add_arguments", "run", "bench_plan"]
 
 
 def _split(plan) -> dict:
-    keys = ("learned_forward_s", "analytic_forward_s", "backward_s", "solver_s", "rollout_s", "seconds", "evaluations")
+    keys = ("learned_forward_s", "analytic_forward_s", "backward_s", "solver_s", "rollout_s", "shoot_s", "seconds",
+            "evaluations")
     out = {k: 0.0 for k in keys}
     for node in plan.nodes:
         t = node["timing"]
@@ -37,7 +40,9 @@ def _split(plan) -> dict:
 
 
 def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True, select: str = "violation", shoot: int = 0) -> dict:
+    """Wall time to plan one push scene (every node's restarts), split into network, kernels, backward, the
+    model rollout check, shooting (``select="rollout"``, ``shoot`` > 0) and the rest of the solver."""
     import torch
 
     from warp_sdf.planning.commands import load_model
@@ -46,7 +51,7 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
     from warp_sdf.planning.search import plan_push
 
     dyn = load_model(model, device)
-    cfg = config_for(dyn)
+    cfg = config_for(dyn, select=select, shoot_iterations=int(shoot))
     rows = []
     for i in range(int(scenes)):
         kind = "box" if i % 2 == 0 else "l_shape"
@@ -58,16 +63,17 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
         plan = plan_push(scene, dyn, cfg, device=device)
         wall = time.perf_counter() - t0
         sp = _split(plan)
-        other = max(0.0, wall - sp["learned_forward_s"] - sp["analytic_forward_s"] - sp["backward_s"] - sp["rollout_s"])
+        other = max(0.0, wall - sp["learned_forward_s"] - sp["analytic_forward_s"] - sp["backward_s"]
+                    - sp["rollout_s"] - sp["shoot_s"])
         rows.append({"scene": i, "kind": kind, "wall_s": wall, "network_forward_s": sp["learned_forward_s"],
                      "kernels_forward_s": sp["analytic_forward_s"], "backward_s": sp["backward_s"],
-                     "rollout_s": sp["rollout_s"], "solver_other_s": other,
+                     "rollout_s": sp["rollout_s"], "shoot_s": sp["shoot_s"], "solver_other_s": other,
                      "network_samples": getattr(dyn, "samples", 0) - samples0,
                      "problems": int(sum(n["restarts"] for n in plan.nodes)), "push_phases": len(plan.phases) // 2,
                      "verdict": plan.verdict})
         if progress:
             print(f"  {device} scene {i} ({kind}): {wall:.1f} s, {plan.verdict}", file=sys.stderr, flush=True)
-    return {"device": device, "model": dyn.describe(), "rows": rows,
+    return {"device": device, "model": dyn.describe(), "select": select, "shoot": int(shoot), "rows": rows,
             "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
 
 
@@ -89,7 +95,7 @@ def bench_plan_hang(device: str = "cpu", scenes: int = 2, seed: int = 11, model:
         wall = time.perf_counter() - t0
         t = plan.timing
         rows.append({"scene": i, "kind": "hang", "wall_s": wall, "network_forward_s": float(t.get("forward_s", 0.0)),
-                     "kernels_forward_s": 0.0, "backward_s": float(t.get("backward_s", 0.0)), "rollout_s": 0.0,
+                     "kernels_forward_s": 0.0, "backward_s": float(t.get("backward_s", 0.0)), "rollout_s": 0.0, "shoot_s": 0.0,
                      "solver_other_s": max(0.0, wall - t.get("forward_s", 0.0) - t.get("backward_s", 0.0)),
                      "network_samples": int(plan.evaluations), "problems": int(restarts),
                      "verdict": f"{plan.verdict} ({int(plan.restart_found.sum())}/{restarts})"})
@@ -109,6 +115,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--task", default="push", choices=["push", "hang"],
                         help="push: one push scene (all its problems); hang: one hang scene (20 restarts); for hang "
                              "'network' is the whole forward evaluation (rendering, H_hang, H_coll)")
+    from warp_sdf.planning.commands import add_plan_choice_arguments
+
+    add_plan_choice_arguments(parser)
 
 
 def run(args) -> int:
@@ -117,8 +126,16 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(int(args.threads))
     devices = args.device.split(",") if args.device != "all" else (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-    fn = bench_plan if args.task == "push" else bench_plan_hang
-    results = [fn(d.strip(), args.scenes, args.seed, args.model) for d in devices]
+    from warp_sdf.planning.commands import shoot_from_args
+
+    shoot = shoot_from_args(args)
+    if args.task == "push":
+        results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=args.select, shoot=shoot)
+                   for d in devices]
+    else:
+        if args.select != "violation" or shoot:
+            raise UsageError("--select and --shoot choose among push plans: they go with --task push")
+        results = [bench_plan_hang(d.strip(), args.scenes, args.seed, args.model) for d in devices]
     from warp_sdf.sim.storage import json_safe, source_revision
 
     out = {"benchmark": f"plan {args.task}", "commit": source_revision(), "date": time.strftime("%Y-%m-%d"),
@@ -126,13 +143,13 @@ def run(args) -> int:
                        "torch_threads": torch.get_num_threads(),
                        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
            "results": results}
-    print(f"{'device':<7}{'scene':<14}{'wall s':>8}{'network':>9}{'kernels':>9}{'backward':>9}{'rollout':>9}"
+    print(f"{'device':<7}{'scene':<14}{'wall s':>8}{'network':>9}{'kernels':>9}{'backward':>9}{'rollout':>9}{'shoot':>7}"
           f"{'solver':>8}{'samples':>9}  verdict")
     for r in results:
         for row in r["rows"]:
             print(f"{r['device']:<7}{str(row['scene']) + ' ' + row['kind']:<14}{row['wall_s']:>8.1f}"
                   f"{row['network_forward_s']:>9.1f}{row['kernels_forward_s']:>9.1f}{row['backward_s']:>9.1f}"
-                  f"{row['rollout_s']:>9.1f}{row['solver_other_s']:>8.1f}{row['network_samples']:>9}  {row['verdict']}")
+                  f"{row['rollout_s']:>9.1f}{row['shoot_s']:>7.1f}{row['solver_other_s']:>8.1f}{row['network_samples']:>9}  {row['verdict']}")
     if args.task == "push":
         print("(seconds per scene: network = H_F forward incl. rendering; kernels = analytic terms; backward = the "
               "Jacobians' backward passes; solver = the rest)")

@@ -696,6 +696,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     rollout_cov = np.full(B, np.nan)
     shot = np.zeros(B, dtype=bool)
     pusher_out = poses["pusher"]
+    timing_shoot = 0.0
     if cfg.rollout_check:
         # the feasible restarts executed open loop in the model: their coverage of the goal
         t1 = time.perf_counter()
@@ -710,6 +711,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             ok = np.nonzero(other <= cfg.select_slack)[0]
             rows = ok[np.argsort(-np.nan_to_num(rollout_cov[ok], nan=-1.0), kind="stable")][:cfg.shoot_keep]
             if len(rows):
+                t_shoot = time.perf_counter()
                 idx = torch.as_tensor(rows)
                 shot_p = shoot_push(spec.problem, dynamics, scene, pusher_out[idx], spec.phase_of_step, spec.phases,
                                     cfg, iterations=cfg.shoot_iterations)
@@ -722,6 +724,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                         rollout_cov[r], rollout_pose[r] = c, qo[j]
                         pusher_out[r] = shot_p[j].to(pusher_out.dtype)
                         shot[r] = True
+                timing_shoot = time.perf_counter() - t_shoot
             if shot.any():
                 # a shot restart's plan is its new pusher path with the model's execution as the object's
                 # path: problem (2)'s terms evaluated there, so its constraints and verdict are its own
@@ -738,7 +741,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                 # model execution is not required of it)
                 other = np.where(shot, seeded, other)
                 pusher_out = poses["pusher"]
-        timing_rollout = time.perf_counter() - t1
+        timing_rollout = time.perf_counter() - t1 - timing_shoot
         # a restart that the model's own open-loop execution leaves outside the goal is not a
         # solution (its planned object drifted within H_F's tolerance)
         short = (violation <= tol) & ~(rollout_cov >= cfg.rollout_min_coverage)
@@ -768,6 +771,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         no_goal[pick.numpy()] = np.minimum(no_goal[pick.numpy()], pres.violation.cpu().numpy())
     timing = _timing(timings)
     timing["rollout_s"] = timing_rollout
+    timing["shoot_s"] = timing_shoot
     return NodeResult(phases=spec.phases, best=best, feasible=feasible,
                       prefix_feasible=prefix_feasible, violation=violation, cost=cost,
                       violation_no_goal=no_goal, term_max=term_max,

@@ -27,6 +27,10 @@
 #   bash scripts/gpu_train.sh fig3 NAME N SECS [FLAGS...]  # eval push-plan on cuda, box and L-shape scenes 0..N-1
 #                                                     # (seed 50, WORKERS processes), FLAGS passed on (e.g. --model
 #                                                     # direct); stops after SECS, resumes from /root/fig3 next call
+#   bash scripts/gpu_train.sh fig3pair N SECS         # the two Fig. 3 configs side by side on the same scenes: F_flow
+#                                                     # with the paper's rule ("flow") and F_rigid + rollout choice +
+#                                                     # 30 shooting steps ("rigidS"), boxes and L-shapes at once
+#                                                     # (four evaluations of WORKERS/4 processes each), resumable
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -115,6 +119,18 @@ case "$stage" in
         --workers "${WORKERS:-12}" --json /root/fig3/${name}_$shape.json --no-progress "$@" 2>&1 | tail -4 || true
     done
     cp /root/fig3/${name}_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
+    ;;
+  fig3pair)
+    n=$2; secs=$3; mkdir -p /root/fig3 "$OUT/fig3"; w=$(( ${WORKERS:-16} / 4 )); [ "$w" -ge 1 ] || w=1
+    for shape in box l_shape; do
+      timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+        --workers $w --json /root/fig3/flow_$shape.json --no-progress > /root/fig3/flow_$shape.log 2>&1 &
+      timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+        --workers $w --json /root/fig3/rigidS_$shape.json --no-progress --model rigid --select rollout --shoot 30 \
+        > /root/fig3/rigidS_$shape.log 2>&1 &
+    done
+    sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; wait
+    tail -n 3 /root/fig3/*.log; cp /root/fig3/* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
     ;;
   timings)
     # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);

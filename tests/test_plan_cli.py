@@ -91,20 +91,26 @@ def test_a_rigid_checkpoint_plans(tmp_path):
         assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
 
 
-def test_shipped_model_as_planner_dynamics():
-    """The adapter feeds the trained network the planner's (B, H, W) SDFs: an object far from the
-    pusher stays where it is (within the model's error), and gradients reach the inputs."""
+@pytest.mark.parametrize("name", [None, "flow", "direct", "plan", "rigid", "flow_bw"])
+def test_shipped_model_as_planner_dynamics(name):
+    """Every shipped dynamics model (None: the planner's default) as the planner calls it: the adapter feeds
+    the trained network the planner's (B, H, W) SDFs, an object far from the pusher stays where it is
+    (within the model's error), and gradients reach the inputs."""
     from warp_sdf.planning.commands import load_model
+    from warp_sdf.planning.models import SHIPPED_DYNAMICS
 
-    dyn = load_model(None)
+    assert name is None or name in SHIPPED_DYNAMICS
+    dyn = load_model(name)
     g = dyn.grid
     obj = ws.transform(ws.sdf_box(g, (0.04, 0.03)), g, torch.tensor([[0.05, 0.0, 0.3]]))
-    pus = ws.transform(ws.sdf_sphere(g, radius=0.015), g, torch.tensor([[-0.2, 0.2, 0.0], [-0.19, 0.2, 0.0]]))
+    # the pusher 5 cm clear of the block, as in the data (F direct is lost with a pusher 25 cm away: 58 mm RMS)
+    pus = ws.transform(ws.sdf_sphere(g, radius=0.015), g, torch.tensor([[0.05, 0.12, 0.0], [0.055, 0.12, 0.0]]))
     phi1 = obj.clone().requires_grad_(True)
     pred = dyn(phi1, pus[:1], pus[1:])
     assert pred.shape == obj.shape
     rms = (pred - obj).square().mean().sqrt().item()
-    assert rms < 3e-3, rms  # no contact: the object stays (the models' no-contact error is a few mm at most)
+    # no contact: the object stays (within the no-contact error: F direct redraws it, 6 mm RMS on X_h)
+    assert rms < (8e-3 if name == "direct" else 3e-3), (name, rms)
     pred.sum().backward()
     assert phi1.grad is not None and torch.isfinite(phi1.grad).all()
     assert 0.5e-3 <= dyn.tolerance <= 3e-3

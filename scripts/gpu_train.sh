@@ -22,6 +22,7 @@
 #   bash scripts/gpu_train.sh poll SECS               # wait until no background job is left (or SECS)
 #   bash scripts/gpu_train.sh collect MODEL...        # one eval of all models; checkpoints + JSON to $OUT
 #   bash scripts/gpu_train.sh timings                 # bench plan (hang: cuda and cpu; push: cuda), bench train hang
+#                                                     # and dynamics (cuda and cpu); PARTS="hang push train dyn"
 #   bash scripts/gpu_train.sh quick N SECS MODEL...   # one call: push data (N scenes) + eval set, MODELs trained
 #                                                     # side by side for SECS (70 x 70 grid), one evaluation
 #   bash scripts/gpu_train.sh fig3 NAME N SECS [FLAGS...]  # eval push-plan on cuda, box and L-shape scenes 0..N-1
@@ -136,10 +137,13 @@ case "$stage" in
     # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);
     # PARTS (default "hang push train") picks what runs, in that order
     mkdir -p /root/logs
-    parts=${PARTS:-hang push train}
+    parts=${PARTS:-hang push train dyn}
     case " $parts " in *" train "*)
       ws datagen hang --config paper --seed 5 --scenes train=8 --out /root/data/hang-tiny --workers 1 --no-progress \
         > /root/logs/datagen-tiny.log 2>&1 & ;; esac
+    case " $parts " in *" dyn "*)
+      [ -f /root/data/push-bench/manifest.json ] || ws datagen push --config paper --seed 7 --scenes 24 \
+        --out /root/data/push-bench --workers 4 --no-progress > /root/logs/datagen-push-bench.log 2>&1 & ;; esac
     case " $parts " in *" hang "*)
       ws bench plan --task hang --device ${HANG_DEVICES:-cuda,cpu} --scenes ${HANG_SCENES:-3} --threads 16 \
         --json "$OUT/bench_plan_hang.json" 2>&1 | tail -12 ;; esac
@@ -149,6 +153,13 @@ case "$stage" in
       wait
       ws bench train --job hang --data /root/data/hang-tiny --model sdf --device cuda,cpu --threads 16 --batch-size 32 \
         --steps 10 --warmup 3 --json "$OUT/bench_train_hang.json" 2>&1 | tail -8 ;; esac
+    case " $parts " in *" dyn "*)
+      wait
+      # the planning F_flow (70 x 70) and the 140 x 140 paper-config F_flow, card and CPU
+      ws bench train --data /root/data/push-bench --model flow --set grid_shape=70,70 --channels 12,24,32,48 \
+        --device cuda,cpu --threads 16 --batch-size 64 --steps 20 --warmup 5 --json "$OUT/bench_train_dyn_plan.json" 2>&1 | tail -8
+      ws bench train --data /root/data/push-bench --model flow --device cuda,cpu --threads 16 --batch-size 64 \
+        --steps 20 --warmup 5 --json "$OUT/bench_train_dyn_paper.json" 2>&1 | tail -8 ;; esac
     ;;
   install)
     cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; }

@@ -109,4 +109,9 @@ def load_push_dynamics(model: str = "flow", device: str | torch.device = "cpu") 
                          "occupancy and point-cloud inputs give no gradient in the poses")
     if int(spec.get("history", 1)) != 1:
         raise UsageError(f"{path}: history {spec['history']}; the planner supports history 1")
+    if torch.device(device).type == "cpu":
+        # channels-last weights: torch's CPU convolutions run faster in NHWC (measured on the 2-core VM, one
+        # thread, 320 samples forward + backward: the planning F_flow 1.38x, F_rigid 1.15x; the same values to
+        # 1e-7); the inputs stay as they are, the first convolution converts them
+        net = net.to(memory_format=torch.channels_last)
     return LearnedPushDynamics(net, grid_from_meta(spec["grid"]), spec["kind"], meta=ck.meta, path=str(path))

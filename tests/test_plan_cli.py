@@ -184,11 +184,44 @@ def test_eval_push_plan_device(tmp_path, capsys):
 
 
 def test_shoot_needs_rollout_selection(tmp_path, capsys):
-    """--shoot improves the restarts the model's rollout ranks: without --select rollout it is refused in one
-    line (plan and eval), before any planning."""
-    assert cli.main(["plan", "push", "--seed", "1", "--shoot", "5", "--quiet"]) == 2
+    """--shoot improves the restarts the model's rollout ranks: with --select violation (the paper's rule) it is
+    refused in one line (plan and eval), before any planning; without --shoot it follows --select."""
+    import argparse
+
+    from warp_sdf.planning.commands import DEFAULT_SHOOT, plan_choice
+
+    assert cli.main(["plan", "push", "--seed", "1", "--select", "violation", "--shoot", "5", "--quiet"]) == 2
     assert "--select rollout" in capsys.readouterr().err
     assert cli.main(["eval", "push-plan", "--scenes", "1", "--seed", "3", "--json", str(tmp_path / "e.json"),
-                     "--shoot", "5", "--no-progress"]) == 2
+                     "--select", "violation", "--shoot", "5", "--no-progress"]) == 2
     assert "--select rollout" in capsys.readouterr().err
     assert not (tmp_path / "e.json.scenes.jsonl").exists()
+    assert plan_choice(argparse.Namespace(select=None, shoot=None)) == ("rollout", DEFAULT_SHOOT) and DEFAULT_SHOOT > 0
+    assert plan_choice(argparse.Namespace(select="violation", shoot=None)) == ("violation", 0)
+    assert plan_choice(argparse.Namespace(select=None, shoot=0)) == ("rollout", 0)
+
+
+def test_commands_default_to_the_measured_best_planner():
+    """The push commands plan with F_rigid, the rollout choice and shooting (docs/results.md, Fig. 3); an
+    evaluation's settings name the resolved model, so a run of the earlier default ("default", the planning
+    F_flow) never resumes under today's; the paper's planner is one flag pair away and records as before."""
+    import argparse
+
+    from warp_sdf.planning.commands import add_arguments, config_from_args, default_model, load_model
+    from warp_sdf.planning.evaluate import _settings
+
+    assert default_model() == "rigid"
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, "push")
+    args = parser.parse_args(["--seed", "3"])
+    cfg = config_from_args(args, load_model(args.model))
+    assert cfg.select == "rollout" and cfg.shoot_iterations == 30
+    paper = parser.parse_args(["--seed", "3", "--model", "plan", "--select", "violation"])
+    cfg = config_from_args(paper, load_model(paper.model))
+    assert cfg.select == "violation" and cfg.shoot_iterations == 0
+    ev = dict(seed=3, shape="box", no_collision=False, no_contact=False, max_pushes=2, device="cpu")
+    st = _settings(argparse.Namespace(model=None, select=None, shoot=None, **ev))
+    assert st["model"] == "rigid" and st["select"] == "rollout" and st["shoot"] == 30
+    st = _settings(argparse.Namespace(model="plan", select="violation", shoot=None, **ev))
+    assert st == {"seed": 3, "shape": "box", "model": "plan", "use_collision": True, "use_contact": True,
+                  "max_pushes": 2}

@@ -338,8 +338,10 @@ def test_bench_plan_refuses_push_choices_for_hanging(tmp_path, capsys):
     """--select / --shoot choose among push plans: bench plan --task hang refuses them before planning."""
     out = tmp_path / "b.json"
     assert _cli(["bench", "plan", "--task", "hang", "--select", "rollout", "--json", str(out)]) == 2
+    capsys.readouterr()
+    assert _cli(["bench", "plan", "--task", "hang", "--shoot", "4", "--json", str(out)]) == 2
     assert "--task push" in capsys.readouterr().err and not out.exists()
-    assert _cli(["bench", "plan", "--task", "push", "--shoot", "5", "--json", str(out)]) == 2
+    assert _cli(["bench", "plan", "--task", "push", "--select", "violation", "--shoot", "5", "--json", str(out)]) == 2
     assert "--select rollout" in capsys.readouterr().err and not out.exists()
 
 

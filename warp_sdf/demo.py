@@ -1,8 +1,10 @@
 """``warp-sdf demo``: the main job, right after install.
 
-On a built-in scene (an L-shaped object that the planner pushes in two phases), with the
-shipped dynamics checkpoint: plan on the CPU (the phase search, 20 restarts, the learned
-H_F), execute the plan open loop in Newton, print the coverage, and write into ``--out``:
+On a built-in scene (an L-shaped object 18 cm from its goal, turned away from it), with the
+commands' planner (the shipped F_rigid, the plan chosen by the model's own execution, 30 shooting
+steps: ``commands.DEFAULT_SELECT`` / ``DEFAULT_SHOOT``; ``--model plan --select violation`` is the
+paper's): plan on the CPU (the phase search, 20 restarts, the learned H_F), execute the plan open
+loop in Newton, print the coverage, and write into ``--out``:
 
 * ``demo.rrd``: rerun recording (scene, the optimiser's iterations, planned and simulated motion);
 * ``demo.png``: the result (goal, start, planned and simulated final footprints, pusher path);
@@ -26,8 +28,9 @@ __all__ = ["DEMO_SCENE", "demo_scene", "add_arguments", "run"]
 
 #: The built-in scene (JSON of :func:`warp_sdf.planning.scenes.push_scene_from_dict`): an
 #: L-shaped block 18 cm from its goal, turned 137 degrees from the pose the goal suits it in:
-#: scene 3 of the evaluation stream seed 50 (L-shapes), which the planner solves with two push
-#: phases today (docs/results.md, Fig. 3: 100 % coverage in Newton).
+#: scene 3 of the evaluation stream seed 50 (L-shapes). The commands' planner solves it with one push
+#: phase (feasible, 98.6 % coverage in Newton, 29 s on 2 CPU cores, 2026-12-18); the paper's planner
+#: (``--model plan --select violation``) with two (100 %, infeasible at 1.01x its tolerances, 192 s).
 DEMO_SCENE = {
     "format": "warp-sdf-push-scene",
     "format_version": 1,
@@ -50,15 +53,19 @@ def demo_scene():
 
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str | None = None) -> None:
     parser.add_argument("--out", default="warp-sdf-demo", metavar="DIR", help="where the outputs go")
-    parser.add_argument("--model", default=None, help="dynamics model (default: the shipped planning model)")
+    parser.add_argument("--model", default=None,
+                        help="dynamics model (default: rigid, the shipped F_rigid; the paper's F_flow: plan)")
     parser.add_argument("--quick", action="store_true", help="the short form (one push phase, few iterations)")
+    from warp_sdf.planning.commands import add_plan_choice_arguments
+
+    add_plan_choice_arguments(parser)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
 def run(args) -> int:
     import torch
 
-    from warp_sdf.planning.commands import ProgressPrinter, load_model, print_outcome
+    from warp_sdf.planning.commands import ProgressPrinter, load_model, plan_choice, print_outcome
     from warp_sdf.planning.pipeline import config_for, plan_and_check, plot_outcome, record_outcome
     from warp_sdf.sim.storage import json_safe
 
@@ -68,12 +75,14 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     scene = demo_scene()
+    select, shoot = plan_choice(args)
     dyn = load_model(args.model, "cpu")
-    cfg = config_for(dyn)
+    cfg = config_for(dyn, select=select, shoot_iterations=shoot)
     if args.quick:
         cfg = dataclasses.replace(cfg, max_push_phases=1, solver=dataclasses.replace(
             cfg.solver, outer_iterations=2, inner_iterations=4), place_solver=dataclasses.replace(
-            cfg.place_solver, outer_iterations=2, inner_iterations=5), prefix_solver=None)
+            cfg.place_solver, outer_iterations=2, inner_iterations=5), prefix_solver=None,
+            shoot_iterations=min(shoot, 3))
     print(f"warp-sdf demo: an L-shaped block to push into the goal region; model: {dyn.describe()}"
           f"{' (quick form)' if args.quick else ''}", file=sys.stderr)
     (out / "scene.json").write_text(json.dumps(scene.to_dict(), indent=1))

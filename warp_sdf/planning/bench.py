@@ -126,14 +126,14 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(int(args.threads))
     devices = args.device.split(",") if args.device != "all" else (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-    from warp_sdf.planning.commands import shoot_from_args
+    from warp_sdf.planning.commands import plan_choice
 
-    shoot = shoot_from_args(args)
     if args.task == "push":
-        results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=args.select, shoot=shoot)
+        select, shoot = plan_choice(args)
+        results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=select, shoot=shoot)
                    for d in devices]
     else:
-        if args.select != "violation" or shoot:
+        if args.select is not None or args.shoot is not None:
             raise UsageError("--select and --shoot choose among push plans: they go with --task push")
         results = [bench_plan_hang(d.strip(), args.scenes, args.seed, args.model) for d in devices]
     from warp_sdf.sim.storage import json_safe, source_revision

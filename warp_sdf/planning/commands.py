@@ -23,15 +23,29 @@ import numpy as np
 
 from warp_sdf.errors import UsageError
 
-__all__ = ["add_arguments", "run", "default_model", "load_model", "ProgressPrinter", "print_outcome",
+__all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model", "ProgressPrinter", "print_outcome",
            "scene_from_args", "write_outputs"]
 
 
+#: The commands' planner (``plan push``, ``eval push-plan``, ``bench plan``, ``demo``), the best measured
+#: (docs/results.md, Fig. 3: on 14 + 14 unseen scenes median coverage 86.1 / 94.4 % against the paper's
+#: form's 36.1 / 41.3 %, ahead on 21 of the 28): F_rigid (:func:`default_model`), the plan chosen by the
+#: model's own execution when no restart is feasible, and 30 shooting steps through the model. The paper's
+#: planner is ``--model plan --select violation`` (the library's :class:`~warp_sdf.planning.push.PushConfig`
+#: defaults are the paper's rule).
+DEFAULT_SELECT = "rollout"
+DEFAULT_SHOOT = 30
+
+
 def default_model() -> str:
-    """The shipped model the planner uses by default: the planning-time F_flow if it ships, else F_flow."""
+    """The shipped model the commands plan with by default: F_rigid if it ships, else the planning-time F_flow,
+    else F_flow."""
     from warp_sdf.planning.models import SHIPPED_DYNAMICS, shipped_dynamics_path
 
-    return "plan" if "plan" in SHIPPED_DYNAMICS and shipped_dynamics_path("plan").exists() else "flow"
+    for name in ("rigid", "plan"):
+        if name in SHIPPED_DYNAMICS and shipped_dynamics_path(name).exists():
+            return name
+    return "flow"
 
 
 def load_model(name: str | None, device: str = "cpu"):
@@ -117,7 +131,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     src.add_argument("--shape", default=None, choices=["box", "l_shape"], help="... and its object kind")
     parser.add_argument("--model", default=None,
                         help="flow, direct, plan, rigid or flow_bw (shipped checkpoints), or a checkpoint path "
-                             "(default: the shipped planning-time model if any, else flow)")
+                             "(default: rigid; the paper's F_flow: plan)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")
@@ -133,31 +147,39 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
 
 
 def add_plan_choice_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--select`` and ``--shoot`` (``plan push`` and ``eval push-plan``); read back by :func:`shoot_from_args`."""
-    parser.add_argument("--select", default="violation", choices=["violation", "rollout"],
-                        help="when no restart is feasible: the least violating plan (the paper's rule) or the one "
-                             "the model's own open-loop execution puts furthest into the goal")
-    parser.add_argument("--shoot", type=int, default=0, metavar="N",
+    """``--select`` and ``--shoot`` (the push commands); resolved by :func:`plan_choice`."""
+    parser.add_argument("--select", default=None, choices=["violation", "rollout"],
+                        help="when no restart is feasible: the least violating plan (violation: the paper's rule) or "
+                             f"the one the model's own open-loop execution puts furthest into the goal "
+                             f"(default: {DEFAULT_SELECT})")
+    parser.add_argument("--shoot", type=int, default=None, metavar="N",
                         help="with --select rollout: N Adam steps of single shooting through the model on the "
-                             "restarts it expects to do best (planning.push.shoot_push); 0: off")
+                             "restarts it expects to do best (planning.push.shoot_push); 0: off (default: "
+                             f"{DEFAULT_SHOOT} with --select rollout, 0 with violation)")
 
 
 def config_from_args(args, dynamics):
     from warp_sdf.planning.pipeline import config_for
 
+    select, shoot = plan_choice(args)
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
-                      use_contact=not args.no_contact, select=getattr(args, "select", "violation"),
-                      shoot_iterations=shoot_from_args(args))
+                      use_contact=not args.no_contact, select=select, shoot_iterations=shoot)
 
 
-def shoot_from_args(args) -> int:
-    """``--shoot`` checked: at least 0, and only with ``--select rollout``."""
-    n = int(getattr(args, "shoot", 0) or 0)
+def plan_choice(args) -> tuple[str, int]:
+    """``(select, shoot iterations)`` of ``--select`` / ``--shoot`` with their defaults (:data:`DEFAULT_SELECT`;
+    :data:`DEFAULT_SHOOT` with the rollout choice, 0 with the paper's rule); ``--shoot N`` > 0 with
+    ``--select violation`` is refused."""
+    select = getattr(args, "select", None) or DEFAULT_SELECT
+    n = getattr(args, "shoot", None)
+    if n is None:
+        return select, (DEFAULT_SHOOT if select == "rollout" else 0)
+    n = int(n)
     if n < 0:
         raise UsageError("--shoot must be >= 0")
-    if n and getattr(args, "select", "violation") != "rollout":
+    if n and select != "rollout":
         raise UsageError("--shoot improves the restarts the model's execution ranks: it goes with --select rollout")
-    return n
+    return select, n
 
 
 def write_outputs(args, outcome, record, application_id: str) -> None:

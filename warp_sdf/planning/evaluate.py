@@ -38,16 +38,18 @@ PAPER_MEDIANS = {("flow", "box"): 0.997, ("flow", "l_shape"): 0.984, ("direct", 
 
 
 def _settings(args) -> dict:
-    out = {"seed": int(args.seed), "shape": args.shape, "model": args.model or "default",
+    from warp_sdf.planning.commands import default_model, plan_choice
+
+    # the model as resolved: rows of runs whose "model" says "default" (the default before F_rigid) resume
+    # only under their own settings, never under today's default
+    out = {"seed": int(args.seed), "shape": args.shape, "model": args.model or default_model(),
            "use_collision": not args.no_collision, "use_contact": not args.no_contact,
            "max_pushes": int(args.max_pushes)}
     if getattr(args, "obstacle", False):
         out["obstacle"] = True  # only when set: runs without it keep their settings (and resume)
-    if getattr(args, "select", "violation") != "violation":
-        out["select"] = args.select  # likewise only when not the paper's rule
-    from warp_sdf.planning.commands import shoot_from_args
-
-    shoot = shoot_from_args(args)
+    select, shoot = plan_choice(args)
+    if select != "violation":
+        out["select"] = select  # likewise only when not the paper's rule
     if shoot:
         out["shoot"] = shoot
     device = getattr(args, "device", "cpu") or "cpu"
@@ -117,7 +119,8 @@ def _model_describe(model: str | None) -> str:
 def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers: int = 1, use_ray: bool = False,
                         progress: bool = True) -> list:
     """Plan and execute scenes ``0 .. scenes-1``; rows appended to ``OUT.scenes.jsonl`` as they finish."""
-    model = settings["model"] if settings["model"] != "default" else None  # None: the shipped default
+    # "default" in the settings of runs before the default became F_rigid meant the planning-time F_flow
+    model = "plan" if settings["model"] == "default" else settings["model"]
 
     def postfix(done, row):
         cov = [r["coverage"] for r in done.values()]
@@ -189,10 +192,13 @@ def write_report(summaries: list, rows_of: list, report: Path) -> Path:
              "|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:
         for kind, k in (s.get("by_kind") or {}).items():
-            paper = PAPER_MEDIANS.get((_kind_of_model(s), kind))
+            form = _kind_of_model(s)
+            paper = PAPER_MEDIANS.get((form, kind))
+            ref = "" if paper is None else f"{100 * paper:.1f} %"
+            if paper is None and (PAPER_MEDIANS.get(("flow", kind)) is not None):  # not a paper model: its F_flow
+                ref = f"({100 * PAPER_MEDIANS[('flow', kind)]:.1f} %, F_flow)"
             lines.append(f"| {_label(s)} | {kind} | {k['scenes']} | {100 * k['median']:.1f} % | {100 * k['mean']:.1f} % "
-                         f"| {100 * k['q25']:.1f} % | {100 * k['q75']:.1f} % | {100 * k['share_ge_95']:.0f} % | "
-                         f"{'' if paper is None else f'{100 * paper:.1f} %'} |")
+                         f"| {100 * k['q25']:.1f} % | {100 * k['q75']:.1f} % | {100 * k['share_ge_95']:.0f} % | {ref} |")
     lines += ["", "| evaluation | solved (planner) | two pushes | plan time median [s] | mean [s] |",
               "|---|---|---|---|---|"]
     for s in summaries:
@@ -207,8 +213,9 @@ def write_report(summaries: list, rows_of: list, report: Path) -> Path:
 
 
 def _kind_of_model(s: dict) -> str:
+    """The model's form from its description ("flow model ...", "direct ...", "rigid ...")."""
     m = s.get("model", "")
-    return "direct" if m.startswith("direct") else "flow"
+    return m.split()[0] if m else "flow"
 
 
 def _label(s: dict, short: bool = False) -> str:
@@ -222,6 +229,8 @@ def _label(s: dict, short: bool = False) -> str:
     if st.get("shoot"):
         abl += f", shoot {st['shoot']}"
     model = Path(st["model"]).stem if str(st["model"]).endswith(".pt") else st["model"]
+    if model == "default":  # runs before the default became F_rigid: the planning-time F_flow
+        model = "plan"
     if short:
         return f"{model}{abl}"
     shape = f", {st['shape']} scenes" if st.get("shape") else ""
@@ -234,8 +243,8 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--shape", default=None, choices=["box", "l_shape", "t_shape", "pentagon", "star"],
                         help="object kind (default: box or L-shape, equally likely); t_shape, pentagon and "
                              "star are out of distribution")
-    parser.add_argument("--model", default=None, help="flow, direct, plan, rigid, flow_bw or a checkpoint path (default: the "
-                                                     "shipped planning model)")
+    parser.add_argument("--model", default=None, help="flow, direct, plan, rigid, flow_bw or a checkpoint path (default: "
+                                                     "rigid; the paper's F_flow: plan)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2])
     parser.add_argument("--no-collision", action="store_true", help="ablation (paper sec. D): without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation (paper sec. D): without H_PoC")

@@ -30,7 +30,7 @@
 #                                                     # direct); stops after SECS, resumes from /root/fig3 next call
 #   bash scripts/gpu_train.sh fig3pair N SECS         # the two Fig. 3 configs side by side on the same scenes: F_flow
 #                                                     # with the paper's rule ("flow") and F_rigid + rollout choice +
-#                                                     # 30 shooting steps ("rigidS"), boxes and L-shapes at once
+#                                                     # 30 shooting steps ("rigidS", the default), boxes and L-shapes
 #                                                     # (four evaluations of WORKERS/4 processes each), resumable
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
@@ -125,7 +125,8 @@ case "$stage" in
     n=$2; secs=$3; mkdir -p /root/fig3 "$OUT/fig3"; w=$(( ${WORKERS:-16} / 4 )); [ "$w" -ge 1 ] || w=1
     for shape in box l_shape; do
       timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
-        --workers $w --json /root/fig3/flow_$shape.json --no-progress > /root/fig3/flow_$shape.log 2>&1 &
+        --workers $w --json /root/fig3/flow_$shape.json --no-progress --model plan --select violation \
+        > /root/fig3/flow_$shape.log 2>&1 &
       timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
         --workers $w --json /root/fig3/rigidS_$shape.json --no-progress --model rigid --select rollout --shoot 30 \
         > /root/fig3/rigidS_$shape.log 2>&1 &

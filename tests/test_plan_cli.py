@@ -225,3 +225,22 @@ def test_commands_default_to_the_measured_best_planner():
     st = _settings(argparse.Namespace(model="plan", select="violation", shoot=None, **ev))
     assert st == {"seed": 3, "shape": "box", "model": "plan", "use_collision": True, "use_contact": True,
                   "max_pushes": 2}
+
+
+def test_eval_push_plan_resumes_rows_of_the_earlier_default(tmp_path, capsys):
+    """Rows whose settings say "model": "default" (the planning F_flow with the paper's rule, the default before
+    F_rigid) resume `--model plan --select violation`, nothing planned again; today's default refuses them."""
+    from pathlib import Path
+
+    row = Path(__file__).resolve().parents[1] / "docs" / "fig3" / "flow_box.json.scenes.jsonl"
+    first = row.read_text().splitlines()[0]
+    assert json.loads(first)["settings"]["model"] == "default"
+    out = tmp_path / "ev.json"
+    (tmp_path / "ev.json.scenes.jsonl").write_text(first + "\n")
+    base = ["eval", "push-plan", "--scenes", "1", "--seed", "50", "--shape", "box", "--json", str(out), "--no-progress"]
+    assert cli.main(base + ["--model", "plan", "--select", "violation"]) == 0
+    assert "1 scene(s) already in" in capsys.readouterr().err
+    assert json.loads(out.read_text())["scenes"] == 1
+    assert len((tmp_path / "ev.json.scenes.jsonl").read_text().splitlines()) == 1
+    assert cli.main(base) == 2
+    assert "other settings" in capsys.readouterr().err

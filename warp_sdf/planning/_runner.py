@@ -53,13 +53,14 @@ def read_rows(path: Path):
             continue
 
 
-def read_done(path: Path, key: str) -> dict:
-    """``index -> row`` of the finished scenes in ``path`` (a cut last line is skipped: it runs again)."""
+def read_done(path: Path, key: str, also: tuple = ()) -> dict:
+    """``index -> row`` of the finished scenes in ``path`` (a cut last line is skipped: it runs again);
+    ``also``: further keys whose rows count as the same settings (an earlier spelling of them)."""
     done = {}
     if not path.exists():
         return done
     for n, row in read_rows(path):
-        if row.get("key") != key:
+        if row.get("key") != key and row.get("key") not in also:
             raise UsageError(f"{path}: line {n} is from an evaluation with other settings ({row.get('settings')}); "
                              "use another --json or delete the file")
         done[int(row["index"])] = row
@@ -67,7 +68,7 @@ def read_done(path: Path, key: str) -> dict:
 
 
 def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict], model: str | None, *,
-               workers: int = 1, use_ray: bool = False,
+               workers: int = 1, use_ray: bool = False, same_as: tuple = (),
                progress: bool = True, desc: str = "eval", postfix: Callable[[dict, dict], dict] | None = None) -> dict:
     """Solve every scene index not yet in ``rows_path``; returns ``index -> row`` of all finished ones.
 
@@ -75,13 +76,14 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
         solve: ``solve((settings, index)) -> row`` (a dict with ``index``); a picklable
             module-level function for workers; it finds ``WORKER["model_name"]``.
         model: the model name or checkpoint each process loads (None: the shipped default).
+        same_as: earlier spellings of ``settings`` (dicts) whose rows resume this evaluation.
         postfix: ``postfix(done, row) -> dict`` for the progress bar.
     """
     import sys
 
     key = settings_key(settings)
     rows_path.parent.mkdir(parents=True, exist_ok=True)
-    done = read_done(rows_path, key)
+    done = read_done(rows_path, key, tuple(settings_key(s) for s in same_as))
     todo = [int(i) for i in indices if int(i) not in done]
     if done:
         print(f"{desc}: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)

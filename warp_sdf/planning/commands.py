@@ -1,6 +1,6 @@
 """``warp-sdf plan push``: plan a push with the learned dynamics, execute it in Newton, report.
 
-    warp-sdf plan push (--scene SCENE.json | --seed S [--index I] [--shape box|l_shape])
+    warp-sdf plan push (--scene SCENE.json | --seed S [--index I] [--shape box|l_shape|t_shape|pentagon|star])
         [--model flow|direct|plan|rigid|flow_bw|CKPT] [--json OUT] [--rerun FILE.rrd] [--png FILE.png]
 
 Prints the optimiser's progress (one line per outer iteration), then the plan's
@@ -128,7 +128,8 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     src.add_argument("--scene", default=None, metavar="SCENE.json", help="a push scene file (docs/datasets.md)")
     src.add_argument("--seed", type=int, default=None, help="a generated evaluation scene: its seed")
     src.add_argument("--index", type=int, default=0, help="... and its index in that seed's stream")
-    src.add_argument("--shape", default=None, choices=["box", "l_shape"], help="... and its object kind")
+    src.add_argument("--shape", default=None, choices=["box", "l_shape", "t_shape", "pentagon", "star"],
+                     help="... and its object kind (t_shape, pentagon and star are out of the training distribution)")
     parser.add_argument("--model", default=None,
                         help="flow, direct, plan, rigid or flow_bw (shipped checkpoints), or a checkpoint path "
                              "(default: rigid; the paper's F_flow: plan)")

@@ -23,8 +23,8 @@ import numpy as np
 
 from warp_sdf.errors import UsageError
 
-__all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model", "ProgressPrinter", "print_outcome",
-           "scene_from_args", "write_outputs"]
+__all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model",
+           "ProgressPrinter", "print_outcome", "scene_from_args", "write_outputs"]
 
 
 #: The commands' planner (``plan push``, ``eval push-plan``, ``bench plan``, ``demo``), the best measured

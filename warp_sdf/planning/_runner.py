@@ -68,7 +68,7 @@ def read_done(path: Path, key: str, also: tuple = ()) -> dict:
 
 
 def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict], model: str | None, *,
-               workers: int = 1, use_ray: bool = False, same_as: tuple = (),
+               workers: int = 1, use_ray: bool = False, also_keys: tuple = (),
                progress: bool = True, desc: str = "eval", postfix: Callable[[dict, dict], dict] | None = None) -> dict:
     """Solve every scene index not yet in ``rows_path``; returns ``index -> row`` of all finished ones.
 
@@ -76,14 +76,14 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
         solve: ``solve((settings, index)) -> row`` (a dict with ``index``); a picklable
             module-level function for workers; it finds ``WORKER["model_name"]``.
         model: the model name or checkpoint each process loads (None: the shipped default).
-        same_as: earlier spellings of ``settings`` (dicts) whose rows resume this evaluation.
+        also_keys: keys of earlier spellings of ``settings`` whose rows resume this evaluation (:func:`read_done`).
         postfix: ``postfix(done, row) -> dict`` for the progress bar.
     """
     import sys
 
     key = settings_key(settings)
     rows_path.parent.mkdir(parents=True, exist_ok=True)
-    done = read_done(rows_path, key, tuple(settings_key(s) for s in same_as))
+    done = read_done(rows_path, key, also_keys)
     todo = [int(i) for i in indices if int(i) not in done]
     if done:
         print(f"{desc}: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)

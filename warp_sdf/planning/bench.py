@@ -152,7 +152,8 @@ def run(args) -> int:
                   f"{row['rollout_s']:>9.1f}{row['shoot_s']:>7.1f}{row['solver_other_s']:>8.1f}{row['network_samples']:>9}  {row['verdict']}")
     if args.task == "push":
         print("(seconds per scene: network = H_F forward incl. rendering; kernels = analytic terms; backward = the "
-              "Jacobians' backward passes; solver = the rest)")
+              "Jacobians' backward passes; rollout = the model's open-loop check of the restarts; shoot = shooting "
+              "through the model; solver = the rest)")
     else:
         print("(seconds per scene: network = the solver's forward evaluations (rendering, H_hang, H_coll); backward = "
               "the Jacobians' backward passes; solver = the rest: scoring the presampled and final poses, linear "

@@ -124,20 +124,25 @@ def legacy_settings(settings: dict) -> dict | None:
     return dict(settings, model="default")
 
 
+def _legacy_keys(settings: dict) -> tuple:
+    """The row keys that also resume ``settings`` (those of :func:`legacy_settings`, if any)."""
+    legacy = legacy_settings(settings)
+    return () if legacy is None else (settings_key(legacy),)
+
+
 def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers: int = 1, use_ray: bool = False,
                         progress: bool = True) -> list:
     """Plan and execute scenes ``0 .. scenes-1``; rows appended to ``OUT.scenes.jsonl`` as they finish."""
     # "default" in the settings of runs before the default became F_rigid meant the planning-time F_flow with
     # the paper's rule: such rows resume `--model plan --select violation` (and a file of them, its own settings)
     model = "plan" if settings["model"] == "default" else settings["model"]
-    same_as = (legacy_settings(settings),) if legacy_settings(settings) is not None else ()
 
     def postfix(done, row):
         cov = [r["coverage"] for r in done.values()]
         return {"median": f"{100 * float(np.median(cov)):.1f}%", "last": f"{100 * row['coverage']:.1f}%"}
 
     done = run_scenes(settings, range(int(scenes)), Path(str(out_json) + ".scenes.jsonl"), _solve_scene,
-                      model, workers=workers, use_ray=use_ray, progress=progress, same_as=same_as,
+                      model, workers=workers, use_ray=use_ray, progress=progress, also_keys=_legacy_keys(settings),
                       desc="eval push-plan", postfix=postfix)
     return [done[i] for i in sorted(done) if i < int(scenes)]
 
@@ -307,9 +312,8 @@ def run(args) -> int:
         for other in args.compare:
             s = json.loads(Path(other).read_text())
             summaries.append(s)
-            legacy = legacy_settings(s["settings"])
             rows_of.append(read_done(Path(other + ".scenes.jsonl"), settings_key(s["settings"]),
-                                     (settings_key(legacy),) if legacy else ()).values())
+                                     _legacy_keys(s["settings"])).values())
         md = write_report(summaries, [list(r) for r in rows_of], Path(args.report))
         print(f"wrote {md}", file=sys.stderr)
     return 0

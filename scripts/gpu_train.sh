@@ -32,6 +32,10 @@
 #                                                     # with the paper's rule ("flow") and F_rigid + rollout choice +
 #                                                     # 30 shooting steps ("rigidS", the default), boxes and L-shapes
 #                                                     # (four evaluations of WORKERS/4 processes each), resumable
+#   bash scripts/gpu_train.sh fig3flow N SECS         # the paper's planner (F_flow, least violation) on box and L-shape
+#                                                     # scenes 0..N-1 side by side (WORKERS/2 processes each), resuming
+#                                                     # from the rows in docs/fig3 (flow_box, flow_l): only the missing
+#                                                     # scenes are planned; rows to $OUT/fig3
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -133,6 +137,18 @@ case "$stage" in
     done
     sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; wait
     tail -n 3 /root/fig3/*.log; cp /root/fig3/* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
+    ;;
+  fig3flow)
+    n=$2; secs=$3; mkdir -p /root/fig3 "$OUT/fig3"; w=$(( ${WORKERS:-16} / 2 )); [ "$w" -ge 1 ] || w=1
+    for shape in box l; do
+      kind=$shape; [ "$shape" = l ] && kind=l_shape
+      [ -f /root/fig3/flow_$shape.json.scenes.jsonl ] || cp "$R/docs/fig3/flow_$shape.json.scenes.jsonl" /root/fig3/
+      timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $kind --device cuda \
+        --workers $w --json /root/fig3/flow_$shape.json --no-progress --model plan --select violation \
+        > /root/fig3/flow_$shape.log 2>&1 &
+    done
+    sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; wait
+    tail -n 3 /root/fig3/flow_*.log; cp /root/fig3/flow_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
     ;;
   timings)
     # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);

@@ -36,6 +36,11 @@
 #                                                     # scenes 0..N-1 side by side (WORKERS/2 processes each), resuming
 #                                                     # from the rows in docs/fig3 (flow_box, flow_l): only the missing
 #                                                     # scenes are planned; rows to $OUT/fig3
+#   bash scripts/gpu_train.sh paper12 SECS            # issue 12's row: the paper push set (seed 0) and the eval set (seed 1,
+#                                                     # 300 scenes) made here if missing, a 15-step throughput probe, then the
+#                                                     # paper-config F_flow (140 x 140) trained in the background for SECS
+#                                                     # with max-steps set so the cosine schedule ends at SECS; then
+#                                                     # `poll SECS` and `collect paper12`
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -149,6 +154,22 @@ case "$stage" in
     done
     sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; wait
     tail -n 3 /root/fig3/flow_*.log; cp /root/fig3/flow_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
+    ;;
+  paper12)
+    secs=$2; bs=${BS:-64}; mkdir -p /root/logs /root/runs
+    [ -f /root/data/push-s0/manifest.json ] || ws datagen push --config paper --seed 0 --out /root/data/push-s0 \
+      --workers 15 --no-progress > /root/logs/datagen.log 2>&1
+    [ -f /root/data/push-eval/manifest.json ] || ws datagen push --config paper --seed 1 --scenes 300 \
+      --out /root/data/push-eval --workers 15 --no-progress > /root/logs/datagen-eval.log 2>&1
+    tail -n 2 /root/logs/datagen*.log
+    ws bench train --data /root/data/push-s0 --model flow --device cuda --batch-size $bs --steps 15 --warmup 5 \
+      --json /root/logs/bench12.json 2>&1 | tail -4
+    sps=$(python3 -c "import json; print(json.load(open('/root/logs/bench12.json'))['results'][0]['pipelined_samples_per_s'])")
+    steps=$(python3 -c "print(max(200, int(0.9 * $secs * $sps / $bs)))"); echo "samples/s $sps -> max-steps $steps"
+    setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/paper12 --model flow \
+      --device cuda --batch-size $bs --max-steps "$steps" --time-limit "$secs" --val-every 1000 --val-max-samples 512 \
+      --no-progress --threads 4 ${TRAIN_FLAGS:-} > /root/logs/train-paper12.log 2>&1 < /dev/null &
+    sleep 30; tail -n 3 /root/logs/train-paper12.log; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
     ;;
   timings)
     # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);

@@ -244,3 +244,26 @@ def test_eval_push_plan_resumes_rows_of_the_earlier_default(tmp_path, capsys):
     assert len((tmp_path / "ev.json.scenes.jsonl").read_text().splitlines()) == 1
     assert cli.main(base) == 2
     assert "other settings" in capsys.readouterr().err
+
+
+def test_report_breaks_coverage_down_by_pushes_and_misses(tmp_path):
+    """The summary and the report say how one- and two-push plans did and whose the misses are."""
+    from warp_sdf.planning.evaluate import breakdown, summarise, write_report
+
+    def row(i, cov, pushes, rollout):
+        return {"index": i, "kind": "box", "coverage": cov, "push_phases": pushes, "rollout_coverage": rollout,
+                "solved": False, "plan_seconds": 1.0, "seconds": 2.0}
+
+    rows = [row(0, 1.0, 1, 1.0), row(1, 0.2, 2, 1.0), row(2, 0.5, 2, 0.1), row(3, 0.95, 2, 0.97),
+            row(4, 0.0, 1, None)]
+    b = breakdown(rows)
+    assert b["by_pushes"]["1"] == {"scenes": 2, "median": 0.5, "mean": 0.5}
+    assert b["by_pushes"]["2"]["scenes"] == 3 and abs(b["by_pushes"]["2"]["median"] - 0.5) < 1e-12
+    # misses: scenes 1, 2, 4; scene 4's row has no model execution; of 1 and 2 the model put scene 1 in the goal
+    assert (b["misses"], b["misses_judged"], b["misses_model"]) == (3, 2, 1)
+    settings = {"seed": 1, "shape": "box", "model": "rigid", "use_collision": True, "use_contact": True,
+                "max_pushes": 2, "select": "rollout", "shoot": 30}
+    s = summarise(rows, settings, "rigid model x.pt")
+    assert s["misses_model"] == 1
+    md = write_report([s], [rows], tmp_path / "rep").read_text()
+    assert "| 3 of 5 | 1 of 2 |" in md and "| 2, 50.0 %, 50.0 % |" in md

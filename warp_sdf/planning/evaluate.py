@@ -30,11 +30,14 @@ import numpy as np
 from warp_sdf.errors import UsageError
 from warp_sdf.planning._runner import WORKER, read_done, run_scenes, settings_key
 
-__all__ = ["add_arguments", "run", "evaluate_push_plans", "summarise", "write_report"]
+__all__ = ["add_arguments", "run", "evaluate_push_plans", "summarise", "breakdown", "write_report"]
 
 #: the paper's Fig. 3 medians (coverage), for the report
 PAPER_MEDIANS = {("flow", "box"): 0.997, ("flow", "l_shape"): 0.984, ("direct", "box"): 0.966,
                  ("direct", "l_shape"): 0.915}
+
+#: a scene whose Newton coverage is below this is a *miss* in the summary's breakdown
+MISS_BELOW = 0.9
 
 
 def _settings(args) -> dict:
@@ -167,11 +170,32 @@ def summarise(rows: list, settings: dict, model: str) -> dict:
                 "errors": int(sum("error" in r for r in rows)),
                 "plan_seconds_median": float(np.median(t)), "plan_seconds_mean": float(t.mean()),
                 "by_kind": by_kind})
+    out.update(breakdown(rows))
     hit = [r["obstacle_hit"] for r in rows if "obstacle_hit" in r]
     if hit:
         out.update(obstacle_hit_share=float(np.mean(hit)),
                    pusher_clearance_min=float(min(r["pusher_clearance"] for r in rows if "pusher_clearance" in r)))
     return out
+
+
+def breakdown(rows: list) -> dict:
+    """Where coverage is lost: by the plan's push phases, and whom a miss is due to.
+
+    ``by_pushes``: coverage (scenes, median, mean) of the one- and the two-push plans. ``misses``: scenes
+    below :data:`MISS_BELOW` in Newton; ``misses_judged``: those whose row holds the model's own open-loop
+    execution of the plan (``rollout_coverage``: rows of ``--select rollout``); ``misses_model``: of
+    those, the ones the model itself put at least :data:`MISS_BELOW` into the goal, i.e. the planner
+    did what the model said would work and the model was wrong about Newton. The rest of the judged
+    misses are the planner's (no plan the model expected to work was found).
+    """
+    by_pushes = {}
+    for n in sorted({int(r["push_phases"]) for r in rows if r.get("push_phases")}):
+        c = np.array([r["coverage"] for r in rows if r.get("push_phases") == n], dtype=np.float64)
+        by_pushes[str(n)] = {"scenes": int(len(c)), "median": float(np.median(c)), "mean": float(c.mean())}
+    miss = [r for r in rows if r["coverage"] < MISS_BELOW]
+    judged = [r for r in miss if r.get("rollout_coverage") is not None and np.isfinite(r["rollout_coverage"])]
+    return {"by_pushes": by_pushes, "misses": len(miss), "misses_judged": len(judged),
+            "misses_model": int(sum(r["rollout_coverage"] >= MISS_BELOW for r in judged))}
 
 
 def write_report(summaries: list, rows_of: list, report: Path) -> Path:
@@ -220,6 +244,21 @@ def write_report(summaries: list, rows_of: list, report: Path) -> Path:
         if s.get("scenes"):
             lines.append(f"| {_label(s)} | {100 * s['solved_share']:.0f} % | {100 * s['two_push_share']:.0f} % | "
                          f"{s['plan_seconds_median']:.1f} | {s['plan_seconds_mean']:.1f} |")
+    lines += ["", f"Where coverage is lost: coverage by the plan's push phases; misses are scenes below "
+              f"{100 * MISS_BELOW:.0f} % in Newton, and 'the model's' those of them whose plan the model's own "
+              f"open-loop execution put at least {100 * MISS_BELOW:.0f} % into the goal (the model was wrong, "
+              f"not the planner; only rows with that execution, i.e. the rollout choice).", "",
+              "| evaluation | one push: scenes, median, mean | two pushes: scenes, median, mean | misses "
+              "| of them the model's |", "|---|---|---|---|---|"]
+
+    def pushes(s, n):
+        k = (s.get("by_pushes") or {}).get(n)
+        return "" if k is None else f"{k['scenes']}, {100 * k['median']:.1f} %, {100 * k['mean']:.1f} %"
+    for s in summaries:
+        if s.get("scenes") and "misses" in s:
+            judged = f"{s['misses_model']} of {s['misses_judged']}" if s["misses_judged"] else "(not recorded)"
+            lines.append(f"| {_label(s)} | {pushes(s, '1')} | {pushes(s, '2')} | {s['misses']} of {s['scenes']} "
+                         f"| {judged} |")
     lines += ["", "Settings: " + "; ".join(f"{_label(s)}: {json.dumps(s['settings'])}, model {s['model']}"
                                             for s in summaries), ""]
     md = report / "report.md"
@@ -303,6 +342,9 @@ def run(args) -> int:
           f"{summary['plan_seconds_median']:.1f} s")
     for kind, k in summary["by_kind"].items():
         print(f"  {kind}: {k['scenes']} scenes, median {100 * k['median']:.1f} %, mean {100 * k['mean']:.1f} %")
+    if summary["misses_judged"]:
+        print(f"  below {100 * MISS_BELOW:.0f} % in Newton: {summary['misses']} scenes; the model's own execution put "
+              f"{summary['misses_model']} of {summary['misses_judged']} of them in the goal (the model's misses)")
     if "obstacle_hit_share" in summary:
         print(f"  obstacle: the pusher went > 1 mm into it in {100 * summary['obstacle_hit_share']:.0f} % of the "
               f"scenes (least clearance {1000 * summary['pusher_clearance_min']:.1f} mm)")
@@ -311,9 +353,11 @@ def run(args) -> int:
         summaries, rows_of = [summary], [rows]
         for other in args.compare:
             s = json.loads(Path(other).read_text())
+            done = list(read_done(Path(other + ".scenes.jsonl"), settings_key(s["settings"]),
+                                  _legacy_keys(s["settings"])).values())
+            s.update(breakdown(done))  # summaries written before the breakdown existed get it too
             summaries.append(s)
-            rows_of.append(read_done(Path(other + ".scenes.jsonl"), settings_key(s["settings"]),
-                                     _legacy_keys(s["settings"])).values())
+            rows_of.append(done)
         md = write_report(summaries, [list(r) for r in rows_of], Path(args.report))
         print(f"wrote {md}", file=sys.stderr)
     return 0

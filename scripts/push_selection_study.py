@@ -1,0 +1,137 @@
+"""Which restart to execute: every phase-search node's best candidate, executed in Newton.
+
+The pushing planner with ``--select rollout`` executes, when no restart is feasible, the restart whose
+open-loop execution by the model covers the goal best, over all nodes of the phase search (ties by
+violation; `warp_sdf.planning.search._pick`). At 50 + 50 Fig. 3 scenes its misses are mostly two-push plans
+that the model itself put in the goal. This study replans scenes of an evaluation (the same planner, the
+same settings, so the chosen plan is reproduced: checked against the evaluation's row), and executes in
+Newton, beside the chosen plan, each node's best candidate by the same rule. A selection rule that differs
+from today's only in which node it takes (e.g. "the one-push plan when its execution by the model covers
+at least x") can then be scored exactly on every scene of the evaluation: scenes whose chosen plan is a
+one-push plan keep it under such a rule, so only the two-push scenes need replanning.
+
+    python scripts/push_selection_study.py --rows docs/fig3/rigidS2_box.json.scenes.jsonl --pushes 2 \
+        --out study_box.jsonl --workers 2
+
+One JSON line per scene (resumable: scenes already in OUT are skipped): the evaluation's coverage, the
+replanned chosen plan's (node, restart, coverage in Newton, the model's coverage), and per node its best
+candidate's push count, restart, the model's coverage, violation, coverage in Newton; and per node every
+restart's model coverage, violation and other-terms violation, for offline rules.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _init(model: str, threads: int) -> None:
+    import torch
+
+    from warp_sdf.planning._runner import init_worker
+
+    init_worker(model, threads)
+    torch.set_num_threads(threads)
+
+
+def _best(node, slack: float):
+    """The node's best candidate by the rollout rule (None if none is within the slack)."""
+    c = [(-float(node.rollout_coverage[b]), float(node.violation[b]), b) for b in range(len(node.violation))
+         if np.isfinite(node.rollout_coverage[b]) and node.violation_other is not None
+         and node.violation_other[b] <= slack]
+    return None if not c else min(c)[2]
+
+
+def _one(job):
+    settings, index = job
+    from warp_sdf.planning._runner import WORKER
+    from warp_sdf.planning.commands import load_model
+    from warp_sdf.planning.evaluate import eval_scene
+    from warp_sdf.planning.pipeline import config_for
+    from warp_sdf.planning.push import solve_push_node
+    from warp_sdf.planning.search import _pick, search_phases
+    from warp_sdf.sim import check as sim_check
+
+    if "model" not in WORKER:
+        WORKER["model"] = load_model(settings["model"], "cpu")
+    dyn = WORKER["model"]
+    scene = eval_scene(settings, index)
+    cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
+                     max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
+                     shoot_iterations=int(settings.get("shoot", 0)))
+    t0 = time.perf_counter()
+    nodes = search_phases(lambda k: solve_push_node(scene, dyn, k, cfg, device="cpu"), cfg.max_push_phases)
+    plan_s = time.perf_counter() - t0
+    chosen_node, chosen_b = _pick(nodes, cfg.select, cfg.select_slack)
+
+    def execute(node, b):
+        r = sim_check.check_push_plan(scene.check_dict(), node.pusher_xy[b][1:], pusher_xy0=scene.pusher_xy0,
+                                      dt=float(cfg.dt))
+        return float(r.coverage)
+
+    row = {"index": int(index), "plan_seconds": plan_s,
+           "chosen": {"node": nodes.index(chosen_node), "pushes": len(chosen_node.phases) // 2,
+                      "restart": int(chosen_b), "model_coverage": float(chosen_node.rollout_coverage[chosen_b]),
+                      "violation": float(chosen_node.violation[chosen_b]),
+                      "coverage": execute(chosen_node, chosen_b)},
+           "nodes": []}
+    for n in nodes:
+        b = _best(n, cfg.select_slack)
+        best = None if b is None else {"restart": int(b), "model_coverage": float(n.rollout_coverage[b]),
+                                       "violation": float(n.violation[b]), "coverage": execute(n, b)}
+        row["nodes"].append({"pushes": len(n.phases) // 2, "feasible": bool(n.feasible), "best": best,
+                             "model_coverage": [None if not np.isfinite(v) else float(v) for v in n.rollout_coverage],
+                             "violation": [float(v) for v in n.violation],
+                             "violation_other": None if n.violation_other is None
+                             else [float(v) for v in n.violation_other]})
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rows", required=True, help="an eval push-plan OUT.scenes.jsonl (its settings are replanned)")
+    ap.add_argument("--pushes", type=int, default=None, help="only scenes whose chosen plan had this many pushes")
+    ap.add_argument("--indices", default=None, help="only these scene indices (comma-separated)")
+    ap.add_argument("--model", default=None, help="the model to load (default: the rows' settings)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--workers", type=int, default=1)
+    args = ap.parse_args(argv)
+    rows = {}
+    for line in Path(args.rows).read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            rows[r["index"]] = r
+    settings = dict(next(iter(rows.values()))["settings"])
+    if args.model:
+        settings["model"] = args.model
+    todo = sorted(i for i, r in rows.items() if args.pushes is None or r.get("push_phases") == args.pushes)
+    if args.indices:
+        keep = {int(t) for t in args.indices.split(",")}
+        todo = [i for i in todo if i in keep]
+    out = Path(args.out)
+    done = set()
+    if out.exists():
+        done = {json.loads(l)["index"] for l in out.read_text().splitlines() if l.strip()}
+    todo = [i for i in todo if i not in done]
+    print(f"{len(todo)} scene(s) to replan ({len(done)} in {out})", file=sys.stderr)
+    with mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(settings["model"], 1)) as pool:
+        for row in pool.imap_unordered(_one, [(settings, i) for i in todo]):
+            row["eval_coverage"] = rows[row["index"]]["coverage"]
+            with out.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            c = row["chosen"]
+            alts = " ".join(f"{n['pushes']}p:{'-' if n['best'] is None else '%.2f/%.2f' % (n['best']['model_coverage'], n['best']['coverage'])}"
+                            for n in row["nodes"])
+            print(f"scene {row['index']}: eval {row['eval_coverage']:.3f} chosen {c['pushes']}p {c['coverage']:.3f} | "
+                  f"best per node (model/Newton) {alts} | {row['plan_seconds']:.0f} s", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

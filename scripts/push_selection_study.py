@@ -16,7 +16,8 @@ one-push plan keep it under such a rule, so only the two-push scenes need replan
 One JSON line per scene (resumable: scenes already in OUT are skipped): the evaluation's coverage, the
 replanned chosen plan's (node, restart, coverage in Newton, the model's coverage), and per node its best
 candidate's push count, restart, the model's coverage, violation, coverage in Newton; and per node every
-restart's model coverage, violation and other-terms violation, for offline rules.
+restart's model coverage, final pose of the model's execution, violation and other-terms violation,
+for offline rules.
 """
 
 from __future__ import annotations
@@ -88,6 +89,7 @@ def _one(job):
         row["nodes"].append({"pushes": len(n.phases) // 2, "feasible": bool(n.feasible), "best": best,
                              "model_coverage": [None if not np.isfinite(v) else float(v) for v in n.rollout_coverage],
                              "violation": [float(v) for v in n.violation],
+                             "model_final_pose": np.asarray(n.rollout_pose)[:, -1].tolist(),
                              "violation_other": None if n.violation_other is None
                              else [float(v) for v in n.violation_other]})
     return row

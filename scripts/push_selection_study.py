@@ -12,6 +12,7 @@ one-push plan keep it under such a rule, so only the two-push scenes need replan
 
     python scripts/push_selection_study.py --rows docs/fig3/rigidS2_box.json.scenes.jsonl --pushes 2 \
         --out study_box.jsonl --workers 2
+    python scripts/push_selection_study.py --rows ... --out study_box.jsonl --analyse   # the rules' scores
 
 One JSON line per scene (resumable: scenes already in OUT are skipped): the evaluation's coverage, the
 replanned chosen plan's (node, restart, coverage in Newton, the model's coverage), and per node its best
@@ -95,6 +96,46 @@ def _one(job):
     return row
 
 
+def margin(scene, pose) -> float:
+    """How deep the footprint at ``pose`` lies inside the (axis-aligned) goal square [m]: the least distance of
+    a footprint vertex to the square's boundary (negative: a vertex is outside)."""
+    v = scene.footprint_at(pose) - np.asarray(scene.goal.center)
+    return float(scene.goal.half_extent - np.abs(v).max())
+
+
+def analyse(study: Path, eval_rows: dict, settings: dict, sure: float = 0.95) -> None:
+    """Score node-choice rules on the replanned scenes: mean and median Newton coverage, paired counts."""
+    from warp_sdf.planning.evaluate import eval_scene
+
+    rows = [json.loads(l) for l in study.read_text().splitlines() if l.strip()]
+    rules = {"chosen (today's rule)": [], f"one push when the model's execution covers >= {sure:.2f}": [],
+             "the node best whose model execution ends deepest in the goal": [], "best node in Newton (oracle)": []}
+    for r in rows:
+        scene = eval_scene(settings, r["index"])
+        best = {n["pushes"]: n["best"] for n in r["nodes"] if n["best"] is not None}
+        chosen = r["chosen"]["coverage"]
+        rules["chosen (today's rule)"].append(chosen)
+        one = best.get(1)
+        rules[f"one push when the model's execution covers >= {sure:.2f}"].append(
+            one["coverage"] if one is not None and one["model_coverage"] >= sure else chosen)
+        deep = []
+        for n in r["nodes"]:
+            if n["best"] is not None:
+                pose = n["model_final_pose"][n["best"]["restart"]]
+                deep.append((margin(scene, pose) if np.all(np.isfinite(pose)) else -np.inf, n["best"]["coverage"]))
+        rules["the node best whose model execution ends deepest in the goal"].append(max(deep)[1] if deep else chosen)
+        rules["best node in Newton (oracle)"].append(max([b["coverage"] for b in best.values()] + [chosen]))
+    base = np.array(rules["chosen (today's rule)"])
+    print(f"{len(rows)} scenes; eval rows' coverage (the original run) median "
+          f"{100 * np.median([eval_rows[r['index']]['coverage'] for r in rows]):.1f} %, replanned chosen median "
+          f"{100 * np.median(base):.1f} %")
+    print("| rule | median | mean | >= 95 % | better / worse than today's |\n|---|---:|---:|---:|---:|")
+    for name, c in rules.items():
+        c = np.array(c)
+        print(f"| {name} | {100 * np.median(c):.1f} % | {100 * c.mean():.1f} % | {int((c >= 0.95).sum())} | "
+              f"{int((c > base + 1e-3).sum())} / {int((c < base - 1e-3).sum())} |")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rows", required=True, help="an eval push-plan OUT.scenes.jsonl (its settings are replanned)")
@@ -103,6 +144,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="the model to load (default: the rows' settings)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--analyse", action="store_true", help="score node-choice rules on OUT (no planning)")
+    ap.add_argument("--sure", type=float, default=0.95, help="the one-push rule's threshold on the model's coverage")
     args = ap.parse_args(argv)
     rows = {}
     for line in Path(args.rows).read_text().splitlines():
@@ -117,6 +160,9 @@ def main(argv=None) -> int:
         keep = {int(t) for t in args.indices.split(",")}
         todo = [i for i in todo if i in keep]
     out = Path(args.out)
+    if args.analyse:
+        analyse(out, rows, settings, args.sure)
+        return 0
     done = set()
     if out.exists():
         done = {json.loads(l)["index"] for l in out.read_text().splitlines() if l.strip()}

@@ -267,3 +267,11 @@ def test_report_breaks_coverage_down_by_pushes_and_misses(tmp_path):
     assert s["misses_model"] == 1
     md = write_report([s], [rows], tmp_path / "rep").read_text()
     assert "| 3 of 5 | 1 of 2 |" in md and "| 2, 50.0 %, 50.0 % |" in md
+
+
+@pytest.mark.parametrize("flags, text", [(["--prefer-fewer", "1.5"], "in [0, 1]"),
+                                         (["--select", "violation", "--prefer-fewer", "0.9"], "--select rollout")])
+def test_prefer_fewer_is_checked(tmp_path, capsys, flags, text):
+    """--prefer-fewer is a coverage, and only means something with the rollout choice: refused in one line."""
+    assert cli.main(["plan", "push", "--seed", "1", "--no-check", "--quiet"] + flags) == 2
+    assert text in capsys.readouterr().err

@@ -310,6 +310,11 @@ def test_rollout_selection_picks_the_best_execution_of_an_infeasible_search():
     assert _pick([a, b], "rollout", slack=10.0) == (b, 1)
     c = node([0.9], [0.0], [0.1], feasible=True)
     assert _pick([a, b, c], "rollout") == (c, 0)
+    # prefer_fewer: the first node (fewest pushes) whose best candidate reaches it; over all nodes otherwise
+    assert _pick([a, b], "rollout", slack=2.0, prefer_fewer=0.85) == (a, 1)
+    assert _pick([a, b], "rollout", slack=2.0, prefer_fewer=0.95) == (b, 0)
+    assert _pick([a, b], "rollout", slack=2.0, prefer_fewer=0.999) == (b, 0)
+    assert _pick([a, b, c], "rollout", prefer_fewer=0.85) == (c, 0)  # a feasible restart still wins
     with pytest.raises(ValueError, match="select"):
         _config(select="best")
 

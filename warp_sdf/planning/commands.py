@@ -137,6 +137,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")
     add_plan_choice_arguments(parser)
+    add_prefer_fewer_argument(parser)
     parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-check", action="store_true", help="plan only, do not execute in Newton")
@@ -159,12 +160,31 @@ def add_plan_choice_arguments(parser: argparse.ArgumentParser) -> None:
                              f"{DEFAULT_SHOOT} with --select rollout, 0 with violation)")
 
 
+def add_prefer_fewer_argument(parser: argparse.ArgumentParser) -> None:
+    """``--prefer-fewer`` (plan push, eval push-plan); checked by :func:`prefer_fewer`."""
+    parser.add_argument("--prefer-fewer", type=float, default=0.0, metavar="C",
+                        help="with --select rollout: take the plan with the fewest push phases whose execution by "
+                             "the model covers at least C of the goal (0 < C <= 1; default 0: off; measured on a "
+                             "subset only, docs/results.md)")
+
+
 def config_from_args(args, dynamics):
     from warp_sdf.planning.pipeline import config_for
 
     select, shoot = plan_choice(args)
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
-                      use_contact=not args.no_contact, select=select, shoot_iterations=shoot)
+                      use_contact=not args.no_contact, select=select, shoot_iterations=shoot,
+                      prefer_fewer=prefer_fewer(args, select))
+
+
+def prefer_fewer(args, select: str) -> float:
+    """``--prefer-fewer`` checked: a coverage in [0, 1], and only with the rollout choice."""
+    c = float(getattr(args, "prefer_fewer", 0.0) or 0.0)
+    if not 0.0 <= c <= 1.0:
+        raise UsageError(f"--prefer-fewer is a goal coverage in [0, 1], got {c}")
+    if c and select != "rollout":
+        raise UsageError("--prefer-fewer chooses among the model's executions: it goes with --select rollout")
+    return c
 
 
 def plan_choice(args) -> tuple[str, int]:

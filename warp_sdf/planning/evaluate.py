@@ -55,6 +55,11 @@ def _settings(args) -> dict:
         out["select"] = select  # likewise only when not the paper's rule
     if shoot:
         out["shoot"] = shoot
+    from warp_sdf.planning.commands import prefer_fewer
+
+    fewer = prefer_fewer(args, select)
+    if fewer:
+        out["prefer_fewer"] = fewer  # only when set: earlier rows keep their settings (and resume)
     device = getattr(args, "device", "cpu") or "cpu"
     if device != "cpu":
         out["device"] = device  # as for the hang evaluation: CPU runs keep their settings (and resume)
@@ -89,7 +94,7 @@ def _solve_scene(job: tuple) -> dict:
     dyn = _model()
     cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
                      max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
-                     shoot_iterations=int(settings.get("shoot", 0)))
+                     shoot_iterations=int(settings.get("shoot", 0)), prefer_fewer=float(settings.get("prefer_fewer", 0.0)))
     t0 = time.perf_counter()
     try:
         out = plan_and_check(scene, dyn, cfg, model=dyn.describe(), device=settings.get("device", "cpu"))
@@ -282,6 +287,8 @@ def _label(s: dict, short: bool = False) -> str:
         abl += f", {st['select']} choice"
     if st.get("shoot"):
         abl += f", shoot {st['shoot']}"
+    if st.get("prefer_fewer"):
+        abl += f", fewer pushes at {st['prefer_fewer']:g}"
     model = Path(st["model"]).stem if str(st["model"]).endswith(".pt") else st["model"]
     if model == "default":  # runs before the default became F_rigid: the planning-time F_flow
         model = "plan"
@@ -309,9 +316,10 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
     parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
                         help="other finished evaluations to put in the same report")
-    from warp_sdf.planning.commands import add_plan_choice_arguments
+    from warp_sdf.planning.commands import add_plan_choice_arguments, add_prefer_fewer_argument
 
     add_plan_choice_arguments(parser)
+    add_prefer_fewer_argument(parser)
     parser.add_argument("--device", default="cpu",
                         help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")

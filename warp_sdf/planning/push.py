@@ -153,6 +153,13 @@ class PushConfig:
             the one the model itself expects to work; with a model whose open-loop execution
             tracks the simulator, the rollout is the better judge.
         select_slack: that bound on the other constraints, in units of their tolerances.
+        prefer_fewer: with ``select="rollout"``: when > 0, the rollout choice is made in the node
+            with the fewest push phases whose best candidate's execution by the model covers at
+            least this much of the goal (over all nodes as before when none does). Off (0) by
+            default: measured on the two-push scenes of the Fig. 3 boxes
+            (``scripts/push_selection_study.py``), one push executed by the model at >= 95 %
+            beats the two-push plan in Newton more often than not (docs/results.md), not yet
+            evaluated on whole evaluations.
         shoot_iterations, shoot_keep: with ``select="rollout"`` and iterations > 0, the
             ``shoot_keep`` restarts of a node whose model execution covers the goal best are
             improved by :func:`shoot_push` (single shooting through the model) and kept where
@@ -204,6 +211,7 @@ class PushConfig:
         max_step=1.5, mu0=1.0, mu_growth=4.0, violation_shrink=0.5, prune=(), enough_feasible=1))
     select: str = "violation"
     select_slack: float = 2.0
+    prefer_fewer: float = 0.0
     shoot_iterations: int = 0
     shoot_keep: int = 4
     dtype: torch.dtype = torch.float32
@@ -211,6 +219,8 @@ class PushConfig:
     def __post_init__(self):
         if self.select not in ("violation", "rollout"):
             raise ValueError(f"select must be 'violation' or 'rollout', got {self.select!r}")
+        if not 0.0 <= self.prefer_fewer <= 1.0:
+            raise ValueError(f"prefer_fewer is a goal coverage in [0, 1], got {self.prefer_fewer}")
 
     def grid(self) -> ws.Grid:
         return ws.Grid(self.grid_lo, self.grid_hi, self.grid_shape)

@@ -125,10 +125,12 @@ def search_phases(solve: Callable[[int], NodeResult], max_push_phases: int = 2) 
     return nodes
 
 
-def _pick(nodes: list, select: str = "violation", slack: float = 2.0) -> tuple:
+def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_fewer: float = 0.0) -> tuple:
     """(node, restart) of the plan: the best feasible restart by cost, else (``select="violation"``)
     the least violating one, or (``"rollout"``) the one whose open-loop execution in the model covers
-    the goal best among those whose other constraints are within ``slack`` (ties by violation)."""
+    the goal best among those whose other constraints are within ``slack`` (ties by violation); with
+    ``prefer_fewer`` > 0, that choice is made in the first node (fewest pushes) whose best candidate
+    covers at least ``prefer_fewer``, over all nodes if none does."""
     feas = [(n.cost[n.best], i) for i, n in enumerate(nodes) if n.feasible]
     if feas:
         i = min(feas)[1]
@@ -138,6 +140,12 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0) -> tuple:
                  for b in range(len(n.violation))
                  if np.isfinite(n.rollout_coverage[b]) and n.violation_other is not None
                  and n.violation_other[b] <= slack]
+        if cands and prefer_fewer > 0:
+            for i in range(len(nodes)):  # nodes are in order of push count
+                mine = [c for c in cands if c[2] == i]
+                if mine and -min(mine)[0] >= prefer_fewer:
+                    cands = mine
+                    break
         if cands:
             _, _, i, b = min(cands)
             return nodes[i], int(b)
@@ -167,7 +175,7 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
         return solve_push_node(scene, dynamics, pushes, cfg, device=device, progress=cb)
 
     nodes = search_phases(solve, cfg.max_push_phases)
-    node, b = _pick(nodes, cfg.select, cfg.select_slack)
+    node, b = _pick(nodes, cfg.select, cfg.select_slack, cfg.prefer_fewer)
     tol = cfg.solver.violation_tol
     constraints = {k: float(v[b]) for k, v in node.term_max.items()}
     values = {k: float(np.abs(node.values[k][b]).max()) for k in node.term_max}

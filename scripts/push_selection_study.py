@@ -116,16 +116,19 @@ def analyse(study: Path, eval_rows: dict, settings: dict, sure: float = 0.95) ->
         chosen = r["chosen"]["coverage"]
         rules["chosen (today's rule)"].append(chosen)
         one = best.get(1)
+        feasible = any(n["feasible"] for n in r["nodes"])  # then every rule takes the feasible plan (search._pick)
         rules[f"one push when the model's execution covers >= {sure:.2f}"].append(
-            one["coverage"] if one is not None and one["model_coverage"] >= sure else chosen)
+            one["coverage"] if one is not None and one["model_coverage"] >= sure and not feasible else chosen)
         deep = []
         for n in r["nodes"]:
             if n["best"] is not None:
                 pose = n["model_final_pose"][n["best"]["restart"]]
                 deep.append((margin(scene, pose) if np.all(np.isfinite(pose)) else -np.inf, n["best"]["coverage"]))
-        rules["the node best whose model execution ends deepest in the goal"].append(max(deep)[1] if deep else chosen)
+        rules["the node best whose model execution ends deepest in the goal"].append(
+            max(deep)[1] if deep and not feasible else chosen)
         rules["best node in Newton (oracle)"].append(max([b["coverage"] for b in best.values()] + [chosen]))
     base = np.array(rules["chosen (today's rule)"])
+    print(f"{sum(any(n['feasible'] for n in r['nodes']) for r in rows)} of them with a feasible node (kept by every rule)")
     print(f"{len(rows)} scenes; eval rows' coverage (the original run) median "
           f"{100 * np.median([eval_rows[r['index']]['coverage'] for r in rows]):.1f} %, replanned chosen median "
           f"{100 * np.median(base):.1f} %")

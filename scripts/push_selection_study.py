@@ -34,12 +34,9 @@ import numpy as np
 
 
 def _init(model: str, threads: int) -> None:
-    import torch
-
     from warp_sdf.planning._runner import init_worker
 
     init_worker(model, threads)
-    torch.set_num_threads(threads)
 
 
 def _best(node, slack: float):
@@ -52,25 +49,18 @@ def _best(node, slack: float):
 
 def _one(job):
     settings, index = job
-    from warp_sdf.planning._runner import WORKER
-    from warp_sdf.planning.commands import load_model
-    from warp_sdf.planning.evaluate import eval_scene
-    from warp_sdf.planning.pipeline import config_for
+    from warp_sdf.planning.evaluate import _model, eval_scene, scene_config
     from warp_sdf.planning.push import solve_push_node
     from warp_sdf.planning.search import _pick, search_phases
     from warp_sdf.sim import check as sim_check
 
-    if "model" not in WORKER:
-        WORKER["model"] = load_model(settings["model"], "cpu")
-    dyn = WORKER["model"]
+    dyn = _model()  # the worker's model (init_worker named it), on the CPU
     scene = eval_scene(settings, index)
-    cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
-                     max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
-                     shoot_iterations=int(settings.get("shoot", 0)))
+    cfg = scene_config(settings, dyn)
     t0 = time.perf_counter()
     nodes = search_phases(lambda k: solve_push_node(scene, dyn, k, cfg, device="cpu"), cfg.max_push_phases)
     plan_s = time.perf_counter() - t0
-    chosen_node, chosen_b = _pick(nodes, cfg.select, cfg.select_slack)
+    chosen_node, chosen_b = _pick(nodes, cfg.select, cfg.select_slack, cfg.prefer_fewer)
 
     def execute(node, b):
         r = sim_check.check_push_plan(scene.check_dict(), node.pusher_xy[b][1:], pusher_xy0=scene.pusher_xy0,

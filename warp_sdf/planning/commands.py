@@ -28,8 +28,8 @@ __all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_S
 
 
 #: The commands' planner (``plan push``, ``eval push-plan``, ``bench plan``, ``demo``), the best measured
-#: (docs/results.md, Fig. 3: on 24 + 24 unseen scenes median coverage 99.2 / 94.4 % against the paper's
-#: form's 64.3 / 73.9 %, ahead on 33 of the 48): F_rigid (:func:`default_model`), the plan chosen by the
+#: (docs/results.md, Fig. 3: on 50 + 50 generated scenes median coverage 99.3 / 92.6 %; on the first 25 + 25
+#: the paper's form 67.3 / 75.9 %, the default ahead on 33 of those 50): F_rigid (:func:`default_model`), the plan chosen by the
 #: model's own execution when no restart is feasible, and 30 shooting steps through the model. The paper's
 #: planner is ``--model plan --select violation`` (the library's :class:`~warp_sdf.planning.push.PushConfig`
 #: defaults are the paper's rule).

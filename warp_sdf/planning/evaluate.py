@@ -41,7 +41,7 @@ MISS_BELOW = 0.9
 
 
 def _settings(args) -> dict:
-    from warp_sdf.planning.commands import default_model, plan_choice
+    from warp_sdf.planning.commands import default_model, plan_choice, prefer_fewer
 
     # the model as resolved: rows of runs whose "model" says "default" (the default before F_rigid) resume
     # only under their own settings, never under today's default
@@ -55,8 +55,6 @@ def _settings(args) -> dict:
         out["select"] = select  # likewise only when not the paper's rule
     if shoot:
         out["shoot"] = shoot
-    from warp_sdf.planning.commands import prefer_fewer
-
     fewer = prefer_fewer(args, select)
     if fewer:
         out["prefer_fewer"] = fewer  # only when set: earlier rows keep their settings (and resume)
@@ -84,17 +82,25 @@ def _model():
     return WORKER["model"]
 
 
+def scene_config(settings: dict, dynamics):
+    """The planner's config of an evaluation's settings (:func:`~warp_sdf.planning.pipeline.config_for`)."""
+    from warp_sdf.planning.pipeline import config_for
+
+    return config_for(dynamics, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
+                      max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
+                      shoot_iterations=int(settings.get("shoot", 0)),
+                      prefer_fewer=float(settings.get("prefer_fewer", 0.0)))
+
+
 def _solve_scene(job: tuple) -> dict:
     """One scene: plan, execute, the JSON row (never raises for an unsolvable scene)."""
     settings, index = job
-    from warp_sdf.planning.pipeline import config_for, plan_and_check
+    from warp_sdf.planning.pipeline import plan_and_check
 
     scene = eval_scene(settings, index)
     WORKER["device"] = settings.get("device", "cpu")
     dyn = _model()
-    cfg = config_for(dyn, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
-                     max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
-                     shoot_iterations=int(settings.get("shoot", 0)), prefer_fewer=float(settings.get("prefer_fewer", 0.0)))
+    cfg = scene_config(settings, dyn)
     t0 = time.perf_counter()
     try:
         out = plan_and_check(scene, dyn, cfg, model=dyn.describe(), device=settings.get("device", "cpu"))
@@ -260,7 +266,7 @@ def write_report(summaries: list, rows_of: list, report: Path) -> Path:
         k = (s.get("by_pushes") or {}).get(n)
         return "" if k is None else f"{k['scenes']}, {100 * k['median']:.1f} %, {100 * k['mean']:.1f} %"
     for s in summaries:
-        if s.get("scenes") and "misses" in s:
+        if s.get("scenes"):
             judged = f"{s['misses_model']} of {s['misses_judged']}" if s["misses_judged"] else "(not recorded)"
             lines.append(f"| {_label(s)} | {pushes(s, '1')} | {pushes(s, '2')} | {s['misses']} of {s['scenes']} "
                          f"| {judged} |")

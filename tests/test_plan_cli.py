@@ -153,6 +153,7 @@ def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
     assert len(rows) == 1
     row = json.loads(rows[0])
     assert 0.0 <= row["coverage"] <= 1.0 and row["verdict"] in ("solved", "infeasible")
+    assert [c["pushes"] for c in row["candidates"]] == [1] and len(row["candidates"][0]["pusher_xy"]) == 4
     summary = json.loads(out.read_text())
     assert summary["scenes"] == 1 and summary["by_kind"]["box"]["scenes"] == 1
     assert (tmp_path / "rep" / "report.md").exists() and (tmp_path / "rep" / "coverage_boxplot.png").exists()

@@ -288,6 +288,15 @@ def test_unreachable_goal_is_infeasible_not_an_error():
     assert math.isfinite(plan.violation) and plan.violation > 1.0
     assert plan.pusher_xy.shape == (cfg.free_steps + cfg.push_steps, 2) and np.all(np.isfinite(plan.pusher_xy))
     assert plan.summary()["verdict"] == "infeasible"
+    # every restart is kept for a later study of the choice (eval push-plan rows), the chosen one among them
+    from warp_sdf.planning.evaluate import candidates
+
+    cands = json.loads(json.dumps(candidates(plan)))
+    assert [c["pushes"] for c in cands] == [1]
+    xy = np.array(cands[0]["pusher_xy"])
+    assert xy.shape == (len(cands[0]["violation"]),) + plan.pusher_xy.shape
+    assert np.abs(xy - plan.pusher_xy).max(axis=(1, 2)).min() <= 1e-5
+    assert min(cands[0]["violation"]) <= plan.violation + 1e-9
 
 
 def test_rollout_selection_picks_the_best_execution_of_an_infeasible_search():
@@ -315,6 +324,11 @@ def test_rollout_selection_picks_the_best_execution_of_an_infeasible_search():
     assert _pick([a, b], "rollout", slack=2.0, prefer_fewer=0.95) == (b, 0)
     assert _pick([a, b], "rollout", slack=2.0, prefer_fewer=0.999) == (b, 0)
     assert _pick([a, b, c], "rollout", prefer_fewer=0.85) == (c, 0)  # a feasible restart still wins
+    # two executions fully in the goal differ only by rounding: the less violating one is taken
+    one = node([12.9], [1 - 6e-16], [0.5])
+    two = node([120.0, 130.0], [1 - 2e-16, 0.97], [0.5, 0.5])
+    assert _pick([one, two], "rollout") == (one, 0)
+    assert _pick([node([12.9], [0.9999], [0.5]), two], "rollout")[0] is two  # a real difference still counts
     with pytest.raises(ValueError, match="select"):
         _config(select="best")
 

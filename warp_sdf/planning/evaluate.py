@@ -114,11 +114,23 @@ def _solve_scene(job: tuple) -> dict:
            "predicted_final_pose": p.predicted_final_pose.tolist(),
            "simulated_final_pose": out.check.final_pose.tolist(), "plan_seconds": out.plan_seconds,
            "check_seconds": out.check_seconds, "seconds": time.perf_counter() - t0,
-           "pusher_xy": p.pusher_xy.tolist()}
+           "pusher_xy": p.pusher_xy.tolist(), "candidates": candidates(p)}
     if scene.obstacles:
         row.update(obstacles=[o.to_dict() for o in scene.obstacles], pusher_clearance=out.check.pusher_clearance,
                    object_in_obstacle=out.check.object_in_obstacle, obstacle_hit=out.check.obstacle_hit)
     return row
+
+
+def candidates(plan) -> list:
+    """Every restart of every node of ``plan``, for studies of the choice among them without replanning:
+    per node its push count and, per restart, the violation, the violation of the terms other than H_F
+    and H_g (the rollout choice's filter), the model's execution coverage and the pusher path (0.01 mm)."""
+    out = []
+    for node, xy in zip(plan.nodes, plan.candidate_pusher_xy):
+        out.append({"pushes": len(node["phases"]) // 2, "violation": node["violation"],
+                    "violation_other": node.get("violation_other"), "rollout_coverage": node["rollout_coverage"],
+                    "pusher_xy": np.round(np.asarray(xy, dtype=np.float64), 5).tolist()})
+    return out
 
 
 def _model_describe(model: str | None) -> str:

@@ -70,6 +70,9 @@ class PushPlan:
     dt: float
     seconds: float
     nodes: list = field(default_factory=list)
+    candidate_pusher_xy: list = field(default_factory=list)
+    """Per node of ``nodes``, ``(B, N, 2)`` every restart's pusher path (as ``pusher_xy``): what a study of
+    another choice among them executes (not in :meth:`summary`)."""
 
     @property
     def solved(self) -> bool:
@@ -103,6 +106,7 @@ def _node_summary(node: NodeResult) -> dict:
             "cost": node.cost.tolist(), "iterations": node.iterations.tolist(), "pruned": node.pruned.tolist(),
             "refined": node.refined.tolist(), "rollout_coverage": [None if np.isnan(v) else float(v)
                                                                    for v in node.rollout_coverage],
+            **({"violation_other": node.violation_other.tolist()} if node.violation_other is not None else {}),
             "seconds": node.seconds, "timing": node.timing,
             **({"shot": node.shot.tolist()} if node.shot is not None and node.shot.any() else {})}
 
@@ -125,10 +129,17 @@ def search_phases(solve: Callable[[int], NodeResult], max_push_phases: int = 2) 
     return nodes
 
 
+COVERAGE_TIE = 1e-6
+"""Goal coverages closer than this rank as equal in the rollout choice (then the least violation wins):
+coverage is an area ratio, and two executions that both end fully inside the goal differ by rounding
+(1 - 2e-16 against 1 - 6e-16), which must not decide between them."""
+
+
 def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_fewer: float = 0.0) -> tuple:
     """(node, restart) of the plan: the best feasible restart by cost, else (``select="violation"``)
     the least violating one, or (``"rollout"``) the one whose open-loop execution in the model covers
-    the goal best among those whose other constraints are within ``slack`` (ties by violation); with
+    the goal best among those whose other constraints are within ``slack`` (coverages equal to
+    :data:`COVERAGE_TIE`; ties by violation); with
     ``prefer_fewer`` > 0, that choice is made in the first node (fewest pushes) whose best candidate
     covers at least ``prefer_fewer``, over all nodes if none does."""
     feas = [(n.cost[n.best], i) for i, n in enumerate(nodes) if n.feasible]
@@ -136,7 +147,7 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_few
         i = min(feas)[1]
         return nodes[i], nodes[i].best
     if select == "rollout":
-        cands = [(-float(n.rollout_coverage[b]), float(n.violation[b]), i, b) for i, n in enumerate(nodes)
+        cands = [(-float(np.round(n.rollout_coverage[b] / COVERAGE_TIE)) * COVERAGE_TIE, float(n.violation[b]), i, b) for i, n in enumerate(nodes)
                  for b in range(len(n.violation))
                  if np.isfinite(n.rollout_coverage[b]) and n.violation_other is not None
                  and n.violation_other[b] <= slack]
@@ -189,4 +200,5 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
                     violation=viol,
                     cost=float(node.cost[b]), constraints=constraints, constraint_values=values,
                     tolerances=tolerances, restart=node.restarts[b].tolist(), dt=float(cfg.dt),
-                    seconds=time.perf_counter() - t0, nodes=[_node_summary(n) for n in nodes])
+                    seconds=time.perf_counter() - t0, nodes=[_node_summary(n) for n in nodes],
+                    candidate_pusher_xy=[n.pusher_xy[:, 1:].copy() for n in nodes])

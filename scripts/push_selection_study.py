@@ -14,6 +14,9 @@ one-push plan keep it under such a rule, so only the two-push scenes need replan
         --out study_box.jsonl --workers 2
     python scripts/push_selection_study.py --rows ... --out study_box.jsonl --analyse   # the rules' scores
 
+Rows of `eval push-plan` from c53ded6 on keep every restart (``candidates``): ``--from-rows`` then executes
+each node's best candidate from them, with no replanning (seconds a scene instead of minutes).
+
 One JSON line per scene (resumable: scenes already in OUT are skipped): the evaluation's coverage, the
 replanned chosen plan's (node, restart, coverage in Newton, the model's coverage), and per node its best
 candidate's push count, restart, the model's coverage, violation, coverage in Newton; and per node every
@@ -39,12 +42,52 @@ def _init(model: str, threads: int) -> None:
     init_worker(model, threads)
 
 
-def _best(node, slack: float):
-    """The node's best candidate by the rollout rule (None if none is within the slack)."""
-    c = [(-float(node.rollout_coverage[b]), float(node.violation[b]), b) for b in range(len(node.violation))
-         if np.isfinite(node.rollout_coverage[b]) and node.violation_other is not None
-         and node.violation_other[b] <= slack]
+def _best(coverage, violation, other, slack: float):
+    """Index of the node's best candidate by the rollout rule (None if none is within the slack)."""
+    from warp_sdf.planning.search import rollout_key
+
+    nan = float("nan")
+    c = [(*rollout_key(coverage[b], violation[b]), b) for b in range(len(violation))
+         if coverage[b] is not None and np.isfinite(coverage[b] if coverage[b] is not None else nan)
+         and other is not None and other[b] <= slack]
     return None if not c else min(c)[2]
+
+
+def _from_row(job):
+    """A study row from an evaluation row that kept its candidates (no replanning): each node's best
+    candidate executed in Newton; the chosen plan is the row's."""
+    settings, r = job
+    from warp_sdf.planning.evaluate import eval_scene
+    from warp_sdf.planning.push import PushConfig
+    from warp_sdf.sim import check as sim_check
+
+    scene = eval_scene(settings, r["index"])
+    slack = PushConfig().select_slack
+    dt = float(PushConfig().dt)
+    row = {"index": int(r["index"]), "plan_seconds": r["plan_seconds"], "from_rows": True, "nodes": []}
+    chosen_xy = np.asarray(r["pusher_xy"])
+    chosen = None
+    for k, n in enumerate(r["candidates"]):
+        xy = np.asarray(n["pusher_xy"])
+        gap = np.abs(xy - chosen_xy[None]).max(axis=(1, 2)) if xy.shape[1:] == chosen_xy.shape else None
+        if gap is not None and gap.min() <= 2e-5 and chosen is None:
+            b = int(gap.argmin())
+            chosen = {"node": k, "pushes": n["pushes"], "restart": b, "model_coverage": n["rollout_coverage"][b],
+                      "violation": n["violation"][b], "coverage": r["coverage"]}
+        b = _best(n["rollout_coverage"], n["violation"], n.get("violation_other"), slack)
+        best = None
+        if b is not None:
+            res = sim_check.check_push_plan(scene.check_dict(), xy[b], pusher_xy0=scene.pusher_xy0, dt=dt)
+            best = {"restart": int(b), "model_coverage": n["rollout_coverage"][b], "violation": n["violation"][b],
+                    "coverage": float(res.coverage)}
+        row["nodes"].append({"pushes": n["pushes"], "feasible": bool(n.get("feasible", False)), "best": best,
+                             "model_coverage": n["rollout_coverage"], "violation": n["violation"],
+                             "model_final_pose": [[np.nan] * 3 if p is None else p for p in n["rollout_final_pose"]],
+                             "violation_other": n.get("violation_other")})
+    if chosen is None:
+        raise ValueError(f"scene {r['index']}: the row's plan is none of its candidates")
+    row["chosen"] = chosen
+    return row
 
 
 def _one(job):
@@ -74,7 +117,7 @@ def _one(job):
                       "coverage": execute(chosen_node, chosen_b)},
            "nodes": []}
     for n in nodes:
-        b = _best(n, cfg.select_slack)
+        b = _best([float(v) for v in n.rollout_coverage], n.violation, n.violation_other, cfg.select_slack)
         best = None if b is None else {"restart": int(b), "model_coverage": float(n.rollout_coverage[b]),
                                        "violation": float(n.violation[b]), "coverage": execute(n, b)}
         row["nodes"].append({"pushes": len(n.phases) // 2, "feasible": bool(n.feasible), "best": best,
@@ -138,6 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--analyse", action="store_true", help="score node-choice rules on OUT (no planning)")
+    ap.add_argument("--from-rows", action="store_true",
+                    help="no replanning: the candidates the evaluation's rows kept (eval push-plan since c53ded6)")
     ap.add_argument("--sure", type=float, default=0.95, help="the one-push rule's threshold on the model's coverage")
     args = ap.parse_args(argv)
     rows = {}
@@ -160,9 +205,17 @@ def main(argv=None) -> int:
     if out.exists():
         done = {json.loads(l)["index"] for l in out.read_text().splitlines() if l.strip()}
     todo = [i for i in todo if i not in done]
-    print(f"{len(todo)} scene(s) to replan ({len(done)} in {out})", file=sys.stderr)
-    with mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(settings["model"], 1)) as pool:
-        for row in pool.imap_unordered(_one, [(settings, i) for i in todo]):
+    if args.from_rows:
+        missing = [i for i in todo if "candidates" not in rows[i]]
+        if missing:
+            print(f"error: {len(missing)} row(s) kept no candidates (e.g. scene {missing[0]}): replan without "
+                  "--from-rows", file=sys.stderr)
+            return 2
+    print(f"{len(todo)} scene(s) to {'execute' if args.from_rows else 'replan'} ({len(done)} in {out})", file=sys.stderr)
+    fn, jobs = (_from_row, [(settings, rows[i]) for i in todo]) if args.from_rows else (_one, [(settings, i) for i in todo])
+    init = (None, ()) if args.from_rows else (_init, (settings["model"], 1))
+    with mp.get_context("spawn").Pool(args.workers, initializer=init[0], initargs=init[1]) as pool:
+        for row in pool.imap_unordered(fn, jobs):
             row["eval_coverage"] = rows[row["index"]]["coverage"]
             with out.open("a") as f:
                 f.write(json.dumps(row) + "\n")

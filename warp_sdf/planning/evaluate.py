@@ -124,12 +124,15 @@ def _solve_scene(job: tuple) -> dict:
 def candidates(plan) -> list:
     """Every restart of every node of ``plan``, for studies of the choice among them without replanning:
     per node its push count and, per restart, the violation, the violation of the terms other than H_F
-    and H_g (the rollout choice's filter), the model's execution coverage and the pusher path (0.01 mm)."""
+    and H_g (the rollout choice's filter), the model's execution coverage and final pose (None: not
+    executed) and the pusher path (0.01 mm)."""
     out = []
-    for node, xy in zip(plan.nodes, plan.candidate_pusher_xy):
-        out.append({"pushes": len(node["phases"]) // 2, "violation": node["violation"],
+    for node, c in zip(plan.nodes, plan.candidates):
+        pose = [None if not np.all(np.isfinite(p)) else [float(v) for v in p] for p in c["rollout_final_pose"]]
+        out.append({"pushes": len(node["phases"]) // 2, "feasible": node["feasible"], "violation": node["violation"],
                     "violation_other": node.get("violation_other"), "rollout_coverage": node["rollout_coverage"],
-                    "pusher_xy": np.round(np.asarray(xy, dtype=np.float64), 5).tolist()})
+                    "rollout_final_pose": pose,
+                    "pusher_xy": np.round(np.asarray(c["pusher_xy"], dtype=np.float64), 5).tolist()})
     return out
 
 

@@ -70,9 +70,10 @@ class PushPlan:
     dt: float
     seconds: float
     nodes: list = field(default_factory=list)
-    candidate_pusher_xy: list = field(default_factory=list)
-    """Per node of ``nodes``, ``(B, N, 2)`` every restart's pusher path (as ``pusher_xy``): what a study of
-    another choice among them executes (not in :meth:`summary`)."""
+    candidates: list = field(default_factory=list)
+    """Per node of ``nodes``, every restart's ``"pusher_xy"`` ``(B, N, 2)`` (as ``pusher_xy``) and
+    ``"rollout_final_pose"`` ``(B, 3)`` (NaN: not executed): what a study of another choice among them
+    executes (not in :meth:`summary`)."""
 
     @property
     def solved(self) -> bool:
@@ -135,6 +136,12 @@ coverage is an area ratio, and two executions that both end fully inside the goa
 (1 - 2e-16 against 1 - 6e-16), which must not decide between them."""
 
 
+def rollout_key(coverage: float, violation: float) -> tuple:
+    """The rollout choice's order (smaller is better): the model's goal coverage, equal within
+    :data:`COVERAGE_TIE`, then the violation."""
+    return (-float(np.round(coverage / COVERAGE_TIE)) * COVERAGE_TIE, float(violation))
+
+
 def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_fewer: float = 0.0) -> tuple:
     """(node, restart) of the plan: the best feasible restart by cost, else (``select="violation"``)
     the least violating one, or (``"rollout"``) the one whose open-loop execution in the model covers
@@ -147,7 +154,7 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_few
         i = min(feas)[1]
         return nodes[i], nodes[i].best
     if select == "rollout":
-        cands = [(-float(np.round(n.rollout_coverage[b] / COVERAGE_TIE)) * COVERAGE_TIE, float(n.violation[b]), i, b) for i, n in enumerate(nodes)
+        cands = [(*rollout_key(n.rollout_coverage[b], n.violation[b]), i, b) for i, n in enumerate(nodes)
                  for b in range(len(n.violation))
                  if np.isfinite(n.rollout_coverage[b]) and n.violation_other is not None
                  and n.violation_other[b] <= slack]
@@ -201,4 +208,7 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
                     cost=float(node.cost[b]), constraints=constraints, constraint_values=values,
                     tolerances=tolerances, restart=node.restarts[b].tolist(), dt=float(cfg.dt),
                     seconds=time.perf_counter() - t0, nodes=[_node_summary(n) for n in nodes],
-                    candidate_pusher_xy=[n.pusher_xy[:, 1:].copy() for n in nodes])
+                    candidates=[{"pusher_xy": n.pusher_xy[:, 1:].copy(),
+                                 "rollout_final_pose": (np.full((len(n.violation), 3), np.nan) if n.rollout_pose is None
+                                                        else np.asarray(n.rollout_pose)[:, -1].copy())}
+                                for n in nodes])

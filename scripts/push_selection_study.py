@@ -15,7 +15,9 @@ one-push plan keep it under such a rule, so only the two-push scenes need replan
     python scripts/push_selection_study.py --rows ... --out study_box.jsonl --analyse   # the rules' scores
 
 Rows of `eval push-plan` from c53ded6 on keep every restart (``candidates``): ``--from-rows`` then executes
-each node's best candidate from them, with no replanning (seconds a scene instead of minutes).
+each node's best candidate from them, with no replanning (seconds a scene instead of minutes); the chosen
+plan is then the evaluation's own, and ``rerun_gap`` says how far Newton moves when the same restart's path,
+kept to 0.01 mm, is executed again.
 
 One JSON line per scene (resumable: scenes already in OUT are skipped): the evaluation's coverage, the
 replanned chosen plan's (node, restart, coverage in Newton, the model's coverage), and per node its best
@@ -43,27 +45,29 @@ def _init(model: str, threads: int) -> None:
 
 
 def _best(coverage, violation, other, slack: float):
-    """Index of the node's best candidate by the rollout rule (None if none is within the slack)."""
+    """Index of the node's best candidate by the rollout rule (None if none is within the slack); a
+    value stored as None (NaN in the planner) never qualifies."""
     from warp_sdf.planning.search import rollout_key
 
-    nan = float("nan")
-    c = [(*rollout_key(coverage[b], violation[b]), b) for b in range(len(violation))
-         if coverage[b] is not None and np.isfinite(coverage[b] if coverage[b] is not None else nan)
-         and other is not None and other[b] <= slack]
+    def num(v):
+        return np.inf if v is None else float(v)
+
+    if other is None:
+        return None
+    c = [(*rollout_key(num(coverage[b]), num(violation[b])), b) for b in range(len(violation))
+         if np.isfinite(num(coverage[b])) and num(other[b]) <= slack]
     return None if not c else min(c)[2]
 
 
 def _from_row(job):
     """A study row from an evaluation row that kept its candidates (no replanning): each node's best
-    candidate executed in Newton; the chosen plan is the row's."""
+    candidate executed in Newton; the chosen plan is the row's (its Newton coverage as evaluated)."""
     settings, r = job
-    from warp_sdf.planning.evaluate import eval_scene
-    from warp_sdf.planning.push import PushConfig
+    from warp_sdf.planning.evaluate import eval_scene, scene_config
     from warp_sdf.sim import check as sim_check
 
     scene = eval_scene(settings, r["index"])
-    slack = PushConfig().select_slack
-    dt = float(PushConfig().dt)
+    cfg = scene_config(settings, None)  # slack and dt as the evaluation had them (no model needed for those)
     row = {"index": int(r["index"]), "plan_seconds": r["plan_seconds"], "from_rows": True, "nodes": []}
     chosen_xy = np.asarray(r["pusher_xy"])
     chosen = None
@@ -74,10 +78,10 @@ def _from_row(job):
             b = int(gap.argmin())
             chosen = {"node": k, "pushes": n["pushes"], "restart": b, "model_coverage": n["rollout_coverage"][b],
                       "violation": n["violation"][b], "coverage": r["coverage"]}
-        b = _best(n["rollout_coverage"], n["violation"], n.get("violation_other"), slack)
+        b = _best(n["rollout_coverage"], n["violation"], n.get("violation_other"), cfg.select_slack)
         best = None
         if b is not None:
-            res = sim_check.check_push_plan(scene.check_dict(), xy[b], pusher_xy0=scene.pusher_xy0, dt=dt)
+            res = sim_check.check_push_plan(scene.check_dict(), xy[b], pusher_xy0=scene.pusher_xy0, dt=float(cfg.dt))
             best = {"restart": int(b), "model_coverage": n["rollout_coverage"][b], "violation": n["violation"][b],
                     "coverage": float(res.coverage)}
         row["nodes"].append({"pushes": n["pushes"], "feasible": bool(n.get("feasible", False)), "best": best,
@@ -85,7 +89,11 @@ def _from_row(job):
                              "model_final_pose": [[np.nan] * 3 if p is None else p for p in n["rollout_final_pose"]],
                              "violation_other": n.get("violation_other")})
     if chosen is None:
-        raise ValueError(f"scene {r['index']}: the row's plan is none of its candidates")
+        return {"index": int(r["index"]), "error": "the row's plan is none of its candidates"}
+    # the same path re-executed (paths are kept to 0.01 mm): how far Newton moves under that rounding
+    same = row["nodes"][chosen["node"]]["best"]
+    if same is not None and same["restart"] == chosen["restart"]:
+        row["rerun_gap"] = abs(same["coverage"] - chosen["coverage"])
     row["chosen"] = chosen
     return row
 
@@ -160,10 +168,15 @@ def analyse(study: Path, eval_rows: dict, settings: dict, sure: float = 0.95) ->
         rules["the node best whose model execution ends deepest in the goal"].append(
             max(deep)[1] if deep and not feasible else chosen)
         rules["best node in Newton (oracle)"].append(max([b["coverage"] for b in best.values()] + [chosen]))
+    gaps = [r["rerun_gap"] for r in rows if "rerun_gap" in r]
+    if gaps:
+        print(f"the chosen restart's path re-executed (kept to 0.01 mm): Newton coverage moves by median "
+              f"{100 * np.median(gaps):.2f}, at most {100 * max(gaps):.2f} points ({len(gaps)} scenes)")
     base = np.array(rules["chosen (today's rule)"])
     print(f"{sum(any(n['feasible'] for n in r['nodes']) for r in rows)} of them with a feasible node (kept by every rule)")
     print(f"{len(rows)} scenes; eval rows' coverage (the original run) median "
-          f"{100 * np.median([eval_rows[r['index']]['coverage'] for r in rows]):.1f} %, replanned chosen median "
+          f"{100 * np.median([eval_rows[r['index']]['coverage'] for r in rows]):.1f} %, "
+          f"{'the rows' if rows and rows[0].get('from_rows') else 'replanned'} chosen median "
           f"{100 * np.median(base):.1f} %")
     print("| rule | median | mean | >= 95 % | better / worse than today's |\n|---|---:|---:|---:|---:|")
     for name, c in rules.items():
@@ -206,6 +219,15 @@ def main(argv=None) -> int:
         done = {json.loads(l)["index"] for l in out.read_text().splitlines() if l.strip()}
     todo = [i for i in todo if i not in done]
     if args.from_rows:
+        failed = [i for i in todo if "error" in rows[i]]
+        if failed:
+            print(f"{len(failed)} scene(s) ended in an error in the evaluation (e.g. {failed[0]}): skipped", file=sys.stderr)
+            todo = [i for i in todo if i not in failed]
+        if settings.get("select") != "rollout":
+            print("error: --from-rows scores the rollout choice's candidates; these rows are "
+                  f"select={settings.get('select', 'violation')!r} (only feasible restarts were executed by the model)",
+                  file=sys.stderr)
+            return 2
         missing = [i for i in todo if "candidates" not in rows[i]]
         if missing:
             print(f"error: {len(missing)} row(s) kept no candidates (e.g. scene {missing[0]}): replan without "
@@ -216,6 +238,9 @@ def main(argv=None) -> int:
     init = (None, ()) if args.from_rows else (_init, (settings["model"], 1))
     with mp.get_context("spawn").Pool(args.workers, initializer=init[0], initargs=init[1]) as pool:
         for row in pool.imap_unordered(fn, jobs):
+            if "error" in row:
+                print(f"scene {row['index']}: {row['error']}: skipped", file=sys.stderr)
+                continue
             row["eval_coverage"] = rows[row["index"]]["coverage"]
             with out.open("a") as f:
                 f.write(json.dumps(row) + "\n")

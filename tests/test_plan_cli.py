@@ -3,6 +3,7 @@ line, the trained-checkpoint adapter, the demo's short form end to end (shipped 
 Newton check, recording, PNG)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -156,6 +157,20 @@ def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
     assert [c["pushes"] for c in row["candidates"]] == [1] and len(row["candidates"][0]["pusher_xy"]) == 4
     summary = json.loads(out.read_text())
     assert summary["scenes"] == 1 and summary["by_kind"]["box"]["scenes"] == 1
+    # the kept candidates let the node-choice study score the scene without replanning
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "push_selection_study.py"
+    spec = importlib.util.spec_from_file_location("push_selection_study", path)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    rows_path = tmp_path / "ev.json.scenes.jsonl"
+    assert study.main(["--rows", str(rows_path), "--from-rows", "--out", str(tmp_path / "st.jsonl")]) == 0
+    st = json.loads((tmp_path / "st.jsonl").read_text())
+    assert st["chosen"]["coverage"] == row["coverage"] and [n["pushes"] for n in st["nodes"]] == [1]
+    if st["nodes"][0]["best"] is not None and st["nodes"][0]["best"]["restart"] == st["chosen"]["restart"]:
+        assert st["rerun_gap"] <= 0.05
+    assert study.main(["--rows", str(rows_path), "--out", str(tmp_path / "st.jsonl"), "--analyse"]) == 0
     assert (tmp_path / "rep" / "report.md").exists() and (tmp_path / "rep" / "coverage_boxplot.png").exists()
     capsys.readouterr()
     assert cli.main(base) == 0  # resumes: the scene is already there

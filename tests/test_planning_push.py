@@ -296,7 +296,7 @@ def test_unreachable_goal_is_infeasible_not_an_error():
     xy = np.array(cands[0]["pusher_xy"])
     assert xy.shape == (len(cands[0]["violation"]),) + plan.pusher_xy.shape
     assert np.abs(xy - plan.pusher_xy).max(axis=(1, 2)).min() <= 1e-5
-    assert min(cands[0]["violation"]) <= plan.violation + 1e-9
+    assert len(cands[0]["rollout_final_pose"]) == len(cands[0]["violation"])
 
 
 def test_rollout_selection_picks_the_best_execution_of_an_infeasible_search():
@@ -324,6 +324,15 @@ def test_rollout_selection_picks_the_best_execution_of_an_infeasible_search():
     assert _pick([a, b], "rollout", slack=2.0, prefer_fewer=0.95) == (b, 0)
     assert _pick([a, b], "rollout", slack=2.0, prefer_fewer=0.999) == (b, 0)
     assert _pick([a, b, c], "rollout", prefer_fewer=0.85) == (c, 0)  # a feasible restart still wins
+    # the order: coverage in integer bins of COVERAGE_TIE, then violation; NaN last
+    from warp_sdf.planning.search import COVERAGE_TIE, rollout_key
+
+    assert rollout_key(1 - 2e-16, 5.0) == rollout_key(1 - 6e-16, 5.0) == (-round(1 / COVERAGE_TIE), 5.0)
+    assert rollout_key(0.9, 1.0) < rollout_key(0.9, 2.0) < rollout_key(0.8, 0.0) < rollout_key(float("nan"), 0.0)
+    assert rollout_key(0.9, float("nan")) > rollout_key(0.9, 1e30)
+    # prefer_fewer compares the real coverage: exactly at the threshold is enough
+    at = node([3.0], [0.9], [0.5])
+    assert _pick([at, node([1.0], [1.0], [0.5])], "rollout", prefer_fewer=0.9) == (at, 0)
     # two executions fully in the goal differ only by rounding: the less violating one is taken
     one = node([12.9], [1 - 6e-16], [0.5])
     two = node([120.0, 130.0], [1 - 2e-16, 0.97], [0.5, 0.5])

@@ -131,22 +131,24 @@ def search_phases(solve: Callable[[int], NodeResult], max_push_phases: int = 2) 
 
 
 COVERAGE_TIE = 1e-6
-"""Goal coverages closer than this rank as equal in the rollout choice (then the least violation wins):
+"""The rollout choice ranks goal coverages binned to multiples of this (then the least violation wins):
 coverage is an area ratio, and two executions that both end fully inside the goal differ by rounding
 (1 - 2e-16 against 1 - 6e-16), which must not decide between them."""
 
 
 def rollout_key(coverage: float, violation: float) -> tuple:
-    """The rollout choice's order (smaller is better): the model's goal coverage, equal within
-    :data:`COVERAGE_TIE`, then the violation."""
-    return (-float(np.round(coverage / COVERAGE_TIE)) * COVERAGE_TIE, float(violation))
+    """The rollout choice's order (smaller is better): the model's goal coverage binned to
+    :data:`COVERAGE_TIE` (an integer bin, so the key is exact), then the violation; a NaN coverage or
+    violation ranks last."""
+    c, v = float(coverage), float(violation)
+    return (-int(np.round(c / COVERAGE_TIE)) if np.isfinite(c) else 1, v if np.isfinite(v) else np.inf)
 
 
 def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_fewer: float = 0.0) -> tuple:
     """(node, restart) of the plan: the best feasible restart by cost, else (``select="violation"``)
     the least violating one, or (``"rollout"``) the one whose open-loop execution in the model covers
-    the goal best among those whose other constraints are within ``slack`` (coverages equal to
-    :data:`COVERAGE_TIE`; ties by violation); with
+    the goal best among those whose other constraints are within ``slack`` (coverages binned to
+    :data:`COVERAGE_TIE`, ties by violation: :func:`rollout_key`); with
     ``prefer_fewer`` > 0, that choice is made in the first node (fewest pushes) whose best candidate
     covers at least ``prefer_fewer``, over all nodes if none does."""
     feas = [(n.cost[n.best], i) for i, n in enumerate(nodes) if n.feasible]
@@ -161,7 +163,7 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_few
         if cands and prefer_fewer > 0:
             for i in range(len(nodes)):  # nodes are in order of push count
                 mine = [c for c in cands if c[2] == i]
-                if mine and -min(mine)[0] >= prefer_fewer:
+                if mine and max(float(nodes[i].rollout_coverage[c[3]]) for c in mine) >= prefer_fewer:
                     cands = mine
                     break
         if cands:

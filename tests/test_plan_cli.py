@@ -192,6 +192,9 @@ def test_eval_push_plan_device(tmp_path, capsys):
                          "--device", "cuda", "--no-progress"]) == 2
         assert "no CUDA device" in capsys.readouterr().err
         assert not (tmp_path / "e.json.scenes.jsonl").exists()
+    assert cli.main(["eval", "push-plan", "--scenes", "1", "--seed", "3", "--json", str(tmp_path / "t.json"),
+                     "--threads", "0", "--no-progress"]) == 2
+    assert "--threads must be at least 1" in capsys.readouterr().err and not (tmp_path / "t.json.scenes.jsonl").exists()
     args = argparse.Namespace(seed=3, shape="box", model=None, no_collision=False, no_contact=False, max_pushes=2,
                               device="cpu")
     assert "device" not in _settings(args)

@@ -68,7 +68,7 @@ def read_done(path: Path, key: str, also: tuple = ()) -> dict:
 
 
 def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict], model: str | None, *,
-               workers: int = 1, use_ray: bool = False, also_keys: tuple = (),
+               workers: int = 1, use_ray: bool = False, also_keys: tuple = (), threads: int | None = None,
                progress: bool = True, desc: str = "eval", postfix: Callable[[dict, dict], dict] | None = None) -> dict:
     """Solve every scene index not yet in ``rows_path``; returns ``index -> row`` of all finished ones.
 
@@ -77,6 +77,8 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
             module-level function for workers; it finds ``WORKER["model_name"]``.
         model: the model name or checkpoint each process loads (None: the shipped default).
         also_keys: keys of earlier spellings of ``settings`` whose rows resume this evaluation (:func:`read_done`).
+        threads: torch threads per process (default: every core with one worker, one per worker process;
+            two evaluations side by side on one machine want ``cores // 2`` each, or they oversubscribe it).
         postfix: ``postfix(done, row) -> dict`` for the progress bar.
     """
     import sys
@@ -135,7 +137,7 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
         elif workers == 1:
             import signal
 
-            init_worker(model, max(1, os.cpu_count() or 1))
+            init_worker(model, threads or max(1, os.cpu_count() or 1))
             signal.signal(signal.SIGINT, signal.default_int_handler)
             for job in jobs:
                 record(solve(job))
@@ -146,7 +148,7 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
             from warp_sdf._signals import sigterm_as_interrupt
 
             with sigterm_as_interrupt(), ctx.Pool(processes=min(workers, len(jobs)), initializer=init_worker,
-                                                  initargs=(model, 1)) as pool:
+                                                  initargs=(model, threads or 1)) as pool:
                 for row in pool.imap_unordered(solve, jobs):
                     record(row)
     finally:

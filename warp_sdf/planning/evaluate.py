@@ -160,7 +160,7 @@ def _legacy_keys(settings: dict) -> tuple:
 
 
 def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers: int = 1, use_ray: bool = False,
-                        progress: bool = True) -> list:
+                        progress: bool = True, threads: int | None = None) -> list:
     """Plan and execute scenes ``0 .. scenes-1``; rows appended to ``OUT.scenes.jsonl`` as they finish."""
     # "default" in the settings of runs before the default became F_rigid meant the planning-time F_flow with
     # the paper's rule: such rows resume `--model plan --select violation` (and a file of them, its own settings)
@@ -172,6 +172,7 @@ def evaluate_push_plans(settings: dict, scenes: int, out_json: Path, *, workers:
 
     done = run_scenes(settings, range(int(scenes)), Path(str(out_json) + ".scenes.jsonl"), _solve_scene,
                       model, workers=workers, use_ray=use_ray, progress=progress, also_keys=_legacy_keys(settings),
+                      threads=threads,
                       desc="eval push-plan", postfix=postfix)
     return [done[i] for i in sorted(done) if i < int(scenes)]
 
@@ -344,6 +345,8 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--device", default="cpu",
                         help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads per process (default: all cores with one worker, else 1 per worker)")
     parser.add_argument("--ray", action="store_true", help="run scenes as Ray tasks")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -353,6 +356,8 @@ def run(args) -> int:
         raise UsageError("--scenes must be at least 1")
     if args.workers < 1:
         raise UsageError("--workers must be at least 1")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError("--threads must be at least 1")
     from warp_sdf.training.train import resolve_device
 
     args.device = str(resolve_device(args.device))  # a missing GPU or an unknown name is refused here
@@ -360,7 +365,7 @@ def run(args) -> int:
     model = _model_describe(args.model)  # also fails on a bad checkpoint before any worker starts
     out = Path(args.json)
     rows = evaluate_push_plans(settings, args.scenes, out, workers=args.workers, use_ray=args.ray,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, threads=args.threads)
     summary = summarise(rows, settings, model)
     from warp_sdf.sim.storage import json_safe
 

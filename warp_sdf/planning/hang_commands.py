@@ -471,7 +471,7 @@ def _run_eval(args) -> int:
 
     done = run_scenes(settings, range(int(n)), Path(str(out) + ".scenes.jsonl"), _solve_scene, args.model,
                       workers=args.workers, use_ray=args.ray, progress=not args.no_progress,
-                      desc="eval hang-plan", postfix=postfix)
+                      threads=getattr(args, "threads", None), desc="eval hang-plan", postfix=postfix)
     rows = [done[i] for i in sorted(done) if i < int(n)]
     summary = summarise_hang(rows, settings, model.describe())
     from warp_sdf.sim.storage import json_safe

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One background chain on the device machine: paper-config data, every model, evaluations.
 #
-# After `bash scripts/gpu_train.sh install` (the three-part Warp wheel, see gpu_train.sh):
+# After `bash scripts/gpu_train.sh install` (the four-part Warp wheel, see gpu_train.sh):
 #   bash scripts/gpu_chain.sh start PUSH_SCENES HANG_SCENES TRAIN_SECS   # returns at once
 #   bash scripts/gpu_train.sh poll SECS                                  # wait, show logs
 #   bash scripts/gpu_chain.sh collect                                    # checkpoints + JSON to $OUT

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The CUDA checks, profile and benchmark, run on the device machine after the Warp wheel
-# parts are in /root/w (../shared/scripts/split-warp-wheel.sh here, then carry .whl/a,
-# .whl/b, .whl/c in three calls; .whl/c also holds the trimesh and rtree wheels).
+# parts are in /root/w (../shared/scripts/split-warp-wheel.sh here, re-split into four parts
+# as scripts/gpu_train.sh says, then carry .whl/a-d in four calls; .whl/d holds the other wheels).
 # Usage there: [WARP_SDF_COMMIT=<sha>] bash scripts/gpu_run.sh [bench|tests|host|ncu|all]   (writes into $OUT;
 # the copied tree has no .git, so pass the commit for the JSON by hand). The performance
 # tools it calls are in tools/perf/ (tools/perf/README.md); tools/perf/gpu_ab.sh A/Bs an older tree after it.

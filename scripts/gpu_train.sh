@@ -2,10 +2,12 @@
 # Paper-scale data and training on the device machine (one GPU, 16 cores, no registry).
 #
 # Before: ../shared/scripts/split-warp-wheel.sh here, and the wheels of trimesh, rtree,
-# newton and tqdm (cp312, `pip download --no-deps`) copied into .whl/c; then three device
-# calls carrying .whl/a, .whl/b, .whl/c in turn, each copying its part into /root/w.
+# newton and tqdm (cp312, `pip download --no-deps`). The tree itself travels with every call
+# (13 MB), so the Warp wheel is re-split into four parts of 40 MiB (.whl/a-d: join the three
+# parts, `split -b 40M`, part-aa..ad), the other wheels into .whl/d; then four device calls
+# carrying .whl/a, .whl/b, .whl/c, .whl/d in turn, each copying its part into /root/w.
 #
-# .whl/c also carries tree.tar (`git archive HEAD`) and COMMIT: the tree is installed from
+# .whl/d also carries tree.tar (`git archive HEAD`) and COMMIT: the tree is installed from
 # that commit, not from the working copy (which may hold a colleague's edit in progress).
 #
 # Usage there (each stage fits one 10-minute call; state stays in /root between calls):

@@ -236,8 +236,21 @@ def main(argv=None) -> int:
     print(f"{len(todo)} scene(s) to {'execute' if args.from_rows else 'replan'} ({len(done)} in {out})", file=sys.stderr)
     fn, jobs = (_from_row, [(settings, rows[i]) for i in todo]) if args.from_rows else (_one, [(settings, i) for i in todo])
     init = (None, ()) if args.from_rows else (_init, (settings["model"], 1))
-    with mp.get_context("spawn").Pool(args.workers, initializer=init[0], initargs=init[1]) as pool:
-        for row in pool.imap_unordered(fn, jobs):
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        if args.workers == 1:  # in this process (also when the script is loaded by path, as the tests do)
+            if init[0] is not None:
+                import signal
+
+                init[0](*init[1])
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+            results = map(fn, jobs)
+        else:
+            pool = stack.enter_context(mp.get_context("spawn").Pool(args.workers, initializer=init[0],
+                                                                    initargs=init[1]))
+            results = pool.imap_unordered(fn, jobs)
+        for row in results:
             if "error" in row:
                 print(f"scene {row['index']}: {row['error']}: skipped", file=sys.stderr)
                 continue

@@ -28,12 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
+from push_selection_study import print_rules, read_rows  # the sibling study (this script's folder is on sys.path)
+
 
 def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_model: float, seed: int) -> dict:
     import torch
 
     from warp_sdf.planning.evaluate import eval_scene, scene_config
     from warp_sdf.planning.push import build_push_problem, rollout_push
+    from warp_sdf.planning.search import rollout_eligible
     from warp_sdf.sim import check as sim_check
 
     scene = eval_scene(settings, r["index"])
@@ -43,10 +46,8 @@ def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_mod
     out = {"index": int(r["index"]), "coverage": r["coverage"], "candidates": []}
     t0 = time.perf_counter()
     for n in r["candidates"]:
-        cov = [np.nan if v is None else float(v) for v in n["rollout_coverage"]]
-        other = n.get("violation_other") or [np.inf] * len(cov)
-        rows = [b for b in range(len(cov)) if np.isfinite(cov[b]) and cov[b] >= min_model
-                and other[b] is not None and other[b] <= cfg.select_slack]
+        cov = np.asarray(n["rollout_coverage"], dtype=np.float64)  # None (not executed): NaN
+        rows = [int(b) for b in rollout_eligible(cov, n.get("violation_other"), cfg.select_slack) if cov[b] >= min_model]
         if not rows:
             continue
         spec = build_push_problem(scene, dyn, n["pushes"], cfg)
@@ -66,7 +67,7 @@ def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_mod
             model = [float(scene.coverage(qo[j, s, -1])) for s in range(samples + 1)]
             res = sim_check.check_push_plan(scene.check_dict(), xy[j], pusher_xy0=scene.pusher_xy0, dt=float(cfg.dt))
             out["candidates"].append({
-                "pushes": n["pushes"], "restart": int(b), "violation": n["violation"][b], "model_coverage": cov[b],
+                "pushes": n["pushes"], "restart": int(b), "violation": n["violation"][b], "model_coverage": float(cov[b]),
                 "model_again": model[0], "perturbed": model[1:], "newton": float(res.coverage),
                 "chosen": bool(xy[j].shape == chosen_xy.shape and np.abs(xy[j] - chosen_xy).max() <= 2e-5)})
     out["seconds"] = time.perf_counter() - t0
@@ -121,12 +122,7 @@ def analyse(path: Path) -> None:
     print(f"{len(rows)} scenes, {sum(n_c)} candidates (median {np.median(n_c):.0f} a scene; {skipped} scenes with none)")
     for name, (ok, tot) in agree.items():
         print(f"pairs of candidates >= 5 points apart in Newton ordered right by {name}: {ok} of {tot}")
-    base = np.array(rules["chosen (today's rule)"])
-    print("| rule | median | mean | >= 95 % | better / worse than today's |\n|---|---:|---:|---:|---:|")
-    for name, v in rules.items():
-        v = np.array(v)
-        print(f"| {name} | {100 * np.median(v):.1f} % | {100 * v.mean():.1f} % | {int((v >= 0.95).sum())} | "
-              f"{int((v > base + 1e-3).sum())} / {int((v < base - 1e-3).sum())} |")
+    print_rules(rules, np.array(rules["chosen (today's rule)"]))
 
 
 def main(argv=None) -> int:
@@ -145,11 +141,7 @@ def main(argv=None) -> int:
     if args.analyse:
         analyse(out)
         return 0
-    rows = {}
-    for line in Path(args.rows).read_text().splitlines():
-        if line.strip():
-            r = json.loads(line)
-            rows[r["index"]] = r
+    rows = read_rows(args.rows)
     settings = dict(next(iter(rows.values()))["settings"])
     if settings.get("select") != "rollout":
         print("error: the rows are not of the rollout choice", file=sys.stderr)

@@ -45,17 +45,12 @@ def _init(model: str, threads: int) -> None:
 
 
 def _best(coverage, violation, other, slack: float):
-    """Index of the node's best candidate by the rollout rule (None if none is within the slack); a
-    value stored as None (NaN in the planner) never qualifies."""
-    from warp_sdf.planning.search import rollout_key
+    """Index of the node's best candidate by the rollout rule (None if none is within the slack)."""
+    from warp_sdf.planning.search import rollout_eligible, rollout_key
 
-    def num(v):
-        return np.inf if v is None else float(v)
-
-    if other is None:
-        return None
-    c = [(*rollout_key(num(coverage[b]), num(violation[b])), b) for b in range(len(violation))
-         if np.isfinite(num(coverage[b])) and num(other[b]) <= slack]
+    v = np.asarray(violation, dtype=np.float64)  # None (NaN in the planner) ranks last
+    c = [(*rollout_key(coverage[b], v[b]), int(b))
+         for b in rollout_eligible(np.asarray(coverage, dtype=np.float64), other, slack)]
     return None if not c else min(c)[2]
 
 
@@ -178,11 +173,26 @@ def analyse(study: Path, eval_rows: dict, settings: dict, sure: float = 0.95) ->
           f"{100 * np.median([eval_rows[r['index']]['coverage'] for r in rows]):.1f} %, "
           f"{'the rows' if rows and rows[0].get('from_rows') else 'replanned'} chosen median "
           f"{100 * np.median(base):.1f} %")
+    print_rules(rules, base)
+
+
+def print_rules(rules: dict, base: np.ndarray) -> None:
+    """The rules' Newton coverages as a markdown table, paired against ``base`` (today's choice)."""
     print("| rule | median | mean | >= 95 % | better / worse than today's |\n|---|---:|---:|---:|---:|")
     for name, c in rules.items():
         c = np.array(c)
         print(f"| {name} | {100 * np.median(c):.1f} % | {100 * c.mean():.1f} % | {int((c >= 0.95).sum())} | "
               f"{int((c > base + 1e-3).sum())} / {int((c < base - 1e-3).sum())} |")
+
+
+def read_rows(path) -> dict:
+    """An evaluation's ``OUT.scenes.jsonl``: scene index -> row."""
+    rows = {}
+    for line in Path(path).read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            rows[r["index"]] = r
+    return rows
 
 
 def main(argv=None) -> int:
@@ -198,11 +208,7 @@ def main(argv=None) -> int:
                     help="no replanning: the candidates the evaluation's rows kept (eval push-plan since c53ded6)")
     ap.add_argument("--sure", type=float, default=0.95, help="the one-push rule's threshold on the model's coverage")
     args = ap.parse_args(argv)
-    rows = {}
-    for line in Path(args.rows).read_text().splitlines():
-        if line.strip():
-            r = json.loads(line)
-            rows[r["index"]] = r
+    rows = read_rows(args.rows)
     settings = dict(next(iter(rows.values()))["settings"])
     if args.model:
         settings["model"] = args.model

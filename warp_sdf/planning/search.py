@@ -144,6 +144,16 @@ def rollout_key(coverage: float, violation: float) -> tuple:
     return (-int(np.round(c / COVERAGE_TIE)) if np.isfinite(c) else 1, v if np.isfinite(v) else np.inf)
 
 
+def rollout_eligible(coverage, other, slack: float) -> np.ndarray:
+    """The restarts the rollout choice may take: executed by the model (finite coverage) with the terms other
+    than H_F and H_g within ``slack`` (``other`` None: none). Lists with None (rows read back from JSON) are NaN."""
+    if other is None:
+        return np.zeros(0, dtype=np.int64)
+    c = np.asarray(coverage, dtype=np.float64)
+    o = np.asarray(other, dtype=np.float64)
+    return np.nonzero(np.isfinite(c) & (o <= slack))[0]
+
+
 def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_fewer: float = 0.0) -> tuple:
     """(node, restart) of the plan: the best feasible restart by cost, else (``select="violation"``)
     the least violating one, or (``"rollout"``) the one whose open-loop execution in the model covers
@@ -156,10 +166,8 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_few
         i = min(feas)[1]
         return nodes[i], nodes[i].best
     if select == "rollout":
-        cands = [(*rollout_key(n.rollout_coverage[b], n.violation[b]), i, b) for i, n in enumerate(nodes)
-                 for b in range(len(n.violation))
-                 if np.isfinite(n.rollout_coverage[b]) and n.violation_other is not None
-                 and n.violation_other[b] <= slack]
+        cands = [(*rollout_key(n.rollout_coverage[b], n.violation[b]), i, int(b)) for i, n in enumerate(nodes)
+                 for b in rollout_eligible(n.rollout_coverage, n.violation_other, slack)]
         if cands and prefer_fewer > 0:
             for i in range(len(nodes)):  # nodes are in order of push count
                 mine = [c for c in cands if c[2] == i]

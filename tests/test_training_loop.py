@@ -128,6 +128,49 @@ def test_baselines_train(push_data, tmp_path, kind):
     assert load_dynamics_model(ckpt.load_checkpoint(tmp_path / kind / "model.pt"))[1]["kind"] == kind
 
 
+def test_true_rigid_step_moves_the_object_to_its_pose_at_t(push_data):
+    """The pose loss's target: F_rigid's own move by Newton's step (in its centroid parametrisation)
+    turns the rendered SDF at t-1 into the rendered SDF at t, on real data samples, far better than
+    the identity or a step without the rotation does."""
+    from warp_sdf.training.dynamics import true_rigid_step
+    from warp_sdf.training.models import RigidDynamics
+
+    task = DynamicsTask()
+    task.setup(_config(push_data, model="rigid"), "cpu", 0, 1)
+    pairs = task.train_pairs
+    raw = pairs.read(np.arange(len(pairs)))
+    inputs, target, contact, poses = task.prepare(raw, torch.Generator().manual_seed(0))
+    turn = (poses[:, 1, 2] - poses[:, 0, 2]).abs()
+    keep = (turn > 0.01) & contact.bool()
+    assert keep.sum() >= 4  # pushes that turn the object
+    m = RigidDynamics(task.grid.lo, task.grid.hi, task.grid.shape, channels=(8, 16))
+    phi = inputs["object_sdf"][keep, -1]
+    c = m.centroid(phi)
+    u, delta = true_rigid_step(poses[keep], c)
+    moved = m.move(phi, u, delta, c)
+    near = target[keep].abs() < 0.03
+    rms = lambda a: float((a - target[keep])[near].square().mean().sqrt())  # noqa: E731
+    assert rms(moved) < 1.5e-3  # two bilinear resamplings on the model grid
+    assert rms(moved) < 0.5 * rms(phi)
+    assert rms(moved) < rms(m.move(phi, u, torch.zeros_like(delta), c))
+    torch.testing.assert_close(delta, turn[keep] * torch.sign(poses[keep, 1, 2] - poses[keep, 0, 2]))
+
+
+def test_pose_weight_trains_the_rigid_step(push_data, tmp_path):
+    """--pose-weight: the rigid step's supervised error is logged and falls; refused for a model with no step."""
+    cfg = _config(push_data, model="rigid", pose_weight=1.0, max_steps=30, batch_size=8, val_every=30,
+                  checkpoint_every=30, lr=5e-3)
+    res = train(DynamicsTask(), cfg, _opts(tmp_path / "pose", rerun=False))
+    assert res["step"] == 30
+    rows = _curves(tmp_path / "pose")
+    et = np.array([float(r["train_step_translation_mm"]) for r in rows])
+    er = np.array([float(r["train_step_rotation_mrad"]) for r in rows])
+    assert np.isfinite(et).all() and np.isfinite(er).all()
+    assert et[-5:].mean() < 0.8 * et[:5].mean()
+    with pytest.raises(UsageError, match="--model rigid"):
+        DynamicsTask().setup(_config(push_data, model="flow", pose_weight=1.0), "cpu", 0, 1)
+
+
 def test_init_starts_from_a_checkpoint_and_refuses_another_model(push_data, tmp_path):
     """--init: the model starts with the checkpoint's weights and the run records where they came from; a
     checkpoint of another model spec is refused in one line naming the field."""

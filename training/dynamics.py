@@ -13,6 +13,13 @@ where a rotation changes the SDF, rather than in the far field, where the SDF is
 radial and only the translation shows (``eval dynamics`` reports the rotation gain
 this is for). ``--init CKPT`` starts from a dynamics checkpoint's weights (same model
 spec), to fine-tune.
+
+``--pose-weight W`` (rigid only; default 0) adds W times the squared error of F_rigid's
+predicted step against Newton's (the data's poses at t-1 and t, in the model's own
+parametrisation: the centroid's translation and the rotation about it), in mm^2 with the
+rotation as the arc at ``--pose-radius`` (default 50 mm, about an object's half size):
+the rigid step is what a planner executes 30 times open loop, and the SDF loss sees a
+rotation only near the surface.
 """
 
 from __future__ import annotations
@@ -69,6 +76,7 @@ class DynamicsTrainConfig(TrainConfig):
         boundary_weight, boundary_width: the loss's weight near the surface (module docstring);
             0: eq. (5) unweighted.
         init: a dynamics checkpoint whose weights start the run (its model spec must match).
+        pose_weight, pose_radius: the rigid step's supervised loss (module docstring); 0: off.
     """
 
     job: str = "dynamics"
@@ -81,6 +89,26 @@ class DynamicsTrainConfig(TrainConfig):
     boundary_weight: float = 0.0
     boundary_width: float = 0.01
     init: str = ""
+    pose_weight: float = 0.0
+    pose_radius: float = 0.05
+
+
+def true_rigid_step(poses: torch.Tensor, center: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Newton's step from t-1 to t in F_rigid's parametrisation.
+
+    Args:
+        poses: ``(B, 2, 3)`` object poses (x, y, theta) at t-1 and t [m, rad].
+        center: ``(B, 2)`` the point the rotation is about (the model's centroid at t-1) [m].
+    Returns:
+        ``(u (B, 2) [m], delta (B,) [rad])``: the displacement of ``center`` under the step
+        ``q_t q_{t-1}^-1`` and its rotation, wrapped to (-pi, pi].
+    """
+    r0, r1 = poses[:, 0, :2], poses[:, 1, :2]
+    delta = torch.remainder(poses[:, 1, 2] - poses[:, 0, 2] + math.pi, 2 * math.pi) - math.pi
+    cos, sin = torch.cos(delta), torch.sin(delta)
+    d = center - r0
+    moved = torch.stack([cos * d[:, 0] - sin * d[:, 1], sin * d[:, 0] + cos * d[:, 1]], dim=1) + r1
+    return moved - center, delta
 
 
 def model_grid(config: DynamicsTrainConfig, data_grid):
@@ -184,10 +212,18 @@ class DynamicsTask:
         self._order = _EpochOrders(self.train_pairs, config.seed)
         self._identity = None
         self.manifest_sha = manifest_sha256(self.ds)
+        if config.pose_weight < 0 or not config.pose_radius > 0:
+            raise UsageError(f"--pose-weight must be >= 0 and --pose-radius > 0, got {config.pose_weight} and "
+                             f"{config.pose_radius}")
+        if config.pose_weight > 0 and config.model != "rigid":
+            raise UsageError(f"--pose-weight supervises F_rigid's step; --model {config.model} predicts no step "
+                             "(use --model rigid)")
         if config.boundary_weight < 0 or not config.boundary_width > 0:
             raise UsageError(f"--boundary-weight must be >= 0 and --boundary-width > 0, got {config.boundary_weight} "
                              f"and {config.boundary_width}")
         self.init_meta = self._init_meta() if config.init else None
+        if config.pose_weight > 0:
+            self.train_metric_names = ("rmse_mm", "step_translation_mm", "step_rotation_mrad")
 
     _SPEC_KEYS = ("kind", "history", "channels", "point_count", "point_feature", "grid")
 
@@ -212,19 +248,35 @@ class DynamicsTask:
             return self.train_pairs.read(idx)
 
     def prepare(self, raw, generator):
-        return render_push_batch(raw, self.data_grid, self.device, self.reps, self.config.point_count, generator,
-                                 model_grid=self.grid)
+        inputs, target, contact = render_push_batch(raw, self.data_grid, self.device, self.reps,
+                                                    self.config.point_count, generator, model_grid=self.grid)
+        poses = torch.as_tensor(raw["object_pose"][:, -2:]).to(self.device, torch.float32)
+        return inputs, target, contact, poses
 
     def loss(self, model, batch):
-        inputs, target, _ = batch
-        pred = model(inputs)
-        if self.config.boundary_weight > 0:
-            w = 1.0 + self.config.boundary_weight * torch.exp(-target.abs() / self.config.boundary_width)
+        inputs, target, _, poses = batch
+        cfg = self.config
+        if cfg.pose_weight > 0:
+            # the rigid model's forward, with its step kept for the supervised term
+            pred, u, delta, center = model(inputs, with_step=True)
+        else:
+            pred = model(inputs)
+        if cfg.boundary_weight > 0:
+            w = 1.0 + cfg.boundary_weight * torch.exp(-target.abs() / cfg.boundary_width)
             e2 = (pred - target).square() * 1e6
             loss = (w * e2).mean() / w.mean()
-            return loss, {"rmse_mm": e2.detach().mean().sqrt()}
-        loss = dynamics_loss(pred, target)
-        return loss, {"rmse_mm": loss.detach().sqrt()}
+            metrics = {"rmse_mm": e2.detach().mean().sqrt()}
+        else:
+            loss = dynamics_loss(pred, target)
+            metrics = {"rmse_mm": loss.detach().sqrt()}
+        if cfg.pose_weight > 0:
+            u_true, delta_true = true_rigid_step(poses, center.detach())
+            et = (u - u_true).square().sum(1) * 1e6
+            er = ((delta - delta_true) * cfg.pose_radius).square() * 1e6
+            loss = loss + cfg.pose_weight * (et + er).mean()
+            metrics.update(step_translation_mm=et.detach().mean().sqrt(), step_rotation_mrad=(
+                (delta - delta_true).detach().square().mean().sqrt() * 1e3))
+        return loss, metrics
 
     def validate(self, model) -> dict[str, float]:
         n = len(self.val_pairs)
@@ -320,6 +372,9 @@ _HELP = {
                        "the paper)",
     "boundary_width": "that weight's decay length [m]",
     "init": "start from this dynamics checkpoint's weights (same model spec; fine-tuning)",
+    "pose_weight": "rigid only: weight of the squared error of the predicted step against the data's (mm^2; 0: "
+                   "off)",
+    "pose_radius": "the arc radius that turns the step's rotation error into mm [m]",
 }
 
 

@@ -299,12 +299,19 @@ class RigidDynamics(nn.Module):
         w = torch.sigmoid(-phi / (0.5 * min(self.grid.spacing)))
         return (w[..., None] * pts).sum(dim=(1, 2)) / w.sum(dim=(1, 2)).clamp_min(1e-12)[:, None]
 
-    def forward(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
-        import warp_sdf as ws
-
+    def forward(self, inputs: dict[str, torch.Tensor], with_step: bool = False):
+        """The predicted SDF at t ``(B, H, W)``; with ``with_step``, ``(sdf, u, delta, centroid)`` (a training
+        loss on the step goes through here, so DDP sees one forward)."""
         phi = inputs["object_sdf"][:, -1]
         u, delta = self.step(inputs)
         c = self.centroid(phi)
+        out = self.move(phi, u, delta, c)
+        return (out, u, delta, c) if with_step else out
+
+    def move(self, phi: torch.Tensor, u: torch.Tensor, delta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """``phi`` ``(B, H, W)`` moved by the step ``(u, delta)`` of the point ``c`` (the output of forward)."""
+        import warp_sdf as ws
+
         cos, sin = torch.cos(delta), torch.sin(delta)
         rc = torch.stack([cos * c[:, 0] - sin * c[:, 1], sin * c[:, 0] + cos * c[:, 1]], dim=1)
         q = torch.cat([c + u.to(c.dtype) - rc, delta[:, None].to(c.dtype)], dim=1)

@@ -238,6 +238,55 @@ def test_eval_against_direct_computation(push_data, tmp_path):
     assert row["pose"]["count"] == con.sum() and math.isfinite(row["pose"]["rotation_gain"])
 
 
+class _TruthModel(torch.nn.Module):
+    """Test stub: at its t-th call returns the rendered true SDF of row t of the windows (an oracle model)."""
+
+    def __init__(self, truth):
+        super().__init__()
+        self.truth, self.calls = truth, 0
+        self.w = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, inputs):
+        self.calls += 1
+        return self.truth[:, self.calls].to(inputs["object_sdf"].dtype)
+
+
+def test_open_loop_execution(push_data, tmp_path):
+    """--open-loop: an oracle model executed open loop ends at Newton's poses (the fits and the bookkeeping);
+    an untrained F_rigid (the identity at init) gets exactly the identity's row; a history-2 model is refused."""
+    from warp_sdf.sim.storage import open_dataset
+    from warp_sdf.training.evaluate import open_loop_poses
+
+    ds = open_dataset(push_data / "eval")
+    grid = ws.Grid(ds.config["grid_lo"], ds.config["grid_hi"], ds.config["grid_shape"])
+    windows = ds.push_pairs(history=5)
+    raw = windows.read(np.arange(min(6, len(windows))))
+    q_true = torch.from_numpy(raw["object_pose"]).double()
+    truth = ws.transform(torch.from_numpy(raw["sdf_object"]).double()[:, None], grid, q_true)
+    got = open_loop_poses(_TruthModel(truth), grid, raw, grid, "cpu")
+    assert got.shape == q_true.shape
+    err = (got - q_true)[:, 1:]
+    assert err[..., :2].abs().max() < 1e-3 and err[..., 2].abs().max() < 1e-2
+    assert (q_true[:, -1, :2] - q_true[:, 0, :2]).norm(dim=1).max() > 0.02  # the windows do move the object
+
+    run = tmp_path / "rigid"
+    train(DynamicsTask(), _config(push_data, model="rigid", max_steps=1, lr=0.0, val_every=1, checkpoint_every=1),
+          _opts(run, rerun=False))
+    res = evaluate_dynamics([str(run / "model.pt")], str(push_data / "eval"), device="cpu", batch_size=4,
+                            progress=False, open_loop=5, open_loop_samples=7)
+    json.dumps(res, allow_nan=False)
+    loop, row = res["open_loop"], res["models"][0]["open_loop"]
+    assert loop["steps"] == 5 and loop["windows"] == min(7, loop["available"])
+    for k in ("translation_error_mean_mm", "rotation_error_mean_rad"):
+        assert row[k] == pytest.approx(loop["identity"][k], rel=1e-4, abs=1e-4)
+    assert abs(row["translation_gain"]) < 1e-3 and loop["identity"]["translation_gain"] == 0
+    src = tmp_path / "h2"
+    train(DynamicsTask(), _config(push_data, history=2, max_steps=1, val_every=1, checkpoint_every=1),
+          _opts(src, rerun=False))
+    with pytest.raises(UsageError, match="history 1"):
+        evaluate_dynamics([str(src / "model.pt")], str(push_data / "eval"), progress=False, open_loop=3)
+
+
 def test_eval_refuses_mismatched_inputs(push_data, tmp_path, capsys):
     run = tmp_path / "run"
     train(DynamicsTask(), _config(push_data, max_steps=2, val_every=2, checkpoint_every=2), _opts(run, rerun=False))

@@ -20,6 +20,15 @@ simulator does, 0: the identity), for translation and rotation, on contact steps
 planner that executes many steps open loop needs the gains near 1; the SDF error alone
 hides a model that translates well but hardly turns the object.
 
+With ``--open-loop K`` (``open_loop``), each model is also *executed open loop* over K
+consecutive steps of one push, as the planner executes it (``planning.push.rollout_push``):
+from the recorded pose at the window's first row, each step predicts from a clean
+rendering of the model's own current pose and the recorded pusher positions, and the
+pose fitted to the prediction is the next one. The final pose against Newton's:
+translation and rotation errors, and the gains of the whole window's displacement. The
+one-step numbers sample single steps; this is their sum as a planner sees it, where a
+gain below 1 compounds instead of averaging out.
+
 Without ``--checkpoint`` the shipped F_flow checkpoint is used
 (:data:`SHIPPED_CHECKPOINT`). A dataset whose kind or grid does not match a
 checkpoint is refused with a message naming both. The JSON holds no NaN (missing
@@ -116,9 +125,57 @@ def _check_match(ck, ds, data_root) -> dict:
     return have
 
 
+def open_loop_poses(model, model_grid: ws.Grid, raw: dict, data_grid: ws.Grid, device,
+                    iterations: int = 4) -> torch.Tensor:
+    """A model executed open loop along recorded pusher positions (see the module docstring).
+
+    Args:
+        model: a history-1 SDF model (``object_sdf`` / ``pusher_sdf`` inputs).
+        model_grid: its grid (the body-frame SDFs are resampled to it, as the planner does).
+        raw: ``push_pairs(history=K).read(...)``: windows of K + 1 rows of one push.
+        data_grid: the dataset's X_h.
+        device: where to run.
+        iterations: Gauss-Newton steps of each pose fit.
+    Returns:
+        ``(B, K + 1, 3)`` float64 model poses, row 0 the recorded start.
+    """
+    from warp_sdf.planning.problem import fit_se2
+
+    f64 = dict(device=device, dtype=torch.float64)
+    phi_o = torch.as_tensor(raw["sdf_object"]).to(**f64)
+    phi_p = torch.as_tensor(raw["sdf_pusher"]).to(**f64)
+    if model_grid != data_grid:
+        phi_o, phi_p = ws.resample(phi_o, data_grid, model_grid), ws.resample(phi_p, data_grid, model_grid)
+    pxy = torch.as_tensor(raw["pusher_xy"]).to(**f64)
+    q_p = torch.cat([pxy, torch.zeros_like(pxy[..., :1])], -1)  # (B, K + 1, 3)
+    pushers = ws.transform(phi_p[:, None], model_grid, q_p)  # (B, K + 1, H, W)
+    dtype = next(model.parameters()).dtype if any(True for _ in model.parameters()) else torch.float32
+    q = torch.as_tensor(raw["object_pose"][:, 0]).to(**f64)
+    out = [q]
+    for t in range(1, pxy.shape[1]):
+        obj = ws.transform(phi_o, model_grid, q)
+        pred = model({"object_sdf": obj[:, None].to(dtype), "pusher_sdf": pushers[:, t - 1:t + 1].to(dtype)})
+        q, _ = fit_se2(phi_o, model_grid, pred.to(phi_o.dtype), q, iterations)
+        out.append(q)
+    return torch.stack(out, 1)
+
+
+def _open_loop_row(q_model: np.ndarray, q_true: np.ndarray) -> dict:
+    """Final-pose errors and whole-window gains of open-loop executions ``(B, K + 1, 3)``."""
+    p, t = q_model[:, -1] - q_model[:, 0], q_true[:, -1] - q_true[:, 0]
+    p[:, 2], t[:, 2] = np.arctan2(np.sin(p[:, 2]), np.cos(p[:, 2])), np.arctan2(np.sin(t[:, 2]), np.cos(t[:, 2]))
+    row = _pose_row(p, t, np.ones(len(p), bool))
+    row["translation_error_p90_mm"] = float(np.percentile(np.linalg.norm(p[:, :2] - t[:, :2], axis=1) * 1e3, 90))
+    er = np.abs(np.arctan2(np.sin(p[:, 2] - t[:, 2]), np.cos(p[:, 2] - t[:, 2])))
+    row["rotation_error_p90_rad"] = float(np.percentile(er, 90))
+    row["true_translation_mean_mm"] = float(np.linalg.norm(t[:, :2], axis=1).mean() * 1e3)
+    return row
+
+
 def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", batch_size: int = 64,
                       max_samples: int | None = None, seed: int = 0, rerun: str | None = None,
-                      rerun_samples: int = 4, progress: bool = True) -> dict:
+                      rerun_samples: int = 4, progress: bool = True, open_loop: int = 0,
+                      open_loop_samples: int = 256) -> dict:
     """Table 2 for some checkpoints on one push dataset (see the module docstring).
 
     Args:
@@ -131,6 +188,9 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
         rerun: write a recording of a few contact samples (true, predicted, identity, error SDFs).
         rerun_samples: how many.
         progress: progress bar.
+        open_loop: K > 0: also execute each model open loop over windows of K steps of one push
+            (module docstring); history-1 models only.
+        open_loop_samples: how many windows (a seeded subset).
     Returns:
         the JSON-able result.
     """
@@ -236,6 +296,12 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
             "ratio_to_identity_contact": (mc / ic) if (mc is not None and ic) else None,
             "pose": _pose_row(torch.cat(steps_pred[path]).numpy(), st, c),
         })
+    loop = None
+    if open_loop:
+        loop = _open_loop(ds, loaded, model_grids, grid, dev, int(open_loop), int(open_loop_samples), seed,
+                          batch_size, progress)
+        for m, (path, *_rest) in zip(models, loaded):
+            m["open_loop"] = loop["models"][path]
     result = {
         "task": "eval dynamics",
         "metric": "one-step RMSE of the object's SDF on X_h [mm]: per sample sqrt(mean over nodes of squared "
@@ -249,10 +315,44 @@ def evaluate_dynamics(checkpoints: list[str], data: str, device: str = "cpu", ba
                     "subset_seed": seed if len(idx) < n_all else None},
         "identity": identity,
         "models": models,
+        **({"open_loop": {k: v for k, v in loop.items() if k != "models"}} if loop else {}),
         "device": str(dev),
         **run_provenance(),
     }
     return _no_nan(result)
+
+
+def _open_loop(ds, loaded, model_grids, grid, dev, k: int, n: int, seed: int, batch_size: int, progress: bool) -> dict:
+    if k < 1 or n < 1:
+        raise UsageError(f"--open-loop needs K >= 1 steps and --open-loop-samples >= 1, got {k} and {n}")
+    if any(spec["history"] != 1 or spec["kind"] not in ("flow", "direct", "rigid") for *_x, spec in loaded):
+        raise UsageError("--open-loop executes SDF models of history 1 (flow, direct, rigid), as the planner does")
+    windows = ds.push_pairs(history=k)
+    if len(windows) == 0:
+        raise UsageError(f"{ds.root}: no window of {k} steps inside one push and X_h")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x0E11, k]))
+    idx = np.sort(rng.choice(len(windows), min(n, len(windows)), replace=False))
+    q_true, q_model = [], {p: [] for p, *_ in loaded}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(idx), desc=f"open loop ({k} steps)", unit="window", dynamic_ncols=True)
+    bs = max(1, batch_size // 2)
+    with torch.no_grad():
+        for i in range(0, len(idx), bs):
+            raw = windows.read(idx[i:i + bs])
+            q_true.append(raw["object_pose"].astype(np.float64))
+            for path, _ck, model, _spec in loaded:
+                q_model[path].append(open_loop_poses(model, model_grids[path], raw, grid, dev).cpu().numpy())
+            if bar is not None:
+                bar.update(len(raw["scene"]))
+    if bar is not None:
+        bar.close()
+    qt = np.concatenate(q_true)
+    identity = np.repeat(qt[:, :1], qt.shape[1], axis=1)
+    return {"steps": k, "windows": int(len(idx)), "available": int(len(windows)), "identity": _open_loop_row(identity, qt),
+            "models": {p: _open_loop_row(np.concatenate(v), qt) for p, v in q_model.items()}}
 
 
 def _record(rec, raw, inputs, target, contact, preds, loaded, grid, shown, limit, offset) -> int:
@@ -315,6 +415,19 @@ def print_table(result: dict, file=sys.stdout) -> None:
         g = lambda v: f"{v:.2f}" if v is not None else "-"
         print(f"{name:<28} {p['translation_error_mean_mm']:16.2f} {p['rotation_error_mean_rad']:15.4f} "
               f"{g(p['translation_gain']):>13} {g(p['rotation_gain']):>10}", file=file)
+    loop = result.get("open_loop")
+    if loop:
+        print(f"open loop over {loop['steps']} steps of one push ({loop['windows']} windows; Newton moves the object "
+              f"{loop['identity']['true_translation_mean_mm']:.1f} mm and "
+              f"{loop['identity']['true_rotation_mean_abs_rad']:.3f} rad on average): final pose", file=file)
+        print(f"{'model':<28} {'transl. err [mm]':>16} {'p90':>6} {'rot. err [rad]':>15} {'p90':>6} {'transl. gain':>13} "
+              f"{'rot. gain':>10}", file=file)
+        rows = [(m["model"] + " (" + Path(m["checkpoint"]).name + ")", m["open_loop"]) for m in result["models"]]
+        for name, p in rows + [("identity", loop["identity"])]:
+            g = lambda v: f"{v:.2f}" if v is not None else "-"  # noqa: E731
+            print(f"{name:<28} {p['translation_error_mean_mm']:16.2f} {p['translation_error_p90_mm']:6.1f} "
+                  f"{p['rotation_error_mean_rad']:15.4f} {p['rotation_error_p90_rad']:6.3f} "
+                  f"{g(p['translation_gain']):>13} {g(p['rotation_gain']):>10}", file=file)
 
 
 def add_dynamics_arguments(parser: argparse.ArgumentParser) -> None:
@@ -329,6 +442,11 @@ def add_dynamics_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the --max-samples subset")
     parser.add_argument("--rerun", default=None, metavar="FILE.rrd", help="record a few predicted vs true SDFs")
     parser.add_argument("--rerun-samples", type=int, default=4)
+    parser.add_argument("--open-loop", type=int, default=0, metavar="K",
+                        help="also execute each model open loop over K steps of one push, as the planner does "
+                             "(final-pose errors and gains; 0: off)")
+    parser.add_argument("--open-loop-samples", type=int, default=256, metavar="N",
+                        help="windows of --open-loop (a seeded subset)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -342,7 +460,8 @@ def run_dynamics(args) -> int:
         raise UsageError("--checkpoint: the same file is given twice")
     result = evaluate_dynamics(cks, args.data, device=args.device, batch_size=args.batch_size,
                                max_samples=args.max_samples, seed=args.seed, rerun=args.rerun,
-                               rerun_samples=args.rerun_samples, progress=not args.no_progress)
+                               rerun_samples=args.rerun_samples, progress=not args.no_progress,
+                               open_loop=args.open_loop, open_loop_samples=args.open_loop_samples)
     from warp_sdf.sim.storage import atomic_write_bytes
 
     out = Path(args.json)

@@ -92,7 +92,7 @@ def test_a_rigid_checkpoint_plans(tmp_path):
         assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("name", [None, "flow", "direct", "plan", "rigid", "flow_bw"])
+@pytest.mark.parametrize("name", [None, "flow", "direct", "plan", "rigid", "rigid_pose", "flow_bw"])
 def test_shipped_model_as_planner_dynamics(name):
     """Every shipped dynamics model (None: the planner's default) as the planner calls it: the adapter feeds
     the trained network the planner's (B, H, W) SDFs, an object far from the pusher stays where it is

@@ -1,7 +1,7 @@
 """``warp-sdf plan push``: plan a push with the learned dynamics, execute it in Newton, report.
 
     warp-sdf plan push (--scene SCENE.json | --seed S [--index I] [--shape box|l_shape|t_shape|pentagon|star])
-        [--model flow|direct|plan|rigid|flow_bw|CKPT] [--json OUT] [--rerun FILE.rrd] [--png FILE.png]
+        [--model flow|direct|plan|rigid|rigid_pose|flow_bw|CKPT] [--json OUT] [--rerun FILE.rrd] [--png FILE.png]
 
 Prints the optimiser's progress (one line per outer iteration), then the plan's
 constraint values against their tolerances, the predicted and the simulated final pose
@@ -131,7 +131,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     src.add_argument("--shape", default=None, choices=["box", "l_shape", "t_shape", "pentagon", "star"],
                      help="... and its object kind (t_shape, pentagon and star are out of the training distribution)")
     parser.add_argument("--model", default=None,
-                        help="flow, direct, plan, rigid or flow_bw (shipped checkpoints), or a checkpoint path "
+                        help="flow, direct, plan, rigid, rigid_pose or flow_bw (shipped checkpoints), or a checkpoint path "
                              "(default: rigid; the paper's F_flow: plan)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")

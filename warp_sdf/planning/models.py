@@ -8,7 +8,8 @@ occupancy grids and point clouds are refused: their inputs are not differentiabl
 poses, which is the paper's point (sec. 7.2.4).
 
 :func:`load_push_dynamics` finds the checkpoint: a path, or a shipped name
-(``"flow"`` / ``"direct"`` / ``"rigid"`` / ``"flow_bw"``: ``training/checkpoints/dynamics_{name}.pt``;
+(``"flow"`` / ``"direct"`` / ``"rigid"`` / ``"rigid_pose"`` / ``"flow_bw"``:
+``training/checkpoints/dynamics_{name}.pt``;
 ``"plan"``: the planning-time F_flow, if shipped).
 """
 
@@ -25,7 +26,8 @@ __all__ = ["LearnedPushDynamics", "load_push_dynamics", "shipped_dynamics_path",
 
 #: shipped checkpoint name -> file in warp_sdf/training/checkpoints
 SHIPPED_DYNAMICS = {"flow": "dynamics_flow.pt", "direct": "dynamics_direct.pt", "plan": "dynamics_plan.pt",
-                    "rigid": "dynamics_rigid.pt", "flow_bw": "dynamics_flow_bw.pt"}
+                    "rigid": "dynamics_rigid.pt", "flow_bw": "dynamics_flow_bw.pt",
+                    "rigid_pose": "dynamics_rigid_pose.pt"}
 
 
 class LearnedPushDynamics:

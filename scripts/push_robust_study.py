@@ -2,7 +2,9 @@
 
 The default pushing planner (``--select rollout``) executes the restart whose open-loop execution by the
 model covers the goal best. Its misses are mostly plans the model itself put in the goal (docs/results.md,
-Fig. 3): the model is wrong about Newton there. One guess at which of them: plans that work in the model only
+Fig. 3): the model is wrong about Newton there. A second guess (``--second-model M``): plans that another
+trained model does not also put in the goal; each candidate is executed by M too (unperturbed), and rules that
+rank by the two models' worst or mean coverage are scored. One guess at which of them: plans that work in the model only
 on a knife's edge (a contact near a corner, a grazing push), so that a small change of the pusher path
 changes the outcome. This study takes an evaluation's rows (``eval push-plan`` keeps every restart since
 c53ded6), and for each scene's candidates that the model expects to do well (model coverage >= --min-model,
@@ -12,6 +14,8 @@ that rank by the perturbed coverage can then be scored against today's choice wi
 
     python scripts/push_robust_study.py --rows def_box.json.scenes.jsonl --out robust_box.jsonl
     python scripts/push_robust_study.py --rows def_box.json.scenes.jsonl --out robust_box.jsonl --analyse
+    python scripts/push_robust_study.py --rows s51p_box.json.scenes.jsonl --out ens_box.jsonl --samples 0 \
+        --second-model rigid
 
 One JSON line per scene (resumable): per evaluated candidate its node's push count, restart, violation, the
 model's coverage, the perturbed coverages and the Newton coverage; the chosen plan's Newton coverage is the
@@ -31,7 +35,8 @@ import numpy as np
 from push_selection_study import print_rules, read_rows  # the sibling study (this script's folder is on sys.path)
 
 
-def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_model: float, seed: int) -> dict:
+def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_model: float, seed: int,
+               dyn2=None) -> dict:
     import torch
 
     from warp_sdf.planning.evaluate import eval_scene, scene_config
@@ -63,12 +68,17 @@ def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_mod
         poses[..., :2] = torch.from_numpy(paths)
         qo, _ = rollout_push(spec.problem, dyn, poses)
         qo = qo.double().cpu().numpy().reshape(k, samples + 1, steps + 1, 3)
+        second = [None] * k
+        if dyn2 is not None:
+            q2, _ = rollout_push(spec.problem, dyn2, poses.reshape(k, samples + 1, steps + 1, 3)[:, 0])
+            second = [float(scene.coverage(q)) for q in q2[:, -1].double().cpu().numpy()]
         for j, b in enumerate(rows):
             model = [float(scene.coverage(qo[j, s, -1])) for s in range(samples + 1)]
             res = sim_check.check_push_plan(scene.check_dict(), xy[j], pusher_xy0=scene.pusher_xy0, dt=float(cfg.dt))
             out["candidates"].append({
                 "pushes": n["pushes"], "restart": int(b), "violation": n["violation"][b], "model_coverage": float(cov[b]),
                 "model_again": model[0], "perturbed": model[1:], "newton": float(res.coverage),
+                **({"second": second[j]} if dyn2 is not None else {}),
                 "chosen": bool(xy[j].shape == chosen_xy.shape and np.abs(xy[j] - chosen_xy).max() <= 2e-5)})
     out["seconds"] = time.perf_counter() - t0
     return out
@@ -78,9 +88,16 @@ def analyse(path: Path) -> None:
     from warp_sdf.planning.search import rollout_key
 
     rows = [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
-    rules = {"chosen (today's rule)": [], "best mean coverage under perturbation": [],
-             "best 25th percentile under perturbation": [], "best worst case under perturbation": [],
-             "fewest pushes among model >= 0.99, then mean": [], "best in Newton among these (oracle)": []}
+    perturbed = any(e["perturbed"] for r in rows for e in r["candidates"])
+    two = any("second" in e for r in rows for e in r["candidates"])
+    names = ["chosen (today's rule)"]
+    if perturbed:
+        names += ["best mean coverage under perturbation", "best 25th percentile under perturbation",
+                  "best worst case under perturbation", "fewest pushes among model >= 0.99, then mean"]
+    if two:
+        names += ["best worst case of the two models", "best mean of the two models", "best by the second model alone"]
+    names.append("best in Newton among these (oracle)")
+    rules = {k: [] for k in names}
     skipped = 0
     for r in rows:
         c = r["candidates"]
@@ -94,27 +111,41 @@ def analyse(path: Path) -> None:
         def pick(score):
             return max(c, key=lambda e: (score(e), tuple(-v for v in rollout_key(e["model_coverage"], e["violation"]))))
 
-        rules["best mean coverage under perturbation"].append(pick(lambda e: round(float(np.mean(e["perturbed"])), 6))["newton"])
-        rules["best 25th percentile under perturbation"].append(
-            pick(lambda e: round(float(np.percentile(e["perturbed"], 25)), 6))["newton"])
-        rules["best worst case under perturbation"].append(pick(lambda e: round(float(np.min(e["perturbed"])), 6))["newton"])
-        sure = [e for e in c if e["model_coverage"] >= 0.99]
-        fewest = min(e["pushes"] for e in sure) if sure else None
-        rules["fewest pushes among model >= 0.99, then mean"].append(
-            max([e for e in sure if e["pushes"] == fewest], key=lambda e: np.mean(e["perturbed"]))["newton"]
-            if sure else r["coverage"])
+        if perturbed:
+            rules["best mean coverage under perturbation"].append(
+                pick(lambda e: round(float(np.mean(e["perturbed"])), 6))["newton"])
+            rules["best 25th percentile under perturbation"].append(
+                pick(lambda e: round(float(np.percentile(e["perturbed"], 25)), 6))["newton"])
+            rules["best worst case under perturbation"].append(
+                pick(lambda e: round(float(np.min(e["perturbed"])), 6))["newton"])
+            sure = [e for e in c if e["model_coverage"] >= 0.99]
+            fewest = min(e["pushes"] for e in sure) if sure else None
+            rules["fewest pushes among model >= 0.99, then mean"].append(
+                max([e for e in sure if e["pushes"] == fewest], key=lambda e: np.mean(e["perturbed"]))["newton"]
+                if sure else r["coverage"])
+        if two:
+            rules["best worst case of the two models"].append(
+                pick(lambda e: round(min(e["model_coverage"], e["second"]), 6))["newton"])
+            rules["best mean of the two models"].append(
+                pick(lambda e: round(0.5 * (e["model_coverage"] + e["second"]), 6))["newton"])
+            rules["best by the second model alone"].append(pick(lambda e: round(e["second"], 6))["newton"])
         rules["best in Newton among these (oracle)"].append(max(e["newton"] for e in c))
     # how well each score predicts the Newton outcome among the candidates of a scene
     from itertools import combinations
 
-    agree = {"model coverage": [0, 0], "mean perturbed": [0, 0]}
+    scores = [("model coverage", lambda e: e["model_coverage"])]
+    if perturbed:
+        scores.append(("mean perturbed", lambda e: np.mean(e["perturbed"])))
+    if two:
+        scores += [("the second model", lambda e: e["second"]),
+                   ("the two models' worst", lambda e: min(e["model_coverage"], e["second"]))]
+    agree = {name: [0, 0] for name, _ in scores}
     for r in rows:
         for a, b in combinations(r["candidates"], 2):
             if abs(a["newton"] - b["newton"]) < 0.05:
                 continue
             better = a["newton"] > b["newton"]
-            for name, s in (("model coverage", lambda e: e["model_coverage"]),
-                            ("mean perturbed", lambda e: np.mean(e["perturbed"]))):
+            for name, s in scores:
                 if abs(s(a) - s(b)) > 1e-6:
                     agree[name][0] += int((s(a) > s(b)) == better)
                     agree[name][1] += 1
@@ -129,7 +160,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rows", required=True, help="an eval push-plan OUT.scenes.jsonl that kept its candidates")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--samples", type=int, default=8, help="perturbed executions per candidate")
+    ap.add_argument("--samples", type=int, default=8, help="perturbed executions per candidate (0: none)")
+    ap.add_argument("--second-model", default=None, metavar="M",
+                    help="also execute each candidate with this model (a shipped name or checkpoint)")
     ap.add_argument("--sigma", type=float, default=0.0015, help="perturbation scale [m] (offset and per step)")
     ap.add_argument("--min-model", type=float, default=0.9, help="candidates whose model coverage reaches this")
     ap.add_argument("--indices", default=None, help="only these scene indices (comma-separated)")
@@ -161,13 +194,16 @@ def main(argv=None) -> int:
     init_warp()
     torch.set_num_threads(args.threads)
     dyn = load_model(settings["model"])
+    dyn2 = load_model(args.second_model) if args.second_model else None
     for i in todo:
-        row = _scene_row(settings, rows[i], dyn, args.samples, args.sigma, args.min_model, args.seed)
+        row = _scene_row(settings, rows[i], dyn, args.samples, args.sigma, args.min_model, args.seed, dyn2)
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
         c = row["candidates"]
         print(f"scene {i}: eval {row['coverage']:.3f}; {len(c)} candidates: "
-              + " ".join(f"{e['pushes']}p m{e['model_coverage']:.2f}/p{np.mean(e['perturbed']):.2f}/N{e['newton']:.2f}"
+              + " ".join(f"{e['pushes']}p m{e['model_coverage']:.2f}"
+                         + (f"/p{np.mean(e['perturbed']):.2f}" if e["perturbed"] else "")
+                         + (f"/s{e['second']:.2f}" if "second" in e else "") + f"/N{e['newton']:.2f}"
                          + ("*" if e["chosen"] else "") for e in c) + f" | {row['seconds']:.0f} s",
               file=sys.stderr, flush=True)
     return 0

@@ -220,6 +220,27 @@ def test_shoot_needs_rollout_selection(tmp_path, capsys):
     assert plan_choice(argparse.Namespace(select=None, shoot=0)) == ("rollout", 0)
 
 
+def test_judge_needs_rollout_selection_and_joins_the_settings(tmp_path, capsys):
+    """--judge: refused with the paper's rule (plan and eval) before any planning; in an evaluation's settings
+    only when given (earlier rows keep resuming) and named in its description."""
+    assert cli.main(["plan", "push", "--seed", "1", "--select", "violation", "--judge", "rigid", "--quiet"]) == 2
+    assert "--select rollout" in capsys.readouterr().err
+    assert cli.main(["eval", "push-plan", "--scenes", "1", "--seed", "3", "--json", str(tmp_path / "e.json"),
+                     "--select", "violation", "--judge", "rigid", "--no-progress"]) == 2
+    assert "--select rollout" in capsys.readouterr().err
+    assert not (tmp_path / "e.json.scenes.jsonl").exists()
+    import argparse
+
+    from warp_sdf.planning.evaluate import _label, _settings, add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p, "push-plan")
+    base = ["--scenes", "1", "--seed", "3", "--json", "x.json"]
+    assert "judge" not in _settings(p.parse_args(base))
+    st = _settings(p.parse_args(base + ["--judge", "rigid_pose"]))
+    assert st["judge"] == "rigid_pose" and "judge rigid_pose" in _label({"settings": st})
+
+
 def test_commands_default_to_the_measured_best_planner():
     """The push commands plan with F_rigid, the rollout choice and shooting (docs/results.md, Fig. 3); an
     evaluation's settings name the resolved model, so a run of the earlier default ("default", the planning

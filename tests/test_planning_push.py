@@ -352,6 +352,51 @@ def test_rollout_selection_on_an_unreachable_goal():
     assert all(c is not None for c in covs) and plan.rollout_coverage == pytest.approx(max(covs))
 
 
+class _StillStub:
+    """Test stub: a model under which the object never moves."""
+
+    def __init__(self, grid):
+        self.grid = grid
+        self.samples = 0
+
+    def __call__(self, phi1_prev, phi2_prev, phi2):
+        self.samples += len(phi1_prev)
+        return phi1_prev
+
+
+def test_a_judge_must_also_reach_the_goal():
+    """--judge: the rollout choice ranks the lower of the model's and the judge's coverage. The model as its
+    own judge changes nothing; a judge under which the object stays put covers nothing, so no restart passes
+    the rollout check and the plan is reported infeasible, with the judge's coverage recorded."""
+    from types import SimpleNamespace as N
+
+    from warp_sdf.planning.push import choice_coverage
+    from warp_sdf.planning.search import _pick
+
+    np.testing.assert_array_equal(choice_coverage([0.9, np.nan, 1.0], [0.2, 0.5, None]), [0.2, np.nan, 0.0])
+    a = N(feasible=False, best=0, violation=np.array([1.2, 1.5]), cost=np.zeros(2),
+          rollout_coverage=np.array([1.0, 0.9]), violation_other=np.array([0.5, 0.5]), judge_coverage=np.array([0.3, 0.8]))
+    assert _pick([a], "rollout") == (a, 1)
+    a.judge_coverage = None
+    assert _pick([a], "rollout") == (a, 0)
+
+    cfg = _config(push_steps=4, max_push_phases=1, select="rollout")
+    scene = _scene(goal_x=0.05)
+    alone = plan_push(scene, PushAlongStub(cfg.grid()), cfg)
+    same = plan_push(scene, PushAlongStub(cfg.grid()), cfg, judge=PushAlongStub(cfg.grid()))
+    np.testing.assert_array_equal(alone.pusher_xy, same.pusher_xy)
+    assert same.verdict == alone.verdict and same.judge_coverage == pytest.approx(same.rollout_coverage, abs=1e-9)
+    assert math.isnan(alone.judge_coverage) and "judge_coverage" not in alone.summary()
+    assert alone.rollout_coverage > 0.3  # the model does move the object into the goal
+    still = plan_push(scene, PushAlongStub(cfg.grid()), cfg, judge=_StillStub(cfg.grid()))
+    start = scene.coverage(np.asarray(scene.object_pose0))
+    assert still.verdict == "infeasible" and still.judge_coverage == pytest.approx(start, abs=1e-6)
+    assert all(c == pytest.approx(start, abs=1e-6) for n in still.nodes for c in n["judge_coverage"] if c is not None)
+    with pytest.raises(ValueError, match="rollout check"):
+        plan_push(scene, PushAlongStub(cfg.grid()), _config(max_push_phases=1, rollout_check=False),
+                  judge=_StillStub(cfg.grid()))
+
+
 def test_shooting_improves_what_the_model_executes():
     """shoot_push from a push that stops short of the goal: after it, the stub's own open-loop execution of
     the path (computed independently, _executed_coverage) covers more of the goal, within the step limits."""

@@ -24,6 +24,7 @@ import numpy as np
 from warp_sdf.errors import UsageError
 
 __all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model",
+           "load_judge", "add_judge_argument",
            "ProgressPrinter", "print_outcome", "scene_from_args", "write_outputs"]
 
 
@@ -101,6 +102,8 @@ def print_outcome(outcome, stream=None) -> None:
     if np.all(np.isfinite(plan.rollout_final_pose)):
         print(f"model rollout:        {_fmt_pose(plan.rollout_final_pose)} (coverage "
               f"{100 * plan.rollout_coverage:.1f} %)", file=stream)
+    if np.isfinite(plan.judge_coverage):
+        print(f"judge's rollout:      coverage {100 * plan.judge_coverage:.1f} %", file=stream)
     if outcome.check is not None:
         print(f"simulated final pose: {_fmt_pose(outcome.check.final_pose)} (Newton, open loop)", file=stream)
         print(f"coverage: {100 * outcome.coverage:.2f} % of the footprint in the goal", file=stream)
@@ -138,6 +141,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")
     add_plan_choice_arguments(parser)
     add_prefer_fewer_argument(parser)
+    add_judge_argument(parser)
     parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-check", action="store_true", help="plan only, do not execute in Newton")
@@ -158,6 +162,24 @@ def add_plan_choice_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --select rollout: N Adam steps of single shooting through the model on the "
                              "restarts it expects to do best (planning.push.shoot_push); 0: off (default: "
                              f"{DEFAULT_SHOOT} with --select rollout, 0 with violation)")
+
+
+def add_judge_argument(parser: argparse.ArgumentParser) -> None:
+    """``--judge`` (plan push, eval push-plan); loaded by :func:`load_judge`."""
+    parser.add_argument("--judge", default=None, metavar="MODEL",
+                        help="with --select rollout: a second dynamics model (shipped name or checkpoint) that also "
+                             "executes every candidate; the plan must reach the goal in both (the lower coverage "
+                             "ranks; default: none; measured from rows only, docs/results.md)")
+
+
+def load_judge(args, select: str, device: str = "cpu"):
+    """The ``--judge`` model (None without the flag); refused without the rollout choice."""
+    name = getattr(args, "judge", None)
+    if not name:
+        return None
+    if select != "rollout":
+        raise UsageError("--judge ranks the models' executions of the candidates: it goes with --select rollout")
+    return load_model(name, device)
 
 
 def add_prefer_fewer_argument(parser: argparse.ArgumentParser) -> None:
@@ -228,12 +250,14 @@ def run(args) -> int:
         torch.set_num_threads(int(args.threads))
     scene = scene_from_args(args)
     dyn = load_model(args.model, args.device)
+    judge = load_judge(args, plan_choice(args)[0], args.device)
     where = args.scene or f"seed {args.seed}, index {args.index}"
     obst = f", {len(scene.obstacles)} obstacle(s)" if scene.obstacles else ""
     print(f"plan push: {scene.shape_spec.get('kind')} object, pusher radius {scene.pusher_radius:.3f} m, goal at "
-          f"{np.round(scene.goal.center, 3).tolist()}{obst} ({where}); model: {dyn.describe()}", file=sys.stderr)
+          f"{np.round(scene.goal.center, 3).tolist()}{obst} ({where}); model: {dyn.describe()}"
+          + (f"; judge: {judge.describe()}" if judge is not None else ""), file=sys.stderr)
     outcome = plan_and_check(scene, dyn, config_from_args(args, dyn), check=not args.no_check, device=args.device,
-                             progress=ProgressPrinter(enabled=not args.quiet), model=dyn.describe())
+                             progress=ProgressPrinter(enabled=not args.quiet), model=dyn.describe(), judge=judge)
     print_outcome(outcome)
     write_outputs(args, outcome, record_outcome, "warp_sdf_plan_push")
     if args.png:

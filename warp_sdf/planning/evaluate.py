@@ -58,6 +58,10 @@ def _settings(args) -> dict:
     fewer = prefer_fewer(args, select)
     if fewer:
         out["prefer_fewer"] = fewer  # only when set: earlier rows keep their settings (and resume)
+    if getattr(args, "judge", None):
+        if select != "rollout":
+            raise UsageError("--judge ranks the models' executions of the candidates: it goes with --select rollout")
+        out["judge"] = args.judge  # likewise
     device = getattr(args, "device", "cpu") or "cpu"
     if device != "cpu":
         out["device"] = device  # as for the hang evaluation: CPU runs keep their settings (and resume)
@@ -82,6 +86,18 @@ def _model():
     return WORKER["model"]
 
 
+def _judge(settings: dict):
+    """The settings' judge model (None without one), loaded once per process."""
+    name = settings.get("judge")
+    if not name:
+        return None
+    if WORKER.get("judge_name") != name:
+        from warp_sdf.planning.commands import load_model
+
+        WORKER["judge"], WORKER["judge_name"] = load_model(name, settings.get("device", "cpu")), name
+    return WORKER["judge"]
+
+
 def scene_config(settings: dict, dynamics):
     """The planner's config of an evaluation's settings (:func:`~warp_sdf.planning.pipeline.config_for`)."""
     from warp_sdf.planning.pipeline import config_for
@@ -103,7 +119,8 @@ def _solve_scene(job: tuple) -> dict:
     cfg = scene_config(settings, dyn)
     t0 = time.perf_counter()
     try:
-        out = plan_and_check(scene, dyn, cfg, model=dyn.describe(), device=settings.get("device", "cpu"))
+        out = plan_and_check(scene, dyn, cfg, model=dyn.describe(), device=settings.get("device", "cpu"),
+                             judge=_judge(settings))
     except Exception as e:  # a failure of one scene is a result, not the end of the evaluation
         return {"index": int(index), "kind": scene.shape.kind, "error": f"{type(e).__name__}: {e}",
                 "coverage": 0.0, "seconds": time.perf_counter() - t0}
@@ -111,6 +128,7 @@ def _solve_scene(job: tuple) -> dict:
     row = {"index": int(index), "kind": scene.shape.kind, "coverage": out.coverage, "verdict": p.verdict,
            "solved": p.solved, "violation": p.violation, "cost": p.cost, "push_phases": len(p.phases) // 2,
            "constraints": p.constraints, "rollout_coverage": p.rollout_coverage,
+           **({} if np.isnan(p.judge_coverage) else {"judge_coverage": p.judge_coverage}),
            "predicted_final_pose": p.predicted_final_pose.tolist(),
            "simulated_final_pose": out.check.final_pose.tolist(), "plan_seconds": out.plan_seconds,
            "check_seconds": out.check_seconds, "seconds": time.perf_counter() - t0,
@@ -131,6 +149,7 @@ def candidates(plan) -> list:
         pose = [None if not np.all(np.isfinite(p)) else [float(v) for v in p] for p in c["rollout_final_pose"]]
         out.append({"pushes": len(node["phases"]) // 2, "feasible": node["feasible"], "violation": node["violation"],
                     "violation_other": node.get("violation_other"), "rollout_coverage": node["rollout_coverage"],
+                    **({"judge_coverage": node["judge_coverage"]} if "judge_coverage" in node else {}),
                     "rollout_final_pose": pose,
                     "pusher_xy": np.round(np.asarray(c["pusher_xy"], dtype=np.float64), 5).tolist()})
     return out
@@ -311,6 +330,8 @@ def _label(s: dict, short: bool = False) -> str:
         abl += f", shoot {st['shoot']}"
     if st.get("prefer_fewer"):
         abl += f", fewer pushes at {st['prefer_fewer']:g}"
+    if st.get("judge"):
+        abl += f", judge {Path(st['judge']).stem if str(st['judge']).endswith('.pt') else st['judge']}"
     model = Path(st["model"]).stem if str(st["model"]).endswith(".pt") else st["model"]
     if model == "default":  # runs before the default became F_rigid: the planning-time F_flow
         model = "plan"
@@ -338,10 +359,11 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
     parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
                         help="other finished evaluations to put in the same report")
-    from warp_sdf.planning.commands import add_plan_choice_arguments, add_prefer_fewer_argument
+    from warp_sdf.planning.commands import add_judge_argument, add_plan_choice_arguments, add_prefer_fewer_argument
 
     add_plan_choice_arguments(parser)
     add_prefer_fewer_argument(parser)
+    add_judge_argument(parser)
     parser.add_argument("--device", default="cpu",
                         help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")

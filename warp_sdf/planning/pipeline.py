@@ -92,7 +92,7 @@ class PushOutcome:
 
 def plan_and_check(scene: PushScene, dynamics, config: PushConfig | None = None, *, check: bool = True,
                    device: str = "cpu", progress: Optional[Callable[[dict], None]] = None,
-                   model: str = "") -> PushOutcome:
+                   model: str = "", judge=None) -> PushOutcome:
     """Plan ``scene`` with ``dynamics`` and execute the plan open loop in Newton.
 
     Args:
@@ -103,6 +103,7 @@ def plan_and_check(scene: PushScene, dynamics, config: PushConfig | None = None,
         device: torch device of the problem.
         progress: also called with every solver step's dict.
         model: a description for the JSON.
+        judge: a second trained model for the rollout check and choice (:func:`plan_push`).
     Returns:
         :class:`PushOutcome`. An unsolvable scene gives a plan with verdict ``"infeasible"``
         (still executed, so its coverage is measured), never an exception.
@@ -116,7 +117,7 @@ def plan_and_check(scene: PushScene, dynamics, config: PushConfig | None = None,
             progress(info)
 
     t0 = time.perf_counter()
-    plan = plan_push(scene, dynamics, cfg, device=device, progress=cb)
+    plan = plan_push(scene, dynamics, cfg, device=device, progress=cb, judge=judge)
     t1 = time.perf_counter()
     result = None
     if check:

@@ -471,6 +471,10 @@ class NodeResult:
         shot: ``(B,)`` restarts whose pusher path :func:`shoot_push` replaced; their object poses
             are then the model's execution of it, and violation, cost and values are problem (2)'s
             terms evaluated at that plan.
+        judge_coverage: ``(B,)`` with a judge (a second trained model): the goal coverage of the
+            judge's open-loop execution of each restart the model executed (NaN: not run); the
+            rollout choice and the rollout check then use the lower of the two
+            (:func:`choice_coverage`).
         seconds: wall time of the node's solve; iterations: ``(B,)`` solver steps.
         timing: the problem's time split (learned / analytic term forward passes).
         restarts: ``(B, pushes)`` start direction indices.
@@ -498,6 +502,17 @@ class NodeResult:
     rollout_coverage: np.ndarray = None
     violation_other: np.ndarray = None
     shot: np.ndarray = None
+    judge_coverage: np.ndarray = None
+
+
+def choice_coverage(coverage, judge=None) -> np.ndarray:
+    """``(B,)`` the coverage the rollout choice ranks: the model's execution's (``coverage``), or with a
+    judge's (``judge``, not None) the lower of the two; NaN where the model did not execute the restart,
+    a judge's NaN counts as 0. Lists with None (rows read back from JSON) are NaN."""
+    cov = np.asarray(coverage, dtype=np.float64)
+    if judge is None:
+        return cov
+    return np.where(np.isfinite(cov), np.minimum(cov, np.nan_to_num(np.asarray(judge, np.float64), nan=0.0)), np.nan)
 
 
 def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: torch.Tensor,
@@ -639,8 +654,14 @@ def _timing(runs) -> dict:
 
 
 def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, config: PushConfig | None = None,
-                    device: str = "cpu", progress: Optional[Callable[[dict], None]] = None) -> NodeResult:
-    """Build and solve (one batch) the problems of the node with ``push_count`` push phases."""
+                    device: str = "cpu", progress: Optional[Callable[[dict], None]] = None,
+                    judge: Dynamics | None = None) -> NodeResult:
+    """Build and solve (one batch) the problems of the node with ``push_count`` push phases.
+
+    ``judge``: a second trained model that also executes every restart the model executed (after
+    shooting); the rollout check and choice then use the lower of the two coverages, so a plan is
+    taken only where both models put the object in the goal (``NodeResult.judge_coverage``). The
+    optimisation and the shooting use ``dynamics`` alone."""
     cfg = config or PushConfig()
     t0 = time.perf_counter()
     timings = []
@@ -707,6 +728,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     shot = np.zeros(B, dtype=bool)
     pusher_out = poses["pusher"]
     timing_shoot = 0.0
+    judge_cov = None
     if cfg.rollout_check:
         # the feasible restarts executed open loop in the model: their coverage of the goal
         t1 = time.perf_counter()
@@ -752,12 +774,25 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                 other = np.where(shot, seeded, other)
                 pusher_out = poses["pusher"]
         timing_rollout = time.perf_counter() - t1 - timing_shoot
-        # a restart that the model's own open-loop execution leaves outside the goal is not a
-        # solution (its planned object drifted within H_F's tolerance)
-        short = (violation <= tol) & ~(rollout_cov >= cfg.rollout_min_coverage)
+        if judge is not None:
+            t_j = time.perf_counter()
+            judge_cov = np.full(B, np.nan)
+            rows = np.nonzero(np.isfinite(rollout_cov))[0]
+            if len(rows):
+                qj, _ = rollout_push(spec.problem, judge, pusher_out[torch.as_tensor(rows)].detach())
+                qj = qj.double().cpu().numpy()
+                for j, r in enumerate(rows):
+                    judge_cov[r] = scene.coverage(qj[j, -1])
+            timing_judge = time.perf_counter() - t_j
+        # a restart that the model's own open-loop execution (and the judge's, if any) leaves outside
+        # the goal is not a solution (its planned object drifted within H_F's tolerance)
+        checked = choice_coverage(rollout_cov, judge_cov)
+        short = (violation <= tol) & ~(checked >= cfg.rollout_min_coverage)
         violation = np.where(short, np.maximum(violation, tol * (1 + 1e-6)), violation)
     else:
         timing_rollout = 0.0
+        if judge is not None:
+            raise ValueError("a judge needs the rollout check (config.rollout_check)")
     cost = cost_t.numpy()
     order = rank_problems(torch.from_numpy(violation), cost_t, tol)
     best = int(order[0])
@@ -782,6 +817,8 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     timing = _timing(timings)
     timing["rollout_s"] = timing_rollout
     timing["shoot_s"] = timing_shoot
+    if judge is not None:
+        timing["judge_s"] = timing_judge
     return NodeResult(phases=spec.phases, best=best, feasible=feasible,
                       prefix_feasible=prefix_feasible, violation=violation, cost=cost,
                       violation_no_goal=no_goal, term_max=term_max,
@@ -792,4 +829,4 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                       iterations=res.iterations.cpu().numpy(), timing=timing,
                       restarts=spec.starts, pruned=res.pruned.cpu().numpy(), tolerances=dict(spec.tolerances),
                       refined=refined, rollout_pose=rollout_pose, rollout_coverage=rollout_cov,
-                      violation_other=other, shot=shot)
+                      violation_other=other, shot=shot, judge_coverage=judge_cov)

@@ -23,7 +23,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from warp_sdf.planning.problem import Dynamics
-from warp_sdf.planning.push import NodeResult, PushConfig, solve_push_node
+from warp_sdf.planning.push import NodeResult, PushConfig, choice_coverage, solve_push_node
 from warp_sdf.planning.scenes import PushScene
 
 __all__ = ["PushPlan", "plan_push", "search_phases"]
@@ -43,6 +43,7 @@ class PushPlan:
         rollout_final_pose: ``(3,)`` the object's final pose when the model executes the
             plan open loop (:func:`~warp_sdf.planning.push.rollout_push`; NaN if not run).
         rollout_coverage: the goal coverage at that pose (NaN if not run).
+        judge_coverage: the judge's execution's coverage (NaN: no judge).
         violation: max normalised violation (1 = at tolerance) of the plan.
         cost: the plan's motion cost.
         constraints: per term, the max over steps of |value| / tolerance (ineq: of the excess).
@@ -71,6 +72,7 @@ class PushPlan:
     seconds: float
     nodes: list = field(default_factory=list)
     candidates: list = field(default_factory=list)
+    judge_coverage: float = float("nan")
     """Per node of ``nodes``, every restart's ``"pusher_xy"`` ``(B, N, 2)`` (as ``pusher_xy``) and
     ``"rollout_final_pose"`` ``(B, 3)`` (NaN: not executed): what a study of another choice among them
     executes (not in :meth:`summary`)."""
@@ -86,6 +88,7 @@ class PushPlan:
                 "tolerances": self.tolerances, "restart": self.restart,
                 "predicted_final_pose": self.predicted_final_pose.tolist(),
                 "rollout_final_pose": self.rollout_final_pose.tolist(), "rollout_coverage": self.rollout_coverage,
+                **({} if np.isnan(self.judge_coverage) else {"judge_coverage": self.judge_coverage}),
                 "seconds": self.seconds,
                 "steps": int(len(self.pusher_xy)), "dt": self.dt, "nodes": self.nodes}
 
@@ -109,7 +112,9 @@ def _node_summary(node: NodeResult) -> dict:
                                                                    for v in node.rollout_coverage],
             **({"violation_other": node.violation_other.tolist()} if node.violation_other is not None else {}),
             "seconds": node.seconds, "timing": node.timing,
-            **({"shot": node.shot.tolist()} if node.shot is not None and node.shot.any() else {})}
+            **({"shot": node.shot.tolist()} if node.shot is not None and node.shot.any() else {}),
+            **({"judge_coverage": [None if np.isnan(v) else float(v) for v in node.judge_coverage]}
+               if node.judge_coverage is not None else {})}
 
 
 def search_phases(solve: Callable[[int], NodeResult], max_push_phases: int = 2) -> list:
@@ -158,7 +163,8 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_few
     """(node, restart) of the plan: the best feasible restart by cost, else (``select="violation"``)
     the least violating one, or (``"rollout"``) the one whose open-loop execution in the model covers
     the goal best among those whose other constraints are within ``slack`` (coverages binned to
-    :data:`COVERAGE_TIE`, ties by violation: :func:`rollout_key`); with
+    :data:`COVERAGE_TIE`, ties by violation: :func:`rollout_key`; with a judge, the lower of the model's
+    and the judge's coverage: :func:`~warp_sdf.planning.push.choice_coverage`); with
     ``prefer_fewer`` > 0, that choice is made in the first node (fewest pushes) whose best candidate
     covers at least ``prefer_fewer``, over all nodes if none does."""
     feas = [(n.cost[n.best], i) for i, n in enumerate(nodes) if n.feasible]
@@ -166,12 +172,13 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_few
         i = min(feas)[1]
         return nodes[i], nodes[i].best
     if select == "rollout":
-        cands = [(*rollout_key(n.rollout_coverage[b], n.violation[b]), i, int(b)) for i, n in enumerate(nodes)
-                 for b in rollout_eligible(n.rollout_coverage, n.violation_other, slack)]
+        covs = [choice_coverage(n.rollout_coverage, getattr(n, "judge_coverage", None)) for n in nodes]
+        cands = [(*rollout_key(covs[i][b], n.violation[b]), i, int(b)) for i, n in enumerate(nodes)
+                 for b in rollout_eligible(covs[i], n.violation_other, slack)]
         if cands and prefer_fewer > 0:
             for i in range(len(nodes)):  # nodes are in order of push count
                 mine = [c for c in cands if c[2] == i]
-                if mine and max(float(nodes[i].rollout_coverage[c[3]]) for c in mine) >= prefer_fewer:
+                if mine and max(float(covs[i][c[3]]) for c in mine) >= prefer_fewer:
                     cands = mine
                     break
         if cands:
@@ -182,7 +189,7 @@ def _pick(nodes: list, select: str = "violation", slack: float = 2.0, prefer_few
 
 
 def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = None, *, device: str = "cpu",
-              progress: Optional[Callable[[dict], None]] = None) -> PushPlan:
+              progress: Optional[Callable[[dict], None]] = None, judge: Dynamics | None = None) -> PushPlan:
     """Plan a push: phase search, batched restarts, the best plan.
 
     Args:
@@ -191,6 +198,8 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
         config: :class:`~warp_sdf.planning.push.PushConfig`.
         device: torch device of the problem.
         progress: called after each solver step with the solver's dict plus ``"pushes"``.
+        judge: a second trained model whose open-loop execution must also cover the goal
+            (:func:`~warp_sdf.planning.push.solve_push_node`); None: the model alone.
     Returns:
         :class:`PushPlan` (verdict ``"infeasible"`` with its least violation when no
         restart satisfies every constraint; it never raises for that).
@@ -200,7 +209,7 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
 
     def solve(pushes):
         cb = None if progress is None else (lambda info: progress({**info, "pushes": pushes}))
-        return solve_push_node(scene, dynamics, pushes, cfg, device=device, progress=cb)
+        return solve_push_node(scene, dynamics, pushes, cfg, device=device, progress=cb, judge=judge)
 
     nodes = search_phases(solve, cfg.max_push_phases)
     node, b = _pick(nodes, cfg.select, cfg.select_slack, cfg.prefer_fewer)
@@ -221,4 +230,5 @@ def plan_push(scene: PushScene, dynamics: Dynamics, config: PushConfig | None = 
                     candidates=[{"pusher_xy": n.pusher_xy[:, 1:].copy(),
                                  "rollout_final_pose": (np.full((len(n.violation), 3), np.nan) if n.rollout_pose is None
                                                         else np.asarray(n.rollout_pose)[:, -1].copy())}
-                                for n in nodes])
+                                for n in nodes],
+                    judge_coverage=float("nan") if node.judge_coverage is None else float(node.judge_coverage[b]))

@@ -242,7 +242,7 @@ def test_judge_needs_rollout_selection_and_joins_the_settings(tmp_path, capsys):
 
 
 def test_commands_default_to_the_measured_best_planner():
-    """The push commands plan with F_rigid, the rollout choice and shooting (docs/results.md, Fig. 3); an
+    """The push commands plan with F_rigid (step supervised), the rollout choice and shooting (docs/results.md, Fig. 3); an
     evaluation's settings name the resolved model, so a run of the earlier default ("default", the planning
     F_flow) never resumes under today's; the paper's planner is one flag pair away and records as before."""
     import argparse
@@ -250,7 +250,7 @@ def test_commands_default_to_the_measured_best_planner():
     from warp_sdf.planning.commands import add_arguments, config_from_args, default_model, load_model
     from warp_sdf.planning.evaluate import _settings
 
-    assert default_model() == "rigid"
+    assert default_model() == "rigid_pose"
     parser = argparse.ArgumentParser()
     add_arguments(parser, "push")
     args = parser.parse_args(["--seed", "3"])
@@ -261,7 +261,7 @@ def test_commands_default_to_the_measured_best_planner():
     assert cfg.select == "violation" and cfg.shoot_iterations == 0
     ev = dict(seed=3, shape="box", no_collision=False, no_contact=False, max_pushes=2, device="cpu")
     st = _settings(argparse.Namespace(model=None, select=None, shoot=None, **ev))
-    assert st["model"] == "rigid" and st["select"] == "rollout" and st["shoot"] == 30
+    assert st["model"] == "rigid_pose" and st["select"] == "rollout" and st["shoot"] == 30
     st = _settings(argparse.Namespace(model="plan", select="violation", shoot=None, **ev))
     assert st == {"seed": 3, "shape": "box", "model": "plan", "use_collision": True, "use_contact": True,
                   "max_pushes": 2}

@@ -1,10 +1,10 @@
 """``warp-sdf demo``: the main job, right after install.
 
 On a built-in scene (an L-shaped object 18 cm from its goal, turned away from it), with the
-commands' planner (the shipped F_rigid, the plan chosen by the model's own execution, 30 shooting
-steps: ``commands.DEFAULT_SELECT`` / ``DEFAULT_SHOOT``; ``--model plan --select violation`` is the
-paper's): plan on the CPU (the phase search, 20 restarts, the learned H_F), execute the plan open
-loop in Newton, print the coverage, and write into ``--out``:
+commands' planner (the shipped F_rigid with its step supervised, the plan chosen by the model's own
+execution, 30 shooting steps: ``commands.DEFAULT_SELECT`` / ``DEFAULT_SHOOT``; ``--model plan
+--select violation`` is the paper's): plan on the CPU (the phase search, 20 restarts, the learned
+H_F), execute the plan open loop in Newton, print the coverage, and write into ``--out``:
 
 * ``demo.rrd``: rerun recording (scene, the optimiser's iterations, planned and simulated motion);
 * ``demo.png``: the result (goal, start, planned and simulated final footprints, pusher path);
@@ -54,7 +54,8 @@ def demo_scene():
 def add_arguments(parser: argparse.ArgumentParser, subcommand: str | None = None) -> None:
     parser.add_argument("--out", default="warp-sdf-demo", metavar="DIR", help="where the outputs go")
     parser.add_argument("--model", default=None,
-                        help="dynamics model (default: rigid, the shipped F_rigid; the paper's F_flow: plan)")
+                        help="dynamics model (default: rigid_pose, the shipped F_rigid with its step supervised; the "
+                             "paper's F_flow: plan)")
     parser.add_argument("--quick", action="store_true", help="the short form (one push phase, few iterations)")
     from warp_sdf.planning.commands import add_plan_choice_arguments
 

@@ -29,9 +29,9 @@ __all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_S
 
 
 #: The commands' planner (``plan push``, ``eval push-plan``, ``bench plan``, ``demo``), the best measured
-#: (docs/results.md, Fig. 3: on 50 + 50 generated scenes median coverage 99.3 / 92.6 %; on the first 25 + 25
-#: the paper's form 67.3 / 75.9 %, the default ahead on 33 of those 50): F_rigid (:func:`default_model`), the plan chosen by the
-#: model's own execution when no restart is feasible, and 30 shooting steps through the model. The paper's
+#: (docs/results.md, Fig. 3): F_rigid with its step supervised (:func:`default_model`, ``rigid_pose``; on 25 + 25
+#: scenes of the unseen seed 51 median coverage 100 / 98.1 %, where F_rigid has 99.8 / 83.9 %), the plan chosen by
+#: the model's own execution when no restart is feasible, and 30 shooting steps through the model. The paper's
 #: planner is ``--model plan --select violation`` (the library's :class:`~warp_sdf.planning.push.PushConfig`
 #: defaults are the paper's rule).
 DEFAULT_SELECT = "rollout"
@@ -39,11 +39,11 @@ DEFAULT_SHOOT = 30
 
 
 def default_model() -> str:
-    """The shipped model the commands plan with by default: F_rigid if it ships, else the planning-time F_flow,
-    else F_flow."""
+    """The shipped model the commands plan with by default: F_rigid with its step supervised (``rigid_pose``)
+    if it ships, else F_rigid, else the planning-time F_flow, else F_flow."""
     from warp_sdf.planning.models import SHIPPED_DYNAMICS, shipped_dynamics_path
 
-    for name in ("rigid", "plan"):
+    for name in ("rigid_pose", "rigid", "plan"):
         if name in SHIPPED_DYNAMICS and shipped_dynamics_path(name).exists():
             return name
     return "flow"
@@ -135,7 +135,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
                      help="... and its object kind (t_shape, pentagon and star are out of the training distribution)")
     parser.add_argument("--model", default=None,
                         help="flow, direct, plan, rigid, rigid_pose or flow_bw (shipped checkpoints), or a checkpoint path "
-                             "(default: rigid; the paper's F_flow: plan)")
+                             "(default: rigid_pose; the paper's F_flow: plan)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")

@@ -348,7 +348,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
                         help="object kind (default: box or L-shape, equally likely); t_shape, pentagon and "
                              "star are out of distribution")
     parser.add_argument("--model", default=None, help="flow, direct, plan, rigid, rigid_pose, flow_bw or a checkpoint path (default: "
-                                                     "rigid; the paper's F_flow: plan)")
+                                                     "rigid_pose; the paper's F_flow: plan)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2])
     parser.add_argument("--no-collision", action="store_true", help="ablation (paper sec. D): without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation (paper sec. D): without H_PoC")

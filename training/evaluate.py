@@ -149,7 +149,8 @@ def open_loop_poses(model, model_grid: ws.Grid, raw: dict, data_grid: ws.Grid, d
     pxy = torch.as_tensor(raw["pusher_xy"]).to(**f64)
     q_p = torch.cat([pxy, torch.zeros_like(pxy[..., :1])], -1)  # (B, K + 1, 3)
     pushers = ws.transform(phi_p[:, None], model_grid, q_p)  # (B, K + 1, H, W)
-    dtype = next(model.parameters()).dtype if any(True for _ in model.parameters()) else torch.float32
+    params = list(model.parameters())
+    dtype = params[0].dtype if params else torch.float32
     q = torch.as_tensor(raw["object_pose"][:, 0]).to(**f64)
     out = [q]
     for t in range(1, pxy.shape[1]):

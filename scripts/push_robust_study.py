@@ -40,7 +40,7 @@ def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_mod
     import torch
 
     from warp_sdf.planning.evaluate import eval_scene, scene_config
-    from warp_sdf.planning.push import build_push_problem, rollout_push
+    from warp_sdf.planning.push import build_push_problem, execute_in_model, rollout_push
     from warp_sdf.planning.search import rollout_eligible
     from warp_sdf.sim import check as sim_check
 
@@ -70,8 +70,8 @@ def _scene_row(settings: dict, r: dict, dyn, samples: int, sigma: float, min_mod
         qo = qo.double().cpu().numpy().reshape(k, samples + 1, steps + 1, 3)
         second = [None] * k
         if dyn2 is not None:
-            q2, _ = rollout_push(spec.problem, dyn2, poses.reshape(k, samples + 1, steps + 1, 3)[:, 0])
-            second = [float(scene.coverage(q)) for q in q2[:, -1].double().cpu().numpy()]
+            second = execute_in_model(spec.problem, dyn2, scene, poses.reshape(k, samples + 1, steps + 1, 3)[:, 0])[1]
+            second = [float(v) for v in second]
         for j, b in enumerate(rows):
             model = [float(scene.coverage(qo[j, s, -1])) for s in range(samples + 1)]
             res = sim_check.check_push_plan(scene.check_dict(), xy[j], pusher_xy0=scene.pusher_xy0, dt=float(cfg.dt))

@@ -37,7 +37,7 @@ from warp_sdf.errors import UsageError
 from warp_sdf.training import checkpoint as ckpt
 from warp_sdf.training.data import epoch_order, grid_of, manifest_sha256, render_push_batch, split_scenes
 from warp_sdf.training.functionals import dynamics_loss
-from warp_sdf.training.models import MODEL_KINDS, build_dynamics_model, parameter_count
+from warp_sdf.training.models import MODEL_KINDS, build_dynamics_model, parameter_count, rotate_2d
 from warp_sdf.training.train import TrainConfig, add_config_arguments, all_reduce_sum, job_config
 
 __all__ = [
@@ -105,10 +105,7 @@ def true_rigid_step(poses: torch.Tensor, center: torch.Tensor) -> tuple[torch.Te
     """
     r0, r1 = poses[:, 0, :2], poses[:, 1, :2]
     delta = torch.remainder(poses[:, 1, 2] - poses[:, 0, 2] + math.pi, 2 * math.pi) - math.pi
-    cos, sin = torch.cos(delta), torch.sin(delta)
-    d = center - r0
-    moved = torch.stack([cos * d[:, 0] - sin * d[:, 1], sin * d[:, 0] + cos * d[:, 1]], dim=1) + r1
-    return moved - center, delta
+    return rotate_2d(center - r0, delta) + r1 - center, delta
 
 
 def model_grid(config: DynamicsTrainConfig, data_grid):

@@ -227,6 +227,12 @@ class PointNetDynamics(nn.Module):
         return out * self.sdf_scale
 
 
+def rotate_2d(v: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """``(B, 2)`` vectors ``v`` rotated by ``angle`` ``(B,)`` [rad]."""
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    return torch.stack([cos * v[:, 0] - sin * v[:, 1], sin * v[:, 0] + cos * v[:, 1]], dim=1)
+
+
 class IdentityDynamics(nn.Module):
     """``phi1_t = phi1_{t-1}``: the baseline row of Table 2 (no parameters)."""
 
@@ -312,9 +318,7 @@ class RigidDynamics(nn.Module):
         """``phi`` ``(B, H, W)`` moved by the step ``(u, delta)`` of the point ``c`` (the output of forward)."""
         import warp_sdf as ws
 
-        cos, sin = torch.cos(delta), torch.sin(delta)
-        rc = torch.stack([cos * c[:, 0] - sin * c[:, 1], sin * c[:, 0] + cos * c[:, 1]], dim=1)
-        q = torch.cat([c + u.to(c.dtype) - rc, delta[:, None].to(c.dtype)], dim=1)
+        q = torch.cat([c + u.to(c.dtype) - rotate_2d(c, delta), delta[:, None].to(c.dtype)], dim=1)
         return ws.transform(phi.contiguous(), self.grid, q)
 
 

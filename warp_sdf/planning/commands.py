@@ -24,7 +24,7 @@ import numpy as np
 from warp_sdf.errors import UsageError
 
 __all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model",
-           "load_judge", "add_judge_argument",
+           "load_judge", "judge_name", "add_judge_argument",
            "ProgressPrinter", "print_outcome", "scene_from_args", "write_outputs"]
 
 
@@ -172,14 +172,18 @@ def add_judge_argument(parser: argparse.ArgumentParser) -> None:
                              "ranks; default: none; measured from rows only, docs/results.md)")
 
 
-def load_judge(args, select: str, device: str = "cpu"):
-    """The ``--judge`` model (None without the flag); refused without the rollout choice."""
-    name = getattr(args, "judge", None)
-    if not name:
-        return None
-    if select != "rollout":
+def judge_name(args, select: str) -> str | None:
+    """``--judge`` checked (None without the flag): refused without the rollout choice."""
+    name = getattr(args, "judge", None) or None
+    if name and select != "rollout":
         raise UsageError("--judge ranks the models' executions of the candidates: it goes with --select rollout")
-    return load_model(name, device)
+    return name
+
+
+def load_judge(args, select: str, device: str = "cpu"):
+    """The ``--judge`` model (:func:`judge_name`; None without the flag)."""
+    name = judge_name(args, select)
+    return None if name is None else load_model(name, device)
 
 
 def add_prefer_fewer_argument(parser: argparse.ArgumentParser) -> None:

@@ -41,7 +41,7 @@ MISS_BELOW = 0.9
 
 
 def _settings(args) -> dict:
-    from warp_sdf.planning.commands import default_model, plan_choice, prefer_fewer
+    from warp_sdf.planning.commands import default_model, judge_name, plan_choice, prefer_fewer
 
     # the model as resolved: rows of runs whose "model" says "default" (the default before F_rigid) resume
     # only under their own settings, never under today's default
@@ -58,10 +58,9 @@ def _settings(args) -> dict:
     fewer = prefer_fewer(args, select)
     if fewer:
         out["prefer_fewer"] = fewer  # only when set: earlier rows keep their settings (and resume)
-    if getattr(args, "judge", None):
-        if select != "rollout":
-            raise UsageError("--judge ranks the models' executions of the candidates: it goes with --select rollout")
-        out["judge"] = args.judge  # likewise
+    judge = judge_name(args, select)
+    if judge:
+        out["judge"] = judge  # likewise
     device = getattr(args, "device", "cpu") or "cpu"
     if device != "cpu":
         out["device"] = device  # as for the hang evaluation: CPU runs keep their settings (and resume)

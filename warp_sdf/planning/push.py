@@ -69,7 +69,7 @@ from warp_sdf.planning.scenes import PushScene
 from warp_sdf.planning.solver import SolverConfig, rank_problems
 
 __all__ = ["PushConfig", "PushProblemSpec", "NodeResult", "build_push_problem", "solve_push_node", "push_phases",
-           "rollout_push", "START_DIRECTIONS"]
+           "rollout_push", "execute_in_model", "choice_coverage", "START_DIRECTIONS"]
 
 #: The paper's 4 fixed pusher starts around the object: directions from its centre [rad].
 START_DIRECTIONS = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)
@@ -551,6 +551,15 @@ def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: t
     return torch.stack(out, 1), torch.stack(rms, 1)
 
 
+def execute_in_model(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
+                     pusher_poses: torch.Tensor) -> tuple:
+    """:func:`rollout_push` of ``pusher_poses`` ``(k, N + 1, 3)`` and the goal coverage where each ends:
+    ``(object poses (k, N + 1, 3) float64 numpy, coverage (k,))``."""
+    qo, _ = rollout_push(problem, dynamics, pusher_poses)
+    qo = qo.double().cpu().numpy()
+    return qo, np.array([scene.coverage(q[-1]) for q in qo], dtype=np.float64)
+
+
 def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene, pusher_poses: torch.Tensor,
                phase_of_step: np.ndarray, phases: tuple, config: "PushConfig", iterations: int = 30,
                lr: float = 2e-3) -> torch.Tensor:
@@ -734,10 +743,8 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         t1 = time.perf_counter()
         rows = np.nonzero(violation <= tol)[0] if cfg.select != "rollout" else np.arange(len(violation))
         if len(rows):
-            qo, _ = rollout_push(spec.problem, dynamics, poses["pusher"][torch.as_tensor(rows)])
-            rollout_pose[rows] = qo.double().cpu().numpy()
-            for r in rows:
-                rollout_cov[r] = scene.coverage(rollout_pose[r, -1])
+            rollout_pose[rows], rollout_cov[rows] = execute_in_model(spec.problem, dynamics, scene,
+                                                                     poses["pusher"][torch.as_tensor(rows)])
         if cfg.select == "rollout" and cfg.shoot_iterations > 0:
             # the restarts the model expects to do best, improved by shooting through the model
             ok = np.nonzero(other <= cfg.select_slack)[0]
@@ -747,11 +754,10 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                 idx = torch.as_tensor(rows)
                 shot_p = shoot_push(spec.problem, dynamics, scene, pusher_out[idx], spec.phase_of_step, spec.phases,
                                     cfg, iterations=cfg.shoot_iterations)
-                qo, _ = rollout_push(spec.problem, dynamics, shot_p)
-                qo = qo.double().cpu().numpy()
+                qo, cov = execute_in_model(spec.problem, dynamics, scene, shot_p)
                 pusher_out = pusher_out.clone()
                 for j, r in enumerate(rows):
-                    c = scene.coverage(qo[j, -1])
+                    c = cov[j]
                     if c > rollout_cov[r]:
                         rollout_cov[r], rollout_pose[r] = c, qo[j]
                         pusher_out[r] = shot_p[j].to(pusher_out.dtype)
@@ -779,10 +785,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             judge_cov = np.full(B, np.nan)
             rows = np.nonzero(np.isfinite(rollout_cov))[0]
             if len(rows):
-                qj, _ = rollout_push(spec.problem, judge, pusher_out[torch.as_tensor(rows)].detach())
-                qj = qj.double().cpu().numpy()
-                for j, r in enumerate(rows):
-                    judge_cov[r] = scene.coverage(qj[j, -1])
+                judge_cov[rows] = execute_in_model(spec.problem, judge, scene, pusher_out[torch.as_tensor(rows)])[1]
             timing_judge = time.perf_counter() - t_j
         # a restart that the model's own open-loop execution (and the judge's, if any) leaves outside
         # the goal is not a solution (its planned object drifted within H_F's tolerance)

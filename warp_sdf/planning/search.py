@@ -72,10 +72,10 @@ class PushPlan:
     seconds: float
     nodes: list = field(default_factory=list)
     candidates: list = field(default_factory=list)
-    judge_coverage: float = float("nan")
     """Per node of ``nodes``, every restart's ``"pusher_xy"`` ``(B, N, 2)`` (as ``pusher_xy``) and
     ``"rollout_final_pose"`` ``(B, 3)`` (NaN: not executed): what a study of another choice among them
     executes (not in :meth:`summary`)."""
+    judge_coverage: float = float("nan")
 
     @property
     def solved(self) -> bool:

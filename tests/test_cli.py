@@ -119,3 +119,23 @@ def test_missing_plan_file_in_a_real_process(tmp_path):
     assert len(lines) == 1, proc.stderr
     assert str(missing) in lines[0]
     assert "Warp" not in proc.stderr and "CUDA" not in proc.stderr
+
+
+def test_entry_ends_a_process_group_rank_without_interpreter_shutdown(monkeypatch):
+    """The console script exits with main()'s status; after training started a torch.distributed
+    process group it exits through os._exit (torch's collective threads, still alive, can abort
+    a process during interpreter shutdown), with the same status and its output flushed."""
+    from warp_sdf.training import train as train_module
+
+    _fake_route(monkeypatch, lambda args: int(args.x))
+    monkeypatch.setattr(sys, "argv", ["warp-sdf", "fake", "job", "--x", "3"])
+    hard = []
+    monkeypatch.setattr(os, "_exit", lambda code: hard.append(code))
+    monkeypatch.setattr(train_module, "started_process_group", False)
+    with pytest.raises(SystemExit) as info:
+        cli.entry()
+    assert info.value.code == 3 and hard == []
+    monkeypatch.setattr(train_module, "started_process_group", True)
+    with pytest.raises(SystemExit):  # the patched os._exit returns; sys.exit follows it
+        cli.entry()
+    assert hard == [3]

@@ -189,6 +189,16 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
+# True once train() has started a torch.distributed process group in this process. torch
+# keeps the backend's worker threads until the process exits (destroy_process_group does not
+# join them), and a gloo worker may still be releasing the last collective's tensors, which
+# takes the GIL, when the interpreter shuts down: the process then aborts ("terminate called
+# without an active exception", SIGABRT) after a run that finished (seen here in 2 of ~80
+# two-process runs; pytorch/pytorch#179291 describes it). warp_sdf.cli.entry therefore ends
+# such a process with os._exit after flushing its streams, skipping interpreter shutdown.
+started_process_group = False
+
+
 def distributed_env() -> tuple[int, int, int]:
     """``(rank, world_size, local_rank)`` from torchrun's environment ((0, 1, 0) without it)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -304,6 +314,8 @@ def train(task: Task, config: TrainConfig, options: RunOptions, on_step: Callabl
         raise UsageError(f"--batch-size {config.batch_size} is not divisible by the {world} processes")
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        global started_process_group
+        started_process_group = True
     last = out / LAST
     if rank == 0:
         if last.exists() and not options.resume:

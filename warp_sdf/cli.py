@@ -27,7 +27,7 @@ import json
 import os
 import sys
 
-__all__ = ["main", "ROUTES"]
+__all__ = ["main", "entry", "ROUTES"]
 
 # (command, subcommand) -> (module implementing add_arguments / run, help, resumable); a command
 # without subcommands (demo) has the subcommand ""
@@ -168,5 +168,23 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(prog, _describe_os_error(exc), _EXIT_USAGE if exc.errno != errno.ENOSPC else _EXIT_FAILED)
 
 
+def entry() -> None:
+    """The console script (and ``python -m warp_sdf.cli``): :func:`main`, then exit.
+
+    A process in which training started a ``torch.distributed`` process group (a ``torchrun``
+    rank) exits with ``os._exit`` after flushing its streams, so that torch's collective worker
+    threads, still alive, cannot abort it during interpreter shutdown (see
+    ``warp_sdf.training.train.started_process_group``). Files are closed by then: checkpoints are
+    written atomically, the CSV per row, the rerun recording flushed.
+    """
+    rc = main()
+    train_module = sys.modules.get("warp_sdf.training.train")
+    if train_module is not None and getattr(train_module, "started_process_group", False):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

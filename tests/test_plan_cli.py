@@ -154,6 +154,9 @@ def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
     assert len(rows) == 1
     row = json.loads(rows[0])
     assert 0.0 <= row["coverage"] <= 1.0 and row["verdict"] in ("solved", "infeasible")
+    from warp_sdf.sim.storage import source_revision
+
+    assert row["source"] == source_revision()  # the commit that made the row
     assert [c["pushes"] for c in row["candidates"]] == [1] and len(row["candidates"][0]["pusher_xy"]) == 4
     summary = json.loads(out.read_text())
     assert summary["scenes"] == 1 and summary["by_kind"]["box"]["scenes"] == 1

@@ -2,7 +2,8 @@
 appended (fsync) to a JSONL file as it finishes, so that an interrupted evaluation resumes.
 
 Shared by ``warp-sdf eval push-plan`` and ``eval hang-plan``. A row carries the
-evaluation's settings and their key; a file holding rows of other settings is refused.
+evaluation's settings and their key, and the code's commit (``source``: ``sim.storage.source_revision``);
+a file holding rows of other settings is refused.
 """
 
 from __future__ import annotations
@@ -83,7 +84,11 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
     """
     import sys
 
+    from warp_sdf.sim.storage import source_revision
+
     key = settings_key(settings)
+    # each row says which code made it: an evaluation resumed across commits holds rows of several
+    source = source_revision()
     rows_path.parent.mkdir(parents=True, exist_ok=True)
     done = read_done(rows_path, key, also_keys)
     todo = [int(i) for i in indices if int(i) not in done]
@@ -98,7 +103,7 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
     def record(row):
         from warp_sdf.sim.storage import json_safe
 
-        row = dict(row, key=key, settings=settings)
+        row = dict(row, key=key, settings=settings, source=source)
         with open(rows_path, "a") as f:
             f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
             f.flush()

@@ -92,6 +92,34 @@ def test_a_judge_chooses_among_the_found_restarts(scene):
     assert not none.found and none.judge_h_hang is None
 
 
+def test_handle_starts_thread_the_bar_through_the_handle(scene, tmp_path):
+    """Starts at the handle: the bar passes through the handle's loop (the data's by_handle test), the
+    positions lie in X, the stream is seeded; the planner starts from them; a mesh mug is refused."""
+    from warp_sdf import sim
+    from warp_sdf.sim.scenes import handle_threaded
+
+    rng = np.random.default_rng(11)
+    for family in ("straight", "angled", "curved"):
+        s = ph.make_hang_scene(sim.sample_mug(rng), sim.sample_hook(rng, family=family), task=SMALL)
+        q = ph.handle_poses(np.random.default_rng(0), 64, s)
+        assert q.shape == (64, 7) and np.allclose(np.linalg.norm(q[:, 3:], axis=1), 1)
+        assert np.all((q[:, :3] >= s.region[0]) & (q[:, :3] <= s.region[1]))
+        assert handle_threaded(s.mug, s.hook, q).mean() >= 0.95, family
+        # uniform poses almost never thread it: the test above is not trivially true
+        assert handle_threaded(s.mug, s.hook, ph.random_poses(np.random.default_rng(0), 64, s.region, s.grid)).mean() < 0.2
+    np.testing.assert_array_equal(ph.handle_poses(np.random.default_rng(3), 8, scene),
+                                  ph.handle_poses(np.random.default_rng(3), 8, scene))
+    model, _ = _stub(scene)
+    cfg = ph.HangPlanConfig(restarts=4, presample=16, seed=2, starts="handle", outer_iterations=1, inner_iterations=1)
+    plan = ph.plan_hang(scene, model, cfg)
+    assert handle_threaded(scene.mug, scene.hook, plan.initial_poses).mean() >= 0.75
+    with pytest.raises(ValueError, match="starts must be one of"):
+        ph.HangPlanConfig(starts="handles")
+    mesh_scene = dataclasses.replace(scene, mug=scene.mug.mesh())
+    with pytest.raises(UsageError, match="procedural mug and hook"):
+        ph.handle_poses(np.random.default_rng(0), 4, mesh_scene)
+
+
 def test_an_unreachable_target_is_infeasible_not_an_error(scene):
     model, _ = _stub(scene, offset=(0.0, 0.5, 0.0))  # outside X: never within 2 cm
     plan = ph.plan_hang(scene, model, ph.HangPlanConfig(restarts=2, outer_iterations=2, inner_iterations=3))

@@ -31,6 +31,9 @@ constraints is a solution.
 (positions uniform in X, orientations uniform on SO(3)) are scored with forward passes
 only and the ``restarts`` best start the optimiser; ``presample = 0`` starts from
 ``restarts`` uniform poses (the paper's "optimisation only" row is one such start).
+With ``starts="handle"`` (procedural mugs and hooks) the presampled poses are drawn around
+the handle instead (:func:`handle_poses`): the hook's bar through the handle's hole, in
+random roll about the bar, so that the optimiser starts where a mug hangs by the handle.
 
 **Stopping rule.** A restart stops as soon as an accepted step makes it feasible
 (``stop_when_feasible``): it is *found* when H_hang <= h_threshold and
@@ -75,6 +78,7 @@ __all__ = [
     "plan_hang",
     "sample_hang",
     "random_poses",
+    "handle_poses",
     "pose_from_x",
 ]
 
@@ -459,7 +463,77 @@ def random_poses(rng: np.random.Generator, n: int, region: np.ndarray, grid: ws.
     return np.concatenate([rng.uniform(lo, hi, size=(n, 3)), _uniform_quaternions(rng, n)], axis=1)
 
 
+def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The least rotation matrix taking unit vector ``a`` to unit vector ``b`` (3,)."""
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if c < -1 + 1e-9:  # opposite: half a turn about any axis normal to a
+        n = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        n /= np.linalg.norm(n)
+        return 2 * np.outer(n, n) - np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + k + k @ k / (1 + c)
+
+
+def handle_poses(rng: np.random.Generator, n: int, scene: "HangScene", *, along=(0.35, 0.95),
+                 jitter: float = 0.003, tilt: float = 0.15) -> np.ndarray:
+    """``(n, 7)`` mug poses with the hook's bar through the handle's hole.
+
+    The hole's centre (mid-way between the body's outer wall and the arc's inner edge, at
+    the handle's height; the handle's loop lies in the mug's xz-plane, so the hole's axis
+    is the mug's y) is put on a point of the bar's centre line at a uniform fraction
+    ``along`` of its length from the post, the hole's axis along the bar's direction there
+    (either way round), in uniform roll about the bar, then tilted by up to ``tilt`` rad and
+    moved by ``jitter`` m (Gaussian, per axis). Poses whose position is outside X are
+    redrawn (up to 20 rounds; then kept, the solver's bounds take them in).
+
+    Needs a procedural mug (:class:`~warp_sdf.sim.MugShape`) and hook (:class:`~warp_sdf.sim.HookShape`):
+    a mesh has no handle and bar the planner knows of.
+    """
+    from scipy.spatial.transform import Rotation
+
+    mug, hook = scene.mug, scene.hook
+    if not (hasattr(mug, "handle_center") and hasattr(mug, "hole_width") and hasattr(hook, "bar_polyline")):
+        raise UsageError("starts at the handle need a procedural mug and hook (their handle and bar are known); "
+                         "for a mesh, use the uniform starts")
+    c = mug.handle_center
+    inner_edge = c[0] + mug.handle_arc_radius - mug.handle_tube_radius
+    hole = np.array([0.5 * (mug.body_radius + inner_edge), 0.0, mug.handle_height])
+    bar = hook.bar_polyline()
+    seg = np.diff(bar, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    out = np.empty((0, 7))
+    for _ in range(20):
+        m = 2 * n
+        s = rng.uniform(along[0], along[1], m) * cum[-1]
+        k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+        t = (s - cum[k]) / seg_len[k]
+        point = bar[k] + t[:, None] * seg[k]
+        d = seg[k] / seg_len[k][:, None]
+        sign = rng.choice([-1.0, 1.0], m)
+        roll = rng.uniform(0, 2 * np.pi, m)
+        tilt_vec = rng.normal(size=(m, 3))
+        tilt_vec *= (rng.uniform(0, tilt, m) / np.linalg.norm(tilt_vec, axis=1))[:, None]
+        poses = np.empty((m, 7))
+        for i in range(m):
+            r0 = _rotation_taking(np.array([0.0, 1.0, 0.0]), sign[i] * d[i])
+            rot = Rotation.from_rotvec(tilt_vec[i]) * Rotation.from_rotvec(roll[i] * d[i]) * Rotation.from_matrix(r0)
+            poses[i, :3] = point[i] - rot.apply(hole) + rng.normal(0, jitter, 3)
+            poses[i, 3:] = rot.as_quat()  # (x, y, z, w), the poses' convention
+        inside = np.all((poses[:, :3] >= scene.region[0]) & (poses[:, :3] <= scene.region[1]), axis=1)
+        out = np.concatenate([out, poses[inside]])
+        if len(out) >= n:
+            return out[:n]
+        last = poses[~inside]
+    return np.concatenate([out, last])[:n]
+
+
 # ---------------------------------------------------------------------------- the planner
+
+
+#: where the optimiser's starts are drawn (HangPlanConfig.starts)
+STARTS = ("uniform", "handle")
 
 
 @dataclass
@@ -484,6 +558,9 @@ class HangPlanConfig:
         sharpness: the collision sigmoid's slope [1/m] (None: ``COLL_SHARPNESS / spacing``).
         enough_found: stop the whole solve once this many restarts are found (0: never).
         seed: the initial poses' random stream.
+        starts: where the presampled (or, without presampling, the initial) poses are drawn:
+            ``uniform`` (positions uniform in X, orientations on SO(3)) or ``handle``
+            (:func:`handle_poses`: the bar through the handle's hole; procedural scenes).
         max_step: the solver's trust region per step: 1 cm and ``rot_scale`` rad per unit.
         rot_scale: the rotation coordinates' scale [rad].
     """
@@ -498,6 +575,7 @@ class HangPlanConfig:
     sharpness: float | None = None
     enough_found: int = 0
     seed: int = 0
+    starts: str = "uniform"
     max_step: float = 1.0
     pos_scale: float = 0.01
     rot_scale: float = 0.2
@@ -509,6 +587,8 @@ class HangPlanConfig:
             raise ValueError(f"margin must be in (0, 1], got {self.margin}")
         if not self.coll_tol > 0:
             raise ValueError(f"coll_tol must be > 0, got {self.coll_tol}")
+        if self.starts not in STARTS:
+            raise ValueError(f"starts must be one of {STARTS}, got {self.starts!r}")
 
 
 @dataclass
@@ -627,16 +707,22 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     t0 = time.perf_counter()
     ev0 = model.evaluations
     rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(0x4A6,)))
+
+    def draw(k: int) -> np.ndarray:
+        if cfg.starts == "handle":
+            return handle_poses(rng, k, scene)
+        return random_poses(rng, k, scene.region, scene.grid)
+
     if initial_poses is not None:
         q_init = np.asarray(initial_poses, np.float64).reshape(-1, 7)
     elif cfg.presample > cfg.restarts:
-        cand = random_poses(rng, int(cfg.presample), scene.region, scene.grid)
+        cand = draw(int(cfg.presample))
         hc, cc = evaluate_poses(scene, model, torch.as_tensor(cand), cfg.sharpness)
         score = np.maximum(hc - cfg.margin * model.h_threshold, 0) / model.h_threshold + \
             np.maximum(cc / cfg.coll_tol - cfg.coll_margin, 0)
         q_init = cand[np.argsort(score + 1e-3 * hc, kind="stable")[:cfg.restarts]]
     else:
-        q_init = random_poses(rng, cfg.restarts, scene.region, scene.grid)
+        q_init = draw(cfg.restarts)
     q0 = torch.as_tensor(q_init[:, 3:] / np.linalg.norm(q_init[:, 3:], axis=1, keepdims=True))
     lo = torch.as_tensor(scene.region[0])
     hi = torch.as_tensor(scene.region[1])

@@ -2,11 +2,12 @@
 
     warp-sdf plan hang (--seed S [--index I] | --mug-mesh FILE --hook-mesh FILE [--region ...]
                         | --scene SCENE.json | --data DIR [--split eval] --index I)
-        [--model CKPT] [--method optimisation|sampling] [--restarts 20] [--json OUT] [--rerun FILE.rrd]
+        [--model CKPT] [--method optimisation|sampling] [--restarts 20] [--starts uniform|handle]
+        [--json OUT] [--rerun FILE.rrd]
 
     warp-sdf eval hang-plan (--data DIR [--split eval] | --scenes N --seed S) --json OUT [--report DIR]
         [--method optimisation|sampling] [--restarts R] [--model CKPT] [--kappa K] [--workers N | --ray]
-        [--check-restarts]
+        [--starts uniform|handle] [--check-restarts]
 
 ``plan hang`` optimises the mug pose (:func:`warp_sdf.planning.hang.plan_hang`, progress
 per outer iteration), drops the mug in Newton from the chosen pose and prints found /
@@ -19,6 +20,10 @@ scenes solved (found, collision-free, stable), and the share solved by the handl
 not only from the chosen one: the rows then carry labelled poses where the optimiser stops
 (``warp-sdf train hang --mined`` trains on them) and the summary says how many found restarts
 hang and in how many scenes one does (the ceiling of any choice among them).
+
+``--starts handle`` draws the optimiser's presampled starts with the hook's bar through the
+handle's hole (:func:`warp_sdf.planning.hang.handle_poses`; procedural mugs and hooks), so that
+it starts where a mug hangs by the handle rather than uniformly in X.
 
 Method ``sampling`` is the paper's sampling baseline: uniform poses until H_hang <= kappa
 and H_coll <= tol, with a budget of model evaluations (``--budget``; default the
@@ -95,7 +100,7 @@ class HangOutcome:
 
 
 def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, presample: int = 400,
-                        budget: int | None = None,
+                        budget: int | None = None, starts: str = "uniform",
                         kappa: float | None = None, check: bool = True, seed: int = 0, progress=None,
                         config=None, judge=None, check_restarts: bool = False) -> HangOutcome:
     """Plan a mug pose on ``scene`` with ``model`` and drop-test it in Newton.
@@ -105,8 +110,11 @@ def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts:
     from warp_sdf.planning import hang as ph
     from warp_sdf.sim.check import check_hang_plan
 
+    if starts != "uniform" and method != "optimisation":
+        raise UsageError(f"--starts {starts} places the optimiser's starts: it goes with --method optimisation")
     if method == "optimisation":
-        cfg = config or ph.HangPlanConfig(restarts=int(restarts), presample=int(presample), seed=int(seed))
+        cfg = config or ph.HangPlanConfig(restarts=int(restarts), presample=int(presample), seed=int(seed),
+                                          starts=starts)
         plan = ph.plan_hang(scene, model, cfg, progress=progress, judge=judge)
     elif method == "sampling":
         plan = ph.sample_hang(scene, model, budget=int(budget or DEFAULT_BUDGET), kappa=kappa, seed=int(seed))
@@ -212,6 +220,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--presample", type=int, default=400,
                         help="optimisation: uniform poses scored first, the --restarts best start the optimiser "
                              "(0: the restarts are uniform poses)")
+    parser.add_argument("--starts", default="uniform", choices=("uniform", "handle"),
+                        help="optimisation: where the presampled starts are drawn: uniform in X and SO(3), or with "
+                             "the hook's bar through the handle's hole (procedural mugs and hooks)")
     parser.add_argument("--budget", type=int, default=None,
                         help=f"sampling: model evaluations at most (default {DEFAULT_BUDGET})")
     parser.add_argument("--kappa", type=float, default=None,
@@ -307,7 +318,7 @@ def _run_plan(args) -> int:
     print(f"plan hang: region {np.round(scene.region, 3).tolist()}, model: {model.describe()}"
           + (f", judge: {judge.describe()}" if judge else ""), file=sys.stderr)
     out = plan_and_check_hang(scene, model, method=args.method, restarts=args.restarts, presample=args.presample,
-                              budget=args.budget, judge=judge,
+                              budget=args.budget, judge=judge, starts=args.starts,
                               kappa=args.kappa, check=not args.no_check, progress=HangProgress(not args.quiet))
     print_hang_outcome(out)
     from warp_sdf.planning.commands import write_outputs
@@ -344,6 +355,7 @@ def _solve_scene(job: tuple) -> dict:
                                            source={**scene.source, "mug_spec": {"mesh": settings["mug_mesh"]}})
         out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"], judge=judge,
                                   presample=settings.get("presample", 0), check_restarts=bool(settings.get("check_restarts")),
+                                  starts=settings.get("starts", "uniform"),
                                   budget=settings["budget"], kappa=settings["kappa"], seed=index)
     except Exception as e:  # one scene's failure is a result, not the end of the evaluation
         return {"index": int(index), "error": f"{type(e).__name__}: {e}", "solved": False, "found": False,
@@ -364,6 +376,7 @@ def _settings(args, model) -> dict:
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
             "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label"),
             **({"judge": args.judge} if getattr(args, "judge", None) else {}),
+            **({"starts": args.starts} if getattr(args, "starts", "uniform") != "uniform" else {}),
             **({"check_restarts": True} if getattr(args, "check_restarts", False) else {}),
             **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {}),
             **({"device": str(model.device)} if model.device.type != "cpu" else {})}
@@ -395,7 +408,8 @@ def summarise_hang(rows: list, settings: dict, model: str) -> dict:
 def _label(s: dict) -> str:
     st = s["settings"]
     m = st["method"] + (f" ({st['restarts']} restart{'s' if st['restarts'] != 1 else ''}, "
-                        f"{st.get('presample', 0)} presampled)"
+                        f"{st.get('presample', 0)} presampled"
+                        + (f", starts at the {st['starts']}" if st.get("starts", "uniform") != "uniform" else "") + ")"
                         if st["method"] == "optimisation" else f" (kappa {st['kappa'] or 'threshold'})")
     where = f"{Path(st['data']).name}/{st['split']}" if st.get("data") else f"seed {st['seed']}"
     if st.get("mug_mesh"):

@@ -79,6 +79,7 @@ __all__ = [
     "sample_hang",
     "random_poses",
     "handle_poses",
+    "handle_starts_possible",
     "pose_from_x",
 ]
 
@@ -475,6 +476,12 @@ def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + k + k @ k / (1 + c)
 
 
+def handle_starts_possible(scene: "HangScene") -> bool:
+    """Whether :func:`handle_poses` can place starts: a procedural mug (its handle known) and hook (its bar)."""
+    return all(hasattr(scene.mug, a) for a in ("handle_center", "hole_width", "handle_arc_radius")) and \
+        hasattr(scene.hook, "bar_polyline")
+
+
 def handle_poses(rng: np.random.Generator, n: int, scene: "HangScene", *, along=(0.35, 0.95),
                  jitter: float = 0.003, tilt: float = 0.15) -> np.ndarray:
     """``(n, 7)`` mug poses with the hook's bar through the handle's hole.
@@ -493,7 +500,7 @@ def handle_poses(rng: np.random.Generator, n: int, scene: "HangScene", *, along=
     from scipy.spatial.transform import Rotation
 
     mug, hook = scene.mug, scene.hook
-    if not (hasattr(mug, "handle_center") and hasattr(mug, "hole_width") and hasattr(hook, "bar_polyline")):
+    if not handle_starts_possible(scene):
         raise UsageError("starts at the handle need a procedural mug and hook (their handle and bar are known); "
                          "for a mesh, use the uniform starts")
     c = mug.handle_center
@@ -533,7 +540,7 @@ def handle_poses(rng: np.random.Generator, n: int, scene: "HangScene", *, along=
 
 
 #: where the optimiser's starts are drawn (HangPlanConfig.starts)
-STARTS = ("uniform", "handle")
+STARTS = ("auto", "uniform", "handle")
 
 
 @dataclass
@@ -559,8 +566,9 @@ class HangPlanConfig:
         enough_found: stop the whole solve once this many restarts are found (0: never).
         seed: the initial poses' random stream.
         starts: where the presampled (or, without presampling, the initial) poses are drawn:
-            ``uniform`` (positions uniform in X, orientations on SO(3)) or ``handle``
-            (:func:`handle_poses`: the bar through the handle's hole; procedural scenes).
+            ``uniform`` (positions uniform in X, orientations on SO(3)), ``handle``
+            (:func:`handle_poses`: the bar through the handle's hole; procedural scenes only), or
+            ``auto``: ``handle`` where the scene's mug and hook are procedural, else ``uniform``.
         max_step: the solver's trust region per step: 1 cm and ``rot_scale`` rad per unit.
         rot_scale: the rotation coordinates' scale [rad].
     """
@@ -708,8 +716,12 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     ev0 = model.evaluations
     rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(0x4A6,)))
 
+    starts = cfg.starts
+    if starts == "auto":
+        starts = "handle" if handle_starts_possible(scene) else "uniform"
+
     def draw(k: int) -> np.ndarray:
-        if cfg.starts == "handle":
+        if starts == "handle":
             return handle_poses(rng, k, scene)
         return random_poses(rng, k, scene.region, scene.grid)
 

@@ -110,7 +110,7 @@ def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts:
     from warp_sdf.planning import hang as ph
     from warp_sdf.sim.check import check_hang_plan
 
-    if starts != "uniform" and method != "optimisation":
+    if starts == "handle" and method != "optimisation":
         raise UsageError(f"--starts {starts} places the optimiser's starts: it goes with --method optimisation")
     if method == "optimisation":
         cfg = config or ph.HangPlanConfig(restarts=int(restarts), presample=int(presample), seed=int(seed),
@@ -220,9 +220,10 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--presample", type=int, default=400,
                         help="optimisation: uniform poses scored first, the --restarts best start the optimiser "
                              "(0: the restarts are uniform poses)")
-    parser.add_argument("--starts", default="uniform", choices=("uniform", "handle"),
-                        help="optimisation: where the presampled starts are drawn: uniform in X and SO(3), or with "
-                             "the hook's bar through the handle's hole (procedural mugs and hooks)")
+    parser.add_argument("--starts", default="uniform", choices=("auto", "uniform", "handle"),
+                        help="optimisation: where the presampled starts are drawn: uniform in X and SO(3); handle: "
+                             "with the hook's bar through the handle's hole (procedural mugs and hooks); auto: handle "
+                             "where the scene allows it, else uniform")
     parser.add_argument("--budget", type=int, default=None,
                         help=f"sampling: model evaluations at most (default {DEFAULT_BUDGET})")
     parser.add_argument("--kappa", type=float, default=None,
@@ -376,7 +377,8 @@ def _settings(args, model) -> dict:
             "budget": args.budget if args.method == "sampling" else None, "kappa": args.kappa,
             "model": args.model or "default", "model_kind": model.spec.get("kind"), "label": model.spec.get("label"),
             **({"judge": args.judge} if getattr(args, "judge", None) else {}),
-            **({"starts": args.starts} if getattr(args, "starts", "uniform") != "uniform" else {}),
+            **({"starts": args.starts} if args.method == "optimisation" and getattr(args, "starts", "uniform") != "uniform"
+               else {}),
             **({"check_restarts": True} if getattr(args, "check_restarts", False) else {}),
             **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {}),
             **({"device": str(model.device)} if model.device.type != "cpu" else {})}
@@ -409,7 +411,7 @@ def _label(s: dict) -> str:
     st = s["settings"]
     m = st["method"] + (f" ({st['restarts']} restart{'s' if st['restarts'] != 1 else ''}, "
                         f"{st.get('presample', 0)} presampled"
-                        + (f", starts at the {st['starts']}" if st.get("starts", "uniform") != "uniform" else "") + ")"
+                        + (f", starts: {st['starts']}" if st.get("starts", "uniform") != "uniform" else "") + ")"
                         if st["method"] == "optimisation" else f" (kappa {st['kappa'] or 'threshold'})")
     where = f"{Path(st['data']).name}/{st['split']}" if st.get("data") else f"seed {st['seed']}"
     if st.get("mug_mesh"):

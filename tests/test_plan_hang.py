@@ -124,6 +124,23 @@ def test_handle_starts_thread_the_bar_through_the_handle(scene, tmp_path):
     uni = dataclasses.replace(cfg, starts="uniform")
     np.testing.assert_array_equal(ph.plan_hang(mesh_scene, model, auto).initial_poses,
                                   ph.plan_hang(mesh_scene, model, uni).initial_poses)
+    # mixed: half the restarts from each kind of start
+    mixed = ph.plan_hang(scene, model, dataclasses.replace(cfg, starts="mixed"))
+    np.testing.assert_array_equal(handle_threaded(scene.mug, scene.hook, mixed.initial_poses[:2]), [True, True])
+    # preferring the handle: of found restarts, one that threads it (the stub's zone is beside the bar: none does,
+    # so the choice is the plain one)
+    pref = ph.plan_hang(scene, model, dataclasses.replace(cfg, prefer_handle=True, outer_iterations=6, inner_iterations=6))
+    plain = ph.plan_hang(scene, model, dataclasses.replace(cfg, outer_iterations=6, inner_iterations=6))
+    assert pref.restart == plain.restart
+
+
+def test_choice_prefers_a_found_restart_that_threads_the_handle():
+    h = np.array([0.1, 0.3, 0.2, 0.05])
+    c = np.zeros(4)
+    inside = np.array([True, True, True, False])
+    assert ph._choose(h, c, inside, 0.5, 1e-8)[0] == 0
+    assert ph._choose(h, c, inside, 0.5, 1e-8, prefer=np.array([False, True, True, True]))[0] == 2
+    assert ph._choose(h, c, inside, 0.5, 1e-8, prefer=np.array([False, False, False, True]))[0] == 0  # not found
 
 
 def test_an_unreachable_target_is_infeasible_not_an_error(scene):

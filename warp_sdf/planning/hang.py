@@ -540,7 +540,7 @@ def handle_poses(rng: np.random.Generator, n: int, scene: "HangScene", *, along=
 
 
 #: where the optimiser's starts are drawn (HangPlanConfig.starts)
-STARTS = ("auto", "uniform", "handle")
+STARTS = ("auto", "uniform", "handle", "mixed")
 
 
 @dataclass
@@ -567,8 +567,12 @@ class HangPlanConfig:
         seed: the initial poses' random stream.
         starts: where the presampled (or, without presampling, the initial) poses are drawn:
             ``uniform`` (positions uniform in X, orientations on SO(3)), ``handle``
-            (:func:`handle_poses`: the bar through the handle's hole; procedural scenes only), or
+            (:func:`handle_poses`: the bar through the handle's hole; procedural scenes only),
+            ``mixed`` (half the presample and half the restarts from each; procedural scenes), or
             ``auto``: ``handle`` where the scene's mug and hook are procedural, else ``uniform``.
+        prefer_handle: among the found restarts, choose the most confident one that threads the
+            handle (the data's ``handle_threaded`` test at its final pose; procedural scenes),
+            if any; else the most confident found one.
         max_step: the solver's trust region per step: 1 cm and ``rot_scale`` rad per unit.
         rot_scale: the rotation coordinates' scale [rad].
     """
@@ -584,6 +588,7 @@ class HangPlanConfig:
     enough_found: int = 0
     seed: int = 0
     starts: str = "uniform"
+    prefer_handle: bool = False
     max_step: float = 1.0
     pos_scale: float = 0.01
     rot_scale: float = 0.2
@@ -683,11 +688,11 @@ def _in_region(scene: HangScene, poses: np.ndarray, tol: float = 1e-6) -> np.nda
     return np.all((r >= scene.region[0] - tol) & (r <= scene.region[1] + tol), axis=1)
 
 
-def _choose(h, c, inside, h_thr, coll_tol) -> tuple[int, np.ndarray]:
+def _choose(h, c, inside, h_thr, coll_tol, prefer=None) -> tuple[int, np.ndarray]:
     found = (h <= h_thr) & (c <= coll_tol) & inside
     viol = np.maximum(np.maximum(h / h_thr - 1, c / coll_tol - 1), 0) + (~inside)
     if found.any():
-        idx = np.flatnonzero(found)
+        idx = np.flatnonzero(found & prefer) if prefer is not None and (found & prefer).any() else np.flatnonzero(found)
         return int(idx[np.argmin(h[idx])]), found
     return int(np.argmin(viol + 1e-6 * h)), found
 
@@ -728,11 +733,22 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     if initial_poses is not None:
         q_init = np.asarray(initial_poses, np.float64).reshape(-1, 7)
     elif cfg.presample > cfg.restarts:
-        cand = draw(int(cfg.presample))
-        hc, cc = evaluate_poses(scene, model, torch.as_tensor(cand), cfg.sharpness)
-        score = np.maximum(hc - cfg.margin * model.h_threshold, 0) / model.h_threshold + \
-            np.maximum(cc / cfg.coll_tol - cfg.coll_margin, 0)
-        q_init = cand[np.argsort(score + 1e-3 * hc, kind="stable")[:cfg.restarts]]
+        def top_scored(cand: np.ndarray, k: int) -> np.ndarray:
+            hc, cc = evaluate_poses(scene, model, torch.as_tensor(cand), cfg.sharpness)
+            score = np.maximum(hc - cfg.margin * model.h_threshold, 0) / model.h_threshold + \
+                np.maximum(cc / cfg.coll_tol - cfg.coll_margin, 0)
+            return cand[np.argsort(score + 1e-3 * hc, kind="stable")[:k]]
+
+        if starts == "mixed":
+            half = int(cfg.presample) // 2
+            q_init = np.concatenate([top_scored(handle_poses(rng, half, scene), cfg.restarts // 2),
+                                     top_scored(random_poses(rng, int(cfg.presample) - half, scene.region, scene.grid),
+                                          cfg.restarts - cfg.restarts // 2)])
+        else:
+            q_init = top_scored(draw(int(cfg.presample)), cfg.restarts)
+    elif starts == "mixed":
+        q_init = np.concatenate([handle_poses(rng, cfg.restarts // 2, scene),
+                                 random_poses(rng, cfg.restarts - cfg.restarts // 2, scene.region, scene.grid)])
     else:
         q_init = draw(cfg.restarts)
     q0 = torch.as_tensor(q_init[:, 3:] / np.linalg.norm(q_init[:, 3:], axis=1, keepdims=True))
@@ -774,7 +790,12 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
         q_final[:, 3:] = q_final[:, 3:] / q_final[:, 3:].norm(dim=1, keepdim=True)
     poses = q_final.numpy()
     h, c = evaluate_poses(scene, model, q_final, cfg.sharpness)
-    best, found = _choose(h, c, _in_region(scene, poses), h_thr, tol)
+    prefer = None
+    if cfg.prefer_handle and handle_starts_possible(scene):
+        from warp_sdf.sim.scenes import handle_threaded
+
+        prefer = np.asarray(handle_threaded(scene.mug, scene.hook, poses), bool)
+    best, found = _choose(h, c, _in_region(scene, poses), h_thr, tol, prefer)
     timing = {k: float(v) for k, v in (res.timing or {}).items()}
     judge_h = None
     if judge is not None and found.any():

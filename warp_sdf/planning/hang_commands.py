@@ -2,12 +2,12 @@
 
     warp-sdf plan hang (--seed S [--index I] | --mug-mesh FILE --hook-mesh FILE [--region ...]
                         | --scene SCENE.json | --data DIR [--split eval] --index I)
-        [--model CKPT] [--method optimisation|sampling] [--restarts 20] [--starts uniform|handle]
-        [--json OUT] [--rerun FILE.rrd]
+        [--model CKPT] [--method optimisation|sampling] [--restarts 20] [--starts uniform|handle|mixed|auto]
+        [--prefer-handle] [--json OUT] [--rerun FILE.rrd]
 
     warp-sdf eval hang-plan (--data DIR [--split eval] | --scenes N --seed S) --json OUT [--report DIR]
         [--method optimisation|sampling] [--restarts R] [--model CKPT] [--kappa K] [--workers N | --ray]
-        [--starts uniform|handle] [--check-restarts]
+        [--starts uniform|handle|mixed|auto] [--prefer-handle] [--check-restarts]
 
 ``plan hang`` optimises the mug pose (:func:`warp_sdf.planning.hang.plan_hang`, progress
 per outer iteration), drops the mug in Newton from the chosen pose and prints found /
@@ -100,7 +100,7 @@ class HangOutcome:
 
 
 def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts: int = 20, presample: int = 400,
-                        budget: int | None = None, starts: str = "uniform",
+                        budget: int | None = None, starts: str = "uniform", prefer_handle: bool = False,
                         kappa: float | None = None, check: bool = True, seed: int = 0, progress=None,
                         config=None, judge=None, check_restarts: bool = False) -> HangOutcome:
     """Plan a mug pose on ``scene`` with ``model`` and drop-test it in Newton.
@@ -110,11 +110,12 @@ def plan_and_check_hang(scene, model, *, method: str = "optimisation", restarts:
     from warp_sdf.planning import hang as ph
     from warp_sdf.sim.check import check_hang_plan
 
-    if starts == "handle" and method != "optimisation":
-        raise UsageError(f"--starts {starts} places the optimiser's starts: it goes with --method optimisation")
+    if (starts in ("handle", "mixed") or prefer_handle) and method != "optimisation":
+        raise UsageError("--starts handle|mixed and --prefer-handle place and choose the optimiser's restarts: they go "
+                         "with --method optimisation")
     if method == "optimisation":
         cfg = config or ph.HangPlanConfig(restarts=int(restarts), presample=int(presample), seed=int(seed),
-                                          starts=starts)
+                                          starts=starts, prefer_handle=bool(prefer_handle))
         plan = ph.plan_hang(scene, model, cfg, progress=progress, judge=judge)
     elif method == "sampling":
         plan = ph.sample_hang(scene, model, budget=int(budget or DEFAULT_BUDGET), kappa=kappa, seed=int(seed))
@@ -220,10 +221,12 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--presample", type=int, default=400,
                         help="optimisation: uniform poses scored first, the --restarts best start the optimiser "
                              "(0: the restarts are uniform poses)")
-    parser.add_argument("--starts", default="uniform", choices=("auto", "uniform", "handle"),
+    parser.add_argument("--starts", default="uniform", choices=("auto", "uniform", "handle", "mixed"),
                         help="optimisation: where the presampled starts are drawn: uniform in X and SO(3); handle: "
-                             "with the hook's bar through the handle's hole (procedural mugs and hooks); auto: handle "
-                             "where the scene allows it, else uniform")
+                             "with the hook's bar through the handle's hole (procedural mugs and hooks); mixed: half "
+                             "each; auto: handle where the scene allows it, else uniform")
+    parser.add_argument("--prefer-handle", action="store_true",
+                        help="optimisation: choose a found restart that threads the handle, if any (procedural scenes)")
     parser.add_argument("--budget", type=int, default=None,
                         help=f"sampling: model evaluations at most (default {DEFAULT_BUDGET})")
     parser.add_argument("--kappa", type=float, default=None,
@@ -319,7 +322,7 @@ def _run_plan(args) -> int:
     print(f"plan hang: region {np.round(scene.region, 3).tolist()}, model: {model.describe()}"
           + (f", judge: {judge.describe()}" if judge else ""), file=sys.stderr)
     out = plan_and_check_hang(scene, model, method=args.method, restarts=args.restarts, presample=args.presample,
-                              budget=args.budget, judge=judge, starts=args.starts,
+                              budget=args.budget, judge=judge, starts=args.starts, prefer_handle=args.prefer_handle,
                               kappa=args.kappa, check=not args.no_check, progress=HangProgress(not args.quiet))
     print_hang_outcome(out)
     from warp_sdf.planning.commands import write_outputs
@@ -357,6 +360,7 @@ def _solve_scene(job: tuple) -> dict:
         out = plan_and_check_hang(scene, model, method=settings["method"], restarts=settings["restarts"], judge=judge,
                                   presample=settings.get("presample", 0), check_restarts=bool(settings.get("check_restarts")),
                                   starts=settings.get("starts", "uniform"),
+                                  prefer_handle=bool(settings.get("prefer_handle")),
                                   budget=settings["budget"], kappa=settings["kappa"], seed=index)
     except Exception as e:  # one scene's failure is a result, not the end of the evaluation
         return {"index": int(index), "error": f"{type(e).__name__}: {e}", "solved": False, "found": False,
@@ -379,6 +383,7 @@ def _settings(args, model) -> dict:
             **({"judge": args.judge} if getattr(args, "judge", None) else {}),
             **({"starts": args.starts} if args.method == "optimisation" and getattr(args, "starts", "uniform") != "uniform"
                else {}),
+            **({"prefer_handle": True} if args.method == "optimisation" and getattr(args, "prefer_handle", False) else {}),
             **({"check_restarts": True} if getattr(args, "check_restarts", False) else {}),
             **({"mug_mesh": str(Path(args.mug_mesh).resolve())} if getattr(args, "mug_mesh", None) else {}),
             **({"device": str(model.device)} if model.device.type != "cpu" else {})}
@@ -411,7 +416,8 @@ def _label(s: dict) -> str:
     st = s["settings"]
     m = st["method"] + (f" ({st['restarts']} restart{'s' if st['restarts'] != 1 else ''}, "
                         f"{st.get('presample', 0)} presampled"
-                        + (f", starts: {st['starts']}" if st.get("starts", "uniform") != "uniform" else "") + ")"
+                        + (f", starts: {st['starts']}" if st.get("starts", "uniform") != "uniform" else "")
+                        + (", handle preferred" if st.get("prefer_handle") else "") + ")"
                         if st["method"] == "optimisation" else f" (kappa {st['kappa'] or 'threshold'})")
     where = f"{Path(st['data']).name}/{st['split']}" if st.get("data") else f"seed {st['seed']}"
     if st.get("mug_mesh"):

@@ -118,9 +118,11 @@ def test_handle_starts_thread_the_bar_through_the_handle(scene, tmp_path):
     mesh_scene = dataclasses.replace(scene, mug=scene.mug.mesh())
     with pytest.raises(UsageError, match="procedural mug and hook"):
         ph.handle_poses(np.random.default_rng(0), 4, mesh_scene)
-    # auto: at the handle where the scene allows it, uniform (the same stream as "uniform") for a mesh
+    # auto: mixed starts with the handle preferred where the scene allows it, uniform (the same stream as
+    # "uniform") for a mesh
     auto = dataclasses.replace(cfg, starts="auto")
-    np.testing.assert_array_equal(ph.plan_hang(scene, model, auto).initial_poses, plan.initial_poses)
+    np.testing.assert_array_equal(ph.plan_hang(scene, model, auto).initial_poses,
+                                  ph.plan_hang(scene, model, dataclasses.replace(cfg, starts="mixed")).initial_poses)
     uni = dataclasses.replace(cfg, starts="uniform")
     np.testing.assert_array_equal(ph.plan_hang(mesh_scene, model, auto).initial_poses,
                                   ph.plan_hang(mesh_scene, model, uni).initial_poses)

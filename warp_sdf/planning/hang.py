@@ -33,7 +33,11 @@ only and the ``restarts`` best start the optimiser; ``presample = 0`` starts fro
 ``restarts`` uniform poses (the paper's "optimisation only" row is one such start).
 With ``starts="handle"`` (procedural mugs and hooks) the presampled poses are drawn around
 the handle instead (:func:`handle_poses`): the hook's bar through the handle's hole, in
-random roll about the bar, so that the optimiser starts where a mug hangs by the handle.
+random roll about the bar, so that the optimiser starts where a mug hangs by the handle;
+``mixed`` draws half of each and starts half the restarts from each, and with
+``prefer_handle`` the plan is a found restart that threads the handle where one does.
+``auto`` (the commands' default) is ``mixed`` with ``prefer_handle`` on procedural scenes and
+``uniform`` on meshes (their handle is not known).
 
 **Stopping rule.** A restart stops as soon as an accepted step makes it feasible
 (``stop_when_feasible``): it is *found* when H_hang <= h_threshold and
@@ -569,7 +573,8 @@ class HangPlanConfig:
             ``uniform`` (positions uniform in X, orientations on SO(3)), ``handle``
             (:func:`handle_poses`: the bar through the handle's hole; procedural scenes only),
             ``mixed`` (half the presample and half the restarts from each; procedural scenes), or
-            ``auto``: ``handle`` where the scene's mug and hook are procedural, else ``uniform``.
+            ``auto`` (the commands' default): ``mixed`` with ``prefer_handle`` where the scene's mug
+            and hook are procedural, else ``uniform``.
         prefer_handle: among the found restarts, choose the most confident one that threads the
             handle (the data's ``handle_threaded`` test at its final pose; procedural scenes),
             if any; else the most confident found one.
@@ -721,9 +726,10 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     ev0 = model.evaluations
     rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(0x4A6,)))
 
-    starts = cfg.starts
+    starts, prefer_handle = cfg.starts, cfg.prefer_handle
     if starts == "auto":
-        starts = "handle" if handle_starts_possible(scene) else "uniform"
+        starts = "mixed" if handle_starts_possible(scene) else "uniform"
+        prefer_handle = prefer_handle or starts == "mixed"
 
     def draw(k: int) -> np.ndarray:
         if starts == "handle":
@@ -791,7 +797,7 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
     poses = q_final.numpy()
     h, c = evaluate_poses(scene, model, q_final, cfg.sharpness)
     prefer = None
-    if cfg.prefer_handle and handle_starts_possible(scene):
+    if prefer_handle and handle_starts_possible(scene):
         from warp_sdf.sim.scenes import handle_threaded
 
         prefer = np.asarray(handle_threaded(scene.mug, scene.hook, poses), bool)

@@ -21,9 +21,12 @@ not only from the chosen one: the rows then carry labelled poses where the optim
 (``warp-sdf train hang --mined`` trains on them) and the summary says how many found restarts
 hang and in how many scenes one does (the ceiling of any choice among them).
 
-``--starts handle`` draws the optimiser's presampled starts with the hook's bar through the
-handle's hole (:func:`warp_sdf.planning.hang.handle_poses`; procedural mugs and hooks), so that
-it starts where a mug hangs by the handle rather than uniformly in X.
+Starts (``--starts``): ``handle`` draws the optimiser's presampled starts with the hook's bar
+through the handle's hole (:func:`warp_sdf.planning.hang.handle_poses`; procedural mugs and
+hooks), so that it starts where a mug hangs by the handle rather than uniformly in X; ``mixed``
+half of each; ``uniform`` the paper's scheme. The default, ``auto``, is ``mixed`` with
+``--prefer-handle`` (the plan is a found restart that threads the handle, where one does) on
+procedural scenes and ``uniform`` on meshes.
 
 Method ``sampling`` is the paper's sampling baseline: uniform poses until H_hang <= kappa
 and H_coll <= tol, with a budget of model evaluations (``--budget``; default the
@@ -221,10 +224,10 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--presample", type=int, default=400,
                         help="optimisation: uniform poses scored first, the --restarts best start the optimiser "
                              "(0: the restarts are uniform poses)")
-    parser.add_argument("--starts", default="uniform", choices=("auto", "uniform", "handle", "mixed"),
+    parser.add_argument("--starts", default="auto", choices=("auto", "uniform", "handle", "mixed"),
                         help="optimisation: where the presampled starts are drawn: uniform in X and SO(3); handle: "
                              "with the hook's bar through the handle's hole (procedural mugs and hooks); mixed: half "
-                             "each; auto: handle where the scene allows it, else uniform")
+                             "each; auto (default): mixed with --prefer-handle on procedural scenes, uniform on meshes")
     parser.add_argument("--prefer-handle", action="store_true",
                         help="optimisation: choose a found restart that threads the handle, if any (procedural scenes)")
     parser.add_argument("--budget", type=int, default=None,

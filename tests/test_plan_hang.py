@@ -383,6 +383,7 @@ def test_bench_plan_covers_hanging(tmp_path, capsys):
     js = json.loads(out.read_text())
     row = js["results"][0]["rows"][0]
     assert js["benchmark"] == "plan hang" and row["problems"] == 20 and row["wall_s"] > 0
+    assert js["results"][0]["starts"] == "auto"  # the commands' default
     assert row["network_forward_s"] + row["backward_s"] <= row["wall_s"] and row["network_samples"] > 400
     assert "presampled" in capsys.readouterr().out
 
@@ -394,6 +395,9 @@ def test_bench_plan_refuses_push_choices_for_hanging(tmp_path, capsys):
     capsys.readouterr()
     assert _cli(["bench", "plan", "--task", "hang", "--shoot", "4", "--json", str(out)]) == 2
     assert "--task push" in capsys.readouterr().err and not out.exists()
+    capsys.readouterr()
+    assert _cli(["bench", "plan", "--task", "push", "--starts", "mixed", "--json", str(out)]) == 2
+    assert "--task hang" in capsys.readouterr().err and not out.exists()
     assert _cli(["bench", "plan", "--task", "push", "--select", "violation", "--shoot", "5", "--json", str(out)]) == 2
     assert "--select rollout" in capsys.readouterr().err and not out.exists()
 

@@ -78,8 +78,9 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
 
 
 def bench_plan_hang(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
-                    restarts: int = 20, progress: bool = True) -> dict:
-    """Wall time to plan one hang scene (``restarts`` problems in one batch), split like the push bench."""
+                    restarts: int = 20, progress: bool = True, starts: str = "auto") -> dict:
+    """Wall time to plan one hang scene (``restarts`` problems in one batch), split like the push bench;
+    ``starts``: the planner's starts (default the commands' ``auto``; ``HangPlanConfig.starts``)."""
     import torch
 
     from warp_sdf.planning import hang as ph
@@ -89,7 +90,7 @@ def bench_plan_hang(device: str = "cpu", scenes: int = 2, seed: int = 11, model:
     for i in range(int(scenes)):
         scene = ph.sample_hang_scene(seed, i)
         t0 = time.perf_counter()
-        plan = ph.plan_hang(scene, m, ph.HangPlanConfig(restarts=int(restarts)))
+        plan = ph.plan_hang(scene, m, ph.HangPlanConfig(restarts=int(restarts), starts=starts))
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         wall = time.perf_counter() - t0
@@ -101,7 +102,7 @@ def bench_plan_hang(device: str = "cpu", scenes: int = 2, seed: int = 11, model:
                      "verdict": f"{plan.verdict} ({int(plan.restart_found.sum())}/{restarts})"})
         if progress:
             print(f"  {device} hang scene {i}: {wall:.1f} s, {rows[-1]['verdict']}", file=sys.stderr, flush=True)
-    return {"device": device, "task": "hang", "model": m.describe(), "rows": rows,
+    return {"device": device, "task": "hang", "model": m.describe(), "starts": starts, "rows": rows,
             "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
 
 
@@ -115,6 +116,8 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--task", default="push", choices=["push", "hang"],
                         help="push: one push scene (all its problems); hang: one hang scene (20 restarts); for hang "
                              "'network' is the whole forward evaluation (rendering, H_hang, H_coll)")
+    parser.add_argument("--starts", default=None, choices=["auto", "uniform", "handle", "mixed"],
+                        help="hang: the planner's starts (default auto, as plan hang)")
     from warp_sdf.planning.commands import add_plan_choice_arguments
 
     add_plan_choice_arguments(parser)
@@ -130,12 +133,15 @@ def run(args) -> int:
 
     if args.task == "push":
         select, shoot = plan_choice(args)
+        if args.starts is not None:
+            raise UsageError("--starts places the hanging planner's starts: it goes with --task hang")
         results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=select, shoot=shoot)
                    for d in devices]
     else:
         if args.select is not None or args.shoot is not None:
             raise UsageError("--select and --shoot choose among push plans: they go with --task push")
-        results = [bench_plan_hang(d.strip(), args.scenes, args.seed, args.model) for d in devices]
+        results = [bench_plan_hang(d.strip(), args.scenes, args.seed, args.model, starts=args.starts or "auto")
+                   for d in devices]
     from warp_sdf.sim.storage import json_safe, source_revision
 
     out = {"benchmark": f"plan {args.task}", "commit": source_revision(), "date": time.strftime("%Y-%m-%d"),

@@ -482,8 +482,8 @@ def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def handle_starts_possible(scene: "HangScene") -> bool:
     """Whether :func:`handle_poses` can place starts: a procedural mug (its handle known) and hook (its bar)."""
-    return all(hasattr(scene.mug, a) for a in ("handle_center", "hole_width", "handle_arc_radius")) and \
-        hasattr(scene.hook, "bar_polyline")
+    needed = ("body_radius", "handle_center", "handle_arc_radius", "handle_tube_radius", "handle_height")
+    return all(hasattr(scene.mug, a) for a in needed) and hasattr(scene.hook, "bar_polyline")
 
 
 def handle_poses(rng: np.random.Generator, n: int, scene: "HangScene", *, along=(0.35, 0.95),
@@ -697,7 +697,8 @@ def _choose(h, c, inside, h_thr, coll_tol, prefer=None) -> tuple[int, np.ndarray
     found = (h <= h_thr) & (c <= coll_tol) & inside
     viol = np.maximum(np.maximum(h / h_thr - 1, c / coll_tol - 1), 0) + (~inside)
     if found.any():
-        idx = np.flatnonzero(found & prefer) if prefer is not None and (found & prefer).any() else np.flatnonzero(found)
+        pick = found & prefer if prefer is not None and (found & prefer).any() else found
+        idx = np.flatnonzero(pick)
         return int(idx[np.argmin(h[idx])]), found
     return int(np.argmin(viol + 1e-6 * h)), found
 
@@ -731,32 +732,29 @@ def plan_hang(scene: HangScene, model: HangModel, config: HangPlanConfig | None 
         starts = "mixed" if handle_starts_possible(scene) else "uniform"
         prefer_handle = prefer_handle or starts == "mixed"
 
-    def draw(k: int) -> np.ndarray:
-        if starts == "handle":
-            return handle_poses(rng, k, scene)
-        return random_poses(rng, k, scene.region, scene.grid)
+    # the start pools, drawn in this order; "mixed" splits the presample and the restarts between them
+    samplers = {"handle": lambda k: handle_poses(rng, k, scene),
+                "uniform": lambda k: random_poses(rng, k, scene.region, scene.grid)}
+    pools = ["handle", "uniform"] if starts == "mixed" else [starts]
+
+    def shares(total: int) -> list[int]:
+        parts = [int(total) // len(pools)] * len(pools)
+        parts[-1] += int(total) - sum(parts)
+        return parts
+
+    def top_scored(cand: np.ndarray, k: int) -> np.ndarray:
+        hc, cc = evaluate_poses(scene, model, torch.as_tensor(cand), cfg.sharpness)
+        score = np.maximum(hc - cfg.margin * model.h_threshold, 0) / model.h_threshold + \
+            np.maximum(cc / cfg.coll_tol - cfg.coll_margin, 0)
+        return cand[np.argsort(score + 1e-3 * hc, kind="stable")[:k]]
 
     if initial_poses is not None:
         q_init = np.asarray(initial_poses, np.float64).reshape(-1, 7)
     elif cfg.presample > cfg.restarts:
-        def top_scored(cand: np.ndarray, k: int) -> np.ndarray:
-            hc, cc = evaluate_poses(scene, model, torch.as_tensor(cand), cfg.sharpness)
-            score = np.maximum(hc - cfg.margin * model.h_threshold, 0) / model.h_threshold + \
-                np.maximum(cc / cfg.coll_tol - cfg.coll_margin, 0)
-            return cand[np.argsort(score + 1e-3 * hc, kind="stable")[:k]]
-
-        if starts == "mixed":
-            half = int(cfg.presample) // 2
-            q_init = np.concatenate([top_scored(handle_poses(rng, half, scene), cfg.restarts // 2),
-                                     top_scored(random_poses(rng, int(cfg.presample) - half, scene.region, scene.grid),
-                                          cfg.restarts - cfg.restarts // 2)])
-        else:
-            q_init = top_scored(draw(int(cfg.presample)), cfg.restarts)
-    elif starts == "mixed":
-        q_init = np.concatenate([handle_poses(rng, cfg.restarts // 2, scene),
-                                 random_poses(rng, cfg.restarts - cfg.restarts // 2, scene.region, scene.grid)])
+        q_init = np.concatenate([top_scored(samplers[p](n), k)
+                                 for p, n, k in zip(pools, shares(cfg.presample), shares(cfg.restarts))])
     else:
-        q_init = draw(cfg.restarts)
+        q_init = np.concatenate([samplers[p](k) for p, k in zip(pools, shares(cfg.restarts))])
     q0 = torch.as_tensor(q_init[:, 3:] / np.linalg.norm(q_init[:, 3:], axis=1, keepdims=True))
     lo = torch.as_tensor(scene.region[0])
     hi = torch.as_tensor(scene.region[1])

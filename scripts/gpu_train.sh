@@ -179,7 +179,7 @@ case "$stage" in
     mkdir -p /root/logs
     parts=${PARTS:-hang push train dyn}
     case " $parts " in *" train "*)
-      ws datagen hang --config paper --seed 5 --scenes train=8 --out /root/data/hang-tiny --workers 1 --no-progress \
+      ws datagen hang --config paper --seed 5 --scenes train=8,test=4 --out /root/data/hang-tiny2 --workers 1 --no-progress \
         > /root/logs/datagen-tiny.log 2>&1 & ;; esac
     case " $parts " in *" dyn "*)
       [ -f /root/data/push-bench/manifest.json ] || ws datagen push --config paper --seed 7 --scenes 24 \
@@ -191,14 +191,14 @@ case "$stage" in
       ws bench plan --task push --device cuda --scenes 2 --json "$OUT/bench_plan_push_cuda.json" 2>&1 | tail -8 ;; esac
     case " $parts " in *" train "*)
       wait
-      ws bench train --job hang --data /root/data/hang-tiny --model sdf --device cuda,cpu --threads 16 --batch-size 32 \
+      ws bench train --job hang --data /root/data/hang-tiny2 --model sdf --device ${TRAIN_DEVICES:-cuda,cpu} --threads 16 --batch-size 32 \
         --steps 10 --warmup 3 --json "$OUT/bench_train_hang.json" 2>&1 | tail -8 ;; esac
     case " $parts " in *" dyn "*)
       wait
       # the planning F_flow (70 x 70) and the 140 x 140 paper-config F_flow, card and CPU
       ws bench train --data /root/data/push-bench --model flow --set grid_shape=70,70 --channels 12,24,32,48 \
-        --device cuda,cpu --threads 16 --batch-size 64 --steps 20 --warmup 5 --json "$OUT/bench_train_dyn_plan.json" 2>&1 | tail -8
-      ws bench train --data /root/data/push-bench --model flow --device cuda,cpu --threads 16 --batch-size 64 \
+        --device ${TRAIN_DEVICES:-cuda,cpu} --threads 16 --batch-size 64 --steps 20 --warmup 5 --json "$OUT/bench_train_dyn_plan.json" 2>&1 | tail -8
+      ws bench train --data /root/data/push-bench --model flow --device ${TRAIN_DEVICES:-cuda,cpu} --threads 16 --batch-size 64 \
         --steps 20 --warmup 5 --json "$OUT/bench_train_dyn_paper.json" 2>&1 | tail -8 ;; esac
     ;;
   install)

@@ -50,6 +50,8 @@ stage=${1:-install}
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
 export WARP_SDF_COMMIT=${WARP_SDF_COMMIT:-$(cat /root/w/COMMIT 2>/dev/null || echo unknown)}
 ws() { python3 -m warp_sdf.cli "$@"; }
+# the device has no rerun-sdk: training writes its curves to CSV only there (no .rrd)
+RR=$(python3 -c "import rerun" 2>/dev/null || echo --no-rerun)
 case "$stage" in
   start)
     bash "$R/scripts/gpu_train.sh" install
@@ -71,7 +73,7 @@ case "$stage" in
       # "plan": the planning-time F_flow (70 x 70 model grid, narrow U-Net)
       if [ "$m" = plan ]; then kind="flow --grid-shape 70,70 --channels 12,24,32,48"; else kind=$m; fi
       setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $kind \
-        --device cuda --max-steps "$steps" --time-limit "$secs" --no-progress --threads 2 ${TRAIN_FLAGS:-} \
+        --device cuda --max-steps "$steps" --time-limit "$secs" --no-progress --threads 2 $RR ${TRAIN_FLAGS:-} \
         > /root/logs/train-$m.log 2>&1 < /dev/null &
     done
     sleep 60; tail -n 3 /root/logs/train-*.log; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
@@ -109,7 +111,7 @@ case "$stage" in
     for m in "$@"; do
       setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $m \
         --grid-shape 70,70 --channels 12,24,32,48 --device cuda --max-steps 1000000 --time-limit "$secs" \
-        --no-progress --threads 2 > /root/logs/train-$m.log 2>&1 < /dev/null &
+        --no-progress --threads 2 $RR > /root/logs/train-$m.log 2>&1 < /dev/null &
     done
     sleep 45; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
     wait
@@ -170,7 +172,7 @@ case "$stage" in
     steps=$(python3 -c "print(max(200, int(0.9 * $secs * $sps / $bs)))"); echo "samples/s $sps -> max-steps $steps"
     setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/paper12 --model flow \
       --device cuda --batch-size $bs --max-steps "$steps" --time-limit "$secs" --val-every 1000 --val-max-samples 512 \
-      --no-progress --threads 4 ${TRAIN_FLAGS:-} > /root/logs/train-paper12.log 2>&1 < /dev/null &
+      --no-progress --threads 4 $RR ${TRAIN_FLAGS:-} > /root/logs/train-paper12.log 2>&1 < /dev/null &
     sleep 30; tail -n 3 /root/logs/train-paper12.log; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
     ;;
   timings)
@@ -179,7 +181,7 @@ case "$stage" in
     mkdir -p /root/logs
     parts=${PARTS:-hang push train dyn}
     case " $parts " in *" train "*)
-      ws datagen hang --config paper --seed 5 --scenes train=8,test=4 --out /root/data/hang-tiny2 --workers 1 --no-progress \
+      ws datagen hang --config paper --seed 5 --scenes train=8,test=4 --out /root/data/hang-tiny --workers 1 --no-progress \
         > /root/logs/datagen-tiny.log 2>&1 & ;; esac
     case " $parts " in *" dyn "*)
       [ -f /root/data/push-bench/manifest.json ] || ws datagen push --config paper --seed 7 --scenes 24 \
@@ -191,7 +193,7 @@ case "$stage" in
       ws bench plan --task push --device cuda --scenes 2 --json "$OUT/bench_plan_push_cuda.json" 2>&1 | tail -8 ;; esac
     case " $parts " in *" train "*)
       wait
-      ws bench train --job hang --data /root/data/hang-tiny2 --model sdf --device ${TRAIN_DEVICES:-cuda,cpu} --threads 16 --batch-size 32 \
+      ws bench train --job hang --data /root/data/hang-tiny --model sdf --device ${TRAIN_DEVICES:-cuda,cpu} --threads 16 --batch-size 32 \
         --steps 10 --warmup 3 --json "$OUT/bench_train_hang.json" 2>&1 | tail -8 ;; esac
     case " $parts " in *" dyn "*)
       wait
@@ -220,7 +222,7 @@ case "$stage" in
   train)
     model=$2; steps=$3; secs=$4
     ws train dynamics --data /root/data/push-s0 --out /root/runs/$model --model "$model" --device cuda \
-      --max-steps "$steps" --time-limit "$secs" --no-progress ${TRAIN_FLAGS:-}
+      --max-steps "$steps" --time-limit "$secs" --no-progress $RR ${TRAIN_FLAGS:-}
     cp /root/runs/$model/*.csv "$OUT/" 2>/dev/null || true
     ls -la /root/runs/$model
     ;;

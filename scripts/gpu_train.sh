@@ -38,11 +38,13 @@
 #                                                     # scenes 0..N-1 side by side (WORKERS/2 processes each), resuming
 #                                                     # from the rows in docs/fig3 (flow_box, flow_l): only the missing
 #                                                     # scenes are planned; rows to $OUT/fig3
-#   bash scripts/gpu_train.sh paper12 SECS            # issue 12's row: the paper push set (seed 0) and the eval set (seed 1,
-#                                                     # 300 scenes) made here if missing, a 15-step throughput probe, then the
-#                                                     # paper-config F_flow (140 x 140) trained in the background for SECS
-#                                                     # with max-steps set so the cosine schedule ends at SECS; then
-#                                                     # `poll SECS` and `collect paper12`
+#   bash scripts/gpu_train.sh paper12 SECS [MODEL...] # issue 12's rows: the paper push set (seed 0) and the eval set (seed 1,
+#                                                     # 300 scenes) made here if missing, a 15-step throughput probe, then each
+#                                                     # MODEL (default flow) in the paper configuration (140 x 140) trained in
+#                                                     # the background side by side for SECS, all with the same max-steps, set
+#                                                     # so the cosine schedule ends at SECS when the card is shared n ways;
+#                                                     # runs /root/runs/paper12 (flow) and paper12-MODEL; then `poll SECS` and
+#                                                     # `collect paper12 paper12-direct ...`
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -160,7 +162,8 @@ case "$stage" in
     tail -n 3 /root/fig3/flow_*.log; cp /root/fig3/flow_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
     ;;
   paper12)
-    secs=$2; bs=${BS:-64}; mkdir -p /root/logs /root/runs
+    secs=$2; shift 2; models=("${@:-flow}"); [ ${#models[@]} -gt 0 ] || models=(flow)
+    bs=${BS:-64}; mkdir -p /root/logs /root/runs
     [ -f /root/data/push-s0/manifest.json ] || ws datagen push --config paper --seed 0 --out /root/data/push-s0 \
       --workers 15 --no-progress > /root/logs/datagen.log 2>&1
     [ -f /root/data/push-eval/manifest.json ] || ws datagen push --config paper --seed 1 --scenes 300 \
@@ -169,11 +172,17 @@ case "$stage" in
     ws bench train --data /root/data/push-s0 --model flow --device cuda --batch-size $bs --steps 15 --warmup 5 \
       --json /root/logs/bench12.json 2>&1 | tail -4
     sps=$(python3 -c "import json; print(json.load(open('/root/logs/bench12.json'))['results'][0]['pipelined_samples_per_s'])")
-    steps=$(python3 -c "print(max(200, int(0.9 * $secs * $sps / $bs)))"); echo "samples/s $sps -> max-steps $steps"
-    setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/paper12 --model flow \
-      --device cuda --batch-size $bs --max-steps "$steps" --time-limit "$secs" --val-every 1000 --val-max-samples 512 \
-      --no-progress --threads 4 $RR ${TRAIN_FLAGS:-} > /root/logs/train-paper12.log 2>&1 < /dev/null &
-    sleep 30; tail -n 3 /root/logs/train-paper12.log; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
+    # the card shared n ways; 0.8: validation and checkpoints (the single run of 2026-12-22 kept 0.62 of the probe
+    # with validation every 1000 steps)
+    steps=${STEPS:-$(python3 -c "print(max(200, int(0.8 * $secs * $sps / $bs / ${#models[@]})))")}
+    echo "probe samples/s $sps, ${#models[@]} model(s) -> max-steps $steps each"
+    for m in "${models[@]}"; do
+      name=paper12; [ "$m" = flow ] || name=paper12-$m
+      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$name --model $m \
+        --device cuda --batch-size $bs --max-steps "$steps" --time-limit "$secs" --val-every ${VAL_EVERY:-2000} \
+        --val-max-samples 512 --no-progress --threads 4 $RR ${TRAIN_FLAGS:-} > /root/logs/train-$name.log 2>&1 < /dev/null &
+    done
+    sleep 45; tail -n 3 /root/logs/train-paper12*.log; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
     ;;
   timings)
     # planning and training timings on the card, CPU rows of the same machine beside them (16 threads);

@@ -1,13 +1,30 @@
 """The trajectory-problem layer on its own: SE(3) poses with per-problem base poses (the
-mug-hanging layout: one pose per restart), analytic terms, the solver's batch."""
+mug-hanging layout: one pose per restart), analytic terms, the solver's batch; the
+Jacobian from one forward and one backward pass ("replicated") against the per-group
+backward passes, on an SE(2) pushing-like problem with every term kind."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 import warp_sdf as ws
-from warp_sdf.planning.problem import Body, TrajectoryProblem, collision_term, compose_se3, goal_term
-from warp_sdf.planning.solver import SolverConfig
+from warp_sdf.planning.problem import (
+    Body,
+    TrajectoryProblem,
+    anchor_term,
+    collision_term,
+    compose_se3,
+    contact_term,
+    dynamics_term,
+    goal_term,
+    motion_cost_term,
+    step_length_term,
+    swept_collision_term,
+)
+from warp_sdf.planning.solver import SolverConfig, _block_map, _jacobian
+
+from planning_stubs import PushAlongStub
 
 
 def _shifted(grid, centre):
@@ -64,3 +81,100 @@ def test_compose_se3_is_a_rotation_by_the_rotation_vector():
     expect = (Rotation.from_rotvec(w2[0, 3:].numpy()) * Rotation.from_quat(q[0, 3:].numpy())).as_quat()
     got = q1[0, 3:].numpy()
     assert min(abs(got - expect).max(), abs(got + expect).max()) < 1e-6  # q and -q are one rotation
+
+
+def _push_like_problem(device, batch=4, step_count=6, seed=0):
+    """An SE(2) problem with every term kind: the split learned term (stub model), H_coll, its swept
+    form (2 components), H_PoC, H_g, step lengths, a motion cost and an anchor on per-problem targets
+    (it reads ``ctx.index``); the object is held at steps 1-2 (expanded coordinates), the pusher has a
+    per-problem base pose. float64 throughout."""
+    g = ws.Grid((-0.2, -0.2), (0.2, 0.2), (41, 41))
+    gen = torch.Generator().manual_seed(seed)
+    obj = ws.sdf_box(g, half_extents=(0.025, 0.02)).double().to(device)
+    pusher = ws.sdf_sphere(g, radius=0.015).double().to(device)
+    goal = ws.sdf_box(g, half_extents=(0.05, 0.05)).double().to(device)
+    pusher0 = torch.tensor([-0.05, 0.01, 0.0], dtype=torch.float64) + 0.01 * torch.randn(batch, 3, generator=gen,
+                                                                                         dtype=torch.float64)
+    pusher0[:, 2] = 0.0
+    bodies = [Body("object", obj, torch.tensor([-0.02, 0.0, 0.3]), (True, True, True), (0.01, 0.01, 0.05), hold=(1, 2)),
+              Body("pusher", pusher, pusher0.to(device), (True, True, False), (0.01, 0.01, 0.1))]
+    N = step_count
+    steps = tuple(range(1, N + 1))
+    a = 4 / min(g.spacing)
+    target = (torch.randn(batch, N + 1, 3, generator=gen, dtype=torch.float64) * 0.01).to(device)
+    stub = PushAlongStub(g)
+    terms = [dynamics_term(stub, "object", "pusher", steps, scale=5e-4),
+             collision_term("object", "pusher", steps, scale=2e-5, sharpness=a, kind="ineq", bound=1e-5, name="coll"),
+             swept_collision_term("object", "pusher", (1, 2, 3), scale=2e-5, sharpness=a, fractions=(0.25, 0.75),
+                                  kind="ineq", bound=1e-5, name="coll_swept"),
+             contact_term("object", "pusher", steps[2:], scale=0.008, name="poc"),
+             goal_term("object", goal, (N,), scale=2e-5, sharpness=a, name="goal"),
+             step_length_term("pusher", steps, max_length=0.012, scale=1e-3),
+             motion_cost_term("pusher", steps, scale=0.05),
+             anchor_term("object", target, (2, N), scale=0.01)]  # step 2 held: 0 once mapped back
+    prob = TrajectoryProblem(g, bodies, N, terms, batch)
+    off = 0.003 * torch.randn(batch, N, 3, generator=gen, dtype=torch.float64)
+    off_p = off.clone()
+    off_p[:, :, 0] += torch.linspace(0.0, 0.03, N, dtype=torch.float64)  # the pusher moves towards the object
+    x = prob.pack({"object": off.to(device), "pusher": off_p.to(device)})
+    return prob, stub, x
+
+
+def _per_group_jacobian(prob, xe, index):
+    """(b, M, E): one backward pass per group (the solver's default path) at expanded coordinates xe."""
+    st = prob.structure()
+    groups = [(st.group == k).nonzero().squeeze(1) for k in torch.unique(st.group).tolist()]
+    leaf = xe.clone().requires_grad_(True)
+    ev = prob.evaluate_expanded(leaf, index)
+    v = ev.stacked().double()
+    return _jacobian(v, ev.blocks, leaf, groups, _block_map(ev, groups, v.shape[1]), st.support), len(groups)
+
+
+def test_replicated_jacobian_equals_the_per_group_backward_passes(device):
+    prob, stub, x = _push_like_problem(device)
+    assert prob.dim < prob.dim_expanded  # held steps: the Jacobian lives in expanded coordinates
+    index = torch.tensor([3, 0, 2], device=device)  # a subset of the batch, out of order (anchor, base poses)
+    xe = prob.expand(x[index])
+    ref, group_count = _per_group_jacobian(prob, xe, index)
+    samples = stub.samples
+    J = prob.jacobian_expanded(xe, index)
+    # the network ran on the 3 rows once per step, as in one evaluation (not once per group)
+    assert stub.samples - samples == 3 * prob.step_count
+    torch.testing.assert_close(J, ref, atol=1e-10, rtol=1e-12)
+    # not a trivial agreement: the learned term's and the swept term's rows are filled, and the
+    # replicas are one per (chunk, group): here as many as the per-group passes
+    replicas = {t.name: n for t, _, _, n, _ in prob._replicas().parts}
+    assert prob._replicas().slot_count == group_count and replicas["coll_swept"] == 4 and replicas["dynamics"] == 1
+    assert float(J.abs().amax()) > 1.0 and int((J.abs().sum(2) > 0).sum()) > 0.8 * J.shape[0] * J.shape[1]
+    # and both are the Jacobian: one backward pass per residual, no structure used
+    leaf = xe.clone().requires_grad_(True)
+    v = prob.evaluate_expanded(leaf, index).stacked()
+    dense = torch.stack([torch.autograd.grad(v[:, r].sum(), leaf, retain_graph=True)[0] if v[:, r].requires_grad
+                         else torch.zeros_like(leaf) for r in range(v.shape[1])], 1)
+    torch.testing.assert_close(J, dense, atol=1e-10, rtol=1e-12)
+
+
+def test_jacobian_modes_solve_to_the_same_point(device):
+    prob, stub, x = _push_like_problem(device)
+    cfg = SolverConfig(outer_iterations=3, inner_iterations=5, violation_tol=1.0, max_step=1.5)
+    groups = prob.solve(x, cfg, jacobian="groups")
+    samples = stub.samples
+    repl = prob.solve(x, cfg, jacobian="replicated")
+    torch.testing.assert_close(repl.x, groups.x, atol=1e-10, rtol=0)
+    torch.testing.assert_close(repl.violation, groups.violation, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(repl.cost, groups.cost, atol=1e-10, rtol=1e-10)
+    assert torch.equal(repl.iterations, groups.iterations) and torch.equal(repl.feasible, groups.feasible)
+    assert float((repl.x - x).abs().max()) > 1e-3  # it moved
+    # one replicated Jacobian where the per-group path runs one backward pass per group
+    group_count = int(torch.unique(prob.structure().group).numel())
+    assert groups.backward_passes == group_count * repl.backward_passes
+    # network rows: the trial points plus, per Jacobian, the rows it is taken for (accepted ones only)
+    assert stub.samples - samples <= 2 * repl.evaluations * prob.step_count
+    auto = prob.solve(x, cfg)  # auto: replicated on CUDA, the per-group passes on the CPU
+    assert auto.backward_passes == (repl.backward_passes if device == "cuda" else groups.backward_passes)
+
+
+def test_unknown_jacobian_mode_is_refused():
+    prob, _, x = _push_like_problem("cpu", batch=2, step_count=3)
+    with pytest.raises(ValueError, match="jacobian must be one of"):
+        prob.solve(x, SolverConfig(outer_iterations=1, inner_iterations=1), jacobian="dense")

@@ -194,6 +194,60 @@ def test_structured_jacobian_of_the_push_problem_matches_autograd():
     torch.testing.assert_close(J @ prob.expansion(), full, atol=1e-6, rtol=1e-5)
 
 
+def test_replicated_jacobian_of_the_push_problem_equals_the_grouped_one():
+    """The push problem (two pushes: held object steps, swept collision, the split learned term) in
+    float32 as planned: one forward and one backward pass give the grouped passes' Jacobian."""
+    cfg = _config(push_steps=4)
+    spec = build_push_problem(_scene(), PushAlongStub(cfg.grid()), 2, cfg)
+    prob = spec.problem
+    st = prob.structure()
+    groups = [(st.group == k).nonzero().squeeze(1) for k in torch.unique(st.group).tolist()]
+    index = torch.tensor([9, 2, 14])
+    gen = torch.Generator().manual_seed(3)
+    x = spec.x0[index] + 1e-3 * torch.randn(3, prob.dim, dtype=torch.float64, generator=gen)
+    xe = prob.expand(x).clone().requires_grad_(True)
+    ev = prob.evaluate_expanded(xe, index)
+    v = ev.stacked().double()
+    ref = _jacobian(v, ev.blocks, xe, groups, _block_map(ev, groups, v.shape[1]), st.support)
+    J = prob.jacobian_expanded(xe.detach(), index)
+    # the same float32 operations on the same rows: equal up to the order of float64 sums
+    torch.testing.assert_close(J, ref, atol=1e-9, rtol=1e-9)
+    assert float(ref.abs().max()) > 100.0
+
+
+def test_jacobian_mode_reaches_every_stage_and_the_command_line(monkeypatch):
+    """``--jacobian`` sets PushConfig.jacobian (default auto), every solve of a node uses it, and an
+    unknown mode is refused."""
+    import argparse
+
+    from warp_sdf.planning.commands import add_arguments, config_from_args
+    from warp_sdf.planning.solver import SolverConfig
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, "push")
+    stub = PushAlongStub(_config().grid())
+    assert config_from_args(parser.parse_args(["--seed", "3"]), stub).jacobian == "auto"
+    forced = parser.parse_args(["--seed", "3", "--jacobian", "replicated"])
+    assert config_from_args(forced, stub).jacobian == "replicated"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--seed", "3", "--jacobian", "dense"])
+    with pytest.raises(ValueError, match="jacobian"):
+        _config(jacobian="dense")
+    seen = []
+    solve = P.TrajectoryProblem.solve
+
+    def recorded(self, x0, config=None, progress=None, jacobian="auto"):
+        seen.append(jacobian)
+        return solve(self, x0, config, progress, jacobian)
+
+    monkeypatch.setattr(P.TrajectoryProblem, "solve", recorded)
+    quick = SolverConfig(outer_iterations=1, inner_iterations=2, violation_tol=1.0)
+    cfg = _config(push_steps=3, jacobian="replicated", place_solver=quick, solver=quick, prefix_solver=quick,
+                  refine_solver=quick)
+    solve_push_node(_scene(goal_x=0.12), stub, 1, cfg)  # infeasible: place, main, then the prefix check's two
+    assert len(seen) >= 3 and set(seen) == {"replicated"}
+
+
 def test_held_object_keeps_its_pose_in_free_phases():
     cfg = _config(push_steps=4)
     spec = build_push_problem(_scene(), PushAlongStub(cfg.grid()), 2, cfg)

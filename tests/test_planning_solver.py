@@ -148,6 +148,56 @@ def test_structured_jacobian_matches_dense():
     assert sparse.backward_passes * 4 < dense.backward_passes  # 5 groups instead of 21 residuals
 
 
+def _row_jacobian(fn):
+    """A ``jacobian`` callable for ``fn``: the exact Jacobian of each row's stacked values (autograd, row by row)."""
+
+    def jacobian(x, idx):
+        with torch.enable_grad():
+            return torch.stack([torch.autograd.functional.jacobian(lambda xi: fn(xi[None], i[None]).stacked()[0], xi)
+                                for xi, i in zip(x, idx)])
+
+    return jacobian
+
+
+def test_jacobian_callable_gives_the_iterates_of_the_backward_passes():
+    """With the problem's own Jacobian the iterates are those of the per-group backward passes; the
+    trial evaluations build no graph, and the Jacobian is asked once per accepted step, for the
+    accepted rows only."""
+    n = 8
+    g = torch.Generator().manual_seed(6)
+    target = torch.randn(4, generator=g, dtype=torch.float64) * 2
+    fn, structure = _chain(n, target)
+    x0 = 0.1 * torch.randn(4, n, generator=g, dtype=torch.float64)
+    cfg = SolverConfig(outer_iterations=6)
+    grad_on, asked = [], []
+
+    def traced(x, idx):
+        grad_on.append(torch.is_grad_enabled())
+        return fn(x, idx)
+
+    def jacobian(x, idx):
+        asked.append(idx.clone())
+        return _row_jacobian(fn)(x, idx)
+
+    ref = solve(fn, x0, cfg, structure=structure)
+    res = solve(traced, x0, cfg, structure=structure, jacobian=jacobian)
+    torch.testing.assert_close(res.x, ref.x, atol=1e-12, rtol=0)
+    torch.testing.assert_close(res.violation, ref.violation, atol=1e-12, rtol=0)
+    torch.testing.assert_close(res.cost, ref.cost, atol=1e-12, rtol=0)
+    assert torch.equal(res.iterations, ref.iterations)
+    assert not any(grad_on)
+    assert res.backward_passes == len(asked) and ref.backward_passes == 5 * len(asked)  # 5 groups per Jacobian
+    assert asked[0].tolist() == list(range(4))
+    # accepted rows only: fewer rows than the trial points the problem was evaluated at
+    assert sum(len(a) for a in asked) < res.evaluations
+
+
+def test_jacobian_callable_of_the_wrong_shape_raises():
+    fn, structure = _chain(4, torch.ones(2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="jacobian callable must return"):
+        solve(fn, torch.zeros(2, 4, dtype=torch.float64), jacobian=lambda x, idx: torch.zeros(x.shape[0], 3, 4))
+
+
 def test_infeasible_problem_reports_its_violation():
     """|x|^2 = 1 and x_0 >= 2 cannot both hold: not feasible, violation stays near its least value."""
 

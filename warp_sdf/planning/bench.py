@@ -1,6 +1,7 @@
 """``warp-sdf bench plan``: wall time to plan one push (or hang) scene (all its problems) and where it goes.
 
     warp-sdf bench plan --json OUT [--task push|hang] [--device cpu[,cuda]] [--scenes N] [--seed S] [--model M]
+        [--jacobian auto|groups|replicated]
 
 Plans scenes ``0 .. N-1`` of the evaluation stream ``S`` (box and L-shape alternately)
 with the default planning model, per device, and splits each scene's time into the
@@ -8,7 +9,10 @@ network (H_F's forward passes, rendering on the model's grid included), the anal
 kernels (collision, contact, goal, step terms), the backward passes (the Jacobians; the
 network's backward dominates them), the open-loop rollout check and the solver's own
 work (linear algebra, bookkeeping). Planning only (no Newton execution): the benchmark
-is the planner. A table and JSON; the numbers go to docs/benchmarks.md.
+is the planner. ``--jacobian`` picks how the solver takes its Jacobians
+(:attr:`~warp_sdf.planning.push.PushConfig.jacobian`); with ``replicated`` the Jacobian's
+own forward pass (the network's included) counts as backward. A table and JSON; the
+numbers go to docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ __all__ = ["add_arguments", "run", "bench_plan"]
 
 def _split(plan) -> dict:
     keys = ("learned_forward_s", "analytic_forward_s", "backward_s", "solver_s", "rollout_s", "shoot_s", "seconds",
-            "evaluations")
+            "evaluations", "backward_passes")
     out = {k: 0.0 for k in keys}
     for node in plan.nodes:
         t = node["timing"]
@@ -40,9 +44,10 @@ def _split(plan) -> dict:
 
 
 def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
-               progress: bool = True, select: str = "violation", shoot: int = 0) -> dict:
+               progress: bool = True, select: str = "violation", shoot: int = 0, jacobian: str = "auto") -> dict:
     """Wall time to plan one push scene (every node's restarts), split into network, kernels, backward, the
-    model rollout check, shooting (``select="rollout"``, ``shoot`` > 0) and the rest of the solver."""
+    model rollout check, shooting (``select="rollout"``, ``shoot`` > 0) and the rest of the solver;
+    ``jacobian``: :attr:`~warp_sdf.planning.push.PushConfig.jacobian`."""
     import torch
 
     from warp_sdf.planning.commands import load_model
@@ -51,7 +56,7 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
     from warp_sdf.planning.search import plan_push
 
     dyn = load_model(model, device)
-    cfg = config_for(dyn, select=select, shoot_iterations=int(shoot))
+    cfg = config_for(dyn, select=select, shoot_iterations=int(shoot), jacobian=jacobian)
     rows = []
     for i in range(int(scenes)):
         kind = "box" if i % 2 == 0 else "l_shape"
@@ -69,11 +74,13 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
                      "kernels_forward_s": sp["analytic_forward_s"], "backward_s": sp["backward_s"],
                      "rollout_s": sp["rollout_s"], "shoot_s": sp["shoot_s"], "solver_other_s": other,
                      "network_samples": getattr(dyn, "samples", 0) - samples0,
+                     "backward_passes": int(sp["backward_passes"]),
                      "problems": int(sum(n["restarts"] for n in plan.nodes)), "push_phases": len(plan.phases) // 2,
                      "verdict": plan.verdict})
         if progress:
             print(f"  {device} scene {i} ({kind}): {wall:.1f} s, {plan.verdict}", file=sys.stderr, flush=True)
-    return {"device": device, "model": dyn.describe(), "select": select, "shoot": int(shoot), "rows": rows,
+    return {"device": device, "model": dyn.describe(), "select": select, "shoot": int(shoot), "jacobian": jacobian,
+            "rows": rows,
             "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
 
 
@@ -118,9 +125,10 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
                              "'network' is the whole forward evaluation (rendering, H_hang, H_coll)")
     parser.add_argument("--starts", default=None, choices=["auto", "uniform", "handle", "mixed"],
                         help="hang: the planner's starts (default auto, as plan hang)")
-    from warp_sdf.planning.commands import add_plan_choice_arguments
+    from warp_sdf.planning.commands import add_jacobian_argument, add_plan_choice_arguments
 
     add_plan_choice_arguments(parser)
+    add_jacobian_argument(parser)
 
 
 def run(args) -> int:
@@ -135,11 +143,13 @@ def run(args) -> int:
         select, shoot = plan_choice(args)
         if args.starts is not None:
             raise UsageError("--starts places the hanging planner's starts: it goes with --task hang")
-        results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=select, shoot=shoot)
-                   for d in devices]
+        results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=select, shoot=shoot,
+                              jacobian=args.jacobian or "auto") for d in devices]
     else:
         if args.select is not None or args.shoot is not None:
             raise UsageError("--select and --shoot choose among push plans: they go with --task push")
+        if args.jacobian is not None:
+            raise UsageError("--jacobian picks the push planner's Jacobian: it goes with --task push")
         results = [bench_plan_hang(d.strip(), args.scenes, args.seed, args.model, starts=args.starts or "auto")
                    for d in devices]
     from warp_sdf.sim.storage import json_safe, source_revision

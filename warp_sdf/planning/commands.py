@@ -1,7 +1,8 @@
 """``warp-sdf plan push``: plan a push with the learned dynamics, execute it in Newton, report.
 
     warp-sdf plan push (--scene SCENE.json | --seed S [--index I] [--shape box|l_shape|t_shape|pentagon|star])
-        [--model flow|direct|plan|rigid|rigid_pose|flow_bw|CKPT] [--json OUT] [--rerun FILE.rrd] [--png FILE.png]
+        [--model flow|direct|plan|direct_plan|rigid|rigid_pose|flow_bw|CKPT] [--jacobian auto|groups|replicated]
+        [--json OUT] [--rerun FILE.rrd] [--png FILE.png]
 
 Prints the optimiser's progress (one line per outer iteration), then the plan's
 constraint values against their tolerances, the predicted and the simulated final pose
@@ -24,7 +25,7 @@ import numpy as np
 from warp_sdf.errors import UsageError
 
 __all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model",
-           "load_judge", "judge_name", "add_judge_argument",
+           "load_judge", "judge_name", "add_judge_argument", "add_jacobian_argument",
            "ProgressPrinter", "print_outcome", "scene_from_args", "write_outputs"]
 
 
@@ -134,7 +135,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     src.add_argument("--shape", default=None, choices=["box", "l_shape", "t_shape", "pentagon", "star"],
                      help="... and its object kind (t_shape, pentagon and star are out of the training distribution)")
     parser.add_argument("--model", default=None,
-                        help="flow, direct, plan, rigid, rigid_pose or flow_bw (shipped checkpoints), or a checkpoint path "
+                        help="flow, direct, plan, direct_plan, rigid, rigid_pose or flow_bw (shipped checkpoints), or a checkpoint path "
                              "(default: rigid_pose; the paper's F_flow: plan)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
@@ -143,6 +144,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     add_prefer_fewer_argument(parser)
     add_judge_argument(parser)
     parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
+    add_jacobian_argument(parser)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-check", action="store_true", help="plan only, do not execute in Newton")
     parser.add_argument("--json", default=None, metavar="OUT", help="write the plan, its check and the scene here")
@@ -162,6 +164,16 @@ def add_plan_choice_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --select rollout: N Adam steps of single shooting through the model on the "
                              "restarts it expects to do best (planning.push.shoot_push); 0: off (default: "
                              f"{DEFAULT_SHOOT} with --select rollout, 0 with violation)")
+
+
+def add_jacobian_argument(parser: argparse.ArgumentParser) -> None:
+    """``--jacobian`` (plan push, bench plan): :attr:`~warp_sdf.planning.push.PushConfig.jacobian`."""
+    from warp_sdf.planning.problem import JACOBIAN_MODES
+
+    parser.add_argument("--jacobian", default=None, choices=list(JACOBIAN_MODES),
+                        help="how the solver takes its Jacobians: one backward pass per residual group (groups), one "
+                             "forward and one backward pass for all groups (replicated), or auto: replicated on CUDA, "
+                             "groups on the CPU (default: auto; the same Jacobian either way)")
 
 
 def add_judge_argument(parser: argparse.ArgumentParser) -> None:
@@ -200,7 +212,7 @@ def config_from_args(args, dynamics):
     select, shoot = plan_choice(args)
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
                       use_contact=not args.no_contact, select=select, shoot_iterations=shoot,
-                      prefer_fewer=prefer_fewer(args, select))
+                      prefer_fewer=prefer_fewer(args, select), jacobian=getattr(args, "jacobian", None) or "auto")
 
 
 def prefer_fewer(args, select: str) -> float:

@@ -19,7 +19,9 @@ tolerance" for every constraint.
 A term evaluated at step t may depend on steps ``t - window .. t`` only; that is what
 makes the Jacobian cheap (:meth:`TrajectoryProblem.structure`: residuals of one term
 and component at steps ``t = r (mod window + 1)`` share no variables, so one backward
-pass gives all their gradients).
+pass gives all their gradients). :meth:`TrajectoryProblem.jacobian_expanded` gets the
+same Jacobian from one forward and one backward pass, each group on its own copy of the
+variables (fewer, larger launches: what a GPU needs).
 
 The learned dynamics enter through :func:`h_dynamics`, the one place H_F is computed.
 """
@@ -43,6 +45,7 @@ __all__ = [
     "Term",
     "TermContext",
     "TrajectoryProblem",
+    "JACOBIAN_MODES",
     "collision_term",
     "swept_collision_term",
     "contact_term",
@@ -57,6 +60,8 @@ __all__ = [
 ]
 
 KINDS = ("eq", "ineq", "cost")
+#: how :meth:`TrajectoryProblem.solve` gets its Jacobians (see there)
+JACOBIAN_MODES = ("auto", "groups", "replicated")
 #: the order of the solver's stacked residuals (:meth:`Evaluation.stacked`)
 _STACKED = ("cost", "eq", "ineq")
 
@@ -351,6 +356,7 @@ class TrajectoryProblem:
         self.dim_expanded = e_start
         self._held = any(b.hold for b in self.bodies)
         self.timing = {"learned_s": 0.0, "analytic_s": 0.0, "evaluations": 0}
+        self._replica_cache = None  # the layout of jacobian_expanded (_replicas)
 
     # ------------------------------------------------------------------ layout
     def body(self, name: str) -> Body:
@@ -441,22 +447,24 @@ class TrajectoryProblem:
         return s
 
     # ------------------------------------------------------------------ evaluation
+    def _chunk_values(self, term: Term, ctx: TermContext, steps: torch.Tensor) -> torch.Tensor:
+        """``(b, S_c, components)`` raw values of ``term`` at ``steps (S_c,)`` for the rows of ``ctx``."""
+        v = term.fn(ctx, steps)
+        if v.dim() == 2:
+            v = v[:, :, None]
+        if v.shape[1:] != (steps.numel(), term.components):
+            raise ValueError(f"term {term.name!r} returned shape {tuple(v.shape)}, expected "
+                             f"(b, {steps.numel()}, {term.components})")
+        return v
+
     def _values_expanded(self, xe: torch.Tensor, index: Optional[torch.Tensor] = None) -> dict:
         """``{term name: [(b, S_c, components) per chunk]}`` (see :func:`_chunks`)."""
         ctx = TermContext(self, self._poses_from_offsets(self._offsets_expanded(xe), xe.shape[0], index), index)
         out = {}
         for term in self.terms:
             t0 = time.perf_counter()
-            parts = []
-            for chunk in _chunks(term):
-                v = term.fn(ctx, torch.tensor(chunk, device=self.device))
-                if v.dim() == 2:
-                    v = v[:, :, None]
-                if v.shape[1:] != (len(chunk), term.components):
-                    raise ValueError(f"term {term.name!r} returned shape {tuple(v.shape)}, expected "
-                                     f"(b, {len(chunk)}, {term.components})")
-                parts.append(v)
-            out[term.name] = parts
+            out[term.name] = [self._chunk_values(term, ctx, torch.tensor(chunk, device=self.device))
+                              for chunk in _chunks(term)]
             self.timing["learned_s" if term.learned else "analytic_s"] += time.perf_counter() - t0
         self.timing["evaluations"] += int(xe.shape[0])
         return out
@@ -531,13 +539,136 @@ class TrajectoryProblem:
         support = torch.stack(sup_rows) if sup_rows else torch.zeros(0, self.dim_expanded, dtype=torch.bool)
         return Structure(group.to(self.device), support.to(self.device))
 
+    def _replicas(self) -> "_Replicas":
+        """The layout of :meth:`jacobian_expanded` (built from :meth:`structure`, cached while the
+        terms and bodies stay as they are)."""
+        key = (self.dim_expanded, tuple((t.name, t.kind, t.steps, t.bodies, t.window, t.components, t.split)
+                                        for t in self.terms))
+        if self._replica_cache is not None and self._replica_cache.key == key:
+            return self._replica_cache
+        st = self.structure()
+        parts, row_slot = [], []
+        first = row = 0
+        for term in (t for kind in _STACKED for t in self.terms if t.kind == kind):
+            for chunk in _chunks(term):
+                width = len(chunk) * term.components
+                groups = st.group[row:row + width].cpu()
+                uniq, local = torch.unique(groups, return_inverse=True)
+                n = int(uniq.numel())
+                keep = local[None, :] == torch.arange(n)[:, None]  # (n, width): replica r keeps group r's rows
+                parts.append((term, torch.tensor(chunk, device=self.device), first, n, keep.to(self.device)))
+                row_slot.append(first + local)
+                first += n
+                row += width
+        row_slot = torch.cat(row_slot) if row_slot else torch.zeros(0, dtype=torch.long)
+        self._replica_cache = _Replicas(key, parts, first, row_slot.to(self.device), st.support)
+        return self._replica_cache
+
+    def jacobian_expanded(self, xe: torch.Tensor, index: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``(b, M, E)`` Jacobian of :meth:`evaluate_expanded`'s stacked residuals (cost, eq, ineq:
+        the order of :meth:`structure`) at expanded coordinates ``xe (b, E)``, from one forward
+        and one backward pass (the solver's ``jacobian``, "replicated" mode).
+
+        Every (term chunk, Jacobian group of its rows) pair gets its own copy ("replica") of the
+        b rows' variables: one leaf ``(K, b, E)``, K the number of such pairs (about the number of
+        groups). A chunk whose rows fall into n groups is evaluated once, on its n replicas
+        (``n b`` rows: a split learned term's chunk holds one group, so its network runs on the b
+        rows, as in an evaluation); replica r keeps only group r's residuals (divided by the
+        term's scale, as :meth:`evaluate_expanded` does). The sum of everything is one scalar,
+        so one backward pass gives, in replica k, the gradient of the sum of its group's
+        residuals in that chunk; residuals of a group depend on disjoint variables, so row m's
+        gradient is that times its support. Replicas are not shared between chunks: two
+        groups of different terms or components may touch the same variables, so a shared
+        replica would add one's gradient to the other's rows. The same Jacobian as one
+        backward pass per group (``solver._jacobian``: the same operations on the same rows);
+        non-finite gradients are set to 0 as there, and rows that do not depend on ``xe``
+        stay 0. Its evaluations are not counted in :attr:`timing` (the solver times them as
+        its Jacobian's).
+
+        Args:
+            xe: ``(b, E)`` expanded coordinates (no gradient needed; the graph is built here).
+            index: ``(b,)`` problem indices of the rows (None: all B rows in order).
+        Returns:
+            ``(b, M, E)`` in the dtype of ``xe``.
+        """
+        rep = self._replicas()
+        b, E = xe.shape
+        M = int(rep.row_slot.numel())
+        J = xe.new_zeros(b, M, E)
+        if rep.slot_count == 0:
+            return J
+        K = rep.slot_count
+        if index is None:
+            index = torch.arange(b, device=xe.device)
+        with torch.enable_grad():
+            xr = xe.detach()[None].expand(K, b, E).clone().requires_grad_(True)
+            rows = index.repeat(K)
+            poses = self._poses_from_offsets(self._offsets_expanded(xr.reshape(K * b, E)), K * b, rows)
+            total = None
+            for term, steps, first, n, keep in rep.parts:
+                lo, hi = first * b, (first + n) * b
+                ctx = TermContext(self, {k: p[lo:hi] for k, p in poses.items()}, rows[lo:hi])
+                v = (self._chunk_values(term, ctx, steps) / term.scale).reshape(n, b, -1)
+                part = torch.where(keep[:, None, :], v, torch.zeros((), dtype=v.dtype, device=v.device)).sum()
+                total = part if total is None else total + part
+            if not total.requires_grad:
+                return J
+            (grad,) = torch.autograd.grad(total, xr, allow_unused=True)
+        if grad is None:
+            return J
+        grad = torch.nan_to_num(grad.to(J.dtype), nan=0.0, posinf=0.0, neginf=0.0)  # (K, b, E)
+        return grad[rep.row_slot].transpose(0, 1) * rep.support[None]
+
     def solve(self, x0: torch.Tensor, config: Optional[SolverConfig] = None,
-              progress: Optional[Callable[[dict], None]] = None) -> SolveResult:
+              progress: Optional[Callable[[dict], None]] = None, jacobian: str = "auto") -> SolveResult:
         """Solve the B problems from ``x0 (B, D)`` with :func:`warp_sdf.planning.solver.solve`
-        (evaluated and differentiated in expanded coordinates when some steps are held)."""
+        (evaluated and differentiated in expanded coordinates when some steps are held).
+
+        Args:
+            x0: ``(B, D)`` initial guesses.
+            config: the :class:`SolverConfig`.
+            progress: the solver's progress callback.
+            jacobian: how the Jacobians are taken (:data:`JACOBIAN_MODES`): ``"groups"``, one
+                backward pass per group of :meth:`structure` through the trial evaluation's
+                graph; ``"replicated"``, :meth:`jacobian_expanded` at the accepted trial points
+                (one forward and one backward pass; trial evaluations then build no graph);
+                ``"auto"``, replicated on a CUDA device (where the per-group passes' many small
+                launches dominate), groups elsewhere. The two give the same Jacobian.
+        """
+        replicated = _resolve_jacobian(jacobian, self.device) == "replicated"
         return solve(lambda xe, idx: self.evaluate_expanded(xe, idx), x0.to(torch.float64), config,
                      x_scale=self.x_scale(), structure=self.structure(),
-                     expansion=self.expansion() if self._held else None, progress=progress)
+                     expansion=self.expansion() if self._held else None, progress=progress,
+                     jacobian=self.jacobian_expanded if replicated else None)
+
+
+@dataclass
+class _Replicas:
+    """The layout of :meth:`TrajectoryProblem.jacobian_expanded`.
+
+    Attributes:
+        key: what it was built from (terms and layout).
+        parts: per term chunk in stacked order, ``(term, steps (S_c,), first replica, replica
+            count n, keep (n, S_c * components) bool)``.
+        slot_count: K, the replicas of all chunks.
+        row_slot: ``(M,)`` the replica whose gradient is each stacked residual's.
+        support: ``(M, E)`` bool, :meth:`TrajectoryProblem.structure`'s.
+    """
+
+    key: tuple
+    parts: list
+    slot_count: int
+    row_slot: torch.Tensor
+    support: torch.Tensor
+
+
+def _resolve_jacobian(mode: str, device) -> str:
+    """``"groups"`` or ``"replicated"``: a :data:`JACOBIAN_MODES` entry on ``device`` ("auto": replicated on CUDA)."""
+    if mode not in JACOBIAN_MODES:
+        raise ValueError(f"jacobian must be one of {JACOBIAN_MODES}, got {mode!r}")
+    if mode == "auto":
+        return "replicated" if torch.device(device).type == "cuda" else "groups"
+    return mode
 
 
 # ============================================================================ analytic terms

@@ -52,6 +52,7 @@ import torch
 import warp_sdf as ws
 from warp_sdf.errors import UsageError
 from warp_sdf.planning.problem import (
+    JACOBIAN_MODES,
     Body,
     Dynamics,
     TrajectoryProblem,
@@ -164,6 +165,11 @@ class PushConfig:
             ``shoot_keep`` restarts of a node whose model execution covers the goal best are
             improved by :func:`shoot_push` (single shooting through the model) and kept where
             their execution then covers more of the goal; 0: off.
+        jacobian: how every stage's solver takes its Jacobians
+            (:meth:`~warp_sdf.planning.problem.TrajectoryProblem.solve`): ``"groups"`` (one
+            backward pass per residual group), ``"replicated"`` (one forward and one backward
+            pass for all groups) or ``"auto"`` (replicated on a CUDA device, groups on the CPU).
+            The same Jacobian either way.
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -214,11 +220,14 @@ class PushConfig:
     prefer_fewer: float = 0.0
     shoot_iterations: int = 0
     shoot_keep: int = 4
+    jacobian: str = "auto"
     dtype: torch.dtype = torch.float32
 
     def __post_init__(self):
         if self.select not in ("violation", "rollout"):
             raise ValueError(f"select must be 'violation' or 'rollout', got {self.select!r}")
+        if self.jacobian not in JACOBIAN_MODES:
+            raise ValueError(f"jacobian must be one of {JACOBIAN_MODES}, got {self.jacobian!r}")
         if not 0.0 <= self.prefer_fewer <= 1.0:
             raise ValueError(f"prefer_fewer is a goal coverage in [0, 1], got {self.prefer_fewer}")
 
@@ -678,7 +687,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     x0 = spec.x0
     if cfg.place_solver is not None:
         place = build_push_problem(scene, dynamics, push_count, cfg, device, stage="place")
-        pl = place.problem.solve(place.x0, cfg.place_solver)
+        pl = place.problem.solve(place.x0, cfg.place_solver, jacobian=cfg.jacobian)
         x0 = pl.x
         timings.append(("place", pl, place.problem))
     if cfg.init_rollout:
@@ -694,7 +703,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             info = {**info, "pusher_xy": path.double().cpu().numpy()}
         progress(info)
 
-    res = spec.problem.solve(x0, solver_cfg, progress=None if progress is None else with_path)
+    res = spec.problem.solve(x0, solver_cfg, progress=None if progress is None else with_path, jacobian=cfg.jacobian)
     timings.append(("main", res, spec.problem))
     x = res.x.clone()
     tol = cfg.solver.violation_tol
@@ -706,7 +715,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         tight = dataclasses.replace(cfg, dynamics_tol=cfg.dynamics_tol * cfg.refine_factor)
         ref = build_push_problem(scene, dynamics, push_count, tight, device)
         rows = res.feasible.nonzero().squeeze(1)
-        rr = ref.problem.solve(x[rows], cfg.refine_solver)
+        rr = ref.problem.solve(x[rows], cfg.refine_solver, jacobian=cfg.jacobian)
         timings.append(("refine", rr, ref.problem))
         ok = rr.feasible
         x[rows[ok]] = rr.x[ok]
@@ -812,8 +821,8 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         xp = pre.x0[pick]
         if cfg.place_solver is not None:
             place = build_push_problem(scene, dynamics, push_count, rest, device, stage="place")
-            xp = place.problem.solve(xp, cfg.place_solver).x
-        pres = pre.problem.solve(xp, cfg.prefix_solver)
+            xp = place.problem.solve(xp, cfg.place_solver, jacobian=cfg.jacobian).x
+        pres = pre.problem.solve(xp, cfg.prefix_solver, jacobian=cfg.jacobian)
         timings.append(("prefix", pres, pre.problem))
         prefix_feasible = bool(pres.feasible.any())
         no_goal[pick.numpy()] = np.minimum(no_goal[pick.numpy()], pres.violation.cpu().numpy())

@@ -44,6 +44,10 @@ depends on steps t-1 and t only, so a handful of backward passes give the whole
 Jacobian however long the trajectory. Without a structure every residual is its own
 group (exact, M backward passes: fine for small problems). A rejected trial point
 costs one forward evaluation; the Jacobian is only needed where a step is accepted.
+Alternatively the problem computes its Jacobian itself (``jacobian``: e.g.
+:meth:`~warp_sdf.planning.problem.TrajectoryProblem.jacobian_expanded`, one forward and
+one backward pass for all groups); the trial evaluations then build no graph and the
+Jacobian is taken for the accepted rows only.
 
 Stopping rule, per problem:
 
@@ -64,6 +68,7 @@ Stopping rule, per problem:
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -185,19 +190,21 @@ class SolveResult:
         cost: ``(B,)`` objective ``sum c^2`` at x.
         violation: ``(B,)`` ``max(|h|, max(g, 0))`` at x.
         eq, ineq: ``(B, m_eq)``, ``(B, m_in)`` constraint values at x.
-        iterations: ``(B,)`` trial steps taken (forward evaluations with a graph).
+        iterations: ``(B,)`` trial steps taken (forward evaluations).
         outer: ``(B,)`` outer iterations done.
         feasible: ``(B,)`` violation <= violation_tol.
         converged: ``(B,)`` stopped by the convergence rule (not by the iteration cap).
         pruned: ``(B,)`` frozen by pruning.
         lam, kap, mu: final multipliers and penalties.
         seconds: wall time of the solve.
-        evaluations: problem rows evaluated with a graph, summed over iterations.
-        backward_passes: backward passes run (Jacobian groups times accepted iterations).
+        evaluations: problem rows evaluated (trial points), summed over iterations.
+        backward_passes: backward passes run (Jacobian groups times accepted iterations; with
+            a ``jacobian`` callable, one per call).
         history: one dict per outer iteration.
         timing: seconds in the problem's forward evaluations (``forward_s``), in the
-            Jacobian's backward passes (``backward_s``) and in the solver's own work
-            (``solver_s``: linear algebra, bookkeeping).
+            Jacobian (``backward_s``: the backward passes, or the ``jacobian`` callable, its
+            own forward pass included) and in the solver's own work (``solver_s``: linear
+            algebra, bookkeeping).
     """
 
     x: torch.Tensor
@@ -306,10 +313,19 @@ def _jacobian(vals: torch.Tensor, blocks, xa: torch.Tensor, groups, where, suppo
     return J
 
 
+def _checked_jacobian(J, b: int, m: int, e: int, dtype) -> torch.Tensor:
+    """A ``jacobian`` callable's answer, checked to be ``(b, M, E)``, detached, in the solver's dtype."""
+    if not isinstance(J, torch.Tensor) or tuple(J.shape) != (b, m, e):
+        raise ValueError(f"the jacobian callable must return a (b, M, E) = ({b}, {m}, {e}) tensor, got "
+                         f"{tuple(J.shape) if isinstance(J, torch.Tensor) else type(J).__name__}")
+    return J.detach().to(dtype)
+
+
 def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tensor,
           config: SolverConfig | None = None, *, x_scale: Optional[torch.Tensor] = None,
           structure: Optional[Structure] = None, expansion: Optional[torch.Tensor] = None,
-          progress: Optional[Callable[[dict], None]] = None) -> SolveResult:
+          progress: Optional[Callable[[dict], None]] = None,
+          jacobian: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None) -> SolveResult:
     """Solve B constrained problems in one batch.
 
     Args:
@@ -328,6 +344,12 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             backward passes as without the sharing.
         progress: called after every trial step with a dict: ``outer``, ``inner``,
             ``active`` (rows evaluated), ``best_violation``, ``best_cost``, ``evaluations``.
+        jacobian: optional ``jacobian(x_expanded (b, E), index (b,)) -> (b, M, E)``: the
+            Jacobian of ``fn``'s stacked values (:meth:`Evaluation.stacked`) at the (expanded)
+            coordinates, computed by the problem. Then ``fn`` runs under ``torch.no_grad``, the
+            structure's groups are not used, and the Jacobian is asked for the accepted rows
+            of each trial step only (one call, counted as one backward pass). None: one
+            backward pass per group through the trial evaluation's graph.
     Returns:
         :class:`SolveResult`.
     """
@@ -347,25 +369,34 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             raise ValueError(f"expansion must be (E, D={D}), got {tuple(P.shape)}")
         E = P.shape[0]
 
-        def leaf(xr):
-            return (xr @ P.T).requires_grad_(True)
+        def expand(xr):
+            return xr @ P.T
 
         def back(Je):
             return Je @ P
     else:
         E = D
 
-        def leaf(xr):
-            return xr.clone().requires_grad_(True)
+        def expand(xr):
+            return xr.clone()
 
         def back(Je):
             return Je
+
+    def leaf(xr):
+        # the point fn is evaluated at: a leaf of the graph the per-group backward passes start from
+        xe = expand(xr)
+        return xe if jacobian is not None else xe.requires_grad_(True)
+
+    def evaluating():
+        return torch.no_grad() if jacobian is not None else contextlib.nullcontext()
 
     t_fwd = t_bwd = 0.0
     # first evaluation: sizes, and values + Jacobian at x0
     xa = leaf(x)
     t1 = time.perf_counter()
-    ev = fn(xa, all_idx)
+    with evaluating():
+        ev = fn(xa, all_idx)
     t_fwd += time.perf_counter() - t1
     _check_eval(ev, B)
     mc, me, mi = ev.cost.shape[1], ev.eq.shape[1], ev.ineq.shape[1]
@@ -376,16 +407,29 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     if tuple(structure.support.shape) != (M, E) or tuple(structure.group.shape) != (M,):
         raise ValueError(f"structure must have group (M,) and support (M, E) with M={M}, E={E}, got "
                          f"{tuple(structure.group.shape)}, {tuple(structure.support.shape)}")
-    support = structure.support.to(dev)
-    gid = structure.group.to(dev)
-    groups = [(gid == g).nonzero().squeeze(1) for g in torch.unique(gid).tolist()]
     vals = _values(ev, dt)
-    where = _block_map(ev, groups, M)
     backward_passes = 0
+    if jacobian is None:
+        support = structure.support.to(dev)
+        gid = structure.group.to(dev)
+        groups = [(gid == g).nonzero().squeeze(1) for g in torch.unique(gid).tolist()]
+        where = _block_map(ev, groups, M)
+
+    def jacobian_rows(ev, vals, xa, index, ok=None):
+        # (rows ok (None: all), M, D) at the evaluated point xa: the per-group passes go through
+        # fn's graph there (all its rows); the callable evaluates the rows ok only
+        if jacobian is None:
+            Jg = back(_jacobian(vals, ev.blocks, xa, groups, where, support))
+            return Jg if ok is None else Jg[ok]
+        if ok is not None:
+            xa, index = xa[ok], index[ok]
+        return back(_checked_jacobian(jacobian(xa, index), xa.shape[0], M, E, dt))
+
+    passes = 1 if jacobian is not None else len(groups)
     t1 = time.perf_counter()
-    J = back(_jacobian(vals, ev.blocks, xa, groups, where, support))
+    J = jacobian_rows(ev, vals, xa, all_idx)
     t_bwd += time.perf_counter() - t1
-    backward_passes += len(groups)
+    backward_passes += passes
     V = vals.detach()  # raw values at the current x of every problem
 
     lam = torch.zeros(B, me, dtype=dt, device=dev)
@@ -449,7 +493,8 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             x_trial = x[idx] + step
             xa = leaf(x_trial)
             t1 = time.perf_counter()
-            ev = fn(xa, idx)
+            with evaluating():
+                ev = fn(xa, idx)
             t_fwd += time.perf_counter() - t1
             vals = _values(ev, dt)
             evaluations += int(idx.numel())
@@ -461,10 +506,10 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                 ok = torch.isfinite(merit_new) & (actual > 0) & (predicted > 0)
                 rho = actual / predicted.clamp_min(1e-300)
             t1 = time.perf_counter()
-            Jn = back(_jacobian(vals, ev.blocks, xa, groups, where, support)) if bool(ok.any()) else None
+            Jn = jacobian_rows(ev, vals, xa, idx, ok) if bool(ok.any()) else None  # (accepted rows, M, D)
             t_bwd += time.perf_counter() - t1
             if Jn is not None:
-                backward_passes += len(groups)
+                backward_passes += passes
             with torch.no_grad():
                 acc = idx[ok]
                 if acc.numel():
@@ -472,7 +517,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                         # structured secant update of S ~ sum_i R_i Hess(R_i) (Dennis, Gay & Welsch
                         # 1981, NL2SOL), and the choice of model for the next step: the one that
                         # predicted this step's actual decrease better
-                        Jr_new = Jn[ok] * dR_new[ok][:, :, None] * scale[acc][:, None, :]
+                        Jr_new = Jn * dR_new[ok][:, :, None] * scale[acc][:, None, :]
                         Jr_old = Jr[ok]
                         r1 = R_new[ok][:, :, None]
                         s_ = dz[ok]
@@ -497,7 +542,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                         secant_on[acc] = err_aug < err_gn
                     x[acc] = x_trial[ok]
                     V[acc] = vals.detach()[ok]
-                    J[acc] = Jn[ok]
+                    J[acc] = Jn
                     f = torch.clamp(1 - (2 * rho[ok] - 1) ** 3, min=1 / 3)
                     damping[acc] = damping[acc] * f
                     nu[acc] = 2.0

@@ -92,7 +92,7 @@ def test_a_rigid_checkpoint_plans(tmp_path):
         assert t.grad is not None and torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("name", [None, "flow", "direct", "plan", "rigid", "rigid_pose", "flow_bw"])
+@pytest.mark.parametrize("name", [None, "flow", "direct", "plan", "direct_plan", "rigid", "rigid_pose", "flow_bw"])
 def test_shipped_model_as_planner_dynamics(name):
     """Every shipped dynamics model (None: the planner's default) as the planner calls it: the adapter feeds
     the trained network the planner's (B, H, W) SDFs, an object far from the pusher stays where it is
@@ -110,8 +110,8 @@ def test_shipped_model_as_planner_dynamics(name):
     pred = dyn(phi1, pus[:1], pus[1:])
     assert pred.shape == obj.shape
     rms = (pred - obj).square().mean().sqrt().item()
-    # no contact: the object stays (within the no-contact error: F direct redraws it, 6 mm RMS on X_h)
-    assert rms < (8e-3 if name == "direct" else 3e-3), (name, rms)
+    # no contact: the object stays (within the no-contact error: the 70 x 70 F direct redraws it, 6 mm RMS on X_h)
+    assert rms < (8e-3 if name == "direct_plan" else 3e-3), (name, rms)
     pred.sum().backward()
     assert phi1.grad is not None and torch.isfinite(phi1.grad).all()
     assert 0.5e-3 <= dyn.tolerance <= 3e-3

@@ -1,6 +1,6 @@
 """``warp-sdf eval push-plan``: the paper's pushing evaluation (Fig. 3), measured here.
 
-    warp-sdf eval push-plan --scenes N --seed S [--shape box|l_shape] [--model flow|direct|plan|rigid|rigid_pose|flow_bw|CKPT]
+    warp-sdf eval push-plan --scenes N --seed S [--shape box|l_shape] [--model flow|direct|plan|direct_plan|rigid|rigid_pose|flow_bw|CKPT]
         --json OUT [--report DIR] [--workers N | --ray] [--no-collision] [--no-contact] [--obstacle]
 
 Scenes ``0 .. N-1`` of the generator stream ``S``
@@ -346,7 +346,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--shape", default=None, choices=["box", "l_shape", "t_shape", "pentagon", "star"],
                         help="object kind (default: box or L-shape, equally likely); t_shape, pentagon and "
                              "star are out of distribution")
-    parser.add_argument("--model", default=None, help="flow, direct, plan, rigid, rigid_pose, flow_bw or a checkpoint path (default: "
+    parser.add_argument("--model", default=None, help="flow, direct, plan, direct_plan, rigid, rigid_pose, flow_bw or a checkpoint path (default: "
                                                      "rigid_pose; the paper's F_flow: plan)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2])
     parser.add_argument("--no-collision", action="store_true", help="ablation (paper sec. D): without H_coll")

@@ -9,8 +9,8 @@ poses, which is the paper's point (sec. 7.2.4).
 
 :func:`load_push_dynamics` finds the checkpoint: a path, or a shipped name
 (``"flow"`` / ``"direct"`` / ``"rigid"`` / ``"rigid_pose"`` / ``"flow_bw"``:
-``training/checkpoints/dynamics_{name}.pt``;
-``"plan"``: the planning-time F_flow, if shipped).
+``training/checkpoints/dynamics_{name}.pt``; ``"flow"`` and ``"direct"`` are the paper-config
+140 x 140 models; ``"plan"`` and ``"direct_plan"``: their 70 x 70 planning-time twins).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ __all__ = ["LearnedPushDynamics", "load_push_dynamics", "shipped_dynamics_path",
 
 #: shipped checkpoint name -> file in warp_sdf/training/checkpoints
 SHIPPED_DYNAMICS = {"flow": "dynamics_flow.pt", "direct": "dynamics_direct.pt", "plan": "dynamics_plan.pt",
+                    "direct_plan": "dynamics_direct_plan.pt",
                     "rigid": "dynamics_rigid.pt", "flow_bw": "dynamics_flow_bw.pt",
                     "rigid_pose": "dynamics_rigid_pose.pt"}
 

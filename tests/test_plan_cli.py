@@ -318,3 +318,21 @@ def test_prefer_fewer_is_checked(tmp_path, capsys, flags, text):
     """--prefer-fewer is a coverage, and only means something with the rollout choice: refused in one line."""
     assert cli.main(["plan", "push", "--seed", "1", "--no-check", "--quiet"] + flags) == 2
     assert text in capsys.readouterr().err
+
+
+def test_resume_runs_out_of_memory_scenes_again(tmp_path):
+    """A scene whose last row is an out-of-memory failure (a card shared by too many workers) is not done:
+    it runs again on resume; other errors are results of the scene; the last row of an index counts."""
+    from warp_sdf.planning._runner import read_done, resource_failure
+
+    rows = [{"index": 0, "coverage": 1.0},
+            {"index": 1, "error": "OutOfMemoryError: CUDA out of memory. Tried to allocate 324.00 MiB.", "coverage": 0.0},
+            {"index": 2, "error": "ValueError: the goal is smaller than the object", "coverage": 0.0},
+            {"index": 3, "error": "RuntimeError: CUDA error: out of memory", "coverage": 0.0},
+            {"index": 3, "coverage": 0.5}]
+    path = tmp_path / "ev.json.scenes.jsonl"
+    path.write_text("".join(json.dumps(dict(r, key="k")) + "\n" for r in rows))
+    done = read_done(path, "k")
+    assert sorted(done) == [0, 2, 3] and done[3]["coverage"] == 0.5
+    assert resource_failure(rows[1]) and resource_failure(rows[3]) and not resource_failure(rows[2])
+    assert not resource_failure(rows[0])

@@ -16,7 +16,7 @@ from typing import Callable
 
 from warp_sdf.errors import UsageError
 
-__all__ = ["settings_key", "read_rows", "read_done", "run_scenes", "WORKER", "init_worker"]
+__all__ = ["settings_key", "read_rows", "read_done", "resource_failure", "run_scenes", "WORKER", "init_worker"]
 
 #: per-process state of an evaluation's worker: ``model_name`` (set by :func:`init_worker`),
 #: and whatever the scene function caches there (its loaded model, an open dataset)
@@ -54,8 +54,16 @@ def read_rows(path: Path):
             continue
 
 
+def resource_failure(row: dict) -> bool:
+    """Whether a row records a failure of the machine rather than of the scene (out of memory, e.g. a
+    card shared by too many workers): such a scene runs again on resume."""
+    err = str(row.get("error") or "")
+    return err.startswith(("OutOfMemoryError", "MemoryError")) or "out of memory" in err.lower()
+
+
 def read_done(path: Path, key: str, also: tuple = ()) -> dict:
-    """``index -> row`` of the finished scenes in ``path`` (a cut last line is skipped: it runs again);
+    """``index -> row`` of the finished scenes in ``path`` (the last row of an index counts; a cut last
+    line is skipped: it runs again; so does a scene whose last row is a :func:`resource_failure`);
     ``also``: further keys whose rows count as the same settings (an earlier spelling of them)."""
     done = {}
     if not path.exists():
@@ -65,7 +73,7 @@ def read_done(path: Path, key: str, also: tuple = ()) -> dict:
             raise UsageError(f"{path}: line {n} is from an evaluation with other settings ({row.get('settings')}); "
                              "use another --json or delete the file")
         done[int(row["index"])] = row
-    return done
+    return {i: r for i, r in done.items() if not resource_failure(r)}
 
 
 def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict], model: str | None, *,
@@ -94,6 +102,11 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
     todo = [int(i) for i in indices if int(i) not in done]
     if done:
         print(f"{desc}: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)
+    retried = sorted({int(r["index"]) for _, r in read_rows(rows_path) if resource_failure(r)} - set(done)) \
+        if rows_path.exists() else []
+    if retried:
+        print(f"{desc}: {len(retried)} scene(s) ran out of memory before and run again: {retried[:10]}"
+              f"{' ...' if len(retried) > 10 else ''}", file=sys.stderr)
     bar = None
     if progress and todo:
         from tqdm import tqdm

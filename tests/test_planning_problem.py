@@ -154,6 +154,34 @@ def test_replicated_jacobian_equals_the_per_group_backward_passes(device):
     torch.testing.assert_close(J, dense, atol=1e-10, rtol=1e-12)
 
 
+def test_replicated_jacobian_in_pieces_and_split_when_out_of_memory(device):
+    """Rows in pieces (max_rows) give the same Jacobian; a pass that runs out of memory is split in halves
+    and run again (counted), down to one row; one row that does not fit is the caller's error."""
+    import dataclasses
+
+    prob, _, x = _push_like_problem(device)
+    xe = prob.expand(x)
+    ref = prob.jacobian_expanded(xe)
+    torch.testing.assert_close(prob.jacobian_expanded(xe, max_rows=3), ref, atol=1e-12, rtol=0)
+    i = next(k for k, t in enumerate(prob.terms) if t.learned)
+    term, fits = prob.terms[i], {"rows": 1}
+
+    def tight(ctx, steps):  # a card with room for `fits` rows of the network's graph
+        if ctx.index.numel() > fits["rows"]:
+            raise torch.OutOfMemoryError("CUDA out of memory (test)")
+        return term.fn(ctx, steps)
+
+    prob.terms[i] = dataclasses.replace(term, fn=tight)
+    J = prob.jacobian_expanded(xe)  # 4 rows -> 2 + 2 -> 1 + 1 + 1 + 1
+    torch.testing.assert_close(J, ref, atol=1e-12, rtol=0)
+    assert prob.timing["jacobian_splits"] == 3
+    fits["rows"] = 0
+    with pytest.raises(torch.OutOfMemoryError):
+        prob.jacobian_expanded(xe[:1])
+    with pytest.raises(ValueError, match="max_rows"):
+        prob.jacobian_expanded(xe, max_rows=0)
+
+
 def test_jacobian_modes_solve_to_the_same_point(device):
     prob, stub, x = _push_like_problem(device)
     cfg = SolverConfig(outer_iterations=3, inner_iterations=5, violation_tol=1.0, max_step=1.5)

@@ -357,6 +357,9 @@ class TrajectoryProblem:
         self._held = any(b.hold for b in self.bodies)
         self.timing = {"learned_s": 0.0, "analytic_s": 0.0, "evaluations": 0}
         self._replica_cache = None  # the layout of jacobian_expanded (_replicas)
+        #: rows per pass of :meth:`jacobian_expanded` at most (None: all at once; a pass that runs out
+        #: of memory is split anyway)
+        self.jacobian_rows: Optional[int] = None
 
     # ------------------------------------------------------------------ layout
     def body(self, name: str) -> Body:
@@ -542,8 +545,8 @@ class TrajectoryProblem:
     def _replicas(self) -> "_Replicas":
         """The layout of :meth:`jacobian_expanded` (built from :meth:`structure`, cached while the
         terms and bodies stay as they are)."""
-        key = (self.dim_expanded, tuple((t.name, t.kind, t.steps, t.bodies, t.window, t.components, t.split)
-                                        for t in self.terms))
+        key = (self.dim_expanded, tuple((t.name, t.kind, t.steps, t.bodies, t.window, t.components, t.split, id(t.fn),
+                                         t.scale) for t in self.terms))
         if self._replica_cache is not None and self._replica_cache.key == key:
             return self._replica_cache
         st = self.structure()
@@ -564,7 +567,8 @@ class TrajectoryProblem:
         self._replica_cache = _Replicas(key, parts, first, row_slot.to(self.device), st.support)
         return self._replica_cache
 
-    def jacobian_expanded(self, xe: torch.Tensor, index: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def jacobian_expanded(self, xe: torch.Tensor, index: Optional[torch.Tensor] = None,
+                          max_rows: Optional[int] = None) -> torch.Tensor:
         """``(b, M, E)`` Jacobian of :meth:`evaluate_expanded`'s stacked residuals (cost, eq, ineq:
         the order of :meth:`structure`) at expanded coordinates ``xe (b, E)``, from one forward
         and one backward pass (the solver's ``jacobian``, "replicated" mode).
@@ -585,12 +589,46 @@ class TrajectoryProblem:
         stay 0. Its evaluations are not counted in :attr:`timing` (the solver times them as
         its Jacobian's).
 
+        Memory: the graph holds the network's activations for every row and step at once (about
+        30 MB a sample for the 140 x 140 F_flow: ~30 GB for 16 problems of 60 steps). The rows are
+        taken in pieces of at most ``max_rows`` (default :attr:`jacobian_rows`; None: all at once),
+        and a piece that runs out of memory is split in halves and run again (down to one row), so
+        several planners can share a card; rows are independent, so the pieces give the same
+        Jacobian.
+
         Args:
             xe: ``(b, E)`` expanded coordinates (no gradient needed; the graph is built here).
             index: ``(b,)`` problem indices of the rows (None: all B rows in order).
+            max_rows: rows per forward and backward pass at most (None: :attr:`jacobian_rows`).
         Returns:
             ``(b, M, E)`` in the dtype of ``xe``.
         """
+        b = xe.shape[0]
+        if index is None:
+            index = torch.arange(b, device=xe.device)
+        limit = self.jacobian_rows if max_rows is None else max_rows
+        if limit is not None and int(limit) < 1:
+            raise ValueError(f"max_rows must be >= 1 or None, got {limit}")
+        step = b if limit is None else min(b, int(limit))
+        if step >= b:
+            return self._jacobian_split(xe, index)
+        return torch.cat([self._jacobian_split(xe[i:i + step], index[i:i + step]) for i in range(0, b, step)])
+
+    def _jacobian_split(self, xe: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """:meth:`_jacobian_rows`, in two halves (recursively) where the rows do not fit in memory."""
+        try:
+            return self._jacobian_rows(xe, index)
+        except torch.OutOfMemoryError:
+            if xe.shape[0] <= 1:
+                raise
+        if xe.device.type == "cuda":
+            torch.cuda.empty_cache()
+        self.timing["jacobian_splits"] = self.timing.get("jacobian_splits", 0) + 1
+        h = (xe.shape[0] + 1) // 2
+        return torch.cat([self._jacobian_split(xe[:h], index[:h]), self._jacobian_split(xe[h:], index[h:])])
+
+    def _jacobian_rows(self, xe: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """:meth:`jacobian_expanded` of the rows ``xe (b, E)`` in one forward and one backward pass."""
         rep = self._replicas()
         b, E = xe.shape
         M = int(rep.row_slot.numel())
@@ -598,8 +636,6 @@ class TrajectoryProblem:
         if rep.slot_count == 0:
             return J
         K = rep.slot_count
-        if index is None:
-            index = torch.arange(b, device=xe.device)
         with torch.enable_grad():
             xr = xe.detach()[None].expand(K, b, E).clone().requires_grad_(True)
             rows = index.repeat(K)

@@ -174,6 +174,8 @@ def test_replicated_jacobian_in_pieces_and_split_when_out_of_memory(device):
     prob.terms[i] = dataclasses.replace(term, fn=tight)
     J = prob.jacobian_expanded(xe)  # 4 rows -> 2 + 2 -> 1 + 1 + 1 + 1
     torch.testing.assert_close(J, ref, atol=1e-12, rtol=0)
+    assert prob.timing["jacobian_splits"] == 3 and prob.jacobian_rows == 1  # later calls start from one row
+    torch.testing.assert_close(prob.jacobian_expanded(xe), ref, atol=1e-12, rtol=0)
     assert prob.timing["jacobian_splits"] == 3
     fits["rows"] = 0
     with pytest.raises(torch.OutOfMemoryError):

@@ -592,7 +592,8 @@ class TrajectoryProblem:
         Memory: the graph holds the network's activations for every row and step at once (about
         30 MB a sample for the 140 x 140 F_flow: ~30 GB for 16 problems of 60 steps). The rows are
         taken in pieces of at most ``max_rows`` (default :attr:`jacobian_rows`; None: all at once),
-        and a piece that runs out of memory is split in halves and run again (down to one row), so
+        and a piece that runs out of memory is split in halves and run again (down to one row;
+        :attr:`jacobian_rows` then keeps the half, so later calls start from a piece that fits), so
         several planners can share a card; rows are independent, so the pieces give the same
         Jacobian.
 
@@ -625,6 +626,8 @@ class TrajectoryProblem:
             torch.cuda.empty_cache()
         self.timing["jacobian_splits"] = self.timing.get("jacobian_splits", 0) + 1
         h = (xe.shape[0] + 1) // 2
+        # later calls start from the piece that fits (the card is as full as it was)
+        self.jacobian_rows = h if self.jacobian_rows is None else min(self.jacobian_rows, h)
         return torch.cat([self._jacobian_split(xe[:h], index[:h]), self._jacobian_split(xe[h:], index[h:])])
 
     def _jacobian_rows(self, xe: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

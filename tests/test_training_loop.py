@@ -404,3 +404,19 @@ def test_resume_accepts_a_field_added_since_at_its_default(tmp_path):
     _check_same_config(tmp_path / "last.pt", stored, cfg)
     with pytest.raises(UsageError, match="another config.*truncation: 0.0 -> 0.02"):
         _check_same_config(tmp_path / "last.pt", stored, dataclasses.replace(cfg, model="sdf", truncation=0.02))
+
+
+def test_validation_reads_its_pairs_once(push_data):
+    """The held-out pairs are read at the first validation and kept: later validations decode no shard
+    (they would thrash the cache the training order relies on) and give the same numbers."""
+    task = DynamicsTask()
+    task.setup(_config(push_data), "cpu", 0, 1)
+    task.ds.cache_bytes = 0  # the dataset keeps only the shard in use: a second read of the pairs would decode
+    model = task.build_model().eval()
+    with torch.no_grad():
+        first = task.validate(model)
+        loads = dict(task.ds.load_counts)
+        again = task.validate(model)
+    assert first == again and first["val_rmse_mm"] > 0
+    assert dict(task.ds.load_counts) == loads
+    assert sum(len(r["scene"]) for r in task._val_cache) == len(task.val_pairs)

@@ -275,16 +275,35 @@ class DynamicsTask:
                 (delta - delta_true).detach().square().mean().sqrt() * 1e3))
         return loss, metrics
 
+    #: validation batches are kept in memory up to this many bytes (the held-out pairs are fixed)
+    VAL_CACHE_BYTES = 1 << 29
+
+    def _val_batches(self):
+        """This rank's validation pairs as raw batches. The first validation reads them and keeps them
+        (up to :attr:`VAL_CACHE_BYTES`): they come from scenes spread over every shard, so reading them
+        again would decode every shard of the dataset at each validation and evict the shards the
+        training order is reading (on the paper push set, 30 shards: about 10 s a validation on the H100)."""
+        if getattr(self, "_val_cache", None) is not None:
+            yield from self._val_cache
+            return
+        bs = max(1, self.config.batch_size)
+        mine = np.array_split(np.arange(len(self.val_pairs)), self.world)[self.rank]
+        kept, size = [], 0
+        for i in range(0, len(mine), bs):
+            with self._lock:
+                raw = self.val_pairs.read(mine[i:i + bs])
+            size += sum(v.nbytes for v in raw.values())
+            if kept is not None:
+                kept = kept + [raw] if size <= self.VAL_CACHE_BYTES else None
+            yield raw
+        self._val_cache = kept
+
     def validate(self, model) -> dict[str, float]:
         n = len(self.val_pairs)
         if n == 0:
             return {}
         sums = torch.zeros(6, dtype=torch.float64, device=self.device)  # model c/f, identity c/f, count c/f
-        bs = max(1, self.config.batch_size)
-        mine = np.array_split(np.arange(n), self.world)[self.rank]
-        for i in range(0, len(mine), bs):
-            with self._lock:
-                raw = self.val_pairs.read(mine[i:i + bs])
+        for raw in self._val_batches():
             inputs, target, contact = render_push_batch(raw, self.data_grid, self.device, self.reps,
                                                         self.config.point_count, model_grid=self.grid)
             mse = (model(inputs) - target).square().flatten(1).mean(1).double()

@@ -136,7 +136,8 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
                      help="... and its object kind (t_shape, pentagon and star are out of the training distribution)")
     parser.add_argument("--model", default=None,
                         help="flow, direct, plan, direct_plan, rigid, rigid_pose or flow_bw (shipped checkpoints), or a checkpoint path "
-                             "(default: rigid_pose; the paper's F_flow: plan)")
+                             "(default: rigid_pose; the paper's F_flow: plan on the 70 x 70 planning grid, flow in the "
+                             "paper's 140 x 140 configuration; flow and direct cost ~4x per step: a GPU's models)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2], help="push phases at most")
     parser.add_argument("--no-collision", action="store_true", help="ablation: without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation: without H_PoC")

@@ -347,7 +347,9 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
                         help="object kind (default: box or L-shape, equally likely); t_shape, pentagon and "
                              "star are out of distribution")
     parser.add_argument("--model", default=None, help="flow, direct, plan, direct_plan, rigid, rigid_pose, flow_bw or a checkpoint path (default: "
-                                                     "rigid_pose; the paper's F_flow: plan)")
+                                                     "rigid_pose; the paper's F_flow: plan on the 70 x 70 planning grid, flow "
+                                                     "in the paper's 140 x 140 configuration; flow and direct cost ~4x per "
+                                                     "step: a GPU's models; on CUDA one planner holds up to ~30 GB with them)")
     parser.add_argument("--max-pushes", type=int, default=2, choices=[1, 2])
     parser.add_argument("--no-collision", action="store_true", help="ablation (paper sec. D): without H_coll")
     parser.add_argument("--no-contact", action="store_true", help="ablation (paper sec. D): without H_PoC")

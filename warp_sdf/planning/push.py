@@ -615,10 +615,12 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
         path = torch.cat([p0, p0 + off], 1)
         q = torch.cat([path, torch.zeros_like(path[..., :1])], -1)
         pushers = ws.transform(phi_p, mgrid, q.contiguous())
-        phi, coll = start, 0.0
+        phi, phis = start, []
         for t in range(1, n1):
             phi = dynamics(phi, pushers[:, t - 1], pushers[:, t])
-            coll = coll + torch.relu(ws.collision(phi, pushers[:, t], mgrid, sharpness=a) - bound) / bound
+            phis.append(phi)
+        # H_coll of every predicted object and its pusher in one call (one launch each way, not one a step)
+        coll = (torch.relu(ws.collision(torch.stack(phis, 1), pushers[:, 1:], mgrid, sharpness=a) - bound) / bound).sum(1)
         goal = ws.goal(phi, goal_sdf, mgrid, sharpness=a) / area
         steps = (path[:, 1:] - path[:, :-1]).norm(dim=-1)
         over = torch.relu(steps - limits) / config.step_tol

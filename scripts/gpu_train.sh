@@ -38,10 +38,11 @@
 #                                                     # scenes 0..N-1 side by side (WORKERS/2 processes each), resuming
 #                                                     # from the rows in docs/fig3 (flow_box, flow_l): only the missing
 #                                                     # scenes are planned; rows to $OUT/fig3
-#   bash scripts/gpu_train.sh fig3paper MODEL N SECS  # Fig. 3 with a paper-config model (flow or direct, 140 x 140) and the
+#   bash scripts/gpu_train.sh fig3paper N SECS MODEL...  # Fig. 3 with paper-config models (flow, direct: 140 x 140) and the
 #                                                     # paper's rule (--select violation): box and L-shape scenes 0..N-1 of
-#                                                     # seed 50 side by side, WORKERS (default 3) processes each, resuming
-#                                                     # from the rows in docs/fig3/h100 (MODEL140_SHAPE); rows to $OUT/fig3
+#                                                     # seed 50, every (model, shape) side by side with WORKERS (default 2)
+#                                                     # processes, resuming from the rows in docs/fig3/h100
+#                                                     # (MODEL140_SHAPE); rows to $OUT/fig3
 #   bash scripts/gpu_train.sh paper12 SECS [MODEL...] # issue 12's rows: the paper push set (seed 0) and the eval set (seed 1,
 #                                                     # 300 scenes) made here if missing, a 15-step throughput probe, then each
 #                                                     # MODEL (default flow) in the paper configuration (140 x 140) trained in
@@ -166,20 +167,22 @@ case "$stage" in
     tail -n 3 /root/fig3/flow_*.log; cp /root/fig3/flow_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
     ;;
   fig3paper)
-    model=$2; n=$3; secs=$4; name=${model}140; w=${WORKERS:-3}; mkdir -p /root/fig3 "$OUT/fig3"
+    n=$2; secs=$3; shift 3; w=${WORKERS:-2}; mkdir -p /root/fig3 "$OUT/fig3"
     # one planner holds up to ~30 GB of the network's graph at 140 x 140; its Jacobian passes split when the card
     # is full (TrajectoryProblem.jacobian_expanded), and expandable segments keep the freed memory usable
     export PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True
-    for shape in box l_shape; do
-      f=/root/fig3/${name}_$shape.json.scenes.jsonl
-      [ -f "$f" ] || [ ! -f "$R/docs/fig3/h100/${name}_$shape.json.scenes.jsonl" ] || cp "$R/docs/fig3/h100/${name}_$shape.json.scenes.jsonl" "$f"
-      timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
-        --workers $w --json /root/fig3/${name}_$shape.json --no-progress --model $model --select violation \
-        > /root/fig3/${name}_$shape.log 2>&1 &
+    for model in "$@"; do
+      for shape in box l_shape; do
+        name=${model}140_$shape; f=/root/fig3/$name.json.scenes.jsonl
+        [ -f "$f" ] || [ ! -f "$R/docs/fig3/h100/$name.json.scenes.jsonl" ] || cp "$R/docs/fig3/h100/$name.json.scenes.jsonl" "$f"
+        timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+          --workers $w --json /root/fig3/$name.json --no-progress --model $model --select violation \
+          > /root/fig3/$name.log 2>&1 &
+      done
     done
     sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; wait
-    tail -n 4 /root/fig3/${name}_*.log; cp /root/fig3/${name}_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/${name}_*.jsonl
-    grep -c OutOfMemory /root/fig3/${name}_*.jsonl || true
+    tail -n 3 /root/fig3/*140_*.log; cp /root/fig3/*140_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*140_*.jsonl
+    grep -c OutOfMemory /root/fig3/*140_*.jsonl || true
     ;;
   paper12)
     secs=$2; shift 2; models=("${@:-flow}"); [ ${#models[@]} -gt 0 ] || models=(flow)

@@ -208,3 +208,20 @@ def test_unknown_jacobian_mode_is_refused():
     prob, _, x = _push_like_problem("cpu", batch=2, step_count=3)
     with pytest.raises(ValueError, match="jacobian must be one of"):
         prob.solve(x, SolverConfig(outer_iterations=1, inner_iterations=1), jacobian="dense")
+
+
+def test_observed_poses_are_checked_once_where_the_terms_skip_the_check():
+    """The terms call the ops without their per-call pose check (a device sync each on a GPU): a problem
+    with a non-finite observed pose, or an SE(3) one without a rotation, is refused when it is made."""
+    from warp_sdf.planning import problem as pr
+
+    assert pr.POSES_CHECKED is False
+    g = ws.Grid((-0.2, -0.2), (0.2, 0.2), (21, 21))
+    box = ws.sdf_box(g, half_extents=(0.02, 0.02)).double()
+    with pytest.raises(ValueError, match="pose0 must be finite"):
+        TrajectoryProblem(g, [Body("object", box, torch.tensor([0.0, float("nan"), 0.0]))], 2, [], 1)
+    g3 = ws.Grid((-0.1,) * 3, (0.1,) * 3, (9, 9, 9))
+    ball = ws.sdf_sphere(g3, radius=0.03).double()
+    with pytest.raises(ValueError, match="nonzero quaternion"):
+        TrajectoryProblem(g3, [Body("mug", ball, torch.zeros(7), (True,) * 6, (0.01,) * 6)], 2, [], 1)
+    TrajectoryProblem(g, [Body("object", box, torch.tensor([0.0, 0.01, 0.3]))], 2, [], 1)  # a good one is taken

@@ -319,7 +319,7 @@ class RigidDynamics(nn.Module):
         import warp_sdf as ws
 
         q = torch.cat([c + u.to(c.dtype) - rotate_2d(c, delta), delta[:, None].to(c.dtype)], dim=1)
-        return ws.transform(phi.contiguous(), self.grid, q)
+        return ws.transform(phi.contiguous(), self.grid, q, validate=False)  # q: the network's step, no host sync
 
 
 def build_dynamics_model(kind: str, grid_lo, grid_hi, grid_shape, history: int = 1,

@@ -60,6 +60,11 @@ __all__ = [
 ]
 
 KINDS = ("eq", "ineq", "cost")
+#: the ``validate`` of the ops inside the terms: False. The poses there are the observed ones (checked
+#: when the bodies are made) composed with the solver's offsets, finite by construction (the solver
+#: zeroes non-finite steps), and a bad pose would be an identity row in the kernel, not a read out of
+#: bounds; the check costs a device sync per call, which on a GPU stalls every term of every iteration
+POSES_CHECKED = False
 #: how :meth:`TrajectoryProblem.solve` gets its Jacobians (see there)
 JACOBIAN_MODES = ("auto", "groups", "replicated")
 #: the order of the solver's stacked residuals (:meth:`Evaluation.stacked`)
@@ -133,7 +138,7 @@ def fit_se2(phi_body: torch.Tensor, grid: ws.Grid, target: torch.Tensor, init: t
         pts = grid.points(device=target.device, dtype=target.dtype)  # (H, W, 2)
         hx, hy = grid.spacing
         for _ in range(int(iterations) + 1):
-            phi = ws.transform(phi_body, grid, q)
+            phi = ws.transform(phi_body, grid, q, validate=False)  # the fit's own iterates
             e = phi - target
             rms = e.square().flatten(1).mean(1).sqrt()
             if _ == iterations:
@@ -290,7 +295,7 @@ class TermContext:
         key = (name, grid)
         if key not in self._rendered:
             phi = self.problem.sdf_on(name, grid)
-            self._rendered[key] = ws.transform(phi, grid, self.poses[name])
+            self._rendered[key] = ws.transform(phi, grid, self.poses[name], validate=POSES_CHECKED)
         return self._rendered[key]
 
 
@@ -352,6 +357,11 @@ class TrajectoryProblem:
             e_start += len(free) * self.step_count
             r_start += len(free) * len(var_steps)
             b.pose0 = torch.as_tensor(b.pose0, dtype=self.dtype, device=self.device)
+            # the one check of the poses the terms see (POSES_CHECKED): finite, and a quaternion that is one
+            if not bool(torch.isfinite(b.pose0).all()) or (b.pose0.shape[-1] == 7 and not bool(
+                    (b.pose0[..., 3:].norm(dim=-1) > 1e-6).all())):
+                raise ValueError(f"body {b.name!r}: pose0 must be finite (SE(3): with a nonzero quaternion), got "
+                                 f"{b.pose0.tolist()}")
         self.dim = r_start
         self.dim_expanded = e_start
         self._held = any(b.hold for b in self.bodies)
@@ -720,7 +730,7 @@ def collision_term(a: str, b: str, steps, *, scale: float, sharpness: Optional[f
 
     def fn(ctx, st):
         return ws.collision(ctx.sdf(a), ctx.sdf(b), ctx.grid, sharpness=sharpness, q1=ctx.pose(a)[:, st],
-                            q2=ctx.pose(b)[:, st]) - bound
+                            q2=ctx.pose(b)[:, st], validate=POSES_CHECKED) - bound
 
     return Term(name or f"coll_{a}_{b}", kind, fn, tuple(steps), (a, b), 0, scale)
 
@@ -738,7 +748,8 @@ def swept_collision_term(a: str, b: str, steps, *, scale: float, fractions=(0.25
         f = torch.tensor(fr, dtype=pa.dtype, device=pa.device)[None, None, :, None]
         qa = pa[:, st - 1, None] + f * (pa[:, st, None] - pa[:, st - 1, None])
         qb = pb[:, st - 1, None] + f * (pb[:, st, None] - pb[:, st - 1, None])
-        return ws.collision(ctx.sdf(a), ctx.sdf(b), ctx.grid, sharpness=sharpness, q1=qa, q2=qb) - bound
+        return ws.collision(ctx.sdf(a), ctx.sdf(b), ctx.grid, sharpness=sharpness, q1=qa, q2=qb,
+                            validate=POSES_CHECKED) - bound
 
     return Term(name or f"swept_{a}_{b}", kind, fn, tuple(steps), (a, b), 1, scale, components=len(fr))
 
@@ -747,7 +758,8 @@ def contact_term(a: str, b: str, steps, *, scale: float, kind: str = "eq", name:
     """H_PoC (eq. 9) of bodies a and b at each step, fused with their poses [m]."""
 
     def fn(ctx, st):
-        return ws.contact(ctx.sdf(a), ctx.sdf(b), ctx.grid, q1=ctx.pose(a)[:, st], q2=ctx.pose(b)[:, st])
+        return ws.contact(ctx.sdf(a), ctx.sdf(b), ctx.grid, q1=ctx.pose(a)[:, st], q2=ctx.pose(b)[:, st],
+                          validate=POSES_CHECKED)
 
     return Term(name or f"poc_{a}_{b}", kind, fn, tuple(steps), (a, b), 0, scale)
 
@@ -758,7 +770,8 @@ def goal_term(a: str, phi_goal: torch.Tensor, steps, *, scale: float, sharpness:
     on the task grid) at each step [m^2]."""
 
     def fn(ctx, st):
-        return ws.goal(ctx.sdf(a), phi_goal, ctx.grid, sharpness=sharpness, q1=ctx.pose(a)[:, st])
+        return ws.goal(ctx.sdf(a), phi_goal, ctx.grid, sharpness=sharpness, q1=ctx.pose(a)[:, st],
+                       validate=POSES_CHECKED)
 
     return Term(name or f"goal_{a}", kind, fn, tuple(steps), (a,), 0, scale)
 

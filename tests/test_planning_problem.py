@@ -225,3 +225,23 @@ def test_observed_poses_are_checked_once_where_the_terms_skip_the_check():
     with pytest.raises(ValueError, match="nonzero quaternion"):
         TrajectoryProblem(g3, [Body("mug", ball, torch.zeros(7), (True,) * 6, (0.01,) * 6)], 2, [], 1)
     TrajectoryProblem(g, [Body("object", box, torch.tensor([0.0, 0.01, 0.3]))], 2, [], 1)  # a good one is taken
+
+
+def test_auto_jacobian_keeps_the_graph_within_the_memory(monkeypatch):
+    """auto on the CPU: the per-group passes while the B rows' graph fits in the memory budget; past it the
+    replicated Jacobian, in pieces of rows that fit, to the same point."""
+    from warp_sdf.planning import problem as pr
+
+    prob, _, x = _push_like_problem("cpu")
+    per_row = prob.graph_bytes_per_row(x)
+    assert per_row > 0
+    cfg = SolverConfig(outer_iterations=2, inner_iterations=4, violation_tol=1.0, max_step=1.5)
+    groups = prob.solve(x, cfg, jacobian="groups")
+    auto = prob.solve(x, cfg)
+    assert prob.timing["jacobian_mode"] == "groups" and auto.backward_passes == groups.backward_passes
+    tight, _, _ = _push_like_problem("cpu")
+    monkeypatch.setattr(pr, "memory_budget", lambda device: 3 * per_row + 1)
+    small = tight.solve(x, cfg)
+    assert tight.timing["jacobian_mode"] == "replicated" and tight.jacobian_rows == 3
+    torch.testing.assert_close(small.x, groups.x, atol=1e-10, rtol=0)
+    assert small.backward_passes < groups.backward_passes

@@ -46,6 +46,8 @@ __all__ = [
     "TermContext",
     "TrajectoryProblem",
     "JACOBIAN_MODES",
+    "GRAPH_MEMORY_FRACTION",
+    "memory_budget",
     "collision_term",
     "swept_collision_term",
     "contact_term",
@@ -668,6 +670,23 @@ class TrajectoryProblem:
         grad = torch.nan_to_num(grad.to(J.dtype), nan=0.0, posinf=0.0, neginf=0.0)  # (K, b, E)
         return grad[rep.row_slot].transpose(0, 1) * rep.support[None]
 
+    def graph_bytes_per_row(self, x: torch.Tensor) -> int:
+        """Bytes autograd keeps for one row's evaluation with a graph (the network's activations at
+        every step, mostly): what the per-group Jacobian holds for every row of a trial evaluation,
+        and a replicated Jacobian pass for every row of its piece. Measured by evaluating row 0 of
+        ``x (B, D)`` once (shared tensors count once per use: an upper bound)."""
+        total = [0]
+
+        def pack(t):
+            total[0] += t.numel() * t.element_size()
+            return t
+
+        xe = self.expand(x[:1].to(torch.float64)).detach().requires_grad_(True)
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            ev = self.evaluate_expanded(xe, torch.zeros(1, dtype=torch.long, device=xe.device))
+        del ev
+        return int(total[0])
+
     def solve(self, x0: torch.Tensor, config: Optional[SolverConfig] = None,
               progress: Optional[Callable[[dict], None]] = None, jacobian: str = "auto") -> SolveResult:
         """Solve the B problems from ``x0 (B, D)`` with :func:`warp_sdf.planning.solver.solve`
@@ -682,13 +701,24 @@ class TrajectoryProblem:
                 graph; ``"replicated"``, :meth:`jacobian_expanded` at the accepted trial points
                 (one forward and one backward pass; trial evaluations then build no graph);
                 ``"auto"``, replicated on a CUDA device (where the per-group passes' many small
-                launches dominate), groups elsewhere. The two give the same Jacobian.
+                launches dominate), groups elsewhere unless the B rows' graph would not fit in
+                :data:`GRAPH_MEMORY_FRACTION` of the memory available (a paper-config 140 x 140
+                model: ~1.8 GB a row of 60 steps). The two give the same Jacobian. Replicated,
+                the rows go in pieces that fit in that memory (:attr:`jacobian_rows`, unless set).
         """
-        replicated = _resolve_jacobian(jacobian, self.device) == "replicated"
+        mode = _resolve_jacobian(jacobian, self.device)
+        if jacobian == "auto" or mode == "replicated":
+            per_row = max(1, self.graph_bytes_per_row(x0))
+            budget = memory_budget(self.device)
+            if mode == "groups" and self.batch * per_row > budget:
+                mode = "replicated"
+            if mode == "replicated" and self.jacobian_rows is None and self.batch * per_row > budget:
+                self.jacobian_rows = max(1, budget // per_row)
+        self.timing["jacobian_mode"] = mode
         return solve(lambda xe, idx: self.evaluate_expanded(xe, idx), x0.to(torch.float64), config,
                      x_scale=self.x_scale(), structure=self.structure(),
                      expansion=self.expansion() if self._held else None, progress=progress,
-                     jacobian=self.jacobian_expanded if replicated else None)
+                     jacobian=self.jacobian_expanded if mode == "replicated" else None)
 
 
 @dataclass
@@ -709,6 +739,34 @@ class _Replicas:
     slot_count: int
     row_slot: torch.Tensor
     support: torch.Tensor
+
+
+#: the share of the free memory a problem's autograd graph may take (:meth:`TrajectoryProblem.solve`)
+GRAPH_MEMORY_FRACTION = 0.5
+
+
+def memory_budget(device) -> int:
+    """Bytes a problem's graph may take on ``device``: :data:`GRAPH_MEMORY_FRACTION` of what is free
+    (CUDA: the card's free memory plus what torch's cache holds unused; CPU: MemAvailable)."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(dev)
+        free += torch.cuda.memory_reserved(dev) - torch.cuda.memory_allocated(dev)
+    else:
+        free = None
+        try:
+            with open("/proc/meminfo") as f:
+                for line in f:
+                    if line.startswith("MemAvailable:"):
+                        free = int(line.split()[1]) * 1024
+                        break
+        except OSError:
+            pass
+        if free is None:
+            import os
+
+            free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    return int(GRAPH_MEMORY_FRACTION * free)
 
 
 def _resolve_jacobian(mode: str, device) -> str:

@@ -215,7 +215,7 @@ def test_observed_poses_are_checked_once_where_the_terms_skip_the_check():
     with a non-finite observed pose, or an SE(3) one without a rotation, is refused when it is made."""
     from warp_sdf.planning import problem as pr
 
-    assert pr.POSES_CHECKED is False
+    assert pr.VALIDATE_POSES is False
     g = ws.Grid((-0.2, -0.2), (0.2, 0.2), (21, 21))
     box = ws.sdf_box(g, half_extents=(0.02, 0.02)).double()
     with pytest.raises(ValueError, match="pose0 must be finite"):

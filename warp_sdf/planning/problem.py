@@ -66,7 +66,7 @@ KINDS = ("eq", "ineq", "cost")
 #: when the bodies are made) composed with the solver's offsets, finite by construction (the solver
 #: zeroes non-finite steps), and a bad pose would be an identity row in the kernel, not a read out of
 #: bounds; the check costs a device sync per call, which on a GPU stalls every term of every iteration
-POSES_CHECKED = False
+VALIDATE_POSES = False
 #: how :meth:`TrajectoryProblem.solve` gets its Jacobians (see there)
 JACOBIAN_MODES = ("auto", "groups", "replicated")
 #: the order of the solver's stacked residuals (:meth:`Evaluation.stacked`)
@@ -297,7 +297,7 @@ class TermContext:
         key = (name, grid)
         if key not in self._rendered:
             phi = self.problem.sdf_on(name, grid)
-            self._rendered[key] = ws.transform(phi, grid, self.poses[name], validate=POSES_CHECKED)
+            self._rendered[key] = ws.transform(phi, grid, self.poses[name], validate=VALIDATE_POSES)
         return self._rendered[key]
 
 
@@ -359,7 +359,7 @@ class TrajectoryProblem:
             e_start += len(free) * self.step_count
             r_start += len(free) * len(var_steps)
             b.pose0 = torch.as_tensor(b.pose0, dtype=self.dtype, device=self.device)
-            # the one check of the poses the terms see (POSES_CHECKED): finite, and a quaternion that is one
+            # the one check of the poses the terms see (VALIDATE_POSES): finite, and a quaternion that is one
             if not bool(torch.isfinite(b.pose0).all()) or (b.pose0.shape[-1] == 7 and not bool(
                     (b.pose0[..., 3:].norm(dim=-1) > 1e-6).all())):
                 raise ValueError(f"body {b.name!r}: pose0 must be finite (SE(3): with a nonzero quaternion), got "
@@ -788,7 +788,7 @@ def collision_term(a: str, b: str, steps, *, scale: float, sharpness: Optional[f
 
     def fn(ctx, st):
         return ws.collision(ctx.sdf(a), ctx.sdf(b), ctx.grid, sharpness=sharpness, q1=ctx.pose(a)[:, st],
-                            q2=ctx.pose(b)[:, st], validate=POSES_CHECKED) - bound
+                            q2=ctx.pose(b)[:, st], validate=VALIDATE_POSES) - bound
 
     return Term(name or f"coll_{a}_{b}", kind, fn, tuple(steps), (a, b), 0, scale)
 
@@ -807,7 +807,7 @@ def swept_collision_term(a: str, b: str, steps, *, scale: float, fractions=(0.25
         qa = pa[:, st - 1, None] + f * (pa[:, st, None] - pa[:, st - 1, None])
         qb = pb[:, st - 1, None] + f * (pb[:, st, None] - pb[:, st - 1, None])
         return ws.collision(ctx.sdf(a), ctx.sdf(b), ctx.grid, sharpness=sharpness, q1=qa, q2=qb,
-                            validate=POSES_CHECKED) - bound
+                            validate=VALIDATE_POSES) - bound
 
     return Term(name or f"swept_{a}_{b}", kind, fn, tuple(steps), (a, b), 1, scale, components=len(fr))
 
@@ -817,7 +817,7 @@ def contact_term(a: str, b: str, steps, *, scale: float, kind: str = "eq", name:
 
     def fn(ctx, st):
         return ws.contact(ctx.sdf(a), ctx.sdf(b), ctx.grid, q1=ctx.pose(a)[:, st], q2=ctx.pose(b)[:, st],
-                          validate=POSES_CHECKED)
+                          validate=VALIDATE_POSES)
 
     return Term(name or f"poc_{a}_{b}", kind, fn, tuple(steps), (a, b), 0, scale)
 
@@ -829,7 +829,7 @@ def goal_term(a: str, phi_goal: torch.Tensor, steps, *, scale: float, sharpness:
 
     def fn(ctx, st):
         return ws.goal(ctx.sdf(a), phi_goal, ctx.grid, sharpness=sharpness, q1=ctx.pose(a)[:, st],
-                       validate=POSES_CHECKED)
+                       validate=VALIDATE_POSES)
 
     return Term(name or f"goal_{a}", kind, fn, tuple(steps), (a,), 0, scale)
 

@@ -53,7 +53,7 @@ import warp_sdf as ws
 from warp_sdf.errors import UsageError
 from warp_sdf.planning.problem import (
     JACOBIAN_MODES,
-    POSES_CHECKED,
+    VALIDATE_POSES,
     Body,
     Dynamics,
     TrajectoryProblem,
@@ -552,9 +552,9 @@ def rollout_push(problem: TrajectoryProblem, dynamics: Dynamics, pusher_poses: t
     out = [q]
     rms = []
     with torch.no_grad():
-        pushers = ws.transform(phi_p, mgrid, pusher_poses.to(phi_p.dtype), validate=POSES_CHECKED)
+        pushers = ws.transform(phi_p, mgrid, pusher_poses.to(phi_p.dtype), validate=VALIDATE_POSES)
         for t in range(1, n1):
-            pred = dynamics(ws.transform(phi_o, mgrid, q, validate=POSES_CHECKED), pushers[:, t - 1], pushers[:, t])
+            pred = dynamics(ws.transform(phi_o, mgrid, q, validate=VALIDATE_POSES), pushers[:, t - 1], pushers[:, t])
             q, r = fit_se2(phi_o, mgrid, pred, q, iterations)
             out.append(q)
             rms.append(r)
@@ -615,7 +615,7 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
     for it in range(int(iterations) + 1):
         path = torch.cat([p0, p0 + off], 1)
         q = torch.cat([path, torch.zeros_like(path[..., :1])], -1)
-        pushers = ws.transform(phi_p, mgrid, q.contiguous(), validate=POSES_CHECKED)
+        pushers = ws.transform(phi_p, mgrid, q.contiguous(), validate=VALIDATE_POSES)
         phi, phis = start, []
         for t in range(1, n1):
             phi = dynamics(phi, pushers[:, t - 1], pushers[:, t])

@@ -61,19 +61,30 @@ def resource_failure(row: dict) -> bool:
     return err.startswith(("OutOfMemoryError", "MemoryError")) or "out of memory" in err.lower()
 
 
-def read_done(path: Path, key: str, also: tuple = ()) -> dict:
-    """``index -> row`` of the finished scenes in ``path`` (the last row of an index counts; a cut last
-    line is skipped: it runs again; so does a scene whose last row is a :func:`resource_failure`);
-    ``also``: further keys whose rows count as the same settings (an earlier spelling of them)."""
-    done = {}
+def _last_rows(path: Path, key: str, also: tuple = ()) -> dict:
+    """``index -> last row`` of each scene in ``path`` (a cut last line is skipped); refuses rows of
+    other settings (``also``: further keys that count as the same settings)."""
+    last = {}
     if not path.exists():
-        return done
+        return last
     for n, row in read_rows(path):
         if row.get("key") != key and row.get("key") not in also:
             raise UsageError(f"{path}: line {n} is from an evaluation with other settings ({row.get('settings')}); "
                              "use another --json or delete the file")
-        done[int(row["index"])] = row
-    return {i: r for i, r in done.items() if not resource_failure(r)}
+        last[int(row["index"])] = row
+    return last
+
+
+def read_done(path: Path, key: str, also: tuple = ()) -> dict:
+    """``index -> row`` of the finished scenes in ``path`` (the last row of an index counts; a cut last
+    line is skipped: it runs again; so does a scene whose last row is a :func:`resource_failure`);
+    ``also``: further keys whose rows count as the same settings (an earlier spelling of them)."""
+    return _finished(_last_rows(path, key, also))
+
+
+def _finished(last: dict) -> dict:
+    """The scenes of ``index -> last row`` that are done (not a :func:`resource_failure`)."""
+    return {i: r for i, r in last.items() if not resource_failure(r)}
 
 
 def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple], dict], model: str | None, *,
@@ -98,12 +109,12 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
     # each row says which code made it: an evaluation resumed across commits holds rows of several
     source = source_revision()
     rows_path.parent.mkdir(parents=True, exist_ok=True)
-    done = read_done(rows_path, key, also_keys)
+    last = _last_rows(rows_path, key, also_keys)
+    done = _finished(last)
     todo = [int(i) for i in indices if int(i) not in done]
     if done:
         print(f"{desc}: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)
-    retried = sorted({int(r["index"]) for _, r in read_rows(rows_path) if resource_failure(r)} - set(done)) \
-        if rows_path.exists() else []
+    retried = sorted(i for i in last if i not in done)
     if retried:
         print(f"{desc}: {len(retried)} scene(s) ran out of memory before and run again: {retried[:10]}"
               f"{' ...' if len(retried) > 10 else ''}", file=sys.stderr)

@@ -293,8 +293,10 @@ class DynamicsTask:
             with self._lock:
                 raw = self.val_pairs.read(mine[i:i + bs])
             size += sum(v.nbytes for v in raw.values())
-            if kept is not None:
-                kept = kept + [raw] if size <= self.VAL_CACHE_BYTES else None
+            if kept is not None and size <= self.VAL_CACHE_BYTES:
+                kept.append(raw)
+            else:
+                kept = None  # too large to keep: read again next time
             yield raw
         self._val_cache = kept
 

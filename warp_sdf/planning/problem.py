@@ -46,6 +46,7 @@ __all__ = [
     "TermContext",
     "TrajectoryProblem",
     "JACOBIAN_MODES",
+    "check_jacobian_mode",
     "GRAPH_MEMORY_FRACTION",
     "memory_budget",
     "collision_term",
@@ -710,10 +711,10 @@ class TrajectoryProblem:
         if jacobian == "auto" or mode == "replicated":
             per_row = max(1, self.graph_bytes_per_row(x0))
             budget = memory_budget(self.device)
-            if mode == "groups" and self.batch * per_row > budget:
+            if self.batch * per_row > budget:  # the B rows' graph does not fit: replicated, in pieces that do
                 mode = "replicated"
-            if mode == "replicated" and self.jacobian_rows is None and self.batch * per_row > budget:
-                self.jacobian_rows = max(1, budget // per_row)
+                if self.jacobian_rows is None:
+                    self.jacobian_rows = max(1, budget // per_row)
         self.timing["jacobian_mode"] = mode
         return solve(lambda xe, idx: self.evaluate_expanded(xe, idx), x0.to(torch.float64), config,
                      x_scale=self.x_scale(), structure=self.structure(),
@@ -769,11 +770,16 @@ def memory_budget(device) -> int:
     return int(GRAPH_MEMORY_FRACTION * free)
 
 
-def _resolve_jacobian(mode: str, device) -> str:
-    """``"groups"`` or ``"replicated"``: a :data:`JACOBIAN_MODES` entry on ``device`` ("auto": replicated on CUDA)."""
+def check_jacobian_mode(mode: str) -> str:
+    """``mode`` if it is one of :data:`JACOBIAN_MODES`, else a ValueError naming them."""
     if mode not in JACOBIAN_MODES:
         raise ValueError(f"jacobian must be one of {JACOBIAN_MODES}, got {mode!r}")
-    if mode == "auto":
+    return mode
+
+
+def _resolve_jacobian(mode: str, device) -> str:
+    """``"groups"`` or ``"replicated"``: a :data:`JACOBIAN_MODES` entry on ``device`` ("auto": replicated on CUDA)."""
+    if check_jacobian_mode(mode) == "auto":
         return "replicated" if torch.device(device).type == "cuda" else "groups"
     return mode
 

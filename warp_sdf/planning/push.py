@@ -52,12 +52,12 @@ import torch
 import warp_sdf as ws
 from warp_sdf.errors import UsageError
 from warp_sdf.planning.problem import (
-    JACOBIAN_MODES,
     VALIDATE_POSES,
     Body,
     Dynamics,
     TrajectoryProblem,
     anchor_term,
+    check_jacobian_mode,
     collision_term,
     fit_se2,
     contact_term,
@@ -227,8 +227,7 @@ class PushConfig:
     def __post_init__(self):
         if self.select not in ("violation", "rollout"):
             raise ValueError(f"select must be 'violation' or 'rollout', got {self.select!r}")
-        if self.jacobian not in JACOBIAN_MODES:
-            raise ValueError(f"jacobian must be one of {JACOBIAN_MODES}, got {self.jacobian!r}")
+        check_jacobian_mode(self.jacobian)
         if not 0.0 <= self.prefer_fewer <= 1.0:
             raise ValueError(f"prefer_fewer is a goal coverage in [0, 1], got {self.prefer_fewer}")
 

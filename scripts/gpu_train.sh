@@ -42,7 +42,8 @@
 #                                                     # paper's rule (--select violation): box and L-shape scenes 0..N-1 of
 #                                                     # seed 50, every (model, shape) side by side with WORKERS (default 2)
 #                                                     # processes, resuming from the rows in docs/fig3/h100
-#                                                     # (MODEL140_SHAPE); rows to $OUT/fig3
+#                                                     # (MODEL140TAG_SHAPE); rows to $OUT/fig3; FLAGS (e.g. "--no-collision
+#                                                     # --no-contact") go to eval push-plan, TAG (e.g. -ablation) into names
 #   bash scripts/gpu_train.sh paper12 SECS [MODEL...] # issue 12's rows: the paper push set (seed 0) and the eval set (seed 1,
 #                                                     # 300 scenes) made here if missing, a 15-step throughput probe, then each
 #                                                     # MODEL (default flow) in the paper configuration (140 x 140) trained in
@@ -168,21 +169,31 @@ case "$stage" in
     ;;
   fig3paper)
     n=$2; secs=$3; shift 3; w=${WORKERS:-2}; mkdir -p /root/fig3 "$OUT/fig3"
-    # one planner holds up to ~30 GB of the network's graph at 140 x 140; its Jacobian passes split when the card
-    # is full (TrajectoryProblem.jacobian_expanded), and expandable segments keep the freed memory usable
+    # one planner holds up to ~30 GB of the network's graph at 140 x 140 if let: every process gets an equal share
+    # of the card for its graph (WARP_SDF_GRAPH_MEMORY_GB, default 60 GB over the processes; the Jacobian then goes
+    # in pieces of rows that fit, and a pass that still runs out splits in halves); expandable segments keep the
+    # freed memory usable. FLAGS are passed on to eval push-plan, TAG goes into the names (e.g. TAG=-ablation
+    # FLAGS="--no-collision --no-contact")
     export PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True
+    procs=$(( $# * 2 * w ))
+    export WARP_SDF_GRAPH_MEMORY_GB=${WARP_SDF_GRAPH_MEMORY_GB:-$(python3 -c "print(round(60 / $procs, 2))")}
+    echo "$procs planners, graph budget $WARP_SDF_GRAPH_MEMORY_GB GB each"
     for model in "$@"; do
       for shape in box l_shape; do
-        name=${model}140_$shape; f=/root/fig3/$name.json.scenes.jsonl
+        name=${model}140${TAG:-}_$shape; f=/root/fig3/$name.json.scenes.jsonl
         [ -f "$f" ] || [ ! -f "$R/docs/fig3/h100/$name.json.scenes.jsonl" ] || cp "$R/docs/fig3/h100/$name.json.scenes.jsonl" "$f"
         timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
-          --workers $w --json /root/fig3/$name.json --no-progress --model $model --select violation \
+          --workers $w --json /root/fig3/$name.json --no-progress --model $model --select violation ${FLAGS:-} \
           > /root/fig3/$name.log 2>&1 &
       done
     done
-    sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; wait
-    tail -n 3 /root/fig3/*140_*.log; cp /root/fig3/*140_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*140_*.jsonl
-    grep -c OutOfMemory /root/fig3/*140_*.jsonl || true
+    ( for i in $(seq 1 $(( secs / 60 ))); do sleep 60
+        nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; done ) > /root/fig3/smi.log 2>&1 &
+    smi=$!
+    sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
+    for j in $(jobs -p); do [ "$j" = "$smi" ] || wait "$j" || true; done; kill $smi 2>/dev/null || true
+    cat /root/fig3/smi.log; tail -n 3 /root/fig3/*140*_*.log; cp /root/fig3/*140*_* "$OUT/fig3/" 2>/dev/null
+    wc -l /root/fig3/*140*_*.jsonl; grep -c OutOfMemory /root/fig3/*140*_*.jsonl || true
     ;;
   paper12)
     secs=$2; shift 2; models=("${@:-flow}"); [ ${#models[@]} -gt 0 ] || models=(flow)

@@ -245,3 +245,20 @@ def test_auto_jacobian_keeps_the_graph_within_the_memory(monkeypatch):
     assert tight.timing["jacobian_mode"] == "replicated" and tight.jacobian_rows == 3
     torch.testing.assert_close(small.x, groups.x, atol=1e-10, rtol=0)
     assert small.backward_passes < groups.backward_passes
+
+
+def test_memory_budget_cap_from_the_environment(monkeypatch):
+    """$WARP_SDF_GRAPH_MEMORY_GB caps the graph budget (planners sharing one card); a bad value is a clear error."""
+    from warp_sdf.planning import problem as pr
+
+    monkeypatch.delenv(pr.GRAPH_MEMORY_ENV, raising=False)
+    free = pr.memory_budget("cpu")
+    assert free > 0
+    monkeypatch.setenv(pr.GRAPH_MEMORY_ENV, "0.25")
+    assert pr.memory_budget("cpu") == min(2**28, free)
+    monkeypatch.setenv(pr.GRAPH_MEMORY_ENV, "1e6")
+    assert abs(pr.memory_budget("cpu") - free) < 2**28  # a cap above what is free leaves the free budget
+    for bad in ("lots", "0", "-1"):
+        monkeypatch.setenv(pr.GRAPH_MEMORY_ENV, bad)
+        with pytest.raises(ValueError, match="WARP_SDF_GRAPH_MEMORY_GB"):
+            pr.memory_budget("cpu")

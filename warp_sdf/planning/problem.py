@@ -745,10 +745,30 @@ class _Replicas:
 #: the share of the free memory a problem's autograd graph may take (:meth:`TrajectoryProblem.solve`)
 GRAPH_MEMORY_FRACTION = 0.5
 
+#: environment variable: a cap in GB on :func:`memory_budget`, for several planners sharing one card (each
+#: would otherwise see the whole card free at its start and take half of it)
+GRAPH_MEMORY_ENV = "WARP_SDF_GRAPH_MEMORY_GB"
+
 
 def memory_budget(device) -> int:
     """Bytes a problem's graph may take on ``device``: :data:`GRAPH_MEMORY_FRACTION` of what is free
-    (CUDA: the card's free memory plus what torch's cache holds unused; CPU: MemAvailable)."""
+    (CUDA: the card's free memory plus what torch's cache holds unused; CPU: MemAvailable), at most
+    ``$WARP_SDF_GRAPH_MEMORY_GB`` GB where that is set."""
+    import os
+
+    cap = os.environ.get(GRAPH_MEMORY_ENV, "").strip()
+    if cap:
+        try:
+            cap_bytes = int(float(cap) * 2**30)
+        except ValueError:
+            raise ValueError(f"${GRAPH_MEMORY_ENV} must be a number of GB, got {cap!r}") from None
+        if cap_bytes <= 0:
+            raise ValueError(f"${GRAPH_MEMORY_ENV} must be > 0 GB, got {cap!r}")
+        return min(cap_bytes, _free_budget(device))
+    return _free_budget(device)
+
+
+def _free_budget(device) -> int:
     dev = torch.device(device)
     if dev.type == "cuda":
         free, _ = torch.cuda.mem_get_info(dev)

@@ -616,3 +616,28 @@ def test_plan_keeps_the_pusher_out_of_an_obstacle_in_its_way(tmp_path):
     assert "scene/obstacles" in {k.lstrip("/") for k in viz.read_recording(tmp_path / "o.rrd")}
     plot_outcome(out, tmp_path / "o.png")
     assert (tmp_path / "o.png").stat().st_size > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
+def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
+    """shoot_push with its step captured as a CUDA graph (the default on CUDA) and replayed gives the eager
+    steps' path (float32: within rounding of the replays' reductions), and counts the replays' samples."""
+    from warp_sdf.planning.push import shoot_push
+
+    out, samples = {}, {}
+    for graphed in (True, False):
+        cfg = _config(max_push_phases=1, cuda_graph=graphed)
+        scene = _scene(goal_x=0.08)
+        stub = PushAlongStub(cfg.grid())
+        spec = build_push_problem(scene, stub, 1, cfg, device="cuda")
+        N = spec.problem.step_count
+        path = np.zeros((2, N + 1, 3))
+        path[:, :, :2] = scene.pusher_xy0
+        path[:, 1:, 0] += np.linspace(0.0, 0.08, N)[None] * np.array([[1.0], [0.7]])
+        stub.samples = 0
+        out[graphed] = shoot_push(spec.problem, stub, scene, torch.as_tensor(path, dtype=torch.float32, device="cuda"),
+                                  spec.phase_of_step, spec.phases, cfg, iterations=10).cpu().numpy()
+        samples[graphed] = stub.samples
+    np.testing.assert_allclose(out[True], out[False], atol=1e-5, rtol=0)
+    assert not np.allclose(out[False][:, 1:, :2], path[:, 1:, :2].astype(np.float32))  # it did move the paths
+    assert samples[True] >= samples[False]  # the replays counted (plus the warm-up's)

@@ -44,10 +44,11 @@ def _split(plan) -> dict:
 
 
 def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
-               progress: bool = True, select: str = "violation", shoot: int = 0, jacobian: str = "auto") -> dict:
+               progress: bool = True, select: str = "violation", shoot: int = 0, jacobian: str = "auto",
+               cuda_graph: bool = True) -> dict:
     """Wall time to plan one push scene (every node's restarts), split into network, kernels, backward, the
     model rollout check, shooting (``select="rollout"``, ``shoot`` > 0) and the rest of the solver;
-    ``jacobian``: :attr:`~warp_sdf.planning.push.PushConfig.jacobian`."""
+    ``jacobian``, ``cuda_graph``: :attr:`~warp_sdf.planning.push.PushConfig.jacobian`, ``.cuda_graph``."""
     import torch
 
     from warp_sdf.planning.commands import load_model
@@ -56,7 +57,7 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
     from warp_sdf.planning.search import plan_push
 
     dyn = load_model(model, device)
-    cfg = config_for(dyn, select=select, shoot_iterations=int(shoot), jacobian=jacobian)
+    cfg = config_for(dyn, select=select, shoot_iterations=int(shoot), jacobian=jacobian, cuda_graph=cuda_graph)
     rows = []
     for i in range(int(scenes)):
         kind = "box" if i % 2 == 0 else "l_shape"
@@ -80,6 +81,7 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
         if progress:
             print(f"  {device} scene {i} ({kind}): {wall:.1f} s, {plan.verdict}", file=sys.stderr, flush=True)
     return {"device": device, "model": dyn.describe(), "select": select, "shoot": int(shoot), "jacobian": jacobian,
+            "cuda_graph": bool(cuda_graph),
             "rows": rows,
             "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
 
@@ -144,12 +146,12 @@ def run(args) -> int:
         if args.starts is not None:
             raise UsageError("--starts places the hanging planner's starts: it goes with --task hang")
         results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=select, shoot=shoot,
-                              jacobian=args.jacobian or "auto") for d in devices]
+                              jacobian=args.jacobian or "auto", cuda_graph=not args.no_cuda_graph) for d in devices]
     else:
         if args.select is not None or args.shoot is not None:
             raise UsageError("--select and --shoot choose among push plans: they go with --task push")
-        if args.jacobian is not None:
-            raise UsageError("--jacobian picks the push planner's Jacobian: it goes with --task push")
+        if args.jacobian is not None or args.no_cuda_graph:
+            raise UsageError("--jacobian and --no-cuda-graph are the push planner's: they go with --task push")
         results = [bench_plan_hang(d.strip(), args.scenes, args.seed, args.model, starts=args.starts or "auto")
                    for d in devices]
     from warp_sdf.sim.storage import json_safe, source_revision

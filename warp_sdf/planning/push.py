@@ -171,6 +171,10 @@ class PushConfig:
             backward pass per residual group), ``"replicated"`` (one forward and one backward
             pass for all groups) or ``"auto"`` (replicated on a CUDA device, groups on the CPU).
             The same Jacobian either way.
+        cuda_graph: on a CUDA device, :func:`shoot_push` captures its step (the model's open-loop execution
+            and its backward pass, a chain of some thousands of small launches) once per call as a CUDA graph
+            and replays it (measured on an H200: 115 ms eager, 22 ms replayed, the same gradient to 2e-5,
+            ``scripts/cuda_graph_probe.py``); off: eager. No effect on the CPU.
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -222,6 +226,7 @@ class PushConfig:
     shoot_iterations: int = 0
     shoot_keep: int = 4
     jacobian: str = "auto"
+    cuda_graph: bool = True
     dtype: torch.dtype = torch.float32
 
     def __post_init__(self):
@@ -609,9 +614,8 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
                            for t in range(1, n1)], dtype=dtype, device=phi_o.device)
     p0 = pusher_poses[:, :1, :2].to(dtype).detach()
     off = (pusher_poses[:, 1:, :2].to(dtype) - p0).detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([off], lr=lr)
-    best, best_loss = off.detach().clone(), torch.full((k,), float("inf"), device=off.device)
-    for it in range(int(iterations) + 1):
+
+    def loss_of(off):
         path = torch.cat([p0, p0 + off], 1)
         q = torch.cat([path, torch.zeros_like(path[..., :1])], -1)
         pushers = ws.transform(phi_p, mgrid, q.contiguous(), validate=VALIDATE_POSES)
@@ -624,18 +628,65 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
         goal = ws.goal(phi, goal_sdf, mgrid, sharpness=a) / area
         steps = (path[:, 1:] - path[:, :-1]).norm(dim=-1)
         over = torch.relu(steps - limits) / config.step_tol
-        loss = goal / config.goal_tol + coll + over.square().sum(1)
-        with torch.no_grad():
-            better = loss < best_loss
-            best[better], best_loss[better] = off.detach()[better], loss.detach()[better]
+        return goal / config.goal_tol + coll + over.square().sum(1)
+
+    step = _graphed_step(loss_of, off) if (config.cuda_graph and off.is_cuda and iterations > 0) else None
+    opt = torch.optim.Adam([off], lr=lr)
+    best, best_loss = off.detach().clone(), torch.full((k,), float("inf"), device=off.device)
+    for it in range(int(iterations) + 1):
+        if step is not None:
+            loss = step()  # the replay: the loss at ``off`` and its gradient in ``off.grad``
+        else:
+            loss = loss_of(off)
+        with torch.no_grad():  # no boolean indexing: it would wait for the device at every step
+            better = loss.detach() < best_loss
+            best = torch.where(better[:, None, None], off.detach(), best)
+            best_loss = torch.where(better, loss.detach(), best_loss)
         if it == iterations:
             break
-        opt.zero_grad()
-        loss.sum().backward()
+        if step is None:
+            opt.zero_grad()
+            loss.sum().backward()
         opt.step()
+    if step is not None and hasattr(dynamics, "samples"):
+        dynamics.samples += (int(iterations) + 1) * k * (n1 - 1)  # the replays' network evaluations
     out = pusher_poses.detach().clone()
     out[:, 1:, :2] = (p0 + best).to(out.dtype)
     return out
+
+
+def _graphed_step(loss_of, off: torch.Tensor):
+    """``loss_of(off)`` and its backward pass into ``off.grad``, captured as one CUDA graph: returns a function that
+    replays it and gives the loss (a static tensor, rewritten by every replay; ``off.grad`` likewise, so it must not
+    be zeroed or set to None between replays). Warm-up on a side stream first (lazy initialisation, compiled
+    kernels), as torch's capture recipe asks; Warp's launches go on torch's current stream and are captured with
+    the torch kernels. Where the capture fails, a warning and None (the caller steps eagerly)."""
+    import warnings
+
+    try:
+        side = torch.cuda.Stream(device=off.device)
+        side.wait_stream(torch.cuda.current_stream(off.device))
+        with torch.cuda.stream(side):
+            for _ in range(2):
+                off.grad = None
+                loss_of(off).sum().backward()
+        torch.cuda.current_stream(off.device).wait_stream(side)
+        off.grad = None
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            static_loss = loss_of(off)
+            static_loss.sum().backward()
+    except Exception as e:  # e.g. an op that synchronises: eager steps are still right
+        off.grad = None
+        warnings.warn(f"shoot_push: CUDA graph capture failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                      "stepping eagerly", RuntimeWarning, stacklevel=3)
+        return None
+
+    def step():
+        graph.replay()
+        return static_loss
+
+    return step
 
 
 def _rollout_guess(problem: TrajectoryProblem, dynamics: Dynamics, x: torch.Tensor, scene: PushScene,

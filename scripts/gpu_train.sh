@@ -51,6 +51,8 @@
 #                                                     # so the cosine schedule ends at SECS when the card is shared n ways;
 #                                                     # runs /root/runs/paper12 (flow) and paper12-MODEL; then `poll SECS` and
 #                                                     # `collect paper12 paper12-direct ...`
+#   bash scripts/gpu_train.sh fig3bg N SECS MODEL...  # fig3paper in the background (same environment: WORKERS, FLAGS, TAG)
+#   bash scripts/gpu_train.sh fig3poll SECS           # wait up to SECS for it, then bring back its rows so far
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -194,6 +196,20 @@ case "$stage" in
     for j in $(jobs -p); do [ "$j" = "$smi" ] || wait "$j" || true; done; kill $smi 2>/dev/null || true
     cat /root/fig3/smi.log; tail -n 3 /root/fig3/*140*_*.log; cp /root/fig3/*140*_* "$OUT/fig3/" 2>/dev/null
     wc -l /root/fig3/*140*_*.jsonl; grep -c OutOfMemory /root/fig3/*140*_*.jsonl || true
+    ;;
+  fig3bg)
+    # fig3paper in the background (its own process session): a call that is cut off loses nothing; `fig3poll SECS`
+    # waits and brings back the rows so far
+    mkdir -p /root/fig3; shift
+    OUT=/root/fig3/out setsid nohup bash "$R/scripts/gpu_train.sh" fig3paper "$@" > /root/fig3/run.out 2>&1 < /dev/null &
+    sleep 30; cat /root/fig3/run.out
+    ;;
+  fig3poll)
+    secs=$2; t=0
+    while [ $t -lt "$secs" ] && pgrep -f "warp_sdf.cli eval push-plan" > /dev/null; do sleep 10; t=$((t + 10)); done
+    mkdir -p "$OUT/fig3"; cp /root/fig3/*140*_* /root/fig3/smi.log "$OUT/fig3/" 2>/dev/null || true
+    tail -n 2 /root/fig3/smi.log 2>/dev/null; wc -l /root/fig3/*140*_*.jsonl
+    pgrep -f "warp_sdf.cli eval push-plan" > /dev/null && echo "still running" || { echo "done"; cat /root/fig3/run.out; }
     ;;
   paper12)
     secs=$2; shift 2; models=("${@:-flow}"); [ ${#models[@]} -gt 0 ] || models=(flow)

@@ -1,6 +1,7 @@
 """Can one shooting step of the push planner run as a CUDA graph? A probe for issue 14 (plan < 2 s on a GPU).
 
     python3 scripts/cuda_graph_probe.py [--model rigid_pose] [--restarts 4] [--steps 30] [--repeats 20] [--json OUT]
+        [--part shoot|jacobian|both]
 
 One step of ``warp_sdf.planning.push.shoot_push`` on a synthetic scene (a box, a pusher, a goal square on the
 model's grid): the pusher SDF rendered along the path (``ws.transform``), the model's open-loop execution over
@@ -9,6 +10,10 @@ this is a chain of some thousands of small launches (torch and Warp), which is w
 The probe times it eagerly, then captures it with ``torch.cuda.graph`` (Warp launches go on torch's current
 stream, so they are recorded with the torch kernels) and times the replays, and checks that a replay gives
 the eager gradient. On a CPU it times the eager step only (there is no CUDA graph to try).
+
+``--part jacobian``: the planner's one-pass Jacobian (``TrajectoryProblem._jacobian_rows``, every term of
+problem (2) on its replicas, forward and backward) at all 16 rows of the two-push node of a generated L-shape
+scene, eager against a replay (the solver's other half of its time on a GPU).
 
 Prints a table and writes JSON: eager and replay ms per step, the speed-up, the gradient agreement, or the
 error that stopped the capture (that is the answer too: what would have to change).
@@ -63,6 +68,51 @@ def eager_step(loss_of, off):
     return loss.detach(), off.grad.detach().clone()
 
 
+def build_jacobian(model: str, device: str):
+    from warp_sdf.planning.commands import load_model
+    from warp_sdf.planning.pipeline import config_for
+    from warp_sdf.planning.push import build_push_problem
+    from warp_sdf.planning.scenes import sample_push_scene
+
+    dyn = load_model(model, device)
+    cfg = config_for(dyn)
+    spec = build_push_problem(sample_push_scene(11, 1, kind="l_shape"), dyn, 2, cfg, device=device)
+    prob = spec.problem
+    xe = prob.expand(spec.x0.to(device=device, dtype=torch.float64)).detach()
+    index = torch.arange(xe.shape[0], device=device)
+    return dyn, prob, xe, index
+
+
+def probe_jacobian(args, sync) -> dict:
+    dyn, prob, xe, index = build_jacobian(args.model, args.device)
+    J_e = prob._jacobian_rows(xe, index)  # compiles the kernels
+    out = {"part": "jacobian", "model": dyn.describe(), "device": args.device, "rows": int(xe.shape[0]),
+           "shape": list(J_e.shape), "eager_ms": timed(lambda: prob._jacobian_rows(xe, index), args.repeats, sync)}
+    if args.device.startswith("cuda"):
+        out["card"] = torch.cuda.get_device_name()
+        try:
+            x_s, i_s = xe.clone(), index.clone()
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                for _ in range(2):
+                    prob._jacobian_rows(x_s, i_s)
+            torch.cuda.current_stream().wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                J_s = prob._jacobian_rows(x_s, i_s)
+            x_s.copy_(xe + 1e-4)  # a replay reads its inputs from the static buffers
+            graph.replay()
+            sync()
+            J_e2 = prob._jacobian_rows(xe + 1e-4, index)
+            out["replay_ms"] = timed(graph.replay, args.repeats, sync)
+            out["speedup"] = out["eager_ms"] / out["replay_ms"]
+            out["jac_rel_err"] = float((J_s - J_e2).norm() / J_e2.norm().clamp_min(1e-30))
+        except Exception as e:
+            out["capture_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
+    return out
+
+
 def timed(fn, repeats, sync):
     ts = []
     for _ in range(repeats):
@@ -82,13 +132,33 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--part", default="shoot", choices=["shoot", "jacobian", "both"])
     args = ap.parse_args(argv)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
+    results = []
+    if args.part in ("shoot", "both"):
+        results.append(probe_shoot(args, cuda, sync))
+    if args.part in ("jacobian", "both"):
+        results.append(probe_jacobian(args, sync))
+    print(f"{'part':<9} {'device':<6} {'model':<44} {'eager ms':>9} {'replay ms':>10} {'speed-up':>9} {'err':>9}")
+    for out in results:
+        err = out.get("grad_rel_err", out.get("jac_rel_err", float("nan")))
+        print(f"{out['part']:<9} {out['device']:<6} {out['model'][:44]:<44} {out['eager_ms']:>9.1f} "
+              f"{out.get('replay_ms', float('nan')):>10.2f} {out.get('speedup', float('nan')):>9.1f} {err:>9.1e}")
+        if "capture_error" in out:
+            print(f"{out['part']}: capture failed:", out["capture_error"], file=sys.stderr)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results if len(results) > 1 else results[0], f, indent=1)
+    return 0
+
+
+def probe_shoot(args, cuda, sync) -> dict:
     dyn, off0, loss_of = build(args.model, args.device, args.restarts, args.steps)
     off = off0.clone().requires_grad_(True)
     loss_e, grad_e = eager_step(loss_of, off)  # compiles the kernels
-    out = {"model": dyn.describe(), "device": args.device, "restarts": args.restarts, "steps": args.steps,
+    out = {"part": "shoot", "model": dyn.describe(), "device": args.device, "restarts": args.restarts, "steps": args.steps,
            "eager_ms": timed(lambda: eager_step(loss_of, off), args.repeats, sync)}
     if cuda:
         out["card"] = torch.cuda.get_device_name()
@@ -113,16 +183,7 @@ def main(argv=None) -> int:
             out["grad_rel_err"] = float((static.grad - grad_e).norm() / grad_e.norm().clamp_min(1e-30))
         except Exception as e:  # the probe's answer: what stops the capture
             out["capture_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
-    print(f"{'device':<8} {'model':<48} {'eager ms':>9} {'replay ms':>10} {'speed-up':>9} {'grad err':>9}")
-    print(f"{out['device']:<8} {out['model'][:48]:<48} {out['eager_ms']:>9.1f} "
-          f"{out.get('replay_ms', float('nan')):>10.2f} {out.get('speedup', float('nan')):>9.1f} "
-          f"{out.get('grad_rel_err', float('nan')):>9.1e}")
-    if "capture_error" in out:
-        print("capture failed:", out["capture_error"], file=sys.stderr)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
-    return 0
+    return out
 
 
 if __name__ == "__main__":

@@ -171,10 +171,12 @@ class PushConfig:
             backward pass per residual group), ``"replicated"`` (one forward and one backward
             pass for all groups) or ``"auto"`` (replicated on a CUDA device, groups on the CPU).
             The same Jacobian either way.
-        cuda_graph: on a CUDA device, :func:`shoot_push` captures its step (the model's open-loop execution
-            and its backward pass, a chain of some thousands of small launches) once per call as a CUDA graph
-            and replays it (measured on an H200: 115 ms eager, 22 ms replayed, the same gradient to 2e-5,
-            ``scripts/cuda_graph_probe.py``); off: eager. No effect on the CPU.
+        cuda_graph: on a CUDA device, the problems' one-pass Jacobian
+            (:attr:`~warp_sdf.planning.problem.TrajectoryProblem.cuda_graph`, while its rows fit in one
+            piece) and :func:`shoot_push`'s step (the model's open-loop execution and its backward pass) are
+            captured as CUDA graphs and replayed: each is a chain of some thousands of small launches
+            (shooting's step on an H200: 115 ms eager, 22 ms replayed, the same gradient to 2e-5,
+            ``scripts/cuda_graph_probe.py``). Off: eager. No effect on the CPU.
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -444,6 +446,7 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
         target[:, :, 2] = float(scene.object_pose0[2])
         terms.append(anchor_term("object", target, steps_all, scale=cfg.step_tol, name="anchor"))
     problem = TrajectoryProblem(grid, bodies, N, terms, B, dtype=dtype)
+    problem.cuda_graph = bool(cfg.cuda_graph)  # its one-pass Jacobian replayed as a CUDA graph (CUDA only)
     x0 = problem.pack({"object": torch.from_numpy(off_obj), "pusher": torch.from_numpy(off_push)})
     coll_tol = (1 + cfg.coll_tol) * coll_bound
     tolerances = {"dynamics": cfg.dynamics_tol, "coll": coll_tol, "coll_swept": coll_tol, "poc": poc_tol,

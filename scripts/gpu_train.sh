@@ -172,13 +172,14 @@ case "$stage" in
   fig3paper)
     n=$2; secs=$3; shift 3; w=${WORKERS:-2}; mkdir -p /root/fig3 "$OUT/fig3"
     # one planner holds up to ~30 GB of the network's graph at 140 x 140 if let: every process gets an equal share
-    # of the card for its graph (WARP_SDF_GRAPH_MEMORY_GB, default 60 GB over the processes; the Jacobian then goes
+    # of the card for its graph (WARP_SDF_GRAPH_MEMORY_GB, default 70 % of the card over the processes; the Jacobian then goes
     # in pieces of rows that fit, and a pass that still runs out splits in halves); expandable segments keep the
     # freed memory usable. FLAGS are passed on to eval push-plan, TAG goes into the names (e.g. TAG=-ablation
     # FLAGS="--no-collision --no-contact")
     export PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True
     procs=$(( $# * 2 * w ))
-    export WARP_SDF_GRAPH_MEMORY_GB=${WARP_SDF_GRAPH_MEMORY_GB:-$(python3 -c "print(round(60 / $procs, 2))")}
+    card=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)  # MiB
+    export WARP_SDF_GRAPH_MEMORY_GB=${WARP_SDF_GRAPH_MEMORY_GB:-$(python3 -c "print(round(0.7 * $card / 1024 / $procs, 2))")}
     echo "$procs planners, graph budget $WARP_SDF_GRAPH_MEMORY_GB GB each"
     for model in "$@"; do
       for shape in box l_shape; do

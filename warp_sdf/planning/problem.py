@@ -640,7 +640,8 @@ class TrajectoryProblem:
     def _jacobian_graphed(self, xe: torch.Tensor, index: torch.Tensor) -> Optional[torch.Tensor]:
         """:meth:`_jacobian_rows` of ``xe (b, E)`` (b <= B) as a replay of a CUDA graph of the pass over B rows,
         captured on first use (static inputs: the b rows, then copies of the first; the replay's b rows are
-        returned). None where the capture fails (a warning; :attr:`cuda_graph` is then off). The replays'
+        returned) and its first replay checked against an eager pass. None where the capture or that check fails
+        (a warning; :attr:`cuda_graph` is then off). The replays'
         network evaluations are not in any model's sample count (``timing["jacobian_replays"]`` counts them)."""
         import warnings
 
@@ -661,6 +662,11 @@ class TrajectoryProblem:
                 graph = torch.cuda.CUDAGraph()
                 with torch.cuda.graph(graph):
                     J = self._jacobian_rows(xs, ix)
+                graph.replay()  # checked once against an eager pass at the same rows
+                ref = self._jacobian_rows(xs, ix)
+                err = float((J - ref).norm() / ref.norm().clamp_min(1e-30))
+                if not err <= 1e-3:
+                    raise RuntimeError(f"the replay differs from the eager pass ({err:.1e} relative)")
             except Exception as e:
                 self.cuda_graph = False
                 warnings.warn(f"jacobian_expanded: CUDA graph capture failed ({type(e).__name__}: "

@@ -663,7 +663,8 @@ def _graphed_step(loss_of, off: torch.Tensor):
     replays it and gives the loss (a static tensor, rewritten by every replay; ``off.grad`` likewise, so it must not
     be zeroed or set to None between replays). Warm-up on a side stream first (lazy initialisation, compiled
     kernels), as torch's capture recipe asks; Warp's launches go on torch's current stream and are captured with
-    the torch kernels. Where the capture fails, a warning and None (the caller steps eagerly)."""
+    the torch kernels. The first replay is checked against the warm-up's eager loss and gradient at the same point.
+    Where the capture fails or that check does, a warning and None (the caller steps eagerly)."""
     import warnings
 
     try:
@@ -672,13 +673,19 @@ def _graphed_step(loss_of, off: torch.Tensor):
         with torch.cuda.stream(side):
             for _ in range(2):
                 off.grad = None
-                loss_of(off).sum().backward()
+                loss = loss_of(off)
+                loss.sum().backward()
         torch.cuda.current_stream(off.device).wait_stream(side)
+        eager_loss, eager_grad = loss.detach(), off.grad.detach().clone()  # the replay's check
         off.grad = None
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
             static_loss = loss_of(off)
             static_loss.sum().backward()
+        graph.replay()  # at the warm-up's point: the replay must give its loss and gradient
+        err = float((off.grad - eager_grad).norm() / eager_grad.norm().clamp_min(1e-30))
+        if not (torch.allclose(static_loss.detach(), eager_loss, rtol=1e-4, atol=1e-6) and err <= 1e-3):
+            raise RuntimeError(f"the replay differs from the eager step (gradient {err:.1e} relative)")
     except Exception as e:  # e.g. an op that synchronises: eager steps are still right
         off.grad = None
         warnings.warn(f"shoot_push: CUDA graph capture failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "

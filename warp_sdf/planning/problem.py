@@ -420,7 +420,10 @@ class TrajectoryProblem:
             e0, _, free, _ = self._slices[body.name]
             off = xe.new_zeros(b, self.step_count, self.offset_size)
             if free:
-                off[:, :, free] = xe[:, e0:e0 + len(free) * self.step_count].reshape(b, self.step_count, len(free))
+                # a slice where the free dofs are contiguous: indexing with a list copies it to the device per call
+                # (a synchronous copy on CUDA, and one a CUDA graph cannot capture)
+                cols = slice(free[0], free[-1] + 1) if free == list(range(free[0], free[-1] + 1)) else free
+                off[:, :, cols] = xe[:, e0:e0 + len(free) * self.step_count].reshape(b, self.step_count, len(free))
             out[body.name] = off
         return out
 
@@ -641,10 +644,13 @@ class TrajectoryProblem:
         """:meth:`_jacobian_rows` of ``xe (b, E)`` (b <= B) as a replay of a CUDA graph of the pass over B rows,
         captured on first use (static inputs: the b rows, then copies of the first; the replay's b rows are
         returned) and its first replay checked against an eager pass. None where the capture or that check fails
-        (a warning; :attr:`cuda_graph` is then off). The replays'
+        (a warning; graphs are then off for the Jacobians of every problem of the process). The replays'
         network evaluations are not in any model's sample count (``timing["jacobian_replays"]`` counts them)."""
         import warnings
 
+        global _JACOBIAN_GRAPH_FAILED
+        if _JACOBIAN_GRAPH_FAILED:  # once per process: every capture would fail the same way
+            return None
         B, b = self.batch, xe.shape[0]
         key = (self._replicas().key, xe.dtype, tuple(xe.shape[1:]), xe.device)
         g = self._jac_graph
@@ -669,6 +675,7 @@ class TrajectoryProblem:
                     raise RuntimeError(f"the replay differs from the eager pass ({err:.1e} relative)")
             except Exception as e:
                 self.cuda_graph = False
+                _JACOBIAN_GRAPH_FAILED = True
                 warnings.warn(f"jacobian_expanded: CUDA graph capture failed ({type(e).__name__}: "
                               f"{str(e).splitlines()[0][:200]}); eager passes from now on", RuntimeWarning, stacklevel=3)
                 return None
@@ -797,6 +804,9 @@ class _Replicas:
     support: torch.Tensor
 
 
+#: set when a capture of :meth:`TrajectoryProblem._jacobian_graphed` failed: later problems of the process go eager
+_JACOBIAN_GRAPH_FAILED = False
+
 #: the share of the free memory a problem's autograd graph may take (:meth:`TrajectoryProblem.solve`)
 GRAPH_MEMORY_FRACTION = 0.5
 
@@ -881,10 +891,14 @@ def swept_collision_term(a: str, b: str, steps, *, scale: float, fractions=(0.25
     t-1 and t at ``fractions`` (the simulator moves the pusher along that segment) [m^2], one
     value per fraction."""
     fr = tuple(float(f) for f in fractions)
+    on_device = {}  # (dtype, device) -> the fractions there, made once (no host-to-device copy per call)
 
     def fn(ctx, st):
         pa, pb = ctx.pose(a), ctx.pose(b)
-        f = torch.tensor(fr, dtype=pa.dtype, device=pa.device)[None, None, :, None]
+        key = (pa.dtype, pa.device)
+        if key not in on_device:
+            on_device[key] = torch.tensor(fr, dtype=pa.dtype, device=pa.device)[None, None, :, None]
+        f = on_device[key]
         qa = pa[:, st - 1, None] + f * (pa[:, st, None] - pa[:, st - 1, None])
         qb = pb[:, st - 1, None] + f * (pb[:, st, None] - pb[:, st - 1, None])
         return ws.collision(ctx.sdf(a), ctx.sdf(b), ctx.grid, sharpness=sharpness, q1=qa, q2=qb,

@@ -370,6 +370,7 @@ class TrajectoryProblem:
         self._held = any(b.hold for b in self.bodies)
         self.timing = {"learned_s": 0.0, "analytic_s": 0.0, "evaluations": 0}
         self._replica_cache = None  # the layout of jacobian_expanded (_replicas)
+        self._steps_cache = {}  # _chunk_steps
         #: rows per pass of :meth:`jacobian_expanded` at most (None: all at once; a pass that runs out
         #: of memory is split anyway)
         self.jacobian_rows: Optional[int] = None
@@ -481,14 +482,22 @@ class TrajectoryProblem:
                              f"(b, {steps.numel()}, {term.components})")
         return v
 
+    def _chunk_steps(self, term: Term) -> list:
+        """:func:`_chunks` of ``term`` as step tensors on the problem's device, made once per term (a tensor made
+        from a list per evaluation is a synchronous host-to-device copy on CUDA)."""
+        key = (term.name, term.steps, term.window, term.split, id(term.fn))
+        got = self._steps_cache.get(key)
+        if got is None:
+            got = self._steps_cache[key] = [torch.tensor(c, device=self.device) for c in _chunks(term)]
+        return got
+
     def _values_expanded(self, xe: torch.Tensor, index: Optional[torch.Tensor] = None) -> dict:
         """``{term name: [(b, S_c, components) per chunk]}`` (see :func:`_chunks`)."""
         ctx = TermContext(self, self._poses_from_offsets(self._offsets_expanded(xe), xe.shape[0], index), index)
         out = {}
         for term in self.terms:
             t0 = time.perf_counter()
-            out[term.name] = [self._chunk_values(term, ctx, torch.tensor(chunk, device=self.device))
-                              for chunk in _chunks(term)]
+            out[term.name] = [self._chunk_values(term, ctx, steps) for steps in self._chunk_steps(term)]
             self.timing["learned_s" if term.learned else "analytic_s"] += time.perf_counter() - t0
         self.timing["evaluations"] += int(xe.shape[0])
         return out

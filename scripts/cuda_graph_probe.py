@@ -140,7 +140,11 @@ def main(argv=None) -> int:
     if args.part in ("shoot", "both"):
         results.append(probe_shoot(args, cuda, sync))
     if args.part in ("jacobian", "both"):
-        results.append(probe_jacobian(args, sync))
+        try:
+            results.append(probe_jacobian(args, sync))
+        except Exception as e:  # the shooting part's answer is kept
+            results.append({"part": "jacobian", "model": args.model, "device": args.device, "eager_ms": float("nan"),
+                            "error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"})
     print(f"{'part':<9} {'device':<6} {'model':<44} {'eager ms':>9} {'replay ms':>10} {'speed-up':>9} {'err':>9}")
     for out in results:
         err = out.get("grad_rel_err", out.get("jac_rel_err", float("nan")))

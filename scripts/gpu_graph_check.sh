@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # On the device after `gpu_train.sh install`: the CUDA-graph paths of the push planner checked and timed.
 #   bash scripts/gpu_graph_check.sh [SCENES]
-# 1. the two CUDA tests (graph vs eager: shooting, one-pass Jacobian), if pytest is there;
-# 2. scripts/cuda_graph_probe.py --part both (one shooting step, one Jacobian pass: eager vs replay);
+# 1. the CUDA test (shooting: graph vs eager; a fallback fails it), if pytest is there;
+# 2. scripts/cuda_graph_probe.py --part both (one shooting step, one Jacobian pass: eager vs replay; the
+#    Jacobian is not graphed in the planner, the probe says whether it could be);
 # 3. bench plan push on the card, eager (--no-cuda-graph) then graphed, the same scene(s), back to back.
 # JSON to $OUT.
 set -u
@@ -13,9 +14,10 @@ if python3 -c "import pytest" 2>/dev/null; then
 else
   echo "no pytest here: tests skipped"
 fi
-timeout 200 python3 scripts/cuda_graph_probe.py --part both --json "$OUT/probe.json" 2>&1 | grep -v Warning | tail -4
+timeout 200 python3 scripts/cuda_graph_probe.py --part both --json "$OUT/probe.json" 2>&1 | grep -v "Converting a tensor\|Consider using\|loss_rel_err" | tail -5
 for mode in eager graph; do
   flag=; [ $mode = eager ] && flag=--no-cuda-graph
   timeout 200 python3 -m warp_sdf.cli bench plan --task push --device cuda --scenes "$n" $flag \
-    --json "$OUT/bench_plan_push_$mode.json" 2>&1 | grep -v Warning | tail -$((n + 2))
+    --json "$OUT/bench_plan_push_$mode.json" > "$OUT/bench_$mode.log" 2>&1
+  grep -c "capture failed" "$OUT/bench_$mode.log" | sed "s/^/$mode: captures that fell back: /"; tail -$((n + 2)) "$OUT/bench_$mode.log"
 done

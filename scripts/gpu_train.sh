@@ -201,15 +201,17 @@ case "$stage" in
   fig3bg)
     # fig3paper in the background (its own process session): a call that is cut off loses nothing; `fig3poll SECS`
     # waits and brings back the rows so far
-    mkdir -p /root/fig3; shift
-    OUT=/root/fig3/out setsid nohup bash "$R/scripts/gpu_train.sh" fig3paper "$@" > /root/fig3/run.out 2>&1 < /dev/null &
+    # (export WORKERS, FLAGS, TAG for them to reach it; the script runs from a copy, so that the next call's
+    # re-sent tree cannot change it under the running bash)
+    mkdir -p /root/fig3; shift; cp "$R/scripts/gpu_train.sh" /root/fig3/gpu_train.sh
+    cd "$R" && OUT=/root/fig3/out setsid nohup bash /root/fig3/gpu_train.sh fig3paper "$@" > /root/fig3/run.out 2>&1 < /dev/null &
     sleep 30; cat /root/fig3/run.out
     ;;
   fig3poll)
     secs=$2; t=0
     while [ $t -lt "$secs" ] && pgrep -f "warp_sdf.cli eval push-plan" > /dev/null; do sleep 10; t=$((t + 10)); done
     mkdir -p "$OUT/fig3"; cp /root/fig3/*140*_* /root/fig3/smi.log "$OUT/fig3/" 2>/dev/null || true
-    tail -n 2 /root/fig3/smi.log 2>/dev/null; wc -l /root/fig3/*140*_*.jsonl
+    tail -n 2 /root/fig3/smi.log 2>/dev/null || true; wc -l /root/fig3/*140*_*.jsonl 2>/dev/null || echo "no rows yet"
     pgrep -f "warp_sdf.cli eval push-plan" > /dev/null && echo "still running" || { echo "done"; cat /root/fig3/run.out; }
     ;;
   paper12)

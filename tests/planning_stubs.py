@@ -35,8 +35,19 @@ class PushAlongStub:
     def _centroid(self, phi):
         a = 4.0 / min(self.grid.spacing)
         w = torch.sigmoid(-a * phi)
-        pts = self.grid.points(device=phi.device, dtype=phi.dtype)
+        pts = self._constants(phi.dtype, phi.device)[0]
         return (w[..., None] * pts).sum((1, 2)) / w.sum((1, 2))[:, None]
+
+    def _constants(self, dtype, device):
+        """The grid's nodes (H, W, 2) ([i, j] = (x_i, y_j)) and its corners on ``device``, made once (a tensor made
+        from host values at every call is a host-to-device copy, which a CUDA graph capture refuses)."""
+        key = (dtype, str(device))
+        cache = self.__dict__.setdefault("_const", {})
+        if key not in cache:
+            cache[key] = (self.grid.points(device=device, dtype=dtype),
+                          torch.tensor(self.grid.lo, dtype=dtype, device=device),
+                          torch.tensor(self.grid.hi, dtype=dtype, device=device))
+        return cache[key]
 
     def gap(self, phi1_prev, phi2):
         """(B,) soft minimum of phi1_prev + phi2 [m]: about their signed distance."""
@@ -49,10 +60,8 @@ class PushAlongStub:
         u = self._centroid(phi1_prev) - self._centroid(phi2)
         depth = self.width * F.softplus(-self.gap(phi1_prev, phi2) / self.width)
         shift = depth[:, None] * u / (u.norm(dim=1, keepdim=True) + 1e-6)  # (B, 2)
-        pts = self.grid.points(device=phi1_prev.device, dtype=phi1_prev.dtype)  # (H, W, 2), [i, j] = (x_i, y_j)
+        pts, lo, hi = self._constants(phi1_prev.dtype, phi1_prev.device)
         src = pts[None] - shift[:, None, None, :]
-        lo = torch.tensor(self.grid.lo, dtype=src.dtype, device=src.device)
-        hi = torch.tensor(self.grid.hi, dtype=src.dtype, device=src.device)
         u = 2 * (src - lo) / (hi - lo) - 1  # (B, H, W, 2) in [-1, 1] per axis (x, y)
         # grid_sample indexes (width, height) = (last axis, first axis) = (y, x)
         g = torch.stack([u[..., 1], u[..., 0]], dim=-1)

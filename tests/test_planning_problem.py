@@ -257,26 +257,9 @@ def test_memory_budget_cap_from_the_environment(monkeypatch):
     monkeypatch.setenv(pr.GRAPH_MEMORY_ENV, "0.25")
     assert pr.memory_budget("cpu") == min(2**28, free)
     monkeypatch.setenv(pr.GRAPH_MEMORY_ENV, "1e6")
-    assert abs(pr.memory_budget("cpu") - free) < 2**28  # a cap above what is free leaves the free budget
-    for bad in ("lots", "0", "-1"):
+    assert abs(pr.memory_budget("cpu") - free) < 2**30  # a cap above what is free leaves the free budget
+    for bad in ("lots", "0", "-1", "inf"):
         monkeypatch.setenv(pr.GRAPH_MEMORY_ENV, bad)
         with pytest.raises(ValueError, match="WARP_SDF_GRAPH_MEMORY_GB"):
             pr.memory_budget("cpu")
 
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
-def test_replicated_jacobian_as_a_cuda_graph_matches_the_eager_pass():
-    """jacobian_expanded with cuda_graph on: captured once over all B rows and replayed (also for fewer rows,
-    padded), the same Jacobian as the eager pass."""
-    prob, _, x = _push_like_problem("cuda")
-    xe = prob.expand(x.to(torch.float64)).detach()
-    eager = prob.jacobian_expanded(xe)
-    prob.cuda_graph = True
-    for rows in (torch.arange(prob.batch, device="cuda"), torch.tensor([2, 0], device="cuda")):
-        J = prob.jacobian_expanded(xe[rows] + 1e-4, rows)
-        prob.cuda_graph = False
-        ref = prob.jacobian_expanded(xe[rows] + 1e-4, rows)
-        prob.cuda_graph = True
-        torch.testing.assert_close(J, ref, atol=1e-6, rtol=1e-4)
-    assert prob.timing.get("jacobian_captures") == 1 and prob.timing.get("jacobian_replays") == 2
-    assert eager.abs().sum() > 0

@@ -619,9 +619,11 @@ def test_plan_keeps_the_pusher_out_of_an_obstacle_in_its_way(tmp_path):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
+@pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
 def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
     """shoot_push with its step captured as a CUDA graph (the default on CUDA) and replayed gives the eager
-    steps' path (float32: within rounding of the replays' reductions), and counts the replays' samples."""
+    steps' path (float32: within rounding of the replays' reductions), and counts the replays' samples; a capture
+    that falls back to eager steps fails the test (its warning is an error here)."""
     from warp_sdf.planning.push import shoot_push
 
     out, samples = {}, {}
@@ -640,4 +642,5 @@ def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
         samples[graphed] = stub.samples
     np.testing.assert_allclose(out[True], out[False], atol=1e-5, rtol=0)
     assert not np.allclose(out[False][:, 1:, :2], path[:, 1:, :2].astype(np.float32))  # it did move the paths
-    assert samples[True] >= samples[False]  # the replays counted (plus the warm-up's)
+    # the replays count as the eager steps do; the two warm-up steps and the capture's trace come on top
+    assert samples[True] == samples[False] + 3 * 2 * N, (samples, N)

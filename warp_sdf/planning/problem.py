@@ -374,11 +374,6 @@ class TrajectoryProblem:
         #: rows per pass of :meth:`jacobian_expanded` at most (None: all at once; a pass that runs out
         #: of memory is split anyway)
         self.jacobian_rows: Optional[int] = None
-        #: on a CUDA device, :meth:`jacobian_expanded` captures its pass over all B rows (rows padded with
-        #: copies of the first) as a CUDA graph once and replays it, while the B rows fit in one piece
-        #: (:attr:`jacobian_rows` None or >= B); a failed capture warns and turns this off
-        self.cuda_graph = False
-        self._jac_graph = None
 
     # ------------------------------------------------------------------ layout
     def body(self, name: str) -> Body:
@@ -640,64 +635,10 @@ class TrajectoryProblem:
         limit = self.jacobian_rows if max_rows is None else max_rows
         if limit is not None and int(limit) < 1:
             raise ValueError(f"max_rows must be >= 1 or None, got {limit}")
-        if self.cuda_graph and xe.is_cuda and 0 < b <= self.batch and (limit is None or int(limit) >= self.batch):
-            J = self._jacobian_graphed(xe, index)
-            if J is not None:
-                return J
         step = b if limit is None else min(b, int(limit))
         if step >= b:
             return self._jacobian_split(xe, index)
         return torch.cat([self._jacobian_split(xe[i:i + step], index[i:i + step]) for i in range(0, b, step)])
-
-    def _jacobian_graphed(self, xe: torch.Tensor, index: torch.Tensor) -> Optional[torch.Tensor]:
-        """:meth:`_jacobian_rows` of ``xe (b, E)`` (b <= B) as a replay of a CUDA graph of the pass over B rows,
-        captured on first use (static inputs: the b rows, then copies of the first; the replay's b rows are
-        returned) and its first replay checked against an eager pass. None where the capture or that check fails
-        (a warning; graphs are then off for the Jacobians of every problem of the process). The replays'
-        network evaluations are not in any model's sample count (``timing["jacobian_replays"]`` counts them)."""
-        import warnings
-
-        global _JACOBIAN_GRAPH_FAILED
-        if _JACOBIAN_GRAPH_FAILED:  # once per process: every capture would fail the same way
-            return None
-        B, b = self.batch, xe.shape[0]
-        key = (self._replicas().key, xe.dtype, tuple(xe.shape[1:]), xe.device)
-        g = self._jac_graph
-        if g is None or g["key"] != key:
-            self._jac_graph = g = None
-            xs = torch.cat([xe, xe[:1].expand(B - b, -1)]).detach().clone()
-            ix = torch.cat([index, index[:1].expand(B - b)]).clone()
-            try:
-                side = torch.cuda.Stream(device=xe.device)
-                side.wait_stream(torch.cuda.current_stream(xe.device))
-                with torch.cuda.stream(side):  # warm-up (lazy initialisation) on a side stream, as torch asks
-                    for _ in range(2):
-                        self._jacobian_rows(xs, ix)
-                torch.cuda.current_stream(xe.device).wait_stream(side)
-                graph = torch.cuda.CUDAGraph()
-                with torch.cuda.graph(graph):
-                    J = self._jacobian_rows(xs, ix)
-                graph.replay()  # checked once against an eager pass at the same rows
-                ref = self._jacobian_rows(xs, ix)
-                err = float((J - ref).norm() / ref.norm().clamp_min(1e-30))
-                if not err <= 1e-3:
-                    raise RuntimeError(f"the replay differs from the eager pass ({err:.1e} relative)")
-            except Exception as e:
-                self.cuda_graph = False
-                _JACOBIAN_GRAPH_FAILED = True
-                warnings.warn(f"jacobian_expanded: CUDA graph capture failed ({type(e).__name__}: "
-                              f"{str(e).splitlines()[0][:200]}); eager passes from now on", RuntimeWarning, stacklevel=3)
-                return None
-            self._jac_graph = g = {"key": key, "graph": graph, "x": xs, "index": ix, "J": J}
-            self.timing["jacobian_captures"] = self.timing.get("jacobian_captures", 0) + 1
-        g["x"][:b].copy_(xe)
-        g["index"][:b].copy_(index)
-        if b < B:
-            g["x"][b:].copy_(xe[:1].expand(B - b, -1))
-            g["index"][b:].copy_(index[:1].expand(B - b))
-        g["graph"].replay()
-        self.timing["jacobian_replays"] = self.timing.get("jacobian_replays", 0) + 1
-        return g["J"][:b].clone()
 
     def _jacobian_split(self, xe: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """:meth:`_jacobian_rows`, in two halves (recursively) where the rows do not fit in memory."""
@@ -813,9 +754,6 @@ class _Replicas:
     support: torch.Tensor
 
 
-#: set when a capture of :meth:`TrajectoryProblem._jacobian_graphed` failed: later problems of the process go eager
-_JACOBIAN_GRAPH_FAILED = False
-
 #: the share of the free memory a problem's autograd graph may take (:meth:`TrajectoryProblem.solve`)
 GRAPH_MEMORY_FRACTION = 0.5
 
@@ -834,8 +772,8 @@ def memory_budget(device) -> int:
     if cap:
         try:
             cap_bytes = int(float(cap) * 2**30)
-        except ValueError:
-            raise ValueError(f"${GRAPH_MEMORY_ENV} must be a number of GB, got {cap!r}") from None
+        except (ValueError, OverflowError):
+            raise ValueError(f"${GRAPH_MEMORY_ENV} must be a finite number of GB, got {cap!r}") from None
         if cap_bytes <= 0:
             raise ValueError(f"${GRAPH_MEMORY_ENV} must be > 0 GB, got {cap!r}")
         return min(cap_bytes, _free_budget(device))

@@ -171,12 +171,11 @@ class PushConfig:
             backward pass per residual group), ``"replicated"`` (one forward and one backward
             pass for all groups) or ``"auto"`` (replicated on a CUDA device, groups on the CPU).
             The same Jacobian either way.
-        cuda_graph: on a CUDA device, the problems' one-pass Jacobian
-            (:attr:`~warp_sdf.planning.problem.TrajectoryProblem.cuda_graph`, while its rows fit in one
-            piece) and :func:`shoot_push`'s step (the model's open-loop execution and its backward pass) are
-            captured as CUDA graphs and replayed: each is a chain of some thousands of small launches
-            (shooting's step on an H200: 115 ms eager, 22 ms replayed, the same gradient to 2e-5,
-            ``scripts/cuda_graph_probe.py``). Off: eager. No effect on the CPU.
+        cuda_graph: on a CUDA device, :func:`shoot_push` captures its step (the model's open-loop execution
+            and its backward pass, a chain of some thousands of small launches) once per call as a CUDA graph
+            and replays it (on an H200: 160 ms eager, 22 ms replayed, the same gradient to 1e-5,
+            ``scripts/cuda_graph_probe.py``). Off: eager. No effect on the CPU. (The solver's Jacobian is not
+            captured: a graph that outlives one call would hold pointers into the ops' caches, which evict.)
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -446,7 +445,6 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
         target[:, :, 2] = float(scene.object_pose0[2])
         terms.append(anchor_term("object", target, steps_all, scale=cfg.step_tol, name="anchor"))
     problem = TrajectoryProblem(grid, bodies, N, terms, B, dtype=dtype)
-    problem.cuda_graph = bool(cfg.cuda_graph)  # its one-pass Jacobian replayed as a CUDA graph (CUDA only)
     x0 = problem.pack({"object": torch.from_numpy(off_obj), "pusher": torch.from_numpy(off_push)})
     coll_tol = (1 + cfg.coll_tol) * coll_bound
     tolerances = {"dynamics": cfg.dynamics_tol, "coll": coll_tol, "coll_swept": coll_tol, "poc": poc_tol,
@@ -667,6 +665,7 @@ def _graphed_step(loss_of, off: torch.Tensor):
     Where the capture fails or that check does, a warning and None (the caller steps eagerly)."""
     import warnings
 
+    prev = torch.cuda.current_stream(off.device)
     try:
         side = torch.cuda.Stream(device=off.device)
         side.wait_stream(torch.cuda.current_stream(off.device))
@@ -687,6 +686,7 @@ def _graphed_step(loss_of, off: torch.Tensor):
         if not (torch.allclose(static_loss.detach(), eager_loss, rtol=1e-4, atol=1e-6) and err <= 1e-3):
             raise RuntimeError(f"the replay differs from the eager step (gradient {err:.1e} relative)")
     except Exception as e:  # e.g. an op that synchronises: eager steps are still right
+        torch.cuda.set_stream(prev)  # a capture that fails in its end leaves its stream current
         off.grad = None
         warnings.warn(f"shoot_push: CUDA graph capture failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                       "stepping eagerly", RuntimeWarning, stacklevel=3)

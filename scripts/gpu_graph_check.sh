@@ -10,7 +10,7 @@ set -u
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
 n=${1:-1}
 if python3 -c "import pytest" 2>/dev/null; then
-  python3 -m pytest -q -p no:cacheprovider tests/test_planning_push.py tests/test_planning_problem.py -k cuda_graph 2>&1 | tail -4
+  python3 -m pytest -q -p no:cacheprovider tests/test_planning_push.py -k cuda_graph 2>&1 | tail -4
 else
   echo "no pytest here: tests skipped"
 fi

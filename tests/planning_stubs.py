@@ -31,6 +31,7 @@ class PushAlongStub:
         self.tau, self.width = tau, width
         self.calls = 0
         self.samples = 0
+        self._const = {}  # (dtype, device) -> _constants
 
     def _centroid(self, phi):
         a = 4.0 / min(self.grid.spacing)
@@ -42,7 +43,7 @@ class PushAlongStub:
         """The grid's nodes (H, W, 2) ([i, j] = (x_i, y_j)) and its corners on ``device``, made once (a tensor made
         from host values at every call is a host-to-device copy, which a CUDA graph capture refuses)."""
         key = (dtype, str(device))
-        cache = self.__dict__.setdefault("_const", {})
+        cache = self._const
         if key not in cache:
             cache[key] = (self.grid.points(device=device, dtype=dtype),
                           torch.tensor(self.grid.lo, dtype=dtype, device=device),

@@ -480,7 +480,7 @@ class TrajectoryProblem:
     def _chunk_steps(self, term: Term) -> list:
         """:func:`_chunks` of ``term`` as step tensors on the problem's device, made once per term (a tensor made
         from a list per evaluation is a synchronous host-to-device copy on CUDA)."""
-        key = (term.name, term.steps, term.window, term.split, id(term.fn))
+        key = (tuple(term.steps), term.window, term.split)  # all that _chunks reads
         got = self._steps_cache.get(key)
         if got is None:
             got = self._steps_cache[key] = [torch.tensor(c, device=self.device) for c in _chunks(term)]

@@ -668,13 +668,13 @@ def _graphed_step(loss_of, off: torch.Tensor):
     prev = torch.cuda.current_stream(off.device)
     try:
         side = torch.cuda.Stream(device=off.device)
-        side.wait_stream(torch.cuda.current_stream(off.device))
+        side.wait_stream(prev)
         with torch.cuda.stream(side):
             for _ in range(2):
                 off.grad = None
                 loss = loss_of(off)
                 loss.sum().backward()
-        torch.cuda.current_stream(off.device).wait_stream(side)
+        prev.wait_stream(side)
         eager_loss, eager_grad = loss.detach(), off.grad.detach().clone()  # the replay's check
         off.grad = None
         graph = torch.cuda.CUDAGraph()

@@ -644,3 +644,28 @@ def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
     assert not np.allclose(out[False][:, 1:, :2], path[:, 1:, :2].astype(np.float32))  # it did move the paths
     # the replays count as the eager steps do; the two warm-up steps and the capture's trace come on top
     assert samples[True] == samples[False] + 3 * 2 * N, (samples, N)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
+@pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
+def test_graphed_shooting_gives_its_memory_back():
+    """Repeated graphed shoot_push calls leave the process's reserved card memory where one call left it: each
+    capture's private pool is released at the call's end (before, every call added its pool to the reserve, and
+    planner processes sharing a card ran each other out of memory scene by scene)."""
+    from warp_sdf.planning.push import shoot_push
+
+    cfg = _config(max_push_phases=1, cuda_graph=True)
+    scene = _scene(goal_x=0.08)
+    stub = PushAlongStub(cfg.grid())
+    spec = build_push_problem(scene, stub, 1, cfg, device="cuda")
+    N = spec.problem.step_count
+    path = np.zeros((4, N + 1, 3))
+    path[:, :, :2] = scene.pusher_xy0
+    path[:, 1:, 0] += np.linspace(0.0, 0.08, N)[None]
+    start = torch.as_tensor(path, dtype=torch.float32, device="cuda")
+    reserved = []
+    for _ in range(4):
+        shoot_push(spec.problem, stub, scene, start, spec.phase_of_step, spec.phases, cfg, iterations=3)
+        torch.cuda.synchronize()
+        reserved.append(torch.cuda.memory_reserved())
+    assert max(reserved[1:]) <= reserved[0] + (2 << 20), reserved

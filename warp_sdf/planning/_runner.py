@@ -8,6 +8,7 @@ a file holding rows of other settings is refused.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -36,6 +37,29 @@ def init_worker(model: str | None, threads: int) -> None:
     torch.set_num_threads(max(1, int(threads)))
     WORKER.clear()
     WORKER["model_name"] = model
+
+
+def release_device_memory() -> None:
+    """Give the GPU memory this process's caching allocator holds unused back to the card: garbage first
+    (a scene's problems and graphs), then ``torch.cuda.empty_cache()``. Planner processes sharing one card
+    each keep their peak otherwise, and the freed pools of CUDA graphs (one per shooting call) are not reused
+    by later allocations: a process's reserve grows scene by scene until a sibling runs out of memory (the
+    Fig. 3 run of 2026-12-24 on one H200). No-op where CUDA was never initialised."""
+    import gc
+
+    import torch
+
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        gc.collect()
+        torch.cuda.empty_cache()
+
+
+def solve_then_release(solve: Callable[[tuple], dict], job: tuple) -> dict:
+    """``solve(job)``, then :func:`release_device_memory` (what each scene of :func:`run_scenes` runs)."""
+    try:
+        return solve(job)
+    finally:
+        release_device_memory()
 
 
 def settings_key(settings: dict) -> str:
@@ -139,6 +163,7 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
                 bar.set_postfix(**postfix(done, row))
 
     jobs = [(settings, i) for i in todo]
+    solve = functools.partial(solve_then_release, solve)  # picklable for the pool where ``solve`` is
     try:
         if not jobs:
             pass

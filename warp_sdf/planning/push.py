@@ -653,6 +653,13 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
         dynamics.samples += (int(iterations) + 1) * k * (n1 - 1)  # the replays' network evaluations
     out = pusher_poses.detach().clone()
     out[:, 1:, :2] = (p0 + best).to(out.dtype)
+    if step is not None:
+        # the graph's private memory pool (its static tensors: the loss, ``off.grad``, the activations) is
+        # not reused by later allocations once the graph is gone; unless given back here, every call adds
+        # its pool to what this process keeps reserved on the card (GBs at 140 x 140)
+        del step, loss
+        off.grad = None
+        torch.cuda.empty_cache()
     return out
 
 

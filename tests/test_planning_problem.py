@@ -247,6 +247,25 @@ def test_auto_jacobian_keeps_the_graph_within_the_memory(monkeypatch):
     assert small.backward_passes < groups.backward_passes
 
 
+def test_measuring_a_rows_graph_leaves_no_graph_alive():
+    """graph_bytes_per_row's measured graph dies with the call: its saved-tensor hook must not hand autograd the
+    tensor back (an op that saves its own output then forms a reference cycle through C++ that Python's collector
+    cannot break; every solve of the eval's long-lived planner processes leaked one row's graph, 0.6 GB a scene at
+    70 x 70, until planners sharing a card ran each other out of memory)."""
+    import gc
+
+    prob, _, x = _push_like_problem("cpu")
+
+    def live():
+        gc.collect()
+        return sum(1 for o in gc.get_objects() if isinstance(o, torch.Tensor) and o.grad_fn is not None)
+
+    prob.graph_bytes_per_row(x)  # caches warmed
+    before = live()
+    sizes = [prob.graph_bytes_per_row(x) for _ in range(3)]
+    assert live() == before and len(set(sizes)) == 1 and sizes[0] > 0
+
+
 def test_memory_budget_cap_from_the_environment(monkeypatch):
     """$WARP_SDF_GRAPH_MEMORY_GB caps the graph budget (planners sharing one card); a bad value is a clear error."""
     from warp_sdf.planning import problem as pr

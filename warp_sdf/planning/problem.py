@@ -690,12 +690,18 @@ class TrajectoryProblem:
         ``x (B, D)`` once (shared tensors count once per use: an upper bound)."""
         total = [0]
 
+        # the pack hook keeps only the size: returning the tensor itself would make every op that saves its own
+        # output (sigmoid, relu, ...) a reference cycle through autograd's C++ nodes, which Python's collector
+        # cannot see, so the whole measured graph (one row's activations at every step) leaked with each solve
         def pack(t):
             total[0] += t.numel() * t.element_size()
-            return t
+            return None
+
+        def unpack(_):
+            raise RuntimeError("graph_bytes_per_row's graph only measures: it has no backward pass")
 
         xe = self.expand(x[:1].to(torch.float64)).detach().requires_grad_(True)
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        with torch.autograd.graph.saved_tensors_hooks(pack, unpack):
             ev = self.evaluate_expanded(xe, torch.zeros(1, dtype=torch.long, device=xe.device))
         del ev
         return int(total[0])

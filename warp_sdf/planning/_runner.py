@@ -41,10 +41,9 @@ def init_worker(model: str | None, threads: int) -> None:
 
 def release_device_memory() -> None:
     """Give the GPU memory this process's caching allocator holds unused back to the card: garbage first
-    (a scene's problems and graphs), then ``torch.cuda.empty_cache()``. Planner processes sharing one card
-    each keep their peak otherwise, and the freed pools of CUDA graphs (one per shooting call) are not reused
-    by later allocations: a process's reserve grows scene by scene until a sibling runs out of memory (the
-    Fig. 3 run of 2026-12-24 on one H200). No-op where CUDA was never initialised."""
+    (a scene's problems and graphs), then ``torch.cuda.empty_cache()``. Otherwise each of the planner processes
+    sharing one card keeps the peak of every scene it ran in torch's cache, where its siblings cannot use it.
+    No-op where CUDA was never initialised."""
     import gc
 
     import torch

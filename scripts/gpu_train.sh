@@ -52,7 +52,11 @@
 #                                                     # runs /root/runs/paper12 (flow) and paper12-MODEL; then `poll SECS` and
 #                                                     # `collect paper12 paper12-direct ...`
 #   bash scripts/gpu_train.sh fig3bg N SECS MODEL...  # fig3paper in the background (same environment: WORKERS, FLAGS, TAG)
-#   bash scripts/gpu_train.sh fig3poll SECS           # wait up to SECS for it, then bring back its rows so far
+#   bash scripts/gpu_train.sh fig3both N SECS MODEL...  # fig3bg of the Fig. 3 run (WORKERS, default 3) and of its ablation
+#                                                     # (ABL_WORKERS, default 1; TAG=-ablation) side by side, one budget
+#   bash scripts/gpu_train.sh fig3poll SECS           # wait up to SECS for it, then bring back its rows so far ($OUT/fig3.tgz)
+#                                                     # (note: a call's own command line holds what it names: kill
+#                                                     # with a pattern like "[w]arp_sdf", which does not match itself)
 # Results (checkpoint, curves, eval JSON) are copied into $OUT.
 set -eu
 R=$PWD
@@ -177,7 +181,7 @@ case "$stage" in
     # freed memory usable. FLAGS are passed on to eval push-plan, TAG goes into the names (e.g. TAG=-ablation
     # FLAGS="--no-collision --no-contact")
     export PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True
-    procs=$(( $# * 2 * w ))
+    procs=${PLANNERS:-$(( $# * 2 * w ))}  # PLANNERS: all the planners on the card, where two runs share it
     card=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)  # MiB
     export WARP_SDF_GRAPH_MEMORY_GB=${WARP_SDF_GRAPH_MEMORY_GB:-$(python3 -c "print(round(0.7 * $card / 1024 / $procs, 2))")}
     echo "$procs planners, graph budget $WARP_SDF_GRAPH_MEMORY_GB GB each"
@@ -203,16 +207,27 @@ case "$stage" in
     # waits and brings back the rows so far
     # (export WORKERS, FLAGS, TAG for them to reach it; the script runs from a copy, so that the next call's
     # re-sent tree cannot change it under the running bash)
-    mkdir -p /root/fig3; shift; cp "$R/scripts/gpu_train.sh" /root/fig3/gpu_train.sh
-    cd "$R" && OUT=/root/fig3/out setsid nohup bash /root/fig3/gpu_train.sh fig3paper "$@" > /root/fig3/run.out 2>&1 < /dev/null &
-    sleep 30; cat /root/fig3/run.out
+    # (one copy and log per TAG: runs of two TAGs side by side, see fig3both)
+    mkdir -p /root/fig3; shift; cp "$R/scripts/gpu_train.sh" "/root/fig3/gpu_train${TAG:-}.sh"
+    cd "$R" && OUT=/root/fig3/out setsid nohup bash "/root/fig3/gpu_train${TAG:-}.sh" fig3paper "$@" \
+      > "/root/fig3/run${TAG:-}.out" 2>&1 < /dev/null &
+    sleep 30; cat "/root/fig3/run${TAG:-}.out"
+    ;;
+  fig3both)
+    # the Fig. 3 run and its ablation (TAG=-ablation, no H_coll / H_PoC) side by side in the background: WORKERS
+    # (default 3) and ABL_WORKERS (default 1) processes per (model, shape), the graph budget shared by all of them
+    n=$2; secs=$3; shift 3; w=${WORKERS:-3}; a=${ABL_WORKERS:-1}
+    export PLANNERS=$(( $# * 2 * (w + a) ))
+    WORKERS=$w TAG= FLAGS= bash "$R/scripts/gpu_train.sh" fig3bg "$n" "$secs" "$@"
+    WORKERS=$a TAG=-ablation FLAGS="--no-collision --no-contact" bash "$R/scripts/gpu_train.sh" fig3bg "$n" "$secs" "$@"
     ;;
   fig3poll)
     secs=$2; t=0
-    while [ $t -lt "$secs" ] && pgrep -f "warp_sdf.cli eval push-plan" > /dev/null; do sleep 10; t=$((t + 10)); done
-    mkdir -p "$OUT/fig3"; cp /root/fig3/*140*_* /root/fig3/smi.log "$OUT/fig3/" 2>/dev/null || true
+    while [ $t -lt "$secs" ] && pgrep -f "[w]arp_sdf.cli eval push-plan" > /dev/null; do sleep 10; t=$((t + 10)); done
+    # one archive: at most 8 files come back from a call
+    (cd /root/fig3 && tar czf "$OUT/fig3.tgz" $(ls *140*_* smi.log run*.out 2>/dev/null)) || true
     tail -n 2 /root/fig3/smi.log 2>/dev/null || true; wc -l /root/fig3/*140*_*.jsonl 2>/dev/null || echo "no rows yet"
-    pgrep -f "warp_sdf.cli eval push-plan" > /dev/null && echo "still running" || { echo "done"; cat /root/fig3/run.out; }
+    pgrep -f "[w]arp_sdf.cli eval push-plan" > /dev/null && echo "still running" || { echo "done"; cat /root/fig3/run*.out; }
     ;;
   paper12)
     secs=$2; shift 2; models=("${@:-flow}"); [ ${#models[@]} -gt 0 ] || models=(flow)

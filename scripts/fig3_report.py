@@ -18,7 +18,7 @@ from pathlib import Path
 
 def main(argv: list[str]) -> int:
     from warp_sdf.planning._runner import read_done, read_rows
-    from warp_sdf.planning.evaluate import _model_describe, summarise, write_report
+    from warp_sdf.planning.evaluate import _legacy_keys, _model_describe, summarise, write_report
 
     if len(argv) < 2:
         print(__doc__)
@@ -27,13 +27,19 @@ def main(argv: list[str]) -> int:
     summaries, rows_of = [], []
     for name in argv[1:]:
         path = Path(name)
-        first = next((r for _, r in read_rows(path)), None)
-        if first is None:
+        last = None
+        for _, last in read_rows(path):
+            pass
+        if last is None:
             print(f"{path}: no rows", file=sys.stderr)
             return 1
-        done = read_done(path, first["key"])
+        settings = last["settings"]  # the newest spelling; rows of an earlier one resume it (as --compare reads them)
+        done = read_done(path, last["key"], _legacy_keys(settings))
+        if not done:
+            print(f"{path}: no finished scene (every row a resource failure)", file=sys.stderr)
+            return 1
         rows = [done[i] for i in sorted(done)]
-        s = summarise(rows, first["settings"], _model_describe(first["settings"]["model"]))
+        s = summarise(rows, settings, _model_describe(settings["model"]))
         summaries.append(s)
         rows_of.append(rows)
         print(f"{path.name}: {len(rows)} scenes {sorted(done)}, median {100 * s['coverage_median']:.1f} %, "

@@ -195,11 +195,11 @@ case "$stage" in
       done
     done
     ( for i in $(seq 1 $(( secs / 60 ))); do sleep 60
-        nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; done ) > /root/fig3/smi.log 2>&1 &
+        nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; done ) > "/root/fig3/smi${TAG:-}.log" 2>&1 &
     smi=$!
     sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
     for j in $(jobs -p); do [ "$j" = "$smi" ] || wait "$j" || true; done; kill $smi 2>/dev/null || true
-    cat /root/fig3/smi.log; tail -n 3 /root/fig3/*140*_*.log; cp /root/fig3/*140*_* "$OUT/fig3/" 2>/dev/null
+    cat "/root/fig3/smi${TAG:-}.log"; tail -n 3 /root/fig3/*140*_*.log; cp /root/fig3/*140*_* "$OUT/fig3/" 2>/dev/null
     wc -l /root/fig3/*140*_*.jsonl; grep -c OutOfMemory /root/fig3/*140*_*.jsonl || true
     ;;
   fig3bg)
@@ -225,8 +225,8 @@ case "$stage" in
     secs=$2; t=0
     while [ $t -lt "$secs" ] && pgrep -f "[w]arp_sdf.cli eval push-plan" > /dev/null; do sleep 10; t=$((t + 10)); done
     # one archive: at most 8 files come back from a call
-    (cd /root/fig3 && tar czf "$OUT/fig3.tgz" $(ls *140*_* smi.log run*.out 2>/dev/null)) || true
-    tail -n 2 /root/fig3/smi.log 2>/dev/null || true; wc -l /root/fig3/*140*_*.jsonl 2>/dev/null || echo "no rows yet"
+    (cd /root/fig3 && tar czf "$OUT/fig3.tgz" $(ls *140*_* smi*.log run*.out 2>/dev/null)) || true
+    tail -n 2 /root/fig3/smi*.log 2>/dev/null || true; wc -l /root/fig3/*140*_*.jsonl 2>/dev/null || echo "no rows yet"
     pgrep -f "[w]arp_sdf.cli eval push-plan" > /dev/null && echo "still running" || { echo "done"; cat /root/fig3/run*.out; }
     ;;
   paper12)

@@ -649,9 +649,9 @@ def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
 @pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
 def test_graphed_shooting_gives_its_memory_back():
-    """Repeated graphed shoot_push calls leave the process's reserved card memory where one call left it: each
-    capture's private pool is released at the call's end (before, every call added its pool to the reserve, and
-    planner processes sharing a card ran each other out of memory scene by scene)."""
+    """A graphed shoot_push call leaves no memory in a CUDA graph's private pool (the dead graph's pool serves no
+    later allocation: held, it would stay reserved for the rest of the scene where planner processes sharing the
+    card cannot use it), and repeated calls leave the process's reserve where one call left it."""
     from warp_sdf.planning.push import shoot_push
 
     cfg = _config(max_push_phases=1, cuda_graph=True)
@@ -664,8 +664,10 @@ def test_graphed_shooting_gives_its_memory_back():
     path[:, 1:, 0] += np.linspace(0.0, 0.08, N)[None]
     start = torch.as_tensor(path, dtype=torch.float32, device="cuda")
     reserved = []
-    for _ in range(4):
+    for _ in range(3):
         shoot_push(spec.problem, stub, scene, start, spec.phase_of_step, spec.phases, cfg, iterations=3)
         torch.cuda.synchronize()
+        private = [seg for seg in torch.cuda.memory_snapshot() if tuple(seg.get("segment_pool_id", (0, 0))) != (0, 0)]
+        assert not private, [(seg["segment_pool_id"], seg["total_size"]) for seg in private]
         reserved.append(torch.cuda.memory_reserved())
     assert max(reserved[1:]) <= reserved[0] + (2 << 20), reserved

@@ -29,6 +29,20 @@ def test_run_scenes_writes_a_row_per_scene_and_resumes(tmp_path, workers):
         assert all(r["pid"] != os.getpid() for r in lines)
 
 
+def test_every_scene_gives_the_device_memory_back(tmp_path, monkeypatch):
+    """run_scenes releases the device memory after each scene, also after one that raised."""
+    calls = []
+    monkeypatch.setattr(_runner, "release_device_memory", lambda: calls.append(1))
+    _runner.run_scenes({"offset": 0}, range(3), tmp_path / "rows.jsonl", _square, None, workers=1, progress=False)
+    assert len(calls) == 3
+
+    def boom(job):
+        raise ValueError("scene failed")
+
+    with pytest.raises(ValueError):
+        _runner.solve_then_release(boom, ({}, 0))
+    assert len(calls) == 4
+
+
 def test_release_device_memory_is_safe_without_cuda():
     _runner.release_device_memory()  # CUDA never initialised here: nothing to give back, no error
-    assert _runner.solve_then_release(_square, ({"offset": 0}, 2))["value"] == 4

@@ -50,7 +50,12 @@ def release_device_memory() -> None:
 
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         gc.collect()
-        torch.cuda.empty_cache()
+        try:
+            torch.cuda.empty_cache()
+        except RuntimeError as e:  # e.g. a sticky CUDA error: the scene's row is still a result
+            import warnings
+
+            warnings.warn(f"could not empty torch's CUDA cache after a scene: {e}", RuntimeWarning, stacklevel=2)
 
 
 def solve_then_release(solve: Callable[[tuple], dict], job: tuple) -> dict:

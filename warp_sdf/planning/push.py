@@ -654,9 +654,10 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
     out = pusher_poses.detach().clone()
     out[:, 1:, :2] = (p0 + best).to(out.dtype)
     if step is not None:
-        # the graph's private memory pool (its static tensors: the loss, ``off.grad``, the activations) is
-        # not reused by later allocations once the graph is gone; unless given back here, every call adds
-        # its pool to what this process keeps reserved on the card (GBs at 140 x 140)
+        # the graph's private memory pool (its static tensors: the loss, ``off.grad``, the activations; GBs at
+        # 140 x 140) serves no later allocation once the graph is gone, and would stay reserved until the next
+        # capture (which empties the cache first) or the scene's end: given back now, for the planner
+        # processes sharing the card
         del step, loss
         off.grad = None
         torch.cuda.empty_cache()

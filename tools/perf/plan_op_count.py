@@ -5,7 +5,8 @@ the counts, taken on the CPU, bound what an eager planner step can cost there an
 fewer ops or a CUDA graph.
 
 Usage: python3 tools/perf/plan_op_count.py [--model NAME] [--select rollout|violation] [--shoot N]
-                                           [--seed S] [--index I] [--kind box|l_shape] [--json OUT]
+                                           [--seed S] [--index I] [--kind box|l_shape] [--jacobian MODE]
+                                           [--json OUT]
 
 Stages: ``shoot`` (push.shoot_push: on CUDA its step is one graph replay), ``rollout`` (push.rollout_push, the
 model's open-loop checks), ``evaluate`` (TrajectoryProblem.evaluate_expanded: the trial evaluations),
@@ -33,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--index", type=int, default=0)
     ap.add_argument("--kind", default="box", choices=["box", "l_shape"])
+    ap.add_argument("--jacobian", default="auto", choices=["auto", "groups", "replicated"],
+                    help="the solver's Jacobian mode (auto: per-group on the CPU; replicated is CUDA's default)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -80,7 +83,7 @@ def main(argv=None) -> int:
 
     _warp.launch = counted_launch
     dyn = load_model(args.model)
-    cfg = pipeline.config_for(dyn, select=select, shoot_iterations=shoot)
+    cfg = pipeline.config_for(dyn, select=select, shoot_iterations=shoot, jacobian=args.jacobian)
     scene = sample_push_scene(args.seed, args.index, kind=args.kind)
     t0 = time.perf_counter()
     with Count():
@@ -89,7 +92,8 @@ def main(argv=None) -> int:
     rows = [{"stage": s, "aten_ops": ops[s], "warp_launches": launches[s],
              "top_ops": [[n, c] for (st, n), c in names.most_common() if st == s][:8]}
             for s in sorted(set(ops) | set(launches), key=lambda s: -ops[s])]
-    print(f"plan push, scene {args.kind} {args.seed}/{args.index}, {dyn.describe()}, select {select}, shoot {shoot}: "
+    print(f"plan push, scene {args.kind} {args.seed}/{args.index}, {dyn.describe()}, select {select}, shoot {shoot}, "
+          f"Jacobian {args.jacobian}: "
           f"{wall:.0f} s counted, {plan.verdict}, {len(plan.phases) // 2} push(es), {dyn.samples} network samples")
     print(f"| stage | aten ops | Warp launches | most frequent ops |\n|---|---:|---:|---|")
     for r in rows:
@@ -101,7 +105,7 @@ def main(argv=None) -> int:
         from warp_sdf.sim.storage import source_revision
 
         out = {"scene": {"seed": args.seed, "index": args.index, "kind": args.kind}, "model": dyn.describe(),
-               "select": select, "shoot": shoot, "verdict": plan.verdict, "network_samples": int(dyn.samples),
+               "select": select, "shoot": shoot, "jacobian": args.jacobian, "verdict": plan.verdict, "network_samples": int(dyn.samples),
                "counted_wall_s": wall, "stages": rows, "aten_ops": total_ops, "warp_launches": total_launches,
                "commit": source_revision(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         with open(args.json, "w") as f:

@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Optional, Protocol, Sequence, runtime_checkable
 
+import numpy as np
 import torch
 
 import warp_sdf as ws
@@ -391,7 +392,8 @@ class TrajectoryProblem:
 
     def expansion(self) -> torch.Tensor:
         """``(E, D)`` 0/1 matrix P with ``x_expanded = P x`` (a held step copies its source step)."""
-        P = torch.zeros(self.dim_expanded, self.dim, dtype=torch.float64, device=self.device)
+        # filled on the host and moved once: one write per entry on a GPU is a launch (and a copy) each
+        P = torch.zeros(self.dim_expanded, self.dim, dtype=torch.float64)
         for body in self.bodies:
             e0, r0, free, var_steps = self._slices[body.name]
             nf = len(free)
@@ -401,7 +403,7 @@ class TrajectoryProblem:
                 if src:
                     for j in range(nf):
                         P[e0 + (t - 1) * nf + j, r0 + col[src] * nf + j] = 1.0
-        return P
+        return P.to(self.device)
 
     def expand(self, x: torch.Tensor) -> torch.Tensor:
         """``(b, E)`` expanded coordinates of the solver's ``x (b, D)``."""
@@ -558,13 +560,14 @@ class TrajectoryProblem:
             for t in (t for chunk in _chunks(term) for t in chunk):
                 for c in range(term.components):
                     colour, sup = colours[(t, c)]
-                    row = torch.zeros(self.dim_expanded, dtype=torch.bool)
-                    row[list(sup)] = True
-                    sup_rows.append(row)
+                    sup_rows.append(sorted(sup))
                     grp_rows.append((gid, c, colour))
         keys = {k: i for i, k in enumerate(sorted(set(grp_rows)))}
         group = torch.tensor([keys[k] for k in grp_rows], dtype=torch.long)
-        support = torch.stack(sup_rows) if sup_rows else torch.zeros(0, self.dim_expanded, dtype=torch.bool)
+        support = np.zeros((len(sup_rows), self.dim_expanded), dtype=bool)  # on the host: one op, not one a row
+        for i, cols in enumerate(sup_rows):
+            support[i, cols] = True
+        support = torch.from_numpy(support)
         return Structure(group.to(self.device), support.to(self.device))
 
     def _replicas(self) -> "_Replicas":

@@ -44,5 +44,37 @@ def test_every_scene_gives_the_device_memory_back(tmp_path, monkeypatch):
     assert len(calls) == 4
 
 
+def test_a_scene_that_ran_out_of_memory_runs_again(monkeypatch):
+    """An out-of-memory row is solved again after the memory is given back (up to RESOURCE_RETRIES times); a scene
+    that keeps failing keeps its last row, marked with the retries, and a plain failure is not retried."""
+    monkeypatch.setattr(_runner, "RESOURCE_BACKOFF_S", 0.0)
+    attempts = []
+
+    def flaky(job):
+        attempts.append(job[1])
+        if len(attempts) < 2:
+            return {"index": job[1], "error": "OutOfMemoryError: CUDA out of memory.", "coverage": 0.0}
+        return {"index": job[1], "coverage": 1.0}
+
+    row = _runner.solve_then_release(flaky, ({}, 7))
+    assert row["coverage"] == 1.0 and row["resource_retries"] == 1 and attempts == [7, 7]
+
+    def oom(job):
+        attempts.append(job[1])
+        return {"index": job[1], "error": "OutOfMemoryError: no", "coverage": 0.0}
+
+    attempts.clear()
+    row = _runner.solve_then_release(oom, ({}, 3))
+    assert len(attempts) == _runner.RESOURCE_RETRIES + 1 and _runner.resource_failure(row)
+    assert row["resource_retries"] == _runner.RESOURCE_RETRIES
+
+    def bad_scene(job):
+        attempts.append(job[1])
+        return {"index": job[1], "error": "ValueError: off the table", "coverage": 0.0}
+
+    attempts.clear()
+    assert "resource_retries" not in _runner.solve_then_release(bad_scene, ({}, 1)) and attempts == [1]
+
+
 def test_release_device_memory_is_safe_without_cuda():
     _runner.release_device_memory()  # CUDA never initialised here: nothing to give back, no error

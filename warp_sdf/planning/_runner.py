@@ -58,12 +58,28 @@ def release_device_memory() -> None:
             warnings.warn(f"could not empty torch's CUDA cache after a scene: {e}", RuntimeWarning, stacklevel=2)
 
 
+#: a scene whose row is a :func:`resource_failure` (out of memory: planners sharing a card or a machine) runs again
+#: in the same process this many times, after giving the memory back and waiting RESOURCE_BACKOFF_S seconds times
+#: the attempt (the siblings' peaks pass); its last row is kept, and a later run of the evaluation retries it anyway
+RESOURCE_RETRIES = 2
+RESOURCE_BACKOFF_S = 20.0
+
+
 def solve_then_release(solve: Callable[[tuple], dict], job: tuple) -> dict:
-    """``solve(job)``, then :func:`release_device_memory` (what each scene of :func:`run_scenes` runs)."""
-    try:
-        return solve(job)
-    finally:
-        release_device_memory()
+    """``solve(job)``, then :func:`release_device_memory` (what each scene of :func:`run_scenes` runs); a row that
+    records running out of memory is solved again up to :data:`RESOURCE_RETRIES` times (the row says how often:
+    ``resource_retries``)."""
+    import time
+
+    for attempt in range(RESOURCE_RETRIES + 1):
+        try:
+            row = solve(job)
+        finally:
+            release_device_memory()
+        if not resource_failure(row) or attempt == RESOURCE_RETRIES:
+            break
+        time.sleep(RESOURCE_BACKOFF_S * (attempt + 1))
+    return dict(row, resource_retries=attempt) if attempt else row
 
 
 def settings_key(settings: dict) -> str:

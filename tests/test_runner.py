@@ -14,6 +14,12 @@ def _square(job):
     return {"index": index, "value": index * index + settings["offset"], "pid": os.getpid()}
 
 
+def _oom_on_one(job):
+    if job[1] == 1:
+        return {"index": 1, "error": "OutOfMemoryError: CUDA out of memory.", "coverage": 0.0}
+    return _square(job)
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_run_scenes_writes_a_row_per_scene_and_resumes(tmp_path, workers):
     rows = tmp_path / "rows.jsonl"
@@ -74,6 +80,18 @@ def test_a_scene_that_ran_out_of_memory_runs_again(monkeypatch):
 
     attempts.clear()
     assert "resource_retries" not in _runner.solve_then_release(bad_scene, ({}, 1)) and attempts == [1]
+
+
+def test_a_scene_out_of_memory_is_not_a_result(tmp_path, monkeypatch, capsys):
+    """A scene whose row (after its retries) is still an out-of-memory failure is written, left out of the returned
+    rows (a summary would count it as 0 % coverage) and named on stderr; the next run solves it."""
+    monkeypatch.setattr(_runner, "RESOURCE_BACKOFF_S", 0.0)
+    rows = tmp_path / "rows.jsonl"
+    done = _runner.run_scenes({"offset": 0}, range(3), rows, _oom_on_one, None, workers=1, progress=False)
+    assert sorted(done) == [0, 2] and len(rows.read_text().splitlines()) == 3
+    assert "1 scene(s) ran out of memory" in capsys.readouterr().err
+    done = _runner.run_scenes({"offset": 0}, range(3), rows, _square, None, workers=1, progress=False)
+    assert sorted(done) == [0, 1, 2] and done[1]["value"] == 1
 
 
 def test_release_device_memory_is_safe_without_cuda():

@@ -176,12 +176,16 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
             f.write(json.dumps(json_safe(row), allow_nan=False) + "\n")
             f.flush()
             os.fsync(f.fileno())
-        done[int(row["index"])] = row
+        if resource_failure(row):  # not a result: the scene is missing from this run's summary and runs again
+            failed.append(int(row["index"]))
+        else:
+            done[int(row["index"])] = row
         if bar is not None:
             bar.update(1)
             if postfix is not None:
                 bar.set_postfix(**postfix(done, row))
 
+    failed = []
     jobs = [(settings, i) for i in todo]
     solve = functools.partial(solve_then_release, solve)  # picklable for the pool where ``solve`` is
     try:
@@ -228,4 +232,7 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
     finally:
         if bar is not None:
             bar.close()
+    if failed:
+        print(f"{desc}: {len(failed)} scene(s) ran out of memory and are not in the summary: {sorted(failed)[:10]}"
+              f"{' ...' if len(failed) > 10 else ''}; run the same command again to retry them", file=sys.stderr)
     return done

@@ -618,6 +618,20 @@ def test_plan_keeps_the_pusher_out_of_an_obstacle_in_its_way(tmp_path):
     assert (tmp_path / "o.png").stat().st_size > 0
 
 
+def _shooting_case(graphed, reach, device="cuda"):
+    """A one-push problem with the stub model and pusher paths to shoot from: one straight path along x per entry
+    of ``reach``, covering that fraction of 8 cm. Returns (config, scene, stub, node spec, paths (k, N + 1, 3))."""
+    cfg = _config(max_push_phases=1, cuda_graph=graphed)
+    scene = _scene(goal_x=0.08)
+    stub = PushAlongStub(cfg.grid())
+    spec = build_push_problem(scene, stub, 1, cfg, device=device)
+    N = spec.problem.step_count
+    path = np.zeros((len(reach), N + 1, 3))
+    path[:, :, :2] = scene.pusher_xy0
+    path[:, 1:, 0] += np.linspace(0.0, 0.08, N)[None] * np.asarray(reach, dtype=np.float64)[:, None]
+    return cfg, scene, stub, spec, path
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
 @pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
 def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
@@ -628,14 +642,8 @@ def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
 
     out, samples = {}, {}
     for graphed in (True, False):
-        cfg = _config(max_push_phases=1, cuda_graph=graphed)
-        scene = _scene(goal_x=0.08)
-        stub = PushAlongStub(cfg.grid())
-        spec = build_push_problem(scene, stub, 1, cfg, device="cuda")
+        cfg, scene, stub, spec, path = _shooting_case(graphed, (1.0, 0.7))
         N = spec.problem.step_count
-        path = np.zeros((2, N + 1, 3))
-        path[:, :, :2] = scene.pusher_xy0
-        path[:, 1:, 0] += np.linspace(0.0, 0.08, N)[None] * np.array([[1.0], [0.7]])
         stub.samples = 0
         out[graphed] = shoot_push(spec.problem, stub, scene, torch.as_tensor(path, dtype=torch.float32, device="cuda"),
                                   spec.phase_of_step, spec.phases, cfg, iterations=10).cpu().numpy()
@@ -654,14 +662,7 @@ def test_graphed_shooting_gives_its_memory_back():
     card cannot use it), and repeated calls leave the process's reserve where one call left it."""
     from warp_sdf.planning.push import shoot_push
 
-    cfg = _config(max_push_phases=1, cuda_graph=True)
-    scene = _scene(goal_x=0.08)
-    stub = PushAlongStub(cfg.grid())
-    spec = build_push_problem(scene, stub, 1, cfg, device="cuda")
-    N = spec.problem.step_count
-    path = np.zeros((4, N + 1, 3))
-    path[:, :, :2] = scene.pusher_xy0
-    path[:, 1:, 0] += np.linspace(0.0, 0.08, N)[None]
+    cfg, scene, stub, spec, path = _shooting_case(True, (1.0,) * 4)
     start = torch.as_tensor(path, dtype=torch.float32, device="cuda")
     reserved = []
     for _ in range(3):

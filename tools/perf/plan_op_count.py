@@ -105,7 +105,8 @@ def main(argv=None) -> int:
         from warp_sdf.sim.storage import source_revision
 
         out = {"scene": {"seed": args.seed, "index": args.index, "kind": args.kind}, "model": dyn.describe(),
-               "select": select, "shoot": shoot, "jacobian": args.jacobian, "verdict": plan.verdict, "network_samples": int(dyn.samples),
+               "select": select, "shoot": shoot, "jacobian": args.jacobian, "verdict": plan.verdict,
+               "network_samples": int(dyn.samples),
                "counted_wall_s": wall, "stages": rows, "aten_ops": total_ops, "warp_launches": total_launches,
                "commit": source_revision(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         with open(args.json, "w") as f:

@@ -209,7 +209,10 @@ case "$stage" in
     # re-sent tree cannot change it under the running bash)
     # (one copy and log per TAG: runs of two TAGs side by side, see fig3both)
     mkdir -p /root/fig3; shift; cp "$R/scripts/gpu_train.sh" "/root/fig3/gpu_train${TAG:-}.sh"
-    cd "$R" && OUT=/root/fig3/out setsid nohup bash "/root/fig3/gpu_train${TAG:-}.sh" fig3paper "$@" \
+    # (a plain command in the background, not `cd ... && setsid ... &`: that backgrounds a subshell which keeps
+    # this call's stdout open until the run ends, so `fig3both ... | tail` waited for the whole run, 2026-12-24)
+    cd "$R" || exit 1
+    OUT=/root/fig3/out setsid nohup bash "/root/fig3/gpu_train${TAG:-}.sh" fig3paper "$@" \
       > "/root/fig3/run${TAG:-}.out" 2>&1 < /dev/null &
     sleep 30; cat "/root/fig3/run${TAG:-}.out"
     ;;

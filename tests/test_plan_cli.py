@@ -244,6 +244,41 @@ def test_judge_needs_rollout_selection_and_joins_the_settings(tmp_path, capsys):
     assert st["judge"] == "rigid_pose" and "judge rigid_pose" in _label({"settings": st})
 
 
+def test_outer_iterations_reach_the_main_solver_and_the_settings(tmp_path, capsys):
+    """--outer-iterations N: the main solver's (only: the homotopy's and the prefix check's stay), in an
+    evaluation's settings only when given (earlier rows keep resuming; rows of another N are refused) and named in
+    its label; below 1 refused in one line (plan and eval) before any planning."""
+    import argparse
+
+    from warp_sdf.planning.commands import add_arguments, config_from_args, load_model
+    from warp_sdf.planning.evaluate import _label, _settings, scene_config
+    from warp_sdf.planning.evaluate import add_arguments as add_eval_arguments
+    from warp_sdf.planning.push import PushConfig
+
+    assert cli.main(["plan", "push", "--seed", "1", "--outer-iterations", "0", "--quiet"]) == 2
+    assert "--outer-iterations must be at least 1" in capsys.readouterr().err
+    assert cli.main(["eval", "push-plan", "--scenes", "1", "--seed", "3", "--json", str(tmp_path / "e.json"),
+                     "--outer-iterations", "0", "--no-progress"]) == 2
+    assert "--outer-iterations must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "e.json.scenes.jsonl").exists()
+    base = PushConfig()
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, "push")
+    dyn = load_model("rigid_pose")
+    cfg = config_from_args(parser.parse_args(["--seed", "3", "--outer-iterations", "16"]), dyn)
+    assert cfg.solver.outer_iterations == 16 and base.solver.outer_iterations != 16
+    assert cfg.place_solver == base.place_solver and cfg.prefix_solver == base.prefix_solver
+    assert cfg.solver.inner_iterations == base.solver.inner_iterations
+    assert config_from_args(parser.parse_args(["--seed", "3"]), dyn).solver == base.solver
+    p = argparse.ArgumentParser()
+    add_eval_arguments(p, "push-plan")
+    argv = ["--scenes", "1", "--seed", "3", "--json", "x.json", "--select", "violation"]
+    assert "outer_iterations" not in _settings(p.parse_args(argv))
+    st = _settings(p.parse_args(argv + ["--outer-iterations", "16"]))
+    assert st["outer_iterations"] == 16 and "16 outer iterations" in _label({"settings": st})
+    assert scene_config(st, dyn).solver.outer_iterations == 16
+
+
 def test_commands_default_to_the_measured_best_planner():
     """The push commands plan with F_rigid (step supervised), the rollout choice and shooting (docs/results.md, Fig. 3); an
     evaluation's settings name the resolved model, so a run of the earlier default ("default", the planning

@@ -25,7 +25,8 @@ import numpy as np
 from warp_sdf.errors import UsageError
 
 __all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model",
-           "load_judge", "judge_name", "add_judge_argument", "add_jacobian_argument",
+           "load_judge", "judge_name", "add_judge_argument", "add_jacobian_argument", "add_outer_iterations_argument",
+           "outer_iterations",
            "ProgressPrinter", "print_outcome", "scene_from_args", "write_outputs"]
 
 
@@ -144,6 +145,7 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     add_plan_choice_arguments(parser)
     add_prefer_fewer_argument(parser)
     add_judge_argument(parser)
+    add_outer_iterations_argument(parser)
     parser.add_argument("--device", default="cpu", help="torch device of the problem (cpu, cuda)")
     add_jacobian_argument(parser)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -177,6 +179,23 @@ def add_jacobian_argument(parser: argparse.ArgumentParser) -> None:
                              "groups on the CPU (default: auto; the same Jacobian either way)")
     parser.add_argument("--no-cuda-graph", action="store_true",
                         help="on CUDA, step the shooting eagerly instead of replaying it as a CUDA graph (A/B)")
+
+
+def add_outer_iterations_argument(parser: argparse.ArgumentParser) -> None:
+    """``--outer-iterations`` (plan push, eval push-plan); checked by :func:`outer_iterations`."""
+    parser.add_argument("--outer-iterations", type=int, default=None, metavar="N",
+                        help="the main solver's multiplier updates at most (problem (2) of every node; default: "
+                             "the planner's 8): more for a model whose H_F the solver leaves unconverged")
+
+
+def outer_iterations(args) -> int | None:
+    """``--outer-iterations`` checked (None without the flag: the planner's own)."""
+    n = getattr(args, "outer_iterations", None)
+    if n is None:
+        return None
+    if int(n) < 1:
+        raise UsageError(f"--outer-iterations must be at least 1, got {n}")
+    return int(n)
 
 
 def add_judge_argument(parser: argparse.ArgumentParser) -> None:
@@ -216,7 +235,8 @@ def config_from_args(args, dynamics):
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
                       use_contact=not args.no_contact, select=select, shoot_iterations=shoot,
                       prefer_fewer=prefer_fewer(args, select), jacobian=getattr(args, "jacobian", None) or "auto",
-                      cuda_graph=not getattr(args, "no_cuda_graph", False))
+                      cuda_graph=not getattr(args, "no_cuda_graph", False),
+                      outer_iterations=outer_iterations(args))
 
 
 def prefer_fewer(args, select: str) -> float:

@@ -41,7 +41,7 @@ MISS_BELOW = 0.9
 
 
 def _settings(args) -> dict:
-    from warp_sdf.planning.commands import default_model, judge_name, plan_choice, prefer_fewer
+    from warp_sdf.planning.commands import default_model, judge_name, outer_iterations, plan_choice, prefer_fewer
 
     # the model as resolved: rows of runs whose "model" says "default" (the default before F_rigid) resume
     # only under their own settings, never under today's default
@@ -61,6 +61,9 @@ def _settings(args) -> dict:
     judge = judge_name(args, select)
     if judge:
         out["judge"] = judge  # likewise
+    outer = outer_iterations(args)
+    if outer is not None:
+        out["outer_iterations"] = outer  # likewise
     device = getattr(args, "device", "cpu") or "cpu"
     if device != "cpu":
         out["device"] = device  # as for the hang evaluation: CPU runs keep their settings (and resume)
@@ -104,7 +107,8 @@ def scene_config(settings: dict, dynamics):
     return config_for(dynamics, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
                       max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
                       shoot_iterations=int(settings.get("shoot", 0)),
-                      prefer_fewer=float(settings.get("prefer_fewer", 0.0)))
+                      prefer_fewer=float(settings.get("prefer_fewer", 0.0)),
+                      outer_iterations=settings.get("outer_iterations"))
 
 
 def _solve_scene(job: tuple) -> dict:
@@ -329,6 +333,8 @@ def _label(s: dict, short: bool = False) -> str:
         abl += f", shoot {st['shoot']}"
     if st.get("prefer_fewer"):
         abl += f", fewer pushes at {st['prefer_fewer']:g}"
+    if st.get("outer_iterations"):
+        abl += f", {st['outer_iterations']} outer iterations"
     if st.get("judge"):
         abl += f", judge {Path(st['judge']).stem if str(st['judge']).endswith('.pt') else st['judge']}"
     model = Path(st["model"]).stem if str(st["model"]).endswith(".pt") else st["model"]
@@ -360,11 +366,13 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
     parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
                         help="other finished evaluations to put in the same report")
-    from warp_sdf.planning.commands import add_judge_argument, add_plan_choice_arguments, add_prefer_fewer_argument
+    from warp_sdf.planning.commands import (add_judge_argument, add_outer_iterations_argument,
+                                            add_plan_choice_arguments, add_prefer_fewer_argument)
 
     add_plan_choice_arguments(parser)
     add_prefer_fewer_argument(parser)
     add_judge_argument(parser)
+    add_outer_iterations_argument(parser)
     parser.add_argument("--device", default="cpu",
                         help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")

@@ -26,17 +26,23 @@ from warp_sdf.planning.search import PushPlan, plan_push
 __all__ = ["PushOutcome", "config_for", "plan_and_check", "record_outcome", "plot_outcome", "IterationLog"]
 
 
-def config_for(dynamics, base: PushConfig | None = None, **overrides) -> PushConfig:
+def config_for(dynamics, base: PushConfig | None = None, outer_iterations: int | None = None,
+               **overrides) -> PushConfig:
     """The planner's config for ``dynamics``: ``base`` (default :class:`PushConfig`) with H_F's
     tolerance from the model (its ``tolerance`` attribute, see
     :class:`~warp_sdf.planning.models.LearnedPushDynamics`) and, for a learned model, no
     tightened refinement (its floor is above a tightened tolerance; the open-loop rollout
-    check guards against drift instead); ``overrides`` last."""
+    check guards against drift instead); ``overrides`` last. ``outer_iterations`` (None: the
+    base's) sets the main solver's (``solver``, problem (2) of every node)."""
     cfg = base or PushConfig()
     tol = getattr(dynamics, "tolerance", None)
     if tol is not None:
         cfg = dataclasses.replace(cfg, dynamics_tol=float(tol), refine_factor=1.0)
-    return dataclasses.replace(cfg, **overrides) if overrides else cfg
+    if overrides:
+        cfg = dataclasses.replace(cfg, **overrides)
+    if outer_iterations is not None:
+        cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, outer_iterations=int(outer_iterations)))
+    return cfg
 
 
 @dataclass

@@ -632,6 +632,26 @@ def _shooting_case(graphed, reach, device="cuda"):
     return cfg, scene, stub, spec, path
 
 
+def test_bench_counts_the_shooting_calls_that_fell_back_from_their_graph():
+    """bench plan records how many shooting calls fell back to eager steps (the JSON's cuda_graph says only what was
+    asked for): the fallback warnings are counted, other warnings are not, and all are still shown."""
+    import warnings
+
+    from warp_sdf.planning.bench import GRAPH_FALLBACK, count_graph_fallbacks
+
+    def planner(n):
+        for _ in range(n):
+            warnings.warn(f"shoot_push: {GRAPH_FALLBACK} (RuntimeError: x); stepping eagerly", RuntimeWarning)
+        warnings.warn("something else", UserWarning)
+        return "plan"
+
+    with warnings.catch_warnings(record=True) as shown:
+        warnings.simplefilter("always")
+        assert count_graph_fallbacks(planner, 3) == ("plan", 3)
+        assert count_graph_fallbacks(planner, 0) == ("plan", 0)
+    assert sum(GRAPH_FALLBACK in str(w.message) for w in shown) == 3 and len(shown) == 5
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
 @pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
 def test_shooting_as_a_cuda_graph_matches_the_eager_steps():

@@ -43,6 +43,26 @@ def _split(plan) -> dict:
     return out
 
 
+#: the warning :func:`~warp_sdf.planning.push.shoot_push` gives where its CUDA graph could not be used
+GRAPH_FALLBACK = "CUDA graph capture failed"
+
+
+def count_graph_fallbacks(fn, *args, **kwargs) -> tuple:
+    """``(fn(*args, **kwargs), n)``: n the shooting steps that fell back from their CUDA graph to eager steps
+    during the call (the warnings are counted, then shown as usual), so that a benchmark that asked for graphs
+    says whether it got them."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = fn(*args, **kwargs)
+    n = 0
+    for w in caught:
+        n += GRAPH_FALLBACK in str(w.message)
+        warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+    return out, n
+
+
 def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
                progress: bool = True, select: str = "violation", shoot: int = 0, jacobian: str = "auto",
                cuda_graph: bool = True) -> dict:
@@ -66,7 +86,7 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
             torch.cuda.synchronize()
         samples0 = getattr(dyn, "samples", 0)
         t0 = time.perf_counter()
-        plan = plan_push(scene, dyn, cfg, device=device)
+        plan, fallbacks = count_graph_fallbacks(plan_push, scene, dyn, cfg, device=device)
         wall = time.perf_counter() - t0
         sp = _split(plan)
         other = max(0.0, wall - sp["learned_forward_s"] - sp["analytic_forward_s"] - sp["backward_s"]
@@ -77,11 +97,13 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
                      "network_samples": getattr(dyn, "samples", 0) - samples0,
                      "backward_passes": int(sp["backward_passes"]),
                      "problems": int(sum(n["restarts"] for n in plan.nodes)), "push_phases": len(plan.phases) // 2,
-                     "verdict": plan.verdict})
+                     "graph_fallbacks": int(fallbacks), "verdict": plan.verdict})
         if progress:
-            print(f"  {device} scene {i} ({kind}): {wall:.1f} s, {plan.verdict}", file=sys.stderr, flush=True)
+            fell = f", {fallbacks} shooting call(s) without their CUDA graph" if fallbacks else ""
+            print(f"  {device} scene {i} ({kind}): {wall:.1f} s, {plan.verdict}{fell}", file=sys.stderr, flush=True)
     return {"device": device, "model": dyn.describe(), "select": select, "shoot": int(shoot), "jacobian": jacobian,
-            "cuda_graph": bool(cuda_graph),
+            # asked for; whether every shooting step got its graph: cuda_graph_fallbacks == 0 (and a CUDA device)
+            "cuda_graph": bool(cuda_graph), "cuda_graph_fallbacks": int(sum(r["graph_fallbacks"] for r in rows)),
             "rows": rows,
             "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
 

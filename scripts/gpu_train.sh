@@ -54,6 +54,7 @@
 #   bash scripts/gpu_train.sh fig3bg N SECS MODEL...  # fig3paper in the background (same environment: WORKERS, FLAGS, TAG)
 #   bash scripts/gpu_train.sh fig3both N SECS MODEL...  # fig3bg of the Fig. 3 run (WORKERS, default 3) and of its ablation
 #                                                     # (ABL_WORKERS, default 1; TAG=-ablation) side by side, one budget
+#   RUNS="TAG=FLAGS;..." bash scripts/gpu_train.sh fig3tags N SECS MODEL...  # fig3bg per entry of RUNS, side by side
 #   bash scripts/gpu_train.sh fig3poll SECS           # wait up to SECS for it, then bring back its rows so far ($OUT/fig3.tgz)
 #                                                     # (note: a call's own command line holds what it names: kill
 #                                                     # with a pattern like "[w]arp_sdf", which does not match itself)
@@ -223,6 +224,18 @@ case "$stage" in
     export PLANNERS=$(( $# * 2 * (w + a) ))
     WORKERS=$w TAG= FLAGS= bash "$R/scripts/gpu_train.sh" fig3bg "$n" "$secs" "$@"
     WORKERS=$a TAG=-ablation FLAGS="--no-collision --no-contact" bash "$R/scripts/gpu_train.sh" fig3bg "$n" "$secs" "$@"
+    ;;
+  fig3tags)
+    # several fig3bg runs side by side, one per "TAG=FLAGS" entry of RUNS (';'-separated), WORKERS (default 2)
+    # processes per (run, model, shape), the graph budget shared by all of them; e.g.
+    #   RUNS="-rollout=--select rollout --shoot 30;-outer16=--outer-iterations 16" bash ... fig3tags 50 1300 flow direct
+    n=$2; secs=$3; shift 3; w=${WORKERS:-2}
+    IFS=';' read -ra runs <<< "${RUNS:?RUNS=\"TAG=FLAGS;...\" is needed}"
+    export PLANNERS=$(( $# * 2 * w * ${#runs[@]} ))
+    for r in "${runs[@]}"; do
+      echo "run ${r%%=*}: ${r#*=}"
+      WORKERS=$w TAG="${r%%=*}" FLAGS="${r#*=}" bash "$R/scripts/gpu_train.sh" fig3bg "$n" "$secs" "$@"
+    done
     ;;
   fig3poll)
     secs=$2; t=0

@@ -191,8 +191,8 @@ case "$stage" in
         name=${model}140${TAG:-}_$shape; f=/root/fig3/$name.json.scenes.jsonl
         [ -f "$f" ] || [ ! -f "$R/docs/fig3/h100/$name.json.scenes.jsonl" ] || cp "$R/docs/fig3/h100/$name.json.scenes.jsonl" "$f"
         timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
-          --workers $w --json /root/fig3/$name.json --no-progress --model $model --select violation ${FLAGS:-} \
-          > /root/fig3/$name.log 2>&1 &
+          --workers $w --json "/root/fig3/$name.json" --no-progress --model $model --select violation ${FLAGS:-} \
+          > "/root/fig3/$name.log" 2>&1 &
       done
     done
     ( for i in $(seq 1 $(( secs / 60 ))); do sleep 60
@@ -233,8 +233,10 @@ case "$stage" in
     IFS=';' read -ra runs <<< "${RUNS:?RUNS=\"TAG=FLAGS;...\" is needed}"
     export PLANNERS=$(( $# * 2 * w * ${#runs[@]} ))
     for r in "${runs[@]}"; do
-      echo "run ${r%%=*}: ${r#*=}"
-      WORKERS=$w TAG="${r%%=*}" FLAGS="${r#*=}" bash "$R/scripts/gpu_train.sh" fig3bg "$n" "$secs" "$@"
+      case "$r" in *=*) ;; *) echo "RUNS entry without TAG=FLAGS: '$r'"; exit 2 ;; esac
+      tag=$(echo "${r%%=*}" | tr -d '[:space:]'); flags=${r#*=}
+      echo "run '$tag': $flags"
+      WORKERS=$w TAG="$tag" FLAGS="$flags" bash "$R/scripts/gpu_train.sh" fig3bg "$n" "$secs" "$@"
     done
     ;;
   fig3poll)

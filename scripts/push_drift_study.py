@@ -16,7 +16,9 @@ with the goal coverage of each of the three final poses. No replanning, no simul
 restarts (a row keeps every one: ``candidates``): each is executed in the model, the choice is
 ``search._pick``'s (a feasible restart by cost first; else the best model coverage among those whose other terms
 are within the slack, ties by violation), and the chosen pusher path is executed in Newton. What the paper's
-planner's restarts give under the other rule, without replanning.
+planner's restarts give under the other rule, without replanning; for rows of the paper's rule only (rows of
+the rollout choice were chosen, and shot, already). The paths are the rows' (rounded to 0.01 mm) executed on this
+machine, so a near-tie of two restarts' model coverages may fall the other way than on the machine of the rows.
 
     python scripts/push_drift_study.py --rows docs/fig3/h100/flow140_box.json.scenes.jsonl --out drift_flow_box.jsonl
     python scripts/push_drift_study.py --out drift_flow_box.jsonl --analyse
@@ -64,7 +66,8 @@ def rechoose(settings: dict, r: dict, dyn, scene, cfg) -> dict:
     from warp_sdf.planning.search import rollout_eligible, rollout_key
     from warp_sdf.sim import check as sim_check
 
-    feasible = [(c, b) for c in r["candidates"] for b, f in enumerate(np.atleast_1d(c["feasible"])) if f]
+    if any(c["feasible"] for c in r["candidates"]):  # a feasible restart is chosen by cost under both rules
+        return {"rechosen": "unchanged", "rechosen_coverage_newton": float(r["coverage"])}
     cands = []
     for c in r["candidates"]:
         xy = np.asarray(c["pusher_xy"], dtype=np.float64)
@@ -73,7 +76,7 @@ def rechoose(settings: dict, r: dict, dyn, scene, cfg) -> dict:
         cov = np.array([scene.coverage(q) for q in final])
         for b in rollout_eligible(cov, c.get("violation_other"), cfg.select_slack):
             cands.append((*rollout_key(cov[b], c["violation"][b]), int(c["pushes"]), int(b), float(cov[b]), xy[b]))
-    if feasible or not cands:  # a feasible restart is chosen by cost under both rules; none eligible: unchanged
+    if not cands:  # none eligible: the rollout choice falls back to the least violating plan, the row's
         return {"rechosen": "unchanged", "rechosen_coverage_newton": float(r["coverage"])}
     _, _, pushes, b, cov, xy = min(cands, key=lambda c: c[:4])
     res = sim_check.check_push_plan(scene.check_dict(), xy, pusher_xy0=scene.pusher_xy0, dt=float(cfg.dt))
@@ -172,12 +175,25 @@ def main(argv=None) -> int:
         print(f"{args.rows}: no finished rows", file=sys.stderr)
         return 1
     settings = rows[0]["settings"]
+    if args.rechoose:
+        if settings.get("select", "violation") != "violation":
+            ap.error(f"--rechoose re-makes the rollout choice among the restarts of the paper's rule; {args.rows} was "
+                     f"chosen by {settings['select']!r} already")
+        rows = [r for r in rows if "candidates" in r]  # rows from before the restarts were kept cannot be re-chosen
+        if not rows:
+            print(f"{args.rows}: no row keeps its restarts (candidates)", file=sys.stderr)
+            return 1
     if settings.get("device", "cpu") != "cpu":
         settings = {k: v for k, v in settings.items() if k != "device"}  # the model runs here on the CPU
+    key = rows[0].get("key")  # the evaluation's settings key: a study file holds the rows of one evaluation
     done = set()
     if out.exists():  # resumable; rows without the re-choice are done again when it is asked for
-        done = {d["index"] for d in map(json.loads, filter(str.strip, out.read_text().splitlines()))
-                if "rechosen" in d or not args.rechoose}
+        old = [json.loads(l) for l in out.read_text().splitlines() if l.strip()]
+        other = {d.get("key") for d in old} - {key}
+        if other:
+            ap.error(f"{out} holds the study of another evaluation (settings key {sorted(map(str, other))}, these rows "
+                     f"{key}): give another --out")
+        done = {d["index"] for d in old if "rechosen" in d or not args.rechoose}
     if settings["model"] == "default":  # rows from before F_rigid became the default: the planning F_flow
         settings = dict(settings, model="plan")
     dyn = load_model(args.model or settings["model"], "cpu")
@@ -185,7 +201,7 @@ def main(argv=None) -> int:
     print(f"{len(todo)} scenes to execute in {dyn.describe()} ({len(done)} done)", file=sys.stderr)
     with out.open("a") as f:
         for i, r in enumerate(todo):
-            row = scene_row(settings, r, dyn, again=args.rechoose)
+            row = dict(scene_row(settings, r, dyn, again=args.rechoose), key=key)
             f.write(json.dumps(row) + "\n")
             f.flush()
             print(f"  [{i + 1}/{len(todo)}] scene {row['index']}: drift {row['drift_mm']:.1f} mm, model "

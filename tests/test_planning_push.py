@@ -650,6 +650,16 @@ def test_bench_counts_the_shooting_calls_that_fell_back_from_their_graph():
         assert count_graph_fallbacks(planner, 3) == ("plan", 3)
         assert count_graph_fallbacks(planner, 0) == ("plan", 0)
     assert sum(GRAPH_FALLBACK in str(w.message) for w in shown) == 3 and len(shown) == 5
+    # the caller's filters still apply to other warnings: ignored stays ignored, an error stays an error
+    with warnings.catch_warnings(record=True) as shown:
+        warnings.simplefilter("always")
+        warnings.filterwarnings("ignore", category=UserWarning)
+        assert count_graph_fallbacks(planner, 2) == ("plan", 2)
+    assert len(shown) == 2
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", category=UserWarning)
+        with pytest.raises(UserWarning):
+            count_graph_fallbacks(planner, 1)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")

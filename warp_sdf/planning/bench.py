@@ -48,13 +48,14 @@ GRAPH_FALLBACK = "CUDA graph capture failed"
 
 
 def count_graph_fallbacks(fn, *args, **kwargs) -> tuple:
-    """``(fn(*args, **kwargs), n)``: n the shooting steps that fell back from their CUDA graph to eager steps
-    during the call (the warnings are counted, then shown as usual), so that a benchmark that asked for graphs
-    says whether it got them."""
+    """``(fn(*args, **kwargs), n)``: n the :func:`~warp_sdf.planning.push.shoot_push` calls that fell back from
+    their CUDA graph to eager steps during the call (their warnings are counted, every one of them; the caller's
+    warning filters otherwise apply as they are, and what they let through is shown as usual), so that a benchmark
+    that asked for graphs says whether it got them."""
     import warnings
 
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+        warnings.filterwarnings("always", message=".*" + GRAPH_FALLBACK)
         out = fn(*args, **kwargs)
     n = 0
     for w in caught:

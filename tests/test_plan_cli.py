@@ -174,6 +174,19 @@ def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
     if st["nodes"][0]["best"] is not None and st["nodes"][0]["best"]["restart"] == st["chosen"]["restart"]:
         assert st["rerun_gap"] <= 0.05
     assert study.main(["--rows", str(rows_path), "--out", str(tmp_path / "st.jsonl"), "--analyse"]) == 0
+    # the drift study executes the chosen path in the model as the planner's rollout choice did: the same coverage
+    spec = importlib.util.spec_from_file_location("push_drift_study", path.parent / "push_drift_study.py")
+    drift = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(drift)
+    assert drift.main(["--rows", str(rows_path), "--out", str(tmp_path / "drift.jsonl")]) == 0
+    d = json.loads((tmp_path / "drift.jsonl").read_text())
+    assert d["coverage_newton"] == row["coverage"] and d["key"] == row["key"]
+    if row["rollout_coverage"] is not None:
+        assert d["coverage_model"] == pytest.approx(row["rollout_coverage"], abs=0.02)
+    assert d["planned_mm"] == pytest.approx(1000 * float(np.hypot(*np.subtract(row["predicted_final_pose"][:2],
+                                                                               row["simulated_final_pose"][:2]))))
+    with pytest.raises(SystemExit):  # the rows' rule is the rollout choice already: nothing to re-choose
+        drift.main(["--rows", str(rows_path), "--out", str(tmp_path / "drift2.jsonl"), "--rechoose"])
     assert (tmp_path / "rep" / "report.md").exists() and (tmp_path / "rep" / "coverage_boxplot.png").exists()
     capsys.readouterr()
     assert cli.main(base) == 0  # resumes: the scene is already there

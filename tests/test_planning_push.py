@@ -342,6 +342,9 @@ def test_unreachable_goal_is_infeasible_not_an_error():
     assert math.isfinite(plan.violation) and plan.violation > 1.0
     assert plan.pusher_xy.shape == (cfg.free_steps + cfg.push_steps, 2) and np.all(np.isfinite(plan.pusher_xy))
     assert plan.summary()["verdict"] == "infeasible"
+    # the least violating plan is executed in the model too (where the model itself moves the object): only it
+    assert math.isfinite(plan.rollout_coverage) and np.all(np.isfinite(plan.rollout_final_pose))
+    assert [np.isfinite(np.array(n["rollout_coverage"], dtype=float)).sum() for n in plan.nodes] == [1]
     # every restart is kept for a later study of the choice (eval push-plan rows), the chosen one among them
     from warp_sdf.planning.evaluate import candidates
 

@@ -296,7 +296,8 @@ def write_report(summaries: list, rows_of: list, report: Path) -> Path:
     lines += ["", f"Where coverage is lost: coverage by the plan's push phases; misses are scenes below "
               f"{100 * MISS_BELOW:.0f} % in Newton, and 'the model's' those of them whose plan the model's own "
               f"open-loop execution put at least {100 * MISS_BELOW:.0f} % into the goal (the model was wrong, "
-              f"not the planner; only rows with that execution, i.e. the rollout choice).", "",
+              f"not the planner; the others are the planner's: its object drifted within H_F's tolerance; only rows "
+              f"with that execution: the rollout choice's, and the paper's rule's since it is recorded there too).", "",
               "| evaluation | one push: scenes, median, mean | two pushes: scenes, median, mean | misses "
               "| of them the model's |", "|---|---|---|---|---|"]
 

@@ -479,7 +479,8 @@ class NodeResult:
         tolerances: per term, the largest physical value within tolerance.
         refined: ``(B,)`` the restarts that also satisfy the tightened H_F tolerance.
         rollout_pose: ``(B, N + 1, 3)`` object poses of the model's open-loop execution of
-            each feasible restart (NaN for the others).
+            each feasible restart (with ``select="rollout"`` of every restart) and of the best one
+            (NaN for the others).
         rollout_coverage: ``(B,)`` goal coverage at the end of that execution (NaN: not run).
         violation_other: ``(B,)`` the max violation of the terms other than H_F and H_g (for a shot
             restart: of the solution that seeded it), the filter of ``select="rollout"``.
@@ -880,6 +881,15 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     order = rank_problems(torch.from_numpy(violation), cost_t, tol)
     best = int(order[0])
     feasible = bool(violation[best] <= tol)
+    if cfg.rollout_check and not np.isfinite(rollout_cov[best]):
+        # the node's own plan where the check did not execute it (an infeasible best restart under the paper's
+        # rule): executed in the model too, so that a plan always says where the model itself moves the object
+        # (within H_F's tolerance the planned object drifts from there; the evaluation's breakdown). No choice
+        # reads it: the paper's rule takes the least violating plan, and the rollout choice executed every restart
+        t1 = time.perf_counter()
+        rows = torch.as_tensor([best])
+        rollout_pose[[best]], rollout_cov[[best]] = execute_in_model(spec.problem, dynamics, scene, pusher_out[rows])
+        timing_rollout += time.perf_counter() - t1
     prefix_feasible = bool((no_goal <= tol).any())
     if not feasible and not prefix_feasible and cfg.prefix_solver is not None:
         # Is the node's continuous problem feasible as a prefix, i.e. without the goal? The

@@ -17,8 +17,7 @@ from pathlib import Path
 
 
 def main(argv: list[str]) -> int:
-    from warp_sdf.planning._runner import read_done, read_rows
-    from warp_sdf.planning.evaluate import _legacy_keys, _model_describe, summarise, write_report
+    from warp_sdf.planning.evaluate import _model_describe, finished_rows, summarise, write_report
 
     if len(argv) < 2:
         print(__doc__)
@@ -27,14 +26,10 @@ def main(argv: list[str]) -> int:
     summaries, rows_of = [], []
     for name in argv[1:]:
         path = Path(name)
-        last = None
-        for _, last in read_rows(path):
-            pass
-        if last is None:
+        settings, done = finished_rows(path)  # the newest spelling of the settings; earlier ones count too
+        if settings is None:
             print(f"{path}: no rows", file=sys.stderr)
             return 1
-        settings = last["settings"]  # the newest spelling; rows of an earlier one resume it (as --compare reads them)
-        done = read_done(path, last["key"], _legacy_keys(settings))
         if not done:
             print(f"{path}: no finished scene (every row a resource failure)", file=sys.stderr)
             return 1

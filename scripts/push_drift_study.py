@@ -165,16 +165,13 @@ def main(argv=None) -> int:
 
     if args.threads:
         torch.set_num_threads(int(args.threads))
-    last = {}
-    for line in Path(args.rows).read_text().splitlines():
-        if line.strip():
-            r = json.loads(line)
-            last[r["index"]] = r
-    rows = [r for _, r in sorted(last.items()) if not r.get("error") and "pusher_xy" in r]
+    from warp_sdf.planning.evaluate import finished_rows
+
+    settings, done_rows = finished_rows(args.rows)
+    rows = [r for _, r in sorted(done_rows.items()) if not r.get("error") and "pusher_xy" in r]
     if not rows:
         print(f"{args.rows}: no finished rows", file=sys.stderr)
         return 1
-    settings = rows[0]["settings"]
     if args.rechoose:
         if settings.get("select", "violation") != "violation":
             ap.error(f"--rechoose re-makes the rollout choice among the restarts of the paper's rule; {args.rows} was "

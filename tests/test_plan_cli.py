@@ -368,6 +368,24 @@ def test_prefer_fewer_is_checked(tmp_path, capsys, flags, text):
     assert text in capsys.readouterr().err
 
 
+def test_finished_rows_of_an_unfinished_evaluation(tmp_path):
+    """finished_rows (fig3_report, the drift study): the settings of the newest row and each scene's last row,
+    a scene whose last row ran out of memory left out (not a result), a cut last line skipped; an empty file has none."""
+    from warp_sdf.planning._runner import settings_key
+    from warp_sdf.planning.evaluate import finished_rows
+
+    st = {"seed": 50, "shape": "box", "model": "flow", "use_collision": True, "use_contact": True, "max_pushes": 2}
+    key = settings_key(st)
+    rows = [{"index": 0, "coverage": 0.5}, {"index": 1, "coverage": 0.0, "error": "OutOfMemoryError: CUDA out of memory."},
+            {"index": 0, "coverage": 1.0}, {"index": 2, "coverage": 0.0, "error": "ValueError: bad scene"}]
+    path = tmp_path / "ev.json.scenes.jsonl"
+    path.write_text("".join(json.dumps(dict(r, key=key, settings=st)) + "\n" for r in rows) + '{"index": 3, "cov')
+    settings, done = finished_rows(path)
+    assert settings == st and sorted(done) == [0, 2] and done[0]["coverage"] == 1.0
+    (tmp_path / "empty.jsonl").write_text("")
+    assert finished_rows(tmp_path / "empty.jsonl") == (None, {})
+
+
 def test_resume_runs_out_of_memory_scenes_again(tmp_path):
     """A scene whose last row is an out-of-memory failure (a card shared by too many workers) is not done:
     it runs again on resume; other errors are results of the scene; the last row of an index counts."""

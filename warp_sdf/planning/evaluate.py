@@ -30,7 +30,7 @@ import numpy as np
 from warp_sdf.errors import UsageError
 from warp_sdf.planning._runner import WORKER, read_done, run_scenes, settings_key
 
-__all__ = ["add_arguments", "run", "evaluate_push_plans", "summarise", "breakdown", "write_report"]
+__all__ = ["add_arguments", "run", "evaluate_push_plans", "summarise", "breakdown", "write_report", "finished_rows"]
 
 #: the paper's Fig. 3 medians (coverage), for the report
 PAPER_MEDIANS = {("flow", "box"): 0.997, ("flow", "l_shape"): 0.984, ("direct", "box"): 0.966,
@@ -173,6 +173,22 @@ def legacy_settings(settings: dict) -> dict | None:
     if settings.get("model") != "plan" or "select" in settings or "shoot" in settings:
         return None
     return dict(settings, model="default")
+
+
+def finished_rows(path) -> tuple:
+    """``(settings, index -> row)`` of an evaluation's rows file (``OUT.scenes.jsonl``), finished or not: the
+    settings of its newest row (rows of an earlier spelling of them count too, as on resume) and the last row of
+    each finished scene (:func:`~warp_sdf.planning._runner.read_done`: an out-of-memory row is not a result).
+    ``(None, {})`` for a file without rows."""
+    from warp_sdf.planning._runner import read_rows
+
+    last = None
+    for _, last in read_rows(Path(path)):
+        pass
+    if last is None:
+        return None, {}
+    settings = last["settings"]
+    return settings, read_done(Path(path), last["key"], _legacy_keys(settings))
 
 
 def _legacy_keys(settings: dict) -> tuple:

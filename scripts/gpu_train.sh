@@ -180,7 +180,7 @@ case "$stage" in
     # of the card for its graph (WARP_SDF_GRAPH_MEMORY_GB, default 70 % of the card over the processes; the Jacobian then goes
     # in pieces of rows that fit, and a pass that still runs out splits in halves); expandable segments keep the
     # freed memory usable. FLAGS are passed on to eval push-plan, TAG goes into the names (e.g. TAG=-ablation
-    # FLAGS="--no-collision --no-contact")
+    # FLAGS="--no-collision --no-contact"); SEED (default 50, the Fig. 3 stream) another stream, named -sSEED
     export PYTORCH_CUDA_ALLOC_CONF=expandable_segments:True
     procs=${PLANNERS:-$(( $# * 2 * w ))}  # PLANNERS: all the planners on the card, where two runs share it
     card=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)  # MiB
@@ -188,9 +188,10 @@ case "$stage" in
     echo "$procs planners, graph budget $WARP_SDF_GRAPH_MEMORY_GB GB each"
     for model in "$@"; do
       for shape in box l_shape; do
-        name=${model}140${TAG:-}_$shape; f=/root/fig3/$name.json.scenes.jsonl
+        seed=${SEED:-50}; sx=; [ "$seed" = 50 ] || sx=-s$seed  # SEED: another scene stream (its own files)
+        name=${model}140${TAG:-}${sx}_$shape; f=/root/fig3/$name.json.scenes.jsonl
         [ -f "$f" ] || [ ! -f "$R/docs/fig3/h100/$name.json.scenes.jsonl" ] || cp "$R/docs/fig3/h100/$name.json.scenes.jsonl" "$f"
-        timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+        timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed "$seed" --shape $shape --device cuda \
           --workers $w --json "/root/fig3/$name.json" --no-progress --model $model --select violation ${FLAGS:-} \
           > "/root/fig3/$name.log" 2>&1 &
       done

@@ -640,7 +640,8 @@ def test_bench_counts_the_shooting_calls_that_fell_back_from_their_graph():
     asked for): the fallback warnings are counted, other warnings are not, and all are still shown."""
     import warnings
 
-    from warp_sdf.planning.bench import GRAPH_FALLBACK, count_graph_fallbacks
+    from warp_sdf.planning.bench import count_graph_fallbacks
+    from warp_sdf.planning.push import GRAPH_FALLBACK
 
     def planner(n):
         for _ in range(n):

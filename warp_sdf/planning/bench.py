@@ -43,16 +43,14 @@ def _split(plan) -> dict:
     return out
 
 
-#: the warning :func:`~warp_sdf.planning.push.shoot_push` gives where its CUDA graph could not be used
-GRAPH_FALLBACK = "CUDA graph capture failed"
-
-
 def count_graph_fallbacks(fn, *args, **kwargs) -> tuple:
     """``(fn(*args, **kwargs), n)``: n the :func:`~warp_sdf.planning.push.shoot_push` calls that fell back from
     their CUDA graph to eager steps during the call (their warnings are counted, every one of them; the caller's
     warning filters otherwise apply as they are, and what they let through is shown as usual), so that a benchmark
     that asked for graphs says whether it got them."""
     import warnings
+
+    from warp_sdf.planning.push import GRAPH_FALLBACK
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.filterwarnings("always", message=".*" + GRAPH_FALLBACK)

@@ -665,6 +665,10 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
     return out
 
 
+#: the words of the warning :func:`shoot_push` gives where its step's CUDA graph could not be used (bench plan counts them)
+GRAPH_FALLBACK = "CUDA graph capture failed"
+
+
 def _graphed_step(loss_of, off: torch.Tensor):
     """``loss_of(off)`` and its backward pass into ``off.grad``, captured as one CUDA graph: returns a function that
     replays it and gives the loss (a static tensor, rewritten by every replay; ``off.grad`` likewise, so it must not
@@ -697,7 +701,7 @@ def _graphed_step(loss_of, off: torch.Tensor):
     except Exception as e:  # e.g. an op that synchronises: eager steps are still right
         torch.cuda.set_stream(prev)  # a capture that fails in its end leaves its stream current
         off.grad = None
-        warnings.warn(f"shoot_push: CUDA graph capture failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+        warnings.warn(f"shoot_push: {GRAPH_FALLBACK} ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
                       "stepping eagerly", RuntimeWarning, stacklevel=3)
         return None
 

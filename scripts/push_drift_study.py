@@ -44,25 +44,20 @@ def pose_error(a, b) -> tuple:
     return 1000.0 * math.hypot(float(a[0]) - float(b[0]), float(a[1]) - float(b[1])), abs(d)
 
 
-def _execute(spec, dyn, scene, xy: np.ndarray):
-    """The model's open-loop execution of pusher paths ``xy (k, N, 2)`` (the observed start prepended):
-    ``(final object poses (k, 3), fit RMS (k, N))``."""
+def _pusher_poses(scene, xy: np.ndarray):
+    """``(k, N + 1, 3)`` world pusher poses of pusher paths ``xy (k, N, 2)`` (the observed start prepended)."""
     import torch
 
-    from warp_sdf.planning.push import rollout_push
-
-    k = xy.shape[0]
-    start = np.broadcast_to(np.asarray(scene.pusher_xy0, dtype=np.float64), (k, 1, 2))
+    start = np.broadcast_to(np.asarray(scene.pusher_xy0, dtype=np.float64), (xy.shape[0], 1, 2))
     path = np.concatenate([start, xy], axis=1)
-    poses = torch.zeros(k, path.shape[1], 3, dtype=torch.float64)
+    poses = torch.zeros(path.shape[0], path.shape[1], 3, dtype=torch.float64)
     poses[..., :2] = torch.from_numpy(path)
-    qo, rms = rollout_push(spec.problem, dyn, poses)
-    return qo[:, -1].double().cpu().numpy(), rms.double().cpu().numpy()
+    return poses
 
 
-def rechoose(settings: dict, r: dict, dyn, scene, cfg) -> dict:
+def rechoose(r: dict, dyn, scene, cfg) -> dict:
     """The rollout choice among the row's solved restarts, executed in Newton (see the module docstring)."""
-    from warp_sdf.planning.push import build_push_problem
+    from warp_sdf.planning.push import build_push_problem, execute_in_model
     from warp_sdf.planning.search import rollout_eligible, rollout_key
     from warp_sdf.sim import check as sim_check
 
@@ -72,8 +67,7 @@ def rechoose(settings: dict, r: dict, dyn, scene, cfg) -> dict:
     for c in r["candidates"]:
         xy = np.asarray(c["pusher_xy"], dtype=np.float64)
         spec = build_push_problem(scene, dyn, int(c["pushes"]), cfg)
-        final, _ = _execute(spec, dyn, scene, xy)
-        cov = np.array([scene.coverage(q) for q in final])
+        _, cov = execute_in_model(spec.problem, dyn, scene, _pusher_poses(scene, xy))
         for b in rollout_eligible(cov, c.get("violation_other"), cfg.select_slack):
             cands.append((*rollout_key(cov[b], c["violation"][b]), int(c["pushes"]), int(b), float(cov[b]), xy[b]))
     if not cands:  # none eligible: the rollout choice falls back to the least violating plan, the row's
@@ -87,15 +81,15 @@ def rechoose(settings: dict, r: dict, dyn, scene, cfg) -> dict:
 def scene_row(settings: dict, r: dict, dyn, again: bool = False) -> dict:
     """The drift / model split of one finished row (see the module docstring); ``again``: with :func:`rechoose`."""
     from warp_sdf.planning.evaluate import eval_scene, scene_config
-    from warp_sdf.planning.push import build_push_problem
+    from warp_sdf.planning.push import build_push_problem, rollout_push
 
     scene = eval_scene(settings, r["index"])
     cfg = scene_config(settings, dyn)
     t0 = time.perf_counter()
     xy = np.asarray(r["pusher_xy"], dtype=np.float64)  # (N, 2), the observed start not included
     spec = build_push_problem(scene, dyn, int(r["push_phases"]), cfg)
-    final, rms = _execute(spec, dyn, scene, xy[None])
-    model = final[0]
+    qo, rms = rollout_push(spec.problem, dyn, _pusher_poses(scene, xy[None]))  # the fits' RMS too
+    model = qo[0, -1].double().cpu().numpy()
     planned, newton = np.asarray(r["predicted_final_pose"]), np.asarray(r["simulated_final_pose"])
     drift, err = pose_error(planned, model), pose_error(model, newton)
     return {"index": int(r["index"]), "push_phases": int(r["push_phases"]), "violation": float(r["violation"]),
@@ -103,7 +97,7 @@ def scene_row(settings: dict, r: dict, dyn, again: bool = False) -> dict:
             "coverage_model": float(scene.coverage(model)), "drift_mm": drift[0], "drift_rad": drift[1],
             "model_mm": err[0], "model_rad": err[1], "planned_mm": pose_error(planned, newton)[0],
             "fit_rms_mm_max": 1000.0 * float(rms.max()),
-            **(rechoose(settings, r, dyn, scene, cfg) if again else {}), "seconds": time.perf_counter() - t0}
+            **(rechoose(r, dyn, scene, cfg) if again else {}), "seconds": time.perf_counter() - t0}
 
 
 def analyse(path: Path) -> None:

@@ -186,9 +186,9 @@ case "$stage" in
     card=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)  # MiB
     export WARP_SDF_GRAPH_MEMORY_GB=${WARP_SDF_GRAPH_MEMORY_GB:-$(python3 -c "print(round(0.7 * $card / 1024 / $procs, 2))")}
     echo "$procs planners, graph budget $WARP_SDF_GRAPH_MEMORY_GB GB each"
+    seed=${SEED:-50}; sx=; [ "$seed" = 50 ] || sx=-s$seed  # SEED: another scene stream (its own files)
     for model in "$@"; do
       for shape in box l_shape; do
-        seed=${SEED:-50}; sx=; [ "$seed" = 50 ] || sx=-s$seed  # SEED: another scene stream (its own files)
         name=${model}140${TAG:-}${sx}_$shape; f=/root/fig3/$name.json.scenes.jsonl
         [ -f "$f" ] || [ ! -f "$R/docs/fig3/h100/$name.json.scenes.jsonl" ] || cp "$R/docs/fig3/h100/$name.json.scenes.jsonl" "$f"
         timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed "$seed" --shape $shape --device cuda \
@@ -197,11 +197,11 @@ case "$stage" in
       done
     done
     ( for i in $(seq 1 $(( secs / 60 ))); do sleep 60
-        nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; done ) > "/root/fig3/smi${TAG:-}.log" 2>&1 &
+        nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader; done ) > "/root/fig3/smi${TAG:-}$sx.log" 2>&1 &
     smi=$!
     sleep 90; nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader
     for j in $(jobs -p); do [ "$j" = "$smi" ] || wait "$j" || true; done; kill $smi 2>/dev/null || true
-    cat "/root/fig3/smi${TAG:-}.log"; tail -n 3 /root/fig3/*140*_*.log; cp /root/fig3/*140*_* "$OUT/fig3/" 2>/dev/null
+    cat "/root/fig3/smi${TAG:-}$sx.log"; tail -n 3 /root/fig3/*140*_*.log; cp /root/fig3/*140*_* "$OUT/fig3/" 2>/dev/null
     wc -l /root/fig3/*140*_*.jsonl; grep -c OutOfMemory /root/fig3/*140*_*.jsonl || true
     ;;
   fig3bg)
@@ -209,14 +209,15 @@ case "$stage" in
     # waits and brings back the rows so far
     # (export WORKERS, FLAGS, TAG for them to reach it; the script runs from a copy, so that the next call's
     # re-sent tree cannot change it under the running bash)
-    # (one copy and log per TAG: runs of two TAGs side by side, see fig3both)
-    mkdir -p /root/fig3; shift; cp "$R/scripts/gpu_train.sh" "/root/fig3/gpu_train${TAG:-}.sh"
+    # (one copy and log per TAG and SEED: runs of two TAGs or seeds side by side, see fig3both)
+    sx=; [ "${SEED:-50}" = 50 ] || sx=-s$SEED; lx=${TAG:-}$sx
+    mkdir -p /root/fig3; shift; cp "$R/scripts/gpu_train.sh" "/root/fig3/gpu_train$lx.sh"
     # (a plain command in the background, not `cd ... && setsid ... &`: that backgrounds a subshell which keeps
     # this call's stdout open until the run ends, so `fig3both ... | tail` waited for the whole run, 2026-12-24)
     cd "$R" || exit 1
-    OUT=/root/fig3/out setsid nohup bash "/root/fig3/gpu_train${TAG:-}.sh" fig3paper "$@" \
-      > "/root/fig3/run${TAG:-}.out" 2>&1 < /dev/null &
-    sleep 30; cat "/root/fig3/run${TAG:-}.out"
+    OUT=/root/fig3/out setsid nohup bash "/root/fig3/gpu_train$lx.sh" fig3paper "$@" \
+      > "/root/fig3/run$lx.out" 2>&1 < /dev/null &
+    sleep 30; cat "/root/fig3/run$lx.out"
     ;;
   fig3both)
     # the Fig. 3 run and its ablation (TAG=-ablation, no H_coll / H_PoC) side by side in the background: WORKERS

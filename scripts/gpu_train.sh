@@ -3,11 +3,11 @@
 #
 # Before: ../shared/scripts/split-warp-wheel.sh here, and the wheels of trimesh, rtree,
 # newton and tqdm (cp312, `pip download --no-deps`). The tree itself travels with every call
-# (13 MB), so the Warp wheel is re-split into four parts of 40 MiB (.whl/a-d: join the three
-# parts, `split -b 40M`, part-aa..ad), the other wheels into .whl/d; then four device calls
-# carrying .whl/a, .whl/b, .whl/c, .whl/d in turn, each copying its part into /root/w.
+# (24 MB at 328e772) and one call carries at most 64 MiB with it, so the Warp wheel is re-split into four parts of
+# 36 MiB (.whl/a-d: join the parts, `split -b 37748736`, part-aa..ad), the other wheels into .whl/d; then four
+# device calls carrying .whl/a, .whl/b, .whl/c, .whl/d in turn, each copying its part into /root/w.
 #
-# .whl/d also carries tree.tar (`git archive HEAD`) and COMMIT: the tree is installed from
+# .whl/e carries tree.tar (`git archive HEAD`) and COMMIT (with the newton wheel; then `install`): the tree is installed from
 # that commit, not from the working copy (which may hold a colleague's edit in progress).
 #
 # Usage there (each stage fits one 10-minute call; state stays in /root between calls):

@@ -510,6 +510,42 @@ def test_a_shot_plan_reports_its_own_constraints():
     np.testing.assert_allclose(node.object_pose[b, -1], node.rollout_pose[b, -1], atol=1e-5)
 
 
+def test_shooting_keeps_a_solution_whose_shot_plan_violates(monkeypatch):
+    """A restart that is a solution already (feasible, the model's execution in the goal) is not traded for a shot
+    path whose plan breaks problem (2)'s terms, however much the model's coverage rises; without the rule
+    (shot_lost_solution patched to keep nothing) the same node loses its solution. The shooting here is patched
+    to end the pusher inside the object and the second execution to report full coverage: the rule, not the
+    shooting, is under test."""
+    from warp_sdf.planning import push as PP
+
+    cfg = _config(max_push_phases=1, select="rollout", shoot_iterations=2, shoot_keep=4)
+    scene = _scene(goal_x=0.08)  # restart 2 is feasible and its execution ends wholly in the goal
+    stub = PushAlongStub(cfg.grid())
+    real_exec = PP.execute_in_model
+    calls = []
+
+    def execute(problem, dynamics, scene, pusher_poses):
+        qo, cov = real_exec(problem, dynamics, scene, pusher_poses)
+        calls.append(len(cov))
+        return qo, (np.minimum(cov, 0.97) if len(calls) == 1 else np.ones_like(cov))
+
+    def shoot(problem, dynamics, scene, pusher_poses, *args, **kwargs):
+        out = pusher_poses.clone()
+        out[:, -1, :2] = torch.as_tensor(scene.object_pose0[:2], dtype=out.dtype)
+        return out
+
+    monkeypatch.setattr(PP, "execute_in_model", execute)
+    monkeypatch.setattr(PP, "shoot_push", shoot)
+    node = solve_push_node(scene, stub, 1, cfg)
+    assert node.feasible and node.best == 2 and not node.shot[2]
+    assert node.rollout_coverage[2] == pytest.approx(0.97) and node.timing["shot_kept_seed"] >= 1
+    assert node.violation[2] <= cfg.solver.violation_tol
+    calls.clear()
+    monkeypatch.setattr(PP, "shot_lost_solution", lambda shot, *a: np.zeros_like(shot, dtype=bool))
+    old = solve_push_node(scene, stub, 1, cfg)
+    assert old.shot[2] and not old.feasible and old.violation[2] > 10 * cfg.solver.violation_tol
+
+
 def test_search_expands_only_feasible_prefixes():
     from types import SimpleNamespace as N
 

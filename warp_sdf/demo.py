@@ -1,6 +1,6 @@
 """``warp-sdf demo``: the main job, right after install.
 
-On a built-in scene (an L-shaped object 18 cm from its goal, turned away from it), with the
+On a built-in scene (an L-shaped object farther from its goal than one push carries it), with the
 commands' planner (the shipped F_rigid with its step supervised, the plan chosen by the model's own
 execution, 30 shooting steps: ``commands.DEFAULT_SELECT`` / ``DEFAULT_SHOOT``; ``--model plan
 --select violation`` is the paper's): plan on the CPU (the phase search, 20 restarts, the learned
@@ -27,10 +27,11 @@ from pathlib import Path
 __all__ = ["DEMO_SCENE", "demo_scene", "add_arguments", "run"]
 
 #: The built-in scene (JSON of :func:`warp_sdf.planning.scenes.push_scene_from_dict`): an
-#: L-shaped block 18 cm from its goal, turned 137 degrees from the pose the goal suits it in:
-#: scene 3 of the evaluation stream seed 50 (L-shapes). The commands' planner solves it with one push
-#: phase (feasible, 98.6 % coverage in Newton, 29 s on 2 CPU cores, 2026-12-18); the paper's planner
-#: (``--model plan --select violation``) with two (100 %, infeasible at 1.01x its tolerances, 192 s).
+#: L-shaped block 31.5 cm from the centre of its goal square (half side 9 cm; the block of scene 3 of the
+#: evaluation stream seed 50, L-shapes, turned 2.9 degrees): farther than one push phase carries it (10 steps
+#: of at most 2.4 cm), so the commands' planner finds no one-push plan and solves it with two pushes and a
+#: free phase between them (2026-12-24, 2 CPU cores: one push infeasible, two pushes feasible at 0.89x their
+#: tolerances, 100 % coverage in Newton, ~110 s of planning).
 DEMO_SCENE = {
     "format": "warp-sdf-push-scene",
     "format_version": 1,
@@ -38,9 +39,9 @@ DEMO_SCENE = {
                                             "arm_x": 0.03350006008584827, "arm_y": 0.0604713682590772},
               "height": 0.05446510061127169},
     "pusher_radius": 0.020632204174002314,
-    "object_pose0": [-0.06622074588170616, -0.008275361949952292, 2.3991965186169413],
-    "pusher_xy0": [-0.18856796226544223, 0.04784584742503043],
-    "goal": {"center": [0.11550537768451337, -0.007910262099976782], "half_extent": 0.075},
+    "object_pose0": [-0.115, 0.0, 0.05],
+    "pusher_xy0": [-0.21, 0.02],
+    "goal": {"center": [0.2, 0.0], "half_extent": 0.09},
     "table_half_extent": 0.3,
 }
 

@@ -55,6 +55,9 @@ def _settings(args) -> dict:
         out["select"] = select  # likewise only when not the paper's rule
     if shoot:
         out["shoot"] = shoot
+        # a solution is not traded for a shot plan that is not one (push.shot_lost_solution, 2026-12-24): rows of
+        # the earlier shooting do not resume under it
+        out["shoot_keeps_solutions"] = True
     fewer = prefer_fewer(args, select)
     if fewer:
         out["prefer_fewer"] = fewer  # only when set: earlier rows keep their settings (and resume)

@@ -165,7 +165,8 @@ class PushConfig:
         shoot_iterations, shoot_keep: with ``select="rollout"`` and iterations > 0, the
             ``shoot_keep`` restarts of a node whose model execution covers the goal best are
             improved by :func:`shoot_push` (single shooting through the model) and kept where
-            their execution then covers more of the goal; 0: off.
+            their execution then covers more of the goal, unless the restart was a solution and
+            its shot plan is not (:func:`shot_lost_solution`); 0: off.
         jacobian: how every stage's solver takes its Jacobians
             (:meth:`~warp_sdf.planning.problem.TrajectoryProblem.solve`): ``"groups"`` (one
             backward pass per residual group), ``"replicated"`` (one forward and one backward
@@ -747,6 +748,18 @@ def _timing(runs) -> dict:
     return out
 
 
+def shot_lost_solution(shot: np.ndarray, seed_violation: np.ndarray, seed_coverage: np.ndarray,
+                       shot_violation: np.ndarray, tol: float, min_coverage: float) -> np.ndarray:
+    """``(B,)`` the shot restarts that were solutions before shooting (violation within ``tol``, the model's
+    execution covering at least ``min_coverage``) and are not after it (their shot plan's terms, evaluated with
+    the model's execution as the object's path, above ``tol``): these keep their seed. Shooting raises the
+    model's coverage, but a plan that meets every constraint of problem (2) is not traded for one that does
+    not (before 2026-12-24 it was, on any rise of coverage, e.g. 0.9998 to 1.0, and the node then reported
+    the shot plan's collision as infeasible)."""
+    seed_ok = (np.asarray(seed_violation) <= tol) & (np.nan_to_num(np.asarray(seed_coverage), nan=-1.0) >= min_coverage)
+    return np.asarray(shot, dtype=bool) & seed_ok & ~(np.asarray(shot_violation) <= tol)
+
+
 def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, config: PushConfig | None = None,
                     device: str = "cpu", progress: Optional[Callable[[dict], None]] = None,
                     judge: Dynamics | None = None) -> NodeResult:
@@ -822,6 +835,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     shot = np.zeros(B, dtype=bool)
     pusher_out = poses["pusher"]
     timing_shoot = 0.0
+    shot_kept_seed = 0
     judge_cov = None
     if cfg.rollout_check:
         # the feasible restarts executed open loop in the model: their coverage of the goal
@@ -841,6 +855,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                                     cfg, iterations=cfg.shoot_iterations)
                 qo, cov = execute_in_model(spec.problem, dynamics, scene, shot_p)
                 pusher_out = pusher_out.clone()
+                seed_cov, seed_pose = rollout_cov.copy(), rollout_pose.copy()
                 for j, r in enumerate(rows):
                     c = cov[j]
                     if c > rollout_cov[r]:
@@ -851,14 +866,25 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             if shot.any():
                 # a shot restart's plan is its new pusher path with the model's execution as the object's
                 # path: problem (2)'s terms evaluated there, so its constraints and verdict are its own
+                x_seed, seeded, seed_violation = x, other, violation
                 obj_w = poses["object"].detach().clone()
                 obj_w[torch.as_tensor(np.nonzero(shot)[0])] = torch.as_tensor(
                     rollout_pose[shot], dtype=obj_w.dtype, device=obj_w.device)
                 p0o, p0p = spec.problem.body("object").pose0, spec.problem.body("pusher").pose0
                 x = spec.problem.pack({"object": (obj_w[:, 1:] - p0o.to(obj_w)).double(),
                                        "pusher": (pusher_out[:, 1:] - p0p.to(pusher_out)).double()}).to(x.dtype)
-                seeded = other
                 values, poses, term_max, violation, no_goal, other, cost_t = evaluate(x)
+                # a restart that was a solution already (feasible, its execution in the goal) keeps its seed
+                # where the shot path would not be one (its plan's terms above their tolerances)
+                lost = shot_lost_solution(shot, seed_violation, seed_cov, violation, tol, cfg.rollout_min_coverage)
+                if lost.any():
+                    back = torch.as_tensor(np.nonzero(lost)[0], device=x.device)
+                    x = x.clone()
+                    x[back] = x_seed[back]
+                    rollout_cov[lost], rollout_pose[lost] = seed_cov[lost], seed_pose[lost]
+                    shot &= ~lost
+                    values, poses, term_max, violation, no_goal, other, cost_t = evaluate(x)
+                shot_kept_seed = int(lost.sum())
                 # the choice among restarts still filters a shot one by its seed's collision, contact and step
                 # terms (the shooting objective keeps collision and step limits itself; contact along a
                 # model execution is not required of it)
@@ -914,6 +940,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     timing = _timing(timings)
     timing["rollout_s"] = timing_rollout
     timing["shoot_s"] = timing_shoot
+    timing["shot_kept_seed"] = shot_kept_seed
     if judge is not None:
         timing["judge_s"] = timing_judge
     return NodeResult(phases=spec.phases, best=best, feasible=feasible,

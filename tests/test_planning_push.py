@@ -541,6 +541,11 @@ def test_shooting_keeps_a_solution_whose_shot_plan_violates(monkeypatch):
     assert node.rollout_coverage[2] == pytest.approx(0.97) and node.timing["shot_kept_seed"] >= 1
     assert node.violation[2] <= cfg.solver.violation_tol
     calls.clear()
+    from warp_sdf.planning.evaluate import candidates  # the rows of eval push-plan say so
+
+    cands = json.loads(json.dumps(candidates(plan_push(scene, stub, cfg))))
+    assert cands[0]["shot_kept_seed"] == node.timing["shot_kept_seed"] and not cands[0]["shot"][2]
+    calls.clear()
     monkeypatch.setattr(PP, "shot_lost_solution", lambda shot, *a: np.zeros_like(shot, dtype=bool))
     old = solve_push_node(scene, stub, 1, cfg)
     assert old.shot[2] and not old.feasible and old.violation[2] > 10 * cfg.solver.violation_tol

@@ -149,13 +149,18 @@ def candidates(plan) -> list:
     """Every restart of every node of ``plan``, for studies of the choice among them without replanning:
     per node its push count and, per restart, the violation, the violation of the terms other than H_F
     and H_g (the rollout choice's filter), the model's execution coverage and final pose (None: not
-    executed) and the pusher path (0.01 mm)."""
+    executed), which restarts are shot paths (``shot``, where any) and how many shot paths gave way to the
+    solution they were shot from (``shot_kept_seed``, where any), and the pusher path (0.01 mm)."""
     out = []
     for node, c in zip(plan.nodes, plan.candidates):
         pose = [None if not np.all(np.isfinite(p)) else [float(v) for v in p] for p in c["rollout_final_pose"]]
         out.append({"pushes": len(node["phases"]) // 2, "feasible": node["feasible"], "violation": node["violation"],
                     "violation_other": node.get("violation_other"), "rollout_coverage": node["rollout_coverage"],
                     **({"judge_coverage": node["judge_coverage"]} if "judge_coverage" in node else {}),
+                    # which restarts are shot paths, and how many shot paths gave way to their seed (a solution)
+                    **({"shot": node["shot"]} if "shot" in node else {}),
+                    **({"shot_kept_seed": int(node["timing"]["shot_kept_seed"])}
+                       if node.get("timing", {}).get("shot_kept_seed") else {}),
                     "rollout_final_pose": pose,
                     "pusher_xy": np.round(np.asarray(c["pusher_xy"], dtype=np.float64), 5).tolist()})
     return out

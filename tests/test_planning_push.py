@@ -512,24 +512,31 @@ def test_a_shot_plan_reports_its_own_constraints():
 
 def test_shooting_keeps_a_solution_whose_shot_plan_violates(monkeypatch):
     """A restart that is a solution already (feasible, the model's execution in the goal) is not traded for a shot
-    path whose plan breaks problem (2)'s terms, however much the model's coverage rises; without the rule
-    (shot_lost_solution patched to keep nothing) the same node loses its solution. The shooting here is patched
-    to end the pusher inside the object and the second execution to report full coverage: the rule, not the
-    shooting, is under test."""
+    path whose plan breaks problem (2)'s terms, however much the model's coverage rises: it keeps its seed exactly
+    (path, the model's execution, its filter); under the rule before (``shoot_keeps_solutions=False``) the same
+    restart loses its solution. The shooting here is patched to end the pusher inside the object and the
+    execution of the shot paths to report full coverage: the rule, not the shooting, is under test."""
+    import dataclasses
+
     from warp_sdf.planning import push as PP
+    from warp_sdf.planning.evaluate import candidates
 
     cfg = _config(max_push_phases=1, select="rollout", shoot_iterations=2, shoot_keep=4)
     scene = _scene(goal_x=0.08)  # restart 2 is feasible and its execution ends wholly in the goal
     stub = PushAlongStub(cfg.grid())
     real_exec = PP.execute_in_model
-    calls = []
+    state = {"shot": False, "seeds": None, "first": None}
 
     def execute(problem, dynamics, scene, pusher_poses):
         qo, cov = real_exec(problem, dynamics, scene, pusher_poses)
-        calls.append(len(cov))
-        return qo, (np.minimum(cov, 0.97) if len(calls) == 1 else np.ones_like(cov))
+        if state["shot"]:  # the shot paths
+            return qo, np.ones_like(cov)
+        if state["first"] is None:
+            state["first"] = qo
+        return qo, np.minimum(cov, 0.97)  # the seeds: solutions, but short of full coverage
 
     def shoot(problem, dynamics, scene, pusher_poses, *args, **kwargs):
+        state["shot"], state["seeds"] = True, pusher_poses.detach().clone()
         out = pusher_poses.clone()
         out[:, -1, :2] = torch.as_tensor(scene.object_pose0[:2], dtype=out.dtype)
         return out
@@ -537,18 +544,41 @@ def test_shooting_keeps_a_solution_whose_shot_plan_violates(monkeypatch):
     monkeypatch.setattr(PP, "execute_in_model", execute)
     monkeypatch.setattr(PP, "shoot_push", shoot)
     node = solve_push_node(scene, stub, 1, cfg)
-    assert node.feasible and node.best == 2 and not node.shot[2]
-    assert node.rollout_coverage[2] == pytest.approx(0.97) and node.timing["shot_kept_seed"] >= 1
-    assert node.violation[2] <= cfg.solver.violation_tol
-    calls.clear()
-    from warp_sdf.planning.evaluate import candidates  # the rows of eval push-plan say so
+    tol = cfg.solver.violation_tol
+    assert state["shot"] and node.feasible and node.timing["shot_kept_seed"] >= 1
+    assert node.violation[2] <= tol and not node.shot[2] and node.violation_other[2] <= cfg.select_slack
+    assert node.rollout_coverage[2] == pytest.approx(0.97)
+    np.testing.assert_allclose(node.rollout_pose[2], state["first"][2])  # the seed's own execution
+    seeds = state["seeds"].double().numpy()
+    assert np.abs(seeds[:, :, :2] - node.pusher_xy[2][None]).max(axis=(1, 2)).min() <= 1e-5  # the seed's path
+    state.update(shot=False, first=None)
+    cands = json.loads(json.dumps(candidates(plan_push(scene, stub, cfg))))  # the rows of eval push-plan say so
+    assert cands[0]["shot_kept_seed"] == node.timing["shot_kept_seed"]
+    assert not cands[0].get("shot", [False] * len(node.violation))[2]
+    state.update(shot=False, first=None)
+    judged = solve_push_node(scene, stub, 1, cfg, judge=PushAlongStub(cfg.grid()))  # the check reads a judge too
+    assert judged.feasible and not judged.shot[2] and judged.timing["shot_kept_seed"] >= 1
+    state.update(shot=False, first=None)
+    old = solve_push_node(scene, stub, 1, dataclasses.replace(cfg, shoot_keeps_solutions=False))
+    assert old.shot[2] and old.violation[2] > 10 * tol and old.timing["shot_kept_seed"] == 0
 
-    cands = json.loads(json.dumps(candidates(plan_push(scene, stub, cfg))))
-    assert cands[0]["shot_kept_seed"] == node.timing["shot_kept_seed"] and not cands[0]["shot"][2]
-    calls.clear()
-    monkeypatch.setattr(PP, "shot_lost_solution", lambda shot, *a: np.zeros_like(shot, dtype=bool))
-    old = solve_push_node(scene, stub, 1, cfg)
-    assert old.shot[2] and not old.feasible and old.violation[2] > 10 * cfg.solver.violation_tol
+
+def test_shot_lost_solution_reads_the_checked_coverages():
+    """The rule on its own: a solution is lost where the shot plan's terms or its checked coverage (with a judge,
+    the lower of the two models') fall short; a seed that was no solution is never "lost"; rows not shot never."""
+    from warp_sdf.planning.evaluate import scene_config
+    from warp_sdf.planning.push import shot_lost_solution
+
+    shot = np.array([True, True, True, True, False])
+    seed_v, seed_c = np.array([0.5, 0.5, 1.5, 0.5, 0.5]), np.array([0.97, 0.97, 0.97, 0.9, 0.97])
+    shot_v, shot_c = np.array([3.0, 0.5, 3.0, 3.0, 3.0]), np.array([1.0, 0.4, 1.0, 1.0, 1.0])  # row 1: a judge's 0.4
+    np.testing.assert_array_equal(shot_lost_solution(shot, seed_v, seed_c, shot_v, shot_c, 1.0, 0.95),
+                                  [True, True, False, False, False])
+    st = {"use_collision": True, "use_contact": True, "max_pushes": 2, "select": "rollout"}
+    stub = PushAlongStub(_config().grid())
+    assert scene_config({**st, "shoot": 30, "shoot_keeps_solutions": True}, stub).shoot_keeps_solutions
+    assert not scene_config({**st, "shoot": 30}, stub).shoot_keeps_solutions  # a row of the rule before
+    assert scene_config(st, stub).shoot_keeps_solutions
 
 
 def test_search_expands_only_feasible_prefixes():

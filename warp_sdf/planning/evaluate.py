@@ -110,6 +110,8 @@ def scene_config(settings: dict, dynamics):
     return config_for(dynamics, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
                       max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
                       shoot_iterations=int(settings.get("shoot", 0)),
+                      # rows of the shooting before 2026-12-24 replan with their own rule
+                      shoot_keeps_solutions=bool(settings.get("shoot_keeps_solutions", not settings.get("shoot"))),
                       prefer_fewer=float(settings.get("prefer_fewer", 0.0)),
                       outer_iterations=settings.get("outer_iterations"))
 
@@ -355,7 +357,7 @@ def _label(s: dict, short: bool = False) -> str:
     if st.get("select", "violation") != "violation":
         abl += f", {st['select']} choice"
     if st.get("shoot"):
-        abl += f", shoot {st['shoot']}"
+        abl += f", shoot {st['shoot']}" + ("" if st.get("shoot_keeps_solutions") else " (the rule before 2026-12-24)")
     if st.get("prefer_fewer"):
         abl += f", fewer pushes at {st['prefer_fewer']:g}"
     if st.get("outer_iterations"):

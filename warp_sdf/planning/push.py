@@ -166,7 +166,9 @@ class PushConfig:
             ``shoot_keep`` restarts of a node whose model execution covers the goal best are
             improved by :func:`shoot_push` (single shooting through the model) and kept where
             their execution then covers more of the goal, unless the restart was a solution and
-            its shot plan is not (:func:`shot_lost_solution`); 0: off.
+            its shot plan is not (:func:`shot_lost_solution`; ``shoot_keeps_solutions=False`` is the
+            rule before 2026-12-24, which kept the shot path on any rise of coverage, for replanning rows
+            made with it); 0: off.
         jacobian: how every stage's solver takes its Jacobians
             (:meth:`~warp_sdf.planning.problem.TrajectoryProblem.solve`): ``"groups"`` (one
             backward pass per residual group), ``"replicated"`` (one forward and one backward
@@ -227,6 +229,7 @@ class PushConfig:
     prefer_fewer: float = 0.0
     shoot_iterations: int = 0
     shoot_keep: int = 4
+    shoot_keeps_solutions: bool = True
     jacobian: str = "auto"
     cuda_graph: bool = True
     dtype: torch.dtype = torch.float32
@@ -749,15 +752,19 @@ def _timing(runs) -> dict:
 
 
 def shot_lost_solution(shot: np.ndarray, seed_violation: np.ndarray, seed_coverage: np.ndarray,
-                       shot_violation: np.ndarray, tol: float, min_coverage: float) -> np.ndarray:
-    """``(B,)`` the shot restarts that were solutions before shooting (violation within ``tol``, the model's
-    execution covering at least ``min_coverage``) and are not after it (their shot plan's terms, evaluated with
-    the model's execution as the object's path, above ``tol``): these keep their seed. Shooting raises the
-    model's coverage, but a plan that meets every constraint of problem (2) is not traded for one that does
-    not (before 2026-12-24 it was, on any rise of coverage, e.g. 0.9998 to 1.0, and the node then reported
-    the shot plan's collision as infeasible)."""
-    seed_ok = (np.asarray(seed_violation) <= tol) & (np.nan_to_num(np.asarray(seed_coverage), nan=-1.0) >= min_coverage)
-    return np.asarray(shot, dtype=bool) & seed_ok & ~(np.asarray(shot_violation) <= tol)
+                       shot_violation: np.ndarray, shot_coverage: np.ndarray, tol: float,
+                       min_coverage: float) -> np.ndarray:
+    """``(B,)`` the shot restarts that were solutions before shooting (violation within ``tol``, the checked
+    coverage at least ``min_coverage``) and are not after it (their shot plan's terms, evaluated with the
+    model's execution as the object's path, above ``tol``, or its checked coverage short): these keep their
+    seed. The coverages are what the rollout check reads (:func:`choice_coverage`: the model's, or the lower
+    of the model's and a judge's). Shooting raises the model's coverage, but a plan that meets every
+    constraint of problem (2) is not traded for one that does not (before 2026-12-24 it was, on any rise of
+    coverage, e.g. 0.9998 to 1.0, and the node then reported the shot plan's collision as infeasible)."""
+    def ok(violation, coverage):
+        return (np.asarray(violation) <= tol) & (np.nan_to_num(np.asarray(coverage), nan=-1.0) >= min_coverage)
+
+    return np.asarray(shot, dtype=bool) & ok(seed_violation, seed_coverage) & ~ok(shot_violation, shot_coverage)
 
 
 def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, config: PushConfig | None = None,
@@ -854,6 +861,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                 shot_p = shoot_push(spec.problem, dynamics, scene, pusher_out[idx], spec.phase_of_step, spec.phases,
                                     cfg, iterations=cfg.shoot_iterations)
                 qo, cov = execute_in_model(spec.problem, dynamics, scene, shot_p)
+                seed_pusher = pusher_out
                 pusher_out = pusher_out.clone()
                 seed_cov, seed_pose = rollout_cov.copy(), rollout_pose.copy()
                 for j, r in enumerate(rows):
@@ -876,7 +884,17 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
                 values, poses, term_max, violation, no_goal, other, cost_t = evaluate(x)
                 # a restart that was a solution already (feasible, its execution in the goal) keeps its seed
                 # where the shot path would not be one (its plan's terms above their tolerances)
-                lost = shot_lost_solution(shot, seed_violation, seed_cov, violation, tol, cfg.rollout_min_coverage)
+                seed_check, shot_check = seed_cov, rollout_cov
+                if judge is not None and cfg.shoot_keeps_solutions:
+                    # the check reads the judge's coverage too: it executes both paths of the shot restarts
+                    rs = np.nonzero(shot)[0]
+                    seed_j, shot_j = np.full(B, np.nan), np.full(B, np.nan)
+                    seed_j[rs] = execute_in_model(spec.problem, judge, scene, seed_pusher[torch.as_tensor(rs)])[1]
+                    shot_j[rs] = execute_in_model(spec.problem, judge, scene, pusher_out[torch.as_tensor(rs)])[1]
+                    seed_check, shot_check = choice_coverage(seed_cov, seed_j), choice_coverage(rollout_cov, shot_j)
+                lost = (shot_lost_solution(shot, seed_violation, seed_check, violation, shot_check, tol,
+                                           cfg.rollout_min_coverage)
+                        if cfg.shoot_keeps_solutions else np.zeros(B, dtype=bool))
                 if lost.any():
                     back = torch.as_tensor(np.nonzero(lost)[0], device=x.device)
                     x = x.clone()

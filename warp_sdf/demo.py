@@ -31,7 +31,7 @@ __all__ = ["DEMO_SCENE", "demo_scene", "add_arguments", "run"]
 #: evaluation stream seed 50, L-shapes, turned 2.9 degrees): farther than one push phase carries it (10 steps
 #: of at most 2.4 cm), so the commands' planner finds no one-push plan and solves it with two pushes and a
 #: free phase between them (2026-12-24, 2 CPU cores: one push infeasible, two pushes feasible at 0.89x their
-#: tolerances, 100 % coverage in Newton, ~110 s of planning).
+#: tolerances, 100 % coverage in Newton, 164 s of planning, 173 s in all).
 DEMO_SCENE = {
     "format": "warp-sdf-push-scene",
     "format_version": 1,

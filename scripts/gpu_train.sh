@@ -65,6 +65,8 @@ stage=${1:-install}
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
 export WARP_SDF_COMMIT=${WARP_SDF_COMMIT:-$(cat /root/w/COMMIT 2>/dev/null || echo unknown)}
 ws() { python3 -m warp_sdf.cli "$@"; }
+# the file-name suffix of SEED's scene stream (none for 50, the Fig. 3 stream): fig3paper's rows, fig3bg's logs
+seed_suffix() { [ "${SEED:-50}" = 50 ] || echo "-s$SEED"; }
 # the device has no rerun-sdk: training writes its curves to CSV only there (no .rrd)
 RR=$(python3 -c "import rerun" 2>/dev/null || echo --no-rerun)
 case "$stage" in
@@ -186,7 +188,7 @@ case "$stage" in
     card=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)  # MiB
     export WARP_SDF_GRAPH_MEMORY_GB=${WARP_SDF_GRAPH_MEMORY_GB:-$(python3 -c "print(round(0.7 * $card / 1024 / $procs, 2))")}
     echo "$procs planners, graph budget $WARP_SDF_GRAPH_MEMORY_GB GB each"
-    seed=${SEED:-50}; sx=; [ "$seed" = 50 ] || sx=-s$seed  # SEED: another scene stream (its own files)
+    seed=${SEED:-50}; sx=$(seed_suffix)  # SEED: another scene stream (its own files)
     for model in "$@"; do
       for shape in box l_shape; do
         name=${model}140${TAG:-}${sx}_$shape; f=/root/fig3/$name.json.scenes.jsonl
@@ -210,7 +212,7 @@ case "$stage" in
     # (export WORKERS, FLAGS, TAG for them to reach it; the script runs from a copy, so that the next call's
     # re-sent tree cannot change it under the running bash)
     # (one copy and log per TAG and SEED: runs of two TAGs or seeds side by side, see fig3both)
-    sx=; [ "${SEED:-50}" = 50 ] || sx=-s$SEED; lx=${TAG:-}$sx
+    lx=${TAG:-}$(seed_suffix)
     mkdir -p /root/fig3; shift; cp "$R/scripts/gpu_train.sh" "/root/fig3/gpu_train$lx.sh"
     # (a plain command in the background, not `cd ... && setsid ... &`: that backgrounds a subshell which keeps
     # this call's stdout open until the run ends, so `fig3both ... | tail` waited for the whole run, 2026-12-24)

@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     import torch
 
     from warp_sdf.planning import evaluate as E
+    from warp_sdf.planning._runner import read_rows
 
     settings, rows = E.finished_rows(args.rows)
     if settings is None or not settings.get("shoot") or not settings.get("shoot_keeps_solutions"):
@@ -48,9 +49,7 @@ def main(argv=None) -> int:
         return 2
     old = {k: v for k, v in settings.items() if k != "shoot_keeps_solutions"}
     out = Path(args.out)
-    done = set()
-    if out.exists():
-        done = {json.loads(line)["index"] for line in out.read_text().splitlines() if line.strip()}
+    done = {r["index"] for _, r in read_rows(out)} if out.exists() else set()  # a line cut by an interruption runs again
     torch.set_num_threads(int(args.threads))
     E.WORKER["model_name"] = "plan" if old["model"] == "default" else old["model"]
 

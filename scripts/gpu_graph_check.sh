@@ -4,7 +4,7 @@
 # 1. the CUDA test (shooting: graph vs eager; a fallback fails it), if pytest is there;
 # 2. scripts/cuda_graph_probe.py --part both (one shooting step, one Jacobian pass: eager vs replay; the
 #    Jacobian is not graphed in the planner, the probe says whether it could be);
-# 3. bench plan push on the card, eager (--no-cuda-graph) then graphed, the same scene(s), back to back.
+# 3. bench plan push on the card, eager (the default) then graphed (--cuda-graph), the same scene(s), back to back.
 # JSON to $OUT.
 set -u
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
@@ -16,7 +16,7 @@ else
 fi
 timeout 200 python3 scripts/cuda_graph_probe.py --part both --json "$OUT/probe.json" 2>&1 | grep -v "Converting a tensor\|Consider using\|loss_rel_err" | tail -5
 for mode in eager graph; do
-  flag=; [ $mode = eager ] && flag=--no-cuda-graph
+  flag=; [ $mode = graph ] && flag=--cuda-graph
   timeout 200 python3 -m warp_sdf.cli bench plan --task push --device cuda --scenes "$n" $flag \
     --json "$OUT/bench_plan_push_$mode.json" > "$OUT/bench_$mode.log" 2>&1
   grep -c "capture failed" "$OUT/bench_$mode.log" | sed "s/^/$mode: captures that fell back: /"; tail -$((n + 2)) "$OUT/bench_$mode.log"

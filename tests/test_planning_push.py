@@ -740,7 +740,7 @@ def test_bench_counts_the_shooting_calls_that_fell_back_from_their_graph():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
 @pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
 def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
-    """shoot_push with its step captured as a CUDA graph (the default on CUDA) and replayed gives the eager
+    """shoot_push with its step captured as a CUDA graph (opt-in: PushConfig.cuda_graph) and replayed gives the eager
     steps' path (float32: within rounding of the replays' reductions), and counts the replays' samples; a capture
     that falls back to eager steps fails the test (its warning is an error here)."""
     from warp_sdf.planning.push import shoot_push

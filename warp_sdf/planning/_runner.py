@@ -17,7 +17,7 @@ from typing import Callable
 
 from warp_sdf.errors import UsageError
 
-__all__ = ["settings_key", "read_rows", "read_done", "resource_failure", "run_scenes", "WORKER", "init_worker"]
+__all__ = ["settings_key", "read_rows", "read_done", "resource_failure", "device_error", "run_scenes", "WORKER", "init_worker"]
 
 #: per-process state of an evaluation's worker: ``model_name`` (set by :func:`init_worker`),
 #: and whatever the scene function caches there (its loaded model, an open dataset)
@@ -48,7 +48,7 @@ def release_device_memory() -> None:
 
     import torch
 
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
+    if torch.cuda.is_available() and torch.cuda.is_initialized() and not WORKER.get("device_lost"):
         gc.collect()
         try:
             torch.cuda.empty_cache()
@@ -71,15 +71,38 @@ def solve_then_release(solve: Callable[[tuple], dict], job: tuple) -> dict:
     ``resource_retries``)."""
     import time
 
+    if WORKER.get("device_lost"):  # every launch of this process fails now: not a result, the scene runs again later
+        return {"index": int(job[1]), "error": f"{DEVICE_LOST}: this worker's CUDA context was lost in an earlier "
+                f"scene ({WORKER['device_lost']}); the scene was not run"}
     for attempt in range(RESOURCE_RETRIES + 1):
         try:
             row = solve(job)
         finally:
             release_device_memory()
+        if device_error(row):  # a sticky error: retrying in this process would fail at once
+            WORKER["device_lost"] = str(row.get("error")).splitlines()[0][:160]
+            break
         if not resource_failure(row) or attempt == RESOURCE_RETRIES:
             break
         time.sleep(RESOURCE_BACKOFF_S * (attempt + 1))
     return dict(row, resource_retries=attempt) if attempt else row
+
+
+#: pools of fresh worker processes an evaluation runs at most, one after another, for the scenes that workers whose
+#: CUDA context was lost could not run (:func:`run_scenes`)
+DEVICE_ROUNDS = 3
+#: the error of the rows a worker gives, without running them, for scenes after its CUDA context was lost
+DEVICE_LOST = "DeviceLost"
+#: words of the errors after which a process's CUDA context is lost for good (every later launch fails:
+#: "sticky" errors); seen 2026-12-24 on an H200, the shooting's CUDA graph with F_flow
+STICKY_DEVICE_ERRORS = ("illegal memory access", "cudaErrorIllegalAddress", "unspecified launch failure",
+                        "misaligned address", "device-side assert", "CUDA error 700")
+
+
+def device_error(row: dict) -> bool:
+    """Whether a row records a sticky CUDA error (:data:`STICKY_DEVICE_ERRORS`) or a scene skipped after one."""
+    err = str(row.get("error") or "")
+    return err.startswith(DEVICE_LOST) or any(w.lower() in err.lower() for w in STICKY_DEVICE_ERRORS)
 
 
 def settings_key(settings: dict) -> str:
@@ -100,9 +123,11 @@ def read_rows(path: Path):
 
 def resource_failure(row: dict) -> bool:
     """Whether a row records a failure of the machine rather than of the scene (out of memory, e.g. a
-    card shared by too many workers): such a scene runs again on resume."""
+    card shared by too many workers; a lost CUDA context, :func:`device_error`): such a scene runs again on
+    resume."""
     err = str(row.get("error") or "")
-    return err.startswith(("OutOfMemoryError", "MemoryError")) or "out of memory" in err.lower()
+    return (err.startswith(("OutOfMemoryError", "MemoryError")) or "out of memory" in err.lower()
+            or device_error(row))
 
 
 def _last_rows(path: Path, key: str, also: tuple = ()) -> dict:
@@ -160,7 +185,8 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
         print(f"{desc}: {len(done)} scene(s) already in {rows_path}, {len(todo)} to go", file=sys.stderr)
     retried = sorted(i for i in last if i not in done)
     if retried:
-        print(f"{desc}: {len(retried)} scene(s) ran out of memory before and run again: {retried[:10]}"
+        print(f"{desc}: {len(retried)} scene(s) failed for want of the machine before (out of memory, a lost CUDA "
+              f"context) and run again: {retried[:10]}"
               f"{' ...' if len(retried) > 10 else ''}", file=sys.stderr)
     bar = None
     if progress and todo:
@@ -225,14 +251,27 @@ def run_scenes(settings: dict, indices, rows_path: Path, solve: Callable[[tuple]
             ctx = mp.get_context("spawn")
             from warp_sdf._signals import sigterm_as_interrupt
 
-            with sigterm_as_interrupt(), ctx.Pool(processes=min(workers, len(jobs)), initializer=init_worker,
-                                                  initargs=(model, threads or 1)) as pool:
-                for row in pool.imap_unordered(solve, jobs):
-                    record(row)
+            # a worker whose CUDA context is lost gives DeviceLost rows for the scenes it draws after (not run):
+            # those run again in a fresh pool, up to DEVICE_ROUNDS pools in all; the last pool's are recorded
+            for round_ in range(DEVICE_ROUNDS):
+                lost = []
+                with sigterm_as_interrupt(), ctx.Pool(processes=min(workers, len(jobs)), initializer=init_worker,
+                                                      initargs=(model, threads or 1)) as pool:
+                    for row in pool.imap_unordered(solve, jobs):
+                        if str(row.get("error") or "").startswith(DEVICE_LOST) and round_ + 1 < DEVICE_ROUNDS:
+                            lost.append(int(row["index"]))
+                        else:
+                            record(row)
+                if not lost:
+                    break
+                print(f"{desc}: {len(lost)} scene(s) were not run by a worker whose CUDA context was lost; "
+                      f"they run in fresh processes", file=sys.stderr)
+                jobs = [(settings, i) for i in sorted(lost)]
     finally:
         if bar is not None:
             bar.close()
     if failed:
-        print(f"{desc}: {len(failed)} scene(s) ran out of memory and are not in the summary: {sorted(failed)[:10]}"
+        print(f"{desc}: {len(failed)} scene(s) failed for want of the machine (out of memory, a lost CUDA context) "
+              f"and are not in the summary: {sorted(failed)[:10]}"
               f"{' ...' if len(failed) > 10 else ''}; run the same command again to retry them", file=sys.stderr)
     return done

@@ -64,7 +64,7 @@ def count_graph_fallbacks(fn, *args, **kwargs) -> tuple:
 
 def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
                progress: bool = True, select: str = "violation", shoot: int = 0, jacobian: str = "auto",
-               cuda_graph: bool = True) -> dict:
+               cuda_graph: bool = False) -> dict:
     """Wall time to plan one push scene (every node's restarts), split into network, kernels, backward, the
     model rollout check, shooting (``select="rollout"``, ``shoot`` > 0) and the rest of the solver;
     ``jacobian``, ``cuda_graph``: :attr:`~warp_sdf.planning.push.PushConfig.jacobian`, ``.cuda_graph``."""
@@ -167,12 +167,12 @@ def run(args) -> int:
         if args.starts is not None:
             raise UsageError("--starts places the hanging planner's starts: it goes with --task hang")
         results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=select, shoot=shoot,
-                              jacobian=args.jacobian or "auto", cuda_graph=not args.no_cuda_graph) for d in devices]
+                              jacobian=args.jacobian or "auto", cuda_graph=args.cuda_graph) for d in devices]
     else:
         if args.select is not None or args.shoot is not None:
             raise UsageError("--select and --shoot choose among push plans: they go with --task push")
-        if args.jacobian is not None or args.no_cuda_graph:
-            raise UsageError("--jacobian and --no-cuda-graph are the push planner's: they go with --task push")
+        if args.jacobian is not None or args.cuda_graph:
+            raise UsageError("--jacobian and --cuda-graph are the push planner's: they go with --task push")
         results = [bench_plan_hang(d.strip(), args.scenes, args.seed, args.model, starts=args.starts or "auto")
                    for d in devices]
     from warp_sdf.sim.storage import json_safe, source_revision

@@ -177,8 +177,9 @@ def add_jacobian_argument(parser: argparse.ArgumentParser) -> None:
                         help="how the solver takes its Jacobians: one backward pass per residual group (groups), one "
                              "forward and one backward pass for all groups (replicated), or auto: replicated on CUDA, "
                              "groups on the CPU (default: auto; the same Jacobian either way)")
-    parser.add_argument("--no-cuda-graph", action="store_true",
-                        help="on CUDA, step the shooting eagerly instead of replaying it as a CUDA graph (A/B)")
+    parser.add_argument("--cuda-graph", action="store_true",
+                        help="on CUDA, replay the shooting step as a CUDA graph instead of stepping it eagerly "
+                             "(experimental: verified with F_rigid only; with F_flow it broke the CUDA context)")
 
 
 def add_outer_iterations_argument(parser: argparse.ArgumentParser) -> None:
@@ -235,7 +236,7 @@ def config_from_args(args, dynamics):
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
                       use_contact=not args.no_contact, select=select, shoot_iterations=shoot,
                       prefer_fewer=prefer_fewer(args, select), jacobian=getattr(args, "jacobian", None) or "auto",
-                      cuda_graph=not getattr(args, "no_cuda_graph", False),
+                      cuda_graph=bool(getattr(args, "cuda_graph", False)),
                       outer_iterations=outer_iterations(args))
 
 

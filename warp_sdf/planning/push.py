@@ -176,9 +176,13 @@ class PushConfig:
             The same Jacobian either way.
         cuda_graph: on a CUDA device, :func:`shoot_push` captures its step (the model's open-loop execution
             and its backward pass, a chain of some thousands of small launches) once per call as a CUDA graph
-            and replays it (on an H200: 160 ms eager, 22 ms replayed, the same gradient to 1e-5,
-            ``scripts/cuda_graph_probe.py``). Off: eager. No effect on the CPU. (The solver's Jacobian is not
-            captured: a graph that outlives one call would hold pointers into the ops' caches, which evict.)
+            and replays it (on an H200, F_rigid: 160 ms eager, 22 ms replayed, the same gradient to 1e-5,
+            ``scripts/cuda_graph_probe.py``). **Off by default** (opt-in: ``--cuda-graph``): with F_flow at
+            140 x 140 on an H200 (20 planner processes, 2026-12-24) the replay check failed (gradient 1.3e-3 off
+            the eager step) and every process's CUDA context then died of an illegal memory access, in the
+            replays or in the eager steps after the fallback; verified only for F_rigid on one process. No
+            effect on the CPU. (The solver's Jacobian is not captured: a graph that outlives one call would
+            hold pointers into the ops' caches, which evict.)
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -231,7 +235,7 @@ class PushConfig:
     shoot_keep: int = 4
     shoot_keeps_solutions: bool = True
     jacobian: str = "auto"
-    cuda_graph: bool = True
+    cuda_graph: bool = False
     dtype: torch.dtype = torch.float32
 
     def __post_init__(self):

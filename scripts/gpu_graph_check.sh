@@ -17,7 +17,7 @@ fi
 timeout 200 python3 scripts/cuda_graph_probe.py --part both --json "$OUT/probe.json" 2>&1 | grep -v "Converting a tensor\|Consider using\|loss_rel_err" | tail -5
 for mode in eager graph; do
   flag=; [ $mode = graph ] && flag=--cuda-graph
-  timeout 200 python3 -m warp_sdf.cli bench plan --task push --device cuda --scenes "$n" $flag \
+  timeout 200 python3 -P -m warp_sdf.cli bench plan --task push --device cuda --scenes "$n" $flag \
     --json "$OUT/bench_plan_push_$mode.json" > "$OUT/bench_$mode.log" 2>&1
   grep -c "capture failed" "$OUT/bench_$mode.log" | sed "s/^/$mode: captures that fell back: /"; tail -$((n + 2)) "$OUT/bench_$mode.log"
 done

@@ -8,7 +8,10 @@
 # device calls carrying .whl/a, .whl/b, .whl/c, .whl/d in turn, each copying its part into /root/w.
 #
 # .whl/e carries tree.tar (`git archive HEAD`) and COMMIT (with the newton wheel; then `install`): the tree is installed from
-# that commit, not from the working copy (which may hold a colleague's edit in progress).
+# that commit, not from the working copy (which may hold a colleague's edit in progress). The commands run with
+# `python3 -P` (no working directory on sys.path), so the installed tree is what runs, and its rows' `source` says
+# COMMIT (WARP_SDF_COMMIT): the device's copy of the working tree carries a .git of an older HEAD (2026-12-24: rows
+# made by a70f873's files said 8940342, dirty), which `python3 -m` from the repository root would have reported.
 #
 # Usage there (each stage fits one 10-minute call; state stays in /root between calls):
 #   bash scripts/gpu_train.sh install                 # Warp + wheels + this tree into /root/site
@@ -64,7 +67,7 @@ R=$PWD
 stage=${1:-install}
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
 export WARP_SDF_COMMIT=${WARP_SDF_COMMIT:-$(cat /root/w/COMMIT 2>/dev/null || echo unknown)}
-ws() { python3 -m warp_sdf.cli "$@"; }
+ws() { python3 -P -m warp_sdf.cli "$@"; }
 # the file-name suffix of SEED's scene stream (none for 50, the Fig. 3 stream): fig3paper's rows, fig3bg's logs
 seed_suffix() { [ "${SEED:-50}" = 50 ] || echo "-s$SEED"; }
 # the device has no rerun-sdk: training writes its curves to CSV only there (no .rrd)
@@ -74,7 +77,7 @@ case "$stage" in
     bash "$R/scripts/gpu_train.sh" install
     ws datagen push --config paper --seed 1 --scenes 300 --out /root/data/push-eval --workers 15 --no-progress
     mkdir -p /root/logs
-    setsid nohup python3 -m warp_sdf.cli datagen push --config paper --seed 0 --out /root/data/push-s0 \
+    setsid nohup python3 -P -m warp_sdf.cli datagen push --config paper --seed 0 --out /root/data/push-s0 \
       --workers 14 --no-progress > /root/logs/datagen.log 2>&1 < /dev/null &
     for m in flow direct occupancy pointcloud; do
       ws train dynamics --data /root/data/push-eval --out /root/runs/smoke-$m --model $m --device cuda \
@@ -89,7 +92,7 @@ case "$stage" in
     for m in "$@"; do
       # "plan": the planning-time F_flow (70 x 70 model grid, narrow U-Net)
       if [ "$m" = plan ]; then kind="flow --grid-shape 70,70 --channels 12,24,32,48"; else kind=$m; fi
-      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $kind \
+      setsid nohup python3 -P -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $kind \
         --device cuda --max-steps "$steps" --time-limit "$secs" --no-progress --threads 2 $RR ${TRAIN_FLAGS:-} \
         > /root/logs/train-$m.log 2>&1 < /dev/null &
     done
@@ -126,7 +129,7 @@ case "$stage" in
       > /root/logs/datagen.log 2>&1
     tail -n 2 /root/logs/datagen.log
     for m in "$@"; do
-      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $m \
+      setsid nohup python3 -P -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$m --model $m \
         --grid-shape 70,70 --channels 12,24,32,48 --device cuda --max-steps 1000000 --time-limit "$secs" \
         --no-progress --threads 2 $RR > /root/logs/train-$m.log 2>&1 < /dev/null &
     done
@@ -146,7 +149,7 @@ case "$stage" in
     mkdir -p /root/fig3 "$OUT/fig3"; t0=$(date +%s)
     for shape in box l_shape; do
       left=$(( secs - ($(date +%s) - t0) )); [ "$left" -gt 20 ] || break
-      timeout "$left" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+      timeout "$left" python3 -P -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
         --workers "${WORKERS:-12}" --json /root/fig3/${name}_$shape.json --no-progress "$@" 2>&1 | tail -4 || true
     done
     cp /root/fig3/${name}_* "$OUT/fig3/" 2>/dev/null; wc -l /root/fig3/*.jsonl
@@ -154,10 +157,10 @@ case "$stage" in
   fig3pair)
     n=$2; secs=$3; mkdir -p /root/fig3 "$OUT/fig3"; w=$(( ${WORKERS:-16} / 4 )); [ "$w" -ge 1 ] || w=1
     for shape in box l_shape; do
-      timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+      timeout "$secs" python3 -P -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
         --workers $w --json /root/fig3/flow_$shape.json --no-progress --model plan --select violation \
         > /root/fig3/flow_$shape.log 2>&1 &
-      timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
+      timeout "$secs" python3 -P -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $shape --device cuda \
         --workers $w --json /root/fig3/rigidS_$shape.json --no-progress --model rigid --select rollout --shoot 30 \
         > /root/fig3/rigidS_$shape.log 2>&1 &
     done
@@ -169,7 +172,7 @@ case "$stage" in
     for shape in box l; do
       kind=$shape; [ "$shape" = l ] && kind=l_shape
       [ -f /root/fig3/flow_$shape.json.scenes.jsonl ] || cp "$R/docs/fig3/flow_$shape.json.scenes.jsonl" /root/fig3/
-      timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $kind --device cuda \
+      timeout "$secs" python3 -P -m warp_sdf.cli eval push-plan --scenes "$n" --seed 50 --shape $kind --device cuda \
         --workers $w --json /root/fig3/flow_$shape.json --no-progress --model plan --select violation \
         > /root/fig3/flow_$shape.log 2>&1 &
     done
@@ -193,7 +196,7 @@ case "$stage" in
       for shape in box l_shape; do
         name=${model}140${TAG:-}${sx}_$shape; f=/root/fig3/$name.json.scenes.jsonl
         [ -f "$f" ] || [ ! -f "$R/docs/fig3/h100/$name.json.scenes.jsonl" ] || cp "$R/docs/fig3/h100/$name.json.scenes.jsonl" "$f"
-        timeout "$secs" python3 -m warp_sdf.cli eval push-plan --scenes "$n" --seed "$seed" --shape $shape --device cuda \
+        timeout "$secs" python3 -P -m warp_sdf.cli eval push-plan --scenes "$n" --seed "$seed" --shape $shape --device cuda \
           --workers $w --json "/root/fig3/$name.json" --no-progress --model $model --select violation ${FLAGS:-} \
           > "/root/fig3/$name.log" 2>&1 &
       done
@@ -268,7 +271,7 @@ case "$stage" in
     echo "probe samples/s $sps, ${#models[@]} model(s) -> max-steps $steps each"
     for m in "${models[@]}"; do
       name=paper12; [ "$m" = flow ] || name=paper12-$m
-      setsid nohup python3 -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$name --model $m \
+      setsid nohup python3 -P -m warp_sdf.cli train dynamics --data /root/data/push-s0 --out /root/runs/$name --model $m \
         --device cuda --batch-size $bs --max-steps "$steps" --time-limit "$secs" --val-every ${VAL_EVERY:-2000} \
         --val-max-samples 512 --no-progress --threads 4 $RR ${TRAIN_FLAGS:-} > /root/logs/train-$name.log 2>&1 < /dev/null &
     done

@@ -402,3 +402,39 @@ def test_resume_runs_out_of_memory_scenes_again(tmp_path):
     assert sorted(done) == [0, 2, 3] and done[3]["coverage"] == 0.5
     assert resource_failure(rows[1]) and resource_failure(rows[3]) and not resource_failure(rows[2])
     assert not resource_failure(rows[0])
+
+
+def _load_script(name):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_shoot_exploit_study_reads_scenes_refuses_shot_rows_and_summarises(tmp_path, capsys):
+    """The shooting study (scripts/shoot_exploit_study.py): scene lists, rows of the rollout choice refused (their
+    candidates were shot already), and the summary counts the restarts where the planner would take the shot path
+    (the model's coverage rose) and Newton's coverage before and after on them."""
+    from warp_sdf.planning._runner import settings_key
+
+    study = _load_script("shoot_exploit_study")
+    assert study.parse_scenes("0-3,7, 9") == [0, 1, 2, 3, 7, 9]
+    st = {"seed": 53, "shape": "l_shape", "model": "flow", "use_collision": True, "use_contact": True,
+          "max_pushes": 2, "select": "rollout", "shoot": 30}
+    rows = tmp_path / "ev.json.scenes.jsonl"
+    rows.write_text(json.dumps({"index": 0, "coverage": 1.0, "key": settings_key(st), "settings": st}) + "\n")
+    with pytest.raises(SystemExit):
+        study.main(["--rows", str(rows), "--out", str(tmp_path / "s.jsonl")])
+    assert "shot already" in capsys.readouterr().err
+    out = tmp_path / "s.jsonl"
+    out.write_text(json.dumps({"index": 0, "pushes": 1, "restarts": [0, 1], "model_before": [0.8, 1.0],
+                               "model_after": [0.95, 1.0], "newton_before": [0.9, 1.0], "newton_after": [0.5, 1.0],
+                               "moved_mm": [3.0, 0.0], "seconds": 1.0}) + "\n")
+    assert study.main(["--out", str(out), "--analyse"]) == 0
+    text = capsys.readouterr().out
+    assert "2 restarts shot; the model's coverage rose on 1" in text
+    assert "where the planner takes the shot path (1): model 80.0 -> 95.0 % (mean), Newton 90.0 -> 50.0 %" in text
+    assert "seeds 100.0 %" in text and "with the shot paths 100.0 %" in text  # the best by the model: restart 1

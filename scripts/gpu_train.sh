@@ -58,6 +58,8 @@
 #   bash scripts/gpu_train.sh fig3both N SECS MODEL...  # fig3bg of the Fig. 3 run (WORKERS, default 3) and of its ablation
 #                                                     # (ABL_WORKERS, default 1; TAG=-ablation) side by side, one budget
 #   RUNS="TAG=FLAGS;..." bash scripts/gpu_train.sh fig3tags N SECS MODEL...  # fig3bg per entry of RUNS, side by side
+#   bash scripts/gpu_train.sh newtoncheck ROWS I,J [K]  # re-execute ROWS' plans I, J in Newton here: with CUDA hidden,
+#                                                     # visible, and after planning scene K on cuda in the same process
 #   bash scripts/gpu_train.sh fig3poll SECS           # wait up to SECS for it, then bring back its rows so far ($OUT/fig3.tgz)
 #                                                     # (note: a call's own command line holds what it names: kill
 #                                                     # with a pattern like "[w]arp_sdf", which does not match itself)
@@ -253,6 +255,18 @@ case "$stage" in
     (cd /root/fig3 && tar czf "$OUT/fig3.tgz" $(ls *140*_* smi*.log run*.out 2>/dev/null)) || true
     tail -n 2 /root/fig3/smi*.log 2>/dev/null || true; wc -l /root/fig3/*140*_*.jsonl 2>/dev/null || echo "no rows yet"
     pgrep -f "[w]arp_sdf.cli eval push-plan" > /dev/null && echo "still running" || { echo "done"; cat /root/fig3/run*.out; }
+    ;;
+  newtoncheck)
+    # does the card's Newton check reproduce this VM's? (docs/results.md, Fig. 3: rows planned on the cards did not)
+    rows=$2; idx=$3; first=${4:-}; mkdir -p "$OUT/newtoncheck"
+    CUDA_VISIBLE_DEVICES= python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" \
+      --out "$OUT/newtoncheck/no_cuda.jsonl" 2>&1 | grep -v "^Module\|took"
+    python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" \
+      --out "$OUT/newtoncheck/cuda_visible.jsonl" 2>&1 | grep -v "^Module\|took"
+    if [ -n "$first" ]; then
+      python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" --plan-first "$first" --device cuda \
+        --out "$OUT/newtoncheck/after_cuda_plan.jsonl" 2>&1 | grep -v "^Module\|took"
+    fi
     ;;
   paper12)
     secs=$2; shift 2; models=("${@:-flow}"); [ ${#models[@]} -gt 0 ] || models=(flow)

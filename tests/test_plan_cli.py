@@ -438,3 +438,26 @@ def test_shoot_exploit_study_reads_scenes_refuses_shot_rows_and_summarises(tmp_p
     assert "2 restarts shot; the model's coverage rose on 1" in text
     assert "where the planner takes the shot path (1): model 80.0 -> 95.0 % (mean), Newton 90.0 -> 50.0 %" in text
     assert "seeds 100.0 %" in text and "with the shot paths 100.0 %" in text  # the best by the model: restart 1
+
+
+def test_recheck_newton_reproduces_a_row_made_on_this_kind_of_machine(tmp_path, capsys):
+    """scripts/recheck_newton.py re-executes an evaluation row's plan in Newton: a row made on this CPU VM (seed 51's
+    first box, F_rigid, commit d4a37d7) reproduces its coverage and final pose; the summary counts agreement, and a
+    row whose stored pose is off is reported as apart (so the check can fail)."""
+    study = _load_script("recheck_newton")
+    src = Path(__file__).resolve().parents[1] / "docs" / "fig3" / "s51k_box.json.scenes.jsonl"
+    row = json.loads(src.read_text().splitlines()[0])
+    out = study.recheck_row(row)
+    assert abs(out["coverage_here"] - row["coverage"]) <= 0.01
+    assert out["pose_mm"] <= 2.0 and out["pose_rad"] <= 0.02
+    off = dict(out, index=1, coverage_row=0.5, pose_mm=40.0, pose_rad=0.5)
+    text = study.summarise([out, off])
+    assert "coverage within 1 point: 1 of 2; higher here 1, lower 0" in text
+    assert f"within 1 mm and 0.01 rad: {int(out['pose_mm'] <= 1.0 and out['pose_rad'] <= 0.01)}" in text
+    rows = tmp_path / "r.jsonl"
+    rows.write_text(json.dumps(row) + "\n")
+    res = tmp_path / "re.jsonl"
+    assert study.main(["--rows", str(rows), "--out", str(res)]) == 0  # resumable: a second call has nothing to do
+    assert study.main(["--rows", str(rows), "--out", str(res)]) == 0
+    assert len(res.read_text().splitlines()) == 1
+    assert "0 plan(s) to re-execute (1 in" in capsys.readouterr().err

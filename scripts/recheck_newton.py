@@ -1,0 +1,149 @@
+"""Re-execute an evaluation's chosen plans in this machine's Newton: does the check reproduce?
+
+``eval push-plan`` checks each plan open loop in Newton (CPU device) in the process that planned it and keeps
+the pusher path, the coverage and the simulated final pose in its row. This script runs the same check
+(:func:`warp_sdf.sim.check.check_push_plan`, the scene rebuilt from the row's settings) on the row's pusher path
+here and compares. Rows made on this machine reproduce to well under a point; a difference says the two
+machines' Newton executions differ (a package version, a build), which any number compared across them
+inherits.
+
+    python scripts/recheck_newton.py --rows docs/fig3/h100/flow140_l_shape.json.scenes.jsonl \
+        --out docs/fig3/h100/recheck/flow140_l_shape.jsonl
+    python scripts/recheck_newton.py --rows ... --out ... --analyse
+
+On a card, ``--plan-first I --device cuda`` first plans and checks scene I in this process as ``eval push-plan
+--device cuda`` does (the rows' settings and model), then re-executes the rows: whether the check depends on what
+the process did before it (a CUDA planner beside Newton on the CPU) or on the machine (run it also with
+``CUDA_VISIBLE_DEVICES=`` and no ``--plan-first``).
+
+One JSON line per scene (resumable): the row's and this machine's coverage and final pose, and where they part.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _read(path: Path) -> dict:
+    rows = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            rows[r["index"]] = r
+    return rows
+
+
+def recheck_row(r: dict) -> dict:
+    """The row's plan executed here: coverage, final pose and the pose difference to the row's."""
+    from warp_sdf.planning.evaluate import eval_scene
+    from warp_sdf.planning.push import PushConfig
+    from warp_sdf.sim import check as sim_check
+
+    settings = r["settings"]
+    scene = eval_scene(settings, r["index"])
+    dt = float(settings.get("dt") or PushConfig().dt)  # the planner's control step (the rows keep it if not 0.1 s)
+    t0 = time.perf_counter()
+    res = sim_check.check_push_plan(scene.check_dict(), np.asarray(r["pusher_xy"], dtype=np.float64),
+                                    pusher_xy0=scene.pusher_xy0, dt=dt)
+    a, b = np.asarray(r["simulated_final_pose"], dtype=np.float64), np.asarray(res.final_pose, dtype=np.float64)
+    dth = (b[2] - a[2] + math.pi) % (2 * math.pi) - math.pi
+    return {"index": int(r["index"]), "kind": r.get("kind"), "coverage_row": float(r["coverage"]),
+            "coverage_here": float(res.coverage), "pose_row": a.tolist(), "pose_here": b.tolist(),
+            "pose_mm": 1000.0 * float(np.hypot(*(b[:2] - a[:2]))), "pose_rad": abs(float(dth)),
+            "model_coverage": r.get("rollout_coverage"), "seconds": time.perf_counter() - t0}
+
+
+def plan_first(r: dict, device: str) -> dict:
+    """Plan and check the row's scene in this process, as the evaluation's worker does (its settings, model and
+    device): the check's coverage and final pose against the row's."""
+    from warp_sdf.planning.commands import load_model
+    from warp_sdf.planning.evaluate import eval_scene, scene_config
+    from warp_sdf.planning.pipeline import plan_and_check
+
+    settings = dict(r["settings"])
+    scene = eval_scene(settings, r["index"])
+    dyn = load_model(settings.get("model"), device)
+    out = plan_and_check(scene, dyn, scene_config(settings, dyn), model=dyn.describe(), device=device)
+    return {"index": int(r["index"]), "device": device, "coverage_row": float(r["coverage"]),
+            "coverage_planned_here": float(out.coverage), "pose_row": list(r["simulated_final_pose"]),
+            "pose_planned_here": [float(v) for v in out.check.final_pose],
+            "same_path": bool(np.shape(out.plan.pusher_xy) == np.shape(r["pusher_xy"]) and
+                              float(np.abs(np.asarray(out.plan.pusher_xy) - np.asarray(r["pusher_xy"])).max()) <= 1e-5)}
+
+
+def summarise(rows: list) -> str:
+    """A markdown table: the row's check against this machine's, per summary statistic."""
+    if not rows:
+        return "no rows"
+    c0 = np.array([r["coverage_row"] for r in rows])
+    c1 = np.array([r["coverage_here"] for r in rows])
+    mm = np.array([r["pose_mm"] for r in rows])
+    rad = np.array([r["pose_rad"] for r in rows])
+    lines = ["| check | scenes | median | mean | >= 95 % | < 90 % |", "|---|---:|---:|---:|---:|---:|"]
+    for name, c in (("the row's (where it was planned)", c0), ("this machine's", c1)):
+        lines.append(f"| {name} | {len(c)} | {100 * np.median(c):.1f} % | {100 * c.mean():.1f} % | "
+                     f"{int((c >= 0.95).sum())} | {int((c < 0.9).sum())} |")
+    agree = int((np.abs(c1 - c0) <= 0.01).sum())
+    lines.append("")
+    lines.append(f"coverage within 1 point: {agree} of {len(c0)}; higher here {int((c1 > c0 + 0.01).sum())}, lower "
+                 f"{int((c1 < c0 - 0.01).sum())}; final pose apart: median {np.median(mm):.1f} mm / "
+                 f"{np.median(rad):.3f} rad, max {mm.max():.1f} mm / {rad.max():.3f} rad; "
+                 f"within 1 mm and 0.01 rad: {int(((mm <= 1.0) & (rad <= 0.01)).sum())}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rows", required=True, type=Path, help="an eval push-plan OUT.scenes.jsonl")
+    ap.add_argument("--out", required=True, type=Path, help="the recheck's rows (JSON lines, resumable)")
+    ap.add_argument("--indices", default=None, help="only these scene indices (comma-separated)")
+    ap.add_argument("--analyse", action="store_true", help="only summarise --out")
+    ap.add_argument("--plan-first", type=int, default=None, metavar="I",
+                    help="first plan and check scene I in this process (its row's settings), then re-execute")
+    ap.add_argument("--device", default="cpu", help="the planner's torch device for --plan-first")
+    args = ap.parse_args(argv)
+    if args.analyse:
+        rows = [json.loads(l) for l in args.out.read_text().splitlines() if l.strip()]
+        print(summarise(rows))
+        return 0
+    if not args.rows.exists():
+        print(f"error: no rows at {args.rows}", file=sys.stderr)
+        return 2
+    rows = _read(args.rows)
+    todo = sorted(i for i, r in rows.items() if "error" not in r and "pusher_xy" in r)
+    if args.indices:
+        keep = {int(t) for t in args.indices.split(",")}
+        todo = [i for i in todo if i in keep]
+    done = set()
+    if args.out.exists():
+        done = {json.loads(l)["index"] for l in args.out.read_text().splitlines() if l.strip()}
+    todo = [i for i in todo if i not in done]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.plan_first is not None:
+        if args.plan_first not in rows:
+            print(f"error: no row for scene {args.plan_first} in {args.rows}", file=sys.stderr)
+            return 2
+        first = plan_first(rows[args.plan_first], args.device)
+        print(json.dumps(first), flush=True)
+    print(f"{len(todo)} plan(s) to re-execute ({len(done)} in {args.out})", file=sys.stderr)
+    for n, i in enumerate(todo, 1):
+        out = recheck_row(rows[i])
+        with args.out.open("a") as f:
+            f.write(json.dumps(out) + "\n")
+        print(f"  [{n}/{len(todo)}] scene {i}: row {100 * out['coverage_row']:.1f} %, here "
+              f"{100 * out['coverage_here']:.1f} %, poses {out['pose_mm']:.1f} mm / {out['pose_rad']:.3f} rad apart",
+              file=sys.stderr, flush=True)
+    rows = [json.loads(l) for l in args.out.read_text().splitlines() if l.strip()]
+    print(summarise(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -100,7 +100,7 @@ def scene_row(settings: dict, r: dict, dyn, again: bool = False) -> dict:
             **(rechoose(r, dyn, scene, cfg) if again else {}), "seconds": time.perf_counter() - t0}
 
 
-def analyse(path: Path) -> None:
+def analyse(path: Path, recheck: Path | None = None) -> None:
     last = {}
     for line in path.read_text().splitlines():
         if line.strip():
@@ -110,6 +110,19 @@ def analyse(path: Path) -> None:
     if not rows:
         print(f"{path}: no rows")
         return
+    if recheck is not None:
+        # the evaluation's own Newton coverages replaced by this machine's (scripts/recheck_newton.py): the paper's
+        # rule and the re-made choice (executed here) then compare on one Newton; scenes not rechecked are dropped
+        here = {}
+        for line in Path(recheck).read_text().splitlines():
+            if line.strip():
+                d = json.loads(line)
+                here[d["index"]] = d["coverage_here"]
+        rows = [dict(r, coverage_newton=here[r["index"]],
+                     **({"rechosen_coverage_newton": here[r["index"]]} if r.get("rechosen") == "unchanged" else {}))
+                for r in rows if r["index"] in here]
+        print(f"(Newton coverages: this machine's re-execution, {Path(recheck).name}; the pose errors are still "
+              f"against the rows' own check)")
     med = lambda k, rs: float(np.median([r[k] for r in rs])) if rs else float("nan")  # noqa: E731
     print(f"{path.name}: {len(rows)} scenes")
     print(f"  planned vs Newton: median {med('planned_mm', rows):.1f} mm")
@@ -146,10 +159,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rechoose", action="store_true",
                     help="also the rollout choice among the row's restarts, executed in Newton")
     ap.add_argument("--analyse", action="store_true", help="only summarise --out")
+    ap.add_argument("--recheck", default=None, type=Path,
+                    help="with --analyse: the rows' plans re-executed here (scripts/recheck_newton.py OUT)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.analyse:
-        analyse(out)
+        analyse(out, args.recheck)
         return 0
     if not args.rows:
         ap.error("--rows is needed unless --analyse")

@@ -101,11 +101,15 @@ def analyse(path: Path) -> None:
     skipped = 0
     for r in rows:
         c = r["candidates"]
-        rules["chosen (today's rule)"].append(r["coverage"])
+        # today's choice executed here where it is among the candidates (a row planned on another machine may
+        # have been checked by a Newton that differs: scripts/recheck_newton.py), else the row's own check
+        chosen = [e["newton"] for e in c if e.get("chosen")]
+        base = chosen[0] if chosen else r["coverage"]
+        rules["chosen (today's rule)"].append(base)
         if not c:
             skipped += 1
             for k in list(rules)[1:]:
-                rules[k].append(r["coverage"])
+                rules[k].append(base)
             continue
 
         def pick(score):

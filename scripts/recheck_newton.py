@@ -99,12 +99,31 @@ def summarise(rows: list) -> str:
     return "\n".join(lines)
 
 
+def paired(rows: list, other: list, name: str) -> str:
+    """This machine's coverages of two rechecks paired by scene (e.g. a planner and its ablation): better / worse
+    by more than a point, and the two-sided sign test."""
+    from math import comb
+
+    b = {r["index"]: r["coverage_here"] for r in other}
+    pairs = [(r["coverage_here"], b[r["index"]]) for r in rows if r["index"] in b]
+    if not pairs:
+        return f"no scene in common with {name}"
+    a, c = np.array(pairs).T
+    hi, lo = int((a > c + 0.01).sum()), int((a < c - 0.01).sum())
+    n, k = hi + lo, min(hi, lo)
+    p = min(1.0, 2 * sum(comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
+    return (f"paired with {name} on {len(pairs)} scenes: medians {100 * np.median(a):.1f} / {100 * np.median(c):.1f} %, "
+            f"means {100 * a.mean():.1f} / {100 * c.mean():.1f} %; higher on {hi}, lower on {lo} (sign test p = {p:.3g})")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rows", required=True, type=Path, help="an eval push-plan OUT.scenes.jsonl")
     ap.add_argument("--out", required=True, type=Path, help="the recheck's rows (JSON lines, resumable)")
     ap.add_argument("--indices", default=None, help="only these scene indices (comma-separated)")
     ap.add_argument("--analyse", action="store_true", help="only summarise --out")
+    ap.add_argument("--pair", default=None, type=Path, metavar="OTHER",
+                    help="with --analyse: pair this machine's coverages with another recheck's, scene by scene")
     ap.add_argument("--plan-first", type=int, default=None, metavar="I",
                     help="first plan and check scene I in this process (its row's settings), then re-execute")
     ap.add_argument("--device", default="cpu", help="the planner's torch device for --plan-first")
@@ -112,6 +131,9 @@ def main(argv=None) -> int:
     if args.analyse:
         rows = [json.loads(l) for l in args.out.read_text().splitlines() if l.strip()]
         print(summarise(rows))
+        if args.pair is not None:
+            other = [json.loads(l) for l in args.pair.read_text().splitlines() if l.strip()]
+            print(paired(rows, other, args.pair.name))
         return 0
     if not args.rows.exists():
         print(f"error: no rows at {args.rows}", file=sys.stderr)

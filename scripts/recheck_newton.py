@@ -154,6 +154,12 @@ def main(argv=None) -> int:
             return 2
         first = plan_first(rows[args.plan_first], args.device)
         print(json.dumps(first), flush=True)
+    from warp_sdf.sim.check import newton_probe
+
+    probe = newton_probe()
+    theirs = {tuple(r["newton_probe"]) for r in rows.values() if r.get("newton_probe")}
+    print(f"this machine's Newton probe {probe}; the rows' {sorted(theirs) if theirs else 'none (rows before the probe)'}"
+          + ("" if not theirs else ": the same" if theirs == {tuple(probe)} else ": DIFFERENT"), file=sys.stderr)
     print(f"{len(todo)} plan(s) to re-execute ({len(done)} in {args.out})", file=sys.stderr)
     for n, i in enumerate(todo, 1):
         out = recheck_row(rows[i])

@@ -199,6 +199,26 @@ def _get(scene, key, default=None):
     return getattr(scene, key, default)
 
 
+def newton_probe() -> list:
+    """The final pose ``[x, y, theta]`` of one fixed push executed in Newton with the check's physics.
+
+    A fingerprint of the Newton execution a process gets (an L-shape pushed off its centre for 12 steps of the
+    task's ``dt``: contact, sliding and a turn): the evaluation keeps it in every row, computed right after the
+    row's check, so rows made on two machines, or by two processes, say whether their checks can be compared
+    (``scripts/recheck_newton.py``: the plans of rows made on a card did not reproduce on the CPU VM).
+    Deterministic within one machine; a fraction of a second.
+    """
+    from warp_sdf import sim
+    from warp_sdf.sim.shapes import l_shape
+    from warp_sdf.sim.tasks import PushTask
+
+    task = PushTask()
+    path = np.stack([np.linspace(-0.0733, -0.0, 12), np.full(12, 0.03)], 1)
+    poses = sim.push_episode(l_shape(0.12, 0.10, 0.05, 0.04), 0.015, path, object_pose0=(0.0, 0.0, 0.0),
+                             dt=task.dt, friction=task.friction, pusher_xy0=(-0.08, 0.03), config=task.scene_config())
+    return [round(float(v), 7) for v in np.asarray(poses)[-1]]
+
+
 def check_push_plan(scene, pusher_xy_plan, *, goal=None, pusher_xy0=None, dt: float | None = None,
                     friction: float | None = None, task: PushTask | None = None, rec=None,
                     prefix: str = "check/push") -> PushCheckResult:

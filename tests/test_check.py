@@ -330,3 +330,22 @@ def test_an_obstacle_stops_the_object_in_newton_and_the_check_measures_clearance
     into = check_push_plan(scene, np.stack([np.linspace(-0.06, 0.12, 11)[1:], np.zeros(10)], 1), pusher_xy0=p0)
     assert into.pusher_clearance == pytest.approx(0.115 - 0.12 - 0.02) and into.obstacle_hit
     assert check_push_plan(dict(scene, obstacles=[]), path, pusher_xy0=p0).to_json().get("obstacle_hit") is None
+
+
+def test_newton_probe_is_deterministic_and_exercises_contact():
+    """The evaluation rows' Newton fingerprint: the same pose twice in one process (so two machines' probes can be
+    compared), after a push that moves and turns the object (a probe without contact would not tell executions
+    apart), and it changes with the physics (one more XPBD iteration moves it)."""
+    from warp_sdf.sim.check import newton_probe
+    from warp_sdf.sim.tasks import PushTask
+
+    a, b = newton_probe(), newton_probe()
+    assert a == b and len(a) == 3
+    assert np.hypot(a[0], a[1]) > 0.02 and abs(a[2]) > 0.1
+    orig = PushTask.scene_config
+    try:
+        PushTask.scene_config = lambda self, **o: orig(self, **{"iterations": 5, **o})
+        c = newton_probe()
+    finally:
+        PushTask.scene_config = orig
+    assert max(abs(x - y) for x, y in zip(a, c)) > 1e-5

@@ -158,6 +158,9 @@ def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
 
     assert row["source"] == source_revision()  # the commit that made the row
     assert [c["pushes"] for c in row["candidates"]] == [1] and len(row["candidates"][0]["pusher_xy"]) == 4
+    from warp_sdf.sim.check import newton_probe
+
+    assert row["newton_probe"] == newton_probe()  # the process's Newton fingerprint, the same here
     summary = json.loads(out.read_text())
     assert summary["scenes"] == 1 and summary["by_kind"]["box"]["scenes"] == 1
     # the kept candidates let the node-choice study score the scene without replanning

@@ -120,6 +120,7 @@ def _solve_scene(job: tuple) -> dict:
     """One scene: plan, execute, the JSON row (never raises for an unsolvable scene)."""
     settings, index = job
     from warp_sdf.planning.pipeline import plan_and_check
+    from warp_sdf.sim.check import newton_probe
 
     scene = eval_scene(settings, index)
     WORKER["device"] = settings.get("device", "cpu")
@@ -140,7 +141,10 @@ def _solve_scene(job: tuple) -> dict:
            "predicted_final_pose": p.predicted_final_pose.tolist(),
            "simulated_final_pose": out.check.final_pose.tolist(), "plan_seconds": out.plan_seconds,
            "check_seconds": out.check_seconds, "seconds": time.perf_counter() - t0,
-           "pusher_xy": p.pusher_xy.tolist(), "candidates": candidates(p)}
+           "pusher_xy": p.pusher_xy.tolist(), "candidates": candidates(p),
+           # this process's Newton, fingerprinted right after the check: rows from two machines compare only where
+           # their probes agree (scripts/recheck_newton.py)
+           "newton_probe": newton_probe()}
     if scene.obstacles:
         row.update(obstacles=[o.to_dict() for o in scene.obstacles], pusher_clearance=out.check.pusher_clearance,
                    object_in_obstacle=out.check.object_in_obstacle, obstacle_hit=out.check.obstacle_hit)

@@ -59,7 +59,9 @@
 #                                                     # (ABL_WORKERS, default 1; TAG=-ablation) side by side, one budget
 #   RUNS="TAG=FLAGS;..." bash scripts/gpu_train.sh fig3tags N SECS MODEL...  # fig3bg per entry of RUNS, side by side
 #   bash scripts/gpu_train.sh newtoncheck ROWS I,J [K]  # re-execute ROWS' plans I, J in Newton here: with CUDA hidden,
-#                                                     # visible, and after planning scene K on cuda in the same process
+#                                                     # visible, after one piece of the planner on cuda (kernels, model,
+#                                                     # model backward), and after planning scene K on cuda, each in its
+#                                                     # own process (compare with docs/fig3/h100/recheck/)
 #   bash scripts/gpu_train.sh fig3poll SECS           # wait up to SECS for it, then bring back its rows so far ($OUT/fig3.tgz)
 #                                                     # (note: a call's own command line holds what it names: kill
 #                                                     # with a pattern like "[w]arp_sdf", which does not match itself)
@@ -263,6 +265,10 @@ case "$stage" in
       --out "$OUT/newtoncheck/no_cuda.jsonl" 2>&1 | grep -v "^Module\|took"
     python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" \
       --out "$OUT/newtoncheck/cuda_visible.jsonl" 2>&1 | grep -v "^Module\|took"
+    for w in kernels model backward; do  # one piece of the planner on the card first, each in its own process
+      python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" --warm $w --device cuda \
+        --out "$OUT/newtoncheck/after_$w.jsonl" 2>&1 | grep -v "^Module\|took"
+    done
     if [ -n "$first" ]; then
       python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" --plan-first "$first" --device cuda \
         --out "$OUT/newtoncheck/after_cuda_plan.jsonl" 2>&1 | grep -v "^Module\|took"

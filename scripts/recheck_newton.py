@@ -78,6 +78,41 @@ def plan_first(r: dict, device: str) -> dict:
                               float(np.abs(np.asarray(out.plan.pusher_xy) - np.asarray(r["pusher_xy"])).max()) <= 1e-5)}
 
 
+WARM_STEPS = ("kernels", "model", "backward")
+
+
+def warm(step: str, settings: dict, device: str) -> str:
+    """One piece of what a planner does on ``device`` before its check, alone (to bisect which piece changes the
+    check): ``kernels``: the transform and collision kernels forward and backward; ``model``: the rows' model
+    loaded there and run forward; ``backward``: the model forward and backward through the transform kernel, as the
+    planner's inner step."""
+    import torch
+
+    import warp_sdf as ws
+    from warp_sdf.planning.commands import load_model
+
+    if step not in WARM_STEPS:
+        raise ValueError(f"unknown warm step {step!r} (one of {', '.join(WARM_STEPS)})")
+    grid = ws.Grid((-0.35, -0.35), (0.35, 0.35), (140, 140))
+    dyn = None if step == "kernels" else load_model(settings.get("model"), device)
+    g = dyn.grid if dyn is not None else grid
+    x = torch.linspace(g.lo[0], g.hi[0], g.shape[0], device=device)
+    y = torch.linspace(g.lo[1], g.hi[1], g.shape[1], device=device)
+    disc = (torch.stack(torch.meshgrid(x, y, indexing="ij"), -1).norm(dim=-1) - 0.05).float()
+    q = torch.tensor([[0.01, 0.02, 0.3], [0.03, -0.01, -0.2]], device=device, requires_grad=True)
+    moved = ws.transform(disc, g, q)
+    if step == "kernels":
+        loss = ws.collision(moved, moved.flip(0), g).sum()
+    elif step == "model":
+        with torch.no_grad():
+            loss = dyn(moved.detach(), moved.detach(), moved.detach()).sum()
+        return f"model forward on {device}: {float(loss):.4g}"
+    else:
+        loss = dyn(moved, moved, moved.flip(0)).square().mean()
+    loss.backward()
+    return f"{step} on {device}: loss {float(loss.detach()):.4g}, |grad| {float(q.grad.norm()):.4g}"
+
+
 def summarise(rows: list) -> str:
     """A markdown table: the row's check against this machine's, per summary statistic."""
     if not rows:
@@ -126,7 +161,9 @@ def main(argv=None) -> int:
                     help="with --analyse: pair this machine's coverages with another recheck's, scene by scene")
     ap.add_argument("--plan-first", type=int, default=None, metavar="I",
                     help="first plan and check scene I in this process (its row's settings), then re-execute")
-    ap.add_argument("--device", default="cpu", help="the planner's torch device for --plan-first")
+    ap.add_argument("--warm", choices=WARM_STEPS, default=None,
+                    help="first run one piece of the planner on --device (see warm()), then re-execute")
+    ap.add_argument("--device", default="cpu", help="the planner's torch device for --plan-first and --warm")
     args = ap.parse_args(argv)
     if args.analyse:
         rows = [json.loads(l) for l in args.out.read_text().splitlines() if l.strip()]
@@ -148,6 +185,8 @@ def main(argv=None) -> int:
         done = {json.loads(l)["index"] for l in args.out.read_text().splitlines() if l.strip()}
     todo = [i for i in todo if i not in done]
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.warm is not None:
+        print(warm(args.warm, dict(next(iter(rows.values()))["settings"]), args.device), file=sys.stderr, flush=True)
     if args.plan_first is not None:
         if args.plan_first not in rows:
             print(f"error: no row for scene {args.plan_first} in {args.rows}", file=sys.stderr)

@@ -457,6 +457,10 @@ def test_recheck_newton_reproduces_a_row_made_on_this_kind_of_machine(tmp_path, 
     text = study.summarise([out, off])
     assert "coverage within 1 point: 1 of 2; higher here 1, lower 0" in text
     assert f"within 1 mm and 0.01 rad: {int(out['pose_mm'] <= 1.0 and out['pose_rad'] <= 0.01)}" in text
+    # the pieces of the planner the card's bisection runs before re-executing (here on the CPU): real gradients
+    assert "|grad|" in study.warm("kernels", {}, "cpu") and "|grad|" in study.warm("backward", {"model": "plan"}, "cpu")
+    with pytest.raises(ValueError, match="unknown warm step"):
+        study.warm("everything", {}, "cpu")
     worse = dict(out, coverage_here=out["coverage_here"] - 0.5)
     assert "higher on 1, lower on 0 (sign test p = 1)" in study.paired([out], [worse], "abl")
     assert "no scene in common" in study.paired([out], [dict(worse, index=7)], "abl")

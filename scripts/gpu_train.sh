@@ -261,18 +261,15 @@ case "$stage" in
   newtoncheck)
     # does the card's Newton check reproduce this VM's? (docs/results.md, Fig. 3: rows planned on the cards did not)
     rows=$2; idx=$3; first=${4:-}; mkdir -p "$OUT/newtoncheck"
-    CUDA_VISIBLE_DEVICES= python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" \
-      --out "$OUT/newtoncheck/no_cuda.jsonl" 2>&1 | grep -v "^Module\|took"
-    python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" \
-      --out "$OUT/newtoncheck/cuda_visible.jsonl" 2>&1 | grep -v "^Module\|took"
-    for w in kernels model backward; do  # one piece of the planner on the card first, each in its own process
-      python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" --warm $w --device cuda \
-        --out "$OUT/newtoncheck/after_$w.jsonl" 2>&1 | grep -v "^Module\|took"
-    done
-    if [ -n "$first" ]; then
-      python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" --plan-first "$first" --device cuda \
-        --out "$OUT/newtoncheck/after_cuda_plan.jsonl" 2>&1 | grep -v "^Module\|took"
-    fi
+    recheck() {  # OUT-NAME ARGS...: the rows' plans I,J re-executed in a fresh process, after ARGS' warm-up
+      local name=$1; shift
+      python3 -P "$R/scripts/recheck_newton.py" --rows "$R/$rows" --indices "$idx" --out "$OUT/newtoncheck/$name.jsonl" \
+        "$@" 2>&1 | grep -v "^Module\|took"
+    }
+    CUDA_VISIBLE_DEVICES= recheck no_cuda
+    recheck cuda_visible
+    for w in kernels model backward; do recheck after_$w --warm $w --device cuda; done  # one piece of the planner
+    [ -z "$first" ] || recheck after_cuda_plan --plan-first "$first" --device cuda
     ;;
   paper12)
     secs=$2; shift 2; models=("${@:-flow}"); [ ${#models[@]} -gt 0 ] || models=(flow)

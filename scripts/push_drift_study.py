@@ -113,11 +113,9 @@ def analyse(path: Path, recheck: Path | None = None) -> None:
     if recheck is not None:
         # the evaluation's own Newton coverages replaced by this machine's (scripts/recheck_newton.py): the paper's
         # rule and the re-made choice (executed here) then compare on one Newton; scenes not rechecked are dropped
-        here = {}
-        for line in Path(recheck).read_text().splitlines():
-            if line.strip():
-                d = json.loads(line)
-                here[d["index"]] = d["coverage_here"]
+        from warp_sdf.planning._runner import read_rows
+
+        here = {d["index"]: d["coverage_here"] for _, d in read_rows(recheck)}
         rows = [dict(r, coverage_newton=here[r["index"]],
                      **({"rechosen_coverage_newton": here[r["index"]]} if r.get("rechosen") == "unchanged" else {}))
                 for r in rows if r["index"] in here]

@@ -9,7 +9,7 @@ inherits.
 
     python scripts/recheck_newton.py --rows docs/fig3/h100/flow140_l_shape.json.scenes.jsonl \
         --out docs/fig3/h100/recheck/flow140_l_shape.jsonl
-    python scripts/recheck_newton.py --rows ... --out ... --analyse
+    python scripts/recheck_newton.py --out ... --analyse
 
 On a card, ``--plan-first I --device cuda`` first plans and checks scene I in this process as ``eval push-plan
 --device cuda`` does (the rows' settings and model), then re-executes the rows: whether the check depends on what
@@ -31,13 +31,11 @@ from pathlib import Path
 import numpy as np
 
 
-def _read(path: Path) -> dict:
-    rows = {}
-    for line in path.read_text().splitlines():
-        if line.strip():
-            r = json.loads(line)
-            rows[r["index"]] = r
-    return rows
+def _rows(path: Path) -> list:
+    """The JSON rows of ``path`` (the evaluation's reader: a line cut by an interruption is skipped)."""
+    from warp_sdf.planning._runner import read_rows
+
+    return [r for _, r in read_rows(path)]
 
 
 def recheck_row(r: dict) -> dict:
@@ -153,7 +151,7 @@ def paired(rows: list, other: list, name: str) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rows", required=True, type=Path, help="an eval push-plan OUT.scenes.jsonl")
+    ap.add_argument("--rows", type=Path, help="an eval push-plan OUT.scenes.jsonl (not needed with --analyse)")
     ap.add_argument("--out", required=True, type=Path, help="the recheck's rows (JSON lines, resumable)")
     ap.add_argument("--indices", default=None, help="only these scene indices (comma-separated)")
     ap.add_argument("--analyse", action="store_true", help="only summarise --out")
@@ -166,23 +164,22 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu", help="the planner's torch device for --plan-first and --warm")
     args = ap.parse_args(argv)
     if args.analyse:
-        rows = [json.loads(l) for l in args.out.read_text().splitlines() if l.strip()]
+        rows = _rows(args.out)
         print(summarise(rows))
         if args.pair is not None:
-            other = [json.loads(l) for l in args.pair.read_text().splitlines() if l.strip()]
-            print(paired(rows, other, args.pair.name))
+            print(paired(rows, _rows(args.pair), args.pair.name))
         return 0
+    if args.rows is None:
+        ap.error("--rows is needed unless --analyse")
     if not args.rows.exists():
         print(f"error: no rows at {args.rows}", file=sys.stderr)
         return 2
-    rows = _read(args.rows)
+    rows = {r["index"]: r for r in _rows(args.rows)}
     todo = sorted(i for i, r in rows.items() if "error" not in r and "pusher_xy" in r)
     if args.indices:
         keep = {int(t) for t in args.indices.split(",")}
         todo = [i for i in todo if i in keep]
-    done = set()
-    if args.out.exists():
-        done = {json.loads(l)["index"] for l in args.out.read_text().splitlines() if l.strip()}
+    done = {r["index"] for r in _rows(args.out)} if args.out.exists() else set()
     todo = [i for i in todo if i not in done]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.warm is not None:
@@ -207,8 +204,7 @@ def main(argv=None) -> int:
         print(f"  [{n}/{len(todo)}] scene {i}: row {100 * out['coverage_row']:.1f} %, here "
               f"{100 * out['coverage_here']:.1f} %, poses {out['pose_mm']:.1f} mm / {out['pose_rad']:.3f} rad apart",
               file=sys.stderr, flush=True)
-    rows = [json.loads(l) for l in args.out.read_text().splitlines() if l.strip()]
-    print(summarise(rows))
+    print(summarise(_rows(args.out)))
     return 0
 
 

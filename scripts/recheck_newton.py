@@ -111,6 +111,17 @@ def warm(step: str, settings: dict, device: str) -> str:
     return f"{step} on {device}: loss {float(loss.detach()):.4g}, |grad| {float(q.grad.norm()):.4g}"
 
 
+def process_state() -> dict:
+    """What of this process could change a CPU execution: the CPU's denormal handling (a library loaded with
+    fast-math sets flush-to-zero for the whole process), Warp's default device and mode, torch's threads."""
+    import torch
+    import warp as wp
+
+    tiny = np.array([1e-39], dtype=np.float32)
+    return {"denormals_kept": bool((tiny * np.float32(1.0))[0] != 0.0), "warp_device": str(wp.get_device()),
+            "warp_mode": wp.config.mode, "torch_threads": torch.get_num_threads()}
+
+
 def summarise(rows: list) -> str:
     """A markdown table: the row's check against this machine's, per summary statistic."""
     if not rows:
@@ -192,6 +203,7 @@ def main(argv=None) -> int:
         print(json.dumps(first), flush=True)
     from warp_sdf.sim.check import newton_probe
 
+    print(f"process state: {json.dumps(process_state())}", file=sys.stderr, flush=True)
     probe = newton_probe()
     theirs = {tuple(r["newton_probe"]) for r in rows.values() if r.get("newton_probe")}
     print(f"this machine's Newton probe {probe}; the rows' {sorted(theirs) if theirs else 'none (rows before the probe)'}"

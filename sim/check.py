@@ -46,6 +46,9 @@ __all__ = [
     "PushCheckResult",
     "HangCheckResult",
     "check_push_plan",
+    "newton_probe",
+    "newton_matches_reference",
+    "NEWTON_PROBE_REFERENCE",
     "check_hang_plan",
     "load_plan",
     "add_arguments",
@@ -197,6 +200,19 @@ def _get(scene, key, default=None):
     if isinstance(scene, Mapping):
         return scene.get(key, default)
     return getattr(scene, key, default)
+
+
+#: :func:`newton_probe` where the project's results were checked (2026-12-25, Newton 1.8.0, Warp 1.19.0): this
+#: repository's CPU VM (AMD EPYC) and two H100 hosts (Intel Xeon), in fresh processes and in CUDA planning processes
+#: alike. An evaluation whose rows carry another probe executes plans in another Newton: its coverages are not
+#: comparable with docs/results.md's (the Fig. 3 rows of two earlier card hosts did not reproduce here).
+NEWTON_PROBE_REFERENCE = (0.0526434, -0.0065305, -0.3039936)
+
+
+def newton_matches_reference(probe, tol: float = 1e-6) -> bool:
+    """Whether ``probe`` (a :func:`newton_probe`) is :data:`NEWTON_PROBE_REFERENCE`, to ``tol`` [m, rad]."""
+    p = np.asarray(probe, dtype=np.float64).reshape(-1)
+    return p.shape == (3,) and bool(np.all(np.abs(p - np.asarray(NEWTON_PROBE_REFERENCE)) <= tol))
 
 
 def newton_probe() -> list:

@@ -339,8 +339,13 @@ def test_newton_probe_is_deterministic_and_exercises_contact():
     from warp_sdf.sim.check import newton_probe
     from warp_sdf.sim.tasks import PushTask
 
+    from warp_sdf.sim.check import NEWTON_PROBE_REFERENCE, newton_matches_reference
+
     a, b = newton_probe(), newton_probe()
     assert a == b and len(a) == 3
+    # this machine's Newton is the one docs/results.md's checks ran in (a physics change, or a Newton or Warp
+    # build that executes differently, shows here first)
+    assert newton_matches_reference(a), f"Newton probe {a} != reference {NEWTON_PROBE_REFERENCE}"
     assert np.hypot(a[0], a[1]) > 0.02 and abs(a[2]) > 0.1
     orig = PushTask.scene_config
     try:
@@ -348,4 +353,4 @@ def test_newton_probe_is_deterministic_and_exercises_contact():
         c = newton_probe()
     finally:
         PushTask.scene_config = orig
-    assert max(abs(x - y) for x, y in zip(a, c)) > 1e-5
+    assert max(abs(x - y) for x, y in zip(a, c)) > 1e-5 and not newton_matches_reference(c)

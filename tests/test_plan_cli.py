@@ -162,6 +162,9 @@ def test_eval_push_plan_writes_rows_and_resumes(tmp_path, capsys):
 
     assert row["newton_probe"] == newton_probe()  # the process's Newton fingerprint, the same here
     summary = json.loads(out.read_text())
+    # the rows' Newton is the reference's (docs/results.md's checks): no warning
+    assert summary["newton_probes"] == [row["newton_probe"]] and summary["newton_matches_reference"] is True
+    assert "warning" not in capsys.readouterr().err
     assert summary["scenes"] == 1 and summary["by_kind"]["box"]["scenes"] == 1
     # the kept candidates let the node-choice study score the scene without replanning
     import importlib.util
@@ -359,6 +362,14 @@ def test_report_breaks_coverage_down_by_pushes_and_misses(tmp_path):
                 "max_pushes": 2, "select": "rollout", "shoot": 30}
     s = summarise(rows, settings, "rigid model x.pt")
     assert s["misses_model"] == 1
+    assert "newton_probes" not in s  # rows before the probe: no verdict on their Newton
+    from warp_sdf.sim.check import NEWTON_PROBE_REFERENCE
+
+    probed = [dict(r, newton_probe=list(NEWTON_PROBE_REFERENCE)) for r in rows]
+    assert summarise(probed, settings, "m")["newton_matches_reference"] is True
+    probed[2]["newton_probe"] = [0.0526434, -0.0065305, -0.3039]  # one process whose Newton turned the probe less
+    s2 = summarise(probed, settings, "m")
+    assert s2["newton_matches_reference"] is False and len(s2["newton_probes"]) == 2
     md = write_report([s], [rows], tmp_path / "rep").read_text()
     assert "| 3 of 5 | 1 of 2 |" in md and "| 2, 50.0 %, 50.0 % |" in md
 

@@ -250,6 +250,12 @@ def summarise(rows: list, settings: dict, model: str) -> dict:
                 "plan_seconds_median": float(np.median(t)), "plan_seconds_mean": float(t.mean()),
                 "by_kind": by_kind})
     out.update(breakdown(rows))
+    probes = sorted({tuple(r["newton_probe"]) for r in rows if r.get("newton_probe")})
+    if probes:  # whose Newton checked the plans (rows before the probe carry none)
+        from warp_sdf.sim.check import newton_matches_reference
+
+        out.update(newton_probes=[list(p) for p in probes],
+                   newton_matches_reference=all(newton_matches_reference(p) for p in probes))
     hit = [r["obstacle_hit"] for r in rows if "obstacle_hit" in r]
     if hit:
         out.update(obstacle_hit_share=float(np.mean(hit)),
@@ -444,6 +450,13 @@ def run(args) -> int:
     if "obstacle_hit_share" in summary:
         print(f"  obstacle: the pusher went > 1 mm into it in {100 * summary['obstacle_hit_share']:.0f} % of the "
               f"scenes (least clearance {1000 * summary['pusher_clearance_min']:.1f} mm)")
+    if summary.get("newton_matches_reference") is False:
+        from warp_sdf.sim.check import NEWTON_PROBE_REFERENCE
+
+        print(f"warning: the plans were checked in a Newton that executes the probe push differently "
+              f"({summary['newton_probes']}, reference {list(NEWTON_PROBE_REFERENCE)}): these coverages are not "
+              f"comparable with docs/results.md's (scripts/recheck_newton.py re-executes the rows elsewhere)",
+              file=sys.stderr)
     print(f"wrote {out} (per scene: {out}.scenes.jsonl)", file=sys.stderr)
     if args.report:
         summaries, rows_of = [summary], [rows]

@@ -400,6 +400,44 @@ def test_finished_rows_of_an_unfinished_evaluation(tmp_path):
     assert finished_rows(tmp_path / "empty.jsonl") == (None, {})
 
 
+def test_fig3_report_takes_one_newtons_coverages(tmp_path, capsys):
+    """fig3_report --recheck: a row checked in the reference's Newton keeps its coverage, a row checked elsewhere
+    takes its re-execution's, and a row with neither (or a re-execution of another row of the scene) is refused by
+    scene, so a report never mixes two machines' checks."""
+    import importlib.util
+
+    from warp_sdf.planning._runner import settings_key
+    from warp_sdf.sim.check import NEWTON_PROBE_REFERENCE
+
+    spec = importlib.util.spec_from_file_location(
+        "fig3_report", Path(__file__).resolve().parents[1] / "scripts" / "fig3_report.py")
+    rep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rep)
+    st = {"seed": 53, "shape": "box", "model": "flow", "use_collision": True, "use_contact": True, "max_pushes": 2}
+
+    def row(i, cov, probe=None):
+        return {"index": i, "kind": "box", "coverage": cov, "push_phases": 1, "solved": True, "plan_seconds": 1.0,
+                "seconds": 1.0, **({"newton_probe": list(probe)} if probe else {})}
+    rows = [row(0, 0.9, NEWTON_PROBE_REFERENCE), row(1, 0.4), row(2, 0.5, [0.05, 0.0, -0.3])]
+    path = tmp_path / "ev.json.scenes.jsonl"
+    path.write_text("".join(json.dumps(dict(r, key=settings_key(st), settings=st)) + "\n" for r in rows))
+    again = tmp_path / "recheck"
+    again.mkdir()
+    (again / "ev.jsonl").write_text(json.dumps({"index": 1, "coverage_row": 0.4, "coverage_here": 1.0,
+                                                "pose_here": [0, 0, 0]}) + "\n")
+    assert rep.main([str(tmp_path / "rep"), str(path), "--recheck", str(again)]) == 1
+    assert "scenes [2] were checked in another Newton" in capsys.readouterr().err
+    with (again / "ev.jsonl").open("a") as f:
+        f.write(json.dumps({"index": 2, "coverage_row": 0.7, "coverage_here": 0.0, "pose_here": [0, 0, 0]}) + "\n")
+    assert rep.main([str(tmp_path / "rep"), str(path), "--recheck", str(again)]) == 1  # another row's re-execution
+    with (again / "ev.jsonl").open("a") as f:
+        f.write(json.dumps({"index": 2, "coverage_row": 0.5, "coverage_here": 0.2, "pose_here": [0, 0, 0]}) + "\n")
+    assert rep.main([str(tmp_path / "rep"), str(path), "--recheck", str(again)]) == 0
+    assert "median 90.0 %" in capsys.readouterr().out  # 0.9 kept, 0.4 -> 1.0, 0.5 -> 0.2
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "one Newton's" in md and "| 3 | 90.0 % | 70.0 % |" in md
+
+
 def test_resume_runs_out_of_memory_scenes_again(tmp_path):
     """A scene whose last row is an out-of-memory failure (a card shared by too many workers) is not done:
     it runs again on resume; other errors are results of the scene; the last row of an index counts."""

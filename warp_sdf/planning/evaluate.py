@@ -283,8 +283,9 @@ def breakdown(rows: list) -> dict:
             "misses_model": int(sum(r["rollout_coverage"] >= MISS_BELOW for r in judged))}
 
 
-def write_report(summaries: list, rows_of: list, report: Path) -> Path:
-    """Markdown report and a Fig. 3-style box plot of coverage per (evaluation, shape)."""
+def write_report(summaries: list, rows_of: list, report: Path, note: str = "") -> Path:
+    """Markdown report and a Fig. 3-style box plot of coverage per (evaluation, shape); ``note``: a paragraph
+    after the coverage's definition (e.g. whose Newton the coverages are)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -311,7 +312,7 @@ def write_report(summaries: list, rows_of: list, report: Path) -> Path:
     plt.close(fig)
     lines = ["# Pushing evaluation (warp-sdf eval push-plan)", "",
              "Coverage: fraction of the object's footprint inside the goal at the final pose of the plan "
-             "executed open loop in Newton.", "", "![coverage](coverage_boxplot.png)", "",
+             "executed open loop in Newton.", "", *([note, ""] if note else []), "![coverage](coverage_boxplot.png)", "",
              "| evaluation | shape | scenes | median | mean | q25 | q75 | >= 95 % | paper median |",
              "|---|---|---|---|---|---|---|---|---|"]
     for s in summaries:

@@ -19,7 +19,10 @@
 #   bash scripts/gpu_train.sh train MODEL STEPS SECS  # warp-sdf train dynamics on /root/data/push-s0, CUDA
 #   bash scripts/gpu_train.sh eval MODEL              # warp-sdf eval dynamics on /root/data/push-eval
 # Long stages run as their own process sessions (setsid), so they outlive the call that
-# started them while the machine stays warm; `poll SECS` waits for them and shows their logs:
+# started them while the machine stays warm -- and only then: the machine goes back about 30 s after the last call
+# ends, and a fresh one has nothing of the run (2026-12-25: a Fig. 3 run lost that way while the rows were being
+# looked at here). Keep a `poll SECS` / `fig3poll SECS` call running until the run is done; `poll SECS` waits for
+# them and shows their logs:
 #   bash scripts/gpu_train.sh start                   # install, eval set (seed 1, 300 scenes), smoke-train
 #                                                     # every model on it, bench, then paper datagen in the background
 #   bash scripts/gpu_train.sh launch STEPS SECS MODEL...  # background training of each MODEL on push-s0
@@ -61,7 +64,8 @@
 #   bash scripts/gpu_train.sh newtoncheck ROWS I,J [K]  # re-execute ROWS' plans I, J in Newton here: with CUDA hidden,
 #                                                     # visible, after one piece of the planner on cuda (kernels, model,
 #                                                     # model backward), and after planning scene K on cuda, each in its
-#                                                     # own process (compare with docs/fig3/h100/recheck/)
+#                                                     # own process (compare with docs/fig3/h100/recheck/); alone on the
+#                                                     # card (beside 20 planners its CUDA steps ran out of memory)
 #   bash scripts/gpu_train.sh fig3poll SECS           # wait up to SECS for it, then bring back its rows so far ($OUT/fig3.tgz)
 #                                                     # (note: a call's own command line holds what it names: kill
 #                                                     # with a pattern like "[w]arp_sdf", which does not match itself)

@@ -549,3 +549,38 @@ def test_line_segments_change_nothing(monkeypatch, name, shape, per):
         results.append((v.detach(), q1.grad, q2s.grad, phi1.grad))
     for x, y in zip(*results):
         torch.testing.assert_close(y, x, rtol=1e-10, atol=1e-12 * float(x.abs().max()))
+
+
+def test_op_caches_take_and_drop_nothing_while_a_cuda_graph_is_captured(monkeypatch):
+    """The ops' caches (index rows, constants, grid geometry, data derived from an SDF) during a CUDA graph capture:
+    no entry made (it would live in the graph's pool and dangle once the graph is gone) and none dropped by a full
+    cache (a graph holds the entries' raw pointers); outside a capture they fill and start again as before, and
+    cached_tensors() lists what a graph keeps alive. (The capture itself is CUDA's: `_warp.capturing` is forced
+    here; tests/test_planning_push.py replays a real graph across an eviction on a card.)"""
+    from warp_sdf import _inputs, _warp
+
+    grid = ws.Grid((-0.1, -0.1), (0.1, 0.1), (18, 16))
+    phi = ws.sdf_box(grid, half_extents=(0.03, 0.02))
+
+    def ops(b):
+        q = torch.zeros(b, 3, dtype=torch.float32)
+        ws.transform(phi, grid, q)
+        ws.collision(phi, phi, grid, q1=q, q2=q)
+
+    caches = (_inputs._INDEX_CACHE, _inputs._CONSTANTS, _warp._GEO, _inputs._DERIVED)
+    for c in caches:  # (other tests' entries would hide the misses below; caches refill as needed)
+        c.clear()
+    ops(13)
+    kept = _inputs.cached_tensors()
+    assert kept and all(isinstance(t, torch.Tensor) for t in kept)
+    before = [dict(c) for c in caches]
+    for key in range(_inputs._CACHE_LIMIT - len(_inputs._INDEX_CACHE)):  # full: the next miss would start it again
+        _inputs._INDEX_CACHE[("filler", key)] = torch.zeros(1)
+    full = dict(_inputs._INDEX_CACHE)
+    monkeypatch.setattr(_warp, "capturing", lambda device: True)
+    ops(17)  # new batch shapes: misses in the index and constant caches
+    assert _inputs._INDEX_CACHE == full and [dict(c) for c in caches[1:]] == before[1:]
+    monkeypatch.setattr(_warp, "capturing", lambda device: False)
+    ops(17)  # outside a capture: the full cache starts again with the new entry
+    assert len(_inputs._INDEX_CACHE) < _inputs._CACHE_LIMIT and ("filler", 0) not in _inputs._INDEX_CACHE
+    assert len(_inputs._CONSTANTS) > len(before[1])

@@ -777,3 +777,38 @@ def test_graphed_shooting_gives_its_memory_back():
         assert not private, [(seg["segment_pool_id"], seg["total_size"]) for seg in private]
         reserved.append(torch.cuda.memory_reserved())
     assert max(reserved[1:]) <= reserved[0] + (2 << 20), reserved
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
+@pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
+def test_a_graphed_step_survives_the_op_caches_starting_again():
+    """The shooting's graph replays right after every op cache has dropped its entries and their memory has been
+    handed out again (a full cache starts again on its next miss, in a planner at any time): the graph keeps the
+    cached tensors it read (_inputs.cached_tensors), so its replays still give the eager step's loss and gradient.
+    (The suspected cause of the F_flow graph's wrong replays and illegal memory accesses, 2026-12-24.)"""
+    from warp_sdf import _inputs, _warp
+    from warp_sdf.planning.push import _graphed_step
+
+    grid = ws.Grid((-0.2, -0.2), (0.2, 0.2), (40, 36))
+    phi = ws.sdf_box(grid, half_extents=(0.05, 0.03)).cuda()
+    goal = ws.sdf_box(grid, half_extents=(0.08, 0.08)).cuda()
+    off = torch.tensor([[0.01, 0.02, 0.3], [-0.02, 0.01, -0.2], [0.0, 0.03, 0.1]], device="cuda", requires_grad=True)
+
+    def loss_of(o):
+        moved = ws.transform(phi, grid, o)
+        return ws.goal(moved, goal, grid) + ws.collision(phi, phi, grid, q1=o, q2=o.flip(0))
+
+    eager = loss_of(off)
+    (g_eager,) = torch.autograd.grad(eager.sum(), off)
+    step = _graphed_step(loss_of, off)
+    assert step is not None
+    for cache in (_inputs._INDEX_CACHE, _inputs._CONSTANTS, _warp._GEO, _inputs._DERIVED):
+        cache.clear()
+    torch.cuda.empty_cache()
+    junk = [torch.full((1 << 16,), 7, dtype=torch.int32, device="cuda") for _ in range(64)]  # reuse the freed memory
+    for _ in range(2):
+        loss = step()
+        torch.cuda.synchronize()
+        torch.testing.assert_close(loss, eager.detach(), rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(off.grad, g_eager, rtol=1e-3, atol=1e-6)
+    del junk

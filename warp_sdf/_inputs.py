@@ -25,6 +25,7 @@ __all__ = [
     "PoseCheck",
     "SlotRing",
     "broadcast_batches",
+    "cached_tensors",
     "check_grid",
     "check_pose",
     "check_same_device",
@@ -139,10 +140,31 @@ def rows_and_index(phi, grid, batch_shape):
     if idx is None:
         idx = torch.arange(rows.shape[0], device=phi.device, dtype=torch.int32).reshape(bphi)
         idx = idx.expand(batch_shape).reshape(-1).contiguous()
-        if len(_INDEX_CACHE) > 256:
-            _INDEX_CACHE.clear()
-        _INDEX_CACHE[key] = idx
+        _keep(_INDEX_CACHE, key, idx, phi.device)
     return rows, idx
+
+
+_CACHE_LIMIT = 256  # entries per cache; a full cache starts again (its entries are small)
+
+
+def _keep(cache: dict, key, value, device) -> None:
+    """Put ``value`` in ``cache`` unless a CUDA graph is being captured (:func:`warp_sdf._warp.capturing`: then
+    the value is the capture's own, and nothing is dropped either)."""
+    if _warp.capturing(device):
+        return
+    if len(cache) >= _CACHE_LIMIT:
+        cache.clear()
+    cache[key] = value
+
+
+def cached_tensors() -> list:
+    """Every tensor the ops' caches hold now (index rows, constants, grid geometry, data derived from SDFs): a
+    CUDA graph keeps this list for its life, so that no cache frees memory its kernels address while it can be
+    replayed (:func:`warp_sdf._warp.capturing`)."""
+    out = list(_INDEX_CACHE.values()) + list(_CONSTANTS.values()) + list(_warp._GEO.values())
+    for _, _, value in list(_DERIVED.values()):
+        out.extend(v for v in (value if isinstance(value, (tuple, list)) else (value,)) if isinstance(v, torch.Tensor))
+    return out
 
 
 def flat_poses(q, dtype, batch, size):
@@ -322,6 +344,8 @@ def derived(phi, kind, dims, build):
     if hit is not None and hit[0]() is phi and hit[1] == state:
         return hit[2]
     value = build()
+    if _warp.capturing(phi.device):  # the capture's own (see _keep)
+        return value
     ref = weakref.ref(phi, lambda _, key=key: _DERIVED.pop(key, None))
     _DERIVED[key] = (ref, state, value)
     return value
@@ -340,9 +364,8 @@ def constant(kind, shape, value, device, dtype):
     key = (kind, tuple(shape), float(value), str(device), dtype)
     t = _CONSTANTS.get(key)
     if t is None:
-        if len(_CONSTANTS) > 256:
-            _CONSTANTS.clear()
-        t = _CONSTANTS[key] = torch.full(tuple(shape), float(value), device=device, dtype=dtype)
+        t = torch.full(tuple(shape), float(value), device=device, dtype=dtype)
+        _keep(_CONSTANTS, key, t, device)
     return t
 
 
@@ -351,8 +374,7 @@ def full_box(B, dims, device):
     key = ("box", B, tuple(dims), str(device), torch.int32)
     t = _CONSTANTS.get(key)
     if t is None:
-        if len(_CONSTANTS) > 256:
-            _CONSTANTS.clear()
         row = torch.tensor([[0, dims[0], 0, dims[1], 0, dims[2]]], dtype=torch.int32)
-        t = _CONSTANTS[key] = row.expand(B, 6).contiguous().to(device)
+        t = row.expand(B, 6).contiguous().to(device)
+        _keep(_CONSTANTS, key, t, device)
     return t

@@ -13,7 +13,7 @@ import threading
 
 import torch
 
-__all__ = ["wp", "kernels", "arr", "launch", "geo_array", "geo_values", "scalar", "wp_device"]
+__all__ = ["wp", "kernels", "arr", "launch", "geo_array", "geo_values", "scalar", "wp_device", "capturing"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -231,9 +231,31 @@ def _array_t():
     return array_t
 
 
-@functools.lru_cache(maxsize=64)
+def capturing(device) -> bool:
+    """Whether a CUDA graph is being captured on ``device``'s current stream. The ops' caches (here and in
+    :mod:`warp_sdf._inputs`) neither take nor drop an entry then: an entry made during a capture lives in the
+    graph's memory pool (freed with the graph, while the cache would go on handing it out), and one dropped
+    while a graph that read it lives frees memory the graph's kernels still address (the failure mode of the
+    F_flow shooting graph, 2026-12-24: wrong replays, then illegal memory accesses; a graph also keeps
+    :func:`warp_sdf._inputs.cached_tensors` for its life)."""
+    dev = device if isinstance(device, torch.device) else torch.device(device)
+    return dev.type == "cuda" and torch.cuda.is_current_stream_capturing()
+
+
+_GEO: dict = {}
+_GEO_LIMIT = 64
+
+
 def _geo_cached(geo: tuple, dtype: torch.dtype, device: str) -> torch.Tensor:
-    return torch.tensor(geo, dtype=dtype, device=device)
+    key = (geo, dtype, device)
+    t = _GEO.get(key)
+    if t is None:
+        t = torch.tensor(geo, dtype=dtype, device=device)
+        if not capturing(device):  # see capturing()
+            if len(_GEO) >= _GEO_LIMIT:
+                _GEO.clear()
+            _GEO[key] = t
+    return t
 
 
 def geo_array(geo, like: torch.Tensor) -> torch.Tensor:

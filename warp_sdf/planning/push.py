@@ -180,8 +180,11 @@ class PushConfig:
             ``scripts/cuda_graph_probe.py``). **Off by default** (opt-in: ``--cuda-graph``): with F_flow at
             140 x 140 on an H200 (20 planner processes, 2026-12-24) the replay check failed (gradient 1.3e-3 off
             the eager step) and every process's CUDA context then died of an illegal memory access, in the
-            replays or in the eager steps after the fallback; verified only for F_rigid on one process. No
-            effect on the CPU. (The solver's Jacobian is not captured: a graph that outlives one call would
+            replays or in the eager steps after the fallback; verified only for F_rigid on one process. Since
+            2026-12-25 the ops' caches neither take nor drop entries during a capture and the graph keeps their
+            tensors for its life (an eviction freeing memory a graph addresses fits those failures; found by
+            reading, not yet run on a card: ``tests/test_planning_push.py -k survives``), and the replay check
+            allows the spread of two eager steps. No effect on the CPU. (The solver's Jacobian is not captured: a graph that outlives one call would
             hold pointers into the ops' caches, which evict.)
         dtype: dtype of the SDFs and ops (float32).
     """
@@ -686,26 +689,36 @@ def _graphed_step(loss_of, off: torch.Tensor):
     Where the capture fails or that check does, a warning and None (the caller steps eagerly)."""
     import warnings
 
+    from warp_sdf import _inputs
+
     prev = torch.cuda.current_stream(off.device)
     try:
         side = torch.cuda.Stream(device=off.device)
         side.wait_stream(prev)
+        grads = []
         with torch.cuda.stream(side):
             for _ in range(2):
                 off.grad = None
                 loss = loss_of(off)
                 loss.sum().backward()
+                grads.append(off.grad.detach().clone())
         prev.wait_stream(side)
-        eager_loss, eager_grad = loss.detach(), off.grad.detach().clone()  # the replay's check
+        eager_loss, eager_grad = loss.detach(), grads[-1]  # the replay's check
+        # two eager steps at one point differ where the backward adds in a varying order (atomics): the replay
+        # may differ from the eager step by that much again
+        spread = float((grads[0] - grads[1]).norm() / eager_grad.norm().clamp_min(1e-30))
         off.grad = None
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
             static_loss = loss_of(off)
             static_loss.sum().backward()
+        # the ops' cached tensors the capture read, kept while the graph lives (no cache eviction can free them)
+        pinned = _inputs.cached_tensors()
         graph.replay()  # at the warm-up's point: the replay must give its loss and gradient
         err = float((off.grad - eager_grad).norm() / eager_grad.norm().clamp_min(1e-30))
-        if not (torch.allclose(static_loss.detach(), eager_loss, rtol=1e-4, atol=1e-6) and err <= 1e-3):
-            raise RuntimeError(f"the replay differs from the eager step (gradient {err:.1e} relative)")
+        if not (torch.allclose(static_loss.detach(), eager_loss, rtol=1e-4, atol=1e-6) and err <= max(1e-3, 4 * spread)):
+            raise RuntimeError(f"the replay differs from the eager step (gradient {err:.1e} relative; two eager "
+                               f"steps {spread:.1e})")
     except Exception as e:  # e.g. an op that synchronises: eager steps are still right
         torch.cuda.set_stream(prev)  # a capture that fails in its end leaves its stream current
         off.grad = None
@@ -717,6 +730,7 @@ def _graphed_step(loss_of, off: torch.Tensor):
         graph.replay()
         return static_loss
 
+    step.pinned = pinned  # see above
     return step
 
 

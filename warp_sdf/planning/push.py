@@ -184,8 +184,8 @@ class PushConfig:
             2026-12-25 the ops' caches neither take nor drop entries during a capture and the graph keeps their
             tensors for its life (an eviction freeing memory a graph addresses fits those failures; found by
             reading, not yet run on a card: ``tests/test_planning_push.py -k survives``), and the replay check
-            allows the spread of two eager steps. No effect on the CPU. (The solver's Jacobian is not captured: a graph that outlives one call would
-            hold pointers into the ops' caches, which evict.)
+            allows the spread of two eager steps. No effect on the CPU. (The solver's Jacobian is not captured:
+            a graph that outlives one call would hold pointers into the ops' caches, which evict.)
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -716,7 +716,8 @@ def _graphed_step(loss_of, off: torch.Tensor):
         pinned = _inputs.cached_tensors()
         graph.replay()  # at the warm-up's point: the replay must give its loss and gradient
         err = float((off.grad - eager_grad).norm() / eager_grad.norm().clamp_min(1e-30))
-        if not (torch.allclose(static_loss.detach(), eager_loss, rtol=1e-4, atol=1e-6) and err <= max(1e-3, 4 * spread)):
+        close = torch.allclose(static_loss.detach(), eager_loss, rtol=1e-4, atol=1e-6)
+        if not (close and err <= max(1e-3, 4 * spread)):
             raise RuntimeError(f"the replay differs from the eager step (gradient {err:.1e} relative; two eager "
                                f"steps {spread:.1e})")
     except Exception as e:  # e.g. an op that synchronises: eager steps are still right

@@ -784,8 +784,7 @@ def test_graphed_shooting_gives_its_memory_back():
 def test_a_graphed_step_survives_the_op_caches_starting_again():
     """The shooting's graph replays right after every op cache has dropped its entries and their memory has been
     handed out again (a full cache starts again on its next miss, in a planner at any time): the graph keeps the
-    cached tensors it read (_inputs.cached_tensors), so its replays still give the eager step's loss and gradient.
-    (The suspected cause of the F_flow graph's wrong replays and illegal memory accesses, 2026-12-24.)"""
+    cached tensors it read (_inputs.cached_tensors), so its replays still give the eager step's loss and gradient."""
     from warp_sdf import _inputs, _warp
     from warp_sdf.planning.push import _graphed_step
 

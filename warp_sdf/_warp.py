@@ -235,9 +235,8 @@ def capturing(device) -> bool:
     """Whether a CUDA graph is being captured on ``device``'s current stream. The ops' caches (here and in
     :mod:`warp_sdf._inputs`) neither take nor drop an entry then: an entry made during a capture lives in the
     graph's memory pool (freed with the graph, while the cache would go on handing it out), and one dropped
-    while a graph that read it lives frees memory the graph's kernels still address (the failure mode of the
-    F_flow shooting graph, 2026-12-24: wrong replays, then illegal memory accesses; a graph also keeps
-    :func:`warp_sdf._inputs.cached_tensors` for its life)."""
+    while a graph that read it lives frees memory the graph's kernels still address (wrong replays, illegal
+    memory accesses; a graph also keeps :func:`warp_sdf._inputs.cached_tensors` for its life)."""
     dev = device if isinstance(device, torch.device) else torch.device(device)
     return dev.type == "cuda" and torch.cuda.is_current_stream_capturing()
 

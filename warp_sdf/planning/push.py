@@ -182,9 +182,9 @@ class PushConfig:
             the eager step) and every process's CUDA context then died of an illegal memory access, in the
             replays or in the eager steps after the fallback; verified only for F_rigid on one process. Since
             2026-12-25 the ops' caches neither take nor drop entries during a capture and the graph keeps their
-            tensors for its life (an eviction freeing memory a graph addresses fits those failures; found by
-            reading, not yet run on a card: ``tests/test_planning_push.py -k survives``), and the replay check
-            allows the spread of two eager steps. No effect on the CPU. (The solver's Jacobian is not captured:
+            tensors for its life (a hazard found by reading; not the cause of that failure, which came in the first
+            scene, where no cache fills: ``tools/perf/cache_churn.py``), and the replay check allows the spread of
+            two eager steps (printed when it fails). No effect on the CPU. (The solver's Jacobian is not captured:
             a graph that outlives one call would hold pointers into the ops' caches, which evict.)
         dtype: dtype of the SDFs and ops (float32).
     """

@@ -1,0 +1,125 @@
+"""How the ops' caches churn while one push scene is planned: misses, distinct keys and the times a full cache
+started again (dropping every entry), per cache and per stage (``shoot``: push.shoot_push, whose step a CUDA graph
+captures with ``--cuda-graph``; ``other``).
+
+A cache that starts again while a captured graph lives frees memory the graph's kernels address, unless the graph
+keeps the entries (since 84f98e5 it does, and no cache changes during a capture); this counts how often that
+happens in a planner, on the CPU (the caches' keys are shapes and values, the same on a card). 2026-12-25, one
+scene each (box, seed 11): F_rigid 67 index-row and 64 constant keys, the planning F_flow 59 and 57, no cache
+full (the limit is 256): so within a first scene, where the F_flow graph failed on 2026-12-24, no eviction.
+
+Usage: python3 tools/perf/cache_churn.py [--model NAME] [--select rollout|violation] [--shoot N] [--seed S]
+                                         [--index I] [--kind box|l_shape] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import json
+import sys
+import time
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--select", default=None, choices=["rollout", "violation"])
+    ap.add_argument("--shoot", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--index", type=int, default=0)
+    ap.add_argument("--kind", default="box", choices=["box", "l_shape"])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from warp_sdf import _inputs, _warp
+    from warp_sdf.planning import pipeline, push, search
+    from warp_sdf.planning.commands import DEFAULT_SELECT, DEFAULT_SHOOT, load_model
+    from warp_sdf.planning.scenes import sample_push_scene
+
+    torch.set_num_threads(args.threads)
+    select = args.select or DEFAULT_SELECT
+    shoot = args.shoot if args.shoot is not None else (DEFAULT_SHOOT if select == "rollout" else 0)
+    stage = ["other"]
+    misses, clears, keys = collections.Counter(), collections.Counter(), collections.defaultdict(set)
+    names = {id(_inputs._INDEX_CACHE): "index rows", id(_inputs._CONSTANTS): "constants"}
+    keep = _inputs._keep
+
+    def counted_keep(cache, key, value, device):
+        name = names.get(id(cache), "other")
+        misses[(name, stage[-1])] += 1
+        keys[name].add(key)
+        if len(cache) >= _inputs._CACHE_LIMIT:
+            clears[(name, stage[-1])] += 1
+        return keep(cache, key, value, device)
+
+    _inputs._keep = counted_keep
+    geo = _warp._geo_cached
+
+    def counted_geo(g, dtype, device):
+        if (g, dtype, device) not in _warp._GEO:
+            misses[("grid geometry", stage[-1])] += 1
+            keys["grid geometry"].add((g, dtype, device))
+            if len(_warp._GEO) >= _warp._GEO_LIMIT:
+                clears[("grid geometry", stage[-1])] += 1
+        return geo(g, dtype, device)
+
+    _warp._geo_cached = counted_geo
+    derived = _inputs.derived
+
+    def counted_derived(phi, kind, dims, build):
+        def b():
+            misses[("derived", stage[-1])] += 1
+            return build()
+        return derived(phi, kind, dims, b)
+
+    _inputs.derived = counted_derived
+    for mod in ("_functionals", "_transform", "_sample"):  # the ops bind derived by name
+        m = sys.modules.get(f"warp_sdf.{mod}") or __import__(f"warp_sdf.{mod}", fromlist=["x"])
+        if hasattr(m, "derived"):
+            m.derived = counted_derived
+
+    def staged(name, f):
+        @functools.wraps(f)
+        def g(*a, **k):
+            stage.append(name)
+            try:
+                return f(*a, **k)
+            finally:
+                stage.pop()
+        return g
+
+    push.shoot_push = staged("shoot", push.shoot_push)
+    dyn = load_model(args.model)
+    cfg = pipeline.config_for(dyn, select=select, shoot_iterations=shoot)
+    scene = sample_push_scene(args.seed, args.index, kind=args.kind)
+    t0 = time.perf_counter()
+    plan = search.plan_push(scene, dyn, cfg, device="cpu")
+    wall = time.perf_counter() - t0
+    caches = sorted({n for n, _ in misses} | set(keys))
+    rows = [{"cache": c, "distinct_keys": len(keys[c]), "misses": misses[(c, "other")] + misses[(c, "shoot")],
+             "misses_in_shoot": misses[(c, "shoot")], "restarts": clears[(c, "other")] + clears[(c, "shoot")],
+             "restarts_in_shoot": clears[(c, "shoot")]} for c in caches]
+    print(f"plan push, scene {args.kind} {args.seed}/{args.index}, {dyn.describe()}, select {select}, shoot {shoot}: "
+          f"{wall:.0f} s, {plan.verdict}")
+    print("| cache | distinct keys | misses (in shoot_push) | full cache started again (in shoot_push) |\n|---|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['cache']} | {r['distinct_keys']:,} | {r['misses']:,} ({r['misses_in_shoot']:,}) | "
+              f"{r['restarts']:,} ({r['restarts_in_shoot']:,}) |")
+    if args.json:
+        from warp_sdf.sim.storage import source_revision
+
+        with open(args.json, "w") as f:
+            json.dump({"scene": {"seed": args.seed, "index": args.index, "kind": args.kind}, "model": dyn.describe(),
+                       "select": select, "shoot": shoot, "verdict": plan.verdict, "wall_s": wall, "caches": rows,
+                       "commit": source_revision(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())},
+                      f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -5,8 +5,9 @@
 # 2. scripts/cuda_graph_probe.py --part both (one shooting step, one Jacobian pass: eager vs replay; the
 #    Jacobian is not graphed in the planner, the probe says whether it could be);
 # 3. bench plan push on the card, eager (the default) then graphed (--cuda-graph), the same scene(s), back to back;
-# 4. the same graphed with the paper-scale F_flow (MODEL, default flow: the model whose graph failed on 2026-12-24,
-#    before the ops' caches stopped evicting under a graph), one process alone on the card.
+# 4. the same graphed with the paper-scale F_flow (MODEL, default flow: the model whose graph failed on 2026-12-24
+#    with 20 planners on the card, cause open), one process alone on the card; a failed replay check prints the
+#    spread of two eager steps beside the replay's error.
 # JSON to $OUT.
 set -u
 export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1

@@ -16,45 +16,38 @@ from __future__ import annotations
 
 import argparse
 import collections
-import functools
 import json
 import sys
 import time
 
 
 def main(argv=None) -> int:
+    from _planscene import Stages, add_scene_arguments, select_and_shoot
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--select", default=None, choices=["rollout", "violation"])
-    ap.add_argument("--shoot", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--index", type=int, default=0)
-    ap.add_argument("--kind", default="box", choices=["box", "l_shape"])
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", default=None)
+    add_scene_arguments(ap, threads=1)
     args = ap.parse_args(argv)
 
     import torch
 
     from warp_sdf import _inputs, _warp
     from warp_sdf.planning import pipeline, push, search
-    from warp_sdf.planning.commands import DEFAULT_SELECT, DEFAULT_SHOOT, load_model
+    from warp_sdf.planning.commands import load_model
     from warp_sdf.planning.scenes import sample_push_scene
 
     torch.set_num_threads(args.threads)
-    select = args.select or DEFAULT_SELECT
-    shoot = args.shoot if args.shoot is not None else (DEFAULT_SHOOT if select == "rollout" else 0)
-    stage = ["other"]
+    select, shoot = select_and_shoot(args)
+    stage = Stages()
     misses, clears, keys = collections.Counter(), collections.Counter(), collections.defaultdict(set)
     names = {id(_inputs._INDEX_CACHE): "index rows", id(_inputs._CONSTANTS): "constants"}
     keep = _inputs._keep
 
     def counted_keep(cache, key, value, device):
         name = names.get(id(cache), "other")
-        misses[(name, stage[-1])] += 1
+        misses[(name, stage.now)] += 1
         keys[name].add(key)
         if len(cache) >= _inputs._CACHE_LIMIT:
-            clears[(name, stage[-1])] += 1
+            clears[(name, stage.now)] += 1
         return keep(cache, key, value, device)
 
     _inputs._keep = counted_keep
@@ -62,10 +55,10 @@ def main(argv=None) -> int:
 
     def counted_geo(g, dtype, device):
         if (g, dtype, device) not in _warp._GEO:
-            misses[("grid geometry", stage[-1])] += 1
+            misses[("grid geometry", stage.now)] += 1
             keys["grid geometry"].add((g, dtype, device))
             if len(_warp._GEO) >= _warp._GEO_LIMIT:
-                clears[("grid geometry", stage[-1])] += 1
+                clears[("grid geometry", stage.now)] += 1
         return geo(g, dtype, device)
 
     _warp._geo_cached = counted_geo
@@ -73,7 +66,7 @@ def main(argv=None) -> int:
 
     def counted_derived(phi, kind, dims, build):
         def b():
-            misses[("derived", stage[-1])] += 1
+            misses[("derived", stage.now)] += 1
             return build()
         return derived(phi, kind, dims, b)
 
@@ -83,17 +76,7 @@ def main(argv=None) -> int:
         if hasattr(m, "derived"):
             m.derived = counted_derived
 
-    def staged(name, f):
-        @functools.wraps(f)
-        def g(*a, **k):
-            stage.append(name)
-            try:
-                return f(*a, **k)
-            finally:
-                stage.pop()
-        return g
-
-    push.shoot_push = staged("shoot", push.shoot_push)
+    push.shoot_push = stage.wrap("shoot", push.shoot_push)
     dyn = load_model(args.model)
     cfg = pipeline.config_for(dyn, select=select, shoot_iterations=shoot)
     scene = sample_push_scene(args.seed, args.index, kind=args.kind)

@@ -20,24 +20,18 @@ from __future__ import annotations
 
 import argparse
 import collections
-import functools
 import json
 import sys
 import time
 
 
 def main(argv=None) -> int:
+    from _planscene import Stages, add_scene_arguments, select_and_shoot
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--select", default=None, choices=["rollout", "violation"])
-    ap.add_argument("--shoot", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--index", type=int, default=0)
-    ap.add_argument("--kind", default="box", choices=["box", "l_shape"])
+    add_scene_arguments(ap, threads=2)
     ap.add_argument("--jacobian", default="auto", choices=["auto", "groups", "replicated"],
                     help="the solver's Jacobian mode (auto: per-group on the CPU; replicated is CUDA's default)")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
     import torch
@@ -45,40 +39,29 @@ def main(argv=None) -> int:
 
     from warp_sdf import _warp
     from warp_sdf.planning import pipeline, problem, push, search
-    from warp_sdf.planning.commands import DEFAULT_SELECT, DEFAULT_SHOOT, load_model
+    from warp_sdf.planning.commands import load_model
     from warp_sdf.planning.scenes import sample_push_scene
 
     torch.set_num_threads(args.threads)
-    select = args.select or DEFAULT_SELECT
-    shoot = args.shoot if args.shoot is not None else (DEFAULT_SHOOT if select == "rollout" else 0)
-    stage = ["other"]
+    select, shoot = select_and_shoot(args)
+    stage = Stages()
     ops, launches, names = collections.Counter(), collections.Counter(), collections.Counter()
 
     class Count(TorchDispatchMode):
         def __torch_dispatch__(self, func, types, a=(), kw=None):
-            ops[stage[-1]] += 1
-            names[(stage[-1], str(func.overloadpacket))] += 1
+            ops[stage.now] += 1
+            names[(stage.now, str(func.overloadpacket))] += 1
             return func(*a, **(kw or {}))
 
-    def staged(name, f):
-        @functools.wraps(f)
-        def g(*a, **k):
-            stage.append(name)
-            try:
-                return f(*a, **k)
-            finally:
-                stage.pop()
-        return g
-
-    push.shoot_push = staged("shoot", push.shoot_push)
-    push.rollout_push = staged("rollout", push.rollout_push)
-    problem.TrajectoryProblem.solve = staged("solve", problem.TrajectoryProblem.solve)
-    problem.TrajectoryProblem.evaluate_expanded = staged("evaluate", problem.TrajectoryProblem.evaluate_expanded)
-    problem.TrajectoryProblem.jacobian_expanded = staged("jacobian", problem.TrajectoryProblem.jacobian_expanded)
+    push.shoot_push = stage.wrap("shoot", push.shoot_push)
+    push.rollout_push = stage.wrap("rollout", push.rollout_push)
+    problem.TrajectoryProblem.solve = stage.wrap("solve", problem.TrajectoryProblem.solve)
+    problem.TrajectoryProblem.evaluate_expanded = stage.wrap("evaluate", problem.TrajectoryProblem.evaluate_expanded)
+    problem.TrajectoryProblem.jacobian_expanded = stage.wrap("jacobian", problem.TrajectoryProblem.jacobian_expanded)
     launch = _warp.launch
 
     def counted_launch(*a, **k):
-        launches[stage[-1]] += 1
+        launches[stage.now] += 1
         return launch(*a, **k)
 
     _warp.launch = counted_launch

@@ -19,7 +19,6 @@ two machines' checks.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -27,16 +26,10 @@ from pathlib import Path
 def _rechecked(rows: list, recheck: Path) -> tuple:
     """``rows`` with each coverage from ``recheck``'s re-execution, and the scenes that have neither a
     re-execution nor the reference's Newton (empty where all can be used)."""
+    from warp_sdf.planning._runner import read_rows
     from warp_sdf.sim.check import newton_matches_reference
 
-    again = {}
-    if recheck.exists():
-        for line in recheck.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:  # a line cut by an interruption
-                continue
-            again[int(r["index"])] = r
+    again = {int(r["index"]): r for _, r in read_rows(recheck)} if recheck.exists() else {}
     out, missing = [], []
     for row in rows:
         r = again.get(int(row["index"]))

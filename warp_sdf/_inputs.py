@@ -140,21 +140,11 @@ def rows_and_index(phi, grid, batch_shape):
     if idx is None:
         idx = torch.arange(rows.shape[0], device=phi.device, dtype=torch.int32).reshape(bphi)
         idx = idx.expand(batch_shape).reshape(-1).contiguous()
-        _keep(_INDEX_CACHE, key, idx, phi.device)
+        _warp.keep(_INDEX_CACHE, key, idx, phi.device, _CACHE_LIMIT)
     return rows, idx
 
 
-_CACHE_LIMIT = 256  # entries per cache; a full cache starts again (its entries are small)
-
-
-def _keep(cache: dict, key, value, device) -> None:
-    """Put ``value`` in ``cache`` unless a CUDA graph is being captured (:func:`warp_sdf._warp.capturing`: then
-    the value is the capture's own, and nothing is dropped either)."""
-    if _warp.capturing(device):
-        return
-    if len(cache) >= _CACHE_LIMIT:
-        cache.clear()
-    cache[key] = value
+_CACHE_LIMIT = 256  # entries per cache; a full cache starts again (its entries are small; :func:`_warp.keep`)
 
 
 def cached_tensors() -> list:
@@ -344,7 +334,7 @@ def derived(phi, kind, dims, build):
     if hit is not None and hit[0]() is phi and hit[1] == state:
         return hit[2]
     value = build()
-    if _warp.capturing(phi.device):  # the capture's own (see _keep)
+    if _warp.capturing(phi.device):  # the capture's own (see _warp.keep)
         return value
     ref = weakref.ref(phi, lambda _, key=key: _DERIVED.pop(key, None))
     _DERIVED[key] = (ref, state, value)
@@ -365,7 +355,7 @@ def constant(kind, shape, value, device, dtype):
     t = _CONSTANTS.get(key)
     if t is None:
         t = torch.full(tuple(shape), float(value), device=device, dtype=dtype)
-        _keep(_CONSTANTS, key, t, device)
+        _warp.keep(_CONSTANTS, key, t, device, _CACHE_LIMIT)
     return t
 
 
@@ -376,5 +366,5 @@ def full_box(B, dims, device):
     if t is None:
         row = torch.tensor([[0, dims[0], 0, dims[1], 0, dims[2]]], dtype=torch.int32)
         t = row.expand(B, 6).contiguous().to(device)
-        _keep(_CONSTANTS, key, t, device)
+        _warp.keep(_CONSTANTS, key, t, device, _CACHE_LIMIT)
     return t

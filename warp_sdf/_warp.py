@@ -13,7 +13,7 @@ import threading
 
 import torch
 
-__all__ = ["wp", "kernels", "arr", "launch", "geo_array", "geo_values", "scalar", "wp_device", "capturing"]
+__all__ = ["wp", "kernels", "arr", "launch", "geo_array", "geo_values", "scalar", "wp_device", "capturing", "keep"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -241,6 +241,17 @@ def capturing(device) -> bool:
     return dev.type == "cuda" and torch.cuda.is_current_stream_capturing()
 
 
+def keep(cache: dict, key, value, device, limit: int) -> None:
+    """Put ``value`` in ``cache`` (one of the ops' caches, here and in :mod:`warp_sdf._inputs`), which starts
+    again when it holds ``limit`` entries; nothing is put or dropped while a CUDA graph is being captured
+    (:func:`capturing`: the value is then the capture's own)."""
+    if capturing(device):
+        return
+    if len(cache) >= limit:
+        cache.clear()
+    cache[key] = value
+
+
 _GEO: dict = {}
 _GEO_LIMIT = 64
 
@@ -250,10 +261,7 @@ def _geo_cached(geo: tuple, dtype: torch.dtype, device: str) -> torch.Tensor:
     t = _GEO.get(key)
     if t is None:
         t = torch.tensor(geo, dtype=dtype, device=device)
-        if not capturing(device):  # see capturing()
-            if len(_GEO) >= _GEO_LIMIT:
-                _GEO.clear()
-            _GEO[key] = t
+        keep(_GEO, key, t, device, _GEO_LIMIT)
     return t
 
 

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from warp_sdf import _inputs, _warp
+    from warp_sdf import _functionals, _inputs, _warp
     from warp_sdf.planning import pipeline, push, search
     from warp_sdf.planning.commands import load_model
     from warp_sdf.planning.scenes import sample_push_scene
@@ -39,29 +39,19 @@ def main(argv=None) -> int:
     select, shoot = select_and_shoot(args)
     stage = Stages()
     misses, clears, keys = collections.Counter(), collections.Counter(), collections.defaultdict(set)
-    names = {id(_inputs._INDEX_CACHE): "index rows", id(_inputs._CONSTANTS): "constants"}
-    keep = _inputs._keep
+    names = {id(_inputs._INDEX_CACHE): "index rows", id(_inputs._CONSTANTS): "constants",
+             id(_warp._GEO): "grid geometry"}
+    keep = _warp.keep
 
-    def counted_keep(cache, key, value, device):
+    def counted_keep(cache, key, value, device, limit):
         name = names.get(id(cache), "other")
         misses[(name, stage.now)] += 1
         keys[name].add(key)
-        if len(cache) >= _inputs._CACHE_LIMIT:
+        if len(cache) >= limit:
             clears[(name, stage.now)] += 1
-        return keep(cache, key, value, device)
+        return keep(cache, key, value, device, limit)
 
-    _inputs._keep = counted_keep
-    geo = _warp._geo_cached
-
-    def counted_geo(g, dtype, device):
-        if (g, dtype, device) not in _warp._GEO:
-            misses[("grid geometry", stage.now)] += 1
-            keys["grid geometry"].add((g, dtype, device))
-            if len(_warp._GEO) >= _warp._GEO_LIMIT:
-                clears[("grid geometry", stage.now)] += 1
-        return geo(g, dtype, device)
-
-    _warp._geo_cached = counted_geo
+    _warp.keep = counted_keep
     derived = _inputs.derived
 
     def counted_derived(phi, kind, dims, build):
@@ -70,11 +60,7 @@ def main(argv=None) -> int:
             return build()
         return derived(phi, kind, dims, b)
 
-    _inputs.derived = counted_derived
-    for mod in ("_functionals", "_transform", "_sample"):  # the ops bind derived by name
-        m = sys.modules.get(f"warp_sdf.{mod}") or __import__(f"warp_sdf.{mod}", fromlist=["x"])
-        if hasattr(m, "derived"):
-            m.derived = counted_derived
+    _inputs.derived = _functionals.derived = counted_derived  # the functionals bind it by name
 
     push.shoot_push = stage.wrap("shoot", push.shoot_push)
     dyn = load_model(args.model)
@@ -89,7 +75,8 @@ def main(argv=None) -> int:
              "restarts_in_shoot": clears[(c, "shoot")]} for c in caches]
     print(f"plan push, scene {args.kind} {args.seed}/{args.index}, {dyn.describe()}, select {select}, shoot {shoot}: "
           f"{wall:.0f} s, {plan.verdict}")
-    print("| cache | distinct keys | misses (in shoot_push) | full cache started again (in shoot_push) |\n|---|---:|---:|---:|")
+    print("| cache | distinct keys | misses (in shoot_push) | full cache started again (in shoot_push) |\n"
+          "|---|---:|---:|---:|")
     for r in rows:
         print(f"| {r['cache']} | {r['distinct_keys']:,} | {r['misses']:,} ({r['misses_in_shoot']:,}) | "
               f"{r['restarts']:,} ({r['restarts_in_shoot']:,}) |")

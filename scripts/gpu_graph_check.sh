@@ -4,7 +4,8 @@
 # 1. the CUDA test (shooting: graph vs eager; a fallback fails it), if pytest is there;
 # 2. scripts/cuda_graph_probe.py --part both (one shooting step, one Jacobian pass: eager vs replay; the
 #    Jacobian is not graphed in the planner, the probe says whether it could be);
-# 3. bench plan push on the card, eager (the default) then graphed (--cuda-graph), the same scene(s), back to back;
+# 3. bench plan push on the card, eager (the default), the solver's step graphed (--cuda-graph solver), then both
+#    the solver's and the shooting's (--cuda-graph, i.e. all), the same scene(s), back to back;
 # 4. the same graphed with the paper-scale F_flow (MODEL, default flow: the model whose graph failed on 2026-12-24
 #    with 20 planners on the card, cause open), one process alone on the card; a failed replay check prints the
 #    spread of two eager steps beside the replay's error.
@@ -14,16 +15,17 @@ export PYTHONPATH=/root/site WARP_CACHE_PATH=/root/wcache PYTHONUNBUFFERED=1
 n=${1:-1}
 if python3 -c "import pytest" 2>/dev/null; then
   python3 -m pytest -q -p no:cacheprovider tests/test_planning_push.py tests/test_functionals.py \
-    -k "cuda_graph or graphed or caches_take" 2>&1 | tail -4
+    -k "cuda_graph or graphed or caches_take or host_round" 2>&1 | tail -4
 else
   echo "no pytest here: tests skipped"
 fi
 timeout 200 python3 scripts/cuda_graph_probe.py --part both --json "$OUT/probe.json" 2>&1 | grep -v "Converting a tensor\|Consider using\|loss_rel_err" | tail -5
-for mode in eager graph; do
-  flag=; [ $mode = graph ] && flag=--cuda-graph
+for mode in ${MODES:-eager solver all}; do
+  flag=; [ $mode != eager ] && flag="--cuda-graph $mode"
   timeout 200 python3 -P -m warp_sdf.cli bench plan --task push --device cuda --scenes "$n" $flag \
     --json "$OUT/bench_plan_push_$mode.json" > "$OUT/bench_$mode.log" 2>&1
-  grep -c "capture failed" "$OUT/bench_$mode.log" | sed "s/^/$mode: captures that fell back: /"; tail -$((n + 2)) "$OUT/bench_$mode.log"
+  grep -c "capture failed\|no CUDA graph" "$OUT/bench_$mode.log" | sed "s/^/$mode: captures that fell back: /"
+  grep "capture failed\|no CUDA graph" "$OUT/bench_$mode.log" | head -2 | cut -c1-300; tail -$((n + 3)) "$OUT/bench_$mode.log"
 done
 timeout 300 python3 -P -m warp_sdf.cli bench plan --task push --device cuda --scenes "$n" --cuda-graph --model "${MODEL:-flow}" \
   --json "$OUT/bench_plan_push_graph_${MODEL:-flow}.json" > "$OUT/bench_graph_${MODEL:-flow}.log" 2>&1

@@ -7,6 +7,7 @@ small (a 41 x 41 grid over 0.4 m, 1 cm spacing) so that a plan takes seconds.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -236,16 +237,21 @@ def test_jacobian_mode_reaches_every_stage_and_the_command_line(monkeypatch):
     seen = []
     solve = P.TrajectoryProblem.solve
 
-    def recorded(self, x0, config=None, progress=None, jacobian="auto"):
-        seen.append(jacobian)
-        return solve(self, x0, config, progress, jacobian)
+    def recorded(self, x0, config=None, progress=None, jacobian="auto", cuda_graph=False):
+        seen.append((jacobian, cuda_graph))
+        return solve(self, x0, config, progress, jacobian, cuda_graph)  # the graph: ignored on the CPU
 
     monkeypatch.setattr(P.TrajectoryProblem, "solve", recorded)
     quick = SolverConfig(outer_iterations=1, inner_iterations=2, violation_tol=1.0)
     cfg = _config(push_steps=3, jacobian="replicated", place_solver=quick, solver=quick, prefix_solver=quick,
-                  refine_solver=quick)
+                  refine_solver=quick, solver_graph=True)
     solve_push_node(_scene(goal_x=0.12), stub, 1, cfg)  # infeasible: place, main, then the prefix check's two
-    assert len(seen) >= 3 and set(seen) == {"replicated"}
+    assert len(seen) >= 3 and set(seen) == {("replicated", True)}
+    # --cuda-graph: which steps are graphed (bare: all)
+    for flags, parts in (([], (False, False)), (["--cuda-graph"], (True, True)), (["--cuda-graph", "solver"], (False, True)),
+                         (["--cuda-graph", "shoot"], (True, False))):
+        c = config_from_args(parser.parse_args(["--seed", "3", *flags]), stub)
+        assert (c.cuda_graph, c.solver_graph) == parts, flags
 
 
 def test_held_object_keeps_its_pose_in_free_phases():
@@ -811,3 +817,94 @@ def test_a_graphed_step_survives_the_op_caches_starting_again():
         torch.testing.assert_close(loss, eager.detach(), rtol=1e-4, atol=1e-6)
         torch.testing.assert_close(off.grad, g_eager, rtol=1e-3, atol=1e-6)
     del junk
+
+
+def test_host_round_trips_finds_what_a_capture_refuses():
+    """The audit the graph tests rely on sees a value read on the host, a tensor made from host data, a boolean
+    mask, a nonzero and a copy across devices; plain arithmetic it lets through."""
+    from warp_sdf.planning.solver import HostRoundTrips
+
+    x = torch.randn(5)
+    with HostRoundTrips() as audit:
+        y = (x * 2 + 1).sum(0)
+        torch.where(x > 0, x, torch.zeros_like(x)).amax()
+    assert audit.found == [], audit.found
+    with HostRoundTrips() as audit:
+        float(y)
+        torch.tensor([1.0, 2.0])
+        x[x > 0]
+        (x > 0).nonzero()
+        bool((x > 0).any())
+    names = [n for n, _ in audit.found]
+    assert names.count("aten._local_scalar_dense.default") == 2
+    assert "aten.lift_fresh.default" in names and "aten.nonzero.default" in names
+    assert any(d.startswith("a boolean mask") for _, d in audit.found)
+
+
+@pytest.mark.parametrize("push_count", [1, 2])
+def test_the_solvers_step_makes_no_host_round_trip(monkeypatch, push_count):
+    """What a CUDA graph of the solver's inner step captures (PushConfig.solver_graph), audited on the CPU: the push
+    problem's evaluation, its one-pass Jacobian and the fixed-shape step around them wait for no value on the host
+    and copy no host data in (a capture on a card refuses both, or bakes a host value into every replay). The
+    graph's runner is replaced by one that runs each step under the audit; the iterates are those of the eager
+    fixed-shape solver, whose points are the gathered solver's to rounding."""
+    from warp_sdf.planning import solver as S
+
+    cfg = _config(max_push_phases=2)
+    stub = PushAlongStub(cfg.grid())
+    spec = build_push_problem(_scene(), stub, push_count, cfg, device="cpu")
+    problem, x = spec.problem, spec.x0.double()
+    steps = []
+
+    class AuditedStep:
+        def __init__(self, step, state):
+            self.step, self.replays, self.failed = step, 0, None
+
+        def __call__(self):
+            with S.HostRoundTrips() as audit:
+                self.step()
+            steps.append(audit.found)
+            return False
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(S, "_StepGraph", AuditedStep)
+    solver_cfg = dataclasses.replace(cfg.solver, outer_iterations=2)
+    args = dict(x_scale=problem.x_scale(), structure=problem.structure(),
+                expansion=problem.expansion() if problem._held else None, jacobian=problem.jacobian_expanded)
+    audited = S.solve(lambda xe, i: problem.evaluate_expanded(xe, i), x, solver_cfg, cuda_graph=True, **args)
+    assert len(steps) == int(audited.iterations.max()) > 3
+    assert all(found == [] for found in steps), next(f for f in steps if f)
+    eager = S.solve(lambda xe, i: problem.evaluate_expanded(xe, i), x, solver_cfg, fixed_shape=True, **args)
+    gathered = S.solve(lambda xe, i: problem.evaluate_expanded(xe, i), x, solver_cfg, **args)
+    assert torch.equal(audited.iterations, eager.iterations) and torch.equal(eager.iterations, gathered.iterations)
+    torch.testing.assert_close(audited.x, eager.x, atol=1e-9, rtol=0)
+    torch.testing.assert_close(eager.x, gathered.x, atol=1e-4, rtol=0)
+    assert eager.evaluations == gathered.evaluations
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
+@pytest.mark.filterwarnings("error:the solver's step has no CUDA graph:RuntimeWarning")
+def test_the_solvers_step_as_a_cuda_graph_matches_the_eager_steps():
+    """TrajectoryProblem.solve with its inner step captured once and replayed (cuda_graph) takes the fixed-shape eager
+    solver's iterates (to float32 rounding) and counts the network samples of every replay."""
+    from warp_sdf.planning import solver as S
+
+    cfg = _config(max_push_phases=2)
+    stub = PushAlongStub(cfg.grid())
+    spec = build_push_problem(_scene(), stub, 2, cfg, device="cuda")
+    problem, x = spec.problem, spec.x0.double()
+    solver_cfg = dataclasses.replace(cfg.solver, outer_iterations=3)
+    s0 = stub.samples
+    eager = S.solve(lambda xe, i: problem.evaluate_expanded(xe, i), x, solver_cfg, x_scale=problem.x_scale(),
+                    structure=problem.structure(), expansion=problem.expansion() if problem._held else None,
+                    jacobian=problem.jacobian_expanded, fixed_shape=True)
+    s1 = stub.samples
+    graphed = problem.solve(x, solver_cfg, jacobian="replicated", cuda_graph=True)
+    s2 = stub.samples
+    assert graphed.timing["graph_fallback"] is None and graphed.timing["graph_replays"] >= int(graphed.iterations.max()) - 2
+    assert torch.equal(graphed.iterations, eager.iterations)
+    torch.testing.assert_close(graphed.x, eager.x, atol=1e-4, rtol=0)
+    # the replays' samples counted (the graphed solve also measures one row's graph: a few samples more)
+    assert abs((s2 - s1) - (s1 - s0)) <= 0.05 * (s1 - s0)

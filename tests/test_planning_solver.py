@@ -231,3 +231,75 @@ def test_bad_evaluation_shapes_raise():
         solve(fn, torch.zeros(2, 2, dtype=torch.float64))
     with pytest.raises(ValueError, match="x0"):
         solve(fn, torch.zeros(2, dtype=torch.float64))
+
+
+def _same_result(a, b, atol=1e-12):
+    torch.testing.assert_close(a.x, b.x, atol=atol, rtol=0)
+    torch.testing.assert_close(a.violation, b.violation, atol=atol, rtol=0)
+    torch.testing.assert_close(a.lam, b.lam, atol=atol * 1e3, rtol=0)
+    torch.testing.assert_close(a.kap, b.kap, atol=atol * 1e3, rtol=0)
+    for name in ("iterations", "outer", "converged", "pruned", "feasible"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert a.evaluations == b.evaluations
+
+
+@pytest.mark.parametrize("case", ["circle", "qp", "chain", "chain_jacobian", "feasible_stop"])
+def test_fixed_shape_steps_give_the_iterates_of_the_gathered_ones(case):
+    """fixed_shape (every row evaluated at every step, the state updated with masks: what a CUDA graph replays)
+    gives the iterates of the default, which evaluates the active rows only: the same masks, counts and
+    points, with rows that start solved, pruning, and stopping when enough are feasible."""
+    g = torch.Generator().manual_seed(7)
+    kw = {}
+    if case == "circle":
+        B = 8
+        p = torch.randn(B, 2, generator=g, dtype=torch.float64) * 2
+        x0 = p / p.norm(dim=1, keepdim=True) + 0.3 * torch.randn(B, 2, generator=g, dtype=torch.float64)
+        x0[0] = p[0] / p[0].norm()  # starts solved
+        fn, cfg = _circle(p), SolverConfig(prune=((2, 5),), outer_iterations=8)
+    elif case == "qp":
+        B, D = 10, 4
+        a, w = (torch.randn(B, D, generator=g, dtype=torch.float64) for _ in range(2))
+        b = torch.randn(B, generator=g, dtype=torch.float64) * 0.5
+        fn, x0, cfg = _qp(a, w, b), torch.randn(B, D, generator=g, dtype=torch.float64), SolverConfig()
+    else:
+        n = 8
+        target = torch.randn(5, generator=g, dtype=torch.float64) * 2
+        fn, kw["structure"] = _chain(n, target)
+        x0 = 0.1 * torch.randn(5, n, generator=g, dtype=torch.float64)
+        x0[1] = target[1] * torch.arange(1, n + 1, dtype=torch.float64) / n  # starts solved
+        cfg = SolverConfig(outer_iterations=6)
+        if case == "chain_jacobian":
+            kw["jacobian"] = _row_jacobian(fn)
+        if case == "feasible_stop":
+            cfg = SolverConfig(outer_iterations=6, stop_when_feasible=True, violation_tol=1e-3, enough_feasible=2)
+    seen = {True: [], False: []}
+    ref = solve(fn, x0, cfg, progress=lambda i: seen[False].append((i["active"], i["problem"])), **kw)
+    res = solve(fn, x0, cfg, fixed_shape=True, progress=lambda i: seen[True].append((i["active"], i["problem"])), **kw)
+    _same_result(res, ref)
+    assert seen[True] == seen[False]
+    if case == "feasible_stop":
+        assert int(ref.converged.sum()) == 2 and bool(ref.pruned.any())
+
+
+def test_fixed_shape_evaluates_every_row():
+    """The fixed-shape steps hand fn all B rows in order; the count of evaluations stays that of the active rows."""
+    g = torch.Generator().manual_seed(8)
+    B = 6
+    p = torch.randn(B, 2, generator=g, dtype=torch.float64) * 2
+    x0 = torch.randn(B, 2, generator=g, dtype=torch.float64)
+    x0[0] = p[0] / p[0].norm()
+    sizes = []
+    inner = _circle(p)
+
+    def fn(x, idx):
+        sizes.append((x.shape[0], idx.tolist()))
+        return inner(x, idx)
+
+    res = solve(fn, x0, SolverConfig(), fixed_shape=True)
+    assert all(n == B and idx == list(range(B)) for n, idx in sizes)
+    assert res.evaluations < B * len(sizes)
+
+
+def test_cuda_graph_needs_a_cuda_device():
+    with pytest.raises(ValueError, match="cuda_graph needs x0 on a CUDA device"):
+        solve(_circle(torch.ones(2, 2, dtype=torch.float64)), torch.zeros(2, 2, dtype=torch.float64), cuda_graph=True)

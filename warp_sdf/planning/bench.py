@@ -33,14 +33,24 @@ __all__ = ["add_arguments", "run", "bench_plan"]
 
 
 def _split(plan) -> dict:
-    keys = ("learned_forward_s", "analytic_forward_s", "backward_s", "solver_s", "rollout_s", "shoot_s", "seconds",
-            "evaluations", "backward_passes")
+    keys = ("learned_forward_s", "analytic_forward_s", "backward_s", "solver_s", "step_s", "rollout_s", "shoot_s",
+            "seconds", "evaluations", "backward_passes")
     out = {k: 0.0 for k in keys}
     for node in plan.nodes:
         t = node["timing"]
         for k in keys:
             out[k] += float(t.get(k, 0.0))
     return out
+
+
+def _stage_sum(plan, key: str) -> int:
+    """Over a plan's nodes and their solver stages: the sum of ``key`` (a count, or a fallback's reason: 1 each)."""
+    n = 0
+    for node in plan.nodes:
+        for st in node["timing"].get("stages", {}).values():
+            v = st.get(key)
+            n += int(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else int(v is not None and v is not False)
+    return n
 
 
 def count_graph_fallbacks(fn, *args, **kwargs) -> tuple:
@@ -64,10 +74,13 @@ def count_graph_fallbacks(fn, *args, **kwargs) -> tuple:
 
 def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str | None = None,
                progress: bool = True, select: str = "violation", shoot: int = 0, jacobian: str = "auto",
-               cuda_graph: bool = False) -> dict:
+               cuda_graph: bool = False, solver_graph: bool = False) -> dict:
     """Wall time to plan one push scene (every node's restarts), split into network, kernels, backward, the
     model rollout check, shooting (``select="rollout"``, ``shoot`` > 0) and the rest of the solver;
-    ``jacobian``, ``cuda_graph``: :attr:`~warp_sdf.planning.push.PushConfig.jacobian`, ``.cuda_graph``."""
+    ``jacobian``, ``cuda_graph``, ``solver_graph``: :attr:`~warp_sdf.planning.push.PushConfig.jacobian`,
+    ``.cuda_graph`` (the shooting step), ``.solver_graph`` (the solver's inner step). With the solver's steps graphed
+    (or fixed-shape), a step's evaluation, Jacobian and update are one launch sequence, timed whole as ``steps_s``
+    (network, kernels and backward then hold only the first evaluation of each solve and the capture's Python)."""
     import torch
 
     from warp_sdf.planning.commands import load_model
@@ -76,7 +89,8 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
     from warp_sdf.planning.search import plan_push
 
     dyn = load_model(model, device)
-    cfg = config_for(dyn, select=select, shoot_iterations=int(shoot), jacobian=jacobian, cuda_graph=cuda_graph)
+    cfg = config_for(dyn, select=select, shoot_iterations=int(shoot), jacobian=jacobian, cuda_graph=cuda_graph,
+                     solver_graph=solver_graph)
     rows = []
     for i in range(int(scenes)):
         kind = "box" if i % 2 == 0 else "l_shape"
@@ -89,9 +103,11 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
         wall = time.perf_counter() - t0
         sp = _split(plan)
         other = max(0.0, wall - sp["learned_forward_s"] - sp["analytic_forward_s"] - sp["backward_s"]
-                    - sp["rollout_s"] - sp["shoot_s"])
+                    - sp["step_s"] - sp["rollout_s"] - sp["shoot_s"])
         rows.append({"scene": i, "kind": kind, "wall_s": wall, "network_forward_s": sp["learned_forward_s"],
                      "kernels_forward_s": sp["analytic_forward_s"], "backward_s": sp["backward_s"],
+                     "steps_s": sp["step_s"], "solver_graph_replays": _stage_sum(plan, "graph_replays"),
+                     "solver_graph_fallbacks": _stage_sum(plan, "graph_fallback"),
                      "rollout_s": sp["rollout_s"], "shoot_s": sp["shoot_s"], "solver_other_s": other,
                      "network_samples": getattr(dyn, "samples", 0) - samples0,
                      "backward_passes": int(sp["backward_passes"]),
@@ -103,6 +119,8 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
     return {"device": device, "model": dyn.describe(), "select": select, "shoot": int(shoot), "jacobian": jacobian,
             # asked for; whether every shooting step got its graph: cuda_graph_fallbacks == 0 (and a CUDA device)
             "cuda_graph": bool(cuda_graph), "cuda_graph_fallbacks": int(sum(r["graph_fallbacks"] for r in rows)),
+            "solver_graph": bool(solver_graph),
+            "solver_graph_fallbacks": int(sum(r["solver_graph_fallbacks"] for r in rows)),
             "rows": rows,
             "median_wall_s": float(np.median([r["wall_s"] for r in rows]))}
 
@@ -160,14 +178,16 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(int(args.threads))
     devices = args.device.split(",") if args.device != "all" else (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
-    from warp_sdf.planning.commands import plan_choice
+    from warp_sdf.planning.commands import cuda_graph_parts, plan_choice
 
     if args.task == "push":
         select, shoot = plan_choice(args)
         if args.starts is not None:
             raise UsageError("--starts places the hanging planner's starts: it goes with --task hang")
+        shoot_graph, solver_graph = cuda_graph_parts(args)
         results = [bench_plan(d.strip(), args.scenes, args.seed, args.model, select=select, shoot=shoot,
-                              jacobian=args.jacobian or "auto", cuda_graph=args.cuda_graph) for d in devices]
+                              jacobian=args.jacobian or "auto", cuda_graph=shoot_graph, solver_graph=solver_graph)
+                   for d in devices]
     else:
         if args.select is not None or args.shoot is not None:
             raise UsageError("--select and --shoot choose among push plans: they go with --task push")
@@ -182,17 +202,19 @@ def run(args) -> int:
                        "torch_threads": torch.get_num_threads(),
                        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
            "results": results}
-    print(f"{'device':<7}{'scene':<14}{'wall s':>8}{'network':>9}{'kernels':>9}{'backward':>9}{'rollout':>9}{'shoot':>7}"
+    print(f"{'device':<7}{'scene':<14}{'wall s':>8}{'network':>9}{'kernels':>9}{'backward':>9}{'steps':>7}{'rollout':>9}{'shoot':>7}"
           f"{'solver':>8}{'samples':>9}  verdict")
     for r in results:
         for row in r["rows"]:
             print(f"{r['device']:<7}{str(row['scene']) + ' ' + row['kind']:<14}{row['wall_s']:>8.1f}"
                   f"{row['network_forward_s']:>9.1f}{row['kernels_forward_s']:>9.1f}{row['backward_s']:>9.1f}"
+                  f"{row.get('steps_s', 0.0):>7.1f}"
                   f"{row['rollout_s']:>9.1f}{row['shoot_s']:>7.1f}{row['solver_other_s']:>8.1f}{row['network_samples']:>9}  {row['verdict']}")
     if args.task == "push":
         print("(seconds per scene: network = H_F forward incl. rendering; kernels = analytic terms; backward = the "
-              "Jacobians' backward passes; rollout = the model's open-loop check of the restarts; shoot = shooting "
-              "through the model; solver = the rest)")
+              "Jacobians' backward passes; steps = the solver's fixed-shape steps (CUDA graph replays with "
+              "--cuda-graph solver|all: evaluation, Jacobian and update together); rollout = the model's open-loop "
+              "check of the restarts; shoot = shooting through the model; solver = the rest)")
     else:
         print("(seconds per scene: network = the solver's forward evaluations (rendering, H_hang, H_coll); backward = "
               "the Jacobians' backward passes; solver = the rest: scoring the presampled and final poses, linear "

@@ -177,9 +177,24 @@ def add_jacobian_argument(parser: argparse.ArgumentParser) -> None:
                         help="how the solver takes its Jacobians: one backward pass per residual group (groups), one "
                              "forward and one backward pass for all groups (replicated), or auto: replicated on CUDA, "
                              "groups on the CPU (default: auto; the same Jacobian either way)")
-    parser.add_argument("--cuda-graph", action="store_true",
-                        help="on CUDA, replay the shooting step as a CUDA graph instead of stepping it eagerly "
-                             "(experimental: verified with F_rigid only; with F_flow it broke the CUDA context)")
+    parser.add_argument("--cuda-graph", nargs="?", const="all", default=None, choices=list(CUDA_GRAPH_PARTS),
+                        help="on CUDA, replay steps as CUDA graphs instead of launching them eagerly: the solver's "
+                             "inner step (solver), the shooting step (shoot: verified with F_rigid only; with F_flow "
+                             "it broke the CUDA context on 2026-12-24), or both (all, the value without one)")
+
+
+#: ``--cuda-graph``'s values: which of the planner's steps are replayed as CUDA graphs (shooting, solver)
+CUDA_GRAPH_PARTS = {"solver": (False, True), "shoot": (True, False), "all": (True, True)}
+
+
+def cuda_graph_parts(args) -> tuple:
+    """``(shooting graphed, solver graphed)`` from ``--cuda-graph`` (both False without the flag)."""
+    value = getattr(args, "cuda_graph", None)
+    if value in (None, False):
+        return False, False
+    if value is True:
+        return True, True
+    return CUDA_GRAPH_PARTS[value]
 
 
 def add_outer_iterations_argument(parser: argparse.ArgumentParser) -> None:
@@ -236,7 +251,7 @@ def config_from_args(args, dynamics):
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
                       use_contact=not args.no_contact, select=select, shoot_iterations=shoot,
                       prefer_fewer=prefer_fewer(args, select), jacobian=getattr(args, "jacobian", None) or "auto",
-                      cuda_graph=bool(getattr(args, "cuda_graph", False)),
+                      cuda_graph=cuda_graph_parts(args)[0], solver_graph=cuda_graph_parts(args)[1],
                       outer_iterations=outer_iterations(args))
 
 

@@ -375,6 +375,9 @@ class TrajectoryProblem:
         #: rows per pass of :meth:`jacobian_expanded` at most (None: all at once; a pass that runs out
         #: of memory is split anyway)
         self.jacobian_rows: Optional[int] = None
+        #: objects whose ``samples`` attribute counts the network evaluations of the terms (e.g. the planner's
+        #: dynamics model): :meth:`solve` advances them for the replays of a CUDA graph
+        self.counted: list = []
 
     # ------------------------------------------------------------------ layout
     def body(self, name: str) -> Body:
@@ -710,7 +713,8 @@ class TrajectoryProblem:
         return int(total[0])
 
     def solve(self, x0: torch.Tensor, config: Optional[SolverConfig] = None,
-              progress: Optional[Callable[[dict], None]] = None, jacobian: str = "auto") -> SolveResult:
+              progress: Optional[Callable[[dict], None]] = None, jacobian: str = "auto",
+              cuda_graph: bool = False) -> SolveResult:
         """Solve the B problems from ``x0 (B, D)`` with :func:`warp_sdf.planning.solver.solve`
         (evaluated and differentiated in expanded coordinates when some steps are held).
 
@@ -727,6 +731,11 @@ class TrajectoryProblem:
                 :data:`GRAPH_MEMORY_FRACTION` of the memory available (a paper-config 140 x 140
                 model: ~1.8 GB a row of 60 steps). The two give the same Jacobian. Replicated,
                 the rows go in pieces that fit in that memory (:attr:`jacobian_rows`, unless set).
+            cuda_graph: on a CUDA device, the solver's inner step (the trial evaluation, the Jacobian, the
+                update) is captured once as a CUDA graph and replayed (:func:`~warp_sdf.planning.solver.solve`'s
+                ``cuda_graph``: every step evaluates all B rows). A replay runs no Python, so the counters the
+                step advances (:attr:`timing`'s evaluations, the ``samples`` of the objects in :attr:`counted`)
+                are advanced after every replay by what the captured step counted. Ignored on the CPU.
         """
         mode = _resolve_jacobian(jacobian, self.device)
         if jacobian == "auto" or mode == "replicated":
@@ -737,10 +746,50 @@ class TrajectoryProblem:
                 if self.jacobian_rows is None:
                     self.jacobian_rows = max(1, budget // per_row)
         self.timing["jacobian_mode"] = mode
-        return solve(lambda xe, idx: self.evaluate_expanded(xe, idx), x0.to(torch.float64), config,
-                     x_scale=self.x_scale(), structure=self.structure(),
-                     expansion=self.expansion() if self._held else None, progress=progress,
-                     jacobian=self.jacobian_expanded if mode == "replicated" else None)
+        fn = lambda xe, idx: self.evaluate_expanded(xe, idx)  # noqa: E731
+        jac = self.jacobian_expanded if mode == "replicated" else None
+        graphed = bool(cuda_graph) and self.device.type == "cuda"
+        on_replay = None
+        if graphed:
+            fn, jac, on_replay = self._counting(fn, jac)
+        res = solve(fn, x0.to(torch.float64), config, x_scale=self.x_scale(), structure=self.structure(),
+                    expansion=self.expansion() if self._held else None, progress=progress, jacobian=jac,
+                    cuda_graph=graphed, on_replay=on_replay)
+        if graphed:
+            self.timing["graph_replays"] = self.timing.get("graph_replays", 0) + res.timing["graph_replays"]
+            self.timing["graph_fallbacks"] = self.timing.get("graph_fallbacks", 0) + int(
+                res.timing["graph_fallback"] is not None)
+        return res
+
+    def _counting(self, fn, jac):
+        """``fn`` and ``jac`` wrapped to remember what their last call added to the counters (:attr:`timing`'s
+        evaluations, the ``samples`` of :attr:`counted`), and a function that adds it all again: what a replay of
+        the captured step (whose Python ran once, at the capture) would have counted."""
+        last = {}
+
+        def counts():
+            return [self.timing["evaluations"]] + [getattr(o, "samples", 0) for o in self.counted]
+
+        def counting(f, key):
+            if f is None:
+                return None
+
+            def g(*args):
+                before = counts()
+                out = f(*args)
+                last[key] = [b - a for a, b in zip(before, counts())]
+                return out
+
+            return g
+
+        def on_replay():
+            for delta in last.values():
+                self.timing["evaluations"] += delta[0]
+                for o, n in zip(self.counted, delta[1:]):
+                    if n:
+                        o.samples += n
+
+        return counting(fn, "fn"), counting(jac, "jacobian"), on_replay
 
 
 @dataclass

@@ -186,6 +186,11 @@ class PushConfig:
             scene, where no cache fills: ``tools/perf/cache_churn.py``), and the replay check allows the spread of
             two eager steps (printed when it fails). No effect on the CPU. (The solver's Jacobian is not captured:
             a graph that outlives one call would hold pointers into the ops' caches, which evict.)
+        solver_graph: on a CUDA device, every stage's solver captures its inner step (the trial evaluation of all
+            the node's restarts, their Jacobian and the update, thousands of small launches) once per solve as a
+            CUDA graph and replays it (:func:`~warp_sdf.planning.solver.solve`'s ``cuda_graph``; the same iterates
+            as the eager solver, which evaluates only the active restarts). Off by default (opt-in:
+            ``--cuda-graph`` sets it with ``cuda_graph``). No effect on the CPU.
         dtype: dtype of the SDFs and ops (float32).
     """
 
@@ -239,6 +244,7 @@ class PushConfig:
     shoot_keeps_solutions: bool = True
     jacobian: str = "auto"
     cuda_graph: bool = False
+    solver_graph: bool = False
     dtype: torch.dtype = torch.float32
 
     def __post_init__(self):
@@ -456,6 +462,8 @@ def build_push_problem(scene: PushScene, dynamics: Dynamics, push_count: int, co
         target[:, :, 2] = float(scene.object_pose0[2])
         terms.append(anchor_term("object", target, steps_all, scale=cfg.step_tol, name="anchor"))
     problem = TrajectoryProblem(grid, bodies, N, terms, B, dtype=dtype)
+    if hasattr(dynamics, "samples"):
+        problem.counted.append(dynamics)  # its network evaluations, also those of a CUDA graph's replays
     x0 = problem.pack({"object": torch.from_numpy(off_obj), "pusher": torch.from_numpy(off_push)})
     coll_tol = (1 + cfg.coll_tol) * coll_bound
     tolerances = {"dynamics": cfg.dynamics_tol, "coll": coll_tol, "coll_swept": coll_tol, "poc": poc_tol,
@@ -757,7 +765,7 @@ def _timing(runs) -> dict:
     (forward, backward, solver work) and the forward split between the learned term
     (rendering + network) and the analytic ones; totals over the stages."""
     out = {"stages": {}}
-    tot = {"forward_s": 0.0, "backward_s": 0.0, "solver_s": 0.0, "learned_forward_s": 0.0,
+    tot = {"forward_s": 0.0, "backward_s": 0.0, "solver_s": 0.0, "step_s": 0.0, "learned_forward_s": 0.0,
            "analytic_forward_s": 0.0, "evaluations": 0, "backward_passes": 0, "seconds": 0.0}
     for name, res, prob in runs:
         st = dict(res.timing)
@@ -802,7 +810,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
     x0 = spec.x0
     if cfg.place_solver is not None:
         place = build_push_problem(scene, dynamics, push_count, cfg, device, stage="place")
-        pl = place.problem.solve(place.x0, cfg.place_solver, jacobian=cfg.jacobian)
+        pl = place.problem.solve(place.x0, cfg.place_solver, jacobian=cfg.jacobian, cuda_graph=cfg.solver_graph)
         x0 = pl.x
         timings.append(("place", pl, place.problem))
     if cfg.init_rollout:
@@ -818,7 +826,8 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
             info = {**info, "pusher_xy": path.double().cpu().numpy()}
         progress(info)
 
-    res = spec.problem.solve(x0, solver_cfg, progress=None if progress is None else with_path, jacobian=cfg.jacobian)
+    res = spec.problem.solve(x0, solver_cfg, progress=None if progress is None else with_path, jacobian=cfg.jacobian,
+                             cuda_graph=cfg.solver_graph)
     timings.append(("main", res, spec.problem))
     x = res.x.clone()
     tol = cfg.solver.violation_tol
@@ -830,7 +839,7 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         tight = dataclasses.replace(cfg, dynamics_tol=cfg.dynamics_tol * cfg.refine_factor)
         ref = build_push_problem(scene, dynamics, push_count, tight, device)
         rows = res.feasible.nonzero().squeeze(1)
-        rr = ref.problem.solve(x[rows], cfg.refine_solver, jacobian=cfg.jacobian)
+        rr = ref.problem.solve(x[rows], cfg.refine_solver, jacobian=cfg.jacobian, cuda_graph=cfg.solver_graph)
         timings.append(("refine", rr, ref.problem))
         ok = rr.feasible
         x[rows[ok]] = rr.x[ok]
@@ -969,8 +978,8 @@ def solve_push_node(scene: PushScene, dynamics: Dynamics, push_count: int, confi
         xp = pre.x0[pick]
         if cfg.place_solver is not None:
             place = build_push_problem(scene, dynamics, push_count, rest, device, stage="place")
-            xp = place.problem.solve(xp, cfg.place_solver, jacobian=cfg.jacobian).x
-        pres = pre.problem.solve(xp, cfg.prefix_solver, jacobian=cfg.jacobian)
+            xp = place.problem.solve(xp, cfg.place_solver, jacobian=cfg.jacobian, cuda_graph=cfg.solver_graph).x
+        pres = pre.problem.solve(xp, cfg.prefix_solver, jacobian=cfg.jacobian, cuda_graph=cfg.solver_graph)
         timings.append(("prefix", pres, pre.problem))
         prefix_feasible = bool(pres.feasible.any())
         no_goal[pick.numpy()] = np.minimum(no_goal[pick.numpy()], pres.violation.cpu().numpy())

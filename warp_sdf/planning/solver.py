@@ -75,7 +75,8 @@ from typing import Callable, Optional
 
 import torch
 
-__all__ = ["Evaluation", "Structure", "SolverConfig", "SolveResult", "solve", "max_violation", "rank_problems"]
+__all__ = ["Evaluation", "Structure", "SolverConfig", "SolveResult", "solve", "max_violation", "rank_problems",
+           "HostRoundTrips"]
 
 @dataclass
 class Evaluation:
@@ -321,11 +322,233 @@ def _checked_jacobian(J, b: int, m: int, e: int, dtype) -> torch.Tensor:
     return J.detach().to(dtype)
 
 
+@dataclass
+class _Trial:
+    """A Levenberg-Marquardt trial step of some rows and what the model predicts of it (:func:`_lm_step`)."""
+
+    R: torch.Tensor  # (b, M) residuals at x
+    Jr: torch.Tensor  # (b, M, D) dR/dz (scaled coordinates)
+    grad: torch.Tensor  # (b, D) J_r^T R
+    merit: torch.Tensor  # (b,) |R|^2
+    dz: torch.Tensor  # (b, D) the step, scaled coordinates
+    big: torch.Tensor  # (b,) its largest coordinate
+    pred_gn: torch.Tensor  # (b,) decrease predicted by Gauss-Newton
+    pred_aug: torch.Tensor  # (b,) ... by Gauss-Newton plus the secant term
+    predicted: torch.Tensor  # (b,) the prediction of the model in use
+    step: torch.Tensor  # (b, D) the step in x
+
+
+def _lm_step(cfg: SolverConfig, al: _AL, V, J, lam, kap, mu, scale, damping, S, use_s) -> _Trial:
+    """The damped (Gauss-Newton + secant) step of the rows given, from their values V and Jacobian J (the method in
+    the module docstring)."""
+    dt = V.dtype
+    R, dR = al.residual(V, lam, kap, mu)
+    merit = R.square().sum(1)
+    Jr = J * dR[:, :, None] * scale[:, None, :]  # dR/dz
+    A = Jr.transpose(1, 2) @ Jr
+    grad = (Jr.transpose(1, 2) @ R[:, :, None]).squeeze(2)  # half the gradient of M in z
+    H = A + S * use_s[:, None, None].to(dt)
+    diag = torch.diagonal(A, dim1=1, dim2=2)
+    # Marquardt's scaling (damping times diag(J^T J)) plus an isotropic part: a coordinate with a small diagonal
+    # and a large gradient would otherwise take a huge step along a direction the linear model cannot see the
+    # end of
+    reg = damping[:, None] * (diag + cfg.damping_iso * diag.mean(1, keepdim=True) + 1e-30)
+    dz, info = torch.linalg.solve_ex(H + torch.diag_embed(reg), -grad[:, :, None])
+    dz = torch.where((info == 0)[:, None], dz.squeeze(2), torch.zeros_like(grad))
+    dz = torch.nan_to_num(dz, nan=0.0, posinf=0.0, neginf=0.0)
+    big = dz.abs().amax(1)
+    dz = dz * torch.clamp(cfg.max_step / big.clamp_min(1e-300), max=1.0)[:, None]
+    big = dz.abs().amax(1)
+    lin = (R + (Jr @ dz[:, :, None]).squeeze(2)).square().sum(1)
+    curv = (dz[:, None, :] @ S @ dz[:, :, None]).reshape(-1)
+    pred_gn = merit - lin
+    pred_aug = merit - lin - curv
+    predicted = torch.where(use_s, pred_aug, pred_gn)
+    return _Trial(R, Jr, grad, merit, dz, big, pred_gn, pred_aug, predicted, dz * scale)
+
+
+def _secant_update(S, Jr_new, Jr_old, r1, s_, grad):
+    """NL2SOL's structured secant update (Dennis, Gay & Welsch 1981) of ``S ~ sum_i R_i Hess(R_i)`` for rows that
+    took the step ``s_`` (scaled), from the scaled Jacobians before and after it, the new residuals ``r1 (b, M, 1)``
+    and the old ``J_r^T R``: the updated ``S``."""
+    y = (Jr_new.transpose(1, 2) @ r1).squeeze(2) - grad
+    ysharp = ((Jr_new - Jr_old).transpose(1, 2) @ r1).squeeze(2)
+    Ss = (S @ s_[:, :, None]).squeeze(2)
+    sSs = (s_ * Ss).sum(1)
+    tau = torch.where(sSs.abs() > 1e-300, ((s_ * ysharp).sum(1).abs() / sSs.abs().clamp_min(1e-300))
+                      .clamp(max=1.0), torch.ones_like(sSs))
+    S = S * tau[:, None, None]
+    Ss = Ss * tau[:, None]
+    ys = (y * s_).sum(1)
+    good = ys > 1e-12 * y.norm(dim=1) * s_.norm(dim=1)
+    w = ysharp - Ss
+    ys_ = torch.where(good, ys, torch.ones_like(ys))[:, None, None]
+    upd = (w[:, :, None] * y[:, None, :] + y[:, :, None] * w[:, None, :]) / ys_ \
+        - (w * s_).sum(1)[:, None, None] * (y[:, :, None] * y[:, None, :]) / ys_ ** 2
+    return torch.where(good[:, None, None], S + upd, S)
+
+
+def _gain(rho):
+    """Nielsen's factor on the damping after an accepted step with gain ratio ``rho``."""
+    return torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
+
+
+def _inner_stop(cfg: SolverConfig, tr: _Trial, ok, actual, damping):
+    """``(b,)`` the rows whose inner loop ends after this trial step (damping: after its update)."""
+    floor = cfg.inner_rtol * tr.merit + cfg.inner_atol
+    small = (ok & (actual <= floor)) | ((tr.pred_gn <= floor) & (tr.pred_aug <= floor))
+    return small | (tr.big <= cfg.step_tol) | (damping > cfg.damping_max)
+
+
+class HostRoundTrips:
+    """A context that lists the torch operations that would stop a CUDA graph capture or make it wrong: those that
+    wait for the device to hand a value to the host (``.item()``, ``bool(t)``, ``nonzero``, boolean-mask indexing,
+    ``unique``) and those that copy host data in (``torch.tensor(list)``, a CPU tensor moved to another device).
+    It works on any device, so a CPU run finds what a capture on a card would refuse (Warp launches are not seen:
+    the ops' CUDA paths are written without host reads). ``found`` holds ``(op, detail)`` in call order.
+
+    Example::
+
+        with HostRoundTrips() as audit:
+            problem.evaluate_expanded(xe, index)
+        assert not audit.found, audit.found
+    """
+
+    _SYNC = ("aten._local_scalar_dense", "aten.nonzero.", "aten.masked_select", "aten.unique", "aten._unique",
+             "aten.is_nonzero", "aten.equal", "aten.lift_fresh")
+
+    def __init__(self):
+        self.found = []
+        self._mode = None
+
+    def __enter__(self):
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        found = self.found
+        sync = self._SYNC
+
+        class _Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                kwargs = kwargs or {}
+                name = str(func)
+                if name.startswith(sync):
+                    found.append((name, ""))
+                elif name.startswith(("aten.index.", "aten.index_put")):
+                    idx = args[1] if len(args) > 1 else ()
+                    if any(isinstance(t, torch.Tensor) and t.dtype == torch.bool for t in (idx or ())):
+                        found.append((name, "a boolean mask (nonzero inside)"))
+                elif name.startswith(("aten._to_copy", "aten.copy_")):
+                    src = args[1] if name.startswith("aten.copy_") else args[0]
+                    dst = kwargs.get("device") if name.startswith("aten._to_copy") else args[0].device
+                    if isinstance(src, torch.Tensor) and dst is not None and torch.device(dst) != src.device:
+                        found.append((name, f"{src.device} -> {dst}"))
+                return func(*args, **kwargs)
+
+        self._mode = _Mode()
+        self._mode.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._mode.__exit__(*exc)
+        return False
+
+
+#: the words of the warning :func:`solve` gives where its inner step's CUDA graph could not be used
+SOLVER_GRAPH_FALLBACK = "the solver's step has no CUDA graph"
+
+
+class _StepGraph:
+    """The fixed-shape inner step (a function that updates the solver's state tensors in place) as a CUDA graph.
+
+    The first call runs the step eagerly on a side stream (warm-up: lazy initialisation, the ops' caches filled
+    for these shapes, as torch's capture recipe asks). The second call runs it eagerly again from a copy of the
+    state, restores the copy, captures the step (a capture runs nothing) and replays it: the replay must give the
+    eager step's state (masks equal, floating-point state within ``rtol`` relative), else the eager result is kept,
+    a warning is given and every later call steps eagerly. Later calls replay. Where the capture itself fails
+    (an op that synchronises or copies from the host), the same fallback."""
+
+    def __init__(self, step, state: list, rtol: float = 1e-3):
+        if state[0].device.type != "cuda":
+            raise ValueError(f"cuda_graph needs x0 on a CUDA device, got {state[0].device}")
+        self.step, self.state, self.rtol = step, state, rtol
+        self.calls = self.replays = 0
+        self.graph = None
+        self.failed = None  # the reason, once the graph was given up
+        self.pinned = ()
+
+    def _eager_side(self):
+        prev = torch.cuda.current_stream()
+        side = torch.cuda.Stream()
+        side.wait_stream(prev)
+        with torch.cuda.stream(side):
+            self.step()
+        prev.wait_stream(side)
+
+    def __call__(self) -> bool:
+        """One step; True when it was a replay."""
+        self.calls += 1
+        if self.graph is not None:
+            self.graph.replay()
+            self.replays += 1
+            return True
+        if self.failed is not None or self.calls == 1:
+            self._eager_side() if self.failed is None else self.step()
+            return False
+        return self._capture()
+
+    def _capture(self) -> bool:
+        import warnings
+
+        from warp_sdf import _inputs
+
+        snap = [t.clone() for t in self.state]
+        self._eager_side()
+        expected = [t.clone() for t in self.state]
+        prev = torch.cuda.current_stream()
+        try:
+            for t, s in zip(self.state, snap):
+                t.copy_(s)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                self.step()
+            pinned = _inputs.cached_tensors()  # kept while the graph lives (no cache eviction can free them)
+            graph.replay()
+            worst = 0.0
+            for t, e in zip(self.state, expected):
+                if not t.is_floating_point():
+                    if not torch.equal(t, e):
+                        raise RuntimeError("the replay's masks differ from the eager step's")
+                    continue
+                err = float(torch.nan_to_num(t - e, nan=0.0).norm() / torch.nan_to_num(e, nan=0.0).norm().clamp_min(1e-30))
+                worst = max(worst, err)
+            if worst > self.rtol:
+                raise RuntimeError(f"the replay differs from the eager step ({worst:.1e} relative)")
+        except Exception as e:  # e.g. an op that synchronises: eager steps are still right
+            torch.cuda.set_stream(prev)  # a capture that fails in its end leaves its stream current
+            for t, x in zip(self.state, expected):
+                t.copy_(x)
+            self.failed = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}" if str(e) else type(e).__name__
+            warnings.warn(f"{SOLVER_GRAPH_FALLBACK} ({self.failed}); stepping eagerly", RuntimeWarning, stacklevel=4)
+            return False
+        self.graph, self.pinned = graph, pinned
+        self.replays += 1
+        return True
+
+    def close(self):
+        """Free the graph and its private memory pool (GBs with a large network's activations)."""
+        if self.graph is not None:
+            self.graph = None
+            self.pinned = ()
+            torch.cuda.empty_cache()
+
+
 def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tensor,
           config: SolverConfig | None = None, *, x_scale: Optional[torch.Tensor] = None,
           structure: Optional[Structure] = None, expansion: Optional[torch.Tensor] = None,
           progress: Optional[Callable[[dict], None]] = None,
-          jacobian: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None) -> SolveResult:
+          jacobian: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None,
+          fixed_shape: bool = False, cuda_graph: bool = False,
+          on_replay: Optional[Callable[[], None]] = None) -> SolveResult:
     """Solve B constrained problems in one batch.
 
     Args:
@@ -350,12 +573,26 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             structure's groups are not used, and the Jacobian is asked for the accepted rows
             of each trial step only (one call, counted as one backward pass). None: one
             backward pass per group through the trial evaluation's graph.
+        fixed_shape: every inner step evaluates all B rows (``fn`` and the Jacobian), whatever is active, and
+            updates the state with masks instead of gathering the active rows: no step waits for the device
+            (no boolean indexing, no ``nonzero``) but the one test whether any row is still active, and every
+            step is the same sequence of operations on the same shapes. The same iterates as the default
+            (which evaluates the active rows only: what a CPU wants, where a row costs its network).
+        cuda_graph: (CUDA, implies ``fixed_shape``) the inner step is captured once as a CUDA graph and replayed
+            (:class:`_StepGraph`): the host launches one graph per step instead of the step's thousands of
+            small kernels. ``fn`` and ``jacobian`` must then be capturable: no host synchronisation, no
+            host-to-device copy, the same launches whatever the values (the ops' CUDA paths are). Where the
+            capture fails or the replay differs from an eager step, a warning
+            (:data:`SOLVER_GRAPH_FALLBACK`) and eager fixed-shape steps.
+        on_replay: called after every replay of the graph (a replay runs no Python: e.g. a problem's counters of
+            evaluations, which its ``fn`` counts, are advanced here).
     Returns:
         :class:`SolveResult`.
     """
     cfg = config or SolverConfig()
     if not isinstance(x0, torch.Tensor) or x0.dim() != 2 or not x0.is_floating_point():
         raise ValueError(f"x0 must be a (B, D) floating-point tensor, got {getattr(x0, 'shape', type(x0))}")
+    fixed_shape = bool(fixed_shape or cuda_graph)
     t_start = time.perf_counter()
     B, D = x0.shape
     dev, dt = x0.device, x0.dtype
@@ -391,13 +628,13 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     def evaluating():
         return torch.no_grad() if jacobian is not None else contextlib.nullcontext()
 
-    t_fwd = t_bwd = 0.0
+    timer = {"forward_s": 0.0, "backward_s": 0.0, "step_s": 0.0}
     # first evaluation: sizes, and values + Jacobian at x0
     xa = leaf(x)
     t1 = time.perf_counter()
     with evaluating():
         ev = fn(xa, all_idx)
-    t_fwd += time.perf_counter() - t1
+    timer["forward_s"] += time.perf_counter() - t1
     _check_eval(ev, B)
     mc, me, mi = ev.cost.shape[1], ev.eq.shape[1], ev.ineq.shape[1]
     M = mc + me + mi
@@ -428,9 +665,10 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     passes = 1 if jacobian is not None else len(groups)
     t1 = time.perf_counter()
     J = jacobian_rows(ev, vals, xa, all_idx)
-    t_bwd += time.perf_counter() - t1
+    timer["backward_s"] += time.perf_counter() - t1
     backward_passes += passes
-    V = vals.detach()  # raw values at the current x of every problem
+    V = vals.detach().clone()  # raw values at the current x of every problem
+    J = J.clone()  # the solver's own (fixed shape: updated in place)
 
     lam = torch.zeros(B, me, dtype=dt, device=dev)
     kap = torch.zeros(B, mi, dtype=dt, device=dev)
@@ -442,6 +680,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     done = torch.zeros(B, dtype=torch.bool, device=dev)
     converged = torch.zeros(B, dtype=torch.bool, device=dev)
     pruned = torch.zeros(B, dtype=torch.bool, device=dev)
+    inner_active = torch.zeros(B, dtype=torch.bool, device=dev)
     iterations = torch.zeros(B, dtype=torch.long, device=dev)
     outer_done = torch.zeros(B, dtype=torch.long, device=dev)
     damping = torch.full((B,), float(cfg.damping0), dtype=dt, device=dev)
@@ -450,168 +689,204 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     secant_on = torch.zeros(B, dtype=torch.bool, device=dev)
     prune = {int(k): int(keep) for k, keep in cfg.prune}
     evaluations = B
+    evaluated = torch.zeros((), dtype=torch.long, device=dev)  # fixed shape: rows that were active, summed
     history = []
 
-    for k in range(cfg.outer_iterations):
-        active = ~done
-        if not bool(active.any()):
-            break
-        inner_active = active.clone()
-        # the damping is carried over between outer iterations (it has learnt the scale of the
-        # curvature the model misses), within bounds
-        damping[active] = damping[active].clamp(cfg.damping0, cfg.damping_restart)
-        nu[active] = 2.0
-        for i in range(cfg.inner_iterations):
-            idx = inner_active.nonzero().squeeze(1)
-            if idx.numel() == 0:
-                break
-            with torch.no_grad():
-                R, dR = al.residual(V[idx], lam[idx], kap[idx], mu[idx])
-                merit = R.square().sum(1)
-                Jr = J[idx] * dR[:, :, None] * scale[idx][:, None, :]  # dR/dz
-                A = Jr.transpose(1, 2) @ Jr
-                grad = (Jr.transpose(1, 2) @ R[:, :, None]).squeeze(2)  # half the gradient of M in z
-                use_s = secant_on[idx]
-                H = A + S[idx] * use_s[:, None, None].to(dt)
-                diag = torch.diagonal(A, dim1=1, dim2=2)
-                # Marquardt's scaling (damping times diag(J^T J)) plus an isotropic part: a
-                # coordinate with a small diagonal and a large gradient would otherwise take a
-                # huge step along a direction the linear model cannot see the end of
-                reg = damping[idx][:, None] * (diag + cfg.damping_iso * diag.mean(1, keepdim=True) + 1e-30)
-                dz, info = torch.linalg.solve_ex(H + torch.diag_embed(reg), -grad[:, :, None])
-                dz = torch.where((info == 0)[:, None], dz.squeeze(2), torch.zeros_like(grad))
-                dz = torch.nan_to_num(dz, nan=0.0, posinf=0.0, neginf=0.0)
-                big = dz.abs().amax(1)
-                dz = dz * torch.clamp(cfg.max_step / big.clamp_min(1e-300), max=1.0)[:, None]
-                big = dz.abs().amax(1)
-                lin = (R + (Jr @ dz[:, :, None]).squeeze(2)).square().sum(1)
-                curv = (dz[:, None, :] @ S[idx] @ dz[:, :, None]).reshape(-1)
-                pred_gn = merit - lin
-                pred_aug = merit - lin - curv
-                predicted = torch.where(use_s, pred_aug, pred_gn)
-                step = dz * scale[idx]
-            x_trial = x[idx] + step
-            xa = leaf(x_trial)
-            t1 = time.perf_counter()
-            with evaluating():
-                ev = fn(xa, idx)
-            t_fwd += time.perf_counter() - t1
-            vals = _values(ev, dt)
-            evaluations += int(idx.numel())
-            iterations[idx] += 1
-            with torch.no_grad():
-                R_new, dR_new = al.residual(vals.detach(), lam[idx], kap[idx], mu[idx])
-                merit_new = R_new.square().sum(1)
-                actual = merit - merit_new
-                ok = torch.isfinite(merit_new) & (actual > 0) & (predicted > 0)
-                rho = actual / predicted.clamp_min(1e-300)
-            t1 = time.perf_counter()
-            Jn = jacobian_rows(ev, vals, xa, idx, ok) if bool(ok.any()) else None  # (accepted rows, M, D)
-            t_bwd += time.perf_counter() - t1
-            if Jn is not None:
-                backward_passes += passes
-            with torch.no_grad():
-                acc = idx[ok]
-                if acc.numel():
-                    if cfg.secant:
-                        # structured secant update of S ~ sum_i R_i Hess(R_i) (Dennis, Gay & Welsch
-                        # 1981, NL2SOL), and the choice of model for the next step: the one that
-                        # predicted this step's actual decrease better
-                        Jr_new = Jn * dR_new[ok][:, :, None] * scale[acc][:, None, :]
-                        Jr_old = Jr[ok]
-                        r1 = R_new[ok][:, :, None]
-                        s_ = dz[ok]
-                        y = (Jr_new.transpose(1, 2) @ r1).squeeze(2) - grad[ok]
-                        ysharp = ((Jr_new - Jr_old).transpose(1, 2) @ r1).squeeze(2)
-                        Sa = S[acc]
-                        Ss = (Sa @ s_[:, :, None]).squeeze(2)
-                        sSs = (s_ * Ss).sum(1)
-                        tau = torch.where(sSs.abs() > 1e-300, ((s_ * ysharp).sum(1).abs() / sSs.abs().clamp_min(1e-300))
-                                          .clamp(max=1.0), torch.ones_like(sSs))
-                        Sa = Sa * tau[:, None, None]
-                        Ss = Ss * tau[:, None]
-                        ys = (y * s_).sum(1)
-                        good = ys > 1e-12 * y.norm(dim=1) * s_.norm(dim=1)
-                        w = ysharp - Ss
-                        ys_ = torch.where(good, ys, torch.ones_like(ys))[:, None, None]
-                        upd = (w[:, :, None] * y[:, None, :] + y[:, :, None] * w[:, None, :]) / ys_ \
-                            - (w * s_).sum(1)[:, None, None] * (y[:, :, None] * y[:, None, :]) / ys_ ** 2
-                        S[acc] = torch.where(good[:, None, None], Sa + upd, Sa)
-                        err_gn = (pred_gn[ok] - actual[ok]).abs()
-                        err_aug = (pred_aug[ok] - actual[ok]).abs()
-                        secant_on[acc] = err_aug < err_gn
-                    x[acc] = x_trial[ok]
-                    V[acc] = vals.detach()[ok]
-                    J[acc] = Jn
-                    f = torch.clamp(1 - (2 * rho[ok] - 1) ** 3, min=1 / 3)
-                    damping[acc] = damping[acc] * f
-                    nu[acc] = 2.0
-                rej = idx[~ok]
-                if rej.numel():
-                    damping[rej] = damping[rej] * nu[rej]
-                    nu[rej] = nu[rej] * 2
-                floor = cfg.inner_rtol * merit + cfg.inner_atol
-                small = (ok & (actual <= floor)) | ((pred_gn <= floor) & (pred_aug <= floor))
-                stop = small | (big <= cfg.step_tol) | (damping[idx] > cfg.damping_max)
-                inner_active[idx[stop]] = False
-                if cfg.stop_when_feasible and acc.numel():
-                    # feasible now: done, without waiting for the end of the outer iteration
-                    _, h_a, g_a = al.split(V[acc])
-                    now = acc[max_violation(h_a, g_a) <= cfg.violation_tol]
-                    converged[now] = True
-                    done[now] = True
-                    inner_active[now] = False
-                    if cfg.enough_feasible and int(converged.sum()) >= cfg.enough_feasible:
-                        rest = ~done
-                        pruned[rest] = True
-                        done[rest] = True
-                        inner_active[rest] = False
-            if progress is not None:
-                with torch.no_grad():
-                    c_a, h_a, g_a = al.split(V[idx])
-                    v_a, cost_a = max_violation(h_a, g_a), c_a.square().sum(1)
-                    best = rank_problems(v_a, cost_a, cfg.violation_tol)[0]
-                progress({"outer": k, "inner": i, "active": int(idx.numel()), "best_violation": float(v_a[best]),
-                          "best_cost": float(cost_a[best]), "evaluations": evaluations,
-                          "x_best": x[idx[best]].detach().clone(), "problem": int(idx[best])})
+    def feasible_now(acc_rows):
+        # stop_when_feasible / enough_feasible after accepted steps (a mask of rows, or indices)
+        _, h_a, g_a = al.split(V)
+        now = acc_rows & (max_violation(h_a, g_a) <= cfg.violation_tol)
+        converged.logical_or_(now)
+        done.logical_or_(now)
+        inner_active.logical_and_(~now)
+        if cfg.enough_feasible:
+            rest = ~done & (converged.sum() >= cfg.enough_feasible)
+            pruned.logical_or_(rest)
+            done.logical_or_(rest)
+            inner_active.logical_and_(~rest)
 
-        idx = (active & ~done).nonzero().squeeze(1)
+    def masked_step():
+        # one trial step of every row, in place and with masks (fixed_shape): no step waits for the device
+        act = inner_active.clone()
         with torch.no_grad():
-            c, h, g = al.split(V[idx])
-            v = max_violation(h, g)
-            cost = c.square().sum(1)
-            if me:
-                lam[idx] = lam[idx] + mu[idx, None] * h
-            if mi:
-                kap[idx] = (kap[idx] + mu[idx, None] * g).clamp_min(0)
-            grow = (v > cfg.violation_shrink * prev_viol[idx]) & (v > cfg.violation_tol)
-            mu[idx] = torch.where(grow, (mu[idx] * cfg.mu_growth).clamp_max(cfg.mu_max), mu[idx])
-            feas = v <= cfg.violation_tol
-            small = (cost - prev_cost[idx]).abs() <= cfg.cost_rtol * (cost.abs() + prev_cost[idx].abs() + 1e-300)
-            stop = feas & (small | cfg.stop_when_feasible)
-            converged[idx[stop]] = True
-            done[idx[stop]] = True
-            prev_viol[idx], prev_cost[idx], viol[idx] = v, cost, v
-            outer_done[idx] += 1
-            if cfg.enough_feasible and int(converged.sum()) >= cfg.enough_feasible:
-                rest = ~done
-                pruned[rest] = True
-                done[rest] = True
-            if (k + 1) in prune:
-                live = (~pruned & ~converged).nonzero().squeeze(1)
-                allc = al.split(V)[0].square().sum(1)
-                order = live[rank_problems(viol[live], allc[live], cfg.violation_tol)]
-                drop = order[prune[k + 1]:]
-                pruned[drop] = True
-                done[drop] = True
-        history.append({"outer": k, "active": int(idx.numel()), "best_violation": float(viol.min()),
-                        "mu_max": float(mu.max()), "evaluations": evaluations, "seconds": time.perf_counter() - t_start})
+            tr = _lm_step(cfg, al, V, J, lam, kap, mu, scale, damping, S, secant_on)
+            x_trial = x + torch.where(act[:, None], tr.step, torch.zeros_like(tr.step))
+            xa = leaf(x_trial)
+        with evaluating():
+            ev = fn(xa, all_idx)
+        vals = _values(ev, dt)
+        with torch.no_grad():
+            R_new, dR_new = al.residual(vals.detach(), lam, kap, mu)
+            merit_new = R_new.square().sum(1)
+            actual = tr.merit - merit_new
+            ok = act & torch.isfinite(merit_new) & (actual > 0) & (tr.predicted > 0)
+            rho = actual / tr.predicted.clamp_min(1e-300)
+        Jn = jacobian_rows(ev, vals, xa, all_idx)  # every row: which are accepted is not known on the host
+        with torch.no_grad():
+            okc = ok[:, None]
+            if cfg.secant:
+                Jr_new = Jn * dR_new[:, :, None] * scale[:, None, :]
+                S_new = _secant_update(S, Jr_new, tr.Jr, R_new[:, :, None], tr.dz, tr.grad)
+                S.copy_(torch.where(ok[:, None, None], S_new, S))
+                better = (tr.pred_aug - actual).abs() < (tr.pred_gn - actual).abs()
+                secant_on.copy_(torch.where(ok, better, secant_on))
+            x.copy_(torch.where(okc, x_trial, x))
+            V.copy_(torch.where(okc, vals.detach(), V))
+            J.copy_(torch.where(ok[:, None, None], Jn, J))
+            rej = act & ~ok
+            damping.copy_(torch.where(ok, damping * _gain(rho), torch.where(rej, damping * nu, damping)))
+            nu.copy_(torch.where(ok, torch.full_like(nu, 2.0), torch.where(rej, nu * 2, nu)))
+            inner_active.logical_and_(~(act & _inner_stop(cfg, tr, ok, actual, damping)))
+            if cfg.stop_when_feasible:
+                feasible_now(ok)
+            iterations.add_(act.long())
+            evaluated.add_(act.sum())
+
+    graph = _StepGraph(masked_step, [x, V, J, S, secant_on, damping, nu, inner_active, done, converged, pruned,
+                                     iterations, evaluated]) if cuda_graph else None
+
+    def report(k, i, rows):
+        # the progress callback: the best of the rows that were active in this step
+        with torch.no_grad():
+            c_a, h_a, g_a = al.split(V[rows])
+            v_a, cost_a = max_violation(h_a, g_a), c_a.square().sum(1)
+            best = rank_problems(v_a, cost_a, cfg.violation_tol)[0]
+        n_eval = evaluations + int(evaluated)
+        progress({"outer": k, "inner": i, "active": int(rows.numel()), "best_violation": float(v_a[best]),
+                  "best_cost": float(cost_a[best]), "evaluations": n_eval,
+                  "x_best": x[rows[best]].detach().clone(), "problem": int(rows[best])})
+
+    try:
+        for k in range(cfg.outer_iterations):
+            active = ~done
+            if not bool(active.any()):
+                break
+            inner_active.copy_(active)
+            # the damping is carried over between outer iterations (it has learnt the scale of the
+            # curvature the model misses), within bounds
+            damping[active] = damping[active].clamp(cfg.damping0, cfg.damping_restart)
+            nu[active] = 2.0
+            for i in range(cfg.inner_iterations):
+                if fixed_shape:
+                    rows = inner_active.nonzero().squeeze(1) if progress is not None else None
+                    if rows is not None and rows.numel() == 0 or rows is None and not bool(inner_active.any()):
+                        break
+                    t1 = time.perf_counter()
+                    if graph is not None:
+                        if graph():
+                            if on_replay is not None:
+                                on_replay()
+                    else:
+                        masked_step()
+                    timer["step_s"] += time.perf_counter() - t1
+                    backward_passes += passes
+                    if progress is not None:
+                        report(k, i, rows)
+                    continue
+                idx = inner_active.nonzero().squeeze(1)
+                if idx.numel() == 0:
+                    break
+                with torch.no_grad():
+                    tr = _lm_step(cfg, al, V[idx], J[idx], lam[idx], kap[idx], mu[idx], scale[idx], damping[idx],
+                                  S[idx], secant_on[idx])
+                x_trial = x[idx] + tr.step
+                xa = leaf(x_trial)
+                t1 = time.perf_counter()
+                with evaluating():
+                    ev = fn(xa, idx)
+                timer["forward_s"] += time.perf_counter() - t1
+                vals = _values(ev, dt)
+                evaluations += int(idx.numel())
+                iterations[idx] += 1
+                with torch.no_grad():
+                    R_new, dR_new = al.residual(vals.detach(), lam[idx], kap[idx], mu[idx])
+                    merit_new = R_new.square().sum(1)
+                    actual = tr.merit - merit_new
+                    ok = torch.isfinite(merit_new) & (actual > 0) & (tr.predicted > 0)
+                    rho = actual / tr.predicted.clamp_min(1e-300)
+                t1 = time.perf_counter()
+                Jn = jacobian_rows(ev, vals, xa, idx, ok) if bool(ok.any()) else None  # (accepted rows, M, D)
+                timer["backward_s"] += time.perf_counter() - t1
+                if Jn is not None:
+                    backward_passes += passes
+                with torch.no_grad():
+                    acc = idx[ok]
+                    if acc.numel():
+                        if cfg.secant:
+                            # the secant update of S, and the choice of model for the next step: the one that
+                            # predicted this step's actual decrease better
+                            Jr_new = Jn * dR_new[ok][:, :, None] * scale[acc][:, None, :]
+                            S[acc] = _secant_update(S[acc], Jr_new, tr.Jr[ok], R_new[ok][:, :, None], tr.dz[ok],
+                                                    tr.grad[ok])
+                            err_gn = (tr.pred_gn[ok] - actual[ok]).abs()
+                            err_aug = (tr.pred_aug[ok] - actual[ok]).abs()
+                            secant_on[acc] = err_aug < err_gn
+                        x[acc] = x_trial[ok]
+                        V[acc] = vals.detach()[ok]
+                        J[acc] = Jn
+                        damping[acc] = damping[acc] * _gain(rho[ok])
+                        nu[acc] = 2.0
+                    rej = idx[~ok]
+                    if rej.numel():
+                        damping[rej] = damping[rej] * nu[rej]
+                        nu[rej] = nu[rej] * 2
+                    inner_active[idx[_inner_stop(cfg, tr, ok, actual, damping[idx])]] = False
+                    if cfg.stop_when_feasible and acc.numel():
+                        # feasible now: done, without waiting for the end of the outer iteration
+                        mask = torch.zeros(B, dtype=torch.bool, device=dev)
+                        mask[acc] = True
+                        feasible_now(mask)
+                if progress is not None:
+                    report(k, i, idx)
+
+            idx = (active & ~done).nonzero().squeeze(1)
+            with torch.no_grad():
+                c, h, g = al.split(V[idx])
+                v = max_violation(h, g)
+                cost = c.square().sum(1)
+                if me:
+                    lam[idx] = lam[idx] + mu[idx, None] * h
+                if mi:
+                    kap[idx] = (kap[idx] + mu[idx, None] * g).clamp_min(0)
+                grow = (v > cfg.violation_shrink * prev_viol[idx]) & (v > cfg.violation_tol)
+                mu[idx] = torch.where(grow, (mu[idx] * cfg.mu_growth).clamp_max(cfg.mu_max), mu[idx])
+                feas = v <= cfg.violation_tol
+                small = (cost - prev_cost[idx]).abs() <= cfg.cost_rtol * (cost.abs() + prev_cost[idx].abs() + 1e-300)
+                stop = feas & (small | cfg.stop_when_feasible)
+                converged[idx[stop]] = True
+                done[idx[stop]] = True
+                prev_viol[idx], prev_cost[idx], viol[idx] = v, cost, v
+                outer_done[idx] += 1
+                if cfg.enough_feasible and int(converged.sum()) >= cfg.enough_feasible:
+                    rest = ~done
+                    pruned[rest] = True
+                    done[rest] = True
+                if (k + 1) in prune:
+                    live = (~pruned & ~converged).nonzero().squeeze(1)
+                    allc = al.split(V)[0].square().sum(1)
+                    order = live[rank_problems(viol[live], allc[live], cfg.violation_tol)]
+                    drop = order[prune[k + 1]:]
+                    pruned[drop] = True
+                    done[drop] = True
+            history.append({"outer": k, "active": int(idx.numel()), "best_violation": float(viol.min()),
+                            "mu_max": float(mu.max()), "evaluations": evaluations + int(evaluated),
+                            "seconds": time.perf_counter() - t_start})
+    finally:
+        if graph is not None:
+            graph.close()
 
     c, h, g = al.split(V)
     viol = max_violation(h, g)
     total = time.perf_counter() - t_start
+    timing = {"forward_s": timer["forward_s"], "backward_s": timer["backward_s"],
+              "solver_s": total - timer["forward_s"] - timer["backward_s"] - timer["step_s"]}
+    if fixed_shape:
+        # a fixed-shape step's evaluation, Jacobian and bookkeeping are one launch sequence (one replay): timed whole
+        timing["step_s"] = timer["step_s"]
+    if graph is not None:
+        timing.update(graph_replays=graph.replays, graph_fallback=graph.failed)
     return SolveResult(x=x, cost=c.square().sum(1), violation=viol, eq=h.clone(), ineq=g.clone(),
                        iterations=iterations, outer=outer_done, feasible=viol <= cfg.violation_tol,
                        converged=converged, pruned=pruned, lam=lam, kap=kap, mu=mu,
-                       seconds=total, evaluations=evaluations, backward_passes=backward_passes, history=history,
-                       timing={"forward_s": t_fwd, "backward_s": t_bwd, "solver_s": total - t_fwd - t_bwd})
+                       seconds=total, evaluations=evaluations + int(evaluated), backward_passes=backward_passes,
+                       history=history, timing=timing)

@@ -327,6 +327,9 @@ case "$stage" in
         --steps 20 --warmup 5 --json "$OUT/bench_train_dyn_paper.json" 2>&1 | tail -8 ;; esac
     ;;
   install)
+    # no tree.tar carried (the tree that travels with every call is HEAD's when the checkout is clean): the working
+    # copy's files, without docs/ and the wheels
+    [ -f /root/w/tree.tar ] || tar -cf /root/w/tree.tar --exclude=./docs --exclude=./.whl --exclude=./.git .
     cd /root/w && { [ -f "$(cat NAME)" ] || cat part-* > "$(cat NAME)"; }
     echo "$(cat SHA256)  $(cat NAME)" | sha256sum -c -
     python3 -m pip install -q --no-index --no-deps --target /root/site /root/w/*.whl 2>&1 | tail -2

@@ -857,7 +857,7 @@ def test_the_solvers_step_makes_no_host_round_trip(monkeypatch, push_count):
     steps = []
 
     class AuditedStep:
-        def __init__(self, step, state):
+        def __init__(self, step, state, inputs=()):
             self.step, self.replays, self.failed = step, 0, None
 
         def __call__(self):
@@ -906,5 +906,7 @@ def test_the_solvers_step_as_a_cuda_graph_matches_the_eager_steps():
     assert graphed.timing["graph_fallback"] is None and graphed.timing["graph_replays"] >= int(graphed.iterations.max()) - 2
     assert torch.equal(graphed.iterations, eager.iterations)
     torch.testing.assert_close(graphed.x, eager.x, atol=1e-4, rtol=0)
-    # the replays' samples counted (the graphed solve also measures one row's graph: a few samples more)
-    assert abs((s2 - s1) - (s1 - s0)) <= 0.05 * (s1 - s0)
+    # the replays' samples counted: the eager solve's, and the work of the replay that checks the capture (one step)
+    # and of the one row's graph the problem's solve measures
+    per_step = (s1 - s0) / (int(eager.iterations.max()) + 1)
+    assert 0.5 * per_step <= (s2 - s1) - (s1 - s0) <= 1.5 * per_step

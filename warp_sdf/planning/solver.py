@@ -460,29 +460,27 @@ SOLVER_GRAPH_FALLBACK = "the solver's step has no CUDA graph"
 class _StepGraph:
     """The fixed-shape inner step (a function that updates the solver's state tensors in place) as a CUDA graph.
 
-    The first call runs the step eagerly on a side stream (warm-up: lazy initialisation, the ops' caches filled
-    for these shapes, as torch's capture recipe asks). The second call runs it eagerly again from a copy of the
-    state, restores the copy, captures the step (a capture runs nothing) and replays it: the replay must give the
-    eager step's state (masks equal, floating-point state within ``rtol`` relative), else the eager result is kept,
-    a warning is given and every later call steps eagerly. Later calls replay. Where the capture itself fails
-    (an op that synchronises or copies from the host), the same fallback."""
+    The first call keeps a copy of the state and runs the step eagerly on a side stream (warm-up: lazy
+    initialisation, the ops' caches filled for these shapes, as torch's capture recipe asks), and keeps the state it
+    gives. The second call (a solve whose inner loops end after one step captures nothing) puts the first copy back,
+    captures the step (a capture runs nothing) and replays it: the replay must give the eager step's state (masks
+    equal, floating-point state within ``rtol`` relative), else the eager state is put back, a warning is given and
+    every later call steps eagerly; then it replays again, for the second step. Later calls replay. So a solve pays
+    one eager step, one capture and one replay more than its steps. Where the capture itself fails (an op that
+    synchronises or copies from the host), the same fallback."""
 
-    def __init__(self, step, state: list, rtol: float = 1e-3):
+    def __init__(self, step, state: list, inputs: list = (), rtol: float = 1e-3):
         if state[0].device.type != "cuda":
             raise ValueError(f"cuda_graph needs x0 on a CUDA device, got {state[0].device}")
         self.step, self.state, self.rtol = step, state, rtol
+        # what the step reads and writes (state) and what it only reads, which the caller may change between two
+        # steps (e.g. the multipliers at the end of an outer iteration): both are copied around the first step
+        self.kept = list(state) + list(inputs)
         self.calls = self.replays = 0
         self.graph = None
         self.failed = None  # the reason, once the graph was given up
         self.pinned = ()
-
-    def _eager_side(self):
-        prev = torch.cuda.current_stream()
-        side = torch.cuda.Stream()
-        side.wait_stream(prev)
-        with torch.cuda.stream(side):
-            self.step()
-        prev.wait_stream(side)
+        self._before = self._after = None  # the state around the first (eager) step
 
     def __call__(self) -> bool:
         """One step; True when it was a replay."""
@@ -491,22 +489,39 @@ class _StepGraph:
             self.graph.replay()
             self.replays += 1
             return True
-        if self.failed is not None or self.calls == 1:
-            self._eager_side() if self.failed is None else self.step()
+        if self.failed is not None:
+            self.step()
             return False
-        return self._capture()
+        if self.calls == 1:
+            self._before = [t.clone() for t in self.kept]
+            prev = torch.cuda.current_stream()
+            side = torch.cuda.Stream()
+            side.wait_stream(prev)
+            with torch.cuda.stream(side):
+                self.step()
+            prev.wait_stream(side)
+            self._after = [t.clone() for t in self.kept]
+            return False
+        if not self._capture():
+            self.step()
+            return False
+        self.graph.replay()  # the second step
+        self.replays += 1
+        return True
 
     def _capture(self) -> bool:
+        """Capture the step from the state before the first step, check its replay against the first step, and
+        leave the state after the first step; False (with the warning) where that fails."""
         import warnings
 
         from warp_sdf import _inputs
 
-        snap = [t.clone() for t in self.state]
-        self._eager_side()
-        expected = [t.clone() for t in self.state]
+        before, expected = self._before, self._after
+        self._before = self._after = None
+        now = [t.clone() for t in self.kept]
         prev = torch.cuda.current_stream()
         try:
-            for t, s in zip(self.state, snap):
+            for t, s in zip(self.kept, before):
                 t.copy_(s)
             graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(graph):
@@ -525,17 +540,19 @@ class _StepGraph:
                 raise RuntimeError(f"the replay differs from the eager step ({worst:.1e} relative)")
         except Exception as e:  # e.g. an op that synchronises: eager steps are still right
             torch.cuda.set_stream(prev)  # a capture that fails in its end leaves its stream current
-            for t, x in zip(self.state, expected):
+            for t, x in zip(self.kept, now):
                 t.copy_(x)
             self.failed = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}" if str(e) else type(e).__name__
             warnings.warn(f"{SOLVER_GRAPH_FALLBACK} ({self.failed}); stepping eagerly", RuntimeWarning, stacklevel=4)
             return False
+        for t, x in zip(self.kept, now):  # the state now, as the eager step and the caller left it
+            t.copy_(x)
         self.graph, self.pinned = graph, pinned
-        self.replays += 1
         return True
 
     def close(self):
         """Free the graph and its private memory pool (GBs with a large network's activations)."""
+        self._before = self._after = None
         if self.graph is not None:
             self.graph = None
             self.pinned = ()
@@ -743,7 +760,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             evaluated.add_(act.sum())
 
     graph = _StepGraph(masked_step, [x, V, J, S, secant_on, damping, nu, inner_active, done, converged, pruned,
-                                     iterations, evaluated]) if cuda_graph else None
+                                     iterations, evaluated], inputs=[lam, kap, mu]) if cuda_graph else None
 
     def report(k, i, rows):
         # the progress callback: the best of the rows that were active in this step

@@ -112,7 +112,9 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
                      "network_samples": getattr(dyn, "samples", 0) - samples0,
                      "backward_passes": int(sp["backward_passes"]),
                      "problems": int(sum(n["restarts"] for n in plan.nodes)), "push_phases": len(plan.phases) // 2,
-                     "graph_fallbacks": int(fallbacks), "verdict": plan.verdict})
+                     "graph_fallbacks": int(fallbacks), "verdict": plan.verdict,
+                     # the plan itself, to compare planners (eager, graphed) on the same scenes
+                     "violation": float(plan.violation), "model_coverage": float(plan.rollout_coverage)})
         if progress:
             fell = f", {fallbacks} shooting call(s) without their CUDA graph" if fallbacks else ""
             print(f"  {device} scene {i} ({kind}): {wall:.1f} s, {plan.verdict}{fell}", file=sys.stderr, flush=True)

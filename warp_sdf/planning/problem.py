@@ -153,7 +153,7 @@ def fit_se2(phi_body: torch.Tensor, grid: ws.Grid, target: torch.Tensor, init: t
             A = J.transpose(1, 2) @ J
             g = J.transpose(1, 2) @ e.flatten(1)[:, :, None]
             A = A + 1e-9 * torch.eye(3, dtype=A.dtype, device=A.device) * A.diagonal(dim1=1, dim2=2).mean(1)[:, None, None]
-            q = q - torch.linalg.solve(A, g).squeeze(2)
+            q = q - torch.linalg.solve_ex(A, g)[0].squeeze(2)  # solve_ex: no check, so no wait for the device
     return q, rms
 
 

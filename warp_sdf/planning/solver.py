@@ -524,8 +524,7 @@ class _StepGraph:
             for t, s in zip(self.kept, before):
                 t.copy_(s)
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
-                self.step()
+            _capture_into(graph, self.step)
             pinned = _inputs.cached_tensors()  # kept while the graph lives (no cache eviction can free them)
             graph.replay()
             worst = 0.0
@@ -551,12 +550,39 @@ class _StepGraph:
         return True
 
     def close(self):
-        """Free the graph and its private memory pool (GBs with a large network's activations)."""
+        """Drop the graph: its memory goes back to the solver graphs' shared pool (:func:`_capture_into`), which the
+        next solve's capture takes from."""
         self._before = self._after = None
-        if self.graph is not None:
-            self.graph = None
-            self.pinned = ()
-            torch.cuda.empty_cache()
+        self.graph = None
+        self.pinned = ()
+
+
+_POOLS: dict = {}
+
+
+def _capture_into(graph, step) -> None:
+    """Capture ``step()`` into ``graph`` on a side stream, in one memory pool shared by the solver's graphs of the
+    device. ``torch.cuda.graph`` would synchronise the device and empty the allocator's cache before every capture
+    (32 ms a capture on an H200, 2026-12-25, ten captures a scene); the solves' graphs live one after the other, so
+    each capture reuses the blocks the previous solve's graph gave back to the shared pool instead of leaving them
+    reserved in a pool of its own."""
+    dev = torch.cuda.current_device()
+    if dev not in _POOLS:
+        _POOLS[dev] = (torch.cuda.graph_pool_handle(), torch.cuda.Stream())
+    pool, stream = _POOLS[dev]
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        graph.capture_begin(pool=pool, capture_error_mode="global")
+        try:
+            step()
+        except BaseException:
+            try:
+                graph.capture_end()
+            except Exception:  # the step's error is the one to report
+                pass
+            raise
+        graph.capture_end()
+    torch.cuda.current_stream().wait_stream(stream)
 
 
 def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tensor,

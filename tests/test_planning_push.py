@@ -910,3 +910,6 @@ def test_the_solvers_step_as_a_cuda_graph_matches_the_eager_steps():
     # and of the one row's graph the problem's solve measures
     per_step = (s1 - s0) / (int(eager.iterations.max()) + 1)
     assert 0.5 * per_step <= (s2 - s1) - (s1 - s0) <= 1.5 * per_step
+    # solves one after the other share their graphs' memory pool (a warning, an error here, where that fails)
+    again = problem.solve(x, solver_cfg, jacobian="replicated", cuda_graph=True)
+    assert again.timing["graph_fallback"] is None and torch.equal(again.iterations, graphed.iterations)

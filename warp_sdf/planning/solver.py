@@ -563,16 +563,18 @@ _POOLS: dict = {}
 def _capture_into(graph, step) -> None:
     """Capture ``step()`` into ``graph`` on a side stream, in one memory pool shared by the solver's graphs of the
     device. ``torch.cuda.graph`` would synchronise the device and empty the allocator's cache before every capture
-    (32 ms a capture on an H200, 2026-12-25, ten captures a scene); the solves' graphs live one after the other, so
-    each capture reuses the blocks the previous solve's graph gave back to the shared pool instead of leaving them
-    reserved in a pool of its own."""
+    (32 ms a capture on an H200, 2026-12-25, ten captures a scene). The solves' graphs live one after the other, so
+    each capture reuses the memory of the previous solve's graph; that graph is kept (not replayed) until this
+    capture has ended: a shared pool whose last graph is gone is given up by the allocator, and capturing into it
+    again fails an internal assertion (``use_count > 0``, torch 2.11, measured on an H200)."""
     dev = torch.cuda.current_device()
     if dev not in _POOLS:
-        _POOLS[dev] = (torch.cuda.graph_pool_handle(), torch.cuda.Stream())
-    pool, stream = _POOLS[dev]
+        _POOLS[dev] = {"pool": torch.cuda.graph_pool_handle(), "stream": torch.cuda.Stream(), "last": None}
+    entry = _POOLS[dev]
+    stream = entry["stream"]
     stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(stream):
-        graph.capture_begin(pool=pool, capture_error_mode="global")
+        graph.capture_begin(pool=entry["pool"], capture_error_mode="global")
         try:
             step()
         except BaseException:
@@ -580,9 +582,12 @@ def _capture_into(graph, step) -> None:
                 graph.capture_end()
             except Exception:  # the step's error is the one to report
                 pass
+            if entry["last"] is None:  # no graph holds the pool: a new one for the next capture
+                entry["pool"] = torch.cuda.graph_pool_handle()
             raise
         graph.capture_end()
     torch.cuda.current_stream().wait_stream(stream)
+    entry["last"] = graph  # keeps the pool in use until the next capture into it has ended
 
 
 def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tensor,

@@ -767,11 +767,12 @@ def test_shooting_as_a_cuda_graph_matches_the_eager_steps():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")
 @pytest.mark.filterwarnings("error:shoot_push. CUDA graph capture failed:RuntimeWarning")
-def test_graphed_shooting_gives_its_memory_back():
-    """A graphed shoot_push call leaves no memory in a CUDA graph's private pool (the dead graph's pool serves no
-    later allocation: held, it would stay reserved for the rest of the scene where planner processes sharing the
-    card cannot use it), and repeated calls leave the process's reserve where one call left it."""
+def test_graphed_shooting_keeps_one_graphs_memory_and_gives_it_back():
+    """Repeated graphed shoot_push calls reuse one memory pool (the graphs' shared pool: each capture takes the memory
+    the previous graph held), so the process's reserve stays where one call left it, and release_graph_memory gives
+    the pool back (no segment of a graph pool left) for planner processes sharing the card."""
     from warp_sdf.planning.push import shoot_push
+    from warp_sdf.planning.solver import release_graph_memory
 
     cfg, scene, stub, spec, path = _shooting_case(True, (1.0,) * 4)
     start = torch.as_tensor(path, dtype=torch.float32, device="cuda")
@@ -779,10 +780,13 @@ def test_graphed_shooting_gives_its_memory_back():
     for _ in range(3):
         shoot_push(spec.problem, stub, scene, start, spec.phase_of_step, spec.phases, cfg, iterations=3)
         torch.cuda.synchronize()
-        private = [seg for seg in torch.cuda.memory_snapshot() if tuple(seg.get("segment_pool_id", (0, 0))) != (0, 0)]
-        assert not private, [(seg["segment_pool_id"], seg["total_size"]) for seg in private]
         reserved.append(torch.cuda.memory_reserved())
     assert max(reserved[1:]) <= reserved[0] + (2 << 20), reserved
+    release_graph_memory()
+    private = [seg for seg in torch.cuda.memory_snapshot() if tuple(seg.get("segment_pool_id", (0, 0))) != (0, 0)]
+    assert not private, [(seg["segment_pool_id"], seg["total_size"]) for seg in private]
+    # and a capture after the release works (a new pool)
+    shoot_push(spec.problem, stub, scene, start, spec.phase_of_step, spec.phases, cfg, iterations=3)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (the graph is CUDA's)")

@@ -674,13 +674,11 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
     out = pusher_poses.detach().clone()
     out[:, 1:, :2] = (p0 + best).to(out.dtype)
     if step is not None:
-        # the graph's private memory pool (its static tensors: the loss, ``off.grad``, the activations; GBs at
-        # 140 x 140) serves no later allocation once the graph is gone, and would stay reserved until the next
-        # capture (which empties the cache first) or the scene's end: given back now, for the planner
-        # processes sharing the card
+        # the graph's memory (its static tensors: the loss, ``off.grad``, the activations; GBs at 140 x 140) stays in
+        # the graphs' shared pool, which the next capture (a solver's, a shooting's) takes from; emptying the cache
+        # here cost 155 ms a call on an H100 (2026-12-25). solver.release_graph_memory gives it back.
         del step, loss
         off.grad = None
-        torch.cuda.empty_cache()
     return out
 
 
@@ -691,43 +689,60 @@ GRAPH_FALLBACK = "CUDA graph capture failed"
 def _graphed_step(loss_of, off: torch.Tensor):
     """``loss_of(off)`` and its backward pass into ``off.grad``, captured as one CUDA graph: returns a function that
     replays it and gives the loss (a static tensor, rewritten by every replay; ``off.grad`` likewise, so it must not
-    be zeroed or set to None between replays). Warm-up on a side stream first (lazy initialisation, compiled
+    be zeroed or set to None between replays). One eager step on a side stream first (lazy initialisation, compiled
     kernels), as torch's capture recipe asks; Warp's launches go on torch's current stream and are captured with
-    the torch kernels. The first replay is checked against the warm-up's eager loss and gradient at the same point.
-    Where the capture fails or that check does, a warning and None (the caller steps eagerly)."""
+    the torch kernels, into the graphs' shared pool (:func:`~warp_sdf.planning.solver._capture_into`). The first
+    replay is checked against the eager step's loss and gradient at the same point (gradient within 1e-3 relative,
+    or within 4 times the spread of a second eager step, taken only where the first check fails). Where the capture
+    fails or that check does, a warning and None (the caller steps eagerly)."""
     import warnings
 
     from warp_sdf import _inputs
 
+    from warp_sdf.planning.solver import _capture_into
+
     prev = torch.cuda.current_stream(off.device)
+
+    def eager_grad():
+        off.grad = None
+        loss = loss_of(off)
+        loss.sum().backward()
+        return loss.detach(), off.grad.detach().clone()
+
     try:
         side = torch.cuda.Stream(device=off.device)
         side.wait_stream(prev)
-        grads = []
         with torch.cuda.stream(side):
-            for _ in range(2):
-                off.grad = None
-                loss = loss_of(off)
-                loss.sum().backward()
-                grads.append(off.grad.detach().clone())
+            eager_loss, eager_grad_ = eager_grad()  # the warm-up, and the replay's check
         prev.wait_stream(side)
-        eager_loss, eager_grad = loss.detach(), grads[-1]  # the replay's check
-        # two eager steps at one point differ where the backward adds in a varying order (atomics): the replay
-        # may differ from the eager step by that much again
-        spread = float((grads[0] - grads[1]).norm() / eager_grad.norm().clamp_min(1e-30))
         off.grad = None
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            static_loss = loss_of(off)
-            static_loss.sum().backward()
+
+        def captured():
+            captured_loss[0] = loss_of(off)
+            captured_loss[0].sum().backward()
+
+        captured_loss = [None]
+        _capture_into(graph, captured)  # the solver's shared pool: no device sync and cache emptying per capture
+        static_loss = captured_loss[0]
         # the ops' cached tensors the capture read, kept while the graph lives (no cache eviction can free them)
         pinned = _inputs.cached_tensors()
         graph.replay()  # at the warm-up's point: the replay must give its loss and gradient
-        err = float((off.grad - eager_grad).norm() / eager_grad.norm().clamp_min(1e-30))
+        err = float((off.grad - eager_grad_).norm() / eager_grad_.norm().clamp_min(1e-30))
         close = torch.allclose(static_loss.detach(), eager_loss, rtol=1e-4, atol=1e-6)
-        if not (close and err <= max(1e-3, 4 * spread)):
-            raise RuntimeError(f"the replay differs from the eager step (gradient {err:.1e} relative; two eager "
-                               f"steps {spread:.1e})")
+        if not (close and err <= 1e-3):
+            # two eager steps at one point differ where the backward adds in a varying order (atomics): the replay
+            # may differ from the eager step by that much again (a second eager step only where the first check fails)
+            static_grad = off.grad  # the graph's own buffer (its replays write it)
+            with torch.cuda.stream(side):
+                side.wait_stream(prev)
+                _, again = eager_grad()
+            prev.wait_stream(side)
+            spread = float((again - eager_grad_).norm() / eager_grad_.norm().clamp_min(1e-30))
+            off.grad = static_grad  # the graph's own gradient buffer holds the replay's
+            if not (close and err <= max(1e-3, 4 * spread)):
+                raise RuntimeError(f"the replay differs from the eager step (gradient {err:.1e} relative; two eager "
+                                   f"steps {spread:.1e})")
     except Exception as e:  # e.g. an op that synchronises: eager steps are still right
         torch.cuda.set_stream(prev)  # a capture that fails in its end leaves its stream current
         off.grad = None

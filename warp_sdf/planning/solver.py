@@ -76,7 +76,7 @@ from typing import Callable, Optional
 import torch
 
 __all__ = ["Evaluation", "Structure", "SolverConfig", "SolveResult", "solve", "max_violation", "rank_problems",
-           "HostRoundTrips"]
+           "HostRoundTrips", "release_graph_memory"]
 
 @dataclass
 class Evaluation:
@@ -560,9 +560,22 @@ class _StepGraph:
 _POOLS: dict = {}
 
 
+def release_graph_memory() -> None:
+    """Give back the memory the CUDA graphs of the solver and the shooting keep in their shared pool (the last graph
+    captured and what it allocated: GBs with a 140 x 140 model), e.g. for other processes on the card. The next
+    capture starts a new pool."""
+    import gc
+
+    if not _POOLS:
+        return
+    _POOLS.clear()
+    gc.collect()  # a graph still referenced from a dead frame
+    torch.cuda.empty_cache()
+
+
 def _capture_into(graph, step) -> None:
-    """Capture ``step()`` into ``graph`` on a side stream, in one memory pool shared by the solver's graphs of the
-    device. ``torch.cuda.graph`` would synchronise the device and empty the allocator's cache before every capture
+    """Capture ``step()`` into ``graph`` on a side stream, in one memory pool shared by the solver's (and the
+    shooting's) graphs of the device. ``torch.cuda.graph`` would synchronise the device and empty the allocator's cache before every capture
     (32 ms a capture on an H200, 2026-12-25, ten captures a scene). The solves' graphs live one after the other, so
     each capture reuses the memory of the previous solve's graph; that graph is kept (not replayed) until this
     capture has ended: a shared pool whose last graph is gone is given up by the allocator, and capturing into it

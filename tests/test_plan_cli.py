@@ -520,3 +520,27 @@ def test_recheck_newton_reproduces_a_row_made_on_this_kind_of_machine(tmp_path, 
     assert study.main(["--rows", str(rows), "--out", str(res)]) == 0
     assert len(res.read_text().splitlines()) == 1
     assert "0 plan(s) to re-execute (1 in" in capsys.readouterr().err
+
+
+def test_cuda_graph_joins_an_evaluations_settings_and_reaches_its_planner():
+    """eval push-plan --cuda-graph [solver|shoot|all]: in the settings only when given (the graphed planner's rows
+    are its own; earlier rows keep resuming), and the scene's planner gets the parts asked for."""
+    import argparse
+
+    from warp_sdf.planning.commands import load_model
+    from warp_sdf.planning.evaluate import _settings, scene_config
+    from warp_sdf.planning.evaluate import add_arguments as add_eval_arguments
+
+    p = argparse.ArgumentParser()
+    add_eval_arguments(p, "push-plan")
+    argv = ["--scenes", "1", "--seed", "3", "--json", "x.json"]
+    dyn = load_model("rigid_pose")
+    st = _settings(p.parse_args(argv))
+    assert "cuda_graph" not in st
+    cfg = scene_config(st, dyn)
+    assert (cfg.cuda_graph, cfg.solver_graph) == (False, False)
+    for flags, parts in ((["--cuda-graph"], (True, True)), (["--cuda-graph", "solver"], (False, True))):
+        st = _settings(p.parse_args(argv + flags))
+        assert st["cuda_graph"] == (flags[1] if len(flags) > 1 else "all")
+        cfg = scene_config(st, dyn)
+        assert (cfg.cuda_graph, cfg.solver_graph) == parts

@@ -907,13 +907,15 @@ def test_the_solvers_step_as_a_cuda_graph_matches_the_eager_steps():
     s1 = stub.samples
     graphed = problem.solve(x, solver_cfg, jacobian="replicated", cuda_graph=True)
     s2 = stub.samples
-    assert graphed.timing["graph_fallback"] is None and graphed.timing["graph_replays"] >= int(graphed.iterations.max()) - 2
+    n_batches = graphed.timing["graph_batches"]  # each pays one eager step (and one check replay) before replaying
+    assert graphed.timing["graph_fallback"] is None
+    assert graphed.timing["graph_replays"] >= int(graphed.iterations.max()) - 2 * n_batches
     assert torch.equal(graphed.iterations, eager.iterations)
     torch.testing.assert_close(graphed.x, eager.x, atol=1e-4, rtol=0)
     # the replays' samples counted: the eager solve's, and the work of the replay that checks the capture (one step)
     # and of the one row's graph the problem's solve measures
     per_step = (s1 - s0) / (int(eager.iterations.max()) + 1)
-    assert 0.5 * per_step <= (s2 - s1) - (s1 - s0) <= 1.5 * per_step
+    assert 0.5 * per_step <= (s2 - s1) - (s1 - s0) <= (n_batches + 0.5) * per_step
     # solves one after the other share their graphs' memory pool (a warning, an error here, where that fails)
     again = problem.solve(x, solver_cfg, jacobian="replicated", cuda_graph=True)
     assert again.timing["graph_fallback"] is None and torch.equal(again.iterations, graphed.iterations)

@@ -281,23 +281,32 @@ def test_fixed_shape_steps_give_the_iterates_of_the_gathered_ones(case):
         assert int(ref.converged.sum()) == 2 and bool(ref.pruned.any())
 
 
-def test_fixed_shape_evaluates_every_row():
-    """The fixed-shape steps hand fn all B rows in order; the count of evaluations stays that of the active rows."""
-    g = torch.Generator().manual_seed(8)
-    B = 6
-    p = torch.randn(B, 2, generator=g, dtype=torch.float64) * 2
-    x0 = torch.randn(B, 2, generator=g, dtype=torch.float64)
-    x0[0] = p[0] / p[0].norm()
-    sizes = []
-    inner = _circle(p)
+def test_fixed_shape_steps_evaluate_the_problems_left_at_each_outer_iteration():
+    """The fixed-shape steps hand fn the same rows at every step of an outer iteration: the problems not done when it
+    began (a problem solved early drops out at the next one, not within it), in order; the count of evaluations stays
+    that of the active rows."""
+    g = torch.Generator().manual_seed(4)
+    B, D = 5, 3
+    a = torch.randn(B, D, generator=g, dtype=torch.float64)
+    w = torch.randn(B, D, generator=g, dtype=torch.float64)
+    b = (w * a).sum(1) + 1.0
+    b[1:] = (w[1:] * a[1:]).sum(1) - 1.0  # problem 0's constraint inactive at its minimum, the others' active
+    x0 = torch.randn(B, D, generator=g, dtype=torch.float64)
+    x0[0] = a[0]  # starts solved: converged after the first outer iteration
+    seen = []
+    inner = _qp(a, w, b)
 
     def fn(x, idx):
-        sizes.append((x.shape[0], idx.tolist()))
+        seen.append(idx.tolist())
+        assert x.shape[0] == idx.numel()
         return inner(x, idx)
 
     res = solve(fn, x0, SolverConfig(), fixed_shape=True)
-    assert all(n == B and idx == list(range(B)) for n, idx in sizes)
-    assert res.evaluations < B * len(sizes)
+    steps = seen[1:]  # after the first evaluation at x0
+    assert steps[0] == list(range(B)) and 0 not in steps[-1]
+    assert all(set(b) <= set(a) for a, b in zip(steps, steps[1:]))  # batches only shrink
+    assert all(b == sorted(b) for b in steps)
+    assert res.evaluations < B * len(steps) + B
 
 
 def test_cuda_graph_needs_a_cuda_device():

@@ -6,6 +6,10 @@ Usage: python3 tools/perf/plan_profile.py [--device cuda] [--cuda-graph solver|s
                                           [--select rollout|violation] [--shoot N] [--seed S] [--index I]
                                           [--kind box|l_shape] [--warm-index I] [--json OUT]
 (the scene options as plan_op_count.py; --warm-index: the scene planned first, default index + 1)
+
+On a card with CUDA graphs, the functions on the stack while a graph is captured (plan_push, the node, the
+problem's solve, shoot_push) come out with 0 calls: cProfile (Python 3.12, H100 2026-12-25) loses them; the
+functions called below them are counted.
 """
 
 from __future__ import annotations

@@ -25,7 +25,8 @@ import numpy as np
 from warp_sdf.errors import UsageError
 
 __all__ = ["add_arguments", "run", "default_model", "DEFAULT_SELECT", "DEFAULT_SHOOT", "plan_choice", "load_model",
-           "load_judge", "judge_name", "add_judge_argument", "add_jacobian_argument", "add_outer_iterations_argument",
+           "load_judge", "judge_name", "add_judge_argument", "add_jacobian_argument", "add_cuda_graph_argument",
+           "cuda_graph_parts", "add_outer_iterations_argument",
            "outer_iterations",
            "ProgressPrinter", "print_outcome", "scene_from_args", "write_outputs"]
 
@@ -177,6 +178,11 @@ def add_jacobian_argument(parser: argparse.ArgumentParser) -> None:
                         help="how the solver takes its Jacobians: one backward pass per residual group (groups), one "
                              "forward and one backward pass for all groups (replicated), or auto: replicated on CUDA, "
                              "groups on the CPU (default: auto; the same Jacobian either way)")
+    add_cuda_graph_argument(parser)
+
+
+def add_cuda_graph_argument(parser: argparse.ArgumentParser) -> None:
+    """``--cuda-graph [solver|shoot|all]`` (plan push, bench plan, eval push-plan): :func:`cuda_graph_parts`."""
     parser.add_argument("--cuda-graph", nargs="?", const="all", default=None, choices=list(CUDA_GRAPH_PARTS),
                         help="on CUDA, replay steps as CUDA graphs instead of launching them eagerly: the solver's "
                              "inner step (solver), the shooting step (shoot: verified with F_rigid only; with F_flow "

@@ -64,6 +64,11 @@ def _settings(args) -> dict:
     judge = judge_name(args, select)
     if judge:
         out["judge"] = judge  # likewise
+    graph = getattr(args, "cuda_graph", None)
+    if graph:
+        # only when set: the graphed planner's iterates differ from the eager one's by rounding, so its rows are
+        # its own (and earlier rows keep their settings)
+        out["cuda_graph"] = str(graph)
     outer = outer_iterations(args)
     if outer is not None:
         out["outer_iterations"] = outer  # likewise
@@ -105,6 +110,7 @@ def _judge(settings: dict):
 
 def scene_config(settings: dict, dynamics):
     """The planner's config of an evaluation's settings (:func:`~warp_sdf.planning.pipeline.config_for`)."""
+    from warp_sdf.planning.commands import CUDA_GRAPH_PARTS
     from warp_sdf.planning.pipeline import config_for
 
     return config_for(dynamics, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
@@ -113,6 +119,8 @@ def scene_config(settings: dict, dynamics):
                       # rows of the shooting before 2026-12-24 replan with their own rule
                       shoot_keeps_solutions=bool(settings.get("shoot_keeps_solutions", not settings.get("shoot"))),
                       prefer_fewer=float(settings.get("prefer_fewer", 0.0)),
+                      cuda_graph=CUDA_GRAPH_PARTS.get(settings.get("cuda_graph"), (False, False))[0],
+                      solver_graph=CUDA_GRAPH_PARTS.get(settings.get("cuda_graph"), (False, False))[1],
                       outer_iterations=settings.get("outer_iterations"))
 
 
@@ -404,13 +412,14 @@ def add_arguments(parser: argparse.ArgumentParser, subcommand: str) -> None:
     parser.add_argument("--report", default=None, metavar="DIR", help="markdown report and box plot")
     parser.add_argument("--compare", action="append", default=[], metavar="OTHER.json",
                         help="other finished evaluations to put in the same report")
-    from warp_sdf.planning.commands import (add_judge_argument, add_outer_iterations_argument,
+    from warp_sdf.planning.commands import (add_cuda_graph_argument, add_judge_argument, add_outer_iterations_argument,
                                             add_plan_choice_arguments, add_prefer_fewer_argument)
 
     add_plan_choice_arguments(parser)
     add_prefer_fewer_argument(parser)
     add_judge_argument(parser)
     add_outer_iterations_argument(parser)
+    add_cuda_graph_argument(parser)
     parser.add_argument("--device", default="cpu",
                         help="torch device of the planner (cpu, cuda, cuda:N); Newton's check stays on the CPU")
     parser.add_argument("--workers", type=int, default=1, help="scenes in parallel (processes)")

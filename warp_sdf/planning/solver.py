@@ -634,11 +634,13 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             structure's groups are not used, and the Jacobian is asked for the accepted rows
             of each trial step only (one call, counted as one backward pass). None: one
             backward pass per group through the trial evaluation's graph.
-        fixed_shape: every inner step evaluates all B rows (``fn`` and the Jacobian), whatever is active, and
-            updates the state with masks instead of gathering the active rows: no step waits for the device
-            (no boolean indexing, no ``nonzero``) but the one test whether any row is still active, and every
-            step is the same sequence of operations on the same shapes. The same iterates as the default
-            (which evaluates the active rows only: what a CPU wants, where a row costs its network).
+        fixed_shape: every inner step of an outer iteration evaluates the same rows (``fn`` and the Jacobian):
+            the problems not done when the outer iteration began, whatever is still active, with the state updated
+            with masks instead of gathered to the active rows: no step waits for the device (no boolean indexing,
+            no ``nonzero``) but the one test whether any row is still active, and every step of the batch is the
+            same sequence of operations on the same shapes. A new batch is formed only where problems finished or
+            were pruned (a new CUDA graph then). The same iterates as the default (which evaluates the active rows
+            of every step only: what a CPU wants, where a row costs its network).
         cuda_graph: (CUDA, implies ``fixed_shape``) the inner step is captured once as a CUDA graph and replayed
             (:class:`_StepGraph`): the host launches one graph per step instead of the step's thousands of
             small kernels. ``fn`` and ``jacobian`` must then be capturable: no host synchronisation, no
@@ -750,72 +752,113 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     secant_on = torch.zeros(B, dtype=torch.bool, device=dev)
     prune = {int(k): int(keep) for k, keep in cfg.prune}
     evaluations = B
-    evaluated = torch.zeros((), dtype=torch.long, device=dev)  # fixed shape: rows that were active, summed
     history = []
 
-    def feasible_now(acc_rows):
-        # stop_when_feasible / enough_feasible after accepted steps (a mask of rows, or indices)
+    def feasible_now(acc_rows, V, converged, done, inner_active, pruned, others=0):
+        # stop_when_feasible / enough_feasible after accepted steps (a mask of the rows given; ``others``: the
+        # problems converged outside them)
         _, h_a, g_a = al.split(V)
         now = acc_rows & (max_violation(h_a, g_a) <= cfg.violation_tol)
         converged.logical_or_(now)
         done.logical_or_(now)
         inner_active.logical_and_(~now)
         if cfg.enough_feasible:
-            rest = ~done & (converged.sum() >= cfg.enough_feasible)
+            rest = ~done & (converged.sum() + others >= cfg.enough_feasible)
             pruned.logical_or_(rest)
             done.logical_or_(rest)
             inner_active.logical_and_(~rest)
 
-    def masked_step():
-        # one trial step of every row, in place and with masks (fixed_shape): no step waits for the device
-        act = inner_active.clone()
-        with torch.no_grad():
-            tr = _lm_step(cfg, al, V, J, lam, kap, mu, scale, damping, S, secant_on)
-            x_trial = x + torch.where(act[:, None], tr.step, torch.zeros_like(tr.step))
-            xa = leaf(x_trial)
-        with evaluating():
-            ev = fn(xa, all_idx)
-        vals = _values(ev, dt)
-        with torch.no_grad():
-            R_new, dR_new = al.residual(vals.detach(), lam, kap, mu)
-            merit_new = R_new.square().sum(1)
-            actual = tr.merit - merit_new
-            ok = act & torch.isfinite(merit_new) & (actual > 0) & (tr.predicted > 0)
-            rho = actual / tr.predicted.clamp_min(1e-300)
-        Jn = jacobian_rows(ev, vals, xa, all_idx)  # every row: which are accepted is not known on the host
-        with torch.no_grad():
-            okc = ok[:, None]
-            if cfg.secant:
-                Jr_new = Jn * dR_new[:, :, None] * scale[:, None, :]
-                S_new = _secant_update(S, Jr_new, tr.Jr, R_new[:, :, None], tr.dz, tr.grad)
-                S.copy_(torch.where(ok[:, None, None], S_new, S))
-                better = (tr.pred_aug - actual).abs() < (tr.pred_gn - actual).abs()
-                secant_on.copy_(torch.where(ok, better, secant_on))
-            x.copy_(torch.where(okc, x_trial, x))
-            V.copy_(torch.where(okc, vals.detach(), V))
-            J.copy_(torch.where(ok[:, None, None], Jn, J))
-            rej = act & ~ok
-            damping.copy_(torch.where(ok, damping * _gain(rho), torch.where(rej, damping * nu, damping)))
-            nu.copy_(torch.where(ok, torch.full_like(nu, 2.0), torch.where(rej, nu * 2, nu)))
-            inner_active.logical_and_(~(act & _inner_stop(cfg, tr, ok, actual, damping)))
-            if cfg.stop_when_feasible:
-                feasible_now(ok)
-            iterations.add_(act.long())
-            evaluated.add_(act.sum())
+    full = {"x": x, "V": V, "J": J, "S": S, "secant_on": secant_on, "damping": damping, "nu": nu,
+            "inner_active": inner_active, "done": done, "converged": converged, "pruned": pruned,
+            "iterations": iterations, "lam": lam, "kap": kap, "mu": mu, "scale": scale}
 
-    graph = _StepGraph(masked_step, [x, V, J, S, secant_on, damping, nu, inner_active, done, converged, pruned,
-                                     iterations, evaluated], inputs=[lam, kap, mu]) if cuda_graph else None
+    class Rows:
+        """The fixed-shape steps' batch: the problems not done at the start of an outer iteration, in buffers of
+        their own (a CUDA graph reads and writes these addresses), gathered from the solver's state and scattered
+        back; a new batch (and graph) where fewer problems are left than the batch holds, so that pruned and
+        converged problems cost no evaluation."""
 
-    def report(k, i, rows):
-        # the progress callback: the best of the rows that were active in this step
+        STATE = ("x", "V", "J", "S", "secant_on", "damping", "nu", "inner_active", "done", "converged", "pruned",
+                 "iterations")
+        INPUTS = ("lam", "kap", "mu", "scale")
+
+        def __init__(self, rows):
+            self.rows = rows
+            self.t = {k: full[k][rows].clone() for k in self.STATE + self.INPUTS}
+            self.others = torch.zeros((), dtype=torch.long, device=dev)  # converged problems outside the batch
+            self.evaluated = torch.zeros((), dtype=torch.long, device=dev)  # rows that were active, summed
+            self.graph = _StepGraph(self.step, [self.t[k] for k in self.STATE] + [self.evaluated],
+                                    inputs=[self.t[k] for k in self.INPUTS] + [self.others]) if cuda_graph else None
+
+        def gather(self):
+            for k in self.STATE + self.INPUTS:
+                self.t[k].copy_(full[k][self.rows])
+            self.others.copy_(converged.sum() - converged[self.rows].sum())
+
+        def scatter(self):
+            for k in self.STATE:
+                full[k][self.rows] = self.t[k]
+
+        def step(self):
+            # one trial step of every row of the batch, in place and with masks: no step waits for the device
+            t = self.t
+            x, V, J, S, secant_on, damping, nu = (t[k] for k in ("x", "V", "J", "S", "secant_on", "damping", "nu"))
+            lam, kap, mu, scale = (t[k] for k in self.INPUTS)
+            act = t["inner_active"].clone()
+            with torch.no_grad():
+                tr = _lm_step(cfg, al, V, J, lam, kap, mu, scale, damping, S, secant_on)
+                x_trial = x + torch.where(act[:, None], tr.step, torch.zeros_like(tr.step))
+                xa = leaf(x_trial)
+            with evaluating():
+                ev = fn(xa, self.rows)
+            vals = _values(ev, dt)
+            with torch.no_grad():
+                R_new, dR_new = al.residual(vals.detach(), lam, kap, mu)
+                merit_new = R_new.square().sum(1)
+                actual = tr.merit - merit_new
+                ok = act & torch.isfinite(merit_new) & (actual > 0) & (tr.predicted > 0)
+                rho = actual / tr.predicted.clamp_min(1e-300)
+            Jn = jacobian_rows(ev, vals, xa, self.rows)  # every row: which are accepted is not known on the host
+            with torch.no_grad():
+                okc = ok[:, None]
+                if cfg.secant:
+                    Jr_new = Jn * dR_new[:, :, None] * scale[:, None, :]
+                    S_new = _secant_update(S, Jr_new, tr.Jr, R_new[:, :, None], tr.dz, tr.grad)
+                    S.copy_(torch.where(ok[:, None, None], S_new, S))
+                    better = (tr.pred_aug - actual).abs() < (tr.pred_gn - actual).abs()
+                    secant_on.copy_(torch.where(ok, better, secant_on))
+                x.copy_(torch.where(okc, x_trial, x))
+                V.copy_(torch.where(okc, vals.detach(), V))
+                J.copy_(torch.where(ok[:, None, None], Jn, J))
+                rej = act & ~ok
+                damping.copy_(torch.where(ok, damping * _gain(rho), torch.where(rej, damping * nu, damping)))
+                nu.copy_(torch.where(ok, torch.full_like(nu, 2.0), torch.where(rej, nu * 2, nu)))
+                t["inner_active"].logical_and_(~(act & _inner_stop(cfg, tr, ok, actual, damping)))
+                if cfg.stop_when_feasible:
+                    feasible_now(ok, V, t["converged"], t["done"], t["inner_active"], t["pruned"], self.others)
+                t["iterations"].add_(act.long())
+                self.evaluated.add_(act.sum())
+
+        def close(self):
+            if self.graph is not None:
+                self.graph.close()
+
+    batches = []  # every batch made (their evaluation counts), the last one in use
+
+    def evaluated_rows():
+        return evaluations + sum(int(b.evaluated) for b in batches)
+
+    def report(k, i, rows, V=V, x=x, index=None):
+        # the progress callback: the best of the rows that were active in this step (rows of V and x; their
+        # problem indices ``index[rows]``)
         with torch.no_grad():
             c_a, h_a, g_a = al.split(V[rows])
             v_a, cost_a = max_violation(h_a, g_a), c_a.square().sum(1)
             best = rank_problems(v_a, cost_a, cfg.violation_tol)[0]
-        n_eval = evaluations + int(evaluated)
+        problem = rows[best] if index is None else index[rows[best]]
         progress({"outer": k, "inner": i, "active": int(rows.numel()), "best_violation": float(v_a[best]),
-                  "best_cost": float(cost_a[best]), "evaluations": n_eval,
-                  "x_best": x[rows[best]].detach().clone(), "problem": int(rows[best])})
+                  "best_cost": float(cost_a[best]), "evaluations": evaluated_rows(),
+                  "x_best": x[rows[best]].detach().clone(), "problem": int(problem)})
 
     try:
         for k in range(cfg.outer_iterations):
@@ -827,23 +870,34 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
             # curvature the model misses), within bounds
             damping[active] = damping[active].clamp(cfg.damping0, cfg.damping_restart)
             nu[active] = 2.0
-            for i in range(cfg.inner_iterations):
-                if fixed_shape:
-                    rows = inner_active.nonzero().squeeze(1) if progress is not None else None
-                    if rows is not None and rows.numel() == 0 or rows is None and not bool(inner_active.any()):
-                        break
-                    t1 = time.perf_counter()
-                    if graph is not None:
-                        if graph():
-                            if on_replay is not None:
-                                on_replay()
-                    else:
-                        masked_step()
-                    timer["step_s"] += time.perf_counter() - t1
-                    backward_passes += passes
-                    if progress is not None:
-                        report(k, i, rows)
-                    continue
+            if fixed_shape:
+                live = active.nonzero().squeeze(1)
+                if batches and batches[-1].rows.numel() == live.numel():  # the same problems (none revives)
+                    batches[-1].gather()
+                else:
+                    if batches:
+                        batches[-1].close()
+                    batches.append(Rows(live))
+                    batches[-1].gather()
+                batch = batches[-1]
+            for i in range(cfg.inner_iterations) if fixed_shape else ():
+                b_act = batch.t["inner_active"]
+                rows = b_act.nonzero().squeeze(1) if progress is not None else None
+                if rows is not None and rows.numel() == 0 or rows is None and not bool(b_act.any()):
+                    break
+                t1 = time.perf_counter()
+                if batch.graph is not None:
+                    if batch.graph() and on_replay is not None:
+                        on_replay()
+                else:
+                    batch.step()
+                timer["step_s"] += time.perf_counter() - t1
+                backward_passes += passes
+                if progress is not None:
+                    report(k, i, rows, batch.t["V"], batch.t["x"], batch.rows)
+            if fixed_shape:
+                batch.scatter()
+            for i in range(cfg.inner_iterations) if not fixed_shape else ():
                 idx = inner_active.nonzero().squeeze(1)
                 if idx.numel() == 0:
                     break
@@ -896,7 +950,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                         # feasible now: done, without waiting for the end of the outer iteration
                         mask = torch.zeros(B, dtype=torch.bool, device=dev)
                         mask[acc] = True
-                        feasible_now(mask)
+                        feasible_now(mask, V, converged, done, inner_active, pruned)
                 if progress is not None:
                     report(k, i, idx)
 
@@ -930,11 +984,11 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                     pruned[drop] = True
                     done[drop] = True
             history.append({"outer": k, "active": int(idx.numel()), "best_violation": float(viol.min()),
-                            "mu_max": float(mu.max()), "evaluations": evaluations + int(evaluated),
+                            "mu_max": float(mu.max()), "evaluations": evaluated_rows(),
                             "seconds": time.perf_counter() - t_start})
     finally:
-        if graph is not None:
-            graph.close()
+        if batches:
+            batches[-1].close()
 
     c, h, g = al.split(V)
     viol = max_violation(h, g)
@@ -944,10 +998,13 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
     if fixed_shape:
         # a fixed-shape step's evaluation, Jacobian and bookkeeping are one launch sequence (one replay): timed whole
         timing["step_s"] = timer["step_s"]
-    if graph is not None:
-        timing.update(graph_replays=graph.replays, graph_fallback=graph.failed)
+    if cuda_graph:
+        graphs = [b.graph for b in batches]
+        timing.update(graph_replays=sum(g.replays for g in graphs), graph_captures=sum(g.replays > 0 for g in graphs),
+                      graph_batches=len(graphs),
+                      graph_fallback=next((g.failed for g in graphs if g.failed is not None), None))
     return SolveResult(x=x, cost=c.square().sum(1), violation=viol, eq=h.clone(), ineq=g.clone(),
                        iterations=iterations, outer=outer_done, feasible=viol <= cfg.violation_tol,
                        converged=converged, pruned=pruned, lam=lam, kap=kap, mu=mu,
-                       seconds=total, evaluations=evaluations + int(evaluated), backward_passes=backward_passes,
+                       seconds=total, evaluations=evaluated_rows(), backward_passes=backward_passes,
                        history=history, timing=timing)

@@ -184,13 +184,16 @@ class PushConfig:
             2026-12-25 the ops' caches neither take nor drop entries during a capture and the graph keeps their
             tensors for its life (a hazard found by reading; not the cause of that failure, which came in the first
             scene, where no cache fills: ``tools/perf/cache_churn.py``), and the replay check allows the spread of
-            two eager steps (printed when it fails). No effect on the CPU. (The solver's Jacobian is not captured:
-            a graph that outlives one call would hold pointers into the ops' caches, which evict.)
+            two eager steps (the second taken, and printed, only where the check fails). No effect on the CPU. Since
+            2026-12-25 the graph is captured into the pool the solver's graphs share, without emptying the cache per
+            call (``solver.release_graph_memory`` gives that memory back).
         solver_graph: on a CUDA device, every stage's solver captures its inner step (the trial evaluation of all
             the node's restarts, their Jacobian and the update, thousands of small launches) once per solve as a
-            CUDA graph and replays it (:func:`~warp_sdf.planning.solver.solve`'s ``cuda_graph``; the same iterates
-            as the eager solver, which evaluates only the active restarts). Off by default (opt-in:
-            ``--cuda-graph`` sets it with ``cuda_graph``). No effect on the CPU.
+            CUDA graph and replays it (:func:`~warp_sdf.planning.solver.solve`'s ``cuda_graph``: the iterates of the
+            eager solver, which evaluates only the active restarts, to float32 rounding; a graph lives for one
+            batch of one solve and keeps the ops' cached tensors it read). On an H100 a warm scene of 20 problems
+            plans 2.9x faster with both graphs (docs/benchmarks.md, G6). Off by default (opt-in: ``--cuda-graph``
+            sets it with ``cuda_graph``; ``--cuda-graph solver`` alone). No effect on the CPU.
         dtype: dtype of the SDFs and ops (float32).
     """
 

@@ -49,6 +49,11 @@ Alternatively the problem computes its Jacobian itself (``jacobian``: e.g.
 one backward pass for all groups); the trial evaluations then build no graph and the
 Jacobian is taken for the accepted rows only.
 
+On a GPU the gathered steps are host-bound (thousands of small launches, a few waits for the device each): with
+``fixed_shape`` an outer iteration's steps all evaluate the same batch of problems and update it with masks, and with
+``cuda_graph`` that step is captured once and replayed (:class:`_StepGraph`; :class:`HostRoundTrips` finds what a
+capture would refuse).
+
 Stopping rule, per problem:
 
 * inner loop: at most ``inner_iterations`` trial steps; stops earlier when an accepted

@@ -919,3 +919,30 @@ def test_the_solvers_step_as_a_cuda_graph_matches_the_eager_steps():
     # solves one after the other share their graphs' memory pool (a warning, an error here, where that fails)
     again = problem.solve(x, solver_cfg, jacobian="replicated", cuda_graph=True)
     assert again.timing["graph_fallback"] is None and torch.equal(again.iterations, graphed.iterations)
+
+
+def test_the_shooting_step_makes_no_host_round_trip(monkeypatch):
+    """What the shooting's CUDA graph captures (PushConfig.cuda_graph), audited on the CPU: the model's open-loop
+    execution of the paths, H_coll of every step, H_g and the backward pass wait for no value on the host and copy no
+    host data in. The graph's maker is replaced by one that runs the step under the audit (and returns None: eager
+    steps follow, as off a card)."""
+    from warp_sdf.planning import push
+    from warp_sdf.planning.solver import HostRoundTrips
+
+    cfg, scene, stub, spec, path = _shooting_case(True, (1.0, 0.7), device="cpu")
+    found = []
+
+    def audited(loss_of, off):
+        loss_of(off).sum().backward()  # warm: the ops' caches filled, as the graph's eager step does
+        off.grad = None
+        with HostRoundTrips() as audit:
+            loss_of(off).sum().backward()
+        found.append(audit.found)
+        off.grad = None
+        return None
+
+    monkeypatch.setattr(push, "_graphed_step", audited)
+    out = push.shoot_push(spec.problem, stub, scene, torch.as_tensor(path, dtype=torch.float32), spec.phase_of_step,
+                          spec.phases, cfg, iterations=2)
+    assert found == [[]], found
+    assert out.shape == path.shape

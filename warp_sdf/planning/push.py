@@ -654,7 +654,7 @@ def shoot_push(problem: TrajectoryProblem, dynamics: Dynamics, scene: PushScene,
         over = torch.relu(steps - limits) / config.step_tol
         return goal / config.goal_tol + coll + over.square().sum(1)
 
-    step = _graphed_step(loss_of, off) if (config.cuda_graph and off.is_cuda and iterations > 0) else None
+    step = _graphed_step(loss_of, off) if (config.cuda_graph and iterations > 0) else None
     opt = torch.optim.Adam([off], lr=lr)
     best, best_loss = off.detach().clone(), torch.full((k,), float("inf"), device=off.device)
     for it in range(int(iterations) + 1):
@@ -697,8 +697,12 @@ def _graphed_step(loss_of, off: torch.Tensor):
     the torch kernels, into the graphs' shared pool (:func:`~warp_sdf.planning.solver._capture_into`). The first
     replay is checked against the eager step's loss and gradient at the same point (gradient within 1e-3 relative,
     or within 4 times the spread of a second eager step, taken only where the first check fails). Where the capture
-    fails or that check does, a warning and None (the caller steps eagerly)."""
+    fails or that check does, a warning and None (the caller steps eagerly). None, without a warning, off a CUDA
+    device (a CPU steps eagerly)."""
     import warnings
+
+    if not off.is_cuda:
+        return None
 
     from warp_sdf import _inputs
 

@@ -43,14 +43,9 @@ def _split(plan) -> dict:
     return out
 
 
-def _stage_sum(plan, key: str) -> int:
-    """Over a plan's nodes and their solver stages: the sum of ``key`` (a count, or a fallback's reason: 1 each)."""
-    n = 0
-    for node in plan.nodes:
-        for st in node["timing"].get("stages", {}).values():
-            v = st.get(key)
-            n += int(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else int(v is not None and v is not False)
-    return n
+def _stages(plan) -> list:
+    """The timing of every solver stage of a plan's nodes."""
+    return [st for node in plan.nodes for st in node["timing"].get("stages", {}).values()]
 
 
 def count_graph_fallbacks(fn, *args, **kwargs) -> tuple:
@@ -106,8 +101,9 @@ def bench_plan(device: str = "cpu", scenes: int = 2, seed: int = 11, model: str 
                     - sp["step_s"] - sp["rollout_s"] - sp["shoot_s"])
         rows.append({"scene": i, "kind": kind, "wall_s": wall, "network_forward_s": sp["learned_forward_s"],
                      "kernels_forward_s": sp["analytic_forward_s"], "backward_s": sp["backward_s"],
-                     "steps_s": sp["step_s"], "solver_graph_replays": _stage_sum(plan, "graph_replays"),
-                     "solver_graph_fallbacks": _stage_sum(plan, "graph_fallback"),
+                     "steps_s": sp["step_s"],
+                     "solver_graph_replays": sum(int(st.get("graph_replays", 0)) for st in _stages(plan)),
+                     "solver_graph_fallbacks": sum(st.get("graph_fallback") is not None for st in _stages(plan)),
                      "rollout_s": sp["rollout_s"], "shoot_s": sp["shoot_s"], "solver_other_s": other,
                      "network_samples": getattr(dyn, "samples", 0) - samples0,
                      "backward_passes": int(sp["backward_passes"]),

@@ -196,11 +196,7 @@ CUDA_GRAPH_PARTS = {"solver": (False, True), "shoot": (True, False), "all": (Tru
 def cuda_graph_parts(args) -> tuple:
     """``(shooting graphed, solver graphed)`` from ``--cuda-graph`` (both False without the flag)."""
     value = getattr(args, "cuda_graph", None)
-    if value in (None, False):
-        return False, False
-    if value is True:
-        return True, True
-    return CUDA_GRAPH_PARTS[value]
+    return CUDA_GRAPH_PARTS[value] if value else (False, False)
 
 
 def add_outer_iterations_argument(parser: argparse.ArgumentParser) -> None:
@@ -254,10 +250,11 @@ def config_from_args(args, dynamics):
     from warp_sdf.planning.pipeline import config_for
 
     select, shoot = plan_choice(args)
+    shoot_graph, solver_graph = cuda_graph_parts(args)
     return config_for(dynamics, max_push_phases=int(args.max_pushes), use_collision=not args.no_collision,
                       use_contact=not args.no_contact, select=select, shoot_iterations=shoot,
                       prefer_fewer=prefer_fewer(args, select), jacobian=getattr(args, "jacobian", None) or "auto",
-                      cuda_graph=cuda_graph_parts(args)[0], solver_graph=cuda_graph_parts(args)[1],
+                      cuda_graph=shoot_graph, solver_graph=solver_graph,
                       outer_iterations=outer_iterations(args))
 
 

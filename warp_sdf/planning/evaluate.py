@@ -113,14 +113,14 @@ def scene_config(settings: dict, dynamics):
     from warp_sdf.planning.commands import CUDA_GRAPH_PARTS
     from warp_sdf.planning.pipeline import config_for
 
+    shoot_graph, solver_graph = CUDA_GRAPH_PARTS.get(settings.get("cuda_graph"), (False, False))
     return config_for(dynamics, use_collision=settings["use_collision"], use_contact=settings["use_contact"],
                       max_push_phases=settings["max_pushes"], select=settings.get("select", "violation"),
                       shoot_iterations=int(settings.get("shoot", 0)),
                       # rows of the shooting before 2026-12-24 replan with their own rule
                       shoot_keeps_solutions=bool(settings.get("shoot_keeps_solutions", not settings.get("shoot"))),
                       prefer_fewer=float(settings.get("prefer_fewer", 0.0)),
-                      cuda_graph=CUDA_GRAPH_PARTS.get(settings.get("cuda_graph"), (False, False))[0],
-                      solver_graph=CUDA_GRAPH_PARTS.get(settings.get("cuda_graph"), (False, False))[1],
+                      cuda_graph=shoot_graph, solver_graph=solver_graph,
                       outer_iterations=settings.get("outer_iterations"))
 
 

@@ -706,7 +706,7 @@ def _graphed_step(loss_of, off: torch.Tensor):
 
     from warp_sdf import _inputs
 
-    from warp_sdf.planning.solver import _capture_into
+    from warp_sdf.planning.solver import _capture_into, _on_side_stream
 
     prev = torch.cuda.current_stream(off.device)
 
@@ -716,22 +716,16 @@ def _graphed_step(loss_of, off: torch.Tensor):
         loss.sum().backward()
         return loss.detach(), off.grad.detach().clone()
 
+    def captured():
+        loss = loss_of(off)
+        loss.sum().backward()
+        return loss
+
     try:
-        side = torch.cuda.Stream(device=off.device)
-        side.wait_stream(prev)
-        with torch.cuda.stream(side):
-            eager_loss, eager_grad_ = eager_grad()  # the warm-up, and the replay's check
-        prev.wait_stream(side)
+        eager_loss, eager_grad_ = _on_side_stream(eager_grad, off.device)  # the warm-up, and the replay's check
         off.grad = None
         graph = torch.cuda.CUDAGraph()
-
-        def captured():
-            captured_loss[0] = loss_of(off)
-            captured_loss[0].sum().backward()
-
-        captured_loss = [None]
-        _capture_into(graph, captured)  # the solver's shared pool: no device sync and cache emptying per capture
-        static_loss = captured_loss[0]
+        static_loss = _capture_into(graph, captured)  # the graphs' shared pool: no device sync, no cache emptying
         # the ops' cached tensors the capture read, kept while the graph lives (no cache eviction can free them)
         pinned = _inputs.cached_tensors()
         graph.replay()  # at the warm-up's point: the replay must give its loss and gradient
@@ -741,10 +735,7 @@ def _graphed_step(loss_of, off: torch.Tensor):
             # two eager steps at one point differ where the backward adds in a varying order (atomics): the replay
             # may differ from the eager step by that much again (a second eager step only where the first check fails)
             static_grad = off.grad  # the graph's own buffer (its replays write it)
-            with torch.cuda.stream(side):
-                side.wait_stream(prev)
-                _, again = eager_grad()
-            prev.wait_stream(side)
+            _, again = _on_side_stream(eager_grad, off.device)
             spread = float((again - eager_grad_).norm() / eager_grad_.norm().clamp_min(1e-30))
             off.grad = static_grad  # the graph's own gradient buffer holds the replay's
             if not (close and err <= max(1e-3, 4 * spread)):

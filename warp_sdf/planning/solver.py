@@ -499,12 +499,7 @@ class _StepGraph:
             return False
         if self.calls == 1:
             self._before = [t.clone() for t in self.kept]
-            prev = torch.cuda.current_stream()
-            side = torch.cuda.Stream()
-            side.wait_stream(prev)
-            with torch.cuda.stream(side):
-                self.step()
-            prev.wait_stream(side)
+            _on_side_stream(self.step)
             self._after = [t.clone() for t in self.kept]
             return False
         if not self._capture():
@@ -578,8 +573,20 @@ def release_graph_memory() -> None:
     torch.cuda.empty_cache()
 
 
-def _capture_into(graph, step) -> None:
-    """Capture ``step()`` into ``graph`` on a side stream, in one memory pool shared by the solver's (and the
+def _on_side_stream(fn, device=None):
+    """``fn()`` on a new side stream that waits for the current one, which then waits for it (torch's recipe for the
+    eager warm-up before a capture): its result."""
+    prev = torch.cuda.current_stream(device)
+    side = torch.cuda.Stream(device=device)
+    side.wait_stream(prev)
+    with torch.cuda.stream(side):
+        out = fn()
+    prev.wait_stream(side)
+    return out
+
+
+def _capture_into(graph, step):
+    """Capture ``step()`` into ``graph`` (and give what it returned) on a side stream, in one memory pool shared by the solver's (and the
     shooting's) graphs of the device. ``torch.cuda.graph`` would synchronise the device and empty the allocator's cache before every capture
     (32 ms a capture on an H200, 2026-12-25, ten captures a scene). The solves' graphs live one after the other, so
     each capture reuses the memory of the previous solve's graph; that graph is kept (not replayed) until this
@@ -594,7 +601,7 @@ def _capture_into(graph, step) -> None:
     with torch.cuda.stream(stream):
         graph.capture_begin(pool=entry["pool"], capture_error_mode="global")
         try:
-            step()
+            out = step()
         except BaseException:
             try:
                 graph.capture_end()
@@ -606,6 +613,7 @@ def _capture_into(graph, step) -> None:
         graph.capture_end()
     torch.cuda.current_stream().wait_stream(stream)
     entry["last"] = graph  # keeps the pool in use until the next capture into it has ended
+    return out
 
 
 def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tensor,
@@ -790,7 +798,7 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
         def __init__(self, rows):
             self.rows = rows
             self.t = {k: full[k][rows].clone() for k in self.STATE + self.INPUTS}
-            self.others = torch.zeros((), dtype=torch.long, device=dev)  # converged problems outside the batch
+            self.others = converged.sum() - converged[rows].sum()  # converged problems outside the batch
             self.evaluated = torch.zeros((), dtype=torch.long, device=dev)  # rows that were active, summed
             self.graph = _StepGraph(self.step, [self.t[k] for k in self.STATE] + [self.evaluated],
                                     inputs=[self.t[k] for k in self.INPUTS] + [self.others]) if cuda_graph else None
@@ -883,7 +891,6 @@ def solve(fn: Callable[[torch.Tensor, torch.Tensor], Evaluation], x0: torch.Tens
                     if batches:
                         batches[-1].close()
                     batches.append(Rows(live))
-                    batches[-1].gather()
                 batch = batches[-1]
             for i in range(cfg.inner_iterations) if fixed_shape else ():
                 b_act = batch.t["inner_active"]

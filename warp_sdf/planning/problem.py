@@ -733,7 +733,8 @@ class TrajectoryProblem:
                 the rows go in pieces that fit in that memory (:attr:`jacobian_rows`, unless set).
             cuda_graph: on a CUDA device, the solver's inner step (the trial evaluation, the Jacobian, the
                 update) is captured once as a CUDA graph and replayed (:func:`~warp_sdf.planning.solver.solve`'s
-                ``cuda_graph``: every step evaluates all B rows). A replay runs no Python, so the counters the
+                ``cuda_graph``: every step evaluates the problems not done when its outer iteration began; the
+                result's ``timing`` counts the replays and names a fallback). A replay runs no Python, so the counters the
                 step advances (:attr:`timing`'s evaluations, the ``samples`` of the objects in :attr:`counted`)
                 are advanced after every replay by what the captured step counted. Ignored on the CPU.
         """
@@ -752,14 +753,9 @@ class TrajectoryProblem:
         on_replay = None
         if graphed:
             fn, jac, on_replay = self._counting(fn, jac)
-        res = solve(fn, x0.to(torch.float64), config, x_scale=self.x_scale(), structure=self.structure(),
-                    expansion=self.expansion() if self._held else None, progress=progress, jacobian=jac,
-                    cuda_graph=graphed, on_replay=on_replay)
-        if graphed:
-            self.timing["graph_replays"] = self.timing.get("graph_replays", 0) + res.timing["graph_replays"]
-            self.timing["graph_fallbacks"] = self.timing.get("graph_fallbacks", 0) + int(
-                res.timing["graph_fallback"] is not None)
-        return res
+        return solve(fn, x0.to(torch.float64), config, x_scale=self.x_scale(), structure=self.structure(),
+                     expansion=self.expansion() if self._held else None, progress=progress, jacobian=jac,
+                     cuda_graph=graphed, on_replay=on_replay)
 
     def _counting(self, fn, jac):
         """``fn`` and ``jac`` wrapped to remember what their last call added to the counters (:attr:`timing`'s
